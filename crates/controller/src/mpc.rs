@@ -1,0 +1,618 @@
+//! The condensed Koopman MPC in Δu, solved by clarabel.
+//!
+//! Augmented state `z̄ = [z; u_prev]`, `Ā = [[A, B], [0, I]]`, `B̄ = [B; I]`,
+//! decision `Δ = [Δu_0 … Δu_{Nh−1}]`. Predicted speeds over the horizon are
+//! affine in Δ: `v̂ = f + S Δ` with `f = Φ z_0 + g u_prev`, `S = Γ L`, where
+//! `Φ_j = C A^{j+1}`, `Γ_{ji} = C A^{j−i} B` (i ≤ j) and `L` the lower
+//! triangle of ones (so `u = u_prev 1 + L Δ`). The cost
+//! `Σ_j w_j (v̂_j − r_j)² + R ‖Δ‖²` gives `½ Δᵀ P Δ + qᵀ Δ` with
+//! `P = 2 (Sᵀ W S + R I)` and `q = 2 Sᵀ W (f − r)`. `P` and the constraint
+//! matrix depend only on the model and the settings, so the solver is built
+//! once per model and each step overwrites `q` and `b`.
+//!
+//! Inequalities, all in clarabel's `A x + s = b, s ≥ 0` form:
+//! `Δu_j ≤ Δ⁺_j`, `−Δu_j ≤ −Δ⁻_j`, `(LΔ)_j ≤ u_max − u_prev`,
+//! `−(LΔ)_j ≤ u_prev − u_min`, and with output bounds a slack ε ≥ 0:
+//! `SΔ − ε ≤ v_max − f`, `−SΔ − ε ≤ f − v_min`, penalised by
+//! `ρ₁ ε + ρ₂ ε²` (exact for ρ₁ large enough).
+//!
+//! The bounds are on `s` and `Δs`; the model input is `u = map(s)`. For the
+//! `identity` map they are the same bounds. For `signed-square` the first
+//! move's bounds are exact (`u_0 ∈ [map(lo), map(hi)]` with `[lo, hi]` the
+//! admissible interval after `s_prev`), and later moves' rate bounds are taken
+//! around the shifted previous plan. Whatever the solver returns, the command
+//! is finally clamped into the admissible interval, so it always meets both
+//! bounds.
+
+use auvtwin_koopman::{InputMap, KoopmanModel};
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{
+    DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus,
+};
+use nalgebra::{DMatrix, DVector};
+
+use crate::settings::{MpcSettings, SettingsError};
+
+/// How a command was produced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    /// The unconstrained optimum was feasible, hence optimal.
+    Unconstrained,
+    /// clarabel solved the QP.
+    Solved,
+    /// clarabel failed; the shifted previous plan (clamped) was sent.
+    Fallback,
+}
+
+/// The result of one MPC step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Command {
+    /// Propeller speed to apply (always admissible).
+    pub s: f64,
+    /// `s − s_prev`.
+    pub ds: f64,
+    pub outcome: Outcome,
+    /// Interior-point iterations (0 for the shortcut and the fallback).
+    pub iterations: u32,
+    /// Whether the final safety clamp changed the solver's command by more than 1e-6.
+    pub clamped: bool,
+}
+
+/// A constrained MPC for one model; rebuild it when the model changes.
+pub struct Mpc {
+    settings: MpcSettings,
+    model: KoopmanModel,
+    nh: usize,
+    /// Decision size (Nh, plus one slack with output bounds).
+    nx: usize,
+    /// 2 Sᵀ W Φ (Nh × N), 2 Sᵀ W g (Nh), 2 Sᵀ W (Nh × Nh).
+    q_z: DMatrix<f64>,
+    q_u: DVector<f64>,
+    q_r: DMatrix<f64>,
+    /// Φ (Nh × N), g (Nh), S (Nh × Nh).
+    phi: DMatrix<f64>,
+    g: DVector<f64>,
+    s_mat: DMatrix<f64>,
+    /// Ψ (Nh × N): `Ψ_j = C Σ_{i<j+1} A^i`, the response of v̂ to a constant
+    /// lifted disturbance; and 2 Sᵀ W Ψ.
+    psi: DMatrix<f64>,
+    q_d: DMatrix<f64>,
+    /// −P⁻¹ for the decision block (None if P is singular).
+    neg_p_inv: Option<DMatrix<f64>>,
+    solver: DefaultSolver<f64>,
+    // Per-step buffers, allocated once.
+    z0: Vec<f64>,
+    /// φ(v) of the previous step, and the lifted disturbance estimate.
+    z_last: Vec<f64>,
+    dz: Vec<f64>,
+    have_last: bool,
+    q: Vec<f64>,
+    b: Vec<f64>,
+    f: Vec<f64>,
+    delta: Vec<f64>,
+    plan_u: Vec<f64>,
+    plan_valid: bool,
+    predicted: Vec<f64>,
+    u_min: f64,
+    u_max: f64,
+    failures: u64,
+}
+
+impl std::fmt::Debug for Mpc {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Mpc")
+            .field("horizon", &self.nh)
+            .field("model_version", &self.model.version)
+            .field("failures", &self.failures)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Mpc {
+    /// Builds the QP for `model` under `settings` (both validated here).
+    pub fn new(model: KoopmanModel, settings: MpcSettings) -> Result<Self, SettingsError> {
+        settings.validate()?;
+        model
+            .validate()
+            .map_err(|e| SettingsError::Model(e.to_string()))?;
+        if model.state_dim() != 1 {
+            return Err(SettingsError::Model(format!(
+                "the speed MPC needs a scalar-state model, got state dimension {}",
+                model.state_dim()
+            )));
+        }
+        let nh = settings.horizon;
+        let big_n = model.lifted_dim();
+        let a = &model.a;
+        let bcol = model.b.column(0).into_owned();
+        let c = model.c.row(0).into_owned();
+
+        // Markov parameters h_k = C A^k B (k = 0..Nh−1), and Φ rows C A^{j+1}.
+        let mut phi = DMatrix::zeros(nh, big_n);
+        let mut markov = vec![0.0; nh];
+        let mut ca = c.clone(); // C A^k as a row
+        for k in 0..nh {
+            markov[k] = (&ca * &bcol)[(0, 0)];
+            ca = &ca * a;
+            phi.row_mut(k).copy_from(&ca);
+        }
+        // Ψ_j = C (I + A + … + A^j).
+        let mut psi = DMatrix::zeros(nh, big_n);
+        let mut acc_row = c.clone();
+        let mut pow_row = c.clone();
+        for j in 0..nh {
+            psi.row_mut(j).copy_from(&acc_row);
+            pow_row = &pow_row * a;
+            acc_row += &pow_row;
+        }
+        // Γ_{ji} = h_{j−i}; S = Γ L: S_{jl} = Σ_{i=l}^{j} h_{j−i} = Σ_{k=0}^{j−l} h_k.
+        let mut cum = vec![0.0; nh];
+        let mut acc = 0.0;
+        for k in 0..nh {
+            acc += markov[k];
+            cum[k] = acc;
+        }
+        let s_mat = DMatrix::from_fn(nh, nh, |j, l| if l <= j { cum[j - l] } else { 0.0 });
+        let g = DVector::from_fn(nh, |j, _| cum[j]);
+        let swt = s_mat.transpose() * DMatrix::from_diagonal(&weights(&settings)); // Sᵀ W
+        let p_dec = hessian(&s_mat, &settings, model.input_map);
+        let q_z = &swt * &phi * 2.0;
+        let q_u = &swt * &g * 2.0;
+        let q_r = &swt * 2.0;
+        let q_d = &swt * &psi * 2.0;
+        let neg_p_inv = p_dec.clone().cholesky().map(|ch| -ch.inverse());
+
+        let soft = settings.output_bounds.is_some();
+        let nx = nh + usize::from(soft);
+        let p = build_p(&p_dec, &settings, nx);
+        let a_con = build_a(&s_mat, nh, soft);
+        let m = a_con.m;
+
+        let t = &settings.solver;
+        let cl_settings = DefaultSettingsBuilder::default()
+            .verbose(false)
+            .presolve_enable(false)
+            .input_sparse_dropzeros(false)
+            .equilibrate_enable(t.equilibrate)
+            .iterative_refinement_enable(t.iterative_refinement)
+            .tol_gap_abs(t.tol)
+            .tol_gap_rel(t.tol)
+            .tol_feas(t.tol)
+            .tol_ktratio(t.tol.sqrt().min(1e-4))
+            .max_iter(t.max_iter)
+            .build()
+            .map_err(|e| SettingsError::Model(format!("solver settings: {e:?}")))?;
+        let q0 = vec![0.0; nx];
+        let b0 = vec![1.0; m];
+        let cones = [NonnegativeConeT(m)];
+        let solver = DefaultSolver::new(&p, &q0, &a_con, &b0, &cones, cl_settings)
+            .map_err(|e| SettingsError::Model(format!("solver set-up: {e}")))?;
+
+        let (u_min, u_max) = (
+            model.input_map.apply(settings.limits.s_min),
+            model.input_map.apply(settings.limits.s_max),
+        );
+        Ok(Mpc {
+            nh,
+            nx,
+            q_z,
+            q_u,
+            q_r,
+            phi,
+            g,
+            s_mat,
+            psi,
+            q_d,
+            neg_p_inv,
+            solver,
+            z0: vec![0.0; big_n],
+            z_last: vec![0.0; big_n],
+            dz: vec![0.0; big_n],
+            have_last: false,
+            q: q0,
+            b: b0,
+            f: vec![0.0; nh],
+            delta: vec![0.0; nh],
+            plan_u: vec![0.0; nh],
+            plan_valid: false,
+            predicted: vec![0.0; nh],
+            u_min,
+            u_max,
+            failures: 0,
+            settings,
+            model,
+        })
+    }
+
+    /// The model this MPC was built for.
+    pub fn model(&self) -> &KoopmanModel {
+        &self.model
+    }
+
+    /// The settings in force.
+    pub fn settings(&self) -> &MpcSettings {
+        &self.settings
+    }
+
+    /// Horizon Nh.
+    pub fn horizon(&self) -> usize {
+        self.nh
+    }
+
+    /// Solver failures so far (each answered by the fallback).
+    pub fn failures(&self) -> u64 {
+        self.failures
+    }
+
+    /// Predicted speeds `v̂_1 … v̂_Nh` of the last plan.
+    pub fn predicted(&self) -> &[f64] {
+        &self.predicted
+    }
+
+    /// Forgets the previous plan (after a plant restart, say).
+    pub fn reset(&mut self) {
+        self.plan_valid = false;
+        self.have_last = false;
+        self.dz.fill(0.0);
+    }
+
+    /// One MPC step from measured speed `v`, previously applied `s_prev`, and
+    /// the reference preview `r` (`r[j]` is the setpoint at step `j + 1`;
+    /// shorter previews repeat their last value, an empty one holds `v`).
+    /// Never allocates; the returned command always satisfies the bounds.
+    pub fn step(&mut self, v: f64, s_prev: f64, r: &[f64]) -> Command {
+        let limits = self.settings.limits;
+        let map = self.model.input_map;
+        let nh = self.nh;
+        if !v.is_finite() || !s_prev.is_finite() {
+            // Nothing sensible to optimise: hold (or move toward) s_prev within bounds.
+            let hold = if s_prev.is_finite() { s_prev } else { 0.0 };
+            let (s, _) = limits.clamp(hold, hold);
+            self.failures += 1;
+            self.plan_valid = false;
+            self.have_last = false;
+            return Command {
+                s,
+                ds: s - hold,
+                outcome: Outcome::Fallback,
+                iterations: 0,
+                clamped: true,
+            };
+        }
+        let u_prev = map.apply(s_prev);
+        self.model.lifting.lift_into(&[v], &mut self.z0);
+
+        // Offset-free correction: the lifted one-step prediction error
+        // d = φ(v_k) − (A φ(v_{k−1}) + B u_{k−1}), low-pass filtered, is
+        // assumed constant over the horizon.
+        let gain = self.settings.disturbance_gain;
+        if gain > 0.0 && self.have_last {
+            let bn = self.z0.len();
+            for i in 0..bn {
+                let mut pred = self.model.b[(i, 0)] * u_prev;
+                for (j, zl) in self.z_last.iter().enumerate() {
+                    pred += self.model.a[(i, j)] * zl;
+                }
+                let d = self.z0[i] - pred;
+                self.dz[i] += gain * (d - self.dz[i]);
+            }
+        }
+        self.z_last.copy_from_slice(&self.z0);
+        self.have_last = true;
+
+        // f = Φ z0 + g u_prev.
+        for j in 0..nh {
+            let mut acc = self.g[j] * u_prev;
+            for (i, z) in self.z0.iter().enumerate() {
+                acc += self.phi[(j, i)] * z;
+            }
+            for (i, d) in self.dz.iter().enumerate() {
+                acc += self.psi[(j, i)] * d;
+            }
+            self.f[j] = acc;
+        }
+        // q = 2SᵀW(Φ z0 + g u_prev) − 2SᵀW r.
+        let r_at = |j: usize| -> f64 {
+            match r.len() {
+                0 => v,
+                n => r[j.min(n - 1)],
+            }
+        };
+        for l in 0..nh {
+            let mut acc = self.q_u[l] * u_prev;
+            for (i, z) in self.z0.iter().enumerate() {
+                acc += self.q_z[(l, i)] * z;
+            }
+            for (i, d) in self.dz.iter().enumerate() {
+                acc += self.q_d[(l, i)] * d;
+            }
+            for j in l..nh {
+                // Sᵀ is upper triangular: (SᵀW)_{lj} = 0 for j < l.
+                acc -= self.q_r[(l, j)] * r_at(j);
+            }
+            self.q[l] = acc;
+        }
+        if self.nx > nh {
+            self.q[nh] = self.settings.slack_linear;
+        }
+
+        // Bounds.
+        let (lo0, hi0) = limits.interval(s_prev);
+        for j in 0..nh {
+            let (dlo, dhi) = if j == 0 {
+                (map.apply(lo0) - u_prev, map.apply(hi0) - u_prev)
+            } else {
+                match map {
+                    InputMap::Identity => (limits.ds_min, limits.ds_max),
+                    InputMap::SignedSquare => {
+                        let sbar = if self.plan_valid {
+                            map.invert(self.plan_u[j.min(nh - 1)])
+                        } else {
+                            s_prev
+                        }
+                        .clamp(limits.s_min, limits.s_max);
+                        let u_bar = map.apply(sbar);
+                        (
+                            (map.apply(sbar + limits.ds_min) - u_bar).min(0.0),
+                            (map.apply(sbar + limits.ds_max) - u_bar).max(0.0),
+                        )
+                    }
+                }
+            };
+            self.b[j] = dhi;
+            self.b[nh + j] = -dlo;
+            self.b[2 * nh + j] = self.u_max - u_prev;
+            self.b[3 * nh + j] = u_prev - self.u_min;
+        }
+        if let Some((vlo, vhi)) = self.settings.output_bounds {
+            for j in 0..nh {
+                self.b[4 * nh + j] = vhi - self.f[j];
+                self.b[5 * nh + j] = self.f[j] - vlo;
+            }
+            self.b[6 * nh] = 0.0;
+        }
+
+        // Shortcut: the unconstrained optimum, if it is feasible, is the solution.
+        let mut outcome = None;
+        let mut iterations = 0;
+        if self.settings.unconstrained_shortcut {
+            if let Some(k) = &self.neg_p_inv {
+                for i in 0..nh {
+                    let mut acc = 0.0;
+                    for j in 0..nh {
+                        acc += k[(i, j)] * self.q[j];
+                    }
+                    self.delta[i] = acc;
+                }
+                if self.feasible() {
+                    outcome = Some(Outcome::Unconstrained);
+                }
+            }
+        }
+        if outcome.is_none() {
+            let ok = self.solver.update_q(&self.q).is_ok() && self.solver.update_b(&self.b).is_ok();
+            if ok {
+                self.solver.solve();
+            }
+            iterations = self.solver.info.iterations;
+            let x = &self.solver.solution.x;
+            if ok
+                && self.solver.solution.status == SolverStatus::Solved
+                && x[..nh].iter().all(|d| d.is_finite())
+            {
+                self.delta.copy_from_slice(&x[..nh]);
+                outcome = Some(Outcome::Solved);
+            }
+        }
+
+        let outcome = match outcome {
+            Some(o) => {
+                // New plan: u_j = u_prev + Σ_{l≤j} Δ_l.
+                let mut u = u_prev;
+                for j in 0..nh {
+                    u += self.delta[j];
+                    self.plan_u[j] = u;
+                }
+                self.plan_valid = true;
+                o
+            }
+            None => {
+                self.failures += 1;
+                // Shifted previous plan, or hold.
+                let next = if self.plan_valid {
+                    self.plan_u[1.min(nh - 1)]
+                } else {
+                    u_prev
+                };
+                self.plan_u.copy_within(1.., 0);
+                self.plan_u[0] = next;
+                let mut prev = u_prev;
+                for j in 0..nh {
+                    self.delta[j] = self.plan_u[j] - prev;
+                    prev = self.plan_u[j];
+                }
+                Outcome::Fallback
+            }
+        };
+
+        // Predicted speeds of the plan.
+        for j in 0..nh {
+            let mut acc = self.f[j];
+            for l in 0..=j {
+                acc += self.s_mat[(j, l)] * self.delta[l];
+            }
+            self.predicted[j] = acc;
+        }
+
+        let s_raw = map.invert(self.plan_u[0]);
+        let (s, changed) = limits.clamp(s_raw, s_prev);
+        let clamped = changed && (s - s_raw).abs() > 1e-6;
+        if clamped || outcome == Outcome::Fallback {
+            // Keep the plan consistent with what is actually sent.
+            self.plan_u[0] = map.apply(s);
+        }
+        Command {
+            s,
+            ds: s - s_prev,
+            outcome,
+            iterations,
+            clamped,
+        }
+    }
+
+    /// Whether `self.delta` (with slack 0) satisfies every row `A x ≤ b`.
+    fn feasible(&self) -> bool {
+        let nh = self.nh;
+        let mut cum = 0.0;
+        for j in 0..nh {
+            let d = self.delta[j];
+            cum += d;
+            if d > self.b[j]
+                || -d > self.b[nh + j]
+                || cum > self.b[2 * nh + j]
+                || -cum > self.b[3 * nh + j]
+            {
+                return false;
+            }
+        }
+        if self.settings.output_bounds.is_some() {
+            for j in 0..nh {
+                let mut sd = 0.0;
+                for l in 0..=j {
+                    sd += self.s_mat[(j, l)] * self.delta[l];
+                }
+                if sd > self.b[4 * nh + j] || -sd > self.b[5 * nh + j] {
+                    return false;
+                }
+            }
+        }
+        true
+    }
+
+    /// The condensed QP of the last step, for tests and diagnostics:
+    /// `(P, q, A, b)` dense, with `½xᵀPx + qᵀx` s.t. `Ax ≤ b`.
+    pub fn last_qp(&self) -> (DMatrix<f64>, DVector<f64>, DMatrix<f64>, DVector<f64>) {
+        let p = csc_to_dense_sym(&build_p(
+            &hessian(&self.s_mat, &self.settings, self.model.input_map),
+            &self.settings,
+            self.nx,
+        ));
+        let a = csc_to_dense(&build_a(&self.s_mat, self.nh, self.nx > self.nh));
+        (
+            p,
+            DVector::from_column_slice(&self.q),
+            a,
+            DVector::from_column_slice(&self.b),
+        )
+    }
+
+    /// Decision of the last step (Δ, without slack).
+    pub fn last_delta(&self) -> &[f64] {
+        &self.delta
+    }
+}
+
+/// Stage weights `w_j` (Q, …, Q, Q_N).
+fn weights(st: &MpcSettings) -> DVector<f64> {
+    let nh = st.horizon;
+    DVector::from_fn(nh, |j, _| if j + 1 == nh { st.q_terminal } else { st.q })
+}
+
+/// The weight on Δu² in model-input units: `R` is given for Δs, and Δu is
+/// measured in units of s at full scale, `R_u = R (s_max / u(s_max))²` (1 for
+/// `identity`, 1/s_max² for `signed-square`).
+pub(crate) fn input_weight(st: &MpcSettings, map: InputMap) -> f64 {
+    let s_scale = st.limits.s_max.abs().max(st.limits.s_min.abs());
+    let u_scale = map.apply(s_scale).abs();
+    if s_scale > 0.0 && u_scale > 0.0 {
+        st.r * (s_scale / u_scale).powi(2)
+    } else {
+        st.r
+    }
+}
+
+/// `P = 2 (Sᵀ W S + R_u I)`, symmetrised.
+fn hessian(s_mat: &DMatrix<f64>, st: &MpcSettings, map: InputMap) -> DMatrix<f64> {
+    let nh = s_mat.nrows();
+    let r_u = input_weight(st, map);
+    let mut p = s_mat.transpose() * DMatrix::from_diagonal(&weights(st)) * s_mat * 2.0;
+    for i in 0..nh {
+        p[(i, i)] += 2.0 * r_u;
+    }
+    (&p + p.transpose()) * 0.5
+}
+
+/// `P` (upper triangle) for the decision `[Δ; ε]`.
+fn build_p(p_dec: &DMatrix<f64>, st: &MpcSettings, nx: usize) -> CscMatrix<f64> {
+    let nh = p_dec.nrows();
+    let mut full = DMatrix::zeros(nx, nx);
+    full.view_mut((0, 0), (nh, nh)).copy_from(p_dec);
+    if nx > nh {
+        full[(nh, nh)] = 2.0 * st.slack_quadratic;
+    }
+    dense_to_csc(&full.upper_triangle())
+}
+
+/// Constraint rows `[I; −I; L; −L]` (+ `[S −1; −S −1; 0 −1]`).
+fn build_a(s_mat: &DMatrix<f64>, nh: usize, soft: bool) -> CscMatrix<f64> {
+    let nx = nh + usize::from(soft);
+    let m = 4 * nh + if soft { 2 * nh + 1 } else { 0 };
+    let mut a = DMatrix::zeros(m, nx);
+    for j in 0..nh {
+        a[(j, j)] = 1.0;
+        a[(nh + j, j)] = -1.0;
+        for l in 0..=j {
+            a[(2 * nh + j, l)] = 1.0;
+            a[(3 * nh + j, l)] = -1.0;
+            if soft {
+                a[(4 * nh + j, l)] = s_mat[(j, l)];
+                a[(5 * nh + j, l)] = -s_mat[(j, l)];
+            }
+        }
+    }
+    if soft {
+        for r in 4 * nh..6 * nh + 1 {
+            a[(r, nh)] = -1.0;
+        }
+    }
+    dense_to_csc(&a)
+}
+
+fn dense_to_csc(d: &DMatrix<f64>) -> CscMatrix<f64> {
+    let mut colptr = vec![0];
+    let mut rowval = Vec::new();
+    let mut nzval = Vec::new();
+    for j in 0..d.ncols() {
+        for i in 0..d.nrows() {
+            if d[(i, j)] != 0.0 {
+                rowval.push(i);
+                nzval.push(d[(i, j)]);
+            }
+        }
+        colptr.push(rowval.len());
+    }
+    CscMatrix::new(d.nrows(), d.ncols(), colptr, rowval, nzval)
+}
+
+fn csc_to_dense(c: &CscMatrix<f64>) -> DMatrix<f64> {
+    let mut d = DMatrix::zeros(c.m, c.n);
+    for j in 0..c.n {
+        for k in c.colptr[j]..c.colptr[j + 1] {
+            d[(c.rowval[k], j)] = c.nzval[k];
+        }
+    }
+    d
+}
+
+fn csc_to_dense_sym(c: &CscMatrix<f64>) -> DMatrix<f64> {
+    let d = csc_to_dense(c);
+    let mut s = d.clone();
+    for i in 0..d.nrows() {
+        for j in 0..d.ncols() {
+            if d[(i, j)] != 0.0 {
+                s[(j, i)] = d[(i, j)];
+            }
+        }
+    }
+    s
+}

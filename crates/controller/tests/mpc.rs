@@ -1,0 +1,324 @@
+//! MPC correctness: closed form, KKT against an active-set reference, bounds
+//! as a property, infeasible output bounds, settings validation.
+
+mod common;
+
+use auvtwin_controller::{Mpc, MpcSettings, Outcome};
+use auvtwin_koopman::InputMap;
+use auvtwin_protocol::Limits;
+use nalgebra::{DMatrix, DVector};
+use proptest::prelude::*;
+
+use common::{active_set_reference, prediction, random_model};
+
+fn wide_limits() -> Limits {
+    Limits {
+        s_min: -1e3,
+        s_max: 1e3,
+        ds_min: -1e3,
+        ds_max: 1e3,
+    }
+}
+
+#[test]
+fn unconstrained_solution_equals_the_closed_form_least_squares() {
+    for (seed, map) in [
+        (1, InputMap::Identity),
+        (2, InputMap::Identity),
+        (3, InputMap::SignedSquare),
+    ] {
+        let m = random_model(5, 0, map, seed);
+        for shortcut in [false, true] {
+            let settings = MpcSettings {
+                horizon: 8,
+                q: 2000.0,
+                q_terminal: 3000.0,
+                r: 0.5,
+                limits: wide_limits(),
+                unconstrained_shortcut: shortcut,
+                ..MpcSettings::default()
+            };
+            let mut mpc = Mpc::new(m.clone(), settings.clone()).unwrap();
+            let (v, s_prev) = (0.3, 2.0);
+            let r: Vec<f64> = (0..8).map(|j| 0.5 + 0.05 * j as f64).collect();
+            let cmd = mpc.step(v, s_prev, &r);
+            assert_eq!(
+                cmd.outcome,
+                if shortcut {
+                    Outcome::Unconstrained
+                } else {
+                    Outcome::Solved
+                }
+            );
+            // Independent closed form: Δ = −(SᵀWS + R I)⁻¹ SᵀW (f − r).
+            let u_prev = map.apply(s_prev);
+            let (f, s) = prediction(&m, v, u_prev, 8);
+            let w =
+                DMatrix::from_diagonal(&DVector::from_fn(
+                    8,
+                    |j, _| if j == 7 { 3000.0 } else { 2000.0 },
+                ));
+            // R is on Δs; in model-input units R_u = R (s_max / u(s_max))².
+            let r_u = 0.5 * (1e3 / map.apply(1e3)).powi(2);
+            let h = s.transpose() * &w * &s + DMatrix::identity(8, 8) * r_u;
+            let g = s.transpose() * &w * (&f - DVector::from_vec(r.clone()));
+            let delta = -h.lu().solve(&g).unwrap();
+            for (got, want) in mpc.last_delta().iter().zip(delta.iter()) {
+                assert!(
+                    (got - want).abs() <= 1e-6 * want.abs().max(1.0),
+                    "map {map}, shortcut {shortcut}: Δ {got} vs closed form {want}"
+                );
+            }
+            let s_want = map.invert(u_prev + delta[0]);
+            assert!((cmd.s - s_want).abs() <= 1e-6 * s_want.abs().max(1.0));
+            // Predicted speeds agree with the independent prediction.
+            let pred = &f + &s * &delta;
+            for (got, want) in mpc.predicted().iter().zip(pred.iter()) {
+                assert!((got - want).abs() < 1e-6, "predicted {got} vs {want}");
+            }
+        }
+    }
+}
+
+#[test]
+fn constrained_solutions_satisfy_kkt_and_match_an_active_set_reference() {
+    let mut checked = 0;
+    let mut active_seen = 0;
+    for seed in 0..40u64 {
+        let nh = 2 + (seed % 3) as usize; // 2..=4
+        let kind = (seed % 3) as u8;
+        let map = if seed % 4 == 3 {
+            InputMap::SignedSquare
+        } else {
+            InputMap::Identity
+        };
+        let m = random_model(4, kind, map, 100 + seed);
+        let settings = MpcSettings {
+            horizon: nh,
+            q: 2000.0,
+            q_terminal: 2000.0,
+            r: 0.01,
+            limits: Limits {
+                s_min: -5.0,
+                s_max: 5.0,
+                ds_min: -1.0,
+                ds_max: 1.5,
+            },
+            unconstrained_shortcut: false,
+            ..MpcSettings::default()
+        };
+        let mut mpc = Mpc::new(m.clone(), settings).unwrap();
+        let s_prev = -4.0 + (seed % 9) as f64;
+        let r = vec![if seed % 2 == 0 { 3.0 } else { -2.0 }; nh];
+        let cmd = mpc.step(0.1 * (seed % 5) as f64 - 0.2, s_prev, &r);
+        assert_eq!(cmd.outcome, Outcome::Solved, "seed {seed}");
+        let (p, q, a, b) = mpc.last_qp();
+        // Independent check of the QP's Hessian against simulated prediction matrices.
+        let (_, s) = prediction(&m, 0.0, 0.0, nh);
+        let mut h = s.transpose() * &s * 4000.0;
+        let r_u = 0.01 * (5.0 / map.apply(5.0)).powi(2);
+        for i in 0..nh {
+            h[(i, i)] += 2.0 * r_u;
+        }
+        assert!(
+            (&h - &p).norm() <= 1e-8 * h.norm().max(1.0),
+            "seed {seed}: P differs"
+        );
+
+        let pairs: Vec<(usize, usize)> = (0..nh)
+            .flat_map(|j| [(j, nh + j), (2 * nh + j, 3 * nh + j)])
+            .collect();
+        let (x_ref, lam) =
+            active_set_reference(&p, &q, &a, &b, &pairs).expect("reference solution");
+        let x = DVector::from_column_slice(mpc.last_delta());
+        // The objective matches, and the point matches in the metric of P.
+        // Elementwise the point is compared on the well-conditioned kinds: on
+        // ill-conditioned ones (kind 2: the last moves barely reach the
+        // output) the solver's residual tolerance, relative to entries of P
+        // near 1e4, moves directions of curvature 2R = 0.02 by ~1e-5.
+        let obj = |x: &DVector<f64>| 0.5 * (x.transpose() * &p * x)[(0, 0)] + q.dot(x);
+        let (o, o_ref) = (obj(&x), obj(&x_ref));
+        assert!(
+            (o - o_ref).abs() <= 1e-7 * o_ref.abs().max(1.0),
+            "seed {seed}: objective {o} vs {o_ref}"
+        );
+        let d = &x - &x_ref;
+        let dist_p = (d.transpose() * &p * &d)[(0, 0)].sqrt();
+        // At the optimum of a strictly convex QP, f(x) − f(x*) ≥ ½‖x − x*‖²_P:
+        // the distance the objective tolerance allows.
+        let allowed = (2.0 * 1e-7 * o_ref.abs().max(1.0)).sqrt();
+        assert!(
+            dist_p <= allowed,
+            "seed {seed}: P-norm distance {dist_p} > {allowed}"
+        );
+        if kind != 2 {
+            for (got, want) in x.iter().zip(x_ref.iter()) {
+                assert!(
+                    (got - want).abs() <= 1e-5 * want.abs().max(1.0),
+                    "seed {seed}: clarabel {got} vs active-set reference {want}"
+                );
+            }
+        }
+        // KKT at clarabel's point with the reference multipliers.
+        let grad = &p * &x + &q + a.transpose() * &lam;
+        assert!(
+            grad.amax() <= 1e-5 * (q.amax().max(1.0)),
+            "seed {seed}: stationarity {}",
+            grad.amax()
+        );
+        for rix in 0..a.nrows() {
+            let slack = b[rix] - (a.row(rix) * &x)[(0, 0)];
+            assert!(slack >= -1e-6, "seed {seed}: row {rix} violated by {slack}");
+            assert!(lam[rix] >= -1e-9);
+            assert!(
+                (lam[rix] * slack).abs() <= 1e-5 * lam[rix].max(1.0),
+                "seed {seed}: complementarity row {rix}"
+            );
+        }
+        if lam.iter().any(|l| *l > 1e-9) {
+            active_seen += 1;
+        }
+        checked += 1;
+    }
+    assert_eq!(checked, 40);
+    assert!(
+        active_seen >= 20,
+        "only {active_seen} instances had active constraints"
+    );
+}
+
+#[test]
+fn infeasible_output_bounds_still_give_an_admissible_command() {
+    let m = random_model(5, 0, InputMap::Identity, 7);
+    let settings = MpcSettings {
+        output_bounds: Some((5.0, 6.0)), // far out of reach in one horizon
+        // The measurement is held at 0 whatever the command, so the offset
+        // estimate would only grow; this test is about the soft bounds.
+        disturbance_gain: 0.0,
+        ..MpcSettings::default()
+    };
+    let mut mpc = Mpc::new(m, settings.clone()).unwrap();
+    let mut s_prev = 0.0;
+    for k in 0..50 {
+        let cmd = mpc.step(0.0, s_prev, &[0.0; 10]);
+        assert!(
+            settings.limits.admits(cmd.s, s_prev),
+            "step {k}: {} after {s_prev}",
+            cmd.s
+        );
+        assert_ne!(
+            cmd.outcome,
+            Outcome::Fallback,
+            "soft bounds keep the QP feasible"
+        );
+        s_prev = cmd.s;
+    }
+}
+
+#[test]
+fn output_bounds_are_respected_when_reachable() {
+    // A first-order model v⁺ = 0.95 v + 0.01 s; reference 2.0 but v ≤ 1.0.
+    let m = common::model(
+        DMatrix::from_element(1, 1, 0.95),
+        DMatrix::from_element(1, 1, 0.01),
+        InputMap::Identity,
+        1,
+    );
+    let settings = MpcSettings {
+        output_bounds: Some((-1.0, 1.0)),
+        ..MpcSettings::default()
+    };
+    let mut mpc = Mpc::new(m, settings).unwrap();
+    let (mut v, mut s_prev) = (0.0, 0.0);
+    for _ in 0..300 {
+        let cmd = mpc.step(v, s_prev, &[2.0; 10]);
+        v = 0.95 * v + 0.01 * cmd.s;
+        s_prev = cmd.s;
+        assert!(v <= 1.0 + 1e-3, "speed {v} above the soft bound");
+    }
+    assert!(v > 0.95, "should ride the bound, got {v}");
+}
+
+#[test]
+fn settings_are_validated_with_clear_errors() {
+    let m = random_model(5, 0, InputMap::Identity, 1);
+    let bad = |f: fn(&mut MpcSettings), what: &str| {
+        let mut s = MpcSettings::default();
+        f(&mut s);
+        let e = Mpc::new(m.clone(), s).unwrap_err().to_string();
+        assert!(e.contains(what), "expected {what:?} in {e:?}");
+    };
+    bad(|s| s.horizon = 0, "horizon");
+    bad(|s| s.q = -1.0, "`q`");
+    bad(|s| s.r = f64::NAN, "`r`");
+    bad(|s| s.limits.s_min = 10.0, "s_min");
+    bad(|s| s.limits.ds_max = f64::INFINITY, "ds_max");
+    bad(|s| s.output_bounds = Some((1.0, -1.0)), "output_bounds");
+    let mut wrong = m.clone();
+    wrong.b = DMatrix::zeros(3, 1);
+    let e = Mpc::new(wrong, MpcSettings::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("`b`"), "{e}");
+}
+
+#[test]
+fn nan_measurement_is_answered_by_a_safe_hold() {
+    let m = random_model(5, 0, InputMap::Identity, 1);
+    let mut mpc = Mpc::new(m, MpcSettings::default()).unwrap();
+    let cmd = mpc.step(f64::NAN, 10.0, &[0.5; 10]);
+    assert_eq!(cmd.outcome, Outcome::Fallback);
+    assert_eq!(cmd.s, 10.0);
+    assert_eq!(mpc.failures(), 1);
+}
+
+fn limits_strategy() -> impl Strategy<Value = Limits> {
+    (1.0f64..200.0, 0.0f64..1.0, 0.5f64..80.0, 0.0f64..1.0).prop_map(
+        |(smax, lo_frac, dmax, dlo_frac)| Limits {
+            s_min: -smax * lo_frac,
+            s_max: smax,
+            ds_min: -dmax * dlo_frac,
+            ds_max: dmax,
+        },
+    )
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
+
+    #[test]
+    fn every_command_is_inside_the_bounds(
+        seed in 0u64..10_000,
+        kind in 0u8..3,
+        signed in any::<bool>(),
+        dim in 1usize..8,
+        limits in limits_strategy(),
+        nh in 1usize..20,
+        v in -20.0f64..20.0,
+        s_prev_frac in -1.5f64..1.5,
+        refs in proptest::collection::vec(-10.0f64..10.0, 1..25),
+        bounds in proptest::option::of((-5.0f64..0.0, 0.0f64..5.0)),
+        shortcut in any::<bool>(),
+    ) {
+        let map = if signed { InputMap::SignedSquare } else { InputMap::Identity };
+        let m = random_model(dim, kind, map, seed);
+        let settings = MpcSettings {
+            horizon: nh,
+            limits,
+            output_bounds: bounds,
+            unconstrained_shortcut: shortcut,
+            ..MpcSettings::default()
+        };
+        let mut mpc = Mpc::new(m, settings).unwrap();
+        // s_prev inside the range (as the twin guarantees), or wherever the frac puts it.
+        let mut s_prev = (s_prev_frac * limits.s_max).clamp(limits.s_min, limits.s_max);
+        let mut v = v;
+        for k in 0..5 {
+            let cmd = mpc.step(v, s_prev, &refs);
+            prop_assert!(limits.admits(cmd.s, s_prev), "step {}: s {} after {} under {:?}", k, cmd.s, s_prev, limits);
+            prop_assert!((cmd.ds - (cmd.s - s_prev)).abs() < 1e-12);
+            v = 0.9 * v + 0.01 * cmd.s;
+            s_prev = cmd.s;
+        }
+    }
+}

@@ -1,0 +1,254 @@
+//! EDMD with Tikhonov regularisation from accumulated Gram matrices.
+//!
+//! With ψ = [φ(x); u] the fit solves
+//! `min ‖Ȳ − A X̄ − B U‖²_F + α ‖[A, B]‖²_F`, whose minimiser is
+//! `[A, B] = H (G + α I)⁻¹` with `G = Σ ψ ψᵀ` and `H = Σ φ(y) ψᵀ`.
+//! Only `G` and `H` are kept (memory O(N²)); samples are buffered in fixed
+//! chunks and folded in with one matrix product per chunk, so a batch fit, a
+//! streamed fit and a fit in uneven chunks are the same computation.
+//! (The paper's cost divides both terms by the sample count `L`; that leaves
+//! the minimiser unchanged, so `α` here is the paper's `α`.)
+
+use nalgebra::DMatrix;
+
+use crate::lifting::{InputMap, Lifting};
+
+/// Samples buffered before they are folded into the Gram matrices.
+const CHUNK: usize = 512;
+
+/// Why a fit could not be computed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FitError {
+    /// Fewer samples than unknowns per row of `[A, B]`.
+    #[error("too few samples: {samples} usable samples for a lifted dimension of {lifted_dim} (need at least {needed})")]
+    TooFewSamples {
+        samples: u64,
+        lifted_dim: usize,
+        needed: usize,
+    },
+    /// `G + α I` is not positive definite (use `α > 0` or more varied data).
+    #[error("regularised Gram matrix is singular (alpha = {alpha}); increase alpha or excite the plant more")]
+    Singular { alpha: f64 },
+    /// `α` must be finite and non-negative.
+    #[error("alpha must be finite and >= 0, got {0}")]
+    BadAlpha(f64),
+    /// A sample held a NaN or an infinity.
+    #[error("non-finite sample: x = {x}, s = {s}, y = {y}")]
+    NonFinite { x: f64, s: f64, y: f64 },
+}
+
+/// Running sums `G = Σ w ψ ψᵀ`, `H = Σ w φ(y) ψᵀ` for one lifting and input map.
+#[derive(Debug, Clone)]
+pub struct GramAccumulator {
+    lifting: Lifting,
+    input_map: InputMap,
+    n_lift: usize,
+    n_in: usize,
+    g: DMatrix<f64>,
+    h: DMatrix<f64>,
+    samples: u64,
+    /// ψ for the buffered samples, one column each.
+    psi: DMatrix<f64>,
+    /// The same, transposed (one row each), so both products are plain gemms.
+    psi_t: DMatrix<f64>,
+    /// φ(y) for the buffered samples, one column each.
+    zy: DMatrix<f64>,
+    fill: usize,
+    scratch: Vec<f64>,
+}
+
+impl GramAccumulator {
+    /// An empty accumulator for scalar-input models.
+    pub fn new(lifting: Lifting, input_map: InputMap) -> Self {
+        let n_lift = lifting.dim();
+        let n_in = 1;
+        let m = n_lift + n_in;
+        GramAccumulator {
+            scratch: vec![0.0; n_lift],
+            lifting,
+            input_map,
+            n_lift,
+            n_in,
+            g: DMatrix::zeros(m, m),
+            h: DMatrix::zeros(n_lift, m),
+            samples: 0,
+            psi: DMatrix::zeros(m, CHUNK),
+            psi_t: DMatrix::zeros(CHUNK, m),
+            zy: DMatrix::zeros(n_lift, CHUNK),
+            fill: 0,
+        }
+    }
+
+    /// The lifting these sums are taken in.
+    pub fn lifting(&self) -> &Lifting {
+        &self.lifting
+    }
+
+    /// The input map applied to `s` before it enters the sums.
+    pub fn input_map(&self) -> InputMap {
+        self.input_map
+    }
+
+    /// Number of samples folded in (or buffered).
+    pub fn samples(&self) -> u64 {
+        self.samples
+    }
+
+    /// Adds one sample `(x, s, y)` with `y` the state one step after `x` under `s`.
+    pub fn push(&mut self, x: &[f64], s: f64, y: &[f64]) -> Result<(), FitError> {
+        check_finite(x, s, y)?;
+        let col = self.fill;
+        self.lifting.lift_into(y, &mut self.scratch);
+        self.zy.column_mut(col).copy_from_slice(&self.scratch);
+        self.lifting.lift_into(x, &mut self.scratch);
+        self.store_psi(col, s);
+        self.advance();
+        Ok(())
+    }
+
+    /// Adds the consecutive samples of one episode: `states` holds `L + 1`
+    /// states of `n` entries each, `inputs` the `L` propeller speeds between
+    /// them. Each state is lifted once.
+    pub fn push_episode(&mut self, states: &[f64], inputs: &[f64]) -> Result<(), FitError> {
+        let n = self.lifting.state_dim;
+        assert_eq!(
+            states.len(),
+            (inputs.len() + 1) * n,
+            "push_episode: states must hold one more state than there are inputs"
+        );
+        for (k, &s) in inputs.iter().enumerate() {
+            let x = &states[k * n..(k + 1) * n];
+            let y = &states[(k + 1) * n..(k + 2) * n];
+            check_finite(x, s, y)?;
+        }
+        if inputs.is_empty() {
+            return Ok(());
+        }
+        // φ(x_0); afterwards φ(x_k) is the previous step's φ(y).
+        self.lifting.lift_into(&states[..n], &mut self.scratch);
+        for (k, &s) in inputs.iter().enumerate() {
+            let col = self.fill;
+            self.store_psi(col, s);
+            let y = &states[(k + 1) * n..(k + 2) * n];
+            self.lifting.lift_into(y, &mut self.scratch);
+            self.zy.column_mut(col).copy_from_slice(&self.scratch);
+            self.advance();
+        }
+        Ok(())
+    }
+
+    /// Multiplies the sums by `lambda` (exponential forgetting).
+    pub fn scale(&mut self, lambda: f64) {
+        self.flush();
+        self.g *= lambda;
+        self.h *= lambda;
+    }
+
+    /// Adds another accumulator's sums (same lifting and input map).
+    pub fn merge(&mut self, other: &GramAccumulator) {
+        assert_eq!(self.lifting, other.lifting, "merge: different liftings");
+        assert_eq!(
+            self.input_map, other.input_map,
+            "merge: different input maps"
+        );
+        let mut other = other.clone();
+        other.flush();
+        self.flush();
+        self.g += &other.g;
+        self.h += &other.h;
+        self.samples += other.samples;
+    }
+
+    /// Empties the sums, keeping the lifting and the buffers.
+    pub fn clear(&mut self) {
+        self.g.fill(0.0);
+        self.h.fill(0.0);
+        self.samples = 0;
+        self.fill = 0;
+    }
+
+    /// `G = Σ ψ ψᵀ` (after folding in buffered samples).
+    pub fn gram(&mut self) -> &DMatrix<f64> {
+        self.flush();
+        &self.g
+    }
+
+    /// Solves for `(A, B)` with Tikhonov weight `alpha`.
+    pub fn solve(&mut self, alpha: f64) -> Result<(DMatrix<f64>, DMatrix<f64>), FitError> {
+        if !(alpha.is_finite() && alpha >= 0.0) {
+            return Err(FitError::BadAlpha(alpha));
+        }
+        let m = self.n_lift + self.n_in;
+        if self.samples < m as u64 {
+            return Err(FitError::TooFewSamples {
+                samples: self.samples,
+                lifted_dim: self.n_lift,
+                needed: m,
+            });
+        }
+        self.flush();
+        let mut reg = self.g.clone();
+        for i in 0..m {
+            reg[(i, i)] += alpha;
+        }
+        // Symmetrise against rounding before factorising.
+        let reg = (&reg + reg.transpose()) * 0.5;
+        let chol = reg.cholesky().ok_or(FitError::Singular { alpha })?;
+        // (G + αI) Xᵀ = Hᵀ, X = [A, B].
+        let xt = chol.solve(&self.h.transpose());
+        if xt.iter().any(|v| !v.is_finite()) {
+            return Err(FitError::Singular { alpha });
+        }
+        let x = xt.transpose();
+        let a = x.columns(0, self.n_lift).into_owned();
+        let b = x.columns(self.n_lift, self.n_in).into_owned();
+        Ok((a, b))
+    }
+
+    #[inline]
+    fn store_psi(&mut self, col: usize, s: f64) {
+        let n = self.n_lift;
+        let u = self.input_map.apply(s);
+        for i in 0..n {
+            let v = self.scratch[i];
+            self.psi[(i, col)] = v;
+            self.psi_t[(col, i)] = v;
+        }
+        self.psi[(n, col)] = u;
+        self.psi_t[(col, n)] = u;
+    }
+
+    #[inline]
+    fn advance(&mut self) {
+        self.fill += 1;
+        self.samples += 1;
+        if self.fill == CHUNK {
+            self.flush();
+        }
+    }
+
+    fn flush(&mut self) {
+        let f = self.fill;
+        if f == 0 {
+            return;
+        }
+        let psi = self.psi.columns(0, f);
+        let psi_t = self.psi_t.rows(0, f);
+        let zy = self.zy.columns(0, f);
+        self.g.gemm(1.0, &psi, &psi_t, 1.0);
+        self.h.gemm(1.0, &zy, &psi_t, 1.0);
+        self.fill = 0;
+    }
+}
+
+fn check_finite(x: &[f64], s: f64, y: &[f64]) -> Result<(), FitError> {
+    if x.iter().chain(y).all(|v| v.is_finite()) && s.is_finite() {
+        Ok(())
+    } else {
+        Err(FitError::NonFinite {
+            x: x.first().copied().unwrap_or(f64::NAN),
+            s,
+            y: y.first().copied().unwrap_or(f64::NAN),
+        })
+    }
+}

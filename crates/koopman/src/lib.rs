@@ -1,0 +1,23 @@
+//! Koopman lifted linear predictors for the surge-speed loop: the pure maths.
+//!
+//! A model is `z⁺ = A z + B u`, `x̂ = C z`, `z = φ(x)`, identified by EDMD with
+//! Tikhonov regularisation from accumulated Gram matrices, so one code path
+//! serves a batch fit, a streamed fit and a sliding window.
+//!
+//! - [`lifting`]: the observables φ (state plus Gaussian RBFs) and input maps.
+//! - [`fit`]: Gram accumulation and the regularised least-squares solve.
+//! - [`model`]: the model value, its JSON form and its validation.
+//! - [`predict`]: multi-step prediction and relative RMSE.
+//! - [`data`]: episodes of (t, v, s) samples and the CSV log format.
+
+mod data;
+mod fit;
+mod lifting;
+mod model;
+mod predict;
+
+pub use data::{check_usable, read_csv, write_csv, CsvError, Episode};
+pub use fit::{FitError, GramAccumulator};
+pub use lifting::{InputMap, Lifting};
+pub use model::{KoopmanModel, ModelError, Provenance, MAX_LIFTED_DIM};
+pub use predict::{predict, rel_rmse};

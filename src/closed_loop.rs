@@ -1,0 +1,179 @@
+//! The offline closed loop of `auvtwin sim`: the true plant driven by the MPC.
+
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use auvtwin_controller::{Mpc, MpcSettings, Outcome, Reference};
+use auvtwin_koopman::KoopmanModel;
+use auvtwin_twin::{Plant, PlantConfig};
+use serde::Serialize;
+
+/// One row of the closed-loop log.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct SimRow {
+    pub k: u64,
+    pub t: f64,
+    pub v: f64,
+    pub r: f64,
+    pub s: f64,
+    pub ds: f64,
+    pub solve_us: f64,
+}
+
+/// The figures `sim` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct SimReport {
+    pub steps: u64,
+    pub rmse: f64,
+    /// RMSE over the second half of each reference segment.
+    pub rmse_settled: f64,
+    pub max_abs_u: f64,
+    pub max_abs_du: f64,
+    /// Commands outside the s or Δs bounds.
+    pub violations: u64,
+    pub solve_us_p50: f64,
+    pub solve_us_p99: f64,
+    pub solver_failures: u64,
+    /// Steps answered by the unconstrained shortcut / by clarabel.
+    pub unconstrained_steps: u64,
+    pub qp_steps: u64,
+    pub model_input_map: String,
+    pub model_lifted_dim: usize,
+}
+
+/// Tracking metrics over a log, shared with the services' reports.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Tracking {
+    pub rmse: f64,
+    pub rmse_settled: f64,
+    pub settled_samples: u64,
+}
+
+/// RMSE, and RMSE over the second half of each reference segment (the
+/// segment of the last sample ends at the last sample).
+pub fn tracking(reference: &Reference, rows: impl Iterator<Item = (f64, f64)> + Clone) -> Tracking {
+    let t_end = rows
+        .clone()
+        .map(|(t, _)| t)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let (mut se, mut n, mut ss, mut ns) = (0.0, 0u64, 0.0, 0u64);
+    for (t, v) in rows {
+        let e = v - reference.at(t);
+        se += e * e;
+        n += 1;
+        let (_, start, end) = reference.segment(t);
+        let end = end.min(t_end);
+        if t >= start + 0.5 * (end - start) {
+            ss += e * e;
+            ns += 1;
+        }
+    }
+    Tracking {
+        rmse: if n > 0 {
+            (se / n as f64).sqrt()
+        } else {
+            f64::NAN
+        },
+        rmse_settled: if ns > 0 {
+            (ss / ns as f64).sqrt()
+        } else {
+            f64::NAN
+        },
+        settled_samples: ns,
+    }
+}
+
+/// p-th percentile (0–100) by nearest rank; NaN for no data.
+pub fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let rank = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
+    sorted[rank.clamp(1, sorted.len()) - 1]
+}
+
+/// Runs the loop for `steps` steps from the plant's initial state.
+pub fn run(
+    plant_cfg: &PlantConfig,
+    model: KoopmanModel,
+    settings: MpcSettings,
+    reference: &Reference,
+    steps: u64,
+    preview_on: bool,
+) -> Result<(SimReport, Vec<SimRow>)> {
+    let map = model.input_map;
+    let dim = model.lifted_dim();
+    let limits = settings.limits;
+    let mut mpc = Mpc::new(model, settings).context("building the MPC")?;
+    let mut plant = Plant::new(plant_cfg.clone());
+    let dt = plant_cfg.dt;
+    let mut preview = vec![0.0; mpc.horizon()];
+    let mut rows = Vec::with_capacity(steps as usize + 1);
+    let mut times = Vec::with_capacity(steps as usize);
+    let (mut violations, mut unconstrained, mut qp) = (0u64, 0u64, 0u64);
+    let (mut max_u, mut max_du) = (0.0f64, 0.0f64);
+    let mut s_prev = plant.s_applied();
+    for _ in 0..steps {
+        let k = plant.k();
+        let t = plant.t();
+        let v = plant.v_measured();
+        if preview_on {
+            reference.preview(t, dt, &mut preview);
+        } else {
+            preview.fill(reference.at(t));
+        }
+        let t0 = Instant::now();
+        let cmd = mpc.step(v, s_prev, &preview);
+        let us = t0.elapsed().as_secs_f64() * 1e6;
+        times.push(us);
+        match cmd.outcome {
+            Outcome::Unconstrained => unconstrained += 1,
+            Outcome::Solved => qp += 1,
+            Outcome::Fallback => {}
+        }
+        if !limits.admits(cmd.s, s_prev) {
+            violations += 1;
+        }
+        max_u = max_u.max(cmd.s.abs());
+        max_du = max_du.max(cmd.ds.abs());
+        rows.push(SimRow {
+            k,
+            t,
+            v,
+            r: reference.at(t),
+            s: cmd.s,
+            ds: cmd.ds,
+            solve_us: us,
+        });
+        plant.step(cmd.s);
+        s_prev = cmd.s;
+    }
+    // The final state, for the metrics.
+    rows.push(SimRow {
+        k: plant.k(),
+        t: plant.t(),
+        v: plant.v_measured(),
+        r: reference.at(plant.t()),
+        s: s_prev,
+        ds: 0.0,
+        solve_us: 0.0,
+    });
+    let tr = tracking(reference, rows.iter().skip(1).map(|r| (r.t, r.v)));
+    times.sort_by(f64::total_cmp);
+    let report = SimReport {
+        steps,
+        rmse: tr.rmse,
+        rmse_settled: tr.rmse_settled,
+        max_abs_u: max_u,
+        max_abs_du: max_du,
+        violations,
+        solve_us_p50: percentile(&times, 50.0),
+        solve_us_p99: percentile(&times, 99.0),
+        solver_failures: mpc.failures(),
+        unconstrained_steps: unconstrained,
+        qp_steps: qp,
+        model_input_map: map.name().to_string(),
+        model_lifted_dim: dim,
+    };
+    Ok((report, rows))
+}

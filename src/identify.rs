@@ -1,0 +1,262 @@
+//! The identification experiment of `auvtwin fit` (the paper's section 5.1).
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use auvtwin_koopman::{
+    check_usable, predict, read_csv, rel_rmse, write_csv, Episode, GramAccumulator, InputMap,
+    KoopmanModel, Lifting,
+};
+use auvtwin_twin::{random_episodes, simulate, PlantConfig, RandomDesign};
+use serde::Serialize;
+
+/// Default Tikhonov weight. The regularised normal equations are
+/// `(G + αI)`, with `G` summed (not averaged) over samples, so α = 1e-6 only
+/// guards against rank deficiency; the paper's data is well conditioned.
+pub const DEFAULT_ALPHA: f64 = 1e-6;
+
+/// What to fit and how.
+#[derive(Debug, Clone)]
+pub struct FitOptions {
+    pub plant: PlantConfig,
+    pub input_map: InputMap,
+    pub rbf: usize,
+    pub sigma: f64,
+    pub alpha: f64,
+    pub seed: u64,
+    pub trajectories: usize,
+    pub steps: usize,
+    /// Amplitude of the random s in the identification data (None: preset default).
+    pub s_amp: Option<f64>,
+    pub csv: Option<PathBuf>,
+    pub progress: bool,
+}
+
+impl FitOptions {
+    /// The paper's experiment on `plant`.
+    pub fn paper(plant: PlantConfig) -> Self {
+        FitOptions {
+            plant,
+            input_map: InputMap::Identity,
+            rbf: 4,
+            sigma: 1.0,
+            alpha: DEFAULT_ALPHA,
+            seed: 1,
+            trajectories: 1000,
+            steps: 100,
+            s_amp: None,
+            csv: None,
+            progress: false,
+        }
+    }
+
+    /// Amplitude of identification inputs: the paper's ±50 (the full range)
+    /// for `paper`, ±10 for `lrauv` as in the paper's Gazebo run.
+    pub fn s_amp(&self) -> f64 {
+        self.s_amp.unwrap_or(match self.plant.preset {
+            auvtwin_twin::Preset::Paper => self.plant.limits.s_max,
+            auvtwin_twin::Preset::Lrauv => 10.0,
+        })
+    }
+
+    fn design(&self, trajectories: usize, seed: u64) -> RandomDesign {
+        RandomDesign {
+            trajectories,
+            steps: self.steps,
+            s_amp: self.s_amp(),
+            v0_amp: 0.5,
+            seed,
+        }
+    }
+}
+
+/// The figures `fit` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct FitReport {
+    pub source: String,
+    pub samples: u64,
+    pub episodes: usize,
+    pub lifted_dim: usize,
+    pub input_map: String,
+    pub alpha: f64,
+    pub seed: u64,
+    pub fit_ms: f64,
+    /// Square wave (period 10 steps, amplitude 0.8 · s_amp, 100 steps) from v0 = 0, then v0 = −0.1.
+    pub square_wave_rel_rmse: [f64; 2],
+    /// Median multi-step relative RMSE over 200 fresh random trajectories.
+    pub random_rel_rmse_median: f64,
+    pub spectral_radius: f64,
+}
+
+/// The data and the model of one fit.
+#[derive(Debug)]
+pub struct Fitted {
+    pub model: KoopmanModel,
+    pub episodes: Vec<Episode>,
+    pub report: FitReport,
+}
+
+fn bar(len: u64, on: bool, what: &str) -> indicatif::ProgressBar {
+    if on && std::io::stderr().is_terminal() {
+        let pb = indicatif::ProgressBar::new(len);
+        pb.set_style(
+            indicatif::ProgressStyle::with_template("{msg:>10} [{bar:40}] {pos}/{len} ({eta})")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        pb.set_message(what.to_string());
+        pb
+    } else {
+        indicatif::ProgressBar::hidden()
+    }
+}
+
+/// Generates (or reads) the data, fits, and evaluates.
+pub fn fit(opts: &FitOptions) -> Result<Fitted> {
+    if opts.rbf + 1 > auvtwin_koopman::MAX_LIFTED_DIM {
+        bail!(
+            "--rbf {} exceeds the largest lifted dimension ({})",
+            opts.rbf,
+            auvtwin_koopman::MAX_LIFTED_DIM
+        );
+    }
+    if !(opts.sigma.is_finite() && opts.sigma > 0.0) {
+        bail!("--sigma must be finite and > 0, got {}", opts.sigma);
+    }
+    if !(opts.alpha.is_finite() && opts.alpha >= 0.0) {
+        bail!("--alpha must be finite and >= 0, got {}", opts.alpha);
+    }
+    let lifting = Lifting::random(1, opts.rbf, opts.sigma, opts.seed);
+    let (episodes, source, dt) = match &opts.csv {
+        Some(path) => {
+            let name = path.display().to_string();
+            let file = std::fs::File::open(path).with_context(|| format!("opening {name}"))?;
+            let eps = read_csv(std::io::BufReader::new(file), &name)?;
+            check_usable(&eps, lifting.dim(), &name)?;
+            let dt = median_dt(&eps).with_context(|| format!("{name}: no time steps"))?;
+            (eps, name, dt)
+        }
+        None => {
+            if opts.trajectories == 0 || opts.steps == 0 {
+                bail!(
+                    "--trajectories ({}) and --steps ({}) must be >= 1",
+                    opts.trajectories,
+                    opts.steps
+                );
+            }
+            let pb = bar(opts.trajectories as u64, opts.progress, "generate");
+            let mut eps = Vec::with_capacity(opts.trajectories);
+            random_episodes(
+                &opts.plant,
+                &opts.design(opts.trajectories, opts.seed + 1),
+                |e| {
+                    eps.push(e);
+                    pb.inc(1);
+                },
+            );
+            pb.finish_and_clear();
+            check_usable(&eps, lifting.dim(), "generated data")?;
+            (
+                eps,
+                format!(
+                    "{:?} preset: {} random trajectories x {} steps, s in [-{a}, {a}]",
+                    opts.plant.preset,
+                    opts.trajectories,
+                    opts.steps,
+                    a = opts.s_amp()
+                ),
+                opts.plant.dt,
+            )
+        }
+    };
+
+    let pb = bar(episodes.len() as u64, opts.progress, "fit");
+    let t0 = Instant::now();
+    let mut acc = GramAccumulator::new(lifting, opts.input_map);
+    for e in &episodes {
+        e.accumulate(&mut acc)?;
+        pb.inc(1);
+    }
+    let mut model = KoopmanModel::fit(&mut acc, opts.alpha, dt)?;
+    let fit_ms = t0.elapsed().as_secs_f64() * 1e3;
+    pb.finish_and_clear();
+    model.version = 1;
+    model.provenance.source = source.clone();
+    model.provenance.fit_ms = fit_ms;
+    model.validate().context("the fitted model is not valid")?;
+
+    let square = square_wave_rmse(&model, opts);
+    let random = random_rmse_median(&model, opts);
+    model.provenance.validation_rel_rmse = Some(random);
+    let report = FitReport {
+        source,
+        samples: acc.samples(),
+        episodes: episodes.len(),
+        lifted_dim: model.lifted_dim(),
+        input_map: model.input_map.name().to_string(),
+        alpha: opts.alpha,
+        seed: opts.seed,
+        fit_ms,
+        square_wave_rel_rmse: square,
+        random_rel_rmse_median: random,
+        spectral_radius: model.spectral_radius(),
+    };
+    Ok(Fitted {
+        model,
+        episodes,
+        report,
+    })
+}
+
+fn median_dt(eps: &[Episode]) -> Option<f64> {
+    let mut d: Vec<f64> = eps
+        .iter()
+        .flat_map(|e| e.t.windows(2).map(|w| w[1] - w[0]))
+        .collect();
+    if d.is_empty() {
+        return None;
+    }
+    d.sort_by(f64::total_cmp);
+    Some(d[d.len() / 2])
+}
+
+/// The paper's Fig. 1 test: a square wave of period 10 steps (0.1 s at
+/// 100 Hz) and amplitude 0.8 · s_amp (40 for `paper`), 100 steps, from
+/// v0 = 0 and v0 = −0.1.
+pub fn square_wave_rmse(model: &KoopmanModel, opts: &FitOptions) -> [f64; 2] {
+    let amp = 0.8 * opts.s_amp();
+    let inputs: Vec<f64> = (0..100)
+        .map(|k| if k % 10 < 5 { amp } else { -amp })
+        .collect();
+    [0.0, -0.1].map(|v0| {
+        let truth = simulate(&opts.plant, v0, &inputs, "square");
+        let pred = predict(model, &[v0], &inputs);
+        rel_rmse(&truth.v[1..], &pred)
+    })
+}
+
+/// Median relative RMSE of the multi-step prediction over 200 fresh random
+/// trajectories of the identification design (a different seed).
+pub fn random_rmse_median(model: &KoopmanModel, opts: &FitOptions) -> f64 {
+    let mut errs = Vec::with_capacity(200);
+    random_episodes(&opts.plant, &opts.design(200, opts.seed + 1_000_003), |e| {
+        let inputs = &e.s[..e.s.len() - 1];
+        let pred = predict(model, &e.v[..1], inputs);
+        errs.push(rel_rmse(&e.v[1..], &pred));
+    });
+    errs.sort_by(f64::total_cmp);
+    let n = errs.len();
+    if n % 2 == 1 {
+        errs[n / 2]
+    } else {
+        0.5 * (errs[n / 2 - 1] + errs[n / 2])
+    }
+}
+
+/// Writes the data set as CSV (the format `--csv` reads).
+pub fn write_data(path: &std::path::Path, episodes: &[Episode]) -> Result<()> {
+    let f = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    write_csv(episodes, std::io::BufWriter::new(f))
+        .with_context(|| format!("writing {}", path.display()))
+}

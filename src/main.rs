@@ -1,0 +1,330 @@
+//! `auvtwin`: identification, offline closed loop, and the services.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use auvtwin::closed_loop;
+use auvtwin::identify::{self, FitOptions};
+use auvtwin_controller::{MpcSettings, Reference};
+use auvtwin_koopman::{InputMap, KoopmanModel};
+use auvtwin_twin::{PlantConfig, Preset};
+use clap::{Args, Parser, Subcommand};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "auvtwin",
+    version,
+    about = "Koopman MPC digital twin of an AUV speed loop"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Identify a Koopman model (default: the paper's experiment) and evaluate it.
+    Fit(FitArgs),
+    /// Close the loop offline: the true plant driven by the MPC.
+    Sim(SimArgs),
+}
+
+/// Plant selection shared by `fit` and `sim`.
+#[derive(Args, Debug, Clone)]
+struct PlantArgs {
+    /// Parameter preset.
+    #[arg(long, default_value = "paper")]
+    preset: Preset,
+    /// Plant TOML file (overrides --preset; see configs/plant-*.toml).
+    #[arg(long)]
+    plant: Option<PathBuf>,
+}
+
+impl PlantArgs {
+    fn load(&self) -> Result<PlantConfig> {
+        match &self.plant {
+            Some(p) => Ok(PlantConfig::from_toml_file(p)?),
+            None => Ok(PlantConfig::preset(self.preset)),
+        }
+    }
+}
+
+/// Identification options shared by `fit` and `sim`.
+#[derive(Args, Debug, Clone)]
+struct IdentArgs {
+    /// How s enters the model: identity (the paper) or signed-square (u = |s|s).
+    #[arg(long, default_value = "identity")]
+    input_map: InputMap,
+    /// Number of Gaussian RBFs K (lifted dimension N = 1 + K).
+    #[arg(long, default_value_t = 4)]
+    rbf: usize,
+    /// RBF width σ.
+    #[arg(long, default_value_t = 1.0)]
+    sigma: f64,
+    /// Tikhonov weight α.
+    #[arg(long, default_value_t = identify::DEFAULT_ALPHA)]
+    alpha: f64,
+    /// Seed of the RBF centres and of the data (the test data uses a derived seed).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Random trajectories in the identification data.
+    #[arg(long, default_value_t = 1000)]
+    trajectories: usize,
+    /// Steps per trajectory.
+    #[arg(long, default_value_t = 100)]
+    steps: usize,
+    /// Amplitude of the random s (default: 50 for paper, 10 for lrauv).
+    #[arg(long)]
+    s_amp: Option<f64>,
+    /// Fit a log instead of generated data: CSV with columns episode,t,v,s.
+    #[arg(long)]
+    csv: Option<PathBuf>,
+}
+
+impl IdentArgs {
+    fn options(&self, plant: PlantConfig, progress: bool) -> FitOptions {
+        FitOptions {
+            plant,
+            input_map: self.input_map,
+            rbf: self.rbf,
+            sigma: self.sigma,
+            alpha: self.alpha,
+            seed: self.seed,
+            trajectories: self.trajectories,
+            steps: self.steps,
+            s_amp: self.s_amp,
+            csv: self.csv.clone(),
+            progress,
+        }
+    }
+}
+
+#[derive(Args, Debug)]
+struct FitArgs {
+    #[command(flatten)]
+    plant: PlantArgs,
+    #[command(flatten)]
+    ident: IdentArgs,
+    /// Write the model as JSON.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Write the identification data as CSV (the format --csv reads).
+    #[arg(long)]
+    data_out: Option<PathBuf>,
+    /// Print one JSON object on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args, Debug)]
+struct SimArgs {
+    #[command(flatten)]
+    plant: PlantArgs,
+    #[command(flatten)]
+    ident: IdentArgs,
+    /// Use this model (JSON) instead of fitting one.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Prediction horizon Nh.
+    #[arg(long, default_value_t = 10)]
+    horizon: usize,
+    /// Stage and terminal weight Q = Q_N.
+    #[arg(long, default_value_t = 2000.0)]
+    q: f64,
+    /// Weight R on Δu².
+    #[arg(long, default_value_t = 0.01)]
+    r: f64,
+    /// Reference: a TOML/JSON file ({points = [[t, v], ...], period}) or inline t:v,t:v
+    /// (default: the paper's 0:0.5,2:1.0,4:0.2,6:-0.4).
+    #[arg(long)]
+    reference: Option<String>,
+    /// Offset-free correction gain in [0, 1] (0 turns it off).
+    #[arg(long, default_value_t = 0.5)]
+    disturbance_gain: f64,
+    /// Let the MPC see the reference schedule over its horizon (default: the
+    /// paper's constant setpoint, the current one held over the horizon).
+    #[arg(long)]
+    preview: bool,
+    /// Soft bounds on the predicted speed, min:max (m/s).
+    #[arg(long)]
+    output_bounds: Option<String>,
+    /// Simulated duration in seconds (default: 2 s past the last setpoint).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Write the closed-loop log as CSV.
+    #[arg(long)]
+    csv_out: Option<PathBuf>,
+    /// Print one JSON object on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Some(Command::Fit(a)) => fit(a),
+        Some(Command::Sim(a)) => sim(a),
+        None => {
+            eprintln!("no subcommand yet: try `auvtwin fit` or `auvtwin sim` (--help for more)");
+            Ok(())
+        }
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn fit(a: FitArgs) -> Result<()> {
+    let plant = a.plant.load()?;
+    let opts = a.ident.options(plant, !a.json);
+    let fitted = identify::fit(&opts)?;
+    if let Some(p) = &a.out {
+        let text = serde_json::to_string_pretty(&fitted.model)?;
+        std::fs::write(p, text).with_context(|| format!("writing {}", p.display()))?;
+    }
+    if let Some(p) = &a.data_out {
+        identify::write_data(p, &fitted.episodes)?;
+    }
+    let r = &fitted.report;
+    if a.json {
+        println!("{}", serde_json::to_string(r)?);
+    } else {
+        println!("data          {}", r.source);
+        println!("samples       {} in {} episodes", r.samples, r.episodes);
+        println!(
+            "model         N = {} (state + {} RBFs), input map {}, alpha {:e}",
+            r.lifted_dim,
+            r.lifted_dim - 1,
+            r.input_map,
+            r.alpha
+        );
+        println!(
+            "fit           {:.2} ms (lifting + Gram accumulation + solve)",
+            r.fit_ms
+        );
+        println!("spectral rad. {:.6}", r.spectral_radius);
+        println!(
+            "square wave   rel. RMSE {:.4} (v0 = 0), {:.4} (v0 = -0.1)",
+            r.square_wave_rel_rmse[0], r.square_wave_rel_rmse[1]
+        );
+        println!(
+            "random test   median rel. RMSE {:.4} over 200 fresh trajectories",
+            r.random_rel_rmse_median
+        );
+        if let Some(p) = &a.out {
+            println!("model written to {}", p.display());
+        }
+        if let Some(p) = &a.data_out {
+            println!("data written to {}", p.display());
+        }
+    }
+    Ok(())
+}
+
+fn parse_reference(arg: Option<&str>) -> Result<Reference> {
+    let Some(arg) = arg else {
+        return Ok(Reference::paper());
+    };
+    let path = std::path::Path::new(arg);
+    if path.exists() {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {arg}"))?;
+        let r: Reference = if arg.ends_with(".json") {
+            serde_json::from_str(&text).with_context(|| format!("parsing {arg}"))?
+        } else {
+            toml::from_str(&text).with_context(|| format!("parsing {arg}"))?
+        };
+        r.validate().with_context(|| arg.to_string())?;
+        Ok(r)
+    } else {
+        Ok(Reference::parse_inline(arg).with_context(|| format!("--reference {arg:?}"))?)
+    }
+}
+
+fn parse_bounds(arg: &str) -> Result<(f64, f64)> {
+    let (lo, hi) = arg
+        .split_once(':')
+        .with_context(|| format!("--output-bounds {arg:?}: expected min:max"))?;
+    let lo: f64 = lo
+        .trim()
+        .parse()
+        .with_context(|| format!("--output-bounds: min {lo:?}"))?;
+    let hi: f64 = hi
+        .trim()
+        .parse()
+        .with_context(|| format!("--output-bounds: max {hi:?}"))?;
+    Ok((lo, hi))
+}
+
+fn sim(a: SimArgs) -> Result<()> {
+    let plant = a.plant.load()?;
+    let reference = parse_reference(a.reference.as_deref())?;
+    let model = match &a.model {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let m: KoopmanModel =
+                serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
+            m.validate().with_context(|| p.display().to_string())?;
+            m
+        }
+        None => identify::fit(&a.ident.options(plant.clone(), false))?.model,
+    };
+    let settings = MpcSettings {
+        horizon: a.horizon,
+        q: a.q,
+        q_terminal: a.q,
+        r: a.r,
+        disturbance_gain: a.disturbance_gain,
+        limits: plant.limits,
+        output_bounds: a.output_bounds.as_deref().map(parse_bounds).transpose()?,
+        ..MpcSettings::default()
+    };
+    let last = reference.points.last().map_or(0.0, |p| p.0);
+    let duration = a.duration.unwrap_or(last + 2.0);
+    if !(duration.is_finite() && duration > 0.0) {
+        anyhow::bail!("--duration must be > 0, got {duration}");
+    }
+    let steps = (duration / plant.dt).round() as u64;
+    let (report, rows) = closed_loop::run(&plant, model, settings, &reference, steps, a.preview)?;
+    if let Some(p) = &a.csv_out {
+        let mut w =
+            csv::Writer::from_path(p).with_context(|| format!("creating {}", p.display()))?;
+        for r in &rows {
+            w.serialize(r)?;
+        }
+        w.flush()?;
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!("steps         {}", report.steps);
+        println!(
+            "rmse          {:.5} m/s (settled {:.5})",
+            report.rmse, report.rmse_settled
+        );
+        println!(
+            "max |s|       {:.3}  max |ds| {:.3}  violations {}",
+            report.max_abs_u, report.max_abs_du, report.violations
+        );
+        println!(
+            "solve         p50 {:.1} us, p99 {:.1} us; {} unconstrained, {} QP, {} failures",
+            report.solve_us_p50,
+            report.solve_us_p99,
+            report.unconstrained_steps,
+            report.qp_steps,
+            report.solver_failures
+        );
+    }
+    Ok(())
+}
