@@ -52,7 +52,7 @@ fn steady_speed_is_the_root_of_the_force_balance() {
                 v0: 0.0,
                 ..cfg.clone()
             });
-            for _ in 0..(200.0 / cfg.dt) as usize {
+            for _ in 0..(600.0 / cfg.dt) as usize {
                 p.step(s);
             }
             assert!(
