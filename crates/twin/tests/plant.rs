@@ -52,7 +52,9 @@ fn steady_speed_is_the_root_of_the_force_balance() {
                 v0: 0.0,
                 ..cfg.clone()
             });
-            for _ in 0..(600.0 / cfg.dt) as usize {
+            // Drag linearised at v_ss gives the slowest time constant; 30 of them.
+            let tau = (cfg.vehicle.mass - cfg.vehicle.added_mass) / (2.0 * -cfg.vehicle.drag * vs.abs());
+            for _ in 0..(30.0 * tau / cfg.dt) as usize {
                 p.step(s);
             }
             assert!(
