@@ -116,7 +116,7 @@ struct FitArgs {
     json: bool,
 }
 
-#[derive(Args, Debug)]
+#[derive(Parser, Debug)]
 struct SimArgs {
     #[command(flatten)]
     plant: PlantArgs,
@@ -171,10 +171,7 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Some(Command::Fit(a)) => fit(a),
         Some(Command::Sim(a)) => sim(a),
-        None => {
-            eprintln!("no subcommand yet: try `auvtwin fit` or `auvtwin sim` (--help for more)");
-            Ok(())
-        }
+        None => sim(SimArgs::parse_from(["auvtwin-sim"])),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -57,7 +57,7 @@ impl Excitation {
     /// Next command after `s_prev`; always admissible under `limits`.
     pub fn next(&mut self, limits: &Limits, s_prev: f64) -> f64 {
         let half = 0.5 * (limits.s_max - limits.s_min);
-        if self.k % self.cfg.hold.max(1) == 0 {
+        if self.k.is_multiple_of(self.cfg.hold.max(1)) {
             let b = self.cfg.bias_amp.abs() * half;
             self.bias = if b > 0.0 {
                 self.rng.gen_range(-b..=b)

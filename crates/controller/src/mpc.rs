@@ -24,6 +24,8 @@
 //! is finally clamped into the admissible interval, so it always meets both
 //! bounds.
 
+#![allow(clippy::needless_range_loop)] // index loops mirror the maths
+
 use auvtwin_koopman::{InputMap, KoopmanModel};
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{

@@ -15,6 +15,9 @@ use crate::lifting::{InputMap, Lifting};
 
 /// Samples buffered before they are folded into the Gram matrices.
 const CHUNK: usize = 512;
+/// Up to this size of ψ, each sample is folded in directly (upper triangle
+/// of `G` only); beyond it samples are buffered and folded in by gemm.
+const DIRECT_MAX: usize = 24;
 
 /// Why a fit could not be computed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -55,6 +58,10 @@ pub struct GramAccumulator {
     zy: DMatrix<f64>,
     fill: usize,
     scratch: Vec<f64>,
+    /// ψ of the current sample (direct mode).
+    cur: Vec<f64>,
+    /// Whether samples are folded in one by one (`G` then holds its upper triangle).
+    direct: bool,
 }
 
 impl GramAccumulator {
@@ -63,8 +70,12 @@ impl GramAccumulator {
         let n_lift = lifting.dim();
         let n_in = 1;
         let m = n_lift + n_in;
+        let direct = m <= DIRECT_MAX;
+        let chunk = if direct { 0 } else { CHUNK };
         GramAccumulator {
             scratch: vec![0.0; n_lift],
+            cur: vec![0.0; m],
+            direct,
             lifting,
             input_map,
             n_lift,
@@ -72,9 +83,9 @@ impl GramAccumulator {
             g: DMatrix::zeros(m, m),
             h: DMatrix::zeros(n_lift, m),
             samples: 0,
-            psi: DMatrix::zeros(m, CHUNK),
-            psi_t: DMatrix::zeros(CHUNK, m),
-            zy: DMatrix::zeros(n_lift, CHUNK),
+            psi: DMatrix::zeros(m, chunk),
+            psi_t: DMatrix::zeros(chunk, m),
+            zy: DMatrix::zeros(n_lift, chunk),
             fill: 0,
         }
     }
@@ -97,6 +108,15 @@ impl GramAccumulator {
     /// Adds one sample `(x, s, y)` with `y` the state one step after `x` under `s`.
     pub fn push(&mut self, x: &[f64], s: f64, y: &[f64]) -> Result<(), FitError> {
         check_finite(x, s, y)?;
+        if self.direct {
+            let n = self.n_lift;
+            self.lifting.lift_into(x, &mut self.cur[..n]);
+            self.cur[n] = self.input_map.apply(s);
+            self.lifting.lift_into(y, &mut self.scratch);
+            self.fold_direct();
+            self.samples += 1;
+            return Ok(());
+        }
         let col = self.fill;
         self.lifting.lift_into(y, &mut self.scratch);
         self.zy.column_mut(col).copy_from_slice(&self.scratch);
@@ -122,6 +142,19 @@ impl GramAccumulator {
             check_finite(x, s, y)?;
         }
         if inputs.is_empty() {
+            return Ok(());
+        }
+        if self.direct {
+            let nl = self.n_lift;
+            self.lifting.lift_into(&states[..n], &mut self.cur[..nl]);
+            for (k, &s) in inputs.iter().enumerate() {
+                self.cur[nl] = self.input_map.apply(s);
+                let y = &states[(k + 1) * n..(k + 2) * n];
+                self.lifting.lift_into(y, &mut self.scratch);
+                self.fold_direct();
+                self.cur[..nl].copy_from_slice(&self.scratch);
+            }
+            self.samples += inputs.len() as u64;
             return Ok(());
         }
         // φ(x_0); afterwards φ(x_k) is the previous step's φ(y).
@@ -167,10 +200,21 @@ impl GramAccumulator {
         self.fill = 0;
     }
 
-    /// `G = Σ ψ ψᵀ` (after folding in buffered samples).
-    pub fn gram(&mut self) -> &DMatrix<f64> {
+    /// `G = Σ ψ ψᵀ` (after folding in buffered samples), symmetric.
+    pub fn gram(&mut self) -> DMatrix<f64> {
         self.flush();
-        &self.g
+        if self.direct {
+            let m = self.g.nrows();
+            DMatrix::from_fn(m, m, |i, j| {
+                if i <= j {
+                    self.g[(i, j)]
+                } else {
+                    self.g[(j, i)]
+                }
+            })
+        } else {
+            (&self.g + self.g.transpose()) * 0.5
+        }
     }
 
     /// Solves for `(A, B)` with Tikhonov weight `alpha`.
@@ -186,13 +230,10 @@ impl GramAccumulator {
                 needed: m,
             });
         }
-        self.flush();
-        let mut reg = self.g.clone();
+        let mut reg = self.gram();
         for i in 0..m {
             reg[(i, i)] += alpha;
         }
-        // Symmetrise against rounding before factorising.
-        let reg = (&reg + reg.transpose()) * 0.5;
         let chol = reg.cholesky().ok_or(FitError::Singular { alpha })?;
         // (G + αI) Xᵀ = Hᵀ, X = [A, B].
         let xt = chol.solve(&self.h.transpose());
@@ -203,6 +244,29 @@ impl GramAccumulator {
         let a = x.columns(0, self.n_lift).into_owned();
         let b = x.columns(self.n_lift, self.n_in).into_owned();
         Ok((a, b))
+    }
+
+    /// Folds `cur` (ψ) and `scratch` (φ(y)) into the upper triangle of `G` and into `H`.
+    #[inline]
+    fn fold_direct(&mut self) {
+        let g = self.g.as_mut_slice();
+        let h = self.h.as_mut_slice();
+        // Fixed sizes unroll and vectorise; the match is on a value fixed at
+        // construction, so it predicts perfectly.
+        match self.cur.len() {
+            2 => fold_fixed::<2>(g, h, &self.cur, &self.scratch),
+            3 => fold_fixed::<3>(g, h, &self.cur, &self.scratch),
+            4 => fold_fixed::<4>(g, h, &self.cur, &self.scratch),
+            5 => fold_fixed::<5>(g, h, &self.cur, &self.scratch),
+            6 => fold_fixed::<6>(g, h, &self.cur, &self.scratch),
+            7 => fold_fixed::<7>(g, h, &self.cur, &self.scratch),
+            8 => fold_fixed::<8>(g, h, &self.cur, &self.scratch),
+            9 => fold_fixed::<9>(g, h, &self.cur, &self.scratch),
+            10 => fold_fixed::<10>(g, h, &self.cur, &self.scratch),
+            11 => fold_fixed::<11>(g, h, &self.cur, &self.scratch),
+            12 => fold_fixed::<12>(g, h, &self.cur, &self.scratch),
+            _ => fold_dyn(g, h, &self.cur, &self.scratch),
+        }
     }
 
     #[inline]
@@ -250,5 +314,39 @@ fn check_finite(x: &[f64], s: f64, y: &[f64]) -> Result<(), FitError> {
             s,
             y: y.first().copied().unwrap_or(f64::NAN),
         })
+    }
+}
+
+/// `G[:, j] += ψ ψ_j` (upper triangle, column-major `m × m`) and
+/// `H[:, j] += φ(y) ψ_j` (column-major `n × m`).
+#[inline(always)]
+fn fold_fixed<const M: usize>(g: &mut [f64], h: &mut [f64], psi: &[f64], zy: &[f64]) {
+    let n = M - 1;
+    let psi: &[f64; M] = psi.try_into().expect("psi has M entries");
+    let g: &mut [f64] = &mut g[..M * M];
+    let h: &mut [f64] = &mut h[..n * M];
+    let zy = &zy[..n];
+    for j in 0..M {
+        let pj = psi[j];
+        for i in 0..=j {
+            g[j * M + i] += psi[i] * pj;
+        }
+        for i in 0..n {
+            h[j * n + i] += zy[i] * pj;
+        }
+    }
+}
+
+fn fold_dyn(g: &mut [f64], h: &mut [f64], psi: &[f64], zy: &[f64]) {
+    let m = psi.len();
+    let n = zy.len();
+    for j in 0..m {
+        let pj = psi[j];
+        for (gi, pi) in g[j * m..j * m + j + 1].iter_mut().zip(psi) {
+            *gi += pi * pj;
+        }
+        for (hi, zi) in h[j * n..(j + 1) * n].iter_mut().zip(zy) {
+            *hi += zi * pj;
+        }
     }
 }

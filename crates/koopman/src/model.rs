@@ -7,7 +7,7 @@ use crate::fit::{FitError, GramAccumulator};
 use crate::lifting::{InputMap, Lifting};
 
 /// Largest lifted dimension a model may have (a guard against absurd payloads).
-pub const MAX_LIFTED_DIM: usize = 1024;
+pub const MAX_LIFTED_DIM: usize = 512;
 /// Largest physical state dimension.
 pub const MAX_STATE_DIM: usize = 64;
 /// Largest spectral radius of `A` accepted: a sampled model of a physical

@@ -115,41 +115,46 @@ fn streamed_fit_in_uneven_chunks_equals_the_batch_fit() {
     let alpha = 1e-2;
     let (a0, b0) = batch.solve(alpha).unwrap();
 
-    // Uneven chunks, mixing single pushes, episode pushes and merges.
-    let mut streamed = GramAccumulator::new(lifting.clone(), InputMap::SignedSquare);
-    let mut other = GramAccumulator::new(lifting, InputMap::SignedSquare);
+    // Uneven chunks, mixing single pushes and episode pushes.
     let cuts = [0usize, 1, 7, 300, 511, 512, 513, 1500, 2999, 3001];
+    let mut streamed = GramAccumulator::new(lifting.clone(), InputMap::SignedSquare);
     for (i, w) in cuts.windows(2).enumerate() {
         let (lo, hi) = (w[0], w[1]);
-        let target = if i % 3 == 2 {
-            &mut other
-        } else {
-            &mut streamed
-        };
         if i % 2 == 0 {
-            target
+            streamed
                 .push_episode(&states[lo..=hi], &inputs[lo..hi])
                 .unwrap();
         } else {
             for k in lo..hi {
-                target
+                streamed
                     .push(&[states[k]], inputs[k], &[states[k + 1]])
                     .unwrap();
             }
         }
     }
-    streamed.merge(&other);
     assert_eq!(streamed.samples(), batch.samples());
-    let g0 = batch.gram().clone();
-    let g1 = streamed.gram().clone();
-    assert!(
-        (&g0 - &g1).amax() <= 1e-12 * g0.amax(),
-        "Gram matrices differ"
-    );
     let (a1, b1) = streamed.solve(alpha).unwrap();
     for (x, y) in a0.iter().zip(a1.iter()).chain(b0.iter().zip(b1.iter())) {
         assert!((x - y).abs() <= 1e-10, "streamed {y} vs batch {x}");
     }
+
+    // Sums of separate accumulators merge into the same Gram matrix (up to
+    // the rounding of a different summation order).
+    let mut first = GramAccumulator::new(lifting.clone(), InputMap::SignedSquare);
+    let mut second = GramAccumulator::new(lifting, InputMap::SignedSquare);
+    first
+        .push_episode(&states[..=1234], &inputs[..1234])
+        .unwrap();
+    second
+        .push_episode(&states[1234..], &inputs[1234..])
+        .unwrap();
+    first.merge(&second);
+    assert_eq!(first.samples(), batch.samples());
+    let (g0, g1) = (batch.gram(), first.gram());
+    assert!(
+        (&g0 - &g1).amax() <= 1e-12 * g0.amax(),
+        "merged Gram matrix differs"
+    );
 }
 
 #[test]
@@ -285,4 +290,32 @@ fn multi_step_prediction_of_an_exact_model_matches_the_system() {
     }
     assert!(auvtwin_koopman::rel_rmse(&truth, &pred) < 1e-12);
     assert!((auvtwin_koopman::rel_rmse(&[1.0, 1.0], &[1.0, 0.0]) - 0.5f64.sqrt()).abs() < 1e-15);
+}
+
+#[test]
+fn large_liftings_streamed_in_uneven_chunks_equal_the_batch_fit() {
+    // 30 RBFs: ψ has 32 entries, so samples go through the buffered gemm path.
+    let lifting = Lifting::random(1, 30, 1.0, 4);
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let mut states: Vec<f64> = vec![0.1];
+    let mut inputs = Vec::new();
+    for _ in 0..2500 {
+        let s: f64 = rng.gen_range(-50.0..50.0);
+        let x = *states.last().unwrap();
+        states.push(x + 0.01 * (0.002 * s.abs() * s - 0.04 * x.abs() * x));
+        inputs.push(s);
+    }
+    let mut batch = GramAccumulator::new(lifting.clone(), InputMap::Identity);
+    batch.push_episode(&states, &inputs).unwrap();
+    let mut streamed = GramAccumulator::new(lifting, InputMap::Identity);
+    for w in [0usize, 3, 600, 1024, 1025, 2500].windows(2) {
+        streamed
+            .push_episode(&states[w[0]..=w[1]], &inputs[w[0]..w[1]])
+            .unwrap();
+    }
+    let (a0, b0) = batch.solve(1e-2).unwrap();
+    let (a1, b1) = streamed.solve(1e-2).unwrap();
+    for (x, y) in a0.iter().zip(a1.iter()).chain(b0.iter().zip(b1.iter())) {
+        assert!((x - y).abs() <= 1e-10, "streamed {y} vs batch {x}");
+    }
 }

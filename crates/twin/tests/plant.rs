@@ -53,7 +53,8 @@ fn steady_speed_is_the_root_of_the_force_balance() {
                 ..cfg.clone()
             });
             // Drag linearised at v_ss gives the slowest time constant; 30 of them.
-            let tau = (cfg.vehicle.mass - cfg.vehicle.added_mass) / (2.0 * -cfg.vehicle.drag * vs.abs());
+            let tau =
+                (cfg.vehicle.mass - cfg.vehicle.added_mass) / (2.0 * -cfg.vehicle.drag * vs.abs());
             for _ in 0..(30.0 * tau / cfg.dt) as usize {
                 p.step(s);
             }
