@@ -2,6 +2,8 @@
 //!
 //! - [`identify`]: the identification experiment of `auvtwin fit`.
 //! - [`closed_loop`]: the offline closed loop of `auvtwin sim`.
+//! - [`demo`]: every service in one process over one loopback Zenoh peer.
 
 pub mod closed_loop;
+pub mod demo;
 pub mod identify;

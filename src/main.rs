@@ -4,9 +4,13 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use auvtwin::closed_loop;
+use auvtwin::demo::{self as demo_mod, DemoOptions};
 use auvtwin::identify::{self, FitOptions};
 use auvtwin_controller::{MpcSettings, Reference};
+use auvtwin_identifier::{IdentConfig, IdentifierService};
 use auvtwin_koopman::{InputMap, KoopmanModel};
+use auvtwin_protocol::ZenohArgs;
+use auvtwin_twin::{Clock, TwinService};
 use auvtwin_twin::{PlantConfig, Preset};
 use clap::{Args, Parser, Subcommand};
 
@@ -27,6 +31,111 @@ enum Command {
     Fit(FitArgs),
     /// Close the loop offline: the true plant driven by the MPC.
     Sim(SimArgs),
+    /// All services in one process over a loopback Zenoh peer (the default command).
+    Demo(DemoArgs),
+    /// Run the twin service alone.
+    Twin(TwinArgs),
+    /// Run the identifier service alone.
+    Identifier(IdentifierArgs),
+    /// Run the controller service alone.
+    Controller(ControllerArgs),
+}
+
+#[derive(Parser, Debug)]
+struct DemoArgs {
+    #[command(flatten)]
+    plant: PlantArgs,
+    /// Simulated duration (s).
+    #[arg(long, default_value_t = 60.0)]
+    duration: f64,
+    /// Pace the twin with the wall clock (default: lockstep, as fast as the loop goes).
+    #[arg(long)]
+    realtime: bool,
+    /// Seed of the plant and of the excitation (overrides the plant's).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Model input map for the identifier.
+    #[arg(long, default_value = "identity")]
+    input_map: InputMap,
+    /// Let the MPC see the reference schedule over its horizon.
+    #[arg(long)]
+    preview: bool,
+    /// Print one JSON object on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args, Debug)]
+struct TwinArgs {
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    #[command(flatten)]
+    plant: PlantArgs,
+    /// Clock: lockstep (advance on each command) or realtime (timer at Ts).
+    #[arg(long, value_enum, default_value = "lockstep")]
+    clock: Clock,
+    /// Steps to run (default: until Ctrl-C).
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Command timeout before the failsafe ramps s to 0, in ms.
+    #[arg(long, default_value_t = 500)]
+    timeout_ms: u64,
+    /// Seconds to wait for the controller before the first step.
+    #[arg(long, default_value_t = 10.0)]
+    wait_for_controller: f64,
+    /// Print the run's report as JSON on exit.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args, Debug)]
+struct IdentifierArgs {
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    /// Model input map.
+    #[arg(long, default_value = "identity")]
+    input_map: InputMap,
+    /// Gaussian RBFs K.
+    #[arg(long, default_value_t = 4)]
+    rbf: usize,
+    /// Samples before the first fit.
+    #[arg(long, default_value_t = 1000)]
+    first_fit: u64,
+    /// New samples between refits.
+    #[arg(long, default_value_t = 500)]
+    refit_every: u64,
+    /// Exponential forgetting per sample, in (0, 1].
+    #[arg(long, default_value_t = 1.0)]
+    forgetting: f64,
+    /// Print the run's report as JSON on exit.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args, Debug)]
+struct ControllerArgs {
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    #[command(flatten)]
+    plant: PlantArgs,
+    /// Start from this model (JSON) instead of asking for the latest.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Reference (file or inline t:v,...; default: the paper's, repeated every 8 s).
+    #[arg(long)]
+    reference: Option<String>,
+    /// Prediction horizon Nh.
+    #[arg(long, default_value_t = 10)]
+    horizon: usize,
+    /// Let the MPC see the reference schedule over its horizon.
+    #[arg(long)]
+    preview: bool,
+    /// Seed of the excitation used before a model exists.
+    #[arg(long, default_value_t = 8)]
+    seed: u64,
+    /// Print the run's report as JSON on exit.
+    #[arg(long)]
+    json: bool,
 }
 
 /// Plant selection shared by `fit` and `sim`.
@@ -171,7 +280,11 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Some(Command::Fit(a)) => fit(a),
         Some(Command::Sim(a)) => sim(a),
-        None => sim(SimArgs::parse_from(["auvtwin-sim"])),
+        Some(Command::Demo(a)) => runtime().and_then(|rt| rt.block_on(demo(a))),
+        Some(Command::Twin(a)) => runtime().and_then(|rt| rt.block_on(twin(a))),
+        Some(Command::Identifier(a)) => runtime().and_then(|rt| rt.block_on(identifier(a))),
+        Some(Command::Controller(a)) => runtime().and_then(|rt| rt.block_on(controller(a))),
+        None => runtime().and_then(|rt| rt.block_on(demo(DemoArgs::parse_from(["auvtwin-demo"])))),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
@@ -322,6 +435,180 @@ fn sim(a: SimArgs) -> Result<()> {
             report.qp_steps,
             report.solver_failures
         );
+    }
+    Ok(())
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")
+}
+
+/// Resolves on Ctrl-C or SIGTERM.
+async fn ctrl_c() {
+    #[cfg(unix)]
+    {
+        let mut term =
+            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(t) => t,
+                Err(_) => {
+                    let _ = tokio::signal::ctrl_c().await;
+                    return;
+                }
+            };
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = term.recv() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
+async fn close(session: zenoh::Session) -> Result<()> {
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("closing the Zenoh session: {e}"))
+}
+
+async fn demo(a: DemoArgs) -> Result<()> {
+    let mut plant = a.plant.load()?;
+    if let Some(seed) = a.seed {
+        plant.seed = seed;
+    }
+    let mut opts = DemoOptions::paper();
+    if !(a.duration.is_finite() && a.duration > 0.0) {
+        anyhow::bail!("--duration must be > 0, got {}", a.duration);
+    }
+    if plant.preset == Preset::Lrauv {
+        opts.reference = Reference {
+            points: vec![(0.0, 0.2), (20.0, 0.3), (40.0, 0.1), (60.0, -0.2)],
+            period: Some(80.0),
+        };
+        opts.ident.first_fit = 300;
+        opts.ident.refit_every = 200;
+        opts.ident.holdout = 100;
+        opts.ident.val_horizon = 50;
+    }
+    opts.plant = plant;
+    opts.duration_s = a.duration;
+    opts.clock = if a.realtime {
+        Clock::Realtime
+    } else {
+        Clock::Lockstep
+    };
+    opts.input_map = a.input_map;
+    opts.preview = a.preview;
+    let session = demo_mod::loopback_session().await?;
+    let run = tokio::select! {
+        r = demo_mod::run(&opts, &session) => r?,
+        _ = ctrl_c() => { close(session).await?; anyhow::bail!("interrupted"); }
+    };
+    close(session).await?;
+    let r = &run.report;
+    if a.json {
+        println!("{}", serde_json::to_string(r)?);
+    } else {
+        println!(
+            "demo          {} steps ({:.1} s simulated) in {:.2} s wall, {:.0} steps/s",
+            r.steps,
+            r.steps as f64 * opts.plant.dt,
+            r.wall_s,
+            r.steps_per_s
+        );
+        println!(
+            "models        {} published; MPC from step {}",
+            r.model_versions,
+            r.first_mpc_step.map_or("-".into(), |k| k.to_string())
+        );
+        println!("tracking      rmse_settled {:.5} m/s", r.rmse_settled);
+        println!(
+            "safety        violations {}, late commands {}, failsafe steps {}",
+            r.violations, r.late_commands, r.failsafe_steps
+        );
+        println!("latency       state -> command p50 {:.0} us, p99 {:.0} us; solve p50 {:.1} us, p99 {:.1} us", r.latency_us_p50, r.latency_us_p99, r.solve_us_p50, r.solve_us_p99);
+    }
+    Ok(())
+}
+
+async fn twin(a: TwinArgs) -> Result<()> {
+    let plant = a.plant.load()?;
+    let session = a.zenoh.open().await?;
+    let mut cfg = TwinService::new(plant, &a.zenoh.vehicle);
+    cfg.clock = a.clock;
+    cfg.steps = a.steps;
+    cfg.command_timeout = std::time::Duration::from_millis(a.timeout_ms);
+    cfg.wait_for_controller = (a.wait_for_controller > 0.0)
+        .then(|| std::time::Duration::from_secs_f64(a.wait_for_controller));
+    let report = auvtwin_twin::run(cfg, &session, ctrl_c()).await;
+    close(session).await?;
+    let report = report?;
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    }
+    Ok(())
+}
+
+async fn identifier(a: IdentifierArgs) -> Result<()> {
+    let session = a.zenoh.open().await?;
+    let ident = IdentConfig {
+        input_map: a.input_map,
+        rbf: a.rbf,
+        first_fit: a.first_fit,
+        refit_every: a.refit_every,
+        forgetting: a.forgetting,
+        ..IdentConfig::default()
+    };
+    let report = auvtwin_identifier::run(
+        IdentifierService::new(&a.zenoh.vehicle, ident),
+        &session,
+        ctrl_c(),
+    )
+    .await;
+    close(session).await?;
+    let report = report?;
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    }
+    Ok(())
+}
+
+async fn controller(a: ControllerArgs) -> Result<()> {
+    let plant = a.plant.load()?;
+    let reference = match a.reference.as_deref() {
+        Some(r) => parse_reference(Some(r))?,
+        None => Reference {
+            period: Some(8.0),
+            ..Reference::paper()
+        },
+    };
+    let settings = MpcSettings {
+        horizon: a.horizon,
+        limits: plant.limits,
+        ..MpcSettings::default()
+    };
+    let mut cfg = auvtwin_controller::ControllerService::new(&a.zenoh.vehicle, settings, reference);
+    cfg.preview = a.preview;
+    cfg.excitation.seed = a.seed;
+    if let Some(p) = &a.model {
+        let text =
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        let m: KoopmanModel =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
+        m.validate().with_context(|| p.display().to_string())?;
+        cfg.model = Some(m);
+    }
+    let session = a.zenoh.open().await?;
+    let report = auvtwin_controller::run(cfg, &session, ctrl_c()).await;
+    close(session).await?;
+    let report = report?;
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
     }
     Ok(())
 }

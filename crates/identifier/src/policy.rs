@@ -1,0 +1,289 @@
+//! The identification policy, pure: pairing, held-out data, fitting, the gate.
+
+use std::collections::VecDeque;
+
+use auvtwin_koopman::{predict, GramAccumulator, InputMap, KoopmanModel, Lifting};
+use serde::{Deserialize, Serialize};
+
+/// How the identifier fits.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IdentConfig {
+    pub input_map: InputMap,
+    /// Gaussian RBFs K (N = 1 + K).
+    pub rbf: usize,
+    pub sigma: f64,
+    /// Seed of the RBF centres.
+    pub seed: u64,
+    /// Tikhonov weight.
+    pub alpha: f64,
+    /// Samples in the fit before the first model.
+    pub first_fit: u64,
+    /// New samples between refits.
+    pub refit_every: u64,
+    /// Newest samples held out of the fit to validate candidates.
+    pub holdout: usize,
+    /// Steps of each multi-step validation window.
+    pub val_horizon: usize,
+    /// Exponential forgetting per sample (1 = none).
+    pub forgetting: f64,
+    /// A candidate replaces the current model only if its held-out error is
+    /// below (1 − margin) times the current model's.
+    pub margin: f64,
+}
+
+impl Default for IdentConfig {
+    fn default() -> Self {
+        IdentConfig {
+            input_map: InputMap::Identity,
+            rbf: 4,
+            sigma: 1.0,
+            seed: 1,
+            alpha: 1e-6,
+            first_fit: 1000,
+            refit_every: 500,
+            holdout: 300,
+            val_horizon: 100,
+            forgetting: 1.0,
+            margin: 0.05,
+        }
+    }
+}
+
+impl IdentConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.rbf + 1 > auvtwin_koopman::MAX_LIFTED_DIM {
+            return Err(format!("rbf = {} is too large", self.rbf));
+        }
+        if !(self.sigma.is_finite() && self.sigma > 0.0) {
+            return Err(format!("sigma = {} must be > 0", self.sigma));
+        }
+        if !(self.alpha.is_finite() && self.alpha >= 0.0) {
+            return Err(format!("alpha = {} must be >= 0", self.alpha));
+        }
+        if !(self.forgetting.is_finite() && self.forgetting > 0.0 && self.forgetting <= 1.0) {
+            return Err(format!(
+                "forgetting = {} must be in (0, 1]",
+                self.forgetting
+            ));
+        }
+        if !(self.margin.is_finite() && (0.0..1.0).contains(&self.margin)) {
+            return Err(format!("margin = {} must be in [0, 1)", self.margin));
+        }
+        if self.val_horizon == 0 || self.holdout < self.val_horizon {
+            return Err(format!(
+                "holdout ({}) must hold at least one validation window ({})",
+                self.holdout, self.val_horizon
+            ));
+        }
+        if self.refit_every == 0 {
+            return Err("refit_every must be >= 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// One sample: speed, the propeller speed over the step, the next speed, and
+/// whether it continues the previous sample without a gap.
+#[derive(Debug, Clone, Copy)]
+struct Sample {
+    v: f64,
+    s: f64,
+    v_next: f64,
+    continues: bool,
+}
+
+/// What happened to a candidate.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FitOutcome {
+    /// Not yet time to fit.
+    Waiting,
+    /// A new model to publish (its held-out error, and the current model's).
+    Accepted {
+        candidate: f64,
+        current: Option<f64>,
+    },
+    /// The candidate did not beat the current model by the margin.
+    Rejected { candidate: f64, current: f64 },
+    /// The fit failed (too few or degenerate samples).
+    Failed(String),
+}
+
+/// The identifier's state: pairs samples from the state stream and refits.
+#[derive(Debug)]
+pub struct Identifier {
+    cfg: IdentConfig,
+    dt: Option<f64>,
+    acc: GramAccumulator,
+    holdout: VecDeque<Sample>,
+    last: Option<(String, u64, f64)>,
+    /// A gap since the newest held-out sample.
+    gap: bool,
+    since_fit: u64,
+    samples_seen: u64,
+    current: Option<KoopmanModel>,
+    next_version: u64,
+}
+
+impl Identifier {
+    pub fn new(cfg: IdentConfig) -> Self {
+        let lifting = Lifting::random(1, cfg.rbf, cfg.sigma, cfg.seed);
+        Identifier {
+            acc: GramAccumulator::new(lifting, cfg.input_map),
+            cfg,
+            dt: None,
+            holdout: VecDeque::new(),
+            last: None,
+            gap: false,
+            since_fit: 0,
+            samples_seen: 0,
+            current: None,
+            next_version: 1,
+        }
+    }
+
+    /// Continue numbering after `version` (a model found at start).
+    pub fn resume_after(&mut self, model: KoopmanModel) {
+        self.next_version = self.next_version.max(model.version + 1);
+        if self.current.is_none() {
+            self.current = Some(model);
+        }
+    }
+
+    pub fn current(&self) -> Option<&KoopmanModel> {
+        self.current.as_ref()
+    }
+
+    pub fn samples_seen(&self) -> u64 {
+        self.samples_seen
+    }
+
+    /// Samples in the fit (after forgetting, the effective count is lower).
+    pub fn samples_in_fit(&self) -> u64 {
+        self.acc.samples()
+    }
+
+    /// Feeds one state `(run_id, k, dt, v, s_applied)`. A sample is formed only
+    /// from two consecutive steps of the same run; anything else is a gap.
+    /// Returns whether a sample was formed.
+    pub fn observe(&mut self, run_id: &str, k: u64, dt: f64, v: f64, s: f64) -> bool {
+        let mut formed = false;
+        if self.dt.is_some_and(|d| (d - dt).abs() > 1e-9 * d) {
+            // A different sample time: start over.
+            self.holdout.clear();
+            self.acc.clear();
+            self.current = None;
+        }
+        self.dt = Some(dt);
+        if let Some((rid, k0, v0)) = &self.last {
+            if rid == run_id && *k0 + 1 == k {
+                let continues = !self.gap && self.holdout.back().is_some();
+                self.gap = false;
+                self.holdout.push_back(Sample {
+                    v: *v0,
+                    s,
+                    v_next: v,
+                    continues,
+                });
+                self.samples_seen += 1;
+                self.since_fit += 1;
+                formed = true;
+            } else {
+                // Gap or restart: the next sample starts a new segment.
+                self.gap = true;
+            }
+        }
+        self.last = Some((run_id.to_string(), k, v));
+        // Samples leaving the held-out window enter the fit.
+        while self.holdout.len() > self.cfg.holdout {
+            let smp = self.holdout.pop_front().expect("non-empty");
+            if self.cfg.forgetting < 1.0 {
+                self.acc.scale(self.cfg.forgetting);
+            }
+            let _ = self.acc.push(&[smp.v], smp.s, &[smp.v_next]);
+            if let Some(f) = self.holdout.front_mut() {
+                // The window's first sample has no predecessor inside it.
+                f.continues = false;
+            }
+        }
+        formed
+    }
+
+    /// Fits when due and gates the candidate on the held-out data.
+    pub fn maybe_fit(&mut self) -> (FitOutcome, Option<KoopmanModel>) {
+        let due = if self.current.is_none() {
+            self.acc.samples() >= self.cfg.first_fit
+        } else {
+            self.since_fit >= self.cfg.refit_every
+        };
+        let Some(dt) = self.dt else {
+            return (FitOutcome::Waiting, None);
+        };
+        if !due {
+            return (FitOutcome::Waiting, None);
+        }
+        self.since_fit = 0;
+        let mut model = match KoopmanModel::fit(&mut self.acc, self.cfg.alpha, dt) {
+            Ok(m) => m,
+            Err(e) => return (FitOutcome::Failed(e.to_string()), None),
+        };
+        if let Err(e) = model.validate() {
+            return (FitOutcome::Failed(e.to_string()), None);
+        }
+        let candidate = self.holdout_error(&model);
+        let current = self.current.as_ref().map(|m| self.holdout_error(m));
+        let accept = match current {
+            None => true,
+            Some(c) => {
+                candidate.is_finite() && (!c.is_finite() || candidate < (1.0 - self.cfg.margin) * c)
+            }
+        };
+        if !accept {
+            return (
+                FitOutcome::Rejected {
+                    candidate,
+                    current: current.unwrap_or(f64::NAN),
+                },
+                None,
+            );
+        }
+        model.version = self.next_version;
+        self.next_version += 1;
+        model.provenance.validation_rel_rmse = Some(candidate);
+        model.provenance.source = format!(
+            "online: {} samples, holdout {}, forgetting {}",
+            self.acc.samples(),
+            self.holdout.len(),
+            self.cfg.forgetting
+        );
+        self.current = Some(model.clone());
+        (FitOutcome::Accepted { candidate, current }, Some(model))
+    }
+
+    /// Pooled multi-step relative RMSE of `model` over the held-out windows.
+    pub fn holdout_error(&self, model: &KoopmanModel) -> f64 {
+        let h = self.cfg.val_horizon;
+        let samples: Vec<Sample> = self.holdout.iter().copied().collect();
+        let (mut se, mut ss) = (0.0, 0.0);
+        let mut start = 0;
+        while start + h <= samples.len() {
+            let win = &samples[start..start + h];
+            if win.iter().skip(1).all(|s| s.continues) {
+                let inputs: Vec<f64> = win.iter().map(|s| s.s).collect();
+                let pred = predict(model, &[win[0].v], &inputs);
+                for (p, s) in pred.iter().zip(win) {
+                    se += (p - s.v_next).powi(2);
+                    ss += s.v_next * s.v_next;
+                }
+                start += h;
+            } else {
+                start += 1;
+            }
+        }
+        if ss > 0.0 {
+            (se / ss).sqrt()
+        } else {
+            f64::INFINITY
+        }
+    }
+}

@@ -1,0 +1,288 @@
+//! Payloads of every key, one codec, typed decode errors.
+//!
+//! Every payload is a JSON object with a `schema` field (currently
+//! [`SCHEMA`]); the Zenoh encoding is `application/json`. Call sites use
+//! [`encode`] and [`decode`] only.
+
+use auvtwin_koopman::KoopmanModel;
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+/// Version of every payload's layout.
+pub const SCHEMA: u32 = 1;
+/// Largest payload accepted on any key (a model of N = 512 is about 6 MB).
+pub const MAX_PAYLOAD: usize = 8 * 1024 * 1024;
+/// Largest horizon of predictions carried in a command.
+pub const MAX_PREDICTED: usize = 1000;
+
+/// A payload that is rejected, saying why.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DecodeError {
+    #[error("payload of {len} bytes exceeds the limit of {max}")]
+    TooLarge { len: usize, max: usize },
+    #[error("malformed JSON: {0}")]
+    Json(String),
+    #[error("unknown schema version {got} (this build reads {expected})")]
+    Schema { got: u64, expected: u32 },
+    #[error("invalid {what}: {why}")]
+    Invalid { what: &'static str, why: String },
+}
+
+/// A message type with its validation.
+pub trait Message: Serialize + DeserializeOwned {
+    /// Name used in errors and logs.
+    const WHAT: &'static str;
+    /// Semantic checks after parsing (finite numbers, sizes).
+    fn check(&self) -> Result<(), String>;
+}
+
+#[derive(Deserialize)]
+struct Envelope {
+    schema: Option<serde_json::Value>,
+}
+
+/// Encodes a message as JSON bytes.
+pub fn encode<T: Message>(msg: &T) -> Vec<u8> {
+    serde_json::to_vec(msg).expect("messages serialise")
+}
+
+/// Decodes and validates a message.
+pub fn decode<T: Message>(bytes: &[u8]) -> Result<T, DecodeError> {
+    if bytes.len() > MAX_PAYLOAD {
+        return Err(DecodeError::TooLarge {
+            len: bytes.len(),
+            max: MAX_PAYLOAD,
+        });
+    }
+    let env: Envelope =
+        serde_json::from_slice(bytes).map_err(|e| DecodeError::Json(e.to_string()))?;
+    match env.schema {
+        Some(serde_json::Value::Number(n)) if n.as_u64() == Some(SCHEMA as u64) => {}
+        Some(serde_json::Value::Number(n)) => {
+            return Err(DecodeError::Schema {
+                got: n.as_u64().unwrap_or(u64::MAX),
+                expected: SCHEMA,
+            })
+        }
+        Some(other) => {
+            return Err(DecodeError::Invalid {
+                what: T::WHAT,
+                why: format!("`schema` must be a number, got {other}"),
+            })
+        }
+        None => {
+            return Err(DecodeError::Invalid {
+                what: T::WHAT,
+                why: "missing `schema`".into(),
+            })
+        }
+    }
+    let msg: T = serde_json::from_slice(bytes).map_err(|e| DecodeError::Invalid {
+        what: T::WHAT,
+        why: e.to_string(),
+    })?;
+    msg.check()
+        .map_err(|why| DecodeError::Invalid { what: T::WHAT, why })?;
+    Ok(msg)
+}
+
+fn finite(name: &str, v: f64) -> Result<(), String> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(format!("`{name}` = {v} is not finite"))
+    }
+}
+
+fn schema() -> u32 {
+    SCHEMA
+}
+
+/// A scenario event that took effect during the step that led to a state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EventMsg {
+    /// `drag`, `thrust` or `mass`.
+    pub parameter: String,
+    /// Multiplier on the nominal value.
+    pub scale: f64,
+}
+
+/// `auv/{v}/state`: the twin's state at step `k`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StateMsg {
+    #[serde(default = "schema")]
+    pub schema: u32,
+    /// Identifies one run of the twin; a restart gets a new one.
+    pub run_id: String,
+    /// Step index (0 at the start of the run).
+    pub k: u64,
+    /// Simulated time (s) = k · dt.
+    pub t: f64,
+    /// Sample time (s).
+    pub dt: f64,
+    /// Measured surge speed (m/s).
+    pub v: f64,
+    /// Propeller speed applied over the step that led here (0 at k = 0).
+    pub s: f64,
+    /// Events that took effect during that step.
+    #[serde(default)]
+    pub events: Vec<EventMsg>,
+    /// Whether that step ran on the failsafe (no command in time).
+    #[serde(default)]
+    pub failsafe: bool,
+}
+
+impl Message for StateMsg {
+    const WHAT: &'static str = "state";
+    fn check(&self) -> Result<(), String> {
+        finite("t", self.t)?;
+        finite("v", self.v)?;
+        finite("s", self.s)?;
+        finite("dt", self.dt)?;
+        if self.dt <= 0.0 {
+            return Err(format!("`dt` = {} must be > 0", self.dt));
+        }
+        if self.run_id.is_empty() || self.run_id.len() > 128 {
+            return Err("`run_id` must have 1 to 128 characters".into());
+        }
+        if self.events.len() > 16 {
+            return Err(format!("{} events in one step", self.events.len()));
+        }
+        for e in &self.events {
+            finite("events.scale", e.scale)?;
+        }
+        Ok(())
+    }
+}
+
+/// How a command was produced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CommandMode {
+    /// Before any model: bounded random excitation.
+    Excite,
+    /// The MPC (shortcut or clarabel).
+    Mpc,
+    /// The MPC's fallback after a solver failure.
+    Fallback,
+}
+
+/// `auv/{v}/rpm`: the controller's command for one step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RpmMsg {
+    #[serde(default = "schema")]
+    pub schema: u32,
+    /// Run of the twin whose state this answers.
+    pub run_id: String,
+    /// Step it answers (apply over [k, k+1]).
+    pub k: u64,
+    /// Propeller speed.
+    pub s: f64,
+    /// s minus the applied speed the state reported.
+    pub ds: f64,
+    /// Time spent computing the command (µs).
+    pub solve_us: f64,
+    /// Version of the model used (0 before the first model).
+    pub model_version: u64,
+    pub mode: CommandMode,
+    /// The MPC's predicted speeds for steps k+1 … k+Nh (empty when exciting).
+    #[serde(default)]
+    pub predicted: Vec<f64>,
+}
+
+impl Message for RpmMsg {
+    const WHAT: &'static str = "rpm";
+    fn check(&self) -> Result<(), String> {
+        finite("s", self.s)?;
+        finite("ds", self.ds)?;
+        finite("solve_us", self.solve_us)?;
+        if self.predicted.len() > MAX_PREDICTED {
+            return Err(format!(
+                "{} predictions (at most {MAX_PREDICTED})",
+                self.predicted.len()
+            ));
+        }
+        for p in &self.predicted {
+            finite("predicted", *p)?;
+        }
+        Ok(())
+    }
+}
+
+/// `auv/{v}/reference`: a setpoint schedule on the twin's clock.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReferenceMsg {
+    #[serde(default = "schema")]
+    pub schema: u32,
+    /// `[t, v]`: from simulated time t (s) the setpoint is v (m/s).
+    pub points: Vec<(f64, f64)>,
+    /// Repeat period (s), if the schedule repeats.
+    #[serde(default)]
+    pub period: Option<f64>,
+}
+
+impl Message for ReferenceMsg {
+    const WHAT: &'static str = "reference";
+    fn check(&self) -> Result<(), String> {
+        if self.points.is_empty() || self.points.len() > 100_000 {
+            return Err(format!("{} setpoints (1 to 100000)", self.points.len()));
+        }
+        let mut prev = f64::NEG_INFINITY;
+        for &(t, v) in &self.points {
+            finite("points.t", t)?;
+            finite("points.v", v)?;
+            if t <= prev {
+                return Err(format!("setpoint time {t} is not after {prev}"));
+            }
+            prev = t;
+        }
+        if let Some(p) = self.period {
+            if !(p.is_finite() && p > prev) {
+                return Err(format!(
+                    "`period` = {p} must be finite and after the last setpoint"
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// `auv/{v}/model`: a model, published by the identifier and returned by its queryable.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelMsg {
+    #[serde(default = "schema")]
+    pub schema: u32,
+    pub model: KoopmanModel,
+}
+
+impl Message for ModelMsg {
+    const WHAT: &'static str = "model";
+    fn check(&self) -> Result<(), String> {
+        self.model.validate().map_err(|e| e.to_string())
+    }
+}
+
+/// `auv/{v}/status/{service}`: health and counters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StatusMsg {
+    #[serde(default = "schema")]
+    pub schema: u32,
+    pub service: String,
+    /// `starting`, `running`, `stopping`.
+    pub state: String,
+    /// Seconds since the service started (wall clock).
+    pub uptime_s: f64,
+    /// Service-specific counters (steps, rejected payloads, …).
+    pub counters: std::collections::BTreeMap<String, f64>,
+}
+
+impl Message for StatusMsg {
+    const WHAT: &'static str = "status";
+    fn check(&self) -> Result<(), String> {
+        finite("uptime_s", self.uptime_s)?;
+        if self.counters.len() > 256 {
+            return Err("too many counters".into());
+        }
+        Ok(())
+    }
+}

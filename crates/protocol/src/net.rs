@@ -1,0 +1,130 @@
+//! The one Zenoh command-line block every service takes, and session set-up.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+
+/// Zenoh session mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Mode {
+    Peer,
+    Client,
+    Router,
+}
+
+impl Mode {
+    fn name(self) -> &'static str {
+        match self {
+            Mode::Peer => "peer",
+            Mode::Client => "client",
+            Mode::Router => "router",
+        }
+    }
+}
+
+/// Zenoh options shared by every service.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ZenohArgs {
+    /// A Zenoh configuration file (json5): TLS, authentication, access control, …
+    #[arg(short = 'c', long = "config", value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable).
+    #[arg(short = 'e', long = "connect", value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable).
+    #[arg(short = 'l', long = "listen", value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+    /// Session mode (default: the config file's, else peer).
+    #[arg(long, value_enum)]
+    pub mode: Option<Mode>,
+    /// Disable multicast scouting (find peers only through --connect/--listen).
+    #[arg(long)]
+    pub no_multicast_scouting: bool,
+    /// Vehicle id: every key is under auv/{vehicle}/.
+    #[arg(long, default_value = "auv1")]
+    pub vehicle: String,
+}
+
+impl Default for ZenohArgs {
+    fn default() -> Self {
+        ZenohArgs {
+            config: None,
+            connect: Vec::new(),
+            listen: Vec::new(),
+            mode: None,
+            no_multicast_scouting: false,
+            vehicle: "auv1".into(),
+        }
+    }
+}
+
+impl ZenohArgs {
+    /// A loopback-only peer: no scouting, listening on or connecting to the given endpoints.
+    pub fn loopback(listen: Vec<String>, connect: Vec<String>) -> Self {
+        ZenohArgs {
+            listen,
+            connect,
+            mode: Some(Mode::Peer),
+            no_multicast_scouting: true,
+            ..ZenohArgs::default()
+        }
+    }
+
+    /// The Zenoh configuration these options describe.
+    pub fn to_config(&self) -> Result<zenoh::Config> {
+        crate::keys::check_vehicle(&self.vehicle).map_err(anyhow::Error::msg)?;
+        let mut config = match &self.config {
+            Some(p) => zenoh::Config::from_file(p)
+                .map_err(|e| anyhow::anyhow!("{e}"))
+                .with_context(|| format!("reading Zenoh config {}", p.display()))?,
+            None => zenoh::Config::default(),
+        };
+        let set = |config: &mut zenoh::Config, key: &str, value: String| -> Result<()> {
+            config
+                .insert_json5(key, &value)
+                .map_err(|e| anyhow::anyhow!("{e}"))
+                .with_context(|| format!("setting Zenoh {key} = {value}"))
+        };
+        if let Some(m) = self.mode {
+            set(&mut config, "mode", format!("\"{}\"", m.name()))?;
+        }
+        if !self.connect.is_empty() {
+            set(
+                &mut config,
+                "connect/endpoints",
+                serde_json::to_string(&self.connect)?,
+            )?;
+        }
+        if !self.listen.is_empty() {
+            set(
+                &mut config,
+                "listen/endpoints",
+                serde_json::to_string(&self.listen)?,
+            )?;
+        }
+        if self.no_multicast_scouting {
+            set(&mut config, "scouting/multicast/enabled", "false".into())?;
+        }
+        Ok(config)
+    }
+
+    /// Opens a session with these options.
+    pub async fn open(&self) -> Result<zenoh::Session> {
+        let config = self.to_config()?;
+        let endpoints = format!("connect {:?}, listen {:?}", self.connect, self.listen);
+        zenoh::open(config)
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))
+            .with_context(|| format!("opening the Zenoh session ({endpoints})"))
+    }
+}
+
+/// Puts a message on a key with encoding `application/json`.
+pub async fn put<T: crate::Message>(session: &zenoh::Session, key: &str, msg: &T) -> Result<()> {
+    session
+        .put(key, crate::encode(msg))
+        .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))
+        .with_context(|| format!("put on {key}"))
+}

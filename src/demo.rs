@@ -1,0 +1,204 @@
+//! `auvtwin demo`: every service in one process over one loopback Zenoh peer.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use auvtwin_controller::{ControllerReport, ControllerService, MpcSettings, Reference};
+use auvtwin_identifier::{IdentConfig, IdentifierReport, IdentifierService};
+use auvtwin_koopman::InputMap;
+use auvtwin_protocol::ZenohArgs;
+use auvtwin_twin::{Clock, PlantConfig, TwinReport, TwinService};
+use serde::Serialize;
+
+use crate::closed_loop::{percentile, tracking};
+
+/// A shutdown signal that many services can wait on.
+#[derive(Debug, Clone)]
+pub struct Shutdown(tokio::sync::watch::Receiver<bool>);
+
+/// Triggers a [`Shutdown`].
+#[derive(Debug)]
+pub struct Trigger(tokio::sync::watch::Sender<bool>);
+
+/// A trigger and the signal it fires.
+pub fn shutdown_pair() -> (Trigger, Shutdown) {
+    let (tx, rx) = tokio::sync::watch::channel(false);
+    (Trigger(tx), Shutdown(rx))
+}
+
+impl Trigger {
+    pub fn fire(&self) {
+        let _ = self.0.send(true);
+    }
+}
+
+impl Shutdown {
+    /// Resolves once the trigger fires (or is dropped).
+    pub async fn wait(mut self) {
+        while !*self.0.borrow() {
+            if self.0.changed().await.is_err() {
+                return;
+            }
+        }
+    }
+}
+
+/// What the demo runs.
+#[derive(Debug, Clone)]
+pub struct DemoOptions {
+    pub plant: PlantConfig,
+    pub duration_s: f64,
+    pub clock: Clock,
+    pub input_map: InputMap,
+    pub reference: Reference,
+    pub preview: bool,
+    pub vehicle: String,
+    pub ident: IdentConfig,
+    pub freeze_after_first: bool,
+}
+
+impl DemoOptions {
+    /// The paper's plant, 60 s, lockstep, the paper's reference repeated every 8 s.
+    pub fn paper() -> Self {
+        let plant = PlantConfig::preset(auvtwin_twin::Preset::Paper);
+        DemoOptions {
+            plant,
+            duration_s: 60.0,
+            clock: Clock::Lockstep,
+            input_map: InputMap::Identity,
+            reference: Reference {
+                period: Some(8.0),
+                ..Reference::paper()
+            },
+            preview: false,
+            vehicle: "auv1".into(),
+            ident: IdentConfig::default(),
+            freeze_after_first: false,
+        }
+    }
+}
+
+/// The demo's figures.
+#[derive(Debug, Clone, Serialize)]
+pub struct DemoReport {
+    pub steps: u64,
+    pub wall_s: f64,
+    pub steps_per_s: f64,
+    /// Models the identifier published.
+    pub model_versions: usize,
+    /// Step of the first MPC command (after excitation and the first fit).
+    pub first_mpc_step: Option<u64>,
+    /// RMSE over the second half of each reference segment, from the first
+    /// full segment under MPC to the end.
+    pub rmse_settled: f64,
+    /// Commands outside the bounds: the controller's own check plus commands
+    /// the twin had to clamp.
+    pub violations: u64,
+    pub late_commands: u64,
+    pub failsafe_steps: u64,
+    pub latency_us_p50: f64,
+    pub latency_us_p99: f64,
+    pub solve_us_p50: f64,
+    pub solve_us_p99: f64,
+}
+
+/// Everything a demo run produced.
+#[derive(Debug)]
+pub struct DemoRun {
+    pub report: DemoReport,
+    pub twin: TwinReport,
+    pub controller: ControllerReport,
+    pub identifier: IdentifierReport,
+}
+
+/// Settled RMSE from the first reference segment that starts after `from_t`.
+pub fn settled_after(reference: &Reference, rows: &[(f64, f64)], from_t: f64) -> f64 {
+    let (_, start, end) = reference.segment(from_t);
+    let begin = if from_t <= start + 1e-12 { start } else { end };
+    tracking(reference, rows.iter().copied().filter(|(t, _)| *t >= begin)).rmse_settled
+}
+
+/// Runs twin, identifier and controller on one session until the twin is done.
+pub async fn run(opts: &DemoOptions, session: &zenoh::Session) -> Result<DemoRun> {
+    let steps = (opts.duration_s / opts.plant.dt).round() as u64;
+    let (trigger, shutdown) = shutdown_pair();
+    let settings = MpcSettings {
+        limits: opts.plant.limits,
+        ..MpcSettings::default()
+    };
+    let mut ctl = ControllerService::new(&opts.vehicle, settings, opts.reference.clone());
+    ctl.preview = opts.preview;
+    ctl.excitation.seed = opts.plant.seed.wrapping_add(7);
+    ctl.freeze_after_first = opts.freeze_after_first;
+    let mut idc = IdentifierService::new(
+        &opts.vehicle,
+        IdentConfig {
+            input_map: opts.input_map,
+            ..opts.ident.clone()
+        },
+    );
+    idc.freeze_after_first = opts.freeze_after_first;
+    let mut twin = TwinService::new(opts.plant.clone(), &opts.vehicle);
+    twin.clock = opts.clock;
+    twin.steps = Some(steps);
+    twin.run_id = Some(format!("demo-{}", opts.plant.seed));
+
+    let started = Instant::now();
+    let ident_task = {
+        let s = shutdown.clone();
+        auvtwin_identifier::run(idc, session, s.wait())
+    };
+    let ctl_task = {
+        let s = shutdown.clone();
+        auvtwin_controller::run(ctl, session, s.wait())
+    };
+    let twin_task = async {
+        let r = auvtwin_twin::run(twin, session, shutdown.clone().wait()).await;
+        // Let the last command and model settle, then stop the others.
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        trigger.fire();
+        r
+    };
+    let (twin_r, ident_r, ctl_r) = tokio::join!(twin_task, ident_task, ctl_task);
+    let wall_s = started.elapsed().as_secs_f64();
+    let twin_r = twin_r.context("twin")?;
+    let ident_r = ident_r.context("identifier")?;
+    let ctl_r = ctl_r.context("controller")?;
+
+    let rows: Vec<(f64, f64)> = twin_r.log.iter().map(|r| (r.t, r.v)).collect();
+    let dt = opts.plant.dt;
+    let rmse_settled = match ctl_r.first_mpc_step {
+        Some(k) => settled_after(&opts.reference, &rows, k as f64 * dt),
+        None => f64::NAN,
+    };
+    let mut solve = ctl_r.solve_us.clone();
+    solve.sort_by(f64::total_cmp);
+    let report = DemoReport {
+        steps: twin_r.steps,
+        wall_s,
+        steps_per_s: twin_r.steps as f64 / twin_r.wall_s.max(1e-9),
+        model_versions: ident_r.published.len(),
+        first_mpc_step: ctl_r.first_mpc_step,
+        rmse_settled,
+        violations: ctl_r.violations + twin_r.clamped,
+        late_commands: twin_r.late_commands,
+        failsafe_steps: twin_r.failsafe_steps,
+        latency_us_p50: percentile(&twin_r.latency_us, 50.0),
+        latency_us_p99: percentile(&twin_r.latency_us, 99.0),
+        solve_us_p50: percentile(&solve, 50.0),
+        solve_us_p99: percentile(&solve, 99.0),
+    };
+    Ok(DemoRun {
+        report,
+        twin: twin_r,
+        controller: ctl_r,
+        identifier: ident_r,
+    })
+}
+
+/// The in-process session: a peer on loopback only, multicast scouting off.
+pub async fn loopback_session() -> Result<zenoh::Session> {
+    ZenohArgs::loopback(vec!["tcp/127.0.0.1:0".into()], vec![])
+        .open()
+        .await
+}
