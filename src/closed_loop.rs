@@ -33,6 +33,9 @@ pub struct SimReport {
     pub violations: u64,
     pub solve_us_p50: f64,
     pub solve_us_p99: f64,
+    /// Percentiles over the steps clarabel solved (shortcut steps excluded).
+    pub qp_solve_us_p50: f64,
+    pub qp_solve_us_p99: f64,
     pub solver_failures: u64,
     /// Steps answered by the unconstrained shortcut / by clarabel.
     pub unconstrained_steps: u64,
@@ -110,6 +113,7 @@ pub fn run(
     let mut preview = vec![0.0; mpc.horizon()];
     let mut rows = Vec::with_capacity(steps as usize + 1);
     let mut times = Vec::with_capacity(steps as usize);
+    let mut qp_times = Vec::new();
     let (mut violations, mut unconstrained, mut qp) = (0u64, 0u64, 0u64);
     let (mut max_u, mut max_du) = (0.0f64, 0.0f64);
     let mut s_prev = plant.s_applied();
@@ -128,7 +132,10 @@ pub fn run(
         times.push(us);
         match cmd.outcome {
             Outcome::Unconstrained => unconstrained += 1,
-            Outcome::Solved => qp += 1,
+            Outcome::Solved => {
+                qp += 1;
+                qp_times.push(us);
+            }
             Outcome::Fallback => {}
         }
         if !limits.admits(cmd.s, s_prev) {
@@ -160,6 +167,7 @@ pub fn run(
     });
     let tr = tracking(reference, rows.iter().skip(1).map(|r| (r.t, r.v)));
     times.sort_by(f64::total_cmp);
+    qp_times.sort_by(f64::total_cmp);
     let report = SimReport {
         steps,
         rmse: tr.rmse,
@@ -169,6 +177,8 @@ pub fn run(
         violations,
         solve_us_p50: percentile(&times, 50.0),
         solve_us_p99: percentile(&times, 99.0),
+        qp_solve_us_p50: percentile(&qp_times, 50.0),
+        qp_solve_us_p99: percentile(&qp_times, 99.0),
         solver_failures: mpc.failures(),
         unconstrained_steps: unconstrained,
         qp_steps: qp,

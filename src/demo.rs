@@ -120,6 +120,12 @@ pub fn settled_after(reference: &Reference, rows: &[(f64, f64)], from_t: f64) ->
 
 /// Runs twin, identifier and controller on one session until the twin is done.
 pub async fn run(opts: &DemoOptions, session: &zenoh::Session) -> Result<DemoRun> {
+    run_on(opts, [session, session, session]).await
+}
+
+/// As [`run`], each service on its own session: `[twin, identifier, controller]`.
+pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Result<DemoRun> {
+    let [twin_s, ident_s, ctl_s] = sessions;
     let steps = (opts.duration_s / opts.plant.dt).round() as u64;
     let (trigger, shutdown) = shutdown_pair();
     let settings = MpcSettings {
@@ -130,6 +136,8 @@ pub async fn run(opts: &DemoOptions, session: &zenoh::Session) -> Result<DemoRun
     ctl.preview = opts.preview;
     ctl.excitation.seed = opts.plant.seed.wrapping_add(7);
     ctl.freeze_after_first = opts.freeze_after_first;
+    // With one shared session the controller must answer from its task.
+    ctl.answer_in_callback = !std::ptr::eq(twin_s, ctl_s);
     let mut idc = IdentifierService::new(
         &opts.vehicle,
         IdentConfig {
@@ -146,14 +154,14 @@ pub async fn run(opts: &DemoOptions, session: &zenoh::Session) -> Result<DemoRun
     let started = Instant::now();
     let ident_task = {
         let s = shutdown.clone();
-        auvtwin_identifier::run(idc, session, s.wait())
+        auvtwin_identifier::run(idc, ident_s, s.wait())
     };
     let ctl_task = {
         let s = shutdown.clone();
-        auvtwin_controller::run(ctl, session, s.wait())
+        auvtwin_controller::run(ctl, ctl_s, s.wait())
     };
     let twin_task = async {
-        let r = auvtwin_twin::run(twin, session, shutdown.clone().wait()).await;
+        let r = auvtwin_twin::run(twin, twin_s, shutdown.clone().wait()).await;
         // Let the last command and model settle, then stop the others.
         tokio::time::sleep(Duration::from_millis(50)).await;
         trigger.fire();

@@ -3,7 +3,9 @@
 //! - [`identify`]: the identification experiment of `auvtwin fit`.
 //! - [`closed_loop`]: the offline closed loop of `auvtwin sim`.
 //! - [`demo`]: every service in one process over one loopback Zenoh peer.
+//! - [`bench`]: loop and per-step MPC figures for `auvtwin bench`.
 
+pub mod bench;
 pub mod closed_loop;
 pub mod demo;
 pub mod identify;

@@ -39,6 +39,35 @@ enum Command {
     Identifier(IdentifierArgs),
     /// Run the controller service alone.
     Controller(ControllerArgs),
+    /// Benchmarks that need a running loop.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Subcommand, Debug)]
+enum BenchCommand {
+    /// The control loop over Zenoh: steps/s and state-to-command latency.
+    Loop {
+        /// Simulated seconds per configuration.
+        #[arg(long, default_value_t = 60.0)]
+        duration: f64,
+        /// Pace at 100 Hz instead of lockstep.
+        #[arg(long)]
+        realtime: bool,
+        /// Only in one process (skip the three-process run).
+        #[arg(long)]
+        in_process_only: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Per-step MPC time in the paper's closed loop (p50, p99).
+    Mpc {
+        /// Repeats of the 8 s paper run.
+        #[arg(long, default_value_t = 25)]
+        repeats: u32,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Parser, Debug)]
@@ -83,6 +112,9 @@ struct TwinArgs {
     /// Seconds to wait for the controller before the first step.
     #[arg(long, default_value_t = 10.0)]
     wait_for_controller: f64,
+    /// Write the per-step log as CSV on exit (k,t,v,v_true,s,failsafe).
+    #[arg(long)]
+    log_out: Option<PathBuf>,
     /// Print the run's report as JSON on exit.
     #[arg(long)]
     json: bool,
@@ -284,6 +316,7 @@ fn main() -> std::process::ExitCode {
         Some(Command::Twin(a)) => runtime().and_then(|rt| rt.block_on(twin(a))),
         Some(Command::Identifier(a)) => runtime().and_then(|rt| rt.block_on(identifier(a))),
         Some(Command::Controller(a)) => runtime().and_then(|rt| rt.block_on(controller(a))),
+        Some(Command::Bench(b)) => bench(b),
         None => runtime().and_then(|rt| rt.block_on(demo(DemoArgs::parse_from(["auvtwin-demo"])))),
     };
     match result {
@@ -440,7 +473,12 @@ fn sim(a: SimArgs) -> Result<()> {
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
+    let workers: usize = std::env::var("AUVTWIN_RT")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2);
     tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(workers)
         .enable_all()
         .build()
         .context("starting the async runtime")
@@ -545,9 +583,18 @@ async fn twin(a: TwinArgs) -> Result<()> {
     cfg.command_timeout = std::time::Duration::from_millis(a.timeout_ms);
     cfg.wait_for_controller = (a.wait_for_controller > 0.0)
         .then(|| std::time::Duration::from_secs_f64(a.wait_for_controller));
+    cfg.keep_log = a.log_out.is_some();
     let report = auvtwin_twin::run(cfg, &session, ctrl_c()).await;
     close(session).await?;
     let report = report?;
+    if let Some(p) = &a.log_out {
+        let mut w =
+            csv::Writer::from_path(p).with_context(|| format!("creating {}", p.display()))?;
+        for r in &report.log {
+            w.serialize(r)?;
+        }
+        w.flush()?;
+    }
     if a.json {
         println!("{}", serde_json::to_string(&report)?);
     }
@@ -609,6 +656,55 @@ async fn controller(a: ControllerArgs) -> Result<()> {
     let report = report?;
     if a.json {
         println!("{}", serde_json::to_string(&report)?);
+    }
+    Ok(())
+}
+
+fn bench(b: BenchCommand) -> Result<()> {
+    match b {
+        BenchCommand::Loop {
+            duration,
+            realtime,
+            in_process_only,
+            json,
+        } => {
+            let clock = if realtime {
+                Clock::Realtime
+            } else {
+                Clock::Lockstep
+            };
+            let mut figures =
+                vec![runtime()?.block_on(auvtwin::bench::loop_in_process(duration, clock))?];
+            if !in_process_only {
+                figures.push(auvtwin::bench::loop_processes(duration, clock)?);
+            }
+            if json {
+                println!("{}", serde_json::to_string(&figures)?);
+            } else {
+                for f in &figures {
+                    println!(
+                        "{:<45} {:>6} steps  {:>9.0} steps/s  latency p50 {:>6.0} us  p99 {:>6.0} us  max {:>7.0} us  late {}  failsafe {}",
+                        f.setup, f.steps, f.steps_per_s, f.latency_us_p50, f.latency_us_p99, f.latency_us_max, f.late_commands, f.failsafe_steps
+                    );
+                }
+            }
+        }
+        BenchCommand::Mpc { repeats, json } => {
+            let f = auvtwin::bench::mpc(repeats)?;
+            if json {
+                println!("{}", serde_json::to_string(&f)?);
+            } else {
+                for (name, r) in [
+                    ("with shortcut", &f.with_shortcut),
+                    ("always clarabel", &f.always_clarabel),
+                ] {
+                    println!(
+                        "{name:<16} {} steps: per step p50 {:.1} us, p99 {:.1} us; clarabel steps ({}) p50 {:.1} us, p99 {:.1} us; rmse_settled {:.5}, violations {}",
+                        r.steps, r.solve_us_p50, r.solve_us_p99, r.qp_steps, r.qp_solve_us_p50, r.qp_solve_us_p99, r.rmse_settled, r.violations
+                    );
+                }
+            }
+        }
     }
     Ok(())
 }

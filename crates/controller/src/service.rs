@@ -11,6 +11,7 @@ use auvtwin_protocol::{
 };
 use serde::Serialize;
 use tracing::{info, warn};
+use zenoh::Wait;
 
 use crate::excite::{Excitation, ExcitationConfig};
 use crate::mpc::{Mpc, Outcome};
@@ -33,6 +34,11 @@ pub struct ControllerService {
     /// Ignore models after the first one (for comparisons).
     pub freeze_after_first: bool,
     pub status_period: Duration,
+    /// Answer states inside Zenoh's subscriber callback (lowest latency when
+    /// the twin is on another session). Must be off when the twin shares this
+    /// session: a put from a callback to a subscriber of the same session
+    /// does not return.
+    pub answer_in_callback: bool,
 }
 
 impl ControllerService {
@@ -47,6 +53,7 @@ impl ControllerService {
             query_model: true,
             freeze_after_first: false,
             status_period: Duration::from_secs(1),
+            answer_in_callback: true,
         }
     }
 }
@@ -71,7 +78,139 @@ pub struct ControllerReport {
     pub solve_us: Vec<f64>,
 }
 
+/// The controller's state between steps, shared by the state callback and
+/// the model/reference handlers.
+struct Core {
+    cfg: ControllerService,
+    mpc: Option<Mpc>,
+    pending: Option<KoopmanModel>,
+    excite: Excitation,
+    reference: Reference,
+    preview: Vec<f64>,
+    run_id: String,
+    report: ControllerReport,
+    counters: Counters,
+    state_key: String,
+}
+
+impl Core {
+    fn current_version(&self) -> u64 {
+        self.pending
+            .as_ref()
+            .or(self.mpc.as_ref().map(Mpc::model))
+            .map_or(0, |x| x.version)
+    }
+
+    fn offer_model(&mut self, model: KoopmanModel) {
+        if self.cfg.freeze_after_first && self.mpc.is_some() {
+            self.counters.inc("models_ignored_frozen");
+        } else if model.version <= self.current_version() {
+            self.counters.inc("models_stale");
+        } else {
+            self.pending = Some(model);
+        }
+    }
+
+    /// One step: decode the state, swap a pending model, command.
+    fn on_state(&mut self, payload: &[u8]) -> Option<RpmMsg> {
+        let st = match decode::<StateMsg>(payload) {
+            Ok(st) => st,
+            Err(e) => {
+                let key = self.state_key.clone();
+                self.counters.reject(&key, &e);
+                return None;
+            }
+        };
+        if st.run_id != self.run_id {
+            if !self.run_id.is_empty() {
+                info!(old = %self.run_id, new = %st.run_id, "twin restarted");
+                self.report.restarts_seen += 1;
+            }
+            self.run_id = st.run_id.clone();
+            if let Some(m) = self.mpc.as_mut() {
+                m.reset();
+            }
+        }
+        // Swap models only here, between two steps.
+        if let Some(model) = self.pending.take() {
+            if (model.dt - st.dt).abs() > 1e-9 * st.dt {
+                warn!(
+                    model_dt = model.dt,
+                    plant_dt = st.dt,
+                    "model rejected: sample time differs"
+                );
+                self.report.models_rejected += 1;
+            } else {
+                let version = model.version;
+                match Mpc::new(model, self.cfg.settings.clone()) {
+                    Ok(m) => {
+                        info!(version, k = st.k, "model in use");
+                        self.report.model_swaps.push((st.k, version));
+                        self.mpc = Some(m);
+                    }
+                    Err(e) => {
+                        warn!(error = %e, "model rejected");
+                        self.report.models_rejected += 1;
+                    }
+                }
+            }
+        }
+        let limits = self.cfg.settings.limits;
+        let t0 = Instant::now();
+        let (s, mode, version) = match self.mpc.as_mut() {
+            Some(m) => {
+                if self.cfg.preview {
+                    self.reference.preview(st.t, st.dt, &mut self.preview);
+                } else {
+                    self.preview.fill(self.reference.at(st.t));
+                }
+                let c = m.step(st.v, st.s, &self.preview);
+                let mode = if c.outcome == Outcome::Fallback {
+                    CommandMode::Fallback
+                } else {
+                    CommandMode::Mpc
+                };
+                (c.s, mode, m.model().version)
+            }
+            None => (self.excite.next(&limits, st.s), CommandMode::Excite, 0),
+        };
+        let solve_us = t0.elapsed().as_secs_f64() * 1e6;
+        let r = &mut self.report;
+        if !limits.admits(s, st.s) {
+            r.violations += 1;
+        }
+        match mode {
+            CommandMode::Mpc => {
+                r.mpc_steps += 1;
+                r.first_mpc_step.get_or_insert(st.k);
+            }
+            CommandMode::Fallback => r.fallback_steps += 1,
+            CommandMode::Excite => r.excite_steps += 1,
+        }
+        r.commands += 1;
+        r.solve_us.push(solve_us);
+        let predicted = match (&self.mpc, mode) {
+            (Some(m), CommandMode::Mpc) => m.predicted().to_vec(),
+            _ => Vec::new(),
+        };
+        Some(RpmMsg {
+            schema: SCHEMA,
+            run_id: st.run_id,
+            k: st.k,
+            s,
+            ds: s - st.s,
+            solve_us,
+            model_version: version,
+            mode,
+            predicted,
+        })
+    }
+}
+
 /// Runs the controller until `shutdown` resolves.
+///
+/// States are answered inside the subscriber's callback, on Zenoh's receive
+/// thread: decode, MPC step, encode and put, with no task hand-off in between.
 pub async fn run(
     cfg: ControllerService,
     session: &zenoh::Session,
@@ -80,32 +219,25 @@ pub async fn run(
     cfg.settings.validate().map_err(|e| anyhow!("{e}"))?;
     cfg.reference.validate().map_err(|e| anyhow!("{e}"))?;
     keys::check_vehicle(&cfg.vehicle).map_err(anyhow::Error::msg)?;
-    let v = &cfg.vehicle;
+    let v = cfg.vehicle.clone();
     let zerr = |e: zenoh::Error| anyhow!("{e}");
     let (state_key, rpm_key, model_key, ref_key) = (
-        keys::state(v),
-        keys::rpm(v),
-        keys::model(v),
-        keys::reference(v),
+        keys::state(&v),
+        keys::rpm(&v),
+        keys::model(&v),
+        keys::reference(&v),
     );
-    let status_key = keys::status(v, "controller");
-    let _token = session
-        .liveliness()
-        .declare_token(keys::alive(v, "controller"))
-        .await
-        .map_err(zerr)?;
-    let state_sub = session.declare_subscriber(&state_key).await.map_err(zerr)?;
+    let status_key = keys::status(&v, "controller");
     let model_sub = session.declare_subscriber(&model_key).await.map_err(zerr)?;
     let ref_sub = session.declare_subscriber(&ref_key).await.map_err(zerr)?;
     let publisher = session
-        .declare_publisher(&rpm_key)
+        .declare_publisher(rpm_key.clone())
         .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
         .express(true)
         .await
         .map_err(zerr)?;
 
     let mut counters = Counters::default();
-    let mut report = ControllerReport::default();
     let mut pending: Option<KoopmanModel> = cfg.model.clone();
     if pending.is_none() && cfg.query_model {
         match session
@@ -132,16 +264,68 @@ pub async fn run(
         }
     }
 
-    let mut mpc: Option<Mpc> = None;
-    let mut excite = Excitation::new(cfg.excitation);
-    let mut reference = cfg.reference.clone();
-    let mut preview = vec![0.0; cfg.settings.horizon];
-    let mut run_id = String::new();
+    let core = std::sync::Arc::new(std::sync::Mutex::new(Core {
+        mpc: None,
+        pending,
+        excite: Excitation::new(cfg.excitation),
+        reference: cfg.reference.clone(),
+        preview: vec![0.0; cfg.settings.horizon],
+        run_id: String::new(),
+        report: ControllerReport::default(),
+        counters,
+        state_key: state_key.clone(),
+        cfg,
+    }));
+    let in_callback = core
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .cfg
+        .answer_in_callback;
+    let (callback_sub, channel_sub, channel_pub) = if in_callback {
+        let core = core.clone();
+        let sub = session
+            .declare_subscriber(&state_key)
+            .callback(move |sample| {
+                let msg = {
+                    let mut c = core.lock().unwrap_or_else(|p| p.into_inner());
+                    c.on_state(&sample.payload().to_bytes())
+                };
+                if let Some(msg) = msg {
+                    if let Err(e) = publisher.put(encode(&msg)).wait() {
+                        warn!(error = %e, "command put failed");
+                    }
+                }
+            })
+            .await
+            .map_err(zerr)?;
+        (Some(sub), None, None)
+    } else {
+        let sub = session.declare_subscriber(&state_key).await.map_err(zerr)?;
+        (None, Some(sub), Some(publisher))
+    };
+    let next_state = || async {
+        match &channel_sub {
+            Some(sub) => sub.recv_async().await.ok(),
+            None => std::future::pending().await,
+        }
+    };
+
+    // Declared last: its presence tells the twin the controller is ready.
+    let _token = session
+        .liveliness()
+        .declare_token(keys::alive(&v, "controller"))
+        .await
+        .map_err(zerr)?;
     let started = Instant::now();
-    let mut last_status = Instant::now();
-    let limits = cfg.settings.limits;
+    let period = core
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .cfg
+        .status_period;
+    let mut status_tick = tokio::time::interval(period);
     tokio::pin!(shutdown);
     info!("controller started");
+    let lock = || core.lock().unwrap_or_else(|p| p.into_inner());
 
     loop {
         tokio::select! {
@@ -150,17 +334,8 @@ pub async fn run(
             r = model_sub.recv_async() => {
                 let Ok(sample) = r else { break };
                 match decode::<ModelMsg>(&sample.payload().to_bytes()) {
-                    Ok(m) => {
-                        let current = pending.as_ref().or(mpc.as_ref().map(Mpc::model)).map_or(0, |x| x.version);
-                        if cfg.freeze_after_first && mpc.is_some() {
-                            counters.inc("models_ignored_frozen");
-                        } else if m.model.version <= current {
-                            counters.inc("models_stale");
-                        } else {
-                            pending = Some(m.model);
-                        }
-                    }
-                    Err(e) => { counters.reject(&model_key, &e); }
+                    Ok(m) => lock().offer_model(m.model),
+                    Err(e) => lock().counters.reject(&model_key, &e),
                 }
             }
             r = ref_sub.recv_async() => {
@@ -169,104 +344,55 @@ pub async fn run(
                     Ok(m) => {
                         let r = Reference { points: m.points, period: m.period };
                         match r.validate() {
-                            Ok(()) => { info!("new reference"); reference = r; counters.inc("references"); }
+                            Ok(()) => {
+                                info!("new reference");
+                                let mut c = lock();
+                                c.reference = r;
+                                c.counters.inc("references");
+                            }
                             Err(e) => warn!(error = %e, "reference rejected"),
                         }
                     }
-                    Err(e) => counters.reject(&ref_key, &e),
+                    Err(e) => lock().counters.reject(&ref_key, &e),
                 }
             }
-            r = state_sub.recv_async() => {
-                let Ok(sample) = r else { break };
-                let st = match decode::<StateMsg>(&sample.payload().to_bytes()) {
-                    Ok(st) => st,
-                    Err(e) => { counters.reject(&state_key, &e); continue; }
+            r = next_state() => {
+                let Some(sample) = r else { break };
+                let msg = lock().on_state(&sample.payload().to_bytes());
+                if let (Some(msg), Some(p)) = (msg, &channel_pub) {
+                    p.put(encode(&msg)).await.map_err(zerr)?;
+                }
+            }
+            _ = status_tick.tick() => {
+                let st = {
+                    let mut c = lock();
+                    let (n, ver, viol) = (c.report.commands, c.current_version(), c.report.violations);
+                    c.counters.set("commands", n as f64);
+                    c.counters.set("model_version", ver as f64);
+                    c.counters.set("violations", viol as f64);
+                    status_msg("controller", "running", started.elapsed().as_secs_f64(), &c.counters)
                 };
-                if st.run_id != run_id {
-                    if !run_id.is_empty() {
-                        info!(old = %run_id, new = %st.run_id, "twin restarted");
-                        report.restarts_seen += 1;
-                    }
-                    run_id = st.run_id.clone();
-                    if let Some(m) = mpc.as_mut() { m.reset(); }
-                }
-                // Swap models only here, between two steps.
-                if let Some(model) = pending.take() {
-                    if (model.dt - st.dt).abs() > 1e-9 * st.dt {
-                        warn!(model_dt = model.dt, plant_dt = st.dt, "model rejected: sample time differs");
-                        report.models_rejected += 1;
-                    } else {
-                        let version = model.version;
-                        match Mpc::new(model, cfg.settings.clone()) {
-                            Ok(m) => {
-                                info!(version, k = st.k, "model in use");
-                                report.model_swaps.push((st.k, version));
-                                mpc = Some(m);
-                            }
-                            Err(e) => { warn!(error = %e, "model rejected"); report.models_rejected += 1; }
-                        }
-                    }
-                }
-                let t0 = Instant::now();
-                let (s, mode, version) = match mpc.as_mut() {
-                    Some(m) => {
-                        if cfg.preview {
-                            reference.preview(st.t, st.dt, &mut preview);
-                        } else {
-                            preview.fill(reference.at(st.t));
-                        }
-                        let c = m.step(st.v, st.s, &preview);
-                        let mode = if c.outcome == Outcome::Fallback { CommandMode::Fallback } else { CommandMode::Mpc };
-                        (c.s, mode, m.model().version)
-                    }
-                    None => (excite.next(&limits, st.s), CommandMode::Excite, 0),
-                };
-                let solve_us = t0.elapsed().as_secs_f64() * 1e6;
-                if !limits.admits(s, st.s) {
-                    report.violations += 1;
-                }
-                match mode {
-                    CommandMode::Mpc => { report.mpc_steps += 1; report.first_mpc_step.get_or_insert(st.k); }
-                    CommandMode::Fallback => report.fallback_steps += 1,
-                    CommandMode::Excite => report.excite_steps += 1,
-                }
-                report.commands += 1;
-                report.solve_us.push(solve_us);
-                let msg = RpmMsg {
-                    schema: SCHEMA,
-                    run_id: st.run_id,
-                    k: st.k,
-                    s,
-                    ds: s - st.s,
-                    solve_us,
-                    model_version: version,
-                    mode,
-                    predicted: match (&mpc, mode) { (Some(m), CommandMode::Mpc) => m.predicted().to_vec(), _ => Vec::new() },
-                };
-                publisher.put(encode(&msg)).await.map_err(zerr)?;
-                if last_status.elapsed() >= cfg.status_period {
-                    last_status = Instant::now();
-                    counters.set("commands", report.commands as f64);
-                    counters.set("model_version", version as f64);
-                    counters.set("violations", report.violations as f64);
-                    put(session, &status_key, &status_msg("controller", "running", started.elapsed().as_secs_f64(), &counters)).await?;
-                }
+                put(session, &status_key, &st).await?;
             }
         }
     }
-    report.rejected = counters.get("rejected") as u64;
-    counters.set("commands", report.commands as f64);
-    put(
-        session,
-        &status_key,
-        &status_msg(
+    drop(callback_sub);
+    drop(channel_sub);
+    let (mut report, st) = {
+        let mut c = lock();
+        let n = c.report.commands as f64;
+        c.counters.set("commands", n);
+        let st = status_msg(
             "controller",
             "stopping",
             started.elapsed().as_secs_f64(),
-            &counters,
-        ),
-    )
-    .await?;
+            &c.counters,
+        );
+        c.report.rejected = c.counters.get("rejected") as u64;
+        (std::mem::take(&mut c.report), st)
+    };
+    put(session, &status_key, &st).await?;
+    report.solve_us.shrink_to_fit();
     info!(commands = report.commands, "controller stopped");
     Ok(report)
 }

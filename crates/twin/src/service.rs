@@ -90,6 +90,9 @@ pub struct TwinReport {
     /// Latency from publishing a state to receiving its command (µs), sorted.
     #[serde(skip)]
     pub latency_us: Vec<f64>,
+    pub latency_us_p50: f64,
+    pub latency_us_p99: f64,
+    pub latency_us_max: f64,
     pub rejected: u64,
     #[serde(skip)]
     pub log: Vec<TwinRow>,
@@ -139,6 +142,8 @@ pub async fn run(
     let publisher = session
         .declare_publisher(&state_key)
         .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+        // Express: sent at once, not batched (the loop waits on every message).
+        .express(true)
         .await
         .map_err(zerr)?;
     if let Some(wait) = cfg.wait_for_controller {
@@ -318,6 +323,15 @@ pub async fn run(
     );
     put(session, &status_key, &st).await?;
     latency.sort_by(f64::total_cmp);
+    let pct = |p: f64| -> f64 {
+        if latency.is_empty() {
+            return f64::NAN;
+        }
+        let rank = ((p / 100.0) * latency.len() as f64).ceil() as usize;
+        latency[rank.clamp(1, latency.len()) - 1]
+    };
+    let (latency_us_p50, latency_us_p99) = (pct(50.0), pct(99.0));
+    let latency_us_max = latency.last().copied().unwrap_or(f64::NAN);
     info!(steps = plant.k(), "twin stopped");
     Ok(TwinReport {
         run_id,
@@ -327,6 +341,9 @@ pub async fn run(
         failsafe_steps,
         late_commands: late,
         latency_us: latency,
+        latency_us_p50,
+        latency_us_p99,
+        latency_us_max,
         rejected: counters.get("rejected") as u64,
         log,
     })
