@@ -20,17 +20,29 @@ use auvtwin_koopman::InputMap;
 struct Counting;
 static ALLOCS: AtomicU64 = AtomicU64::new(0);
 
+thread_local! {
+    /// Only allocations made by the test's own thread count (the harness
+    /// may allocate on other threads meanwhile).
+    static TRACK: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+fn count() {
+    if TRACK.with(|t| t.get()) {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
 // SAFETY: forwards to the system allocator and only counts.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        count();
         unsafe { System.alloc(l) }
     }
     unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
         unsafe { System.dealloc(p, l) }
     }
     unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        count();
         unsafe { System.realloc(p, l, n) }
     }
 }
@@ -40,6 +52,7 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn mpc_step_does_not_allocate() {
+    TRACK.with(|t| t.set(true));
     for (map, bounds) in [
         (InputMap::Identity, None),
         (InputMap::SignedSquare, None),
