@@ -133,3 +133,58 @@ pub fn mpc(repeats: u32) -> Result<MpcFigures> {
         always_clarabel: run(false)?,
     })
 }
+
+/// Demo steps/s with and without the visualizer (saving an .rrd), runs
+/// interleaved so that both see the same machine; medians and their ratio.
+#[derive(Debug, Clone, Serialize)]
+pub struct VisualizerCost {
+    pub runs: usize,
+    pub steps: u64,
+    pub steps_per_s_without: f64,
+    pub steps_per_s_with: f64,
+    /// with / without (1 = no cost).
+    pub ratio: f64,
+    pub all_without: Vec<f64>,
+    pub all_with: Vec<f64>,
+}
+
+pub async fn visualizer_cost(runs: usize, duration_s: f64) -> Result<VisualizerCost> {
+    let dir = std::env::temp_dir().join(format!("auvtwin-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let (mut with, mut without) = (Vec::new(), Vec::new());
+    let mut steps = 0;
+    for i in 0..runs {
+        for visualize in [i % 2 == 0, i % 2 != 0] {
+            let mut opts = DemoOptions::paper();
+            opts.duration_s = duration_s;
+            if visualize {
+                opts.sinks.save = Some(dir.join("bench.rrd"));
+            }
+            let session = demo::loopback_session().await?;
+            let run = demo::run(&opts, &session).await?;
+            session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+            steps = run.twin.steps;
+            let sps = run.report.steps_per_s;
+            if visualize {
+                with.push(sps)
+            } else {
+                without.push(sps)
+            }
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (mw, mo) = (median(&mut with), median(&mut without));
+    Ok(VisualizerCost {
+        runs,
+        steps,
+        steps_per_s_without: mo,
+        steps_per_s_with: mw,
+        ratio: mw / mo,
+        all_without: without,
+        all_with: with,
+    })
+}

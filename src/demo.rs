@@ -8,6 +8,7 @@ use auvtwin_identifier::{IdentConfig, IdentifierReport, IdentifierService};
 use auvtwin_koopman::InputMap;
 use auvtwin_protocol::ZenohArgs;
 use auvtwin_twin::{Clock, PlantConfig, TwinReport, TwinService};
+use auvtwin_visualizer::{Sinks, VisualizerReport, VisualizerService};
 use serde::Serialize;
 
 use crate::closed_loop::{percentile, tracking};
@@ -55,6 +56,8 @@ pub struct DemoOptions {
     pub vehicle: String,
     pub ident: IdentConfig,
     pub freeze_after_first: bool,
+    /// Where the visualizer sends the recording (empty: no visualizer).
+    pub sinks: Sinks,
 }
 
 impl DemoOptions {
@@ -74,6 +77,7 @@ impl DemoOptions {
             vehicle: "auv1".into(),
             ident: IdentConfig::default(),
             freeze_after_first: false,
+            sinks: Sinks::default(),
         }
     }
 }
@@ -100,6 +104,10 @@ pub struct DemoReport {
     pub latency_us_p99: f64,
     pub solve_us_p50: f64,
     pub solve_us_p99: f64,
+    /// The saved recording, if any.
+    pub recording: Option<String>,
+    /// Speed samples the visualizer logged (states 0..=steps).
+    pub visualized_speed_samples: Option<u64>,
 }
 
 /// Everything a demo run produced.
@@ -109,6 +117,7 @@ pub struct DemoRun {
     pub twin: TwinReport,
     pub controller: ControllerReport,
     pub identifier: IdentifierReport,
+    pub visualizer: Option<VisualizerReport>,
 }
 
 /// Settled RMSE from the first reference segment that starts after `from_t`.
@@ -147,6 +156,10 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
     );
     idc.freeze_after_first = opts.freeze_after_first;
     let mut twin = TwinService::new(opts.plant.clone(), &opts.vehicle);
+    let visualize = !opts.sinks.is_empty();
+    if visualize {
+        twin.wait_for.push("visualizer".into());
+    }
     twin.clock = opts.clock;
     twin.steps = Some(steps);
     twin.run_id = Some(format!("demo-{}", opts.plant.seed));
@@ -160,6 +173,18 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
         let s = shutdown.clone();
         auvtwin_controller::run(ctl, ctl_s, s.wait())
     };
+    let viz_task = async {
+        if visualize {
+            let cfg = VisualizerService {
+                vehicle: opts.vehicle.clone(),
+                sinks: opts.sinks.clone(),
+                status_period: Duration::from_secs(1),
+            };
+            Some(auvtwin_visualizer::run(cfg, ident_s, shutdown.clone().wait()).await)
+        } else {
+            None
+        }
+    };
     let twin_task = async {
         let r = auvtwin_twin::run(twin, twin_s, shutdown.clone().wait()).await;
         // Let the last command and model settle, then stop the others.
@@ -167,11 +192,12 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
         trigger.fire();
         r
     };
-    let (twin_r, ident_r, ctl_r) = tokio::join!(twin_task, ident_task, ctl_task);
+    let (twin_r, ident_r, ctl_r, viz_r) = tokio::join!(twin_task, ident_task, ctl_task, viz_task);
     let wall_s = started.elapsed().as_secs_f64();
     let twin_r = twin_r.context("twin")?;
     let ident_r = ident_r.context("identifier")?;
     let ctl_r = ctl_r.context("controller")?;
+    let viz_r = viz_r.transpose().context("visualizer")?;
 
     let rows: Vec<(f64, f64)> = twin_r.log.iter().map(|r| (r.t, r.v)).collect();
     let dt = opts.plant.dt;
@@ -195,12 +221,15 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
         latency_us_p99: percentile(&twin_r.latency_us, 99.0),
         solve_us_p50: percentile(&solve, 50.0),
         solve_us_p99: percentile(&solve, 99.0),
+        recording: opts.sinks.save.as_ref().map(|p| p.display().to_string()),
+        visualized_speed_samples: viz_r.as_ref().map(|v| v.speed_samples),
     };
     Ok(DemoRun {
         report,
         twin: twin_r,
         controller: ctl_r,
         identifier: ident_r,
+        visualizer: viz_r,
     })
 }
 

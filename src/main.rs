@@ -12,6 +12,7 @@ use auvtwin_koopman::{InputMap, KoopmanModel};
 use auvtwin_protocol::ZenohArgs;
 use auvtwin_twin::{Clock, TwinService};
 use auvtwin_twin::{PlantConfig, Preset};
+use auvtwin_visualizer::{Sinks, VisualizerService};
 use clap::{Args, Parser, Subcommand};
 
 #[derive(Parser, Debug)]
@@ -39,6 +40,8 @@ enum Command {
     Identifier(IdentifierArgs),
     /// Run the controller service alone.
     Controller(ControllerArgs),
+    /// Run the visualizer service alone (rerun: --spawn, --connect-viewer, --save).
+    Visualizer(VisualizerArgs),
     /// Benchmarks that need a running loop.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -57,6 +60,16 @@ enum BenchCommand {
         /// Only in one process (skip the three-process run).
         #[arg(long)]
         in_process_only: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Demo steps/s with and without the visualizer, interleaved runs.
+    Visualizer {
+        #[arg(long, default_value_t = 9)]
+        runs: usize,
+        /// Simulated seconds per run.
+        #[arg(long, default_value_t = 60.0)]
+        duration: f64,
         #[arg(long)]
         json: bool,
     },
@@ -89,9 +102,33 @@ struct DemoArgs {
     /// Let the MPC see the reference schedule over its horizon.
     #[arg(long)]
     preview: bool,
+    /// Save the rerun recording here.
+    #[arg(long, default_value = "auvtwin-demo.rrd")]
+    save: PathBuf,
+    /// Do not save a recording.
+    #[arg(long)]
+    no_save: bool,
+    /// Start a rerun viewer and watch live (`pip install rerun-sdk==0.36.3`).
+    #[arg(long)]
+    spawn_viewer: bool,
     /// Print one JSON object on stdout.
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Args, Debug)]
+struct VisualizerArgs {
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    /// Start a rerun viewer.
+    #[arg(long)]
+    spawn: bool,
+    /// Stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy.
+    #[arg(long, value_name = "URL")]
+    connect_viewer: Option<String>,
+    /// Save an .rrd recording.
+    #[arg(long, value_name = "FILE.rrd")]
+    save: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -316,6 +353,7 @@ fn main() -> std::process::ExitCode {
         Some(Command::Twin(a)) => runtime().and_then(|rt| rt.block_on(twin(a))),
         Some(Command::Identifier(a)) => runtime().and_then(|rt| rt.block_on(identifier(a))),
         Some(Command::Controller(a)) => runtime().and_then(|rt| rt.block_on(controller(a))),
+        Some(Command::Visualizer(a)) => runtime().and_then(|rt| rt.block_on(visualizer(a))),
         Some(Command::Bench(b)) => bench(b),
         None => runtime().and_then(|rt| rt.block_on(demo(DemoArgs::parse_from(["auvtwin-demo"])))),
     };
@@ -542,6 +580,11 @@ async fn demo(a: DemoArgs) -> Result<()> {
     };
     opts.input_map = a.input_map;
     opts.preview = a.preview;
+    opts.sinks = Sinks {
+        spawn: a.spawn_viewer,
+        connect: None,
+        save: (!a.no_save).then(|| a.save.clone()),
+    };
     let session = demo_mod::loopback_session().await?;
     let run = tokio::select! {
         r = demo_mod::run(&opts, &session) => r?,
@@ -570,6 +613,9 @@ async fn demo(a: DemoArgs) -> Result<()> {
             r.violations, r.late_commands, r.failsafe_steps
         );
         println!("latency       state -> command p50 {:.0} us, p99 {:.0} us; solve p50 {:.1} us, p99 {:.1} us", r.latency_us_p50, r.latency_us_p99, r.solve_us_p50, r.solve_us_p99);
+        if let Some(p) = &r.recording {
+            println!("recording     {p} (view it: pip install rerun-sdk==0.36.3, then rerun {p})");
+        }
     }
     Ok(())
 }
@@ -689,6 +735,21 @@ fn bench(b: BenchCommand) -> Result<()> {
                 }
             }
         }
+        BenchCommand::Visualizer {
+            runs,
+            duration,
+            json,
+        } => {
+            let c = runtime()?.block_on(auvtwin::bench::visualizer_cost(runs.max(1), duration))?;
+            if json {
+                println!("{}", serde_json::to_string(&c)?);
+            } else {
+                println!(
+                    "demo {} steps, median of {} interleaved runs: {:.0} steps/s without the visualizer, {:.0} with (ratio {:.3})",
+                    c.steps, c.runs, c.steps_per_s_without, c.steps_per_s_with, c.ratio
+                );
+            }
+        }
         BenchCommand::Mpc { repeats, json } => {
             let f = auvtwin::bench::mpc(repeats)?;
             if json {
@@ -706,5 +767,26 @@ fn bench(b: BenchCommand) -> Result<()> {
             }
         }
     }
+    Ok(())
+}
+
+async fn visualizer(a: VisualizerArgs) -> Result<()> {
+    let cfg = VisualizerService {
+        vehicle: a.zenoh.vehicle.clone(),
+        sinks: Sinks {
+            spawn: a.spawn,
+            connect: a.connect_viewer,
+            save: a.save,
+        },
+        status_period: std::time::Duration::from_secs(1),
+    };
+    let session = a.zenoh.open().await?;
+    let report = auvtwin_visualizer::run(cfg, &session, ctrl_c()).await;
+    close(session).await?;
+    let report = report?;
+    eprintln!(
+        "visualizer: {} states, {} commands, {} models logged ({} rejected)",
+        report.counts.states, report.counts.commands, report.counts.models, report.rejected
+    );
     Ok(())
 }

@@ -274,3 +274,181 @@ fn a_running_twin_and_controller_exit_within_two_seconds_of_sigint() {
     assert_eq!(code, Some(0));
     assert!(secs <= 2.0, "controller took {secs} s");
 }
+
+/// `rerun` from rerun-sdk 0.36.3, if installed; CI must have it.
+fn rerun_cli() -> Option<PathBuf> {
+    let found = Command::new("rerun")
+        .arg("--version")
+        .output()
+        .ok()
+        .filter(|o| o.status.success() && String::from_utf8_lossy(&o.stdout).contains("0.36"));
+    if found.is_some() {
+        return Some(PathBuf::from("rerun"));
+    }
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "rerun 0.36 is not on the PATH; .ci/run installs it with pip install rerun-sdk==0.36.3"
+    );
+    eprintln!(
+        "skipping the .rrd checks: rerun 0.36 not on the PATH (pip install rerun-sdk==0.36.3)"
+    );
+    None
+}
+
+/// Data rows (scalars and text logs, not static styles) per entity path in a
+/// recording, read back with `rerun rrd print`.
+fn rrd_rows(rerun: &PathBuf, path: &std::path::Path) -> std::collections::BTreeMap<String, u64> {
+    let verify = Command::new(rerun)
+        .args(["rrd", "verify"])
+        .arg(path)
+        .output()
+        .expect("rerun rrd verify");
+    assert!(
+        verify.status.success(),
+        "rerun rrd verify failed: {}",
+        String::from_utf8_lossy(&verify.stderr)
+    );
+    let out = Command::new(rerun)
+        .args(["rrd", "print"])
+        .arg(path)
+        .output()
+        .expect("rerun rrd print");
+    assert!(out.status.success());
+    let mut rows = std::collections::BTreeMap::new();
+    for line in String::from_utf8_lossy(&out.stdout).lines() {
+        // Chunk(…) with 500 rows (9.5 KiB) - /vehicles/auv1/speed/actual - data columns: […]
+        let Some(rest) = line.strip_prefix("Chunk(") else {
+            continue;
+        };
+        let Some((_, after)) = rest.split_once(" with ") else {
+            continue;
+        };
+        let Some((n, after)) = after.split_once(" rows") else {
+            continue;
+        };
+        let Some(entity) = after.split(" - ").nth(1) else {
+            continue;
+        };
+        if !(after.contains("Scalars:scalars") || after.contains("TextLog:text")) {
+            continue;
+        }
+        *rows.entry(entity.trim().to_string()).or_insert(0) += n.trim().parse::<u64>().unwrap_or(0);
+    }
+    rows
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn demo_recording_verifies_and_holds_every_speed_sample() {
+    let dir = std::env::temp_dir().join(format!("auvtwin-rrd-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("demo.rrd");
+    let mut opts = DemoOptions::paper();
+    opts.duration_s = 20.0;
+    opts.sinks.save = Some(file.clone());
+    let session = demo::loopback_session().await.unwrap();
+    let run = within(60.0, "demo with visualizer", demo::run(&opts, &session))
+        .await
+        .unwrap();
+    within(5.0, "close", async { session.close().await })
+        .await
+        .unwrap();
+    let steps = run.report.steps;
+    assert_eq!(steps, 2000);
+    // States 0..=steps were published and logged.
+    assert_eq!(run.report.visualized_speed_samples, Some(steps + 1));
+    let Some(rerun) = rerun_cli() else { return };
+    let rows = rrd_rows(&rerun, &file);
+    assert_eq!(
+        rows.get("/vehicles/auv1/speed/actual"),
+        Some(&(steps + 1)),
+        "{rows:?}"
+    );
+    for entity in [
+        "/vehicles/auv1/speed/reference",
+        "/vehicles/auv1/speed/predicted",
+        "/vehicles/auv1/command/s",
+        "/vehicles/auv1/command/s_max",
+        "/vehicles/auv1/rate/ds",
+        "/vehicles/auv1/model/error",
+        "/vehicles/auv1/model/version",
+        "/vehicles/auv1/mpc/solve_us",
+        "/vehicles/auv1/log",
+    ] {
+        assert!(
+            rows.get(entity).is_some_and(|n| *n > 0),
+            "missing {entity} in {rows:?}"
+        );
+    }
+    // The controller answers every state, the last one included.
+    assert_eq!(rows.get("/vehicles/auv1/command/s"), Some(&(steps + 1)));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn visualizer_survives_a_twin_restart_and_a_new_vehicle() {
+    use auvtwin_visualizer::{Sinks, VisualizerService};
+    let dir = std::env::temp_dir().join(format!("auvtwin-viz-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("viz.rrd");
+    let session = demo::loopback_session().await.unwrap();
+    let (stop, sd) = demo::shutdown_pair();
+    let viz = tokio::spawn({
+        let s = session.clone();
+        let cfg = VisualizerService {
+            vehicle: "auv1".into(),
+            sinks: Sinks {
+                save: Some(file.clone()),
+                ..Sinks::default()
+            },
+            status_period: Duration::from_secs(1),
+        };
+        async move { auvtwin_visualizer::run(cfg, &s, sd.wait()).await }
+    });
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    // Twins with no controller run on the failsafe; 1 ms timeout per step.
+    let twin = |vehicle: &str, run: &str, steps: u64| {
+        let mut t = TwinService::new(PlantConfig::preset(Preset::Paper), vehicle);
+        t.steps = Some(steps);
+        t.run_id = Some(run.into());
+        t.wait_for_controller = None;
+        t.command_timeout = Duration::from_millis(1);
+        t
+    };
+    let r1 = auvtwin_twin::run(twin("auv1", "first", 300), &session, std::future::pending());
+    within(30.0, "first run", r1).await.unwrap();
+    // The twin restarts, and a second vehicle appears while it runs.
+    let r2 = auvtwin_twin::run(
+        twin("auv1", "second", 300),
+        &session,
+        std::future::pending(),
+    );
+    let r3 = auvtwin_twin::run(twin("auv2", "other", 200), &session, std::future::pending());
+    let (a, b) = within(30.0, "second run and new vehicle", async {
+        tokio::join!(r2, r3)
+    })
+    .await;
+    a.unwrap();
+    b.unwrap();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    stop.fire();
+    let report = within(10.0, "visualizer stop", viz).await.unwrap().unwrap();
+    assert_eq!(report.counts.vehicles, 2);
+    assert_eq!(report.counts.states, 301 + 301 + 201);
+    assert_eq!(report.speed_samples, 602);
+    within(5.0, "close", async { session.close().await })
+        .await
+        .unwrap();
+    let Some(rerun) = rerun_cli() else { return };
+    let rows = rrd_rows(&rerun, &file);
+    assert_eq!(
+        rows.get("/vehicles/auv1/speed/actual"),
+        Some(&602),
+        "{rows:?}"
+    );
+    assert_eq!(
+        rows.get("/vehicles/auv2/speed/actual"),
+        Some(&201),
+        "{rows:?}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -157,12 +157,13 @@ impl Core {
         }
         let limits = self.cfg.settings.limits;
         let t0 = Instant::now();
+        let setpoint = self.reference.at(st.t);
         let (s, mode, version) = match self.mpc.as_mut() {
             Some(m) => {
                 if self.cfg.preview {
                     self.reference.preview(st.t, st.dt, &mut self.preview);
                 } else {
-                    self.preview.fill(self.reference.at(st.t));
+                    self.preview.fill(setpoint);
                 }
                 let c = m.step(st.v, st.s, &self.preview);
                 let mode = if c.outcome == Outcome::Fallback {
@@ -202,6 +203,7 @@ impl Core {
             solve_us,
             model_version: version,
             mode,
+            r: (mode != CommandMode::Excite).then_some(setpoint),
             predicted,
         })
     }

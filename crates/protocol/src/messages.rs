@@ -130,6 +130,9 @@ pub struct StateMsg {
     /// Whether that step ran on the failsafe (no command in time).
     #[serde(default)]
     pub failsafe: bool,
+    /// The actuator limits, sent at k = 0 and every 100 steps.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub limits: Option<crate::Limits>,
 }
 
 impl Message for StateMsg {
@@ -150,6 +153,9 @@ impl Message for StateMsg {
         }
         for e in &self.events {
             finite("events.scale", e.scale)?;
+        }
+        if let Some(l) = &self.limits {
+            l.validate().map_err(|e| e.to_string())?;
         }
         Ok(())
     }
@@ -185,6 +191,9 @@ pub struct RpmMsg {
     /// Version of the model used (0 before the first model).
     pub model_version: u64,
     pub mode: CommandMode,
+    /// The setpoint (m/s) the command tracks at step k (absent while exciting).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub r: Option<f64>,
     /// The MPC's predicted speeds for steps k+1 … k+Nh (empty when exciting).
     #[serde(default)]
     pub predicted: Vec<f64>,
@@ -196,6 +205,9 @@ impl Message for RpmMsg {
         finite("s", self.s)?;
         finite("ds", self.ds)?;
         finite("solve_us", self.solve_us)?;
+        if let Some(r) = self.r {
+            finite("r", r)?;
+        }
         if self.predicted.len() > MAX_PREDICTED {
             return Err(format!(
                 "{} predictions (at most {MAX_PREDICTED})",

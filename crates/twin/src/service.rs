@@ -40,9 +40,11 @@ pub struct TwinService {
     pub run_id: Option<String>,
     /// Keep the per-step log in the report.
     pub keep_log: bool,
-    /// Before the first step, wait up to this long for the controller's
-    /// liveliness token (so lockstep does not start on the failsafe).
+    /// Before the first step, wait up to this long for the liveliness tokens
+    /// of the services in `wait_for` (so lockstep does not start on the failsafe).
     pub wait_for_controller: Option<Duration>,
+    /// Services to wait for (default: the controller).
+    pub wait_for: Vec<String>,
 }
 
 impl TwinService {
@@ -58,6 +60,7 @@ impl TwinService {
             run_id: None,
             keep_log: true,
             wait_for_controller: Some(Duration::from_secs(10)),
+            wait_for: vec!["controller".into()],
         }
     }
 }
@@ -109,6 +112,10 @@ fn state_msg(run_id: &str, plant: &Plant, events: Vec<EventMsg>, failsafe: bool)
         s: plant.s_applied(),
         events,
         failsafe,
+        limits: plant
+            .k()
+            .is_multiple_of(100)
+            .then_some(plant.config().limits),
     }
 }
 
@@ -147,22 +154,24 @@ pub async fn run(
         .await
         .map_err(zerr)?;
     if let Some(wait) = cfg.wait_for_controller {
-        let key = keys::alive(v, "controller");
         let until = Instant::now() + wait;
-        'wait: while Instant::now() < until {
-            if let Ok(replies) = session
-                .liveliness()
-                .get(&key)
-                .timeout(Duration::from_millis(200))
-                .await
-            {
-                while let Ok(reply) = replies.recv_async().await {
-                    if reply.result().is_ok() {
-                        break 'wait;
+        for service in &cfg.wait_for {
+            let key = keys::alive(v, service);
+            'wait: while Instant::now() < until {
+                if let Ok(replies) = session
+                    .liveliness()
+                    .get(&key)
+                    .timeout(Duration::from_millis(200))
+                    .await
+                {
+                    while let Ok(reply) = replies.recv_async().await {
+                        if reply.result().is_ok() {
+                            break 'wait;
+                        }
                     }
                 }
+                tokio::time::sleep(Duration::from_millis(50)).await;
             }
-            tokio::time::sleep(Duration::from_millis(50)).await;
         }
     }
     info!(run_id = %run_id, clock = ?cfg.clock, "twin started");

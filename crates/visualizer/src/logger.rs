@@ -1,0 +1,332 @@
+//! Per-vehicle buffers of the wire's data, sent to rerun in columns on the
+//! `sim_time` timeline (the twin's clock).
+
+use std::collections::BTreeMap;
+
+use anyhow::Result;
+use auvtwin_protocol::{CommandMode, Limits, ModelMsg, RpmMsg, StateMsg};
+
+/// Rows buffered before a column chunk is sent.
+const FLUSH_ROWS: usize = 1000;
+
+/// One scalar series: times and values.
+#[derive(Debug, Default)]
+struct Series {
+    t: Vec<f64>,
+    y: Vec<f64>,
+}
+
+impl Series {
+    fn push(&mut self, t: f64, y: f64) {
+        self.t.push(t);
+        self.y.push(y);
+    }
+}
+
+/// Entity path of a vehicle's item.
+pub fn path(vehicle: &str, item: &str) -> String {
+    format!("vehicles/{vehicle}/{item}")
+}
+
+/// The series of one vehicle.
+#[derive(Debug, Default)]
+struct Vehicle {
+    series: BTreeMap<&'static str, Series>,
+    run_id: String,
+    dt: f64,
+    limits: Option<Limits>,
+    /// One-step prediction v̂_{k+1|k} from the command at k, waiting for state k+1.
+    pending_prediction: Option<(u64, f64)>,
+    model_version: u64,
+    failsafe: bool,
+    rows: usize,
+    speed_samples: u64,
+}
+
+/// What the logger received and logged, for reports and tests.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct LogCounts {
+    pub states: u64,
+    pub commands: u64,
+    pub models: u64,
+    pub texts: u64,
+    pub vehicles: usize,
+}
+
+/// Logs decoded messages to a recording stream.
+pub struct Logger {
+    rec: rerun::RecordingStream,
+    vehicles: BTreeMap<String, Vehicle>,
+    counts: LogCounts,
+}
+
+impl std::fmt::Debug for Logger {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Logger")
+            .field("counts", &self.counts)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Logger {
+    pub fn new(rec: rerun::RecordingStream) -> Self {
+        Logger {
+            rec,
+            vehicles: BTreeMap::new(),
+            counts: LogCounts::default(),
+        }
+    }
+
+    pub fn counts(&self) -> &LogCounts {
+        &self.counts
+    }
+
+    /// Speed samples logged for `vehicle`.
+    pub fn speed_samples(&self, vehicle: &str) -> u64 {
+        self.vehicles.get(vehicle).map_or(0, |v| v.speed_samples)
+    }
+
+    fn vehicle(&mut self, v: &str) -> Result<&mut Vehicle> {
+        if !self.vehicles.contains_key(v) {
+            self.log_styles(v)?;
+            self.vehicles.insert(v.to_string(), Vehicle::default());
+            self.counts.vehicles = self.vehicles.len();
+            self.text(
+                v,
+                0.0,
+                rerun::TextLogLevel::INFO,
+                &format!("vehicle {v} appeared"),
+            )?;
+        }
+        Ok(self.vehicles.get_mut(v).expect("inserted"))
+    }
+
+    /// Names and colours of every series, once, static.
+    fn log_styles(&self, v: &str) -> Result<()> {
+        let styles: [(&str, &str, [u8; 3], f32); 12] = [
+            ("speed/actual", "speed v (m/s)", [31, 119, 180], 2.0),
+            ("speed/reference", "reference (m/s)", [255, 127, 14], 1.5),
+            (
+                "speed/predicted",
+                "model one-step prediction (m/s)",
+                [44, 160, 44],
+                1.0,
+            ),
+            (
+                "speed/horizon_end",
+                "MPC prediction at k+Nh (m/s)",
+                [148, 103, 189],
+                1.0,
+            ),
+            ("command/s", "propeller s", [31, 119, 180], 1.5),
+            ("command/s_min", "s_min", [214, 39, 40], 1.0),
+            ("command/s_max", "s_max", [214, 39, 40], 1.0),
+            ("rate/ds", "Δs per step", [31, 119, 180], 1.5),
+            ("rate/ds_min", "Δs_min", [214, 39, 40], 1.0),
+            ("rate/ds_max", "Δs_max", [214, 39, 40], 1.0),
+            (
+                "model/error",
+                "one-step prediction error (m/s)",
+                [214, 39, 40],
+                1.0,
+            ),
+            ("mpc/solve_us", "solve time (µs)", [127, 127, 127], 1.0),
+        ];
+        for (item, name, rgb, width) in styles {
+            self.rec.log_static(
+                path(v, item),
+                &rerun::SeriesLines::new()
+                    .with_names([name])
+                    .with_colors([rerun::Color::from_rgb(rgb[0], rgb[1], rgb[2])])
+                    .with_widths([width]),
+            )?;
+        }
+        self.rec.log_static(
+            path(v, "model/version"),
+            &rerun::SeriesPoints::new()
+                .with_names(["model version"])
+                .with_marker_sizes([3.0]),
+        )?;
+        Ok(())
+    }
+
+    fn text(&mut self, v: &str, t: f64, level: &str, text: &str) -> Result<()> {
+        self.rec.set_duration_secs("sim_time", t);
+        self.rec
+            .log(path(v, "log"), &rerun::TextLog::new(text).with_level(level))?;
+        self.counts.texts += 1;
+        Ok(())
+    }
+
+    /// A state from the twin.
+    pub fn state(&mut self, vehicle: &str, st: &StateMsg) -> Result<()> {
+        self.counts.states += 1;
+        let restarted = {
+            let veh = self.vehicle(vehicle)?;
+            let restarted = !veh.run_id.is_empty() && veh.run_id != st.run_id;
+            veh.run_id = st.run_id.clone();
+            veh.dt = st.dt;
+            restarted
+        };
+        if restarted {
+            self.flush_vehicle(vehicle)?;
+            let veh = self.vehicles.get_mut(vehicle).expect("exists");
+            veh.pending_prediction = None;
+            self.text(
+                vehicle,
+                st.t,
+                rerun::TextLogLevel::WARN,
+                &format!("twin restarted: run {}", st.run_id),
+            )?;
+        }
+        for e in &st.events {
+            self.text(
+                vehicle,
+                st.t,
+                rerun::TextLogLevel::WARN,
+                &format!("plant event: {} × {}", e.parameter, e.scale),
+            )?;
+        }
+        let was = self.vehicles.get(vehicle).is_some_and(|v| v.failsafe);
+        if st.failsafe != was {
+            let (level, text) = if st.failsafe {
+                (
+                    rerun::TextLogLevel::WARN,
+                    "failsafe: no command in time, ramping s to 0",
+                )
+            } else {
+                (rerun::TextLogLevel::INFO, "commands resumed")
+            };
+            self.text(vehicle, st.t, level, text)?;
+        }
+        let veh = self.vehicles.get_mut(vehicle).expect("exists");
+        veh.failsafe = st.failsafe;
+        if let Some(l) = st.limits {
+            if veh.limits != Some(l) {
+                veh.limits = Some(l);
+            }
+        }
+        let s = &mut veh.series;
+        s.entry("speed/actual").or_default().push(st.t, st.v);
+        veh.speed_samples += 1;
+        if let Some((k, p)) = veh.pending_prediction.take() {
+            if k == st.k {
+                s.entry("speed/predicted").or_default().push(st.t, p);
+                s.entry("model/error").or_default().push(st.t, st.v - p);
+            }
+        }
+        if let Some(l) = veh.limits {
+            // Bounds as lines: one point per 100 steps is enough.
+            if st.k.is_multiple_of(100) {
+                s.entry("command/s_min").or_default().push(st.t, l.s_min);
+                s.entry("command/s_max").or_default().push(st.t, l.s_max);
+                s.entry("rate/ds_min").or_default().push(st.t, l.ds_min);
+                s.entry("rate/ds_max").or_default().push(st.t, l.ds_max);
+            }
+        }
+        veh.rows += 1;
+        if veh.rows >= FLUSH_ROWS {
+            self.flush_vehicle(vehicle)?;
+        }
+        Ok(())
+    }
+
+    /// A command from the controller.
+    pub fn command(&mut self, vehicle: &str, c: &RpmMsg) -> Result<()> {
+        self.counts.commands += 1;
+        let veh = self.vehicle(vehicle)?;
+        if veh.dt <= 0.0 {
+            return Ok(()); // no clock yet for this vehicle
+        }
+        let t = c.k as f64 * veh.dt;
+        let s = &mut veh.series;
+        s.entry("command/s").or_default().push(t, c.s);
+        s.entry("rate/ds").or_default().push(t, c.ds);
+        s.entry("mpc/solve_us").or_default().push(t, c.solve_us);
+        if let Some(r) = c.r {
+            s.entry("speed/reference").or_default().push(t, r);
+        }
+        if c.mode == CommandMode::Mpc {
+            if let Some(&p) = c.predicted.first() {
+                veh.pending_prediction = Some((c.k + 1, p));
+            }
+            if let Some(&p) = c.predicted.last() {
+                let nh = c.predicted.len() as f64;
+                s.entry("speed/horizon_end")
+                    .or_default()
+                    .push(t + nh * veh.dt, p);
+            }
+        }
+        if c.model_version != veh.model_version {
+            veh.model_version = c.model_version;
+            s.entry("model/version")
+                .or_default()
+                .push(t, c.model_version as f64);
+        }
+        veh.rows += 1;
+        if veh.rows >= FLUSH_ROWS {
+            self.flush_vehicle(vehicle)?;
+        }
+        Ok(())
+    }
+
+    /// A model from the identifier.
+    pub fn model(&mut self, vehicle: &str, m: &ModelMsg) -> Result<()> {
+        self.counts.models += 1;
+        let t = m
+            .model
+            .provenance
+            .last_step
+            .map_or(0.0, |k| k as f64 * m.model.dt);
+        let err = m
+            .model
+            .provenance
+            .validation_rel_rmse
+            .map_or("-".to_string(), |e| format!("{e:.4}"));
+        self.vehicle(vehicle)?;
+        self.text(
+            vehicle,
+            t,
+            rerun::TextLogLevel::INFO,
+            &format!(
+                "model v{} published: N = {}, {} input map, {} samples, held-out rel. RMSE {err}",
+                m.model.version,
+                m.model.lifted_dim(),
+                m.model.input_map,
+                m.model.provenance.samples
+            ),
+        )
+    }
+
+    /// Sends a vehicle's buffered rows.
+    fn flush_vehicle(&mut self, vehicle: &str) -> Result<()> {
+        let Some(veh) = self.vehicles.get_mut(vehicle) else {
+            return Ok(());
+        };
+        for (item, series) in veh.series.iter_mut() {
+            if series.t.is_empty() {
+                continue;
+            }
+            let t = std::mem::take(&mut series.t);
+            let y = std::mem::take(&mut series.y);
+            let times = rerun::TimeColumn::new_duration_secs("sim_time", t);
+            self.rec.send_columns(
+                path(vehicle, item),
+                [times],
+                rerun::Scalars::new(y).columns_of_unit_batches()?,
+            )?;
+        }
+        veh.rows = 0;
+        Ok(())
+    }
+
+    /// Sends everything buffered and waits until the sinks have it.
+    pub fn flush(&mut self) -> Result<()> {
+        let names: Vec<String> = self.vehicles.keys().cloned().collect();
+        for v in names {
+            self.flush_vehicle(&v)?;
+        }
+        self.rec.flush_blocking()?;
+        Ok(())
+    }
+}

@@ -1,0 +1,56 @@
+//! Where the recording goes: a spawned viewer, a running viewer, a file, or several.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+
+/// The sinks of a recording; any combination.
+#[derive(Debug, Clone, Default)]
+pub struct Sinks {
+    /// Start a viewer (`rerun` on the PATH: `pip install rerun-sdk==0.36.3`).
+    pub spawn: bool,
+    /// Stream to a running viewer, e.g. `rerun+http://127.0.0.1:9876/proxy`.
+    pub connect: Option<String>,
+    /// Save an `.rrd` recording.
+    pub save: Option<PathBuf>,
+}
+
+impl Sinks {
+    /// Whether nothing would receive the recording.
+    pub fn is_empty(&self) -> bool {
+        !self.spawn && self.connect.is_none() && self.save.is_none()
+    }
+
+    /// A recording stream writing to every sink.
+    pub fn open(
+        &self,
+        application: &'static str,
+        blueprint: rerun::blueprint::Blueprint,
+    ) -> Result<rerun::RecordingStream> {
+        use rerun::sink::LogSink;
+        let mut sinks: Vec<Box<dyn LogSink>> = Vec::new();
+        if let Some(path) = &self.save {
+            let f = rerun::sink::FileSink::new(path.clone())
+                .with_context(|| format!("creating the recording {}", path.display()))?;
+            sinks.push(Box::new(f));
+        }
+        let mut url = self.connect.clone();
+        if self.spawn {
+            let opts = rerun::SpawnOptions::default();
+            rerun::spawn(&opts).context(
+                "spawning the rerun viewer (is `rerun` on the PATH? pip install rerun-sdk==0.36.3)",
+            )?;
+            url.get_or_insert_with(|| format!("rerun+http://127.0.0.1:{}/proxy", opts.port));
+        }
+        if let Some(u) = &url {
+            let uri: rerun::external::re_uri::ProxyUri = u.parse().with_context(|| {
+                format!("viewer URL {u:?} (expected rerun+http://HOST:PORT/proxy)")
+            })?;
+            sinks.push(Box::new(rerun::sink::GrpcSink::new(uri)));
+        }
+        rerun::RecordingStreamBuilder::new(application)
+            .with_default_blueprint(blueprint)
+            .set_sinks(sinks)
+            .context("opening the rerun recording")
+    }
+}
