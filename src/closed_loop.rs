@@ -52,6 +52,14 @@ pub struct Tracking {
     pub settled_samples: u64,
 }
 
+/// Whether time `t` lies in the second half of its reference segment (a
+/// segment still running at `t_end` ends there).
+pub fn is_settled(reference: &Reference, t: f64, t_end: f64) -> bool {
+    let (_, start, end) = reference.segment(t);
+    let end = end.min(t_end);
+    t >= start + 0.5 * (end - start)
+}
+
 /// RMSE, and RMSE over the second half of each reference segment (the
 /// segment of the last sample ends at the last sample).
 pub fn tracking(reference: &Reference, rows: impl Iterator<Item = (f64, f64)> + Clone) -> Tracking {
@@ -64,9 +72,7 @@ pub fn tracking(reference: &Reference, rows: impl Iterator<Item = (f64, f64)> + 
         let e = v - reference.at(t);
         se += e * e;
         n += 1;
-        let (_, start, end) = reference.segment(t);
-        let end = end.min(t_end);
-        if t >= start + 0.5 * (end - start) {
+        if is_settled(reference, t, t_end) {
             ss += e * e;
             ns += 1;
         }

@@ -11,7 +11,7 @@ use auvtwin_twin::{Clock, PlantConfig, TwinReport, TwinService};
 use auvtwin_visualizer::{Sinks, VisualizerReport, VisualizerService};
 use serde::Serialize;
 
-use crate::closed_loop::{percentile, tracking};
+use crate::closed_loop::{is_settled, percentile, tracking};
 
 /// A shutdown signal that many services can wait on.
 #[derive(Debug, Clone)]
@@ -58,6 +58,12 @@ pub struct DemoOptions {
     pub freeze_after_first: bool,
     /// Where the visualizer sends the recording (empty: no visualizer).
     pub sinks: Sinks,
+    /// Dither on MPC commands (units of s).
+    pub dither: f64,
+    /// The MPC's offset-free correction gain (0 = the paper's MPC).
+    pub disturbance_gain: f64,
+    /// Scenario name, for the report.
+    pub scenario: Option<String>,
 }
 
 impl DemoOptions {
@@ -78,6 +84,9 @@ impl DemoOptions {
             ident: IdentConfig::default(),
             freeze_after_first: false,
             sinks: Sinks::default(),
+            dither: 0.0,
+            disturbance_gain: MpcSettings::default().disturbance_gain,
+            scenario: None,
         }
     }
 }
@@ -108,6 +117,76 @@ pub struct DemoReport {
     pub recording: Option<String>,
     /// Speed samples the visualizer logged (states 0..=steps).
     pub visualized_speed_samples: Option<u64>,
+    pub scenario: Option<String>,
+    /// Time of the first plant event (s).
+    pub event_t: Option<f64>,
+    /// Settled RMSE under MPC before the event.
+    pub rmse_settled_before: Option<f64>,
+    /// Settled RMSE over the last 20 s.
+    pub rmse_settled_after: Option<f64>,
+    /// From the event until the rolling settled RMSE (over one reference
+    /// segment) is back within 1.5× of `rmse_settled_before`.
+    pub recovery_s: Option<f64>,
+    /// `rmse_settled_after` of the same run with the identifier frozen after
+    /// its first model (`--compare`).
+    pub rmse_settled_after_frozen: Option<f64>,
+    /// rmse_settled_after / rmse_settled_after_frozen.
+    pub after_vs_frozen: Option<f64>,
+}
+
+/// Before/after/recovery figures of a run with a plant event.
+#[derive(Debug, Clone, Copy)]
+pub struct DriftMetrics {
+    pub before: f64,
+    pub after: f64,
+    pub recovery_s: Option<f64>,
+}
+
+/// Settled RMSE before `event_t` (from the first full segment after
+/// `from_t`), over the last `tail_s` seconds, and the recovery time: the
+/// first end τ ≥ event + W of a window (τ − W, τ] of one mean segment length
+/// W whose settled RMSE is within 1.5× of before.
+pub fn drift_metrics(
+    reference: &Reference,
+    rows: &[(f64, f64)],
+    from_t: f64,
+    event_t: f64,
+    tail_s: f64,
+) -> DriftMetrics {
+    let t_end = rows.last().map_or(0.0, |r| r.0);
+    let before_rows: Vec<(f64, f64)> = rows.iter().copied().filter(|(t, _)| *t < event_t).collect();
+    let before = settled_after(reference, &before_rows, from_t);
+    let rmse_where = |lo: f64, hi: f64| -> f64 {
+        let (mut se, mut n) = (0.0, 0u64);
+        for &(t, v) in rows.iter().filter(|(t, _)| *t > lo && *t <= hi) {
+            if is_settled(reference, t, t_end) {
+                let e = v - reference.at(t);
+                se += e * e;
+                n += 1;
+            }
+        }
+        if n > 0 {
+            (se / n as f64).sqrt()
+        } else {
+            f64::NAN
+        }
+    };
+    let after = rmse_where(t_end - tail_s, t_end);
+    let span = reference
+        .period
+        .unwrap_or_else(|| reference.points.last().map_or(1.0, |p| p.0.max(1.0)));
+    let w = span / reference.points.len() as f64;
+    let recovery_s = rows
+        .iter()
+        .map(|r| r.0)
+        .filter(|t| *t >= event_t + w)
+        .find(|&tau| rmse_where(tau - w, tau) <= 1.5 * before)
+        .map(|tau| tau - event_t);
+    DriftMetrics {
+        before,
+        after,
+        recovery_s,
+    }
 }
 
 /// Everything a demo run produced.
@@ -139,12 +218,14 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
     let (trigger, shutdown) = shutdown_pair();
     let settings = MpcSettings {
         limits: opts.plant.limits,
+        disturbance_gain: opts.disturbance_gain,
         ..MpcSettings::default()
     };
     let mut ctl = ControllerService::new(&opts.vehicle, settings, opts.reference.clone());
     ctl.preview = opts.preview;
     ctl.excitation.seed = opts.plant.seed.wrapping_add(7);
     ctl.freeze_after_first = opts.freeze_after_first;
+    ctl.dither = opts.dither;
     // With one shared session the controller must answer from its task.
     ctl.answer_in_callback = !std::ptr::eq(twin_s, ctl_s);
     let mut idc = IdentifierService::new(
@@ -223,7 +304,28 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
         solve_us_p99: percentile(&solve, 99.0),
         recording: opts.sinks.save.as_ref().map(|p| p.display().to_string()),
         visualized_speed_samples: viz_r.as_ref().map(|v| v.speed_samples),
+        scenario: opts.scenario.clone(),
+        event_t: None,
+        rmse_settled_before: None,
+        rmse_settled_after: None,
+        recovery_s: None,
+        rmse_settled_after_frozen: None,
+        after_vs_frozen: None,
     };
+    let mut report = report;
+    let event_t = opts
+        .plant
+        .events
+        .iter()
+        .map(|e| e.at)
+        .min_by(f64::total_cmp);
+    if let (Some(ev), Some(k)) = (event_t, ctl_r.first_mpc_step) {
+        let m = drift_metrics(&opts.reference, &rows, k as f64 * dt, ev, 20.0);
+        report.event_t = Some(ev);
+        report.rmse_settled_before = Some(m.before);
+        report.rmse_settled_after = Some(m.after);
+        report.recovery_s = m.recovery_s;
+    }
     Ok(DemoRun {
         report,
         twin: twin_r,

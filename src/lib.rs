@@ -4,8 +4,10 @@
 //! - [`closed_loop`]: the offline closed loop of `auvtwin sim`.
 //! - [`demo`]: every service in one process over one loopback Zenoh peer.
 //! - [`bench`]: loop and per-step MPC figures for `auvtwin bench`.
+//! - [`scenario`]: scenario files for `auvtwin demo --scenario`.
 
 pub mod bench;
 pub mod closed_loop;
 pub mod demo;
 pub mod identify;
+pub mod scenario;

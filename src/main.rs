@@ -85,15 +85,19 @@ enum BenchCommand {
 
 #[derive(Parser, Debug)]
 struct DemoArgs {
+    /// Scenario: a shipped one (drift, payload, lrauv-wear), a TOML file, or
+    /// none (the plant of --preset/--plant, no events, the paper's reference).
+    #[arg(long, default_value = "drift")]
+    scenario: String,
     #[command(flatten)]
     plant: PlantArgs,
-    /// Simulated duration (s).
-    #[arg(long, default_value_t = 60.0)]
-    duration: f64,
+    /// Simulated duration (s; default: the scenario's, 60 without one).
+    #[arg(long)]
+    duration: Option<f64>,
     /// Pace the twin with the wall clock (default: lockstep, as fast as the loop goes).
     #[arg(long)]
     realtime: bool,
-    /// Seed of the plant and of the excitation (overrides the plant's).
+    /// Seed of the plant and of the excitation (overrides the scenario's).
     #[arg(long)]
     seed: Option<u64>,
     /// Model input map for the identifier.
@@ -102,6 +106,10 @@ struct DemoArgs {
     /// Let the MPC see the reference schedule over its horizon.
     #[arg(long)]
     preview: bool,
+    /// Run the scenario a second time, same seed, with the identifier frozen
+    /// after its first model, and report both.
+    #[arg(long)]
+    compare: bool,
     /// Save the rerun recording here.
     #[arg(long, default_value = "auvtwin-demo.rrd")]
     save: PathBuf,
@@ -137,6 +145,9 @@ struct TwinArgs {
     zenoh: ZenohArgs,
     #[command(flatten)]
     plant: PlantArgs,
+    /// Take the plant (and its events) from a scenario (name or file).
+    #[arg(long)]
+    scenario: Option<String>,
     /// Clock: lockstep (advance on each command) or realtime (timer at Ts).
     #[arg(long, value_enum, default_value = "lockstep")]
     clock: Clock,
@@ -176,6 +187,15 @@ struct IdentifierArgs {
     /// Exponential forgetting per sample, in (0, 1].
     #[arg(long, default_value_t = 1.0)]
     forgetting: f64,
+    /// Sliding window in samples (default: all data, or forgetting).
+    #[arg(long)]
+    window: Option<u64>,
+    /// Take the identification policy from a scenario (name or file).
+    #[arg(long)]
+    scenario: Option<String>,
+    /// Publish the first model only.
+    #[arg(long)]
+    freeze_after_first: bool,
     /// Print the run's report as JSON on exit.
     #[arg(long)]
     json: bool,
@@ -202,6 +222,15 @@ struct ControllerArgs {
     /// Seed of the excitation used before a model exists.
     #[arg(long, default_value_t = 8)]
     seed: u64,
+    /// Take the reference, dither and correction gain from a scenario (name or file).
+    #[arg(long)]
+    scenario: Option<String>,
+    /// Uniform dither on MPC commands (units of s), inside the bounds.
+    #[arg(long, default_value_t = 0.0)]
+    dither: f64,
+    /// Offset-free correction gain in [0, 1].
+    #[arg(long, default_value_t = 0.5)]
+    disturbance_gain: f64,
     /// Print the run's report as JSON on exit.
     #[arg(long)]
     json: bool,
@@ -553,26 +582,41 @@ async fn close(session: zenoh::Session) -> Result<()> {
 }
 
 async fn demo(a: DemoArgs) -> Result<()> {
-    let mut plant = a.plant.load()?;
-    if let Some(seed) = a.seed {
-        plant.seed = seed;
-    }
     let mut opts = DemoOptions::paper();
-    if !(a.duration.is_finite() && a.duration > 0.0) {
-        anyhow::bail!("--duration must be > 0, got {}", a.duration);
+    if a.scenario == "none" {
+        let plant = a.plant.load()?;
+        if plant.preset == Preset::Lrauv {
+            opts.reference = Reference {
+                points: vec![(0.0, 0.2), (20.0, 0.3), (40.0, 0.1), (60.0, -0.2)],
+                period: Some(80.0),
+            };
+            opts.ident.first_fit = 300;
+            opts.ident.refit_every = 200;
+            opts.ident.holdout = 100;
+            opts.ident.val_horizon = 50;
+        }
+        opts.plant = plant;
+    } else {
+        let sc = auvtwin::scenario::Scenario::load(&a.scenario)?;
+        opts.plant = sc.plant;
+        opts.duration_s = sc.duration_s;
+        opts.reference = sc.reference;
+        opts.ident = sc.ident;
+        opts.dither = sc.dither;
+        if let Some(g) = sc.disturbance_gain {
+            opts.disturbance_gain = g;
+        }
+        opts.scenario = Some(sc.name);
     }
-    if plant.preset == Preset::Lrauv {
-        opts.reference = Reference {
-            points: vec![(0.0, 0.2), (20.0, 0.3), (40.0, 0.1), (60.0, -0.2)],
-            period: Some(80.0),
-        };
-        opts.ident.first_fit = 300;
-        opts.ident.refit_every = 200;
-        opts.ident.holdout = 100;
-        opts.ident.val_horizon = 50;
+    if let Some(seed) = a.seed {
+        opts.plant.seed = seed;
     }
-    opts.plant = plant;
-    opts.duration_s = a.duration;
+    if let Some(d) = a.duration {
+        if !(d.is_finite() && d > 0.0) {
+            anyhow::bail!("--duration must be > 0, got {d}");
+        }
+        opts.duration_s = d;
+    }
     opts.clock = if a.realtime {
         Clock::Realtime
     } else {
@@ -590,6 +634,19 @@ async fn demo(a: DemoArgs) -> Result<()> {
         r = demo_mod::run(&opts, &session) => r?,
         _ = ctrl_c() => { close(session).await?; anyhow::bail!("interrupted"); }
     };
+    let mut run = run;
+    if a.compare {
+        let mut frozen = opts.clone();
+        frozen.freeze_after_first = true;
+        frozen.sinks = Sinks::default();
+        let f = demo_mod::run(&frozen, &session).await?;
+        run.report.rmse_settled_after_frozen = f.report.rmse_settled_after;
+        run.report.after_vs_frozen =
+            match (run.report.rmse_settled_after, f.report.rmse_settled_after) {
+                (Some(x), Some(y)) if y > 0.0 => Some(x / y),
+                _ => None,
+            };
+    }
     close(session).await?;
     let r = &run.report;
     if a.json {
@@ -608,6 +665,17 @@ async fn demo(a: DemoArgs) -> Result<()> {
             r.first_mpc_step.map_or("-".into(), |k| k.to_string())
         );
         println!("tracking      rmse_settled {:.5} m/s", r.rmse_settled);
+        if let (Some(ev), Some(b), Some(af)) =
+            (r.event_t, r.rmse_settled_before, r.rmse_settled_after)
+        {
+            println!(
+                "plant change  at {ev} s: settled RMSE {b:.5} before, {af:.5} over the last 20 s; recovered in {}",
+                r.recovery_s.map_or("(never)".to_string(), |x| format!("{x:.2} s"))
+            );
+        }
+        if let (Some(fz), Some(ratio)) = (r.rmse_settled_after_frozen, r.after_vs_frozen) {
+            println!("frozen model  settled RMSE {fz:.5} over the last 20 s; re-identified / frozen = {ratio:.3}");
+        }
         println!(
             "safety        violations {}, late commands {}, failsafe steps {}",
             r.violations, r.late_commands, r.failsafe_steps
@@ -621,7 +689,10 @@ async fn demo(a: DemoArgs) -> Result<()> {
 }
 
 async fn twin(a: TwinArgs) -> Result<()> {
-    let plant = a.plant.load()?;
+    let plant = match &a.scenario {
+        Some(sc) => auvtwin::scenario::Scenario::load(sc)?.plant,
+        None => a.plant.load()?,
+    };
     let session = a.zenoh.open().await?;
     let mut cfg = TwinService::new(plant, &a.zenoh.vehicle);
     cfg.clock = a.clock;
@@ -672,10 +743,19 @@ async fn identifier(a: IdentifierArgs) -> Result<()> {
 }
 
 async fn controller(a: ControllerArgs) -> Result<()> {
-    let plant = a.plant.load()?;
-    let reference = match a.reference.as_deref() {
-        Some(r) => parse_reference(Some(r))?,
-        None => Reference {
+    let scenario = a
+        .scenario
+        .as_deref()
+        .map(auvtwin::scenario::Scenario::load)
+        .transpose()?;
+    let plant = match &scenario {
+        Some(sc) => sc.plant.clone(),
+        None => a.plant.load()?,
+    };
+    let reference = match (a.reference.as_deref(), &scenario) {
+        (Some(r), _) => parse_reference(Some(r))?,
+        (None, Some(sc)) => sc.reference.clone(),
+        (None, None) => Reference {
             period: Some(8.0),
             ..Reference::paper()
         },
@@ -683,11 +763,16 @@ async fn controller(a: ControllerArgs) -> Result<()> {
     let settings = MpcSettings {
         horizon: a.horizon,
         limits: plant.limits,
+        disturbance_gain: scenario
+            .as_ref()
+            .and_then(|s| s.disturbance_gain)
+            .unwrap_or(a.disturbance_gain),
         ..MpcSettings::default()
     };
     let mut cfg = auvtwin_controller::ControllerService::new(&a.zenoh.vehicle, settings, reference);
     cfg.preview = a.preview;
     cfg.excitation.seed = a.seed;
+    cfg.dither = scenario.as_ref().map_or(a.dither, |s| s.dither);
     if let Some(p) = &a.model {
         let text =
             std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;

@@ -452,3 +452,142 @@ async fn visualizer_survives_a_twin_restart_and_a_new_vehicle() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+fn drift_options(frozen: bool) -> DemoOptions {
+    let sc = auvtwin::scenario::Scenario::load("drift").unwrap();
+    let mut opts = DemoOptions::paper();
+    opts.plant = sc.plant;
+    opts.duration_s = sc.duration_s;
+    opts.reference = sc.reference;
+    opts.ident = sc.ident;
+    opts.dither = sc.dither;
+    opts.disturbance_gain = sc.disturbance_gain.unwrap_or(opts.disturbance_gain);
+    opts.freeze_after_first = frozen;
+    opts
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn drift_scenario_reidentifies_and_recovers_in_process() {
+    let session = demo::loopback_session().await.unwrap();
+    let live = within(60.0, "drift", demo::run(&drift_options(false), &session))
+        .await
+        .unwrap();
+    let frozen = within(
+        60.0,
+        "drift frozen",
+        demo::run(&drift_options(true), &session),
+    )
+    .await
+    .unwrap();
+    within(5.0, "close", async { session.close().await })
+        .await
+        .unwrap();
+    let r = &live.report;
+    let (before, after) = (
+        r.rmse_settled_before.unwrap(),
+        r.rmse_settled_after.unwrap(),
+    );
+    let after_frozen = frozen.report.rmse_settled_after.unwrap();
+    assert!(after <= 1.5 * before, "after {after} vs before {before}");
+    assert!(
+        after < after_frozen,
+        "re-identified {after} should beat frozen {after_frozen}"
+    );
+    let recovery = r.recovery_s.expect("recovered");
+    assert!(recovery <= 10.0, "recovery {recovery} s");
+    assert_eq!(r.violations, 0);
+    assert_eq!(frozen.report.violations, 0);
+    // Models were published after the event, and the frozen run used one only.
+    assert!(live
+        .identifier
+        .published
+        .iter()
+        .any(|p| p.k as f64 * 0.01 > 30.0));
+    assert_eq!(frozen.controller.model_swaps.len(), 1);
+}
+
+/// Runs the drift scenario as three processes; returns (metrics, controller report).
+fn drift_processes(frozen: bool) -> (demo::DriftMetrics, serde_json::Value) {
+    let port = free_port();
+    let ep = endpoint(port);
+    let dir = std::env::temp_dir().join(format!("auvtwin-drift-{}-{frozen}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let log = dir.join("twin.csv");
+    let common = [
+        "--no-multicast-scouting",
+        "--mode",
+        "peer",
+        "--scenario",
+        "drift",
+    ];
+    let mut twin = spawn(
+        &[
+            &[
+                "twin",
+                "-l",
+                &ep,
+                "--steps",
+                "9000",
+                "--log-out",
+                log.to_str().unwrap(),
+            ][..],
+            &common[..],
+        ]
+        .concat(),
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    let mut ident_args = vec!["identifier", "-e", &ep];
+    if frozen {
+        ident_args.push("--freeze-after-first");
+    }
+    let mut ident = spawn(&[&ident_args[..], &common[..]].concat());
+    std::thread::sleep(Duration::from_millis(200));
+    let mut ctl = spawn(&[&["controller", "-e", &ep, "--json"][..], &common[..]].concat());
+    assert_eq!(wait_exit(&mut twin, 120.0), Some(0));
+    std::thread::sleep(Duration::from_millis(100));
+    assert_eq!(interrupt(&mut ctl).0, Some(0));
+    let out = ctl.wait_with_output().unwrap();
+    assert_eq!(interrupt(&mut ident).0, Some(0));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("controller report");
+    let rows: Vec<(f64, f64)> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[1].parse().unwrap(), f[2].parse().unwrap())
+        })
+        .collect();
+    let _ = std::fs::remove_dir_all(&dir);
+    let first = report["first_mpc_step"].as_u64().expect("MPC ran") as f64 * 0.01;
+    let sc = auvtwin::scenario::Scenario::load("drift").unwrap();
+    (
+        demo::drift_metrics(&sc.reference, &rows, first, 30.0, 20.0),
+        report,
+    )
+}
+
+#[test]
+fn drift_scenario_reidentifies_and_recovers_across_processes() {
+    let (live, report) = drift_processes(false);
+    let (frozen, frozen_report) = drift_processes(true);
+    assert!(
+        live.after <= 1.5 * live.before,
+        "after {} vs before {}",
+        live.after,
+        live.before
+    );
+    assert!(
+        live.after < frozen.after,
+        "re-identified {} should beat frozen {}",
+        live.after,
+        frozen.after
+    );
+    assert!(
+        live.recovery_s.is_some_and(|r| r <= 10.0),
+        "recovery {:?}",
+        live.recovery_s
+    );
+    assert_eq!(report["violations"], 0);
+    assert_eq!(frozen_report["violations"], 0);
+}

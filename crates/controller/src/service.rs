@@ -34,6 +34,9 @@ pub struct ControllerService {
     /// Ignore models after the first one (for comparisons).
     pub freeze_after_first: bool,
     pub status_period: Duration,
+    /// Amplitude (units of s) of a uniform dither added to MPC commands, kept
+    /// inside the bounds, so closed-loop data stays informative (0 = off).
+    pub dither: f64,
     /// Answer states inside Zenoh's subscriber callback (lowest latency when
     /// the twin is on another session). Must be off when the twin shares this
     /// session: a put from a callback to a subscriber of the same session
@@ -54,6 +57,7 @@ impl ControllerService {
             freeze_after_first: false,
             status_period: Duration::from_secs(1),
             answer_in_callback: true,
+            dither: 0.0,
         }
     }
 }
@@ -91,6 +95,7 @@ struct Core {
     report: ControllerReport,
     counters: Counters,
     state_key: String,
+    dither_rng: rand_chacha::ChaCha8Rng,
 }
 
 impl Core {
@@ -171,7 +176,15 @@ impl Core {
                 } else {
                     CommandMode::Mpc
                 };
-                (c.s, mode, m.model().version)
+                let d = self.cfg.dither;
+                let s = if d > 0.0 && mode == CommandMode::Mpc {
+                    use rand::Rng;
+                    let x: f64 = self.dither_rng.gen_range(-d..=d);
+                    limits.clamp(c.s + x, st.s).0
+                } else {
+                    c.s
+                };
+                (s, mode, m.model().version)
             }
             None => (self.excite.next(&limits, st.s), CommandMode::Excite, 0),
         };
@@ -220,6 +233,12 @@ pub async fn run(
 ) -> Result<ControllerReport> {
     cfg.settings.validate().map_err(|e| anyhow!("{e}"))?;
     cfg.reference.validate().map_err(|e| anyhow!("{e}"))?;
+    if !(cfg.dither.is_finite() && cfg.dither >= 0.0) {
+        return Err(anyhow!(
+            "controller: dither = {} must be finite and >= 0",
+            cfg.dither
+        ));
+    }
     keys::check_vehicle(&cfg.vehicle).map_err(anyhow::Error::msg)?;
     let v = cfg.vehicle.clone();
     let zerr = |e: zenoh::Error| anyhow!("{e}");
@@ -276,6 +295,10 @@ pub async fn run(
         report: ControllerReport::default(),
         counters,
         state_key: state_key.clone(),
+        dither_rng: {
+            use rand::SeedableRng;
+            rand_chacha::ChaCha8Rng::seed_from_u64(cfg.excitation.seed ^ 0xd17e)
+        },
         cfg,
     }));
     let in_callback = core

@@ -27,6 +27,11 @@ pub struct IdentConfig {
     pub val_horizon: usize,
     /// Exponential forgetting per sample (1 = none).
     pub forgetting: f64,
+    /// Sliding window: fit only the newest this many samples (None: all,
+    /// or as weighted by `forgetting`). Kept as blocks of `refit_every`
+    /// samples, so the window moves in whole blocks.
+    #[serde(default)]
+    pub window: Option<u64>,
     /// A candidate replaces the current model only if its held-out error is
     /// below (1 − margin) times the current model's.
     pub margin: f64,
@@ -45,6 +50,7 @@ impl Default for IdentConfig {
             holdout: 300,
             val_horizon: 100,
             forgetting: 1.0,
+            window: None,
             margin: 0.05,
         }
     }
@@ -78,6 +84,17 @@ impl IdentConfig {
         }
         if self.refit_every == 0 {
             return Err("refit_every must be >= 1".into());
+        }
+        if let Some(w) = self.window {
+            if w < self.refit_every || w < self.first_fit {
+                return Err(format!(
+                    "window ({w}) must hold at least refit_every ({}) and first_fit ({}) samples",
+                    self.refit_every, self.first_fit
+                ));
+            }
+            if self.forgetting < 1.0 {
+                return Err("use either a window or forgetting, not both".into());
+            }
         }
         Ok(())
     }
@@ -114,7 +131,10 @@ pub enum FitOutcome {
 pub struct Identifier {
     cfg: IdentConfig,
     dt: Option<f64>,
+    /// The sums being filled (the newest block when windowed).
     acc: GramAccumulator,
+    /// Full blocks of the sliding window, oldest first.
+    blocks: VecDeque<GramAccumulator>,
     holdout: VecDeque<Sample>,
     last: Option<(String, u64, f64)>,
     /// A gap since the newest held-out sample.
@@ -130,6 +150,7 @@ impl Identifier {
         let lifting = Lifting::random(1, cfg.rbf, cfg.sigma, cfg.seed);
         Identifier {
             acc: GramAccumulator::new(lifting, cfg.input_map),
+            blocks: VecDeque::new(),
             cfg,
             dt: None,
             holdout: VecDeque::new(),
@@ -161,6 +182,20 @@ impl Identifier {
     /// Samples in the fit (after forgetting, the effective count is lower).
     pub fn samples_in_fit(&self) -> u64 {
         self.acc.samples()
+            + self
+                .blocks
+                .iter()
+                .map(GramAccumulator::samples)
+                .sum::<u64>()
+    }
+
+    /// The sums to fit: everything, or the window's blocks plus the newest.
+    fn fit_sums(&self) -> GramAccumulator {
+        let mut sums = self.acc.clone();
+        for b in &self.blocks {
+            sums.merge(b);
+        }
+        sums
     }
 
     /// Feeds one state `(run_id, k, dt, v, s_applied)`. A sample is formed only
@@ -172,6 +207,7 @@ impl Identifier {
             // A different sample time: start over.
             self.holdout.clear();
             self.acc.clear();
+            self.blocks.clear();
             self.current = None;
         }
         self.dt = Some(dt);
@@ -201,6 +237,18 @@ impl Identifier {
                 self.acc.scale(self.cfg.forgetting);
             }
             let _ = self.acc.push(&[smp.v], smp.s, &[smp.v_next]);
+            if let Some(w) = self.cfg.window {
+                if self.acc.samples() >= self.cfg.refit_every {
+                    let fresh =
+                        GramAccumulator::new(self.acc.lifting().clone(), self.cfg.input_map);
+                    let full = std::mem::replace(&mut self.acc, fresh);
+                    self.blocks.push_back(full);
+                    let max_blocks = (w / self.cfg.refit_every).max(1) as usize;
+                    while self.blocks.len() > max_blocks {
+                        self.blocks.pop_front();
+                    }
+                }
+            }
             if let Some(f) = self.holdout.front_mut() {
                 // The window's first sample has no predecessor inside it.
                 f.continues = false;
@@ -212,7 +260,7 @@ impl Identifier {
     /// Fits when due and gates the candidate on the held-out data.
     pub fn maybe_fit(&mut self) -> (FitOutcome, Option<KoopmanModel>) {
         let due = if self.current.is_none() {
-            self.acc.samples() >= self.cfg.first_fit
+            self.samples_in_fit() >= self.cfg.first_fit
         } else {
             self.since_fit >= self.cfg.refit_every
         };
@@ -223,7 +271,8 @@ impl Identifier {
             return (FitOutcome::Waiting, None);
         }
         self.since_fit = 0;
-        let mut model = match KoopmanModel::fit(&mut self.acc, self.cfg.alpha, dt) {
+        let mut sums = self.fit_sums();
+        let mut model = match KoopmanModel::fit(&mut sums, self.cfg.alpha, dt) {
             Ok(m) => m,
             Err(e) => return (FitOutcome::Failed(e.to_string()), None),
         };
@@ -251,10 +300,14 @@ impl Identifier {
         self.next_version += 1;
         model.provenance.validation_rel_rmse = Some(candidate);
         model.provenance.source = format!(
-            "online: {} samples, holdout {}, forgetting {}",
-            self.acc.samples(),
+            "online: {} samples, holdout {}, {}",
+            sums.samples(),
             self.holdout.len(),
-            self.cfg.forgetting
+            match self.cfg.window {
+                Some(w) => format!("sliding window of {w}"),
+                None if self.cfg.forgetting < 1.0 => format!("forgetting {}", self.cfg.forgetting),
+                None => "all data".to_string(),
+            }
         );
         self.current = Some(model.clone());
         (FitOutcome::Accepted { candidate, current }, Some(model))

@@ -1,0 +1,146 @@
+//! Scenario files (`scenarios/*.toml`): a plant with its events, a reference,
+//! the identification policy and the dither, for `auvtwin demo --scenario`.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use auvtwin_controller::Reference;
+use auvtwin_identifier::IdentConfig;
+use auvtwin_twin::PlantConfig;
+
+/// The scenarios shipped in `scenarios/`, usable by name.
+pub const SHIPPED: [(&str, &str); 3] = [
+    ("drift", include_str!("../scenarios/drift.toml")),
+    ("payload", include_str!("../scenarios/payload.toml")),
+    ("lrauv-wear", include_str!("../scenarios/lrauv-wear.toml")),
+];
+
+/// A loaded scenario.
+#[derive(Debug, Clone)]
+pub struct Scenario {
+    pub name: String,
+    pub duration_s: f64,
+    pub dither: f64,
+    /// The MPC's offset-free correction gain (None: the controller's default).
+    pub disturbance_gain: Option<f64>,
+    pub reference: Reference,
+    pub ident: IdentConfig,
+    pub plant: PlantConfig,
+}
+
+impl Scenario {
+    /// A shipped scenario by name, or a TOML file by path.
+    pub fn load(name_or_path: &str) -> Result<Self> {
+        if let Some((_, text)) = SHIPPED.iter().find(|(n, _)| *n == name_or_path) {
+            return Self::parse(text, &format!("scenarios/{name_or_path}.toml"));
+        }
+        let path = Path::new(name_or_path);
+        if !path.exists() {
+            let names: Vec<&str> = SHIPPED.iter().map(|(n, _)| *n).collect();
+            bail!("unknown scenario {name_or_path:?}: not a file, nor one of {names:?}");
+        }
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {name_or_path}"))?;
+        Self::parse(&text, name_or_path)
+    }
+
+    /// Parses scenario TOML; `origin` labels errors.
+    pub fn parse(text: &str, origin: &str) -> Result<Self> {
+        let mut table: toml::Table = text
+            .parse()
+            .with_context(|| format!("{origin}: not TOML"))?;
+        let allowed = [
+            "name",
+            "duration",
+            "dither",
+            "disturbance_gain",
+            "reference",
+            "identifier",
+            "plant",
+        ];
+        if let Some(k) = table.keys().find(|k| !allowed.contains(&k.as_str())) {
+            bail!("{origin}: unknown key `{k}` (expected one of {allowed:?})");
+        }
+        let name = match table.remove("name") {
+            Some(toml::Value::String(s)) => s,
+            None => origin.to_string(),
+            Some(v) => bail!("{origin}: `name` must be a string, got {v}"),
+        };
+        let num = |t: &mut toml::Table, key: &str, default: f64| -> Result<f64> {
+            match t.remove(key) {
+                None => Ok(default),
+                Some(toml::Value::Float(f)) => Ok(f),
+                Some(toml::Value::Integer(i)) => Ok(i as f64),
+                Some(v) => bail!("{origin}: `{key}` must be a number, got {v}"),
+            }
+        };
+        let duration_s = num(&mut table, "duration", 60.0)?;
+        if !(duration_s.is_finite() && duration_s > 0.0) {
+            bail!("{origin}: `duration` = {duration_s} must be > 0");
+        }
+        let dither = num(&mut table, "dither", 0.0)?;
+        if !(dither.is_finite() && dither >= 0.0) {
+            bail!("{origin}: `dither` = {dither} must be >= 0");
+        }
+        let disturbance_gain = match table.contains_key("disturbance_gain") {
+            true => {
+                let g = num(&mut table, "disturbance_gain", 0.0)?;
+                if !(0.0..=1.0).contains(&g) {
+                    bail!("{origin}: `disturbance_gain` = {g} must be in [0, 1]");
+                }
+                Some(g)
+            }
+            false => None,
+        };
+        let reference: Reference = match table.remove("reference") {
+            Some(v) => v
+                .try_into()
+                .with_context(|| format!("{origin}: [reference]"))?,
+            None => Reference {
+                period: Some(8.0),
+                ..Reference::paper()
+            },
+        };
+        reference
+            .validate()
+            .with_context(|| format!("{origin}: [reference]"))?;
+        let mut ident_table = toml::Table::try_from(IdentConfig::default())?;
+        if let Some(toml::Value::Table(t)) = table.remove("identifier") {
+            for (k, v) in t {
+                ident_table.insert(k, v);
+            }
+        }
+        let ident: IdentConfig = toml::Value::Table(ident_table)
+            .try_into()
+            .with_context(|| format!("{origin}: [identifier]"))?;
+        ident
+            .validate()
+            .map_err(anyhow::Error::msg)
+            .with_context(|| format!("{origin}: [identifier]"))?;
+        let plant = match table.remove("plant") {
+            Some(toml::Value::Table(t)) => {
+                PlantConfig::from_toml_str(&toml::to_string(&t)?, &format!("{origin} [plant]"))?
+            }
+            None => PlantConfig::preset(auvtwin_twin::Preset::Paper),
+            Some(v) => bail!("{origin}: [plant] must be a table, got {v}"),
+        };
+        Ok(Scenario {
+            name,
+            duration_s,
+            dither,
+            disturbance_gain,
+            reference,
+            ident,
+            plant,
+        })
+    }
+
+    /// Time of the first plant event, if any.
+    pub fn event_t(&self) -> Option<f64> {
+        self.plant
+            .events
+            .iter()
+            .map(|e| e.at)
+            .min_by(f64::total_cmp)
+    }
+}
