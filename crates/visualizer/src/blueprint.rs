@@ -1,7 +1,11 @@
 //! The layout the viewer opens on: speed tracking on top, command and rate
 //! below, model and events beside.
 
-use rerun::blueprint::{Blueprint, Horizontal, TextLogView, TimeSeriesView, Vertical};
+use rerun::blueprint::components::{PanelState, PlayState};
+use rerun::blueprint::{
+    Blueprint, BlueprintPanel, Horizontal, SelectionPanel, TextLogView, TimePanel, TimeSeriesView,
+    Vertical,
+};
 
 use crate::logger::path;
 
@@ -27,4 +31,13 @@ pub fn blueprint(vehicle: &str) -> Blueprint {
     ]);
     Blueprint::new(Horizontal::new([left.into(), right.into()]).with_column_shares([2.0, 1.0]))
         .with_auto_views(false)
+        .with_blueprint_panel(BlueprintPanel::new().with_state(PanelState::Collapsed))
+        .with_selection_panel(SelectionPanel::new().with_state(PanelState::Collapsed))
+        // On the twin's clock, following the newest data: the plots show the whole run.
+        .with_time_panel(
+            TimePanel::new()
+                .with_timeline("sim_time")
+                .with_play_state(PlayState::Following)
+                .with_state(PanelState::Collapsed),
+        )
 }
