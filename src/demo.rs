@@ -242,6 +242,8 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
         twin.wait_for.push("visualizer".into());
     }
     twin.clock = opts.clock;
+    // With one shared session the twin must answer from its task.
+    twin.answer_in_callback = !std::ptr::eq(twin_s, ctl_s);
     twin.steps = Some(steps);
     twin.run_id = Some(format!("demo-{}", opts.plant.seed));
 

@@ -719,21 +719,28 @@ async fn twin(a: TwinArgs) -> Result<()> {
 }
 
 async fn identifier(a: IdentifierArgs) -> Result<()> {
-    let session = a.zenoh.open().await?;
-    let ident = IdentConfig {
-        input_map: a.input_map,
-        rbf: a.rbf,
-        first_fit: a.first_fit,
-        refit_every: a.refit_every,
-        forgetting: a.forgetting,
-        ..IdentConfig::default()
+    let ident = match &a.scenario {
+        Some(sc) => IdentConfig {
+            input_map: a.input_map,
+            ..auvtwin::scenario::Scenario::load(sc)?.ident
+        },
+        None => IdentConfig {
+            input_map: a.input_map,
+            rbf: a.rbf,
+            first_fit: a.first_fit,
+            refit_every: a.refit_every,
+            forgetting: a.forgetting,
+            window: a.window,
+            ..IdentConfig::default()
+        },
     };
-    let report = auvtwin_identifier::run(
-        IdentifierService::new(&a.zenoh.vehicle, ident),
-        &session,
-        ctrl_c(),
-    )
-    .await;
+    ident
+        .validate()
+        .map_err(|e| anyhow::anyhow!("identifier settings: {e}"))?;
+    let mut svc = IdentifierService::new(&a.zenoh.vehicle, ident);
+    svc.freeze_after_first = a.freeze_after_first;
+    let session = a.zenoh.open().await?;
+    let report = auvtwin_identifier::run(svc, &session, ctrl_c()).await;
     close(session).await?;
     let report = report?;
     if a.json {

@@ -11,6 +11,10 @@ use auvtwin_identifier::{IdentConfig, IdentifierService};
 use auvtwin_tests::{connector, endpoint, free_port, listener, within};
 use auvtwin_twin::{PlantConfig, Preset, TwinService};
 
+/// The tests measure tracking and timing on a 2-core machine: they run one at
+/// a time so that none starves another into failsafe steps.
+static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 fn paper_reference() -> Reference {
     Reference {
         period: Some(8.0),
@@ -20,6 +24,7 @@ fn paper_reference() -> Reference {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn in_process_loop_from_excitation_to_tracking() {
+    let _serial = SERIAL.lock().await;
     let port = free_port();
     let twin_s = listener(port).await;
     let ident_s = connector(port).await;
@@ -59,6 +64,7 @@ async fn in_process_loop_from_excitation_to_tracking() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn late_controller_gets_the_current_model_by_query_and_tracks() {
+    let _serial = SERIAL.lock().await;
     let port = free_port();
     let ident_s = listener(port).await;
     let twin_s = connector(port).await;
@@ -199,6 +205,7 @@ fn wait_exit(child: &mut Child, secs: f64) -> Option<i32> {
 
 #[test]
 fn separate_processes_track_and_shut_down_cleanly() {
+    let _serial = SERIAL.blocking_lock();
     let port = free_port();
     let ep = endpoint(port);
     let dir = std::env::temp_dir().join(format!("auvtwin-proc-{}", std::process::id()));
@@ -256,6 +263,7 @@ fn separate_processes_track_and_shut_down_cleanly() {
 
 #[test]
 fn a_running_twin_and_controller_exit_within_two_seconds_of_sigint() {
+    let _serial = SERIAL.blocking_lock();
     let port = free_port();
     let ep = endpoint(port);
     let common = ["--no-multicast-scouting"];
@@ -339,6 +347,7 @@ fn rrd_rows(rerun: &PathBuf, path: &std::path::Path) -> std::collections::BTreeM
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn demo_recording_verifies_and_holds_every_speed_sample() {
+    let _serial = SERIAL.lock().await;
     let dir = std::env::temp_dir().join(format!("auvtwin-rrd-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("demo.rrd");
@@ -386,6 +395,7 @@ async fn demo_recording_verifies_and_holds_every_speed_sample() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn visualizer_survives_a_twin_restart_and_a_new_vehicle() {
+    let _serial = SERIAL.lock().await;
     use auvtwin_visualizer::{Sinks, VisualizerService};
     let dir = std::env::temp_dir().join(format!("auvtwin-viz-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -468,6 +478,7 @@ fn drift_options(frozen: bool) -> DemoOptions {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn drift_scenario_reidentifies_and_recovers_in_process() {
+    let _serial = SERIAL.lock().await;
     let session = demo::loopback_session().await.unwrap();
     let live = within(60.0, "drift", demo::run(&drift_options(false), &session))
         .await
@@ -569,8 +580,22 @@ fn drift_processes(frozen: bool) -> (demo::DriftMetrics, serde_json::Value) {
 
 #[test]
 fn drift_scenario_reidentifies_and_recovers_across_processes() {
+    let _serial = SERIAL.blocking_lock();
     let (live, report) = drift_processes(false);
     let (frozen, frozen_report) = drift_processes(true);
+    eprintln!(
+        "across processes: before {:.5}, after {:.5}, frozen after {:.5} (ratio {:.3}), recovery {:?} s",
+        live.before,
+        live.after,
+        frozen.after,
+        live.after / frozen.after,
+        live.recovery_s
+    );
+    // The frozen run used exactly one model.
+    assert_eq!(
+        frozen_report["model_swaps"].as_array().map(Vec::len),
+        Some(1)
+    );
     assert!(
         live.after <= 1.5 * live.before,
         "after {} vs before {}",
@@ -590,4 +615,97 @@ fn drift_scenario_reidentifies_and_recovers_across_processes() {
     );
     assert_eq!(report["violations"], 0);
     assert_eq!(frozen_report["violations"], 0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_payloads_on_every_key_are_rejected_counted_and_change_nothing() {
+    let _serial = SERIAL.lock().await;
+    let port = free_port();
+    let twin_s = listener(port).await;
+    let ident_s = connector(port).await;
+    let ctl_s = connector(port).await;
+    let intruder = connector(port).await;
+    let mut opts = DemoOptions::paper();
+    // Long enough in wall time that models arrive after the controller has
+    // worked through the garbage (decoding a 6 MB model takes a while).
+    opts.duration_s = 300.0;
+    let garbage = async {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let centers = vec!["[0.5]"; 1_000_000].join(",");
+        let huge_model = format!(
+            r#"{{"schema":1,"model":{{"version":99,"dt":0.01,"lifting":{{"state_dim":1,"centers":[{centers}],"sigma":1.0}},"input_map":"identity","a":[[1.0]],"b":[[0.1]],"c":[[1.0]],"provenance":{{"samples":1,"alpha":0.0}}}}}}"#
+        );
+        let wrong_dims = r#"{"schema":1,"model":{"version":98,"dt":0.01,"lifting":{"state_dim":1,"centers":[[0.5]],"sigma":1.0},"input_map":"identity","a":[[1.0]],"b":[[0.1]],"c":[[1.0]],"provenance":{"samples":1,"alpha":0.0}}}"#;
+        // The small ones first, then the large ones, to every key in turn.
+        let payloads: Vec<Vec<u8>> = vec![
+            b"{not json".to_vec(),
+            b"{\"schema\":2,\"k\":1}".to_vec(),
+            b"{\"schema\":1,\"run_id\":\"x\",\"k\":1,\"t\":0.0,\"dt\":0.01,\"v\":null,\"s\":0.0}"
+                .to_vec(),
+            b"{\"schema\":1,\"run_id\":\"x\",\"k\":1,\"t\":0.0,\"dt\":0.01,\"v\":1e999,\"s\":0.0}"
+                .to_vec(),
+            wrong_dims.as_bytes().to_vec(),
+            huge_model.into_bytes(),
+            vec![b' '; 10 * 1024 * 1024],
+        ];
+        let mut sent = 0u64;
+        for p in &payloads {
+            for key in [
+                "auv/auv1/rpm",
+                "auv/auv1/state",
+                "auv/auv1/model",
+                "auv/auv1/reference",
+            ] {
+                // Blocking congestion control: nothing of the garbage is dropped on the way.
+                intruder
+                    .put(key, p.clone())
+                    .congestion_control(zenoh::qos::CongestionControl::Block)
+                    .await
+                    .unwrap();
+                sent += 1;
+            }
+        }
+        sent
+    };
+    let (run, sent) = within(120.0, "loop under garbage", async {
+        tokio::join!(demo::run_on(&opts, [&twin_s, &ident_s, &ctl_s]), garbage)
+    })
+    .await;
+    let run = run.expect("the loop survives");
+    assert_eq!(sent, 28);
+    // Every service kept running and counted what it rejected.
+    assert!(
+        run.twin.rejected >= 5,
+        "twin rejected {}",
+        run.twin.rejected
+    );
+    assert!(
+        run.controller.rejected >= 5,
+        "controller rejected {}",
+        run.controller.rejected
+    );
+    assert!(
+        run.identifier.rejected >= 5,
+        "identifier rejected {}",
+        run.identifier.rejected
+    );
+    // Nothing was applied: the only models used are the identifier's, and the loop tracks.
+    let published: Vec<u64> = run.identifier.published.iter().map(|p| p.version).collect();
+    assert!(run
+        .controller
+        .model_swaps
+        .iter()
+        .all(|(_, v)| published.contains(v)));
+    assert!(!published.contains(&98) && !published.contains(&99));
+    assert_eq!(run.report.violations, 0);
+    assert!(
+        run.report.rmse_settled <= 0.02,
+        "rmse_settled {}",
+        run.report.rmse_settled
+    );
+    for s in [twin_s, ident_s, ctl_s, intruder] {
+        within(5.0, "close", async { s.close().await })
+            .await
+            .unwrap();
+    }
 }

@@ -357,7 +357,10 @@ pub async fn run(
             biased;
             _ = &mut shutdown => break,
             r = model_sub.recv_async() => {
-                let Ok(sample) = r else { break };
+                let Ok(sample) = r else {
+                    warn!("model subscription closed");
+                    break;
+                };
                 match decode::<ModelMsg>(&sample.payload().to_bytes()) {
                     Ok(m) => lock().offer_model(m.model),
                     Err(e) => lock().counters.reject(&model_key, &e),

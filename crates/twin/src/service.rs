@@ -8,7 +8,8 @@ use auvtwin_protocol::{
     decode, keys, put, status_msg, Counters, EventMsg, RpmMsg, StateMsg, SCHEMA,
 };
 use serde::Serialize;
-use tracing::{debug, info};
+use tracing::{debug, info, warn};
+use zenoh::Wait;
 
 use crate::config::PlantConfig;
 use crate::plant::Plant;
@@ -45,6 +46,10 @@ pub struct TwinService {
     pub wait_for_controller: Option<Duration>,
     /// Services to wait for (default: the controller).
     pub wait_for: Vec<String>,
+    /// Lockstep: answer each command inside Zenoh's subscriber callback
+    /// (lowest latency when the controller is on another session). Must be
+    /// off when the controller shares this session.
+    pub answer_in_callback: bool,
 }
 
 impl TwinService {
@@ -61,6 +66,7 @@ impl TwinService {
             keep_log: true,
             wait_for_controller: Some(Duration::from_secs(10)),
             wait_for: vec!["controller".into()],
+            answer_in_callback: true,
         }
     }
 }
@@ -101,22 +107,127 @@ pub struct TwinReport {
     pub log: Vec<TwinRow>,
 }
 
-fn state_msg(run_id: &str, plant: &Plant, events: Vec<EventMsg>, failsafe: bool) -> StateMsg {
-    StateMsg {
-        schema: SCHEMA,
-        run_id: run_id.to_string(),
-        k: plant.k(),
-        t: plant.t(),
-        dt: plant.config().dt,
-        v: plant.v_measured(),
-        s: plant.s_applied(),
-        events,
-        failsafe,
-        limits: plant
-            .k()
-            .is_multiple_of(100)
-            .then_some(plant.config().limits),
+/// The twin's state between steps, shared by its drivers.
+struct Core {
+    plant: Plant,
+    run_id: String,
+    keep_log: bool,
+    counters: Counters,
+    log: Vec<TwinRow>,
+    clamped: u64,
+    failsafe_steps: u64,
+    late: u64,
+    latency: Vec<f64>,
+    /// Events of the step that led to the current state, and whether it ran
+    /// on the failsafe (both go out with the next state).
+    events: Vec<EventMsg>,
+    failsafe: bool,
+    /// When the current state was published.
+    published: Instant,
+}
+
+impl Core {
+    fn state_msg(&mut self) -> StateMsg {
+        let plant = &self.plant;
+        StateMsg {
+            schema: SCHEMA,
+            run_id: self.run_id.clone(),
+            k: plant.k(),
+            t: plant.t(),
+            dt: plant.config().dt,
+            v: plant.v_measured(),
+            s: plant.s_applied(),
+            events: std::mem::take(&mut self.events),
+            failsafe: self.failsafe,
+            limits: plant
+                .k()
+                .is_multiple_of(100)
+                .then_some(plant.config().limits),
+        }
     }
+
+    /// Applies `command` (clamped into the limits) or, with none, the
+    /// failsafe ramp towards 0 within the rate limit; advances one step.
+    fn step(&mut self, command: Option<f64>) {
+        let limits = self.plant.config().limits;
+        let s_prev = self.plant.s_applied();
+        let (k, t, v) = (self.plant.k(), self.plant.t(), self.plant.v_measured());
+        self.failsafe = command.is_none();
+        let s = match command {
+            Some(s) => {
+                let (c, changed) = limits.clamp(s, s_prev);
+                if changed && (c - s).abs() > 1e-9 {
+                    self.clamped += 1;
+                    self.counters.inc("clamped");
+                }
+                c
+            }
+            None => {
+                self.failsafe_steps += 1;
+                self.counters.inc("failsafe_steps");
+                limits.clamp(0.0, s_prev).0
+            }
+        };
+        let v_true = self.plant.v_true();
+        let report = self.plant.step(s);
+        self.events = report
+            .events
+            .iter()
+            .map(|e| EventMsg {
+                parameter: e.parameter.name().to_string(),
+                scale: e.scale,
+            })
+            .collect();
+        if !self.events.is_empty() {
+            info!(k = report.k, events = ?self.events, "plant event");
+        }
+        if self.keep_log {
+            self.log.push(TwinRow {
+                k,
+                t,
+                v,
+                v_true,
+                s,
+                failsafe: self.failsafe,
+            });
+        }
+    }
+
+    /// A command answering the current state, or None (counted) otherwise.
+    fn accept(&mut self, key: &str, payload: &[u8]) -> Option<RpmMsg> {
+        match decode::<RpmMsg>(payload) {
+            Ok(m) if m.run_id == self.run_id && m.k == self.plant.k() => {
+                self.latency
+                    .push(self.published.elapsed().as_secs_f64() * 1e6);
+                Some(m)
+            }
+            Ok(m) => {
+                self.counters.inc("stale_commands");
+                debug!(k = m.k, expected = self.plant.k(), "stale command");
+                None
+            }
+            Err(e) => {
+                self.counters.reject(key, &e);
+                None
+            }
+        }
+    }
+
+    fn status(&mut self, state: &str, started: Instant) -> auvtwin_protocol::StatusMsg {
+        let (k, late) = (self.plant.k(), self.late);
+        self.counters.set("step", k as f64);
+        self.counters.set("late_commands", late as f64);
+        status_msg(
+            "twin",
+            state,
+            started.elapsed().as_secs_f64(),
+            &self.counters,
+        )
+    }
+}
+
+fn lock(core: &std::sync::Mutex<Core>) -> std::sync::MutexGuard<'_, Core> {
+    core.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 /// Runs the twin until `steps` are done or `shutdown` resolves.
@@ -145,14 +256,72 @@ pub async fn run(
         .declare_token(keys::alive(v, "twin"))
         .await
         .map_err(zerr)?;
-    let rpm_sub = session.declare_subscriber(&rpm_key).await.map_err(zerr)?;
     let publisher = session
-        .declare_publisher(&state_key)
+        .declare_publisher(state_key.clone())
         .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
         // Express: sent at once, not batched (the loop waits on every message).
         .express(true)
         .await
         .map_err(zerr)?;
+    let core = std::sync::Arc::new(std::sync::Mutex::new(Core {
+        plant: Plant::new(cfg.plant.clone()),
+        run_id: run_id.clone(),
+        keep_log: cfg.keep_log,
+        counters: Counters::default(),
+        log: Vec::new(),
+        clamped: 0,
+        failsafe_steps: 0,
+        late: 0,
+        latency: Vec::new(),
+        events: Vec::new(),
+        failsafe: false,
+        published: Instant::now(),
+    }));
+    let callback = cfg.clock == Clock::Lockstep && cfg.answer_in_callback;
+    let finished = std::sync::Arc::new(tokio::sync::Notify::new());
+    let publisher = std::sync::Arc::new(publisher);
+    // Lockstep with the controller on another session: each command is
+    // answered inside the subscriber callback (step, then put the next
+    // state), with no task hand-off. Otherwise commands go through a channel.
+    let (callback_sub, channel_sub) = if callback {
+        let (core, publisher, finished, key, steps) = (
+            core.clone(),
+            publisher.clone(),
+            finished.clone(),
+            rpm_key.clone(),
+            cfg.steps,
+        );
+        let sub = session
+            .declare_subscriber(&rpm_key)
+            .callback(move |sample| {
+                let mut c = lock(&core);
+                if steps.is_some_and(|n| c.plant.k() >= n) {
+                    return;
+                }
+                let Some(m) = c.accept(&key, &sample.payload().to_bytes()) else {
+                    return;
+                };
+                c.step(Some(m.s));
+                let msg = c.state_msg();
+                c.published = Instant::now();
+                let done = steps.is_some_and(|n| c.plant.k() >= n);
+                drop(c);
+                if let Err(e) = publisher.put(auvtwin_protocol::encode(&msg)).wait() {
+                    warn!(error = %e, "state put failed");
+                }
+                if done {
+                    finished.notify_one();
+                }
+            })
+            .await
+            .map_err(zerr)?;
+        (Some(sub), None)
+    } else {
+        (
+            None,
+            Some(session.declare_subscriber(&rpm_key).await.map_err(zerr)?),
+        )
+    };
     if let Some(wait) = cfg.wait_for_controller {
         let until = Instant::now() + wait;
         for service in &cfg.wait_for {
@@ -176,161 +345,151 @@ pub async fn run(
     }
     info!(run_id = %run_id, clock = ?cfg.clock, "twin started");
 
-    let limits = cfg.plant.limits;
     let dt = cfg.plant.dt;
-    let mut plant = Plant::new(cfg.plant.clone());
-    let mut counters = Counters::default();
     let started = Instant::now();
     let mut last_status = Instant::now();
-    let mut log = Vec::new();
-    let (mut clamped, mut failsafe_steps, mut late) = (0u64, 0u64, 0u64);
-    let mut latency = Vec::new();
-    let mut events = Vec::new();
-    let mut failsafe = false;
     tokio::pin!(shutdown);
+    let publish = |core: &std::sync::Mutex<Core>| {
+        let mut c = lock(core);
+        let msg = c.state_msg();
+        c.published = Instant::now();
+        auvtwin_protocol::encode(&msg)
+    };
+    let done = |core: &std::sync::Mutex<Core>| cfg.steps.is_some_and(|n| lock(core).plant.k() >= n);
 
-    let mut interval = tokio::time::interval(Duration::from_secs_f64(dt));
-    interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
-    // Realtime: the latest command and when it arrived.
-    let mut latest: Option<(f64, Instant)> = None;
-
-    loop {
-        let msg = state_msg(&run_id, &plant, std::mem::take(&mut events), failsafe);
-        publisher
-            .put(auvtwin_protocol::encode(&msg))
-            .await
-            .map_err(zerr)?;
-        let published = Instant::now();
-        if cfg.steps.is_some_and(|n| plant.k() >= n) {
-            break;
-        }
-        let s_prev = plant.s_applied();
-        let k = plant.k();
-        let mut command: Option<f64> = None;
-        let mut stop = false;
-        match cfg.clock {
-            Clock::Lockstep => {
-                let deadline = tokio::time::sleep(cfg.command_timeout);
-                tokio::pin!(deadline);
-                while command.is_none() {
-                    tokio::select! {
-                        biased;
-                        _ = &mut shutdown => { stop = true; break; }
-                        r = rpm_sub.recv_async() => {
-                            let Ok(sample) = r else { stop = true; break; };
-                            match decode::<RpmMsg>(&sample.payload().to_bytes()) {
-                                Ok(m) if m.run_id == run_id && m.k == k => {
-                                    latency.push(published.elapsed().as_secs_f64() * 1e6);
-                                    command = Some(m.s);
-                                }
-                                Ok(m) => {
-                                    counters.inc("stale_commands");
-                                    debug!(k = m.k, expected = k, "stale command");
-                                }
-                                Err(e) => counters.reject(&rpm_key, &e),
-                            }
-                        }
-                        _ = &mut deadline => { late += 1; break; }
+    match (cfg.clock, channel_sub) {
+        (Clock::Lockstep, None) => {
+            // Callback-driven: this task fires the failsafe and reports status.
+            publisher.put(publish(&core)).await.map_err(zerr)?;
+            let poll = (cfg.command_timeout / 4)
+                .clamp(Duration::from_millis(1), Duration::from_millis(50));
+            loop {
+                if done(&core) {
+                    break;
+                }
+                tokio::select! {
+                    biased;
+                    _ = &mut shutdown => break,
+                    _ = finished.notified() => break,
+                    _ = tokio::time::sleep(poll) => {}
+                }
+                let fire = {
+                    let mut c = lock(&core);
+                    let due = c.published.elapsed() >= cfg.command_timeout
+                        && cfg.steps.is_none_or(|n| c.plant.k() < n);
+                    if due {
+                        c.late += 1;
+                        c.step(None);
+                        let msg = c.state_msg();
+                        c.published = Instant::now();
+                        Some(auvtwin_protocol::encode(&msg))
+                    } else {
+                        None
                     }
+                };
+                if let Some(bytes) = fire {
+                    publisher.put(bytes).await.map_err(zerr)?;
+                }
+                if last_status.elapsed() >= cfg.status_period {
+                    last_status = Instant::now();
+                    let st = lock(&core).status("running", started);
+                    put(session, &status_key, &st).await?;
                 }
             }
-            Clock::Realtime => {
+        }
+        (Clock::Lockstep, Some(sub)) => loop {
+            publisher.put(publish(&core)).await.map_err(zerr)?;
+            if done(&core) {
+                break;
+            }
+            let deadline = tokio::time::sleep(cfg.command_timeout);
+            tokio::pin!(deadline);
+            let mut command = None;
+            let mut stop = false;
+            while command.is_none() {
+                tokio::select! {
+                    biased;
+                    _ = &mut shutdown => { stop = true; break; }
+                    r = sub.recv_async() => {
+                        let Ok(sample) = r else { stop = true; break; };
+                        command = lock(&core).accept(&rpm_key, &sample.payload().to_bytes()).map(|m| m.s);
+                    }
+                    _ = &mut deadline => { lock(&core).late += 1; break; }
+                }
+            }
+            if stop {
+                break;
+            }
+            lock(&core).step(command);
+            if last_status.elapsed() >= cfg.status_period {
+                last_status = Instant::now();
+                let st = lock(&core).status("running", started);
+                put(session, &status_key, &st).await?;
+            }
+        },
+        (Clock::Realtime, sub) => {
+            let sub = sub.expect("realtime uses the channel subscriber");
+            let mut interval = tokio::time::interval(Duration::from_secs_f64(dt));
+            interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
+            interval.tick().await;
+            // The latest command and when it arrived.
+            let mut latest: Option<(f64, Instant)> = None;
+            'run: loop {
+                publisher.put(publish(&core)).await.map_err(zerr)?;
+                if done(&core) {
+                    break;
+                }
+                let k = lock(&core).plant.k();
                 let mut answered = false;
                 loop {
                     tokio::select! {
                         biased;
-                        _ = &mut shutdown => { stop = true; break; }
+                        _ = &mut shutdown => break 'run,
                         _ = interval.tick() => break,
-                        r = rpm_sub.recv_async() => {
-                            let Ok(sample) = r else { stop = true; break; };
-                            match decode::<RpmMsg>(&sample.payload().to_bytes()) {
-                                Ok(m) if m.run_id == run_id => {
+                        r = sub.recv_async() => {
+                            let Ok(sample) = r else { break 'run };
+                            let bytes = sample.payload().to_bytes();
+                            let mut c = lock(&core);
+                            match decode::<RpmMsg>(&bytes) {
+                                Ok(m) if m.run_id == c.run_id => {
                                     if m.k == k {
                                         answered = true;
-                                        latency.push(published.elapsed().as_secs_f64() * 1e6);
+                                        let us = c.published.elapsed().as_secs_f64() * 1e6;
+                                        c.latency.push(us);
                                     } else {
-                                        counters.inc("stale_commands");
+                                        c.counters.inc("stale_commands");
                                     }
                                     latest = Some((m.s, Instant::now()));
                                 }
-                                Ok(_) => counters.inc("stale_commands"),
-                                Err(e) => counters.reject(&rpm_key, &e),
+                                Ok(_) => c.counters.inc("stale_commands"),
+                                Err(e) => c.counters.reject(&rpm_key, &e),
                             }
                         }
                     }
                 }
-                if !stop && k > 0 && !answered {
-                    late += 1;
-                }
-                command = latest
+                let command = latest
                     .filter(|(_, at)| at.elapsed() <= cfg.command_timeout)
                     .map(|(s, _)| s);
-            }
-        }
-        if stop {
-            break;
-        }
-        failsafe = command.is_none();
-        let s = match command {
-            Some(s) => {
-                let (c, changed) = limits.clamp(s, s_prev);
-                if changed && (c - s).abs() > 1e-9 {
-                    clamped += 1;
-                    counters.inc("clamped");
+                {
+                    let mut c = lock(&core);
+                    if k > 0 && !answered {
+                        c.late += 1;
+                    }
+                    c.step(command);
                 }
-                c
+                if last_status.elapsed() >= cfg.status_period {
+                    last_status = Instant::now();
+                    let st = lock(&core).status("running", started);
+                    put(session, &status_key, &st).await?;
+                }
             }
-            None => {
-                failsafe_steps += 1;
-                counters.inc("failsafe_steps");
-                // Ramp towards 0 within the rate limit.
-                limits.clamp(0.0, s_prev).0
-            }
-        };
-        let v_true = plant.v_true();
-        let report = plant.step(s);
-        events = report
-            .events
-            .iter()
-            .map(|e| EventMsg {
-                parameter: e.parameter.name().to_string(),
-                scale: e.scale,
-            })
-            .collect();
-        if !events.is_empty() {
-            info!(k = report.k, ?events, "plant event");
-        }
-        if cfg.keep_log {
-            log.push(TwinRow {
-                k,
-                t: k as f64 * dt,
-                v: msg.v,
-                v_true,
-                s,
-                failsafe,
-            });
-        }
-        if last_status.elapsed() >= cfg.status_period {
-            last_status = Instant::now();
-            counters.set("step", plant.k() as f64);
-            counters.set("late_commands", late as f64);
-            let st = status_msg(
-                "twin",
-                "running",
-                started.elapsed().as_secs_f64(),
-                &counters,
-            );
-            put(session, &status_key, &st).await?;
         }
     }
-    counters.set("step", plant.k() as f64);
-    let st = status_msg(
-        "twin",
-        "stopping",
-        started.elapsed().as_secs_f64(),
-        &counters,
-    );
+    drop(callback_sub);
+    let st = lock(&core).status("stopping", started);
     put(session, &status_key, &st).await?;
+    let mut c = lock(&core);
+    let mut latency = std::mem::take(&mut c.latency);
     latency.sort_by(f64::total_cmp);
     let pct = |p: f64| -> f64 {
         if latency.is_empty() {
@@ -341,19 +500,19 @@ pub async fn run(
     };
     let (latency_us_p50, latency_us_p99) = (pct(50.0), pct(99.0));
     let latency_us_max = latency.last().copied().unwrap_or(f64::NAN);
-    info!(steps = plant.k(), "twin stopped");
+    info!(steps = c.plant.k(), "twin stopped");
     Ok(TwinReport {
         run_id,
-        steps: plant.k(),
+        steps: c.plant.k(),
         wall_s: started.elapsed().as_secs_f64(),
-        clamped,
-        failsafe_steps,
-        late_commands: late,
+        clamped: c.clamped,
+        failsafe_steps: c.failsafe_steps,
+        late_commands: c.late,
         latency_us: latency,
         latency_us_p50,
         latency_us_p99,
         latency_us_max,
-        rejected: counters.get("rejected") as u64,
-        log,
+        rejected: c.counters.get("rejected") as u64,
+        log: std::mem::take(&mut c.log),
     })
 }
