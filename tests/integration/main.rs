@@ -709,3 +709,114 @@ async fn bad_payloads_on_every_key_are_rejected_counted_and_change_nothing() {
             .unwrap();
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn controller_loss_fires_the_failsafe_ramp_and_a_restarted_controller_resumes() {
+    let _serial = SERIAL.lock().await;
+    let port = free_port();
+    let twin_s = listener(port).await;
+    let ident_s = connector(port).await;
+    let ctl_s = connector(port).await;
+    let (stop_ident, sd_ident) = demo::shutdown_pair();
+    let ident = tokio::spawn({
+        let s = ident_s.clone();
+        async move {
+            auvtwin_identifier::run(
+                IdentifierService::new("auv1", IdentConfig::default()),
+                &s,
+                sd_ident.wait(),
+            )
+            .await
+        }
+    });
+    let (stop_a, sd_a) = demo::shutdown_pair();
+    let ctl_a = tokio::spawn({
+        let s = ctl_s.clone();
+        let cfg = ControllerService::new("auv1", MpcSettings::default(), paper_reference());
+        async move { auvtwin_controller::run(cfg, &s, sd_a.wait()).await }
+    });
+    let mut twin = TwinService::new(PlantConfig::preset(Preset::Paper), "auv1");
+    twin.steps = Some(8000);
+    twin.command_timeout = Duration::from_millis(10);
+    let twin_task = tokio::spawn({
+        let s = twin_s.clone();
+        async move { auvtwin_twin::run(twin, &s, std::future::pending()).await }
+    });
+    // Let the loop reach tracking (step 3000), then lose the controller.
+    let watch = ident_s.declare_subscriber("auv/auv1/state").await.unwrap();
+    within(60.0, "step 3000", async {
+        while let Ok(sample) = watch.recv_async().await {
+            let st: auvtwin_protocol::StateMsg =
+                auvtwin_protocol::decode(&sample.payload().to_bytes()).unwrap();
+            if st.k >= 3000 {
+                break;
+            }
+        }
+    })
+    .await;
+    stop_a.fire();
+    let ra = within(5.0, "controller A stop", ctl_a)
+        .await
+        .unwrap()
+        .unwrap();
+    assert!(ra.mpc_steps > 0, "controller A never reached the MPC");
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    // A new controller: it asks for the current model and takes over.
+    let (stop_b, sd_b) = demo::shutdown_pair();
+    let ctl_b = tokio::spawn({
+        let s = ctl_s.clone();
+        let cfg = ControllerService::new("auv1", MpcSettings::default(), paper_reference());
+        async move { auvtwin_controller::run(cfg, &s, sd_b.wait()).await }
+    });
+    let tr = within(120.0, "twin run", twin_task).await.unwrap().unwrap();
+    stop_b.fire();
+    let rb = within(5.0, "controller B stop", ctl_b)
+        .await
+        .unwrap()
+        .unwrap();
+    stop_ident.fire();
+    within(5.0, "identifier stop", ident)
+        .await
+        .unwrap()
+        .unwrap();
+
+    // The failsafe held s within the rate limit and brought it to 0.
+    let limits = auvtwin_protocol::Limits::PAPER;
+    let rows = &tr.log;
+    let first_fs = rows
+        .iter()
+        .position(|r| r.failsafe)
+        .expect("failsafe steps");
+    let mut prev = rows[first_fs.saturating_sub(1)].s;
+    let mut reached_zero = false;
+    for r in rows[first_fs..].iter().take_while(|r| r.failsafe) {
+        assert!(
+            limits.admits(r.s, prev),
+            "failsafe step {} -> {} breaks the limits",
+            prev,
+            r.s
+        );
+        assert!(
+            r.s.abs() <= prev.abs() + 1e-12,
+            "failsafe must not speed the propeller up"
+        );
+        reached_zero |= r.s == 0.0;
+        prev = r.s;
+    }
+    assert!(reached_zero, "the failsafe ramp did not reach s = 0");
+    assert!(tr.failsafe_steps >= 10);
+    // Controller B started from the published model and tracked to the end.
+    assert!(rb.model_swaps.first().is_some_and(|m| m.1 >= 1));
+    assert_eq!(rb.excite_steps, 0);
+    let tail: Vec<(f64, f64)> = rows
+        .iter()
+        .filter(|r| r.t >= 64.0)
+        .map(|r| (r.t, r.v))
+        .collect();
+    let rmse = settled_after(&paper_reference(), &tail, 64.0);
+    assert!(
+        rmse <= 0.02,
+        "tracking after the restart: rmse_settled {rmse}"
+    );
+    assert_eq!(ra.violations + rb.violations, 0);
+}

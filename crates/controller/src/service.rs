@@ -255,6 +255,8 @@ pub async fn run(
         .declare_publisher(rpm_key.clone())
         .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
         .express(true)
+        // A command is never dropped on the way out.
+        .congestion_control(zenoh::qos::CongestionControl::Block)
         .await
         .map_err(zerr)?;
 

@@ -261,6 +261,12 @@ pub async fn run(
         .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
         // Express: sent at once, not batched (the loop waits on every message).
         .express(true)
+        // Lockstep never drops a state (a lost one would stall the loop until
+        // the failsafe); realtime prefers the freshest.
+        .congestion_control(match cfg.clock {
+            Clock::Lockstep => zenoh::qos::CongestionControl::Block,
+            Clock::Realtime => zenoh::qos::CongestionControl::Drop,
+        })
         .await
         .map_err(zerr)?;
     let core = std::sync::Arc::new(std::sync::Mutex::new(Core {
