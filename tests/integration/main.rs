@@ -150,8 +150,14 @@ async fn late_controller_gets_the_current_model_by_query_and_tracks() {
         .unwrap()
         .unwrap();
     assert!(ir.queries_answered >= 1);
-    // The identifier never paired across the run change: it saw exactly 2 × 1600 samples.
-    assert_eq!(ir.samples, 3200);
+    // At most 2 × 1600 samples: never a pair across the run change. (A state
+    // in flight when a run ends may be lost at teardown; the exact pairing
+    // rule is tested on the pure policy in crates/identifier/tests.)
+    assert!(
+        (3190..=3200).contains(&ir.samples),
+        "samples {}",
+        ir.samples
+    );
 }
 
 fn binary() -> PathBuf {
