@@ -480,14 +480,7 @@ fn sim(a: SimArgs) -> Result<()> {
     let plant = a.plant.load()?;
     let reference = parse_reference(a.reference.as_deref())?;
     let model = match &a.model {
-        Some(p) => {
-            let text =
-                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            let m: KoopmanModel =
-                serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
-            m.validate().with_context(|| p.display().to_string())?;
-            m
-        }
+        Some(p) => load_model(p)?,
         None => identify::fit(&a.ident.options(plant.clone(), false))?.model,
     };
     let settings = MpcSettings {
@@ -781,12 +774,7 @@ async fn controller(a: ControllerArgs) -> Result<()> {
     cfg.excitation.seed = a.seed;
     cfg.dither = scenario.as_ref().map_or(a.dither, |s| s.dither);
     if let Some(p) = &a.model {
-        let text =
-            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-        let m: KoopmanModel =
-            serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
-        m.validate().with_context(|| p.display().to_string())?;
-        cfg.model = Some(m);
+        cfg.model = Some(load_model(p)?);
     }
     let session = a.zenoh.open().await?;
     let report = auvtwin_controller::run(cfg, &session, ctrl_c()).await;
@@ -881,4 +869,13 @@ async fn visualizer(a: VisualizerArgs) -> Result<()> {
         report.counts.states, report.counts.commands, report.counts.models, report.rejected
     );
     Ok(())
+}
+
+/// Reads, parses and validates a model JSON file.
+fn load_model(p: &std::path::Path) -> Result<KoopmanModel> {
+    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    let m: KoopmanModel =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
+    m.validate().with_context(|| p.display().to_string())?;
+    Ok(m)
 }
