@@ -42,6 +42,9 @@ enum Command {
     Controller(ControllerArgs),
     /// Run the visualizer service alone (rerun: --spawn, --connect-viewer, --save).
     Visualizer(VisualizerArgs),
+    /// A Zenoh router (no zenohd needed): the meeting point of a multi-host
+    /// deployment, and where access control is enforced (see configs/zenoh/).
+    Router(RouterArgs),
     /// Benchmarks that need a running loop.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -140,6 +143,12 @@ struct VisualizerArgs {
 }
 
 #[derive(Args, Debug)]
+struct RouterArgs {
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+#[derive(Args, Debug)]
 struct TwinArgs {
     #[command(flatten)]
     zenoh: ZenohArgs,
@@ -157,6 +166,9 @@ struct TwinArgs {
     /// Command timeout before the failsafe ramps s to 0, in ms.
     #[arg(long, default_value_t = 500)]
     timeout_ms: u64,
+    /// Realtime clock only: simulated seconds per wall second (10: 1 kHz ticks).
+    #[arg(long, default_value_t = 1.0)]
+    speedup: f64,
     /// Seconds to wait for the controller before the first step.
     #[arg(long, default_value_t = 10.0)]
     wait_for_controller: f64,
@@ -196,6 +208,9 @@ struct IdentifierArgs {
     /// Publish the first model only.
     #[arg(long)]
     freeze_after_first: bool,
+    /// Keep every published model in DIR (one JSON file each) and start from the newest.
+    #[arg(long, value_name = "DIR")]
+    history: Option<PathBuf>,
     /// Print the run's report as JSON on exit.
     #[arg(long)]
     json: bool,
@@ -383,6 +398,7 @@ fn main() -> std::process::ExitCode {
         Some(Command::Identifier(a)) => runtime().and_then(|rt| rt.block_on(identifier(a))),
         Some(Command::Controller(a)) => runtime().and_then(|rt| rt.block_on(controller(a))),
         Some(Command::Visualizer(a)) => runtime().and_then(|rt| rt.block_on(visualizer(a))),
+        Some(Command::Router(a)) => runtime().and_then(|rt| rt.block_on(router(a))),
         Some(Command::Bench(b)) => bench(b),
         None => runtime().and_then(|rt| rt.block_on(demo(DemoArgs::parse_from(["auvtwin-demo"])))),
     };
@@ -544,26 +560,36 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
         .context("starting the async runtime")
 }
 
-/// Resolves on Ctrl-C or SIGTERM.
-async fn ctrl_c() {
+/// Resolves on Ctrl-C or SIGTERM. The handlers are installed when this is
+/// called (not when first awaited): call it before opening the session, so
+/// that a signal during start-up stops the service cleanly too.
+fn ctrl_c() -> impl std::future::Future<Output = ()> + 'static {
     #[cfg(unix)]
     {
-        let mut term =
-            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                Ok(t) => t,
-                Err(_) => {
-                    let _ = tokio::signal::ctrl_c().await;
-                    return;
+        use tokio::signal::unix::{signal, SignalKind};
+        let handlers = (
+            signal(SignalKind::interrupt()),
+            signal(SignalKind::terminate()),
+        );
+        async move {
+            match handlers {
+                (Ok(mut int), Ok(mut term)) => {
+                    tokio::select! {
+                        _ = int.recv() => {}
+                        _ = term.recv() => {}
+                    }
                 }
-            };
-        tokio::select! {
-            _ = tokio::signal::ctrl_c() => {}
-            _ = term.recv() => {}
+                _ => {
+                    let _ = tokio::signal::ctrl_c().await;
+                }
+            }
         }
     }
     #[cfg(not(unix))]
     {
-        let _ = tokio::signal::ctrl_c().await;
+        async {
+            let _ = tokio::signal::ctrl_c().await;
+        }
     }
 }
 
@@ -681,7 +707,21 @@ async fn demo(a: DemoArgs) -> Result<()> {
     Ok(())
 }
 
+async fn router(mut a: RouterArgs) -> Result<()> {
+    let stop = ctrl_c();
+    if a.zenoh.mode.is_none() {
+        a.zenoh.mode = Some(auvtwin_protocol::net::Mode::Router);
+    }
+    let session = a.zenoh.open().await?;
+    let zid = session.zid();
+    tracing::info!(%zid, listen = ?a.zenoh.listen, "router running");
+    eprintln!("auvtwin router {zid} running (Ctrl-C to stop)");
+    stop.await;
+    close(session).await
+}
+
 async fn twin(a: TwinArgs) -> Result<()> {
+    let stop = ctrl_c();
     let plant = match &a.scenario {
         Some(sc) => auvtwin::scenario::Scenario::load(sc)?.plant,
         None => a.plant.load()?,
@@ -691,10 +731,11 @@ async fn twin(a: TwinArgs) -> Result<()> {
     cfg.clock = a.clock;
     cfg.steps = a.steps;
     cfg.command_timeout = std::time::Duration::from_millis(a.timeout_ms);
+    cfg.speedup = a.speedup;
     cfg.wait_for_controller = (a.wait_for_controller > 0.0)
         .then(|| std::time::Duration::from_secs_f64(a.wait_for_controller));
     cfg.keep_log = a.log_out.is_some();
-    let report = auvtwin_twin::run(cfg, &session, ctrl_c()).await;
+    let report = auvtwin_twin::run(cfg, &session, stop).await;
     close(session).await?;
     let report = report?;
     if let Some(p) = &a.log_out {
@@ -712,6 +753,7 @@ async fn twin(a: TwinArgs) -> Result<()> {
 }
 
 async fn identifier(a: IdentifierArgs) -> Result<()> {
+    let stop = ctrl_c();
     let ident = match &a.scenario {
         Some(sc) => IdentConfig {
             input_map: a.input_map,
@@ -732,8 +774,9 @@ async fn identifier(a: IdentifierArgs) -> Result<()> {
         .map_err(|e| anyhow::anyhow!("identifier settings: {e}"))?;
     let mut svc = IdentifierService::new(&a.zenoh.vehicle, ident);
     svc.freeze_after_first = a.freeze_after_first;
+    svc.history = a.history.clone();
     let session = a.zenoh.open().await?;
-    let report = auvtwin_identifier::run(svc, &session, ctrl_c()).await;
+    let report = auvtwin_identifier::run(svc, &session, stop).await;
     close(session).await?;
     let report = report?;
     if a.json {
@@ -743,6 +786,7 @@ async fn identifier(a: IdentifierArgs) -> Result<()> {
 }
 
 async fn controller(a: ControllerArgs) -> Result<()> {
+    let stop = ctrl_c();
     let scenario = a
         .scenario
         .as_deref()
@@ -777,7 +821,7 @@ async fn controller(a: ControllerArgs) -> Result<()> {
         cfg.model = Some(load_model(p)?);
     }
     let session = a.zenoh.open().await?;
-    let report = auvtwin_controller::run(cfg, &session, ctrl_c()).await;
+    let report = auvtwin_controller::run(cfg, &session, stop).await;
     close(session).await?;
     let report = report?;
     if a.json {
@@ -851,6 +895,7 @@ fn bench(b: BenchCommand) -> Result<()> {
 }
 
 async fn visualizer(a: VisualizerArgs) -> Result<()> {
+    let stop = ctrl_c();
     let cfg = VisualizerService {
         vehicle: a.zenoh.vehicle.clone(),
         sinks: Sinks {
@@ -861,7 +906,7 @@ async fn visualizer(a: VisualizerArgs) -> Result<()> {
         status_period: std::time::Duration::from_secs(1),
     };
     let session = a.zenoh.open().await?;
-    let report = auvtwin_visualizer::run(cfg, &session, ctrl_c()).await;
+    let report = auvtwin_visualizer::run(cfg, &session, stop).await;
     close(session).await?;
     let report = report?;
     eprintln!(

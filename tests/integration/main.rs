@@ -15,6 +15,8 @@ use auvtwin_twin::{PlantConfig, Preset, TwinService};
 /// a time so that none starves another into failsafe steps.
 static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
+mod security;
+
 fn paper_reference() -> Reference {
     Reference {
         period: Some(8.0),
@@ -165,7 +167,13 @@ fn binary() -> PathBuf {
 }
 
 fn spawn(args: &[&str]) -> Child {
+    spawn_in(&std::env::current_dir().expect("current dir"), args)
+}
+
+/// Runs the binary in `dir` (stdout piped, stderr inherited).
+fn spawn_in(dir: &std::path::Path, args: &[&str]) -> Child {
     Command::new(binary())
+        .current_dir(dir)
         .args(args)
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())

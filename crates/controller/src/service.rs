@@ -100,10 +100,12 @@ struct Core {
 
 impl Core {
     fn current_version(&self) -> u64 {
-        self.pending
-            .as_ref()
-            .or(self.mpc.as_ref().map(Mpc::model))
-            .map_or(0, |x| x.version)
+        self.newest_model().map_or(0, |x| x.version)
+    }
+
+    /// The newest model the controller holds (pending or in use).
+    fn newest_model(&self) -> Option<&KoopmanModel> {
+        self.pending.as_ref().or(self.mpc.as_ref().map(Mpc::model))
     }
 
     fn offer_model(&mut self, model: KoopmanModel) {
@@ -265,6 +267,7 @@ pub async fn run(
     if pending.is_none() && cfg.query_model {
         match session
             .get(&model_key)
+            .target(zenoh::query::QueryTarget::All)
             .timeout(Duration::from_millis(500))
             .await
         {
@@ -337,6 +340,10 @@ pub async fn run(
         }
     };
 
+    // The controller answers model queries with the model it holds, so a
+    // restarted identifier continues the version numbers even when the
+    // identifier that published it is gone.
+    let model_queryable = session.declare_queryable(&model_key).await.map_err(zerr)?;
     // Declared last: its presence tells the twin the controller is ready.
     let _token = session
         .liveliness()
@@ -366,6 +373,17 @@ pub async fn run(
                 match decode::<ModelMsg>(&sample.payload().to_bytes()) {
                     Ok(m) => lock().offer_model(m.model),
                     Err(e) => lock().counters.reject(&model_key, &e),
+                }
+            }
+            q = model_queryable.recv_async() => {
+                let Ok(query) = q else { break };
+                let held = lock().newest_model().cloned();
+                if let Some(model) = held {
+                    let bytes = encode(&ModelMsg { schema: SCHEMA, model });
+                    match query.reply(&model_key, bytes).encoding(zenoh::bytes::Encoding::APPLICATION_JSON).await {
+                        Ok(()) => lock().counters.inc("model_queries_answered"),
+                        Err(e) => warn!(error = %e, "model query reply failed"),
+                    }
                 }
             }
             r = ref_sub.recv_async() => {

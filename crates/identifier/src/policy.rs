@@ -163,10 +163,15 @@ impl Identifier {
         }
     }
 
-    /// Continue numbering after `version` (a model found at start).
+    /// Continue numbering after `model.version` (a model found at start); the
+    /// newest model found becomes the current one.
     pub fn resume_after(&mut self, model: KoopmanModel) {
         self.next_version = self.next_version.max(model.version + 1);
-        if self.current.is_none() {
+        if self
+            .current
+            .as_ref()
+            .is_none_or(|c| model.version > c.version)
+        {
             self.current = Some(model);
         }
     }

@@ -12,6 +12,7 @@ use auvtwin_protocol::{
 use serde::Serialize;
 use tracing::{info, warn};
 
+use crate::history::ModelHistory;
 use crate::policy::{FitOutcome, IdentConfig, Identifier};
 
 /// Settings of the identifier service.
@@ -24,6 +25,8 @@ pub struct IdentifierService {
     /// Publish only the first model (for comparisons).
     pub freeze_after_first: bool,
     pub status_period: Duration,
+    /// Keep every published model in this directory and start from the newest.
+    pub history: Option<std::path::PathBuf>,
 }
 
 impl IdentifierService {
@@ -34,6 +37,7 @@ impl IdentifierService {
             query_model: true,
             freeze_after_first: false,
             status_period: Duration::from_secs(1),
+            history: None,
         }
     }
 }
@@ -56,6 +60,12 @@ pub struct IdentifierReport {
     pub failed_fits: u64,
     pub queries_answered: u64,
     pub rejected: u64,
+    /// Version of the model the run started from (history or query), if any.
+    pub resumed_from: Option<u64>,
+    /// Models in the history at start.
+    pub history_models: usize,
+    /// Models that could not be written to the history.
+    pub history_errors: u64,
 }
 
 /// Runs the identifier until `shutdown` resolves.
@@ -76,9 +86,26 @@ pub async fn run(
     let mut counters = Counters::default();
     let mut report = IdentifierReport::default();
 
+    let history = match &cfg.history {
+        Some(dir) => {
+            let h = ModelHistory::open(dir)?;
+            let scan = h.scan()?;
+            report.history_models = scan.models;
+            counters.set("history_unreadable", scan.unreadable.len() as f64);
+            if let Some(m) = scan.newest {
+                info!(version = m.version, dir = %dir.display(), "starting from the model history");
+                ident.resume_after(m);
+            }
+            Some(h)
+        }
+        None => None,
+    };
     if cfg.query_model {
+        // The controller answers with the model it uses, a running
+        // identifier with its newest: versions continue after the highest.
         if let Ok(replies) = session
             .get(&model_key)
+            .target(zenoh::query::QueryTarget::All)
             .timeout(Duration::from_millis(300))
             .await
         {
@@ -107,6 +134,7 @@ pub async fn run(
     let state_sub = session.declare_subscriber(&state_key).await.map_err(zerr)?;
     let queryable = session.declare_queryable(&model_key).await.map_err(zerr)?;
     let mut latest: Option<KoopmanModel> = ident.current().cloned();
+    report.resumed_from = latest.as_ref().map(|m| m.version);
     let started = Instant::now();
     let mut last_status = Instant::now();
     tokio::pin!(shutdown);
@@ -146,6 +174,13 @@ pub async fn run(
                         m.provenance.fit_ms = t0.elapsed().as_secs_f64() * 1e3;
                         m.provenance.last_step = Some(st.k);
                         info!(version = m.version, k = st.k, candidate, ?current, "publishing model");
+                        if let Some(h) = &history {
+                            if let Err(e) = h.record(&m) {
+                                report.history_errors += 1;
+                                counters.inc("history_errors");
+                                warn!(error = %format!("{e:#}"), "model history");
+                            }
+                        }
                         put(session, &model_key, &ModelMsg { schema: SCHEMA, model: m.clone() }).await?;
                         report.published.push(Published { version: m.version, k: st.k, holdout_rel_rmse: candidate });
                         latest = Some(m);

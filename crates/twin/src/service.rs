@@ -50,6 +50,9 @@ pub struct TwinService {
     /// (lowest latency when the controller is on another session). Must be
     /// off when the controller shares this session.
     pub answer_in_callback: bool,
+    /// Realtime: simulated seconds per wall second (1 = real time; 10 runs
+    /// the 100 Hz loop at 1 kHz of wall clock). Ignored in lockstep.
+    pub speedup: f64,
 }
 
 impl TwinService {
@@ -67,6 +70,7 @@ impl TwinService {
             wait_for_controller: Some(Duration::from_secs(10)),
             wait_for: vec!["controller".into()],
             answer_in_callback: true,
+            speedup: 1.0,
         }
     }
 }
@@ -240,6 +244,12 @@ pub async fn run(
         .validate("twin config")
         .map_err(|e| anyhow!("{e}"))?;
     keys::check_vehicle(&cfg.vehicle).map_err(anyhow::Error::msg)?;
+    if !(cfg.speedup.is_finite() && cfg.speedup > 0.0 && cfg.speedup <= 1e4) {
+        return Err(anyhow!(
+            "twin: speedup = {} must be finite, > 0 and <= 10000",
+            cfg.speedup
+        ));
+    }
     let v = &cfg.vehicle;
     let run_id = cfg.run_id.clone().unwrap_or_else(|| {
         let nanos = std::time::SystemTime::now()
@@ -435,7 +445,7 @@ pub async fn run(
         },
         (Clock::Realtime, sub) => {
             let sub = sub.expect("realtime uses the channel subscriber");
-            let mut interval = tokio::time::interval(Duration::from_secs_f64(dt));
+            let mut interval = tokio::time::interval(Duration::from_secs_f64(dt / cfg.speedup));
             interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
             interval.tick().await;
             // The latest command and when it arrived.

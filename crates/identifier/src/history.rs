@@ -1,0 +1,108 @@
+//! The identifier's model history on disk: every published model, one file
+//! each (`model-{version:010}.json`, the wire's `ModelMsg`), written to a
+//! temporary file, synced and renamed so a crash leaves no half-written model.
+//! A restarted identifier starts from the newest valid file.
+
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use auvtwin_koopman::KoopmanModel;
+use auvtwin_protocol::{decode, encode, ModelMsg, SCHEMA};
+use tracing::warn;
+
+/// A directory of published models.
+#[derive(Debug, Clone)]
+pub struct ModelHistory {
+    dir: PathBuf,
+}
+
+/// What a scan of the directory found.
+#[derive(Debug, Default)]
+pub struct Scan {
+    /// The newest valid model, if any.
+    pub newest: Option<KoopmanModel>,
+    /// Valid model files.
+    pub models: usize,
+    /// Files named like models that did not read back (path, what was wrong).
+    pub unreadable: Vec<(PathBuf, String)>,
+}
+
+impl ModelHistory {
+    /// Opens (creating if needed) the history in `dir`.
+    pub fn open(dir: impl Into<PathBuf>) -> Result<Self> {
+        let dir = dir.into();
+        fs::create_dir_all(&dir)
+            .with_context(|| format!("creating the model history {}", dir.display()))?;
+        Ok(ModelHistory { dir })
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// The file of `version`.
+    pub fn path_of(&self, version: u64) -> PathBuf {
+        self.dir.join(format!("model-{version:010}.json"))
+    }
+
+    /// Reads every model file; the newest valid one is where to start.
+    pub fn scan(&self) -> Result<Scan> {
+        let mut scan = Scan::default();
+        let entries = fs::read_dir(&self.dir)
+            .with_context(|| format!("reading the model history {}", self.dir.display()))?;
+        for entry in entries {
+            let path = entry
+                .with_context(|| format!("reading the model history {}", self.dir.display()))?
+                .path();
+            let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
+            if !(name.starts_with("model-") && name.ends_with(".json")) {
+                continue;
+            }
+            let read = fs::read(&path)
+                .map_err(|e| e.to_string())
+                .and_then(|bytes| decode::<ModelMsg>(&bytes).map_err(|e| e.to_string()));
+            match read {
+                Ok(m) => {
+                    scan.models += 1;
+                    if scan
+                        .newest
+                        .as_ref()
+                        .is_none_or(|n| m.model.version > n.version)
+                    {
+                        scan.newest = Some(m.model);
+                    }
+                }
+                Err(e) => {
+                    warn!(file = %path.display(), error = %e, "model history: unreadable file skipped");
+                    scan.unreadable.push((path, e));
+                }
+            }
+        }
+        Ok(scan)
+    }
+
+    /// Writes `model` durably (temporary file, fsync, rename).
+    pub fn record(&self, model: &KoopmanModel) -> Result<PathBuf> {
+        let path = self.path_of(model.version);
+        let tmp = path.with_extension("json.tmp");
+        let bytes = encode(&ModelMsg {
+            schema: SCHEMA,
+            model: model.clone(),
+        });
+        let write = || -> std::io::Result<()> {
+            let mut f = fs::File::create(&tmp)?;
+            f.write_all(&bytes)?;
+            f.sync_all()?;
+            fs::rename(&tmp, &path)?;
+            if let Ok(d) = fs::File::open(&self.dir) {
+                let _ = d.sync_all();
+            }
+            Ok(())
+        };
+        write()
+            .with_context(|| format!("writing model {} to {}", model.version, path.display()))?;
+        Ok(path)
+    }
+}
