@@ -15,6 +15,7 @@ use auvtwin_twin::{PlantConfig, Preset, TwinService};
 /// a time so that none starves another into failsafe steps.
 static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
+mod faults;
 mod security;
 
 fn paper_reference() -> Reference {

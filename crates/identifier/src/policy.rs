@@ -264,11 +264,12 @@ impl Identifier {
 
     /// Fits when due and gates the candidate on the held-out data.
     pub fn maybe_fit(&mut self) -> (FitOutcome, Option<KoopmanModel>) {
-        let due = if self.current.is_none() {
-            self.samples_in_fit() >= self.cfg.first_fit
-        } else {
-            self.since_fit >= self.cfg.refit_every
-        };
+        // Never fit on less data than the first fit had (capped by the
+        // window): a model resumed after a restart is not refitted from a
+        // handful of new samples.
+        let enough = self.cfg.first_fit.min(self.cfg.window.unwrap_or(u64::MAX));
+        let due = self.samples_in_fit() >= enough
+            && (self.current.is_none() || self.since_fit >= self.cfg.refit_every);
         let Some(dt) = self.dt else {
             return (FitOutcome::Waiting, None);
         };

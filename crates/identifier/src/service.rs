@@ -66,6 +66,8 @@ pub struct IdentifierReport {
     pub history_models: usize,
     /// Models that could not be written to the history.
     pub history_errors: u64,
+    /// Twin runs seen (a change of run id is a twin restart: never paired across).
+    pub runs_seen: u64,
 }
 
 /// Runs the identifier until `shutdown` resolves.
@@ -136,6 +138,7 @@ pub async fn run(
     let mut latest: Option<KoopmanModel> = ident.current().cloned();
     report.resumed_from = latest.as_ref().map(|m| m.version);
     let started = Instant::now();
+    let mut last_run: Option<String> = None;
     let mut last_status = Instant::now();
     tokio::pin!(shutdown);
     info!("identifier started");
@@ -161,6 +164,11 @@ pub async fn run(
                     Ok(st) => st,
                     Err(e) => { counters.reject(&state_key, &e); continue; }
                 };
+                if last_run.as_deref() != Some(st.run_id.as_str()) {
+                    report.runs_seen += 1;
+                    info!(run_id = %st.run_id, "twin run");
+                    last_run = Some(st.run_id.clone());
+                }
                 ident.observe(&st.run_id, st.k, st.dt, st.v, st.s);
                 if cfg.freeze_after_first && !report.published.is_empty() {
                     continue;

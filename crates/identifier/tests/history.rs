@@ -1,0 +1,130 @@
+//! The model history on disk, and an identifier starting from it.
+
+use auvtwin_identifier::{FitOutcome, IdentConfig, Identifier, ModelHistory};
+
+fn plant_step(v: f64, s: f64) -> f64 {
+    v + 0.01 * (0.0019 * s.abs() * s - 0.04 * v.abs() * v)
+}
+
+/// Feeds `n` states of run `run` from step `k0`; returns the models accepted.
+fn feed(id: &mut Identifier, run: &str, k0: u64, n: u64) -> Vec<auvtwin_koopman::KoopmanModel> {
+    let mut v = 0.0;
+    let mut out = Vec::new();
+    for k in k0..k0 + n {
+        let s = (((k * 7919) % 101) as f64 - 50.0) * 0.8;
+        id.observe(run, k, 0.01, v, s);
+        v = plant_step(v, s);
+        if let (FitOutcome::Accepted { .. }, Some(m)) = id.maybe_fit() {
+            out.push(m);
+        }
+    }
+    out
+}
+
+fn temp_dir(tag: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("auvtwin-history-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[test]
+fn every_recorded_model_reads_back_and_the_newest_wins() {
+    let dir = temp_dir("roundtrip");
+    let h = ModelHistory::open(&dir).unwrap();
+    assert!(h.scan().unwrap().newest.is_none(), "a new history is empty");
+    let mut id = Identifier::new(IdentConfig {
+        first_fit: 300,
+        refit_every: 100,
+        holdout: 200,
+        val_horizon: 50,
+        margin: -1.0,
+        ..IdentConfig::default()
+    });
+    let models = feed(&mut id, "r", 0, 1500);
+    assert!(models.len() >= 3, "{} models", models.len());
+    for m in &models {
+        let p = h.record(m).unwrap();
+        assert!(p.exists());
+    }
+    let scan = h.scan().unwrap();
+    assert_eq!(scan.models, models.len());
+    assert!(scan.unreadable.is_empty());
+    let newest = scan.newest.unwrap();
+    assert_eq!(newest, *models.last().unwrap());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn unreadable_files_are_skipped_and_named() {
+    let dir = temp_dir("corrupt");
+    let h = ModelHistory::open(&dir).unwrap();
+    let mut id = Identifier::new(IdentConfig {
+        first_fit: 300,
+        holdout: 200,
+        val_horizon: 50,
+        ..IdentConfig::default()
+    });
+    let m = feed(&mut id, "r", 0, 600).remove(0);
+    h.record(&m).unwrap();
+    // A truncated write, garbage, a model with a NaN, and an unrelated file.
+    let good = std::fs::read_to_string(h.path_of(m.version)).unwrap();
+    std::fs::write(h.path_of(90), &good[..good.len() / 2]).unwrap();
+    std::fs::write(h.path_of(91), b"\xff\xfe not json").unwrap();
+    std::fs::write(
+        h.path_of(92),
+        good.replacen("\"version\":1", "\"version\":92", 1)
+            .replacen("\"alpha\":", "\"alpha\":NaN,\"x\":", 1),
+    )
+    .unwrap();
+    std::fs::write(dir.join("notes.txt"), "not a model").unwrap();
+    let scan = h.scan().unwrap();
+    assert_eq!(scan.models, 1);
+    assert_eq!(scan.newest.unwrap().version, m.version);
+    let named: Vec<String> = scan
+        .unreadable
+        .iter()
+        .map(|(p, _)| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(named.len(), 3, "{named:?}");
+    for v in [90, 91, 92] {
+        assert!(
+            named.iter().any(|n| n.contains(&format!("{v:010}"))),
+            "{named:?}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_resumed_identifier_continues_the_versions_and_waits_for_data() {
+    let mut first = Identifier::new(IdentConfig {
+        first_fit: 300,
+        refit_every: 100,
+        holdout: 200,
+        val_horizon: 50,
+        margin: -1.0,
+        ..IdentConfig::default()
+    });
+    let models = feed(&mut first, "r", 0, 1200);
+    let last = models.last().unwrap().clone();
+    let cfg = IdentConfig {
+        first_fit: 300,
+        refit_every: 100,
+        holdout: 200,
+        val_horizon: 50,
+        margin: -1.0,
+        ..IdentConfig::default()
+    };
+    let mut second = Identifier::new(cfg);
+    // An older model offered after the newest does not replace it.
+    second.resume_after(last.clone());
+    second.resume_after(models[0].clone());
+    assert_eq!(second.current().unwrap().version, last.version);
+    // No refit from a handful of samples: the first one comes after as
+    // much data as a first fit.
+    let early = feed(&mut second, "r2", 0, 450);
+    assert!(early.is_empty(), "refitted from too little data");
+    let later = feed(&mut second, "r2", 450, 600);
+    assert!(!later.is_empty());
+    assert!(later.iter().all(|m| m.version > last.version));
+}

@@ -1,0 +1,496 @@
+//! Faults over real Zenoh: a killed and restarted identifier, a restarted
+//! twin, and a relay that stalls and cuts the controller's link.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use auvtwin_protocol::{decode, ModelMsg, StateMsg};
+use std::sync::atomic::AtomicU64;
+use std::sync::Mutex;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+use super::*;
+
+/// Keeps the newest step of `auv/auv1/state` in `k` (a callback: nothing
+/// queues up, nothing blocks the session while the test is elsewhere).
+async fn watch_k(session: &zenoh::Session, k: Arc<AtomicU64>) -> zenoh::pubsub::Subscriber<()> {
+    session
+        .declare_subscriber("auv/auv1/state")
+        .callback(move |s| {
+            if let Ok(st) = decode::<StateMsg>(&s.payload().to_bytes()) {
+                k.fetch_max(st.k, Ordering::SeqCst);
+            }
+        })
+        .await
+        .unwrap()
+}
+
+/// Polls `cond` every 5 ms for at most `secs`.
+async fn wait_until(secs: f64, what: &str, mut cond: impl FnMut() -> bool) {
+    within(secs, what, async {
+        while !cond() {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    })
+    .await
+}
+
+/// (k, t, v, s, failsafe) rows of a twin's CSV log.
+fn twin_csv(path: &Path) -> Vec<(u64, f64, f64, f64, bool)> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (
+                f[0].parse().unwrap(),
+                f[1].parse().unwrap(),
+                f[2].parse().unwrap(),
+                f[4].parse().unwrap(),
+                f[5] == "true",
+            )
+        })
+        .collect()
+}
+
+fn json_of(child: Child) -> serde_json::Value {
+    let out = child.wait_with_output().unwrap();
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "JSON report: {e}: {:?}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn killed_identifier_restarts_from_its_history_and_versions_never_go_back() {
+    let _serial = SERIAL.lock().await;
+    let port = free_port();
+    let ep = endpoint(port);
+    let dir = std::env::temp_dir().join(format!("auvtwin-ident-kill-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let history = dir.join("models");
+    let log = dir.join("twin.csv");
+    let common = [
+        "--no-multicast-scouting",
+        "--mode",
+        "peer",
+        "--scenario",
+        "drift",
+    ];
+    let args = |head: &[&str]| -> Vec<String> {
+        head.iter()
+            .chain(common.iter())
+            .map(|s| s.to_string())
+            .collect()
+    };
+    let run = |a: &[String]| spawn(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    // The drift scenario paced at 5x real time (200 Hz of wall clock), so
+    // that the test can kill and restart a process at chosen steps.
+    let mut twin = run(&args(&[
+        "twin",
+        "-l",
+        &ep,
+        "--clock",
+        "realtime",
+        "--speedup",
+        "5",
+        "--steps",
+        "6000",
+        "--log-out",
+        log.to_str().unwrap(),
+    ]));
+    let watcher = connector(port).await;
+    let (seen, k) = (
+        Arc::new(Mutex::new(Vec::<u64>::new())),
+        Arc::new(AtomicU64::new(0)),
+    );
+    let _models = watcher
+        .declare_subscriber("auv/auv1/model")
+        .callback({
+            let seen = seen.clone();
+            move |s| {
+                let m = decode::<ModelMsg>(&s.payload().to_bytes()).unwrap();
+                seen.lock().unwrap().push(m.model.version);
+            }
+        })
+        .await
+        .unwrap();
+    let _states = watch_k(&watcher, k.clone()).await;
+    let ident_args = args(&[
+        "identifier",
+        "-e",
+        &ep,
+        "--history",
+        history.to_str().unwrap(),
+        "--json",
+    ]);
+    let mut ident_a = run(&ident_args);
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let mut ctl = run(&args(&["controller", "-e", &ep, "--json"]));
+
+    let newest = || seen.lock().unwrap().iter().max().copied();
+    // Wait for the first model, and step 2000.
+    wait_until(60.0, "first model and step 2000", || {
+        newest().is_some() && k.load(Ordering::SeqCst) >= 2000
+    })
+    .await;
+    // Kill it hard: no clean shutdown, no last status.
+    ident_a.kill().unwrap();
+    ident_a.wait().unwrap();
+    let before_kill = newest().unwrap();
+    let killed_at = k.load(Ordering::SeqCst);
+    // Without the identifier for 600 steps (3 s of simulated time).
+    wait_until(30.0, "600 steps without the identifier", || {
+        k.load(Ordering::SeqCst) >= killed_at + 600
+    })
+    .await;
+    assert_eq!(
+        newest(),
+        Some(before_kill),
+        "a model appeared with the identifier dead"
+    );
+    let restarted_at = k.load(Ordering::SeqCst);
+    let mut ident_b = run(&ident_args);
+    let code = tokio::task::spawn_blocking(move || wait_exit(&mut twin, 120.0))
+        .await
+        .unwrap();
+    assert_eq!(code, Some(0), "twin exit status");
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    assert_eq!(interrupt(&mut ctl).0, Some(0));
+    assert_eq!(interrupt(&mut ident_b).0, Some(0));
+    let ctl_report = json_of(ctl);
+    let b_report = json_of(ident_b);
+    drop((_models, _states));
+    watcher.close().await.unwrap();
+    let seen = seen.lock().unwrap().clone();
+
+    // Versions on the wire only ever go up, across the restart too.
+    assert!(
+        seen.windows(2).all(|w| w[1] > w[0]),
+        "model versions went back: {seen:?}"
+    );
+    // The restarted identifier started from the newest model on disk and
+    // refitted after the plant changed at t = 30 s.
+    assert_eq!(b_report["resumed_from"].as_u64(), Some(before_kill));
+    let published_b: Vec<u64> = b_report["published"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["version"].as_u64().unwrap())
+        .collect();
+    assert!(
+        !published_b.is_empty() && published_b.iter().all(|&v| v > before_kill),
+        "refits after the restart: {published_b:?} (before the kill: {before_kill})"
+    );
+    // Every model published is on disk, nothing else.
+    let on_disk: BTreeSet<u64> = std::fs::read_dir(&history)
+        .unwrap()
+        .filter_map(|e| {
+            let name = e.unwrap().file_name().into_string().unwrap();
+            name.strip_prefix("model-")?
+                .strip_suffix(".json")?
+                .parse()
+                .ok()
+        })
+        .collect();
+    let wire: BTreeSet<u64> = seen.iter().copied().collect();
+    assert_eq!(on_disk, wire, "history on disk vs models on the wire");
+    // The controller kept its model and tracked while the identifier was
+    // gone, took the new models, and never left its bounds.
+    assert_eq!(ctl_report["violations"], 0);
+    let swaps: Vec<u64> = ctl_report["model_swaps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s[1].as_u64().unwrap())
+        .collect();
+    assert!(swaps.windows(2).all(|w| w[1] > w[0]), "swaps {swaps:?}");
+    assert!(swaps.iter().any(|&v| v > before_kill), "swaps {swaps:?}");
+    let rows = twin_csv(&log);
+    // Whole 2 s reference segments inside the outage.
+    let outage_end = (restarted_at as f64 * 0.01 / 2.0).floor() * 2.0;
+    let outage: Vec<(f64, f64)> = rows
+        .iter()
+        .filter(|r| r.0 >= killed_at && r.1 < outage_end)
+        .map(|r| (r.1, r.2))
+        .collect();
+    let failsafe_in_outage = rows
+        .iter()
+        .filter(|r| r.0 >= killed_at && r.0 < restarted_at && r.4)
+        .count();
+    assert_eq!(failsafe_in_outage, 0, "the loop fell to the failsafe");
+    let sc = auvtwin::scenario::Scenario::load("drift").unwrap();
+    let rmse = settled_after(&sc.reference, &outage, killed_at as f64 * 0.01);
+    assert!(
+        rmse <= 0.02,
+        "tracking without the identifier: rmse_settled {rmse}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_restarted_twin_is_noticed_and_no_sample_pairs_across_it() {
+    let _serial = SERIAL.blocking_lock();
+    let port_a = free_port();
+    let port_b = free_port();
+    let dir = std::env::temp_dir().join(format!("auvtwin-twin-restart-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let (log_a, log_b) = (dir.join("a.csv"), dir.join("b.csv"));
+    // Controller and identifier listen; each twin connects to both. The
+    // second twin is a new process with a new run id.
+    let common = ["--no-multicast-scouting", "--mode", "peer"];
+    let (ep_i, ep_c) = (endpoint(port_a), endpoint(port_b));
+    let mut ident = spawn(&[&["identifier", "-l", &ep_i, "--json"][..], &common[..]].concat());
+    let mut ctl = spawn(
+        &[
+            &["controller", "-l", &ep_c, "-e", &ep_i, "--json"][..],
+            &common[..],
+        ]
+        .concat(),
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    let twin = |log: &Path| {
+        spawn(
+            &[
+                &[
+                    "twin",
+                    "-e",
+                    &ep_i,
+                    "-e",
+                    &ep_c,
+                    "--steps",
+                    "2500",
+                    "--log-out",
+                    log.to_str().unwrap(),
+                    "--json",
+                ][..],
+                &common[..],
+            ]
+            .concat(),
+        )
+    };
+    let mut a = twin(&log_a);
+    assert_eq!(wait_exit(&mut a, 120.0), Some(0), "first twin");
+    let report_a = json_of(a);
+    let mut b = twin(&log_b);
+    assert_eq!(wait_exit(&mut b, 120.0), Some(0), "second twin");
+    let report_b = json_of(b);
+    std::thread::sleep(Duration::from_millis(200));
+    assert_eq!(interrupt(&mut ctl).0, Some(0));
+    assert_eq!(interrupt(&mut ident).0, Some(0));
+    let ctl_report = json_of(ctl);
+    let ident_report = json_of(ident);
+
+    assert_ne!(report_a["run_id"], report_b["run_id"]);
+    // Both noticed the restart.
+    assert_eq!(ctl_report["restarts_seen"], 1, "{ctl_report}");
+    assert_eq!(ident_report["runs_seen"], 2, "{ident_report}");
+    // Pairs only within a run: at most 2500 per run of 2500 steps.
+    let samples = ident_report["samples"].as_u64().unwrap();
+    assert!(
+        (4900..=5000).contains(&samples),
+        "samples {samples}: a pair across the restart would make 5001"
+    );
+    // The second run tracks from its start with the model the controller
+    // kept: no new excitation.
+    let rows_b = twin_csv(&log_b);
+    assert_eq!(rows_b.len(), 2500);
+    let first_b_cmd = rows_b.iter().position(|r| !r.4).expect("commands in run b");
+    assert!(first_b_cmd <= 2, "second run started on the failsafe");
+    let tb: Vec<(f64, f64)> = rows_b.iter().map(|r| (r.1, r.2)).collect();
+    let rmse = settled_after(&paper_reference(), &tb, 0.0);
+    assert!(
+        rmse <= 0.02,
+        "tracking in the second run: rmse_settled {rmse}"
+    );
+    assert_eq!(ctl_report["violations"], 0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Relay modes.
+const PASS: u8 = 0;
+const STALL: u8 = 1;
+const CUT: u8 = 2;
+
+/// A TCP relay from 127.0.0.1:`from` to 127.0.0.1:`to` that passes bytes,
+/// holds them (STALL: nothing moves, as on a congested or blocked link) or
+/// cuts every connection and refuses new ones (CUT: what was in flight is
+/// lost).
+fn relay(from: u16, to: u16, mode: Arc<AtomicU8>) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        let listener = tokio::net::TcpListener::bind(("127.0.0.1", from))
+            .await
+            .expect("relay bind");
+        loop {
+            let Ok((down, _)) = listener.accept().await else {
+                return;
+            };
+            if mode.load(Ordering::SeqCst) == CUT {
+                drop(down);
+                continue;
+            }
+            let Ok(up) = tokio::net::TcpStream::connect(("127.0.0.1", to)).await else {
+                continue;
+            };
+            let _ = down.set_nodelay(true);
+            let _ = up.set_nodelay(true);
+            let (dr, dw) = down.into_split();
+            let (ur, uw) = up.into_split();
+            for (mut r, mut w) in [
+                (
+                    Box::new(dr) as Box<dyn tokio::io::AsyncRead + Unpin + Send>,
+                    Box::new(uw) as Box<dyn tokio::io::AsyncWrite + Unpin + Send>,
+                ),
+                (Box::new(ur), Box::new(dw)),
+            ] {
+                let mode = mode.clone();
+                tokio::spawn(async move {
+                    let mut buf = vec![0u8; 64 * 1024];
+                    loop {
+                        let n = tokio::select! {
+                            r = r.read(&mut buf) => match r {
+                                Ok(0) | Err(_) => return,
+                                Ok(n) => n,
+                            },
+                            _ = async {
+                                while mode.load(Ordering::SeqCst) != CUT {
+                                    tokio::time::sleep(Duration::from_millis(2)).await;
+                                }
+                            } => return,
+                        };
+                        loop {
+                            match mode.load(Ordering::SeqCst) {
+                                PASS => break,
+                                CUT => return,
+                                _ => tokio::time::sleep(Duration::from_millis(2)).await,
+                            }
+                        }
+                        if w.write_all(&buf[..n]).await.is_err() {
+                            return;
+                        }
+                    }
+                });
+            }
+        }
+    })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalling_and_cut_link_fires_the_failsafe_and_the_loop_recovers() {
+    let _serial = SERIAL.lock().await;
+    let (twin_port, relay_port) = (free_port(), free_port());
+    let mode = Arc::new(AtomicU8::new(PASS));
+    let relay_task = relay(relay_port, twin_port, mode.clone());
+    let twin_s = listener(twin_port).await;
+    let ident_s = connector(twin_port).await;
+    // The controller reaches the twin only through the relay.
+    let ctl_s = connector(relay_port).await;
+    let (stop_ident, sd_ident) = demo::shutdown_pair();
+    let ident = tokio::spawn({
+        let s = ident_s.clone();
+        async move {
+            auvtwin_identifier::run(
+                IdentifierService::new("auv1", IdentConfig::default()),
+                &s,
+                sd_ident.wait(),
+            )
+            .await
+        }
+    });
+    let (stop_ctl, sd_ctl) = demo::shutdown_pair();
+    let ctl = tokio::spawn({
+        let s = ctl_s.clone();
+        let cfg = ControllerService::new("auv1", MpcSettings::default(), paper_reference());
+        async move { auvtwin_controller::run(cfg, &s, sd_ctl.wait()).await }
+    });
+    let mut twin = TwinService::new(PlantConfig::preset(Preset::Paper), "auv1");
+    twin.steps = Some(9000);
+    twin.command_timeout = Duration::from_millis(20);
+    let twin_task = tokio::spawn({
+        let s = twin_s.clone();
+        async move { auvtwin_twin::run(twin, &s, std::future::pending()).await }
+    });
+    let k = Arc::new(AtomicU64::new(0));
+    let watch = watch_k(&ident_s, k.clone()).await;
+    let now = || k.load(Ordering::SeqCst);
+    // Tracking by step 3000; then hold the link for 400 ms, pass again;
+    // then cut it for 1.5 s (every byte in flight lost) and restore it.
+    let mut windows = Vec::new();
+    wait_until(60.0, "step 3000", || now() >= 3000).await;
+    for (what, hold) in [(STALL, 400u64), (CUT, 1500)] {
+        let k0 = now();
+        mode.store(what, Ordering::SeqCst);
+        tokio::time::sleep(Duration::from_millis(hold)).await;
+        mode.store(PASS, Ordering::SeqCst);
+        let k1 = now();
+        windows.push((what, k0, k1));
+        // Let the loop recover for 1500 steps before the next fault.
+        wait_until(60.0, "recovery", || now() >= k1 + 1500).await;
+    }
+    let t0 = Instant::now();
+    let tr = within(120.0, "twin run", twin_task).await.unwrap().unwrap();
+    let tail_wall = t0.elapsed();
+    stop_ctl.fire();
+    let rc = within(5.0, "controller stop", ctl).await.unwrap().unwrap();
+    stop_ident.fire();
+    within(5.0, "identifier stop", ident)
+        .await
+        .unwrap()
+        .unwrap();
+    relay_task.abort();
+    drop(watch);
+    for s in [twin_s, ident_s, ctl_s] {
+        within(5.0, "close", async { s.close().await })
+            .await
+            .unwrap();
+    }
+
+    // No stall: every step ran; the fault windows fired the failsafe, each
+    // failsafe step within the limits and never speeding the propeller up.
+    assert_eq!(tr.steps, 9000);
+    let limits = auvtwin_protocol::Limits::PAPER;
+    for &(what, k0, k1) in &windows {
+        let span = &tr.log[k0 as usize..(k1 as usize).min(tr.log.len())];
+        let fs = span.iter().filter(|r| r.failsafe).count();
+        assert!(
+            fs >= 5,
+            "fault {what} over steps {k0}..{k1}: only {fs} failsafe steps"
+        );
+    }
+    for w in tr.log.windows(2) {
+        assert!(
+            limits.admits(w[1].s, w[0].s),
+            "step {} -> {} breaks the limits",
+            w[0].s,
+            w[1].s
+        );
+        if w[1].failsafe {
+            assert!(w[1].s.abs() <= w[0].s.abs() + 1e-12);
+        }
+    }
+    // The loop recovered after each fault: the last 15 s track.
+    let tail: Vec<(f64, f64)> = tr
+        .log
+        .iter()
+        .filter(|r| r.t >= 75.0)
+        .map(|r| (r.t, r.v))
+        .collect();
+    let rmse = settled_after(&paper_reference(), &tail, 75.0);
+    assert!(
+        rmse <= 0.02,
+        "tracking after the faults: rmse_settled {rmse}"
+    );
+    assert_eq!(rc.violations, 0);
+    eprintln!(
+        "faults {windows:?}: failsafe steps {}, late {}, tail {:?}",
+        tr.failsafe_steps, tr.late_commands, tail_wall
+    );
+}
