@@ -1,0 +1,225 @@
+//! Several hosts, as network namespaces: twin, controller and identifier
+//! each in its own namespace, joined by a veth link to a router in the
+//! root namespace. The controller's link is cut and restored mid-run.
+//! Needs root and `ip netns`; skips, saying so, where they are missing.
+
+use std::process::Command;
+use std::time::Duration;
+
+use super::*;
+
+/// The namespaces and links of one test; removed on drop.
+struct Hosts {
+    names: Vec<String>,
+    links: Vec<String>,
+}
+
+impl Hosts {
+    /// `n` namespaces, host i at 10.213.i.2 and the router side at 10.213.i.1.
+    fn make(n: usize) -> Result<Hosts, String> {
+        let tag = std::process::id() % 100_000;
+        let mut hosts = Hosts {
+            names: Vec::new(),
+            links: Vec::new(),
+        };
+        for i in 0..n {
+            let ns = format!("auvt{tag}n{i}");
+            let (outer, inner) = (format!("av{tag}r{i}"), format!("av{tag}h{i}"));
+            ip(&["netns", "add", &ns])?;
+            hosts.names.push(ns.clone());
+            ip(&["link", "add", &outer, "type", "veth", "peer", "name", &inner])?;
+            hosts.links.push(outer.clone());
+            ip(&["link", "set", &inner, "netns", &ns])?;
+            ip(&["addr", "add", &format!("10.213.{i}.1/24"), "dev", &outer])?;
+            ip(&["link", "set", &outer, "up"])?;
+            let inside = |args: &[&str]| {
+                let mut a = vec!["netns", "exec", &ns, "ip"];
+                a.extend_from_slice(args);
+                ip(&a)
+            };
+            inside(&["addr", "add", &format!("10.213.{i}.2/24"), "dev", &inner])?;
+            inside(&["link", "set", &inner, "up"])?;
+            inside(&["link", "set", "lo", "up"])?;
+        }
+        Ok(hosts)
+    }
+
+    /// Takes host i's link down (`up` false) or up again.
+    fn link(&self, i: usize, up: bool) {
+        ip(&[
+            "link",
+            "set",
+            &self.links[i],
+            if up { "up" } else { "down" },
+        ])
+        .expect("ip link set");
+    }
+
+    /// Runs the binary inside host i's namespace.
+    fn spawn(&self, i: usize, args: &[&str]) -> Child {
+        Command::new("ip")
+            .args(["netns", "exec", &self.names[i]])
+            .arg(binary())
+            .args(args)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("spawn in a namespace")
+    }
+}
+
+fn strs(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
+}
+
+impl Drop for Hosts {
+    fn drop(&mut self) {
+        for l in &self.links {
+            let _ = ip(&["link", "del", l]);
+        }
+        for ns in &self.names {
+            let _ = ip(&["netns", "del", ns]);
+        }
+    }
+}
+
+fn ip(args: &[&str]) -> Result<(), String> {
+    let out = Command::new("ip")
+        .args(args)
+        .output()
+        .map_err(|e| format!("ip {}: {e}", args.join(" ")))?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(format!(
+            "ip {}: {}",
+            args.join(" "),
+            String::from_utf8_lossy(&out.stderr).trim()
+        ))
+    }
+}
+
+#[test]
+fn three_hosts_over_a_router_ride_out_a_cut_link() {
+    let _serial = SERIAL.blocking_lock();
+    let hosts = match Hosts::make(3) {
+        Ok(h) => h,
+        Err(e) => {
+            eprintln!("SKIPPED three_hosts_over_a_router_ride_out_a_cut_link: cannot make network namespaces here (needs root and `ip netns`): {e}");
+            return;
+        }
+    };
+    let port = free_port();
+    let listen: Vec<String> = (0..3).map(|i| format!("tcp/10.213.{i}.1:{port}")).collect();
+    let mut router_args = vec!["router", "--no-multicast-scouting"];
+    for l in &listen {
+        router_args.extend(["-l", l.as_str()]);
+    }
+    let mut router = spawn(&router_args);
+    std::thread::sleep(Duration::from_millis(500));
+    let dir = std::env::temp_dir().join(format!("auvtwin-netns-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let log = dir.join("twin.csv");
+    let client = |i: usize| {
+        vec![
+            "--mode".to_string(),
+            "client".into(),
+            "--no-multicast-scouting".into(),
+            "-e".into(),
+            listen[i].clone(),
+        ]
+    };
+    let with = |head: &[&str], i: usize| -> Vec<String> {
+        head.iter()
+            .map(|s| s.to_string())
+            .chain(client(i))
+            .collect()
+    };
+    // The twin paced at 4x real time (400 Hz), failsafe after 100 ms.
+    let twin_args = with(
+        &[
+            "twin",
+            "--clock",
+            "realtime",
+            "--speedup",
+            "4",
+            "--steps",
+            "7000",
+            "--timeout-ms",
+            "100",
+            "--log-out",
+            log.to_str().unwrap(),
+            "--json",
+        ],
+        0,
+    );
+    let mut twin = hosts.spawn(0, &strs(&twin_args));
+    std::thread::sleep(Duration::from_millis(300));
+    let ctl_args = with(&["controller", "--json"], 1);
+    let mut ctl = hosts.spawn(1, &strs(&ctl_args));
+    let ident_args = with(&["identifier"], 2);
+    let mut ident = hosts.spawn(2, &strs(&ident_args));
+
+    // Tracking by t = 30 s (7.5 s of wall clock); then the controller's
+    // host drops off the network for 2 s and comes back.
+    std::thread::sleep(Duration::from_millis(7_500));
+    hosts.link(1, false);
+    std::thread::sleep(Duration::from_millis(2_000));
+    hosts.link(1, true);
+    assert_eq!(wait_exit(&mut twin, 60.0), Some(0), "twin exit status");
+    let out = twin.wait_with_output().unwrap();
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("twin JSON");
+    assert_eq!(interrupt(&mut ctl).0, Some(0));
+    assert_eq!(interrupt(&mut ident).0, Some(0));
+    assert_eq!(interrupt(&mut router).0, Some(0));
+    let ctl_report: serde_json::Value =
+        serde_json::from_slice(&ctl.wait_with_output().unwrap().stdout).expect("controller JSON");
+
+    let rows: Vec<(f64, f64, f64, bool)> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (
+                f[1].parse().unwrap(),
+                f[2].parse().unwrap(),
+                f[4].parse().unwrap(),
+                f[5] == "true",
+            )
+        })
+        .collect();
+    assert_eq!(rows.len(), 7000);
+    // The failsafe held while the link was down: a run of failsafe steps,
+    // each within the limits and never speeding the propeller up.
+    let limits = auvtwin_protocol::Limits::PAPER;
+    let cut_failsafe = rows.iter().filter(|r| r.0 >= 28.0 && r.3).count();
+    assert!(
+        cut_failsafe >= 100,
+        "failsafe steps during the cut: {cut_failsafe} ({report})"
+    );
+    for w in rows.windows(2) {
+        assert!(limits.admits(w[1].2, w[0].2), "{} -> {}", w[0].2, w[1].2);
+        if w[1].3 {
+            assert!(w[1].2.abs() <= w[0].2.abs() + 1e-12);
+        }
+    }
+    // The loop came back: no failsafe in the last 10 s, and it tracks.
+    let tail: Vec<(f64, f64)> = rows
+        .iter()
+        .filter(|r| r.0 >= 60.0)
+        .map(|r| (r.0, r.1))
+        .collect();
+    let tail_failsafe = rows.iter().filter(|r| r.0 >= 60.0 && r.3).count();
+    assert_eq!(tail_failsafe, 0, "still on the failsafe after the link came back");
+    let rmse = settled_after(&paper_reference(), &tail, 60.0);
+    assert!(rmse <= 0.05, "tracking after the cut: rmse_settled {rmse}");
+    assert_eq!(ctl_report["violations"], 0);
+    eprintln!(
+        "netns: failsafe steps {} (during the cut {cut_failsafe}), late {}, tail rmse_settled {rmse:.4}",
+        report["failsafe_steps"], report["late_commands"]
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
