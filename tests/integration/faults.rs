@@ -232,6 +232,11 @@ async fn killed_identifier_restarts_from_its_history_and_versions_never_go_back(
         rmse <= 0.02,
         "tracking without the identifier: rmse_settled {rmse}"
     );
+    eprintln!(
+        "identifier killed at k {killed_at} after v{before_kill}, restarted at k {restarted_at}: \
+         resumed from v{before_kill}, then published {published_b:?}; models on the wire {seen:?}; \
+         rmse_settled without it {rmse:.4}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -312,6 +317,10 @@ fn a_restarted_twin_is_noticed_and_no_sample_pairs_across_it() {
         "tracking in the second run: rmse_settled {rmse}"
     );
     assert_eq!(ctl_report["violations"], 0);
+    eprintln!(
+        "twin restart: runs {}, controller restarts_seen {}, samples {samples}, second run rmse_settled {rmse:.4}",
+        ident_report["runs_seen"], ctl_report["restarts_seen"]
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -27,7 +27,9 @@ impl Hosts {
             let (outer, inner) = (format!("av{tag}r{i}"), format!("av{tag}h{i}"));
             ip(&["netns", "add", &ns])?;
             hosts.names.push(ns.clone());
-            ip(&["link", "add", &outer, "type", "veth", "peer", "name", &inner])?;
+            ip(&[
+                "link", "add", &outer, "type", "veth", "peer", "name", &inner,
+            ])?;
             hosts.links.push(outer.clone());
             ip(&["link", "set", &inner, "netns", &ns])?;
             ip(&["addr", "add", &format!("10.213.{i}.1/24"), "dev", &outer])?;
@@ -213,7 +215,10 @@ fn three_hosts_over_a_router_ride_out_a_cut_link() {
         .map(|r| (r.0, r.1))
         .collect();
     let tail_failsafe = rows.iter().filter(|r| r.0 >= 60.0 && r.3).count();
-    assert_eq!(tail_failsafe, 0, "still on the failsafe after the link came back");
+    assert_eq!(
+        tail_failsafe, 0,
+        "still on the failsafe after the link came back"
+    );
     let rmse = settled_after(&paper_reference(), &tail, 60.0);
     assert!(rmse <= 0.05, "tracking after the cut: rmse_settled {rmse}");
     assert_eq!(ctl_report["violations"], 0);

@@ -224,6 +224,10 @@ async fn secured_loop_runs_over_tls_and_only_the_controller_commands_the_twin() 
         "the controller's commands did not reach the twin (|s| up to {controller_max})"
     );
     assert_eq!(interrupt(&mut router).0, Some(0));
+    eprintln!(
+        "secured loop: {} steps, failsafe {}, models {}; intruder max |s| {intruder_max}, controller max |s| {controller_max}",
+        twin_report["steps"], twin_report["failsafe_steps"], swaps.len()
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -249,11 +249,26 @@ pub(crate) fn spectral_radius(a: &DMatrix<f64>) -> f64 {
     if a.nrows() == 0 {
         return 0.0;
     }
-    a.clone()
-        .complex_eigenvalues()
-        .iter()
-        .map(|l| l.norm())
-        .fold(0.0, f64::max)
+    // Scaled to unit max entry so the QR iterations cannot overflow (ρ(cA) =
+    // c ρ(A)), and with a bounded number of iterations: a matrix from the
+    // wire must never hang its validation (found by the fuzzer: entries near
+    // 1e308 made the unbounded Schur iteration spin forever).
+    let scale = a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    if scale == 0.0 {
+        return 0.0;
+    }
+    let max_niter = 200 * a.nrows();
+    match nalgebra::linalg::Schur::try_new(a / scale, f64::EPSILON, max_niter) {
+        Some(schur) => {
+            scale
+                * schur
+                    .complex_eigenvalues()
+                    .iter()
+                    .map(|l| l.norm())
+                    .fold(0.0, f64::max)
+        }
+        None => f64::NAN,
+    }
 }
 
 /// Serialises a matrix as a list of rows, and reads one back without panicking

@@ -319,3 +319,29 @@ fn large_liftings_streamed_in_uneven_chunks_equal_the_batch_fit() {
         assert!((x - y).abs() <= 1e-10, "streamed {y} vs batch {x}");
     }
 }
+
+/// Found by the fuzzer: entries near f64::MAX made the eigenvalue iteration
+/// of the spectral-radius check spin forever. It must return (and reject).
+#[test]
+fn validation_of_a_model_with_huge_entries_returns_and_rejects() {
+    let mut acc = GramAccumulator::new(Lifting::random(1, 4, 1.0, 1), InputMap::Identity);
+    random_data(&mut acc, 3, 500);
+    let mut m = KoopmanModel::fit(&mut acc, 1e-6, 0.01).unwrap();
+    assert!(m.validate().is_ok());
+    let n = m.a.nrows();
+    for i in 0..n {
+        for j in 0..n {
+            m.a[(i, j)] = if (i + j) % 2 == 0 { 1e308 } else { -1.7e308 };
+        }
+    }
+    let e = m.validate().unwrap_err().to_string();
+    assert!(e.contains("spectral radius"), "{e}");
+    // Tiny entries: radius ~1e-300, accepted.
+    for i in 0..n {
+        for j in 0..n {
+            m.a[(i, j)] = if i == j { 1e-300 } else { 0.0 };
+        }
+    }
+    assert!(m.validate().is_ok());
+    assert!(m.spectral_radius() < 1e-299);
+}
