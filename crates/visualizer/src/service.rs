@@ -48,14 +48,16 @@ pub async fn run(
     keys::check_vehicle(&cfg.vehicle).map_err(anyhow::Error::msg)?;
     let zerr = |e: zenoh::Error| anyhow!("{e}");
     // The callback runs on the publisher's path when the loop shares this
-    // session: it only moves two reference-counted handles into a queue that
-    // the worker polls (the worker never blocks on the queue, so a send
-    // never has to wake it).
-    let (tx, rx) = mpsc::channel::<(zenoh::key_expr::KeyExpr<'static>, zenoh::bytes::ZBytes)>();
+    // session: it only appends the key and the payload's bytes to an inbox
+    // (one uncontended lock, a copy into a buffer whose capacity is kept: no
+    // allocation per sample, and the sample is freed on the thread that
+    // allocated it). The worker swaps the inbox for an empty buffer.
+    let inbox = std::sync::Arc::new(Inbox::default());
     let sub = session
         .declare_subscriber("auv/**")
-        .callback(move |sample| {
-            let _ = tx.send((sample.key_expr().clone(), sample.payload().clone()));
+        .callback({
+            let inbox = inbox.clone();
+            move |sample| inbox.push(sample.key_expr().as_str(), &sample.payload().to_bytes())
         })
         .await
         .map_err(zerr)?;
@@ -93,24 +95,16 @@ pub async fn run(
             };
             let mut logger = Logger::new(rec);
             let mut counters = Counters::default();
+            let mut batch = Vec::new();
             loop {
                 // Checked before draining: whatever was queued before the stop
                 // request is handled by this last drain.
-                let stopping = stop_rx.try_recv().is_ok();
-                let mut disconnected = false;
-                loop {
-                    match rx.try_recv() {
-                        Ok((key, bytes)) => {
-                            handle(&mut logger, &mut counters, key.as_str(), &bytes.to_bytes())
-                        }
-                        Err(mpsc::TryRecvError::Empty) => break,
-                        Err(mpsc::TryRecvError::Disconnected) => {
-                            disconnected = true;
-                            break;
-                        }
-                    }
+                let stopping = !matches!(stop_rx.try_recv(), Err(mpsc::TryRecvError::Empty));
+                inbox.take_into(&mut batch);
+                for (key, bytes) in Inbox::entries(&batch) {
+                    handle(&mut logger, &mut counters, key, bytes);
                 }
-                if stopping || disconnected {
+                if stopping {
                     break;
                 }
                 std::thread::sleep(Duration::from_millis(2));
@@ -157,6 +151,44 @@ pub async fn run(
         rejected: counters.get("rejected") as u64,
         speed_samples: logger.speed_samples(&cfg.vehicle),
     })
+}
+
+/// Samples received and not yet logged, as `[key len u32][key][payload len
+/// u32][payload]` records in one buffer.
+#[derive(Default)]
+struct Inbox {
+    buf: std::sync::Mutex<Vec<u8>>,
+}
+
+impl Inbox {
+    fn push(&self, key: &str, payload: &[u8]) {
+        let mut b = self.buf.lock().unwrap_or_else(|p| p.into_inner());
+        b.extend_from_slice(&(key.len() as u32).to_le_bytes());
+        b.extend_from_slice(key.as_bytes());
+        b.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+        b.extend_from_slice(payload);
+    }
+
+    /// Moves everything received into `out` (cleared first; both buffers
+    /// keep their capacity).
+    fn take_into(&self, out: &mut Vec<u8>) {
+        out.clear();
+        let mut b = self.buf.lock().unwrap_or_else(|p| p.into_inner());
+        std::mem::swap(&mut *b, out);
+    }
+
+    fn entries(mut buf: &[u8]) -> impl Iterator<Item = (&str, &[u8])> {
+        std::iter::from_fn(move || {
+            let mut field = || -> Option<&[u8]> {
+                let n = u32::from_le_bytes(buf.get(..4)?.try_into().ok()?) as usize;
+                let f = buf.get(4..4 + n)?;
+                buf = &buf[4 + n..];
+                Some(f)
+            };
+            let key = std::str::from_utf8(field()?).unwrap_or("");
+            Some((key, field()?))
+        })
+    }
 }
 
 /// Routes one sample by key: `auv/{v}/state`, `auv/{v}/rpm`, `auv/{v}/model`.
@@ -221,3 +253,33 @@ fn lower_thread_priority() {
 
 #[cfg(not(unix))]
 fn lower_thread_priority() {}
+
+#[cfg(test)]
+mod tests {
+    use super::Inbox;
+
+    #[test]
+    fn the_inbox_hands_over_every_sample_once_in_order() {
+        let inbox = Inbox::default();
+        let mut batch = Vec::new();
+        for i in 0..1000u32 {
+            let payload = vec![i as u8; (i % 7) as usize];
+            inbox.push(&format!("auv/v{}/state", i % 3), &payload);
+        }
+        inbox.take_into(&mut batch);
+        let got: Vec<(String, Vec<u8>)> = Inbox::entries(&batch)
+            .map(|(k, b)| (k.to_string(), b.to_vec()))
+            .collect();
+        assert_eq!(got.len(), 1000);
+        for (i, (k, b)) in got.iter().enumerate() {
+            assert_eq!(k, &format!("auv/v{}/state", i % 3));
+            assert_eq!(b, &vec![i as u8; i % 7]);
+        }
+        // Nothing twice.
+        inbox.push("auv/a/rpm", b"x");
+        inbox.take_into(&mut batch);
+        assert_eq!(Inbox::entries(&batch).count(), 1);
+        inbox.take_into(&mut batch);
+        assert_eq!(Inbox::entries(&batch).count(), 0);
+    }
+}
