@@ -11,7 +11,7 @@ use auvtwin_twin::{Clock, PlantConfig, TwinReport, TwinService};
 use auvtwin_visualizer::{Sinks, VisualizerReport, VisualizerService};
 use serde::Serialize;
 
-use crate::closed_loop::{is_settled, percentile, tracking};
+use crate::closed_loop::{is_settled, tracking};
 
 /// A shutdown signal that many services can wait on.
 #[derive(Debug, Clone)]
@@ -288,8 +288,6 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
         Some(k) => settled_after(&opts.reference, &rows, k as f64 * dt),
         None => f64::NAN,
     };
-    let mut solve = ctl_r.solve_us.clone();
-    solve.sort_by(f64::total_cmp);
     let report = DemoReport {
         steps: twin_r.steps,
         wall_s,
@@ -300,10 +298,10 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
         violations: ctl_r.violations + twin_r.clamped,
         late_commands: twin_r.late_commands,
         failsafe_steps: twin_r.failsafe_steps,
-        latency_us_p50: percentile(&twin_r.latency_us, 50.0),
-        latency_us_p99: percentile(&twin_r.latency_us, 99.0),
-        solve_us_p50: percentile(&solve, 50.0),
-        solve_us_p99: percentile(&solve, 99.0),
+        latency_us_p50: twin_r.latency.percentile(50.0),
+        latency_us_p99: twin_r.latency.percentile(99.0),
+        solve_us_p50: ctl_r.solve_us.percentile(50.0),
+        solve_us_p99: ctl_r.solve_us.percentile(99.0),
         recording: opts.sinks.save.as_ref().map(|p| p.display().to_string()),
         visualized_speed_samples: viz_r.as_ref().map(|v| v.speed_samples),
         scenario: opts.scenario.clone(),

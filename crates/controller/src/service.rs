@@ -78,8 +78,9 @@ pub struct ControllerReport {
     pub models_rejected: u64,
     pub rejected: u64,
     pub restarts_seen: u64,
+    /// Time to compute each MPC command (µs).
     #[serde(skip)]
-    pub solve_us: Vec<f64>,
+    pub solve_us: auvtwin_protocol::Histogram,
 }
 
 /// The controller's state between steps, shared by the state callback and
@@ -204,7 +205,7 @@ impl Core {
             CommandMode::Excite => r.excite_steps += 1,
         }
         r.commands += 1;
-        r.solve_us.push(solve_us);
+        r.solve_us.record(solve_us);
         let predicted = match (&self.mpc, mode) {
             (Some(m), CommandMode::Mpc) => m.predicted().to_vec(),
             _ => Vec::new(),
@@ -426,7 +427,7 @@ pub async fn run(
     }
     drop(callback_sub);
     drop(channel_sub);
-    let (mut report, st) = {
+    let (report, st) = {
         let mut c = lock();
         let n = c.report.commands as f64;
         c.counters.set("commands", n);
@@ -440,7 +441,6 @@ pub async fn run(
         (std::mem::take(&mut c.report), st)
     };
     put(session, &status_key, &st).await?;
-    report.solve_us.shrink_to_fit();
     info!(commands = report.commands, "controller stopped");
     Ok(report)
 }

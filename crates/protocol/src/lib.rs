@@ -7,12 +7,14 @@
 //! - [`limits`]: actuator bounds on `s` and `Δs`, shared by twin and controller.
 
 mod counters;
+mod histogram;
 pub mod keys;
 mod limits;
 mod messages;
 pub mod net;
 
 pub use counters::{status_msg, Counters};
+pub use histogram::Histogram;
 pub use limits::{Limits, LimitsError};
 pub use messages::{
     decode, encode, CommandMode, DecodeError, EventMsg, Message, ModelMsg, ReferenceMsg, RpmMsg,

@@ -100,9 +100,9 @@ pub struct TwinReport {
     /// Realtime: steps at whose tick the command for the previous state had
     /// not arrived. Lockstep: steps whose command timed out.
     pub late_commands: u64,
-    /// Latency from publishing a state to receiving its command (µs), sorted.
+    /// Latency from publishing a state to receiving its command (µs).
     #[serde(skip)]
-    pub latency_us: Vec<f64>,
+    pub latency: auvtwin_protocol::Histogram,
     pub latency_us_p50: f64,
     pub latency_us_p99: f64,
     pub latency_us_max: f64,
@@ -121,7 +121,7 @@ struct Core {
     clamped: u64,
     failsafe_steps: u64,
     late: u64,
-    latency: Vec<f64>,
+    latency: auvtwin_protocol::Histogram,
     /// Events of the step that led to the current state, and whether it ran
     /// on the failsafe (both go out with the next state).
     events: Vec<EventMsg>,
@@ -199,15 +199,29 @@ impl Core {
 
     /// A command answering the current state, or None (counted) otherwise.
     fn accept(&mut self, key: &str, payload: &[u8]) -> Option<RpmMsg> {
+        self.classify(key, payload)
+            .and_then(|(m, current)| current.then_some(m))
+    }
+
+    /// Decodes a command of this run: (command, whether it answers the
+    /// current state). Commands for another step are counted stale, other
+    /// runs' are dropped, bad payloads rejected and counted.
+    fn classify(&mut self, key: &str, payload: &[u8]) -> Option<(RpmMsg, bool)> {
         match decode::<RpmMsg>(payload) {
-            Ok(m) if m.run_id == self.run_id && m.k == self.plant.k() => {
-                self.latency
-                    .push(self.published.elapsed().as_secs_f64() * 1e6);
-                Some(m)
+            Ok(m) if m.run_id == self.run_id => {
+                let current = m.k == self.plant.k();
+                if current {
+                    self.latency
+                        .record(self.published.elapsed().as_secs_f64() * 1e6);
+                } else {
+                    self.counters.inc("stale_commands");
+                    debug!(k = m.k, expected = self.plant.k(), "stale command");
+                }
+                Some((m, current))
             }
             Ok(m) => {
                 self.counters.inc("stale_commands");
-                debug!(k = m.k, expected = self.plant.k(), "stale command");
+                debug!(run_id = %m.run_id, "command of another run");
                 None
             }
             Err(e) => {
@@ -288,7 +302,7 @@ pub async fn run(
         clamped: 0,
         failsafe_steps: 0,
         late: 0,
-        latency: Vec::new(),
+        latency: auvtwin_protocol::Histogram::default(),
         events: Vec::new(),
         failsafe: false,
         published: Instant::now(),
@@ -464,21 +478,12 @@ pub async fn run(
                         _ = interval.tick() => break,
                         r = sub.recv_async() => {
                             let Ok(sample) = r else { break 'run };
-                            let bytes = sample.payload().to_bytes();
-                            let mut c = lock(&core);
-                            match decode::<RpmMsg>(&bytes) {
-                                Ok(m) if m.run_id == c.run_id => {
-                                    if m.k == k {
-                                        answered = true;
-                                        let us = c.published.elapsed().as_secs_f64() * 1e6;
-                                        c.latency.push(us);
-                                    } else {
-                                        c.counters.inc("stale_commands");
-                                    }
-                                    latest = Some((m.s, Instant::now()));
-                                }
-                                Ok(_) => c.counters.inc("stale_commands"),
-                                Err(e) => c.counters.reject(&rpm_key, &e),
+                            // Any command of this run is the latest; one for
+                            // step k also answers this tick.
+                            let got = lock(&core).classify(&rpm_key, &sample.payload().to_bytes());
+                            if let Some((m, current)) = got {
+                                answered |= current;
+                                latest = Some((m.s, Instant::now()));
                             }
                         }
                     }
@@ -505,17 +510,9 @@ pub async fn run(
     let st = lock(&core).status("stopping", started);
     put(session, &status_key, &st).await?;
     let mut c = lock(&core);
-    let mut latency = std::mem::take(&mut c.latency);
-    latency.sort_by(f64::total_cmp);
-    let pct = |p: f64| -> f64 {
-        if latency.is_empty() {
-            return f64::NAN;
-        }
-        let rank = ((p / 100.0) * latency.len() as f64).ceil() as usize;
-        latency[rank.clamp(1, latency.len()) - 1]
-    };
-    let (latency_us_p50, latency_us_p99) = (pct(50.0), pct(99.0));
-    let latency_us_max = latency.last().copied().unwrap_or(f64::NAN);
+    let latency = std::mem::take(&mut c.latency);
+    let (latency_us_p50, latency_us_p99) = (latency.percentile(50.0), latency.percentile(99.0));
+    let latency_us_max = latency.max();
     info!(steps = c.plant.k(), "twin stopped");
     Ok(TwinReport {
         run_id,
@@ -524,7 +521,7 @@ pub async fn run(
         clamped: c.clamped,
         failsafe_steps: c.failsafe_steps,
         late_commands: c.late,
-        latency_us: latency,
+        latency,
         latency_us_p50,
         latency_us_p99,
         latency_us_max,
