@@ -128,6 +128,10 @@ struct Core {
     failsafe: bool,
     /// When the current state was published.
     published: Instant,
+    /// Realtime: the newest command of this run and when it arrived, and
+    /// whether one answering the current state has arrived.
+    latest: Option<(f64, Instant)>,
+    answered: bool,
 }
 
 impl Core {
@@ -306,6 +310,8 @@ pub async fn run(
         events: Vec::new(),
         failsafe: false,
         published: Instant::now(),
+        latest: None,
+        answered: false,
     }));
     let callback = cfg.clock == Clock::Lockstep && cfg.answer_in_callback;
     let finished = std::sync::Arc::new(tokio::sync::Notify::new());
@@ -341,6 +347,24 @@ pub async fn run(
                 }
                 if done {
                     finished.notify_one();
+                }
+            })
+            .await
+            .map_err(zerr)?;
+        (Some(sub), None)
+    } else if cfg.clock == Clock::Realtime {
+        // Realtime: the callback only notes the newest command and when it
+        // came (so "late" is measured on arrival, not on when this task
+        // wakes); the tick applies it. It never puts, so it is safe on a
+        // session shared with the controller.
+        let (core, key) = (core.clone(), rpm_key.clone());
+        let sub = session
+            .declare_subscriber(&rpm_key)
+            .callback(move |sample| {
+                let mut c = lock(&core);
+                if let Some((m, current)) = c.classify(&key, &sample.payload().to_bytes()) {
+                    c.answered |= current;
+                    c.latest = Some((m.s, Instant::now()));
                 }
             })
             .await
@@ -457,45 +481,30 @@ pub async fn run(
                 put(session, &status_key, &st).await?;
             }
         },
-        (Clock::Realtime, sub) => {
-            let sub = sub.expect("realtime uses the channel subscriber");
+        (Clock::Realtime, _) => {
             let mut interval = tokio::time::interval(Duration::from_secs_f64(dt / cfg.speedup));
             interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
             interval.tick().await;
-            // The latest command and when it arrived.
-            let mut latest: Option<(f64, Instant)> = None;
-            'run: loop {
+            loop {
                 publisher.put(publish(&core)).await.map_err(zerr)?;
                 if done(&core) {
                     break;
                 }
-                let k = lock(&core).plant.k();
-                let mut answered = false;
-                loop {
-                    tokio::select! {
-                        biased;
-                        _ = &mut shutdown => break 'run,
-                        _ = interval.tick() => break,
-                        r = sub.recv_async() => {
-                            let Ok(sample) = r else { break 'run };
-                            // Any command of this run is the latest; one for
-                            // step k also answers this tick.
-                            let got = lock(&core).classify(&rpm_key, &sample.payload().to_bytes());
-                            if let Some((m, current)) = got {
-                                answered |= current;
-                                latest = Some((m.s, Instant::now()));
-                            }
-                        }
-                    }
+                tokio::select! {
+                    biased;
+                    _ = &mut shutdown => break,
+                    _ = interval.tick() => {}
                 }
-                let command = latest
-                    .filter(|(_, at)| at.elapsed() <= cfg.command_timeout)
-                    .map(|(s, _)| s);
                 {
                     let mut c = lock(&core);
-                    if k > 0 && !answered {
+                    if c.plant.k() > 0 && !c.answered {
                         c.late += 1;
                     }
+                    c.answered = false;
+                    let command = c
+                        .latest
+                        .filter(|(_, at)| at.elapsed() <= cfg.command_timeout)
+                        .map(|(s, _)| s);
                     c.step(command);
                 }
                 if last_status.elapsed() >= cfg.status_period {
