@@ -503,3 +503,88 @@ async fn a_stalling_and_cut_link_fires_the_failsafe_and_the_loop_recovers() {
         tr.failsafe_steps, tr.late_commands, tail_wall
     );
 }
+
+#[test]
+fn a_killed_controller_process_fires_the_failsafe_and_a_new_one_takes_over() {
+    let _serial = SERIAL.blocking_lock();
+    let port = free_port();
+    let ep = endpoint(port);
+    let dir = std::env::temp_dir().join(format!("auvtwin-ctl-kill-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let log = dir.join("twin.csv");
+    let common = ["--no-multicast-scouting", "--mode", "peer"];
+    // 5x real time; the failsafe after 100 ms (50 steps) without a command.
+    let mut twin = spawn(
+        &[
+            &[
+                "twin",
+                "-l",
+                &ep,
+                "--clock",
+                "realtime",
+                "--speedup",
+                "5",
+                "--steps",
+                "6000",
+                "--timeout-ms",
+                "100",
+                "--log-out",
+                log.to_str().unwrap(),
+            ][..],
+            &common[..],
+        ]
+        .concat(),
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    let mut ident = spawn(&[&["identifier", "-e", &ep][..], &common[..]].concat());
+    let controller = || spawn(&[&["controller", "-e", &ep, "--json"][..], &common[..]].concat());
+    let mut ctl_a = controller();
+    // Tracking by t = 25 s (5 s of wall clock after the start), then SIGKILL:
+    // no last command, no clean undeclaration.
+    std::thread::sleep(Duration::from_millis(5_300));
+    ctl_a.kill().unwrap();
+    ctl_a.wait().unwrap();
+    std::thread::sleep(Duration::from_millis(1_500));
+    let mut ctl_b = controller();
+    assert_eq!(wait_exit(&mut twin, 60.0), Some(0), "twin exit status");
+    assert_eq!(interrupt(&mut ctl_b).0, Some(0));
+    let report_b = json_of(ctl_b);
+    assert_eq!(interrupt(&mut ident).0, Some(0));
+
+    let rows = twin_csv(&log);
+    assert_eq!(rows.len(), 6000);
+    let limits = auvtwin_protocol::Limits::PAPER;
+    let first_fs = rows
+        .iter()
+        .position(|r| r.1 > 20.0 && r.4)
+        .expect("failsafe steps after the kill");
+    let run: Vec<_> = rows[first_fs..].iter().take_while(|r| r.4).collect();
+    assert!(run.len() >= 100, "failsafe run of {} steps", run.len());
+    let mut prev = rows[first_fs - 1].3;
+    for r in &run {
+        assert!(limits.admits(r.3, prev), "failsafe {prev} -> {}", r.3);
+        assert!(r.3.abs() <= prev.abs() + 1e-12);
+        prev = r.3;
+    }
+    assert_eq!(prev, 0.0, "the failsafe ramp did not reach s = 0");
+    // The new controller got the model by query (no excitation) and tracks.
+    assert_eq!(report_b["excite_steps"], 0, "{report_b}");
+    assert_eq!(report_b["violations"], 0);
+    let tail: Vec<(f64, f64)> = rows
+        .iter()
+        .filter(|r| r.1 >= 50.0)
+        .map(|r| (r.1, r.2))
+        .collect();
+    let rmse = settled_after(&paper_reference(), &tail, 50.0);
+    assert!(
+        rmse <= 0.02,
+        "tracking after the new controller: rmse_settled {rmse}"
+    );
+    eprintln!(
+        "controller killed: {} failsafe steps from t = {:.2} s, ramp to 0; new controller rmse_settled {rmse:.4}",
+        run.len(),
+        rows[first_fs].1
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

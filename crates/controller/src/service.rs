@@ -358,6 +358,16 @@ pub async fn run(
         .cfg
         .status_period;
     let mut status_tick = tokio::time::interval(period);
+    // Without a model, ask again every second: the query at start can go out
+    // before the identifier's queryable is known on this session (a joining
+    // process), and a late answer beats exciting the plant again.
+    let query_model = core
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .cfg
+        .query_model;
+    let mut model_retry = tokio::time::interval(Duration::from_secs(1));
+    model_retry.tick().await;
     tokio::pin!(shutdown);
     info!("controller started");
     let lock = || core.lock().unwrap_or_else(|p| p.into_inner());
@@ -410,6 +420,32 @@ pub async fn run(
                 let msg = lock().on_state(&sample.payload().to_bytes());
                 if let (Some(msg), Some(p)) = (msg, &channel_pub) {
                     p.put(encode(&msg)).await.map_err(zerr)?;
+                }
+            }
+            _ = model_retry.tick(), if query_model => {
+                if lock().newest_model().is_some() {
+                    continue;
+                }
+                let core = core.clone();
+                let key = model_key.clone();
+                let asked = session
+                    .get(&model_key)
+                    .target(zenoh::query::QueryTarget::All)
+                    .timeout(Duration::from_millis(500))
+                    .callback(move |reply| {
+                        let Ok(sample) = reply.result() else { return };
+                        let mut c = core.lock().unwrap_or_else(|p| p.into_inner());
+                        match decode::<ModelMsg>(&sample.payload().to_bytes()) {
+                            Ok(m) => {
+                                info!(version = m.model.version, "model by a repeated query");
+                                c.offer_model(m.model);
+                            }
+                            Err(e) => c.counters.reject(&key, &e),
+                        }
+                    })
+                    .await;
+                if let Err(e) = asked {
+                    warn!(error = %e, "model query failed");
                 }
             }
             _ = status_tick.tick() => {
