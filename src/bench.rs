@@ -21,6 +21,8 @@ pub struct LoopFigures {
     pub latency_us_p50: f64,
     pub latency_us_p99: f64,
     pub latency_us_max: f64,
+    pub tick_lag_us_p99: f64,
+    pub tick_lag_us_max: f64,
     pub late_commands: u64,
     pub failsafe_steps: u64,
 }
@@ -41,6 +43,8 @@ pub async fn loop_in_process(duration_s: f64, clock: Clock) -> Result<LoopFigure
         latency_us_p50: t.latency_us_p50,
         latency_us_p99: t.latency_us_p99,
         latency_us_max: t.latency_us_max,
+        tick_lag_us_p99: t.tick_lag_us_p99,
+        tick_lag_us_max: t.tick_lag_us_max,
         late_commands: t.late_commands,
         failsafe_steps: t.failsafe_steps,
     })
@@ -100,6 +104,8 @@ pub fn loop_processes(duration_s: f64, clock: Clock) -> Result<LoopFigures> {
         latency_us_p50: f("latency_us_p50"),
         latency_us_p99: f("latency_us_p99"),
         latency_us_max: f("latency_us_max"),
+        tick_lag_us_p99: f("tick_lag_us_p99"),
+        tick_lag_us_max: f("tick_lag_us_max"),
         late_commands: r["late_commands"].as_u64().unwrap_or(0),
         failsafe_steps: r["failsafe_steps"].as_u64().unwrap_or(0),
     })

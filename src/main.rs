@@ -856,6 +856,12 @@ fn bench(b: BenchCommand) -> Result<()> {
                         "{:<45} {:>6} steps  {:>9.0} steps/s  latency p50 {:>6.0} us  p99 {:>6.0} us  max {:>7.0} us  late {}  failsafe {}",
                         f.setup, f.steps, f.steps_per_s, f.latency_us_p50, f.latency_us_p99, f.latency_us_max, f.late_commands, f.failsafe_steps
                     );
+                    if realtime {
+                        println!(
+                            "{:<45} twin tick lag p99 {:>6.0} us  max {:>7.0} us",
+                            "", f.tick_lag_us_p99, f.tick_lag_us_max
+                        );
+                    }
                 }
             }
         }

@@ -106,6 +106,10 @@ pub struct TwinReport {
     pub latency_us_p50: f64,
     pub latency_us_p99: f64,
     pub latency_us_max: f64,
+    /// Realtime: how late the twin's own ticks fired (µs), p99 and max. A
+    /// late command during a late tick comes from this host's scheduling.
+    pub tick_lag_us_p99: f64,
+    pub tick_lag_us_max: f64,
     pub rejected: u64,
     #[serde(skip)]
     pub log: Vec<TwinRow>,
@@ -403,6 +407,7 @@ pub async fn run(
     let started = Instant::now();
     let mut last_status = Instant::now();
     tokio::pin!(shutdown);
+    let mut tick_lag = auvtwin_protocol::Histogram::default();
     let publish = |core: &std::sync::Mutex<Core>| {
         let mut c = lock(core);
         let msg = c.state_msg();
@@ -483,6 +488,7 @@ pub async fn run(
         },
         (Clock::Realtime, _) => {
             let mut interval = tokio::time::interval(Duration::from_secs_f64(dt / cfg.speedup));
+            let lag = &mut tick_lag;
             interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
             interval.tick().await;
             loop {
@@ -493,7 +499,9 @@ pub async fn run(
                 tokio::select! {
                     biased;
                     _ = &mut shutdown => break,
-                    _ = interval.tick() => {}
+                    due = interval.tick() => {
+                        lag.record(due.elapsed().as_secs_f64() * 1e6);
+                    }
                 }
                 {
                     let mut c = lock(&core);
@@ -534,6 +542,8 @@ pub async fn run(
         latency_us_p50,
         latency_us_p99,
         latency_us_max,
+        tick_lag_us_p99: tick_lag.percentile(99.0),
+        tick_lag_us_max: tick_lag.max(),
         rejected: c.counters.get("rejected") as u64,
         log: std::mem::take(&mut c.log),
     })
