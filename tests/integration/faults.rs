@@ -402,24 +402,8 @@ async fn a_stalling_and_cut_link_fires_the_failsafe_and_the_loop_recovers() {
     let ident_s = connector(twin_port).await;
     // The controller reaches the twin only through the relay.
     let ctl_s = connector(relay_port).await;
-    let (stop_ident, sd_ident) = demo::shutdown_pair();
-    let ident = tokio::spawn({
-        let s = ident_s.clone();
-        async move {
-            auvtwin_identifier::run(
-                IdentifierService::new("auv1", IdentConfig::default()),
-                &s,
-                sd_ident.wait(),
-            )
-            .await
-        }
-    });
-    let (stop_ctl, sd_ctl) = demo::shutdown_pair();
-    let ctl = tokio::spawn({
-        let s = ctl_s.clone();
-        let cfg = ControllerService::new("auv1", MpcSettings::default(), paper_reference());
-        async move { auvtwin_controller::run(cfg, &s, sd_ctl.wait()).await }
-    });
+    let (stop_ident, ident) = start_identifier(&ident_s);
+    let (stop_ctl, ctl) = start_controller(&ctl_s);
     let mut twin = TwinService::new(PlantConfig::preset(Preset::Paper), "auv1");
     twin.steps = Some(9000);
     twin.command_timeout = Duration::from_millis(20);

@@ -66,6 +66,35 @@ async fn in_process_loop_from_excitation_to_tracking() {
     }
 }
 
+type Task<T> = tokio::task::JoinHandle<anyhow::Result<T>>;
+
+/// An identifier with default settings on `session`, and what stops it.
+fn start_identifier(
+    session: &zenoh::Session,
+) -> (demo::Trigger, Task<auvtwin_identifier::IdentifierReport>) {
+    let (stop, sd) = demo::shutdown_pair();
+    let s = session.clone();
+    let task = tokio::spawn(async move {
+        let cfg = IdentifierService::new("auv1", IdentConfig::default());
+        auvtwin_identifier::run(cfg, &s, sd.wait()).await
+    });
+    (stop, task)
+}
+
+/// The paper's controller (default settings, the paper's reference) on
+/// `session`, and what stops it.
+fn start_controller(
+    session: &zenoh::Session,
+) -> (demo::Trigger, Task<auvtwin_controller::ControllerReport>) {
+    let (stop, sd) = demo::shutdown_pair();
+    let s = session.clone();
+    let task = tokio::spawn(async move {
+        let cfg = ControllerService::new("auv1", MpcSettings::default(), paper_reference());
+        auvtwin_controller::run(cfg, &s, sd.wait()).await
+    });
+    (stop, task)
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn late_controller_gets_the_current_model_by_query_and_tracks() {
     let _serial = SERIAL.lock().await;
@@ -73,27 +102,10 @@ async fn late_controller_gets_the_current_model_by_query_and_tracks() {
     let ident_s = listener(port).await;
     let twin_s = connector(port).await;
     let ctl_s = connector(port).await;
-    let (stop_ident, ident_shutdown) = demo::shutdown_pair();
-    let ident = tokio::spawn({
-        let s = ident_s.clone();
-        async move {
-            auvtwin_identifier::run(
-                IdentifierService::new("auv1", IdentConfig::default()),
-                &s,
-                ident_shutdown.wait(),
-            )
-            .await
-        }
-    });
+    let (stop_ident, ident) = start_identifier(&ident_s);
 
     // Phase 1: a controller excites until the identifier has published.
-    let settings = MpcSettings::default();
-    let (stop1, sd1) = demo::shutdown_pair();
-    let ctl1 = tokio::spawn({
-        let s = ctl_s.clone();
-        let cfg = ControllerService::new("auv1", settings.clone(), paper_reference());
-        async move { auvtwin_controller::run(cfg, &s, sd1.wait()).await }
-    });
+    let (stop1, ctl1) = start_controller(&ctl_s);
     let mut twin = TwinService::new(PlantConfig::preset(Preset::Paper), "auv1");
     twin.steps = Some(1600);
     twin.run_id = Some("phase1".into());
@@ -116,12 +128,7 @@ async fn late_controller_gets_the_current_model_by_query_and_tracks() {
     tokio::time::sleep(Duration::from_millis(300)).await;
 
     // Phase 2: a new controller joins after the model was published.
-    let (stop2, sd2) = demo::shutdown_pair();
-    let ctl2 = tokio::spawn({
-        let s = ctl_s.clone();
-        let cfg = ControllerService::new("auv1", settings, paper_reference());
-        async move { auvtwin_controller::run(cfg, &s, sd2.wait()).await }
-    });
+    let (stop2, ctl2) = start_controller(&ctl_s);
     let mut twin = TwinService::new(PlantConfig::preset(Preset::Paper), "auv1");
     twin.steps = Some(1600);
     twin.run_id = Some("phase2".into());
@@ -733,24 +740,8 @@ async fn controller_loss_fires_the_failsafe_ramp_and_a_restarted_controller_resu
     let twin_s = listener(port).await;
     let ident_s = connector(port).await;
     let ctl_s = connector(port).await;
-    let (stop_ident, sd_ident) = demo::shutdown_pair();
-    let ident = tokio::spawn({
-        let s = ident_s.clone();
-        async move {
-            auvtwin_identifier::run(
-                IdentifierService::new("auv1", IdentConfig::default()),
-                &s,
-                sd_ident.wait(),
-            )
-            .await
-        }
-    });
-    let (stop_a, sd_a) = demo::shutdown_pair();
-    let ctl_a = tokio::spawn({
-        let s = ctl_s.clone();
-        let cfg = ControllerService::new("auv1", MpcSettings::default(), paper_reference());
-        async move { auvtwin_controller::run(cfg, &s, sd_a.wait()).await }
-    });
+    let (stop_ident, ident) = start_identifier(&ident_s);
+    let (stop_a, ctl_a) = start_controller(&ctl_s);
     let mut twin = TwinService::new(PlantConfig::preset(Preset::Paper), "auv1");
     twin.steps = Some(8000);
     twin.command_timeout = Duration::from_millis(10);
@@ -778,12 +769,7 @@ async fn controller_loss_fires_the_failsafe_ramp_and_a_restarted_controller_resu
     assert!(ra.mpc_steps > 0, "controller A never reached the MPC");
     tokio::time::sleep(Duration::from_millis(500)).await;
     // A new controller: it asks for the current model and takes over.
-    let (stop_b, sd_b) = demo::shutdown_pair();
-    let ctl_b = tokio::spawn({
-        let s = ctl_s.clone();
-        let cfg = ControllerService::new("auv1", MpcSettings::default(), paper_reference());
-        async move { auvtwin_controller::run(cfg, &s, sd_b.wait()).await }
-    });
+    let (stop_b, ctl_b) = start_controller(&ctl_s);
     let tr = within(120.0, "twin run", twin_task).await.unwrap().unwrap();
     stop_b.fire();
     let rb = within(5.0, "controller B stop", ctl_b)
