@@ -552,8 +552,14 @@ fn a_killed_controller_process_fires_the_failsafe_and_a_new_one_takes_over() {
         prev = r.3;
     }
     assert_eq!(prev, 0.0, "the failsafe ramp did not reach s = 0");
-    // The new controller got the model by query (no excitation) and tracks.
-    assert_eq!(report_b["excite_steps"], 0, "{report_b}");
+    // The new controller got the model by query and tracks. It asks three
+    // times over 0.5 s at start, then every second: at most one second (500
+    // steps at 5x) of excitation even when discovery is slow.
+    let excited = report_b["excite_steps"].as_u64().unwrap();
+    assert!(
+        excited <= 550,
+        "the new controller excited {excited} steps: {report_b}"
+    );
     assert_eq!(report_b["violations"], 0);
     let tail: Vec<(f64, f64)> = rows
         .iter()
@@ -566,7 +572,7 @@ fn a_killed_controller_process_fires_the_failsafe_and_a_new_one_takes_over() {
         "tracking after the new controller: rmse_settled {rmse}"
     );
     eprintln!(
-        "controller killed: {} failsafe steps from t = {:.2} s, ramp to 0; new controller rmse_settled {rmse:.4}",
+        "controller killed: {} failsafe steps from t = {:.2} s, ramp to 0; new controller excited {excited} steps, rmse_settled {rmse:.4}",
         run.len(),
         rows[first_fs].1
     );

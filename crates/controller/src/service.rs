@@ -266,28 +266,46 @@ pub async fn run(
     let mut counters = Counters::default();
     let mut pending: Option<KoopmanModel> = cfg.model.clone();
     if pending.is_none() && cfg.query_model {
-        match session
-            .get(&model_key)
-            .target(zenoh::query::QueryTarget::All)
-            .timeout(Duration::from_millis(500))
-            .await
-        {
-            Ok(replies) => {
-                while let Ok(reply) = replies.recv_async().await {
-                    if let Ok(sample) = reply.result() {
-                        match decode::<ModelMsg>(&sample.payload().to_bytes()) {
-                            Ok(m) => {
-                                info!(version = m.model.version, "latest model by query");
-                                if pending.as_ref().is_none_or(|p| m.model.version > p.version) {
-                                    pending = Some(m.model);
+        // With other nodes on the network, a query sent right after opening
+        // can go out before this session has met the identifier (peers find
+        // each other by gossip after the first link): ask up to three times,
+        // 250 ms apart, before falling back to exciting the plant. Alone on
+        // the session, local answers are complete at once.
+        let info = session.info();
+        let remote =
+            info.peers_zid().await.next().is_some() || info.routers_zid().await.next().is_some();
+        let attempts = if remote { 3 } else { 1 };
+        for attempt in 0..attempts {
+            if attempt > 0 {
+                tokio::time::sleep(Duration::from_millis(250)).await;
+            }
+            match session
+                .get(&model_key)
+                .target(zenoh::query::QueryTarget::All)
+                .timeout(Duration::from_millis(500))
+                .await
+            {
+                Ok(replies) => {
+                    while let Ok(reply) = replies.recv_async().await {
+                        if let Ok(sample) = reply.result() {
+                            match decode::<ModelMsg>(&sample.payload().to_bytes()) {
+                                Ok(m) => {
+                                    info!(version = m.model.version, "latest model by query");
+                                    if pending.as_ref().is_none_or(|p| m.model.version > p.version)
+                                    {
+                                        pending = Some(m.model);
+                                    }
                                 }
+                                Err(e) => counters.reject(&model_key, &e),
                             }
-                            Err(e) => counters.reject(&model_key, &e),
                         }
                     }
                 }
+                Err(e) => warn!(error = %e, "model query failed"),
             }
-            Err(e) => warn!(error = %e, "model query failed"),
+            if pending.is_some() {
+                break;
+            }
         }
     }
 
