@@ -38,35 +38,6 @@ async fn wait_until(secs: f64, what: &str, mut cond: impl FnMut() -> bool) {
     .await
 }
 
-/// (k, t, v, s, failsafe) rows of a twin's CSV log.
-fn twin_csv(path: &Path) -> Vec<(u64, f64, f64, f64, bool)> {
-    std::fs::read_to_string(path)
-        .unwrap()
-        .lines()
-        .skip(1)
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            (
-                f[0].parse().unwrap(),
-                f[1].parse().unwrap(),
-                f[2].parse().unwrap(),
-                f[4].parse().unwrap(),
-                f[5] == "true",
-            )
-        })
-        .collect()
-}
-
-fn json_of(child: Child) -> serde_json::Value {
-    let out = child.wait_with_output().unwrap();
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
-        panic!(
-            "JSON report: {e}: {:?}",
-            String::from_utf8_lossy(&out.stdout)
-        )
-    })
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn killed_identifier_restarts_from_its_history_and_versions_never_go_back() {
     let _serial = SERIAL.lock().await;
@@ -218,12 +189,12 @@ async fn killed_identifier_restarts_from_its_history_and_versions_never_go_back(
     let outage_end = (restarted_at as f64 * 0.01 / 2.0).floor() * 2.0;
     let outage: Vec<(f64, f64)> = rows
         .iter()
-        .filter(|r| r.0 >= killed_at && r.1 < outage_end)
-        .map(|r| (r.1, r.2))
+        .filter(|r| r.k >= killed_at && r.t < outage_end)
+        .map(|r| (r.t, r.v))
         .collect();
     let failsafe_in_outage = rows
         .iter()
-        .filter(|r| r.0 >= killed_at && r.0 < restarted_at && r.4)
+        .filter(|r| r.k >= killed_at && r.k < restarted_at && r.failsafe)
         .count();
     assert_eq!(failsafe_in_outage, 0, "the loop fell to the failsafe");
     let sc = auvtwin::scenario::Scenario::load("drift").unwrap();
@@ -308,9 +279,12 @@ fn a_restarted_twin_is_noticed_and_no_sample_pairs_across_it() {
     // kept: no new excitation.
     let rows_b = twin_csv(&log_b);
     assert_eq!(rows_b.len(), 2500);
-    let first_b_cmd = rows_b.iter().position(|r| !r.4).expect("commands in run b");
+    let first_b_cmd = rows_b
+        .iter()
+        .position(|r| !r.failsafe)
+        .expect("commands in run b");
     assert!(first_b_cmd <= 2, "second run started on the failsafe");
-    let tb: Vec<(f64, f64)> = rows_b.iter().map(|r| (r.1, r.2)).collect();
+    let tb = speeds(&rows_b);
     let rmse = settled_after(&paper_reference(), &tb, 0.0);
     assert!(
         rmse <= 0.02,
@@ -541,15 +515,15 @@ fn a_killed_controller_process_fires_the_failsafe_and_a_new_one_takes_over() {
     let limits = auvtwin_protocol::Limits::PAPER;
     let first_fs = rows
         .iter()
-        .position(|r| r.1 > 20.0 && r.4)
+        .position(|r| r.t > 20.0 && r.failsafe)
         .expect("failsafe steps after the kill");
-    let run: Vec<_> = rows[first_fs..].iter().take_while(|r| r.4).collect();
+    let run: Vec<_> = rows[first_fs..].iter().take_while(|r| r.failsafe).collect();
     assert!(run.len() >= 100, "failsafe run of {} steps", run.len());
-    let mut prev = rows[first_fs - 1].3;
+    let mut prev = rows[first_fs - 1].s;
     for r in &run {
-        assert!(limits.admits(r.3, prev), "failsafe {prev} -> {}", r.3);
-        assert!(r.3.abs() <= prev.abs() + 1e-12);
-        prev = r.3;
+        assert!(limits.admits(r.s, prev), "failsafe {prev} -> {}", r.s);
+        assert!(r.s.abs() <= prev.abs() + 1e-12);
+        prev = r.s;
     }
     assert_eq!(prev, 0.0, "the failsafe ramp did not reach s = 0");
     // The new controller got the model by query and tracks. It asks three
@@ -563,8 +537,8 @@ fn a_killed_controller_process_fires_the_failsafe_and_a_new_one_takes_over() {
     assert_eq!(report_b["violations"], 0);
     let tail: Vec<(f64, f64)> = rows
         .iter()
-        .filter(|r| r.1 >= 50.0)
-        .map(|r| (r.1, r.2))
+        .filter(|r| r.t >= 50.0)
+        .map(|r| (r.t, r.v))
         .collect();
     let rmse = settled_after(&paper_reference(), &tail, 50.0);
     assert!(
@@ -574,7 +548,7 @@ fn a_killed_controller_process_fires_the_failsafe_and_a_new_one_takes_over() {
     eprintln!(
         "controller killed: {} failsafe steps from t = {:.2} s, ramp to 0; new controller excited {excited} steps, rmse_settled {rmse:.4}",
         run.len(),
-        rows[first_fs].1
+        rows[first_fs].t
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -212,6 +212,42 @@ fn interrupt(child: &mut Child) -> (Option<i32>, f64) {
     }
 }
 
+/// The rows of a twin's `--log-out` CSV (k,t,v,v_true,s,failsafe).
+fn twin_csv(path: &std::path::Path) -> Vec<auvtwin_twin::TwinRow> {
+    let text = std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("twin log {}: {e}", path.display()));
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            auvtwin_twin::TwinRow {
+                k: f[0].parse().unwrap(),
+                t: f[1].parse().unwrap(),
+                v: f[2].parse().unwrap(),
+                v_true: f[3].parse().unwrap(),
+                s: f[4].parse().unwrap(),
+                failsafe: f[5] == "true",
+            }
+        })
+        .collect()
+}
+
+/// (t, v) of a twin's log, for the tracking metrics.
+fn speeds(rows: &[auvtwin_twin::TwinRow]) -> Vec<(f64, f64)> {
+    rows.iter().map(|r| (r.t, r.v)).collect()
+}
+
+/// The JSON report a finished child printed on stdout.
+fn json_of(child: Child) -> serde_json::Value {
+    let out = child.wait_with_output().unwrap();
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "JSON report: {e}: {:?}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    })
+}
+
 fn wait_exit(child: &mut Child, secs: f64) -> Option<i32> {
     let t0 = Instant::now();
     loop {
@@ -269,15 +305,7 @@ fn separate_processes_track_and_shut_down_cleanly() {
 
     assert_eq!(report["violations"], 0);
     let first = report["first_mpc_step"].as_u64().expect("the MPC ran");
-    let text = std::fs::read_to_string(&log).unwrap();
-    let rows: Vec<(f64, f64)> = text
-        .lines()
-        .skip(1)
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            (f[1].parse().unwrap(), f[2].parse().unwrap())
-        })
-        .collect();
+    let rows = speeds(&twin_csv(&log));
     assert_eq!(rows.len(), 3500);
     let rmse = settled_after(&paper_reference(), &rows, first as f64 * 0.01);
     assert!(rmse <= 0.02, "rmse_settled across processes {rmse}");
@@ -583,15 +611,7 @@ fn drift_processes(frozen: bool) -> (demo::DriftMetrics, serde_json::Value) {
     let out = ctl.wait_with_output().unwrap();
     assert_eq!(interrupt(&mut ident).0, Some(0));
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("controller report");
-    let rows: Vec<(f64, f64)> = std::fs::read_to_string(&log)
-        .unwrap()
-        .lines()
-        .skip(1)
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            (f[1].parse().unwrap(), f[2].parse().unwrap())
-        })
-        .collect();
+    let rows = speeds(&twin_csv(&log));
     let _ = std::fs::remove_dir_all(&dir);
     let first = report["first_mpc_step"].as_u64().expect("MPC ran") as f64 * 0.01;
     let sc = auvtwin::scenario::Scenario::load("drift").unwrap();

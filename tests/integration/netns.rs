@@ -171,50 +171,35 @@ fn three_hosts_over_a_router_ride_out_a_cut_link() {
     std::thread::sleep(Duration::from_millis(2_000));
     hosts.link(1, true);
     assert_eq!(wait_exit(&mut twin, 60.0), Some(0), "twin exit status");
-    let out = twin.wait_with_output().unwrap();
-    let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("twin JSON");
+    let report = json_of(twin);
     assert_eq!(interrupt(&mut ctl).0, Some(0));
     assert_eq!(interrupt(&mut ident).0, Some(0));
     assert_eq!(interrupt(&mut router).0, Some(0));
-    let ctl_report: serde_json::Value =
-        serde_json::from_slice(&ctl.wait_with_output().unwrap().stdout).expect("controller JSON");
+    let ctl_report = json_of(ctl);
 
-    let rows: Vec<(f64, f64, f64, bool)> = std::fs::read_to_string(&log)
-        .unwrap()
-        .lines()
-        .skip(1)
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            (
-                f[1].parse().unwrap(),
-                f[2].parse().unwrap(),
-                f[4].parse().unwrap(),
-                f[5] == "true",
-            )
-        })
-        .collect();
+    let rows = twin_csv(&log);
     assert_eq!(rows.len(), 7000);
     // The failsafe held while the link was down: a run of failsafe steps,
     // each within the limits and never speeding the propeller up.
     let limits = auvtwin_protocol::Limits::PAPER;
-    let cut_failsafe = rows.iter().filter(|r| r.0 >= 28.0 && r.3).count();
+    let cut_failsafe = rows.iter().filter(|r| r.t >= 28.0 && r.failsafe).count();
     assert!(
         cut_failsafe >= 100,
         "failsafe steps during the cut: {cut_failsafe} ({report})"
     );
     for w in rows.windows(2) {
-        assert!(limits.admits(w[1].2, w[0].2), "{} -> {}", w[0].2, w[1].2);
-        if w[1].3 {
-            assert!(w[1].2.abs() <= w[0].2.abs() + 1e-12);
+        assert!(limits.admits(w[1].s, w[0].s), "{} -> {}", w[0].s, w[1].s);
+        if w[1].failsafe {
+            assert!(w[1].s.abs() <= w[0].s.abs() + 1e-12);
         }
     }
     // The loop came back: no failsafe in the last 10 s, and it tracks.
     let tail: Vec<(f64, f64)> = rows
         .iter()
-        .filter(|r| r.0 >= 60.0)
-        .map(|r| (r.0, r.1))
+        .filter(|r| r.t >= 60.0)
+        .map(|r| (r.t, r.v))
         .collect();
-    let tail_failsafe = rows.iter().filter(|r| r.0 >= 60.0 && r.3).count();
+    let tail_failsafe = rows.iter().filter(|r| r.t >= 60.0 && r.failsafe).count();
     assert_eq!(
         tail_failsafe, 0,
         "still on the failsafe after the link came back"

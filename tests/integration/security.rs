@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use auvtwin_protocol::{CommandMode, RpmMsg, StateMsg, ZenohArgs, SCHEMA};
 
-use super::{free_port, interrupt, spawn_in, wait_exit, within, SERIAL};
+use super::{free_port, interrupt, json_of, spawn_in, twin_csv, wait_exit, within, SERIAL};
 
 /// A deployment's secrets and configs, made by the shipped script.
 struct Secrets {
@@ -96,18 +96,6 @@ impl Drop for Secrets {
     }
 }
 
-fn read_log(path: &Path) -> Vec<(u64, f64, bool)> {
-    std::fs::read_to_string(path)
-        .unwrap()
-        .lines()
-        .skip(1)
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            (f[0].parse().unwrap(), f[4].parse().unwrap(), f[5] == "true")
-        })
-        .collect()
-}
-
 /// A twin paced at 10× real time with no controller, and a client with
 /// `role`'s credentials answering every state with s = 40. Returns the
 /// largest |s| the twin applied.
@@ -169,9 +157,9 @@ async fn twin_under_commands_from(sec: &Secrets, role: &str, tag: &str) -> f64 {
     assert_eq!(wait_exit(&mut twin, 30.0), Some(0), "twin exit status");
     drop(states);
     sender.close().await.unwrap();
-    let rows = read_log(&log);
+    let rows = twin_csv(&log);
     assert_eq!(rows.len(), 600);
-    rows.iter().map(|r| r.1.abs()).fold(0.0, f64::max)
+    rows.iter().map(|r| r.s.abs()).fold(0.0, f64::max)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -192,11 +180,9 @@ async fn secured_loop_runs_over_tls_and_only_the_controller_commands_the_twin() 
     let mut ident = spawn_in(&sec.dir, &["identifier", "-c", &ident_c]);
     let mut ctl = spawn_in(&sec.dir, &["controller", "-c", &ctl_c, "--json"]);
     assert_eq!(wait_exit(&mut twin, 120.0), Some(0), "twin exit status");
-    let twin_report: serde_json::Value =
-        serde_json::from_slice(&twin.wait_with_output().unwrap().stdout).expect("twin JSON");
+    let twin_report = json_of(twin);
     assert_eq!(interrupt(&mut ctl).0, Some(0));
-    let ctl_report: serde_json::Value =
-        serde_json::from_slice(&ctl.wait_with_output().unwrap().stdout).expect("controller JSON");
+    let ctl_report = json_of(ctl);
     assert_eq!(interrupt(&mut ident).0, Some(0));
     assert_eq!(twin_report["steps"], 2500);
     assert!(

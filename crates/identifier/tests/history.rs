@@ -21,6 +21,19 @@ fn feed(id: &mut Identifier, run: &str, k0: u64, n: u64) -> Vec<auvtwin_koopman:
     out
 }
 
+/// Small windows, and every candidate accepted (margin −1), so a short run
+/// publishes several models.
+fn quick() -> IdentConfig {
+    IdentConfig {
+        first_fit: 300,
+        refit_every: 100,
+        holdout: 200,
+        val_horizon: 50,
+        margin: -1.0,
+        ..IdentConfig::default()
+    }
+}
+
 fn temp_dir(tag: &str) -> std::path::PathBuf {
     let d = std::env::temp_dir().join(format!("auvtwin-history-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -32,14 +45,7 @@ fn every_recorded_model_reads_back_and_the_newest_wins() {
     let dir = temp_dir("roundtrip");
     let h = ModelHistory::open(&dir).unwrap();
     assert!(h.scan().unwrap().newest.is_none(), "a new history is empty");
-    let mut id = Identifier::new(IdentConfig {
-        first_fit: 300,
-        refit_every: 100,
-        holdout: 200,
-        val_horizon: 50,
-        margin: -1.0,
-        ..IdentConfig::default()
-    });
+    let mut id = Identifier::new(quick());
     let models = feed(&mut id, "r", 0, 1500);
     assert!(models.len() >= 3, "{} models", models.len());
     for m in &models {
@@ -58,12 +64,7 @@ fn every_recorded_model_reads_back_and_the_newest_wins() {
 fn unreadable_files_are_skipped_and_named() {
     let dir = temp_dir("corrupt");
     let h = ModelHistory::open(&dir).unwrap();
-    let mut id = Identifier::new(IdentConfig {
-        first_fit: 300,
-        holdout: 200,
-        val_horizon: 50,
-        ..IdentConfig::default()
-    });
+    let mut id = Identifier::new(quick());
     let m = feed(&mut id, "r", 0, 600).remove(0);
     h.record(&m).unwrap();
     // A truncated write, garbage, a model with a NaN, and an unrelated file.
@@ -97,25 +98,10 @@ fn unreadable_files_are_skipped_and_named() {
 
 #[test]
 fn a_resumed_identifier_continues_the_versions_and_waits_for_data() {
-    let mut first = Identifier::new(IdentConfig {
-        first_fit: 300,
-        refit_every: 100,
-        holdout: 200,
-        val_horizon: 50,
-        margin: -1.0,
-        ..IdentConfig::default()
-    });
+    let mut first = Identifier::new(quick());
     let models = feed(&mut first, "r", 0, 1200);
     let last = models.last().unwrap().clone();
-    let cfg = IdentConfig {
-        first_fit: 300,
-        refit_every: 100,
-        holdout: 200,
-        val_horizon: 50,
-        margin: -1.0,
-        ..IdentConfig::default()
-    };
-    let mut second = Identifier::new(cfg);
+    let mut second = Identifier::new(quick());
     // An older model offered after the newest does not replace it.
     second.resume_after(last.clone());
     second.resume_after(models[0].clone());
