@@ -109,6 +109,21 @@ impl Core {
         self.pending.as_ref().or(self.mpc.as_ref().map(Mpc::model))
     }
 
+    /// A model payload (a put or a query reply): decoded and offered, or
+    /// rejected and counted.
+    fn offer_payload(&mut self, payload: &[u8]) {
+        match decode::<ModelMsg>(payload) {
+            Ok(m) => {
+                info!(version = m.model.version, "model received");
+                self.offer_model(m.model);
+            }
+            Err(e) => {
+                let key = keys::model(&self.cfg.vehicle);
+                self.counters.reject(&key, &e);
+            }
+        }
+    }
+
     fn offer_model(&mut self, model: KoopmanModel) {
         if self.cfg.freeze_after_first && self.mpc.is_some() {
             self.counters.inc("models_ignored_frozen");
@@ -263,9 +278,28 @@ pub async fn run(
         .await
         .map_err(zerr)?;
 
-    let mut counters = Counters::default();
-    let mut pending: Option<KoopmanModel> = cfg.model.clone();
-    if pending.is_none() && cfg.query_model {
+    let core = std::sync::Arc::new(std::sync::Mutex::new(Core {
+        mpc: None,
+        pending: cfg.model.clone(),
+        excite: Excitation::new(cfg.excitation),
+        reference: cfg.reference.clone(),
+        preview: vec![0.0; cfg.settings.horizon],
+        run_id: String::new(),
+        report: ControllerReport::default(),
+        counters: Counters::default(),
+        state_key: state_key.clone(),
+        dither_rng: {
+            use rand::SeedableRng;
+            rand_chacha::ChaCha8Rng::seed_from_u64(cfg.excitation.seed ^ 0xd17e)
+        },
+        cfg,
+    }));
+    let lock = || core.lock().unwrap_or_else(|p| p.into_inner());
+    let (query_model, period) = {
+        let c = lock();
+        (c.cfg.query_model, c.cfg.status_period)
+    };
+    if query_model && lock().newest_model().is_none() {
         // With other nodes on the network, a query sent right after opening
         // can go out before this session has met the identifier (peers find
         // each other by gossip after the first link): ask up to three times,
@@ -288,48 +322,18 @@ pub async fn run(
                 Ok(replies) => {
                     while let Ok(reply) = replies.recv_async().await {
                         if let Ok(sample) = reply.result() {
-                            match decode::<ModelMsg>(&sample.payload().to_bytes()) {
-                                Ok(m) => {
-                                    info!(version = m.model.version, "latest model by query");
-                                    if pending.as_ref().is_none_or(|p| m.model.version > p.version)
-                                    {
-                                        pending = Some(m.model);
-                                    }
-                                }
-                                Err(e) => counters.reject(&model_key, &e),
-                            }
+                            lock().offer_payload(&sample.payload().to_bytes());
                         }
                     }
                 }
                 Err(e) => warn!(error = %e, "model query failed"),
             }
-            if pending.is_some() {
+            if lock().newest_model().is_some() {
                 break;
             }
         }
     }
-
-    let core = std::sync::Arc::new(std::sync::Mutex::new(Core {
-        mpc: None,
-        pending,
-        excite: Excitation::new(cfg.excitation),
-        reference: cfg.reference.clone(),
-        preview: vec![0.0; cfg.settings.horizon],
-        run_id: String::new(),
-        report: ControllerReport::default(),
-        counters,
-        state_key: state_key.clone(),
-        dither_rng: {
-            use rand::SeedableRng;
-            rand_chacha::ChaCha8Rng::seed_from_u64(cfg.excitation.seed ^ 0xd17e)
-        },
-        cfg,
-    }));
-    let in_callback = core
-        .lock()
-        .unwrap_or_else(|p| p.into_inner())
-        .cfg
-        .answer_in_callback;
+    let in_callback = lock().cfg.answer_in_callback;
     let (callback_sub, channel_sub, channel_pub) = if in_callback {
         let core = core.clone();
         let sub = session
@@ -370,25 +374,14 @@ pub async fn run(
         .await
         .map_err(zerr)?;
     let started = Instant::now();
-    let period = core
-        .lock()
-        .unwrap_or_else(|p| p.into_inner())
-        .cfg
-        .status_period;
     let mut status_tick = tokio::time::interval(period);
     // Without a model, ask again every second: the query at start can go out
     // before the identifier's queryable is known on this session (a joining
     // process), and a late answer beats exciting the plant again.
-    let query_model = core
-        .lock()
-        .unwrap_or_else(|p| p.into_inner())
-        .cfg
-        .query_model;
     let mut model_retry = tokio::time::interval(Duration::from_secs(1));
     model_retry.tick().await;
     tokio::pin!(shutdown);
     info!("controller started");
-    let lock = || core.lock().unwrap_or_else(|p| p.into_inner());
 
     loop {
         tokio::select! {
@@ -399,10 +392,7 @@ pub async fn run(
                     warn!("model subscription closed");
                     break;
                 };
-                match decode::<ModelMsg>(&sample.payload().to_bytes()) {
-                    Ok(m) => lock().offer_model(m.model),
-                    Err(e) => lock().counters.reject(&model_key, &e),
-                }
+                lock().offer_payload(&sample.payload().to_bytes());
             }
             q = model_queryable.recv_async() => {
                 let Ok(query) = q else { break };
@@ -445,20 +435,14 @@ pub async fn run(
                     continue;
                 }
                 let core = core.clone();
-                let key = model_key.clone();
                 let asked = session
                     .get(&model_key)
                     .target(zenoh::query::QueryTarget::All)
                     .timeout(Duration::from_millis(500))
                     .callback(move |reply| {
-                        let Ok(sample) = reply.result() else { return };
-                        let mut c = core.lock().unwrap_or_else(|p| p.into_inner());
-                        match decode::<ModelMsg>(&sample.payload().to_bytes()) {
-                            Ok(m) => {
-                                info!(version = m.model.version, "model by a repeated query");
-                                c.offer_model(m.model);
-                            }
-                            Err(e) => c.counters.reject(&key, &e),
+                        if let Ok(sample) = reply.result() {
+                            let mut c = core.lock().unwrap_or_else(|p| p.into_inner());
+                            c.offer_payload(&sample.payload().to_bytes());
                         }
                     })
                     .await;

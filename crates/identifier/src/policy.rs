@@ -141,6 +141,7 @@ pub struct Identifier {
     gap: bool,
     since_fit: u64,
     samples_seen: u64,
+    runs_seen: u64,
     current: Option<KoopmanModel>,
     next_version: u64,
 }
@@ -158,6 +159,7 @@ impl Identifier {
             gap: false,
             since_fit: 0,
             samples_seen: 0,
+            runs_seen: 0,
             current: None,
             next_version: 1,
         }
@@ -182,6 +184,11 @@ impl Identifier {
 
     pub fn samples_seen(&self) -> u64 {
         self.samples_seen
+    }
+
+    /// Twin runs seen (each change of run id is a restart).
+    pub fn runs_seen(&self) -> u64 {
+        self.runs_seen
     }
 
     /// Samples in the fit (after forgetting, the effective count is lower).
@@ -216,6 +223,9 @@ impl Identifier {
             self.current = None;
         }
         self.dt = Some(dt);
+        if self.last.as_ref().is_none_or(|(rid, _, _)| rid != run_id) {
+            self.runs_seen += 1;
+        }
         if let Some((rid, k0, v0)) = &self.last {
             if rid == run_id && *k0 + 1 == k {
                 let continues = !self.gap && self.holdout.back().is_some();

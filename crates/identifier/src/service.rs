@@ -138,7 +138,6 @@ pub async fn run(
     let mut latest: Option<KoopmanModel> = ident.current().cloned();
     report.resumed_from = latest.as_ref().map(|m| m.version);
     let started = Instant::now();
-    let mut last_run: Option<String> = None;
     let mut last_status = Instant::now();
     tokio::pin!(shutdown);
     info!("identifier started");
@@ -164,12 +163,11 @@ pub async fn run(
                     Ok(st) => st,
                     Err(e) => { counters.reject(&state_key, &e); continue; }
                 };
-                if last_run.as_deref() != Some(st.run_id.as_str()) {
-                    report.runs_seen += 1;
-                    info!(run_id = %st.run_id, "twin run");
-                    last_run = Some(st.run_id.clone());
-                }
+                let runs = ident.runs_seen();
                 ident.observe(&st.run_id, st.k, st.dt, st.v, st.s);
+                if ident.runs_seen() != runs {
+                    info!(run_id = %st.run_id, "twin run");
+                }
                 if cfg.freeze_after_first && !report.published.is_empty() {
                     continue;
                 }
@@ -212,6 +210,7 @@ pub async fn run(
         }
     }
     report.samples = ident.samples_seen();
+    report.runs_seen = ident.runs_seen();
     report.rejected = counters.get("rejected") as u64;
     put(
         session,

@@ -25,6 +25,7 @@ fn samples_pair_only_consecutive_steps_of_one_run() {
         v = plant_step(v, 1.0);
     }
     assert_eq!(id.samples_seen(), 150);
+    assert_eq!(id.runs_seen(), 2);
     // A gap inside a run (k jumps): no sample across it.
     assert!(!id.observe("b", 60, 0.01, v, 1.0));
     assert!(id.observe("b", 61, 0.01, v, 1.0));
