@@ -10,7 +10,7 @@ use crate::closed_loop::{self, SimReport};
 use crate::demo::{self, DemoOptions};
 use crate::identify::{self, FitOptions};
 use auvtwin_controller::{MpcSettings, Reference};
-use auvtwin_twin::{Clock, PlantConfig, Preset};
+use auvtwin_twin::{Clock, PlantConfig, Preset, TwinReport};
 
 /// Loop figures of one configuration.
 #[derive(Debug, Clone, Serialize)]
@@ -193,4 +193,418 @@ pub async fn visualizer_cost(runs: usize, duration_s: f64) -> Result<VisualizerC
         all_without: without,
         all_with: with,
     })
+}
+
+/// Writes a twin's per-step log as CSV: `vehicle,k,t,v,v_true,s,failsafe`.
+pub fn write_twin_log(path: &std::path::Path, report: &TwinReport) -> Result<()> {
+    let mut w =
+        csv::Writer::from_path(path).with_context(|| format!("creating {}", path.display()))?;
+    let werr = |e: csv::Error| anyhow::anyhow!("writing {}: {e}", path.display());
+    w.write_record(["vehicle", "k", "t", "v", "v_true", "s", "failsafe"])
+        .map_err(werr)?;
+    for v in &report.per_vehicle {
+        for r in &v.log {
+            w.serialize((&v.vehicle, r.k, r.t, r.v, r.v_true, r.s, r.failsafe))
+                .map_err(werr)?;
+        }
+    }
+    w.flush()
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+/// User + system CPU seconds a process has used so far (from /proc; NaN
+/// where it cannot be read).
+#[allow(unsafe_code)]
+pub fn cpu_seconds(pid: u32) -> f64 {
+    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+        return f64::NAN;
+    };
+    // The command name in parentheses may hold spaces: fields start after it.
+    let Some((_, rest)) = stat.rsplit_once(')') else {
+        return f64::NAN;
+    };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let (Some(ut), Some(st)) = (f.get(11), f.get(12)) else {
+        return f64::NAN;
+    };
+    let (Ok(ut), Ok(st)) = (ut.parse::<f64>(), st.parse::<f64>()) else {
+        return f64::NAN;
+    };
+    // SAFETY: sysconf only reads its integer argument.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    if hz <= 0 {
+        return f64::NAN;
+    }
+    (ut + st) / hz as f64
+}
+
+/// What `bench fleet` runs.
+#[derive(Debug, Clone)]
+pub struct FleetBench {
+    pub vehicles: usize,
+    pub preset: Preset,
+    pub clock: Clock,
+    /// Simulated seconds per vehicle.
+    pub duration_s: f64,
+    pub spread: f64,
+}
+
+/// Figures of a fleet run.
+#[derive(Debug, Clone, Serialize)]
+pub struct FleetFigures {
+    pub setup: String,
+    pub vehicles: usize,
+    pub processes: usize,
+    /// Steps per vehicle.
+    pub steps: u64,
+    pub total_steps: u64,
+    pub wall_s: f64,
+    /// Fleet steps per wall second.
+    pub steps_per_s: f64,
+    pub late_commands: u64,
+    pub failsafe_steps: u64,
+    pub failsafe_after_model: u64,
+    pub conflicts: u64,
+    pub clamped: u64,
+    pub latency_us_p50: f64,
+    pub latency_us_p99: f64,
+    pub latency_us_max: f64,
+    pub tick_lag_us_p99: f64,
+    /// Models the identifier(s) published.
+    pub models: u64,
+    /// Vehicles that reached the MPC.
+    pub vehicles_on_mpc: u64,
+    /// User + system CPU seconds of each process kind over the run.
+    pub cpu_s: std::collections::BTreeMap<String, f64>,
+    /// Twin, controller and identifier together.
+    pub cpu_s_services: f64,
+}
+
+impl std::fmt::Display for FleetFigures {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(f, "{}", self.setup)?;
+        writeln!(
+            f,
+            "  {} vehicles, {} processes: {} steps per vehicle ({} in all) in {:.1} s wall, {:.0} fleet steps/s",
+            self.vehicles, self.processes, self.steps, self.total_steps, self.wall_s, self.steps_per_s
+        )?;
+        writeln!(
+            f,
+            "  late commands {}, failsafe steps {} ({} after the first model), conflicts {}, clamped {}",
+            self.late_commands, self.failsafe_steps, self.failsafe_after_model, self.conflicts, self.clamped
+        )?;
+        writeln!(
+            f,
+            "  state -> command p50 {:.0} us, p99 {:.0} us, max {:.0} us; twin tick lag p99 {:.0} us",
+            self.latency_us_p50, self.latency_us_p99, self.latency_us_max, self.tick_lag_us_p99
+        )?;
+        writeln!(
+            f,
+            "  models {}, vehicles on the MPC {}/{}",
+            self.models, self.vehicles_on_mpc, self.vehicles
+        )?;
+        let cpu: Vec<String> = self
+            .cpu_s
+            .iter()
+            .map(|(k, v)| format!("{k} {v:.1}"))
+            .collect();
+        write!(
+            f,
+            "  cpu_s {} (services together {:.1} over {:.1} s)",
+            cpu.join(", "),
+            self.cpu_s_services,
+            self.wall_s
+        )
+    }
+}
+
+/// A child process of this binary, its role and its output.
+struct Proc {
+    role: &'static str,
+    child: std::process::Child,
+}
+
+fn spawn_proc(role: &'static str, args: &[String]) -> Result<Proc> {
+    let exe = std::env::current_exe().context("locating the auvtwin binary")?;
+    let child = Command::new(exe)
+        .args(args)
+        .env(
+            "RUST_LOG",
+            std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()),
+        )
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .with_context(|| format!("spawning the {role} process"))?;
+    Ok(Proc { role, child })
+}
+
+fn interrupt(p: &mut Proc) {
+    let _ = Command::new("kill")
+        .args(["-INT", &p.child.id().to_string()])
+        .status();
+}
+
+/// The arguments every service of the bench takes.
+fn fleet_args(opts: &FleetBench, ep: &str) -> Vec<String> {
+    let mut a: Vec<String> = ["--mode", "client", "--no-multicast-scouting", "-e", ep]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    if opts.preset == Preset::Lrauv {
+        // The lrauv scenario: its plant, a 20 s reference and an
+        // identification policy scaled to 10 Hz.
+        a.extend(["--scenario".into(), "lrauv-wear".into()]);
+    }
+    a
+}
+
+fn steps_of(opts: &FleetBench) -> u64 {
+    let dt = PlantConfig::preset(opts.preset).dt;
+    (opts.duration_s / dt).round() as u64
+}
+
+fn clock_name(c: Clock) -> &'static str {
+    match c {
+        Clock::Lockstep => "lockstep",
+        Clock::Realtime => "realtime",
+    }
+}
+
+fn router(ep: &str) -> Result<Proc> {
+    spawn_proc(
+        "router",
+        &["router", "-l", ep, "--no-multicast-scouting"].map(String::from),
+    )
+}
+
+/// Waits for a process's JSON report on stdout.
+fn json_report(p: Proc) -> Result<serde_json::Value> {
+    let role = p.role;
+    let out = p
+        .child
+        .wait_with_output()
+        .with_context(|| format!("waiting for the {role}"))?;
+    if !out.status.success() {
+        bail!("{role} process failed: {}", out.status);
+    }
+    serde_json::from_slice(&out.stdout).with_context(|| format!("the {role}'s report"))
+}
+
+/// The fleet as one twin, one controller and one identifier process, all
+/// clients of an auvtwin router on loopback.
+pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
+    if opts.vehicles == 0 {
+        bail!("bench fleet: --vehicles must be >= 1");
+    }
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let spec = format!("auv{{1..{}}}", opts.vehicles);
+    let steps = steps_of(opts);
+    let mut router = router(&ep)?;
+    std::thread::sleep(Duration::from_millis(300));
+    let common = fleet_args(opts, &ep);
+    let with = |head: &[&str]| -> Vec<String> {
+        head.iter()
+            .map(|s| s.to_string())
+            .chain(common.iter().cloned())
+            .collect()
+    };
+    let mut twin_args = with(&[
+        "twin",
+        "--vehicles",
+        &spec,
+        "--clock",
+        clock_name(opts.clock),
+        "--steps",
+        &steps.to_string(),
+        "--spread",
+        &opts.spread.to_string(),
+        "--json",
+    ]);
+    if opts.preset == Preset::Lrauv && opts.clock == Clock::Lockstep {
+        twin_args.extend(["--timeout-ms".into(), "2000".into()]);
+    }
+    let twin = spawn_proc("twin", &twin_args)?;
+    std::thread::sleep(Duration::from_millis(300));
+    let mut ident = spawn_proc(
+        "identifier",
+        &with(&["identifier", "--vehicles", &spec, "--json"]),
+    )?;
+    let mut ctl = spawn_proc(
+        "controller",
+        &with(&["controller", "--vehicles", &spec, "--json"]),
+    )?;
+    let report = json_report(twin);
+    // CPU of the services still running, at the end of the run.
+    let cpu_ctl = cpu_seconds(ctl.child.id());
+    let cpu_ident = cpu_seconds(ident.child.id());
+    let cpu_router = cpu_seconds(router.child.id());
+    interrupt(&mut ctl);
+    interrupt(&mut ident);
+    let ctl_r = json_report(ctl);
+    let ident_r = json_report(ident);
+    interrupt(&mut router);
+    let _ = router.child.wait();
+    let r = report?;
+    let (ctl_r, ident_r) = (ctl_r?, ident_r?);
+    let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
+    let u = |k: &str| r[k].as_u64().unwrap_or(0);
+    let cpu_twin = f("cpu_s");
+    let mut cpu_s = std::collections::BTreeMap::new();
+    cpu_s.insert("twin".to_string(), cpu_twin);
+    cpu_s.insert("controller".to_string(), cpu_ctl);
+    cpu_s.insert("identifier".to_string(), cpu_ident);
+    cpu_s.insert("router".to_string(), cpu_router);
+    let on_mpc = ctl_r["per_vehicle"].as_array().map_or(0, |l| {
+        l.iter().filter(|v| v["first_mpc_step"].is_u64()).count() as u64
+    });
+    Ok(FleetFigures {
+        setup: format!(
+            "fleet, {}, {:?} preset: one twin, one controller, one identifier process, clients of a router on tcp/127.0.0.1",
+            clock_name(opts.clock),
+            opts.preset
+        )
+        .to_lowercase(),
+        vehicles: opts.vehicles,
+        processes: 3,
+        steps: u("steps"),
+        total_steps: u("total_steps"),
+        wall_s: f("wall_s"),
+        steps_per_s: f("total_steps") / f("wall_s"),
+        late_commands: u("late_commands"),
+        failsafe_steps: u("failsafe_steps"),
+        failsafe_after_model: u("failsafe_after_model"),
+        conflicts: u("conflicts"),
+        clamped: u("clamped"),
+        latency_us_p50: f("latency_us_p50"),
+        latency_us_p99: f("latency_us_p99"),
+        latency_us_max: f("latency_us_max"),
+        tick_lag_us_p99: f("tick_lag_us_p99"),
+        models: ident_r["models"].as_u64().unwrap_or(0),
+        vehicles_on_mpc: on_mpc,
+        cpu_s_services: cpu_twin + cpu_ctl + cpu_ident,
+        cpu_s,
+    })
+}
+
+/// The same fleet the old way: a twin, a controller and an identifier
+/// process per vehicle, all clients of one router.
+pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let steps = steps_of(opts);
+    let mut router = router(&ep)?;
+    std::thread::sleep(Duration::from_millis(300));
+    let common = fleet_args(opts, &ep);
+    let mut twins = Vec::new();
+    let mut others = Vec::new();
+    for i in 1..=opts.vehicles {
+        let v = format!("auv{i}");
+        let with = |head: &[&str]| -> Vec<String> {
+            head.iter()
+                .map(|s| s.to_string())
+                .chain(common.iter().cloned())
+                .collect()
+        };
+        twins.push(spawn_proc(
+            "twin",
+            &with(&[
+                "twin",
+                "--vehicle",
+                &v,
+                "--clock",
+                clock_name(opts.clock),
+                "--steps",
+                &steps.to_string(),
+                "--json",
+            ]),
+        )?);
+        others.push(spawn_proc(
+            "identifier",
+            &with(&["identifier", "--vehicle", &v, "--json"]),
+        )?);
+        others.push(spawn_proc(
+            "controller",
+            &with(&["controller", "--vehicle", &v, "--json"]),
+        )?);
+    }
+    let reports: Vec<Result<serde_json::Value>> = twins.into_iter().map(json_report).collect();
+    let mut cpu_s = std::collections::BTreeMap::new();
+    for p in &others {
+        *cpu_s.entry(p.role.to_string()).or_insert(0.0) += cpu_seconds(p.child.id());
+    }
+    cpu_s.insert("router".into(), cpu_seconds(router.child.id()));
+    let mut models = 0;
+    let mut on_mpc = 0;
+    for mut p in others {
+        interrupt(&mut p);
+        let role = p.role;
+        if let Ok(r) = json_report(p) {
+            match role {
+                "identifier" => models += r["models"].as_u64().unwrap_or(0),
+                _ => on_mpc += r["per_vehicle"][0]["first_mpc_step"].is_u64() as u64,
+            }
+        }
+    }
+    interrupt(&mut router);
+    let _ = router.child.wait();
+    let mut fig = FleetFigures {
+        setup: format!(
+            "baseline, {}: three processes per vehicle, clients of a router on tcp/127.0.0.1",
+            clock_name(opts.clock)
+        ),
+        vehicles: opts.vehicles,
+        processes: 3 * opts.vehicles,
+        steps: 0,
+        total_steps: 0,
+        wall_s: 0.0,
+        steps_per_s: 0.0,
+        late_commands: 0,
+        failsafe_steps: 0,
+        failsafe_after_model: 0,
+        conflicts: 0,
+        clamped: 0,
+        latency_us_p50: 0.0,
+        latency_us_p99: 0.0,
+        latency_us_max: 0.0,
+        tick_lag_us_p99: 0.0,
+        models,
+        vehicles_on_mpc: on_mpc,
+        cpu_s_services: 0.0,
+        cpu_s,
+    };
+    let mut cpu_twins = 0.0;
+    for r in reports {
+        let r = r?;
+        let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
+        let u = |k: &str| r[k].as_u64().unwrap_or(0);
+        fig.steps = fig.steps.max(u("steps"));
+        fig.total_steps += u("total_steps");
+        fig.wall_s = fig.wall_s.max(f("wall_s"));
+        fig.late_commands += u("late_commands");
+        fig.failsafe_steps += u("failsafe_steps");
+        fig.failsafe_after_model += u("failsafe_after_model");
+        fig.conflicts += u("conflicts");
+        fig.clamped += u("clamped");
+        // Per-twin percentiles: the worst twin's (no merged histogram across processes).
+        fig.latency_us_p50 = fig.latency_us_p50.max(f("latency_us_p50"));
+        fig.latency_us_p99 = fig.latency_us_p99.max(f("latency_us_p99"));
+        fig.latency_us_max = fig.latency_us_max.max(f("latency_us_max"));
+        fig.tick_lag_us_p99 = fig.tick_lag_us_p99.max(f("tick_lag_us_p99"));
+        cpu_twins += f("cpu_s");
+    }
+    fig.cpu_s.insert("twin".into(), cpu_twins);
+    fig.cpu_s_services = cpu_twins
+        + fig.cpu_s.get("controller").copied().unwrap_or(0.0)
+        + fig.cpu_s.get("identifier").copied().unwrap_or(0.0);
+    fig.steps_per_s = fig.total_steps as f64 / fig.wall_s;
+    fig.setup
+        .push_str(" (latency: the worst twin's percentiles)");
+    Ok(fig)
 }

@@ -3,10 +3,10 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use auvtwin_controller::{ControllerReport, ControllerService, MpcSettings, Reference};
-use auvtwin_identifier::{IdentConfig, IdentifierReport, IdentifierService};
+use auvtwin_controller::{ControllerFleetReport, ControllerService, MpcSettings, Reference};
+use auvtwin_identifier::{IdentConfig, IdentifierFleetReport, IdentifierService};
 use auvtwin_koopman::InputMap;
-use auvtwin_protocol::ZenohArgs;
+use auvtwin_protocol::{Vehicles, ZenohArgs};
 use auvtwin_twin::{Clock, PlantConfig, TwinReport, TwinService};
 use auvtwin_visualizer::{Sinks, VisualizerReport, VisualizerService};
 use serde::Serialize;
@@ -53,7 +53,10 @@ pub struct DemoOptions {
     pub input_map: InputMap,
     pub reference: Reference,
     pub preview: bool,
-    pub vehicle: String,
+    /// The fleet: one plant, controller and identifier core per vehicle.
+    pub vehicles: Vec<String>,
+    /// Each vehicle's drag, thrust and mass scaled by factors in [1 − spread, 1 + spread].
+    pub spread: f64,
     pub ident: IdentConfig,
     pub freeze_after_first: bool,
     /// Where the visualizer sends the recording (empty: no visualizer).
@@ -64,6 +67,11 @@ pub struct DemoOptions {
     pub disturbance_gain: f64,
     /// Scenario name, for the report.
     pub scenario: Option<String>,
+}
+
+/// Fleet ids `auv1` … `auv{n}`.
+pub fn fleet_ids(n: usize) -> Vec<String> {
+    (1..=n).map(|i| format!("auv{i}")).collect()
 }
 
 impl DemoOptions {
@@ -80,7 +88,8 @@ impl DemoOptions {
                 ..Reference::paper()
             },
             preview: false,
-            vehicle: "auv1".into(),
+            vehicles: vec!["auv1".into()],
+            spread: 0.0,
             ident: IdentConfig::default(),
             freeze_after_first: false,
             sinks: Sinks::default(),
@@ -91,9 +100,31 @@ impl DemoOptions {
     }
 }
 
-/// The demo's figures.
+/// One vehicle's figures in a demo.
+#[derive(Debug, Clone, Serialize)]
+pub struct VehicleFigures {
+    pub vehicle: String,
+    pub model_versions: usize,
+    pub first_mpc_step: Option<u64>,
+    pub rmse_settled: f64,
+    pub rmse_settled_before: Option<f64>,
+    pub rmse_settled_after: Option<f64>,
+    pub recovery_s: Option<f64>,
+    pub rmse_settled_after_frozen: Option<f64>,
+    pub after_vs_frozen: Option<f64>,
+    pub violations: u64,
+    pub late_commands: u64,
+    pub failsafe_steps: u64,
+}
+
+/// The demo's figures. For a fleet, the tracking figures are the worst over
+/// the vehicles (a NaN if any vehicle has none), the counts are totals, and
+/// `per_vehicle` has each vehicle's.
 #[derive(Debug, Clone, Serialize)]
 pub struct DemoReport {
+    pub vehicles: usize,
+    pub spread: f64,
+    /// Steps per vehicle.
     pub steps: u64,
     pub wall_s: f64,
     pub steps_per_s: f64,
@@ -132,6 +163,46 @@ pub struct DemoReport {
     pub rmse_settled_after_frozen: Option<f64>,
     /// rmse_settled_after / rmse_settled_after_frozen.
     pub after_vs_frozen: Option<f64>,
+    pub per_vehicle: Vec<VehicleFigures>,
+}
+
+impl DemoReport {
+    /// Takes the frozen run's figures (`--compare`): each vehicle's ratio,
+    /// and the worst of them.
+    pub fn compare_with(&mut self, frozen: &DemoReport) {
+        for v in &mut self.per_vehicle {
+            let f = frozen
+                .per_vehicle
+                .iter()
+                .find(|f| f.vehicle == v.vehicle)
+                .and_then(|f| f.rmse_settled_after);
+            v.rmse_settled_after_frozen = f;
+            v.after_vs_frozen = match (v.rmse_settled_after, f) {
+                (Some(x), Some(y)) if y > 0.0 => Some(x / y),
+                _ => None,
+            };
+        }
+        self.rmse_settled_after_frozen =
+            worst_opt(self.per_vehicle.iter().map(|v| v.rmse_settled_after_frozen));
+        self.after_vs_frozen = worst_opt(self.per_vehicle.iter().map(|v| v.after_vs_frozen));
+    }
+}
+
+/// The largest value, NaN if any is NaN.
+fn worst(values: impl Iterator<Item = f64>) -> f64 {
+    values.fold(f64::NEG_INFINITY, |a, b| {
+        if a.is_nan() || b.is_nan() {
+            f64::NAN
+        } else {
+            a.max(b)
+        }
+    })
+}
+
+/// The largest value, None if any is None (or none at all).
+fn worst_opt(values: impl Iterator<Item = Option<f64>>) -> Option<f64> {
+    let v: Option<Vec<f64>> = values.collect();
+    v.filter(|v| !v.is_empty()).map(|v| worst(v.into_iter()))
 }
 
 /// Before/after/recovery figures of a run with a plant event.
@@ -194,8 +265,8 @@ pub fn drift_metrics(
 pub struct DemoRun {
     pub report: DemoReport,
     pub twin: TwinReport,
-    pub controller: ControllerReport,
-    pub identifier: IdentifierReport,
+    pub controller: ControllerFleetReport,
+    pub identifier: IdentifierFleetReport,
     pub visualizer: Option<VisualizerReport>,
 }
 
@@ -221,29 +292,27 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
         disturbance_gain: opts.disturbance_gain,
         ..MpcSettings::default()
     };
-    let mut ctl = ControllerService::new(&opts.vehicle, settings, opts.reference.clone());
+    let vehicles = Vehicles::List(opts.vehicles.clone());
+    let mut ctl = ControllerService::fleet(vehicles.clone(), settings, opts.reference.clone());
     ctl.preview = opts.preview;
     ctl.excitation.seed = opts.plant.seed.wrapping_add(7);
     ctl.freeze_after_first = opts.freeze_after_first;
     ctl.dither = opts.dither;
-    // With one shared session the controller must answer from its task.
-    ctl.answer_in_callback = !std::ptr::eq(twin_s, ctl_s);
-    let mut idc = IdentifierService::new(
-        &opts.vehicle,
+    let mut idc = IdentifierService::fleet(
+        vehicles.clone(),
         IdentConfig {
             input_map: opts.input_map,
             ..opts.ident.clone()
         },
     );
     idc.freeze_after_first = opts.freeze_after_first;
-    let mut twin = TwinService::new(opts.plant.clone(), &opts.vehicle);
+    let mut twin = TwinService::fleet(opts.plant.clone(), opts.vehicles.clone());
+    twin.spread = opts.spread;
     let visualize = !opts.sinks.is_empty();
     if visualize {
         twin.wait_for.push("visualizer".into());
     }
     twin.clock = opts.clock;
-    // With one shared session the twin must answer from its task.
-    twin.answer_in_callback = !std::ptr::eq(twin_s, ctl_s);
     twin.steps = Some(steps);
     twin.run_id = Some(format!("demo-{}", opts.plant.seed));
 
@@ -258,11 +327,7 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
     };
     let viz_task = async {
         if visualize {
-            let cfg = VisualizerService {
-                vehicle: opts.vehicle.clone(),
-                sinks: opts.sinks.clone(),
-                status_period: Duration::from_secs(1),
-            };
+            let cfg = VisualizerService::new(vehicles.clone(), opts.sinks.clone());
             Some(auvtwin_visualizer::run(cfg, ident_s, shutdown.clone().wait()).await)
         } else {
             None
@@ -282,19 +347,69 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
     let ctl_r = ctl_r.context("controller")?;
     let viz_r = viz_r.transpose().context("visualizer")?;
 
-    let rows: Vec<(f64, f64)> = twin_r.log.iter().map(|r| (r.t, r.v)).collect();
     let dt = opts.plant.dt;
-    let rmse_settled = match ctl_r.first_mpc_step {
-        Some(k) => settled_after(&opts.reference, &rows, k as f64 * dt),
-        None => f64::NAN,
+    let mut per_vehicle = Vec::with_capacity(opts.vehicles.len());
+    for v in &opts.vehicles {
+        let tw = twin_r.vehicle(v).context("the twin lost a vehicle")?;
+        let c = ctl_r.vehicle(v).context("the controller lost a vehicle")?;
+        let id = ident_r.vehicle(v);
+        let rows: Vec<(f64, f64)> = tw.log.iter().map(|r| (r.t, r.v)).collect();
+        let plant = opts.plant.for_vehicle(v, opts.spread);
+        let event_t = plant.events.iter().map(|e| e.at).min_by(f64::total_cmp);
+        let rmse_settled = match c.first_mpc_step {
+            Some(k) => settled_after(&opts.reference, &rows, k as f64 * dt),
+            None => f64::NAN,
+        };
+        let drift = match (event_t, c.first_mpc_step) {
+            (Some(ev), Some(k)) => Some(drift_metrics(
+                &opts.reference,
+                &rows,
+                k as f64 * dt,
+                ev,
+                20.0,
+            )),
+            _ => None,
+        };
+        per_vehicle.push(VehicleFigures {
+            vehicle: v.clone(),
+            model_versions: id.map_or(0, |r| r.published.len()),
+            first_mpc_step: c.first_mpc_step,
+            rmse_settled,
+            rmse_settled_before: drift.map(|d| d.before),
+            rmse_settled_after: drift.map(|d| d.after),
+            recovery_s: drift.and_then(|d| d.recovery_s),
+            rmse_settled_after_frozen: None,
+            after_vs_frozen: None,
+            violations: c.violations + tw.clamped,
+            late_commands: tw.late_commands,
+            failsafe_steps: tw.failsafe_steps,
+        });
+    }
+    let event_t = opts
+        .plant
+        .events
+        .iter()
+        .map(|e| e.at)
+        .min_by(f64::total_cmp);
+    let any_drift = per_vehicle.iter().any(|v| v.rmse_settled_before.is_some());
+    let recovery_s = if per_vehicle.iter().all(|v| v.recovery_s.is_some()) {
+        worst_opt(per_vehicle.iter().map(|v| v.recovery_s))
+    } else {
+        None
     };
     let report = DemoReport {
+        vehicles: opts.vehicles.len(),
+        spread: opts.spread,
         steps: twin_r.steps,
         wall_s,
-        steps_per_s: twin_r.steps as f64 / twin_r.wall_s.max(1e-9),
-        model_versions: ident_r.published.len(),
-        first_mpc_step: ctl_r.first_mpc_step,
-        rmse_settled,
+        steps_per_s: twin_r.total_steps as f64 / twin_r.wall_s.max(1e-9),
+        model_versions: ident_r.models,
+        first_mpc_step: per_vehicle
+            .iter()
+            .map(|v| v.first_mpc_step)
+            .collect::<Option<Vec<u64>>>()
+            .and_then(|v| v.into_iter().max()),
+        rmse_settled: worst(per_vehicle.iter().map(|v| v.rmse_settled)),
         violations: ctl_r.violations + twin_r.clamped,
         late_commands: twin_r.late_commands,
         failsafe_steps: twin_r.failsafe_steps,
@@ -305,27 +420,14 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
         recording: opts.sinks.save.as_ref().map(|p| p.display().to_string()),
         visualized_speed_samples: viz_r.as_ref().map(|v| v.speed_samples),
         scenario: opts.scenario.clone(),
-        event_t: None,
-        rmse_settled_before: None,
-        rmse_settled_after: None,
-        recovery_s: None,
+        event_t: event_t.filter(|_| any_drift),
+        rmse_settled_before: worst_opt(per_vehicle.iter().map(|v| v.rmse_settled_before)),
+        rmse_settled_after: worst_opt(per_vehicle.iter().map(|v| v.rmse_settled_after)),
+        recovery_s,
         rmse_settled_after_frozen: None,
         after_vs_frozen: None,
+        per_vehicle,
     };
-    let mut report = report;
-    let event_t = opts
-        .plant
-        .events
-        .iter()
-        .map(|e| e.at)
-        .min_by(f64::total_cmp);
-    if let (Some(ev), Some(k)) = (event_t, ctl_r.first_mpc_step) {
-        let m = drift_metrics(&opts.reference, &rows, k as f64 * dt, ev, 20.0);
-        report.event_t = Some(ev);
-        report.rmse_settled_before = Some(m.before);
-        report.rmse_settled_after = Some(m.after);
-        report.recovery_s = m.recovery_s;
-    }
     Ok(DemoRun {
         report,
         twin: twin_r,

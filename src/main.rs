@@ -9,7 +9,7 @@ use auvtwin::identify::{self, FitOptions};
 use auvtwin_controller::{MpcSettings, Reference};
 use auvtwin_identifier::{IdentConfig, IdentifierService};
 use auvtwin_koopman::{InputMap, KoopmanModel};
-use auvtwin_protocol::ZenohArgs;
+use auvtwin_protocol::{VehicleArgs, Vehicles, ZenohArgs};
 use auvtwin_twin::{Clock, TwinService};
 use auvtwin_twin::{PlantConfig, Preset};
 use auvtwin_visualizer::{Sinks, VisualizerService};
@@ -76,6 +76,31 @@ enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// A fleet: an auvtwin router on loopback, and twin, controller and
+    /// identifier as three client processes hosting every vehicle.
+    Fleet {
+        /// Vehicles in the fleet (auv1 … auvN).
+        #[arg(long, default_value_t = 100)]
+        vehicles: usize,
+        /// Plant preset (paper: 100 Hz; lrauv: 10 Hz).
+        #[arg(long, default_value = "paper")]
+        preset: Preset,
+        /// Pace at Ts instead of lockstep.
+        #[arg(long)]
+        realtime: bool,
+        /// Simulated seconds per vehicle (realtime: also wall seconds).
+        #[arg(long, default_value_t = 60.0)]
+        duration: f64,
+        /// Each vehicle's drag, thrust and mass scaled by factors in [1 − F, 1 + F].
+        #[arg(long, default_value_t = 0.0)]
+        spread: f64,
+        /// Also run the same fleet as three processes per vehicle (the old
+        /// deployment), for comparison.
+        #[arg(long)]
+        baseline: bool,
+        #[arg(long)]
+        json: bool,
+    },
     /// Per-step MPC time in the paper's closed loop (p50, p99).
     Mpc {
         /// Repeats of the 8 s paper run.
@@ -100,6 +125,14 @@ struct DemoArgs {
     /// Pace the twin with the wall clock (default: lockstep, as fast as the loop goes).
     #[arg(long)]
     realtime: bool,
+    /// Vehicles in the fleet (auv1 … auvN), each with its own plant,
+    /// controller and identifier core; the scenario applies to all.
+    #[arg(long, default_value_t = 1)]
+    vehicles: usize,
+    /// Each vehicle's drag, thrust and mass scaled by factors drawn from the
+    /// seed and its id, uniform in [1 − F, 1 + F].
+    #[arg(long, default_value_t = 0.0)]
+    spread: f64,
     /// Seed of the plant and of the excitation (overrides the scenario's).
     #[arg(long)]
     seed: Option<u64>,
@@ -131,6 +164,12 @@ struct DemoArgs {
 struct VisualizerArgs {
     #[command(flatten)]
     zenoh: ZenohArgs,
+    /// The vehicles logged (default: '*', every vehicle on the wire).
+    #[command(flatten)]
+    vehicles: VehicleArgs,
+    /// The vehicle whose detail the layout shows (default: the first).
+    #[arg(long, value_name = "ID")]
+    focus: Option<String>,
     /// Start a rerun viewer.
     #[arg(long)]
     spawn: bool,
@@ -153,7 +192,13 @@ struct TwinArgs {
     #[command(flatten)]
     zenoh: ZenohArgs,
     #[command(flatten)]
+    vehicles: VehicleArgs,
+    #[command(flatten)]
     plant: PlantArgs,
+    /// Each vehicle's drag, thrust and mass scaled by factors drawn from the
+    /// seed and its id, uniform in [1 − F, 1 + F].
+    #[arg(long, default_value_t = 0.0)]
+    spread: f64,
     /// Take the plant (and its events) from a scenario (name or file).
     #[arg(long)]
     scenario: Option<String>,
@@ -172,7 +217,7 @@ struct TwinArgs {
     /// Seconds to wait for the controller before the first step.
     #[arg(long, default_value_t = 10.0)]
     wait_for_controller: f64,
-    /// Write the per-step log as CSV on exit (k,t,v,v_true,s,failsafe).
+    /// Write the per-step log as CSV on exit (vehicle,k,t,v,v_true,s,failsafe).
     #[arg(long)]
     log_out: Option<PathBuf>,
     /// Print the run's report as JSON on exit.
@@ -184,6 +229,12 @@ struct TwinArgs {
 struct IdentifierArgs {
     #[command(flatten)]
     zenoh: ZenohArgs,
+    #[command(flatten)]
+    vehicles: VehicleArgs,
+    /// Publish for no vehicle while another identifier's token for it is
+    /// alive; take it over when that token disappears.
+    #[arg(long)]
+    standby: bool,
     /// Model input map.
     #[arg(long, default_value = "identity")]
     input_map: InputMap,
@@ -208,7 +259,7 @@ struct IdentifierArgs {
     /// Publish the first model only.
     #[arg(long)]
     freeze_after_first: bool,
-    /// Keep every published model in DIR (one JSON file each) and start from the newest.
+    /// Keep every published model in DIR/{vehicle}/ (one JSON file each) and start from the newest.
     #[arg(long, value_name = "DIR")]
     history: Option<PathBuf>,
     /// Print the run's report as JSON on exit.
@@ -220,6 +271,12 @@ struct IdentifierArgs {
 struct ControllerArgs {
     #[command(flatten)]
     zenoh: ZenohArgs,
+    #[command(flatten)]
+    vehicles: VehicleArgs,
+    /// Serve no vehicle while another controller's token for it is alive;
+    /// take it over (from the model by query) when that token disappears.
+    #[arg(long)]
+    standby: bool,
     #[command(flatten)]
     plant: PlantArgs,
     /// Start from this model (JSON) instead of asking for the latest.
@@ -643,6 +700,16 @@ async fn demo(a: DemoArgs) -> Result<()> {
     };
     opts.input_map = a.input_map;
     opts.preview = a.preview;
+    if a.vehicles == 0 || a.vehicles > auvtwin_protocol::keys::MAX_VEHICLES {
+        anyhow::bail!(
+            "--vehicles {}: must be 1 to {}",
+            a.vehicles,
+            auvtwin_protocol::keys::MAX_VEHICLES
+        );
+    }
+    opts.vehicles = demo_mod::fleet_ids(a.vehicles);
+    PlantConfig::check_spread(a.spread)?;
+    opts.spread = a.spread;
     opts.sinks = Sinks {
         spawn: a.spawn_viewer,
         connect: None,
@@ -659,20 +726,21 @@ async fn demo(a: DemoArgs) -> Result<()> {
         frozen.freeze_after_first = true;
         frozen.sinks = Sinks::default();
         let f = demo_mod::run(&frozen, &session).await?;
-        run.report.rmse_settled_after_frozen = f.report.rmse_settled_after;
-        run.report.after_vs_frozen =
-            match (run.report.rmse_settled_after, f.report.rmse_settled_after) {
-                (Some(x), Some(y)) if y > 0.0 => Some(x / y),
-                _ => None,
-            };
+        run.report.compare_with(&f.report);
     }
     close(session).await?;
     let r = &run.report;
     if a.json {
         println!("{}", serde_json::to_string(r)?);
     } else {
+        if r.vehicles > 1 {
+            println!(
+                "fleet         {} vehicles, spread {}; tracking figures below are the worst vehicle's",
+                r.vehicles, r.spread
+            );
+        }
         println!(
-            "demo          {} steps ({:.1} s simulated) in {:.2} s wall, {:.0} steps/s",
+            "demo          {} steps ({:.1} s simulated) per vehicle in {:.2} s wall, {:.0} steps/s",
             r.steps,
             r.steps as f64 * opts.plant.dt,
             r.wall_s,
@@ -703,6 +771,24 @@ async fn demo(a: DemoArgs) -> Result<()> {
         if let Some(p) = &r.recording {
             println!("recording     {p} (view it: pip install rerun-sdk==0.36.3, then rerun {p})");
         }
+        if r.vehicles > 1 {
+            println!(
+                "per vehicle   models  first MPC  rmse_settled  before    after     recovery_s"
+            );
+            for v in &r.per_vehicle {
+                let f = |x: Option<f64>| x.map_or("-".to_string(), |x| format!("{x:.5}"));
+                println!(
+                    "  {:<10}  {:>6}  {:>9}  {:>12.5}  {:<8}  {:<8}  {}",
+                    v.vehicle,
+                    v.model_versions,
+                    v.first_mpc_step.map_or("-".into(), |k| k.to_string()),
+                    v.rmse_settled,
+                    f(v.rmse_settled_before),
+                    f(v.rmse_settled_after),
+                    v.recovery_s.map_or("-".into(), |x| format!("{x:.2}"))
+                );
+            }
+        }
     }
     Ok(())
 }
@@ -726,8 +812,15 @@ async fn twin(a: TwinArgs) -> Result<()> {
         Some(sc) => auvtwin::scenario::Scenario::load(sc)?.plant,
         None => a.plant.load()?,
     };
+    let vehicles = match a.vehicles.resolve()? {
+        Vehicles::List(l) => l,
+        Vehicles::Alive => anyhow::bail!(
+            "twin --vehicles '*': the twin defines its vehicles; give a list such as 'auv{{1..10}}'"
+        ),
+    };
     let session = a.zenoh.open().await?;
-    let mut cfg = TwinService::new(plant, &a.zenoh.vehicle);
+    let mut cfg = TwinService::fleet(plant, vehicles);
+    cfg.spread = a.spread;
     cfg.clock = a.clock;
     cfg.steps = a.steps;
     cfg.command_timeout = std::time::Duration::from_millis(a.timeout_ms);
@@ -739,15 +832,12 @@ async fn twin(a: TwinArgs) -> Result<()> {
     close(session).await?;
     let report = report?;
     if let Some(p) = &a.log_out {
-        let mut w =
-            csv::Writer::from_path(p).with_context(|| format!("creating {}", p.display()))?;
-        for r in &report.log {
-            w.serialize(r)?;
-        }
-        w.flush()?;
+        auvtwin::bench::write_twin_log(p, &report)?;
     }
     if a.json {
-        println!("{}", serde_json::to_string(&report)?);
+        let mut v = serde_json::to_value(&report)?;
+        v["cpu_s"] = serde_json::json!(auvtwin::bench::cpu_seconds(std::process::id()));
+        println!("{v}");
     }
     Ok(())
 }
@@ -772,8 +862,9 @@ async fn identifier(a: IdentifierArgs) -> Result<()> {
     ident
         .validate()
         .map_err(|e| anyhow::anyhow!("identifier settings: {e}"))?;
-    let mut svc = IdentifierService::new(&a.zenoh.vehicle, ident);
+    let mut svc = IdentifierService::fleet(a.vehicles.resolve()?, ident);
     svc.freeze_after_first = a.freeze_after_first;
+    svc.standby = a.standby;
     svc.history = a.history.clone();
     let session = a.zenoh.open().await?;
     let report = auvtwin_identifier::run(svc, &session, stop).await;
@@ -813,7 +904,9 @@ async fn controller(a: ControllerArgs) -> Result<()> {
             .unwrap_or(a.disturbance_gain),
         ..MpcSettings::default()
     };
-    let mut cfg = auvtwin_controller::ControllerService::new(&a.zenoh.vehicle, settings, reference);
+    let mut cfg =
+        auvtwin_controller::ControllerService::fleet(a.vehicles.resolve()?, settings, reference);
+    cfg.standby = a.standby;
     cfg.preview = a.preview;
     cfg.excitation.seed = a.seed;
     cfg.dither = scenario.as_ref().map_or(a.dither, |s| s.dither);
@@ -880,6 +973,38 @@ fn bench(b: BenchCommand) -> Result<()> {
                 );
             }
         }
+        BenchCommand::Fleet {
+            vehicles,
+            preset,
+            realtime,
+            duration,
+            spread,
+            baseline,
+            json,
+        } => {
+            let opts = auvtwin::bench::FleetBench {
+                vehicles,
+                preset,
+                clock: if realtime {
+                    Clock::Realtime
+                } else {
+                    Clock::Lockstep
+                },
+                duration_s: duration,
+                spread,
+            };
+            let mut figures = vec![auvtwin::bench::fleet(&opts)?];
+            if baseline {
+                figures.push(auvtwin::bench::fleet_baseline(&opts)?);
+            }
+            if json {
+                println!("{}", serde_json::to_string(&figures)?);
+            } else {
+                for f in &figures {
+                    println!("{f}");
+                }
+            }
+        }
         BenchCommand::Mpc { repeats, json } => {
             let f = auvtwin::bench::mpc(repeats)?;
             if json {
@@ -902,15 +1027,20 @@ fn bench(b: BenchCommand) -> Result<()> {
 
 async fn visualizer(a: VisualizerArgs) -> Result<()> {
     let stop = ctrl_c();
-    let cfg = VisualizerService {
-        vehicle: a.zenoh.vehicle.clone(),
-        sinks: Sinks {
+    let vehicles = if a.vehicles.vehicle.is_none() && a.vehicles.vehicles.is_none() {
+        Vehicles::Alive
+    } else {
+        a.vehicles.resolve()?
+    };
+    let mut cfg = VisualizerService::new(
+        vehicles,
+        Sinks {
             spawn: a.spawn,
             connect: a.connect_viewer,
             save: a.save,
         },
-        status_period: std::time::Duration::from_secs(1),
-    };
+    );
+    cfg.focus = a.focus;
     let session = a.zenoh.open().await?;
     let report = auvtwin_visualizer::run(cfg, &session, stop).await;
     close(session).await?;

@@ -149,8 +149,11 @@ async fn killed_identifier_restarts_from_its_history_and_versions_never_go_back(
     );
     // The restarted identifier started from the newest model on disk and
     // refitted after the plant changed at t = 30 s.
-    assert_eq!(b_report["resumed_from"].as_u64(), Some(before_kill));
-    let published_b: Vec<u64> = b_report["published"]
+    assert_eq!(
+        b_report["per_vehicle"][0]["resumed_from"].as_u64(),
+        Some(before_kill)
+    );
+    let published_b: Vec<u64> = b_report["per_vehicle"][0]["published"]
         .as_array()
         .unwrap()
         .iter()
@@ -161,7 +164,7 @@ async fn killed_identifier_restarts_from_its_history_and_versions_never_go_back(
         "refits after the restart: {published_b:?} (before the kill: {before_kill})"
     );
     // Every model published is on disk, nothing else.
-    let on_disk: BTreeSet<u64> = std::fs::read_dir(&history)
+    let on_disk: BTreeSet<u64> = std::fs::read_dir(history.join("auv1"))
         .unwrap()
         .filter_map(|e| {
             let name = e.unwrap().file_name().into_string().unwrap();
@@ -176,7 +179,7 @@ async fn killed_identifier_restarts_from_its_history_and_versions_never_go_back(
     // The controller kept its model and tracked while the identifier was
     // gone, took the new models, and never left its bounds.
     assert_eq!(ctl_report["violations"], 0);
-    let swaps: Vec<u64> = ctl_report["model_swaps"]
+    let swaps: Vec<u64> = ctl_report["per_vehicle"][0]["model_swaps"]
         .as_array()
         .unwrap()
         .iter()
@@ -268,7 +271,10 @@ fn a_restarted_twin_is_noticed_and_no_sample_pairs_across_it() {
     assert_ne!(report_a["run_id"], report_b["run_id"]);
     // Both noticed the restart.
     assert_eq!(ctl_report["restarts_seen"], 1, "{ctl_report}");
-    assert_eq!(ident_report["runs_seen"], 2, "{ident_report}");
+    assert_eq!(
+        ident_report["per_vehicle"][0]["runs_seen"], 2,
+        "{ident_report}"
+    );
     // Pairs only within a run: at most 2500 per run of 2500 steps.
     let samples = ident_report["samples"].as_u64().unwrap();
     assert!(
@@ -293,7 +299,7 @@ fn a_restarted_twin_is_noticed_and_no_sample_pairs_across_it() {
     assert_eq!(ctl_report["violations"], 0);
     eprintln!(
         "twin restart: runs {}, controller restarts_seen {}, samples {samples}, second run rmse_settled {rmse:.4}",
-        ident_report["runs_seen"], ctl_report["restarts_seen"]
+        ident_report["per_vehicle"][0]["runs_seen"], ctl_report["restarts_seen"]
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -425,14 +431,14 @@ async fn a_stalling_and_cut_link_fires_the_failsafe_and_the_loop_recovers() {
     assert_eq!(tr.steps, 9000);
     let limits = auvtwin_protocol::Limits::PAPER;
     for &(what, k0, k1) in &windows {
-        let span = &tr.log[k0 as usize..(k1 as usize).min(tr.log.len())];
+        let span = &tr.log()[k0 as usize..(k1 as usize).min(tr.log().len())];
         let fs = span.iter().filter(|r| r.failsafe).count();
         assert!(
             fs >= 5,
             "fault {what} over steps {k0}..{k1}: only {fs} failsafe steps"
         );
     }
-    for w in tr.log.windows(2) {
+    for w in tr.log().windows(2) {
         assert!(
             limits.admits(w[1].s, w[0].s),
             "step {} -> {} breaks the limits",
@@ -445,7 +451,7 @@ async fn a_stalling_and_cut_link_fires_the_failsafe_and_the_loop_recovers() {
     }
     // The loop recovered after each fault: the last 15 s track.
     let tail: Vec<(f64, f64)> = tr
-        .log
+        .log()
         .iter()
         .filter(|r| r.t >= 75.0)
         .map(|r| (r.t, r.v))

@@ -57,7 +57,11 @@ async fn in_process_loop_from_excitation_to_tracking() {
     assert!(r.rmse_settled <= 0.02, "rmse_settled {}", r.rmse_settled);
     assert_eq!(r.violations, 0);
     // Models arrive in increasing versions.
-    let versions: Vec<u64> = run.identifier.published.iter().map(|p| p.version).collect();
+    let versions: Vec<u64> = run.identifier.per_vehicle[0]
+        .published
+        .iter()
+        .map(|p| p.version)
+        .collect();
     assert!(versions.windows(2).all(|w| w[1] > w[0]), "{versions:?}");
     for s in [twin_s, ident_s, ctl_s] {
         within(5.0, "session close", async { s.close().await })
@@ -71,7 +75,10 @@ type Task<T> = tokio::task::JoinHandle<anyhow::Result<T>>;
 /// An identifier with default settings on `session`, and what stops it.
 fn start_identifier(
     session: &zenoh::Session,
-) -> (demo::Trigger, Task<auvtwin_identifier::IdentifierReport>) {
+) -> (
+    demo::Trigger,
+    Task<auvtwin_identifier::IdentifierFleetReport>,
+) {
     let (stop, sd) = demo::shutdown_pair();
     let s = session.clone();
     let task = tokio::spawn(async move {
@@ -85,7 +92,10 @@ fn start_identifier(
 /// `session`, and what stops it.
 fn start_controller(
     session: &zenoh::Session,
-) -> (demo::Trigger, Task<auvtwin_controller::ControllerReport>) {
+) -> (
+    demo::Trigger,
+    Task<auvtwin_controller::ControllerFleetReport>,
+) {
     let (stop, sd) = demo::shutdown_pair();
     let s = session.clone();
     let task = tokio::spawn(async move {
@@ -145,13 +155,13 @@ async fn late_controller_gets_the_current_model_by_query_and_tracks() {
         .unwrap()
         .unwrap();
     assert_eq!(
-        r2.first_mpc_step,
+        r2.per_vehicle[0].first_mpc_step,
         Some(0),
         "the late controller should have the model before its first step"
     );
     assert_eq!(r2.excite_steps, 0);
-    assert_eq!(r2.model_swaps.first().map(|m| m.0), Some(0));
-    let rows: Vec<(f64, f64)> = tr.log.iter().map(|r| (r.t, r.v)).collect();
+    assert_eq!(r2.per_vehicle[0].model_swaps.first().map(|m| m.0), Some(0));
+    let rows: Vec<(f64, f64)> = tr.log().iter().map(|r| (r.t, r.v)).collect();
     let rmse = settled_after(&paper_reference(), &rows, 0.0);
     assert!(rmse <= 0.02, "rmse_settled {rmse}");
 
@@ -212,24 +222,30 @@ fn interrupt(child: &mut Child) -> (Option<i32>, f64) {
     }
 }
 
-/// The rows of a twin's `--log-out` CSV (k,t,v,v_true,s,failsafe).
-fn twin_csv(path: &std::path::Path) -> Vec<auvtwin_twin::TwinRow> {
+/// The rows of a twin's `--log-out` CSV (vehicle,k,t,v,v_true,s,failsafe)
+/// for one vehicle.
+fn twin_csv_of(path: &std::path::Path, vehicle: &str) -> Vec<auvtwin_twin::TwinRow> {
     let text = std::fs::read_to_string(path)
         .unwrap_or_else(|e| panic!("twin log {}: {e}", path.display()));
-    text.lines()
-        .skip(1)
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            auvtwin_twin::TwinRow {
-                k: f[0].parse().unwrap(),
-                t: f[1].parse().unwrap(),
-                v: f[2].parse().unwrap(),
-                v_true: f[3].parse().unwrap(),
-                s: f[4].parse().unwrap(),
-                failsafe: f[5] == "true",
-            }
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("vehicle,k,t,v,v_true,s,failsafe"));
+    lines
+        .map(|l| l.split(',').collect::<Vec<&str>>())
+        .filter(|f| f[0] == vehicle)
+        .map(|f| auvtwin_twin::TwinRow {
+            k: f[1].parse().unwrap(),
+            t: f[2].parse().unwrap(),
+            v: f[3].parse().unwrap(),
+            v_true: f[4].parse().unwrap(),
+            s: f[5].parse().unwrap(),
+            failsafe: f[6] == "true",
         })
         .collect()
+}
+
+/// The rows of `auv1` in a twin's `--log-out` CSV.
+fn twin_csv(path: &std::path::Path) -> Vec<auvtwin_twin::TwinRow> {
+    twin_csv_of(path, "auv1")
 }
 
 /// (t, v) of a twin's log, for the tracking metrics.
@@ -304,7 +320,9 @@ fn separate_processes_track_and_shut_down_cleanly() {
     assert!(secs <= 2.0, "identifier took {secs} s to exit");
 
     assert_eq!(report["violations"], 0);
-    let first = report["first_mpc_step"].as_u64().expect("the MPC ran");
+    let first = report["per_vehicle"][0]["first_mpc_step"]
+        .as_u64()
+        .expect("the MPC ran");
     let rows = speeds(&twin_csv(&log));
     assert_eq!(rows.len(), 3500);
     let rmse = settled_after(&paper_reference(), &rows, first as f64 * 0.01);
@@ -455,14 +473,14 @@ async fn visualizer_survives_a_twin_restart_and_a_new_vehicle() {
     let (stop, sd) = demo::shutdown_pair();
     let viz = tokio::spawn({
         let s = session.clone();
-        let cfg = VisualizerService {
-            vehicle: "auv1".into(),
-            sinks: Sinks {
+        let mut cfg = VisualizerService::new(
+            auvtwin_protocol::Vehicles::Alive,
+            Sinks {
                 save: Some(file.clone()),
                 ..Sinks::default()
             },
-            status_period: Duration::from_secs(1),
-        };
+        );
+        cfg.focus = Some("auv1".into());
         async move { auvtwin_visualizer::run(cfg, &s, sd.wait()).await }
     });
     tokio::time::sleep(Duration::from_millis(200)).await;
@@ -560,12 +578,11 @@ async fn drift_scenario_reidentifies_and_recovers_in_process() {
     assert_eq!(r.violations, 0);
     assert_eq!(frozen.report.violations, 0);
     // Models were published after the event, and the frozen run used one only.
-    assert!(live
-        .identifier
+    assert!(live.identifier.per_vehicle[0]
         .published
         .iter()
         .any(|p| p.k as f64 * 0.01 > 30.0));
-    assert_eq!(frozen.controller.model_swaps.len(), 1);
+    assert_eq!(frozen.controller.per_vehicle[0].model_swaps.len(), 1);
 }
 
 /// Runs the drift scenario as three processes; returns (metrics, controller report).
@@ -613,7 +630,10 @@ fn drift_processes(frozen: bool) -> (demo::DriftMetrics, serde_json::Value) {
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("controller report");
     let rows = speeds(&twin_csv(&log));
     let _ = std::fs::remove_dir_all(&dir);
-    let first = report["first_mpc_step"].as_u64().expect("MPC ran") as f64 * 0.01;
+    let first = report["per_vehicle"][0]["first_mpc_step"]
+        .as_u64()
+        .expect("MPC ran") as f64
+        * 0.01;
     let sc = auvtwin::scenario::Scenario::load("drift").unwrap();
     (
         demo::drift_metrics(&sc.reference, &rows, first, 30.0, 20.0),
@@ -636,7 +656,9 @@ fn drift_scenario_reidentifies_and_recovers_across_processes() {
     );
     // The frozen run used exactly one model.
     assert_eq!(
-        frozen_report["model_swaps"].as_array().map(Vec::len),
+        frozen_report["per_vehicle"][0]["model_swaps"]
+            .as_array()
+            .map(Vec::len),
         Some(1)
     );
     assert!(
@@ -733,9 +755,12 @@ async fn bad_payloads_on_every_key_are_rejected_counted_and_change_nothing() {
         run.identifier.rejected
     );
     // Nothing was applied: the only models used are the identifier's, and the loop tracks.
-    let published: Vec<u64> = run.identifier.published.iter().map(|p| p.version).collect();
-    assert!(run
-        .controller
+    let published: Vec<u64> = run.identifier.per_vehicle[0]
+        .published
+        .iter()
+        .map(|p| p.version)
+        .collect();
+    assert!(run.controller.per_vehicle[0]
         .model_swaps
         .iter()
         .all(|(_, v)| published.contains(v)));
@@ -804,7 +829,7 @@ async fn controller_loss_fires_the_failsafe_ramp_and_a_restarted_controller_resu
 
     // The failsafe held s within the rate limit and brought it to 0.
     let limits = auvtwin_protocol::Limits::PAPER;
-    let rows = &tr.log;
+    let rows = tr.log();
     let first_fs = rows
         .iter()
         .position(|r| r.failsafe)
@@ -828,7 +853,10 @@ async fn controller_loss_fires_the_failsafe_ramp_and_a_restarted_controller_resu
     assert!(reached_zero, "the failsafe ramp did not reach s = 0");
     assert!(tr.failsafe_steps >= 10);
     // Controller B started from the published model and tracked to the end.
-    assert!(rb.model_swaps.first().is_some_and(|m| m.1 >= 1));
+    assert!(rb.per_vehicle[0]
+        .model_swaps
+        .first()
+        .is_some_and(|m| m.1 >= 1));
     assert_eq!(rb.excite_steps, 0);
     let tail: Vec<(f64, f64)> = rows
         .iter()

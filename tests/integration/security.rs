@@ -141,6 +141,7 @@ async fn twin_under_commands_from(sec: &Secrets, role: &str, tag: &str) -> f64 {
                 mode: CommandMode::Mpc,
                 r: None,
                 predicted: Vec::new(),
+                source: "intruder".into(),
             };
             let _ = auvtwin_protocol::put(&sender, "auv/auv1/rpm", &cmd).await;
         }
@@ -191,7 +192,9 @@ async fn secured_loop_runs_over_tls_and_only_the_controller_commands_the_twin() 
     );
     assert!(ctl_report["commands"].as_u64().unwrap() >= 2400);
     // The identifier's model crossed the access control to the controller.
-    let swaps = ctl_report["model_swaps"].as_array().unwrap();
+    let swaps = ctl_report["per_vehicle"][0]["model_swaps"]
+        .as_array()
+        .unwrap();
     assert!(!swaps.is_empty(), "no model reached the controller");
     assert_eq!(ctl_report["violations"], 0);
 

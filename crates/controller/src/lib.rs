@@ -1,19 +1,23 @@
-//! The controller: a constrained Koopman MPC on clarabel (DESIGN §3).
+//! The controller: a constrained Koopman MPC on clarabel (DESIGN §3), for
+//! every vehicle of a fleet.
 //!
 //! - [`settings`]: weights, horizon, bounds and solver tuning, validated.
 //! - [`mpc`]: the condensed Δu QP, built once per model, updated per step.
 //! - [`excite`]: bounded, seeded excitation used until a model arrives.
 //! - [`reference`]: piecewise-constant setpoint schedules and their preview.
-//! - [`service`]: the controller as a Zenoh service.
+//! - [`core`]: one vehicle's controller as a pure state machine.
+//! - [`service`]: the Zenoh driver serving many vehicles (lists, `'*'`, standby).
 
+mod core;
 mod excite;
 mod mpc;
 mod reference;
 mod service;
 mod settings;
 
+pub use crate::core::{ControllerCore, ControllerReport, CoreConfig};
 pub use excite::{Excitation, ExcitationConfig};
 pub use mpc::{Command, Mpc, Outcome};
 pub use reference::{Reference, ReferenceError};
-pub use service::{run, ControllerReport, ControllerService};
+pub use service::{run, ControllerFleetReport, ControllerService, Takeover};
 pub use settings::{MpcSettings, SettingsError, SolverTuning, MAX_HORIZON};

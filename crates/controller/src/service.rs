@@ -1,35 +1,44 @@
-//! The controller as a Zenoh service: state in, command out; models swap between steps.
+//! The controller's Zenoh driver: one per process, for every vehicle it
+//! serves. States (`auv/*/state`) are answered in the handler that receives
+//! them, by the vehicle's [`ControllerCore`], through one publisher per
+//! vehicle. Models and references go to a worker thread that decodes,
+//! checks and builds them off the state path and hands the result over
+//! between two steps.
 
+use std::collections::{HashMap, HashSet};
 use std::future::Future;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
 use auvtwin_koopman::KoopmanModel;
-use auvtwin_protocol::{
-    decode, encode, keys, put, status_msg, CommandMode, Counters, ModelMsg, ReferenceMsg, RpmMsg,
-    StateMsg, SCHEMA,
-};
+use auvtwin_protocol::dispatch::{deliver, spawn_worker, Mailbox};
+use auvtwin_protocol::fleet::{self, Presence, Tokens};
+use auvtwin_protocol::{decode, encode, keys, ModelMsg, ReferenceMsg, StateMsg, Vehicles, SCHEMA};
 use serde::Serialize;
 use tracing::{info, warn};
 use zenoh::Wait;
 
-use crate::excite::{Excitation, ExcitationConfig};
-use crate::mpc::{Mpc, Outcome};
+use crate::core::{ControllerCore, ControllerReport, CoreConfig};
+use crate::excite::ExcitationConfig;
+use crate::mpc::Mpc;
 use crate::reference::Reference;
 use crate::settings::MpcSettings;
 
 /// Settings of the controller service.
 #[derive(Debug, Clone)]
 pub struct ControllerService {
-    pub vehicle: String,
+    /// The vehicles served: a list, or every vehicle whose twin is alive.
+    pub vehicles: Vehicles,
     pub settings: MpcSettings,
     pub excitation: ExcitationConfig,
     pub reference: Reference,
     /// Let the MPC see the schedule over its horizon (else hold the current setpoint).
     pub preview: bool,
-    /// A model to start from (else: the latest by query, else excitation).
+    /// A model to start every vehicle from (else: the latest by query, else excitation).
     pub model: Option<KoopmanModel>,
-    /// Ask for the latest model at start.
+    /// Ask for the latest model of each vehicle at start.
     pub query_model: bool,
     /// Ignore models after the first one (for comparisons).
     pub freeze_after_first: bool,
@@ -37,17 +46,23 @@ pub struct ControllerService {
     /// Amplitude (units of s) of a uniform dither added to MPC commands, kept
     /// inside the bounds, so closed-loop data stays informative (0 = off).
     pub dither: f64,
-    /// Answer states inside Zenoh's subscriber callback (lowest latency when
-    /// the twin is on another session). Must be off when the twin shares this
-    /// session: a put from a callback to a subscriber of the same session
-    /// does not return.
-    pub answer_in_callback: bool,
+    /// Serve no vehicle while another controller's token for it is alive;
+    /// take a vehicle over when that token disappears.
+    pub standby: bool,
 }
 
 impl ControllerService {
     pub fn new(vehicle: &str, settings: MpcSettings, reference: Reference) -> Self {
+        Self::fleet(
+            Vehicles::List(vec![vehicle.to_string()]),
+            settings,
+            reference,
+        )
+    }
+
+    pub fn fleet(vehicles: Vehicles, settings: MpcSettings, reference: Reference) -> Self {
         ControllerService {
-            vehicle: vehicle.to_string(),
+            vehicles,
             settings,
             excitation: ExcitationConfig::default(),
             reference,
@@ -56,199 +71,312 @@ impl ControllerService {
             query_model: true,
             freeze_after_first: false,
             status_period: Duration::from_secs(1),
-            answer_in_callback: true,
             dither: 0.0,
+            standby: false,
         }
     }
 }
 
-/// What a controller run did.
+/// What a controller run did: fleet totals and each vehicle's figures.
 #[derive(Debug, Clone, Default, Serialize)]
-pub struct ControllerReport {
+pub struct ControllerFleetReport {
+    pub vehicles: usize,
     pub commands: u64,
     pub mpc_steps: u64,
     pub excite_steps: u64,
     pub fallback_steps: u64,
-    /// Commands outside the bounds (the controller checks itself; must stay 0).
     pub violations: u64,
-    /// (step, version) at each model swap.
-    pub model_swaps: Vec<(u64, u64)>,
-    /// Step of the first MPC command.
-    pub first_mpc_step: Option<u64>,
     pub models_rejected: u64,
     pub rejected: u64,
     pub restarts_seen: u64,
-    /// Time to compute each MPC command (µs).
+    /// Vehicles that joined / left while it ran ('*').
+    pub joined: u64,
+    pub left: u64,
+    /// Vehicles taken over from another controller (standby).
+    pub takeovers: Vec<Takeover>,
+    pub model_queries_answered: u64,
+    pub per_vehicle: Vec<ControllerReport>,
+    /// Every command's compute time (µs).
     #[serde(skip)]
     pub solve_us: auvtwin_protocol::Histogram,
 }
 
-/// The controller's state between steps, shared by the state callback and
-/// the model/reference handlers.
-struct Core {
-    cfg: ControllerService,
-    mpc: Option<Mpc>,
-    pending: Option<KoopmanModel>,
-    excite: Excitation,
-    reference: Reference,
-    preview: Vec<f64>,
-    run_id: String,
-    report: ControllerReport,
-    counters: Counters,
-    state_key: String,
-    dither_rng: rand_chacha::ChaCha8Rng,
+impl ControllerFleetReport {
+    pub fn vehicle(&self, v: &str) -> Option<&ControllerReport> {
+        self.per_vehicle.iter().find(|r| r.vehicle == v)
+    }
 }
 
-impl Core {
-    fn current_version(&self) -> u64 {
-        self.newest_model().map_or(0, |x| x.version)
+/// A vehicle a standby controller took over.
+#[derive(Debug, Clone, Serialize)]
+pub struct Takeover {
+    pub vehicle: String,
+    /// Seconds since the controller started.
+    pub at_s: f64,
+}
+
+/// One vehicle served (or watched, in standby).
+struct Slot {
+    vehicle: String,
+    core: Mutex<ControllerCore>,
+    rpm_pub: zenoh::pubsub::Publisher<'static>,
+    state_key: String,
+    /// Answering states (false: standby, another controller serves it).
+    active: AtomicBool,
+    /// The wire payload of the newest model held, for query replies.
+    model_payload: Mutex<Option<zenoh::bytes::ZBytes>>,
+}
+
+impl Slot {
+    fn lock(&self) -> std::sync::MutexGuard<'_, ControllerCore> {
+        self.core.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// The newest model the controller holds (pending or in use).
-    fn newest_model(&self) -> Option<&KoopmanModel> {
-        self.pending.as_ref().or(self.mpc.as_ref().map(Mpc::model))
-    }
-
-    /// A model payload (a put or a query reply): decoded and offered, or
-    /// rejected and counted.
-    fn offer_payload(&mut self, payload: &[u8]) {
-        match decode::<ModelMsg>(payload) {
-            Ok(m) => {
-                info!(version = m.model.version, "model received");
-                self.offer_model(m.model);
-            }
-            Err(e) => {
-                let key = keys::model(&self.cfg.vehicle);
-                self.counters.reject(&key, &e);
-            }
-        }
-    }
-
-    fn offer_model(&mut self, model: KoopmanModel) {
-        if self.cfg.freeze_after_first && self.mpc.is_some() {
-            self.counters.inc("models_ignored_frozen");
-        } else if model.version <= self.current_version() {
-            self.counters.inc("models_stale");
-        } else {
-            self.pending = Some(model);
-        }
-    }
-
-    /// One step: decode the state, swap a pending model, command.
-    fn on_state(&mut self, payload: &[u8]) -> Option<RpmMsg> {
-        let st = match decode::<StateMsg>(payload) {
+    /// Answers one state.
+    fn on_state(&self, payload: &[u8]) {
+        let st = decode::<StateMsg>(payload);
+        let t0 = Instant::now();
+        let mut c = self.lock();
+        let st = match st {
             Ok(st) => st,
             Err(e) => {
-                let key = self.state_key.clone();
-                self.counters.reject(&key, &e);
-                return None;
+                c.reject(&self.state_key, &e);
+                return;
             }
         };
-        if st.run_id != self.run_id {
-            if !self.run_id.is_empty() {
-                info!(old = %self.run_id, new = %st.run_id, "twin restarted");
-                self.report.restarts_seen += 1;
-            }
-            self.run_id = st.run_id.clone();
-            if let Some(m) = self.mpc.as_mut() {
-                m.reset();
-            }
+        let Some(mut msg) = c.on_state(&st) else {
+            return;
+        };
+        c.record_solve(t0.elapsed().as_secs_f64() * 1e6, &mut msg);
+        drop(c);
+        if let Err(e) = self.rpm_pub.put(encode(&msg)).wait() {
+            warn!(vehicle = %self.vehicle, error = %e, "command put failed");
         }
-        // Swap models only here, between two steps.
-        if let Some(model) = self.pending.take() {
-            if (model.dt - st.dt).abs() > 1e-9 * st.dt {
-                warn!(
-                    model_dt = model.dt,
-                    plant_dt = st.dt,
-                    "model rejected: sample time differs"
-                );
-                self.report.models_rejected += 1;
-            } else {
-                let version = model.version;
-                match Mpc::new(model, self.cfg.settings.clone()) {
-                    Ok(m) => {
-                        info!(version, k = st.k, "model in use");
-                        self.report.model_swaps.push((st.k, version));
-                        self.mpc = Some(m);
-                    }
-                    Err(e) => {
-                        warn!(error = %e, "model rejected");
-                        self.report.models_rejected += 1;
-                    }
+    }
+
+    /// Decodes, checks and builds a model payload (no lock held meanwhile),
+    /// then offers it to the core.
+    fn adopt_model(&self, payload: &[u8], settings: &MpcSettings) {
+        let m = match decode::<ModelMsg>(payload) {
+            Ok(m) => m.model,
+            Err(e) => {
+                self.lock().reject(&keys::model(&self.vehicle), &e);
+                return;
+            }
+        };
+        let version = m.version;
+        if !self.lock().wants(version) {
+            return;
+        }
+        match Mpc::new(m, settings.clone()) {
+            Ok(mpc) => {
+                let taken = self.lock().offer(Box::new(mpc));
+                if taken {
+                    info!(vehicle = %self.vehicle, version, "model received");
+                    *self.model_payload.lock().unwrap_or_else(|p| p.into_inner()) =
+                        Some(payload.into());
                 }
             }
+            Err(e) => {
+                warn!(vehicle = %self.vehicle, version, error = %e, "model rejected");
+                self.lock().model_rejected();
+            }
         }
-        let limits = self.cfg.settings.limits;
-        let t0 = Instant::now();
-        let setpoint = self.reference.at(st.t);
-        let (s, mode, version) = match self.mpc.as_mut() {
-            Some(m) => {
-                if self.cfg.preview {
-                    self.reference.preview(st.t, st.dt, &mut self.preview);
-                } else {
-                    self.preview.fill(setpoint);
+    }
+
+    fn has_model(&self) -> bool {
+        self.lock().newest_version() > 0
+    }
+}
+
+/// Everything the callbacks and the worker share.
+struct Fleet {
+    slots: RwLock<HashMap<String, Arc<Slot>>>,
+    settings: MpcSettings,
+    queries_answered: AtomicU64,
+}
+
+impl Fleet {
+    fn get(&self, v: &str) -> Option<Arc<Slot>> {
+        self.slots
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(v)
+            .cloned()
+    }
+
+    fn all(&self) -> Vec<Arc<Slot>> {
+        self.slots
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .values()
+            .cloned()
+            .collect()
+    }
+
+    /// A model or reference payload, on the worker thread.
+    fn slow_path(&self, key: &str, payload: &[u8]) {
+        let Some(k) = keys::parse(key) else { return };
+        let Some(slot) = self.get(k.vehicle) else {
+            return;
+        };
+        match k.kind {
+            "model" => slot.adopt_model(payload, &self.settings),
+            "reference" => match decode::<ReferenceMsg>(payload) {
+                Ok(m) => {
+                    let r = Reference {
+                        points: m.points,
+                        period: m.period,
+                    };
+                    match r.validate() {
+                        Ok(()) => {
+                            info!(vehicle = %k.vehicle, "new reference");
+                            slot.lock().set_reference(r);
+                        }
+                        Err(e) => warn!(vehicle = %k.vehicle, error = %e, "reference rejected"),
+                    }
                 }
-                let c = m.step(st.v, st.s, &self.preview);
-                let mode = if c.outcome == Outcome::Fallback {
-                    CommandMode::Fallback
-                } else {
-                    CommandMode::Mpc
-                };
-                let d = self.cfg.dither;
-                let s = if d > 0.0 && mode == CommandMode::Mpc {
-                    use rand::Rng;
-                    let x: f64 = self.dither_rng.gen_range(-d..=d);
-                    limits.clamp(c.s + x, st.s).0
-                } else {
-                    c.s
-                };
-                (s, mode, m.model().version)
-            }
-            None => (self.excite.next(&limits, st.s), CommandMode::Excite, 0),
-        };
-        let solve_us = t0.elapsed().as_secs_f64() * 1e6;
-        let r = &mut self.report;
-        if !limits.admits(s, st.s) {
-            r.violations += 1;
+                Err(e) => slot.lock().reject(key, &e),
+            },
+            _ => {}
         }
-        match mode {
-            CommandMode::Mpc => {
-                r.mpc_steps += 1;
-                r.first_mpc_step.get_or_insert(st.k);
-            }
-            CommandMode::Fallback => r.fallback_steps += 1,
-            CommandMode::Excite => r.excite_steps += 1,
+    }
+}
+
+fn zerr(e: zenoh::Error) -> anyhow::Error {
+    anyhow!("{e}")
+}
+
+/// A presence watch: its subscriber and the events it sends.
+type Watch = (
+    zenoh::pubsub::Subscriber<()>,
+    tokio::sync::mpsc::UnboundedReceiver<Presence>,
+);
+
+/// The next presence event of `watch` (never, without one).
+async fn next(watch: &mut Option<Watch>) -> Option<Presence> {
+    match watch {
+        Some((_, rx)) => rx.recv().await,
+        None => std::future::pending().await,
+    }
+}
+
+/// A vehicle whose twin left: its slot and token go; returns its figures.
+fn leave(fleet: &Fleet, tokens: &mut Tokens, v: &str) -> Option<ControllerReport> {
+    let slot = fleet
+        .slots
+        .write()
+        .unwrap_or_else(|p| p.into_inner())
+        .remove(v)?;
+    tokens.remove(v);
+    info!(vehicle = %v, "vehicle left");
+    let r = slot.lock().report();
+    Some(r)
+}
+
+/// What a new slot is made from.
+struct Start<'a> {
+    session: &'a zenoh::Session,
+    fleet: &'a Arc<Fleet>,
+    core_cfg: &'a CoreConfig,
+    model: Option<&'a KoopmanModel>,
+    /// The start model as a wire payload, for query replies.
+    model_payload: Option<zenoh::bytes::ZBytes>,
+    standby: bool,
+}
+
+impl Start<'_> {
+    /// Adds vehicle `v`: its core (with the start model, if any) and its
+    /// command publisher; active unless in standby with another controller on it.
+    async fn add(&self, v: &str, others: &HashSet<String>) -> Result<Arc<Slot>> {
+        let mut core = ControllerCore::new(v, self.core_cfg.clone());
+        let mut model_payload = None;
+        if let Some(m) = self.model {
+            let mpc = Mpc::new(m.clone(), self.core_cfg.settings.clone())
+                .map_err(|e| anyhow!("--model: {e}"))?;
+            core.offer(Box::new(mpc));
+            model_payload = self.model_payload.clone();
         }
-        r.commands += 1;
-        r.solve_us.record(solve_us);
-        let predicted = match (&self.mpc, mode) {
-            (Some(m), CommandMode::Mpc) => m.predicted().to_vec(),
-            _ => Vec::new(),
-        };
-        Some(RpmMsg {
-            schema: SCHEMA,
-            run_id: st.run_id,
-            k: st.k,
-            s,
-            ds: s - st.s,
-            solve_us,
-            model_version: version,
-            mode,
-            r: (mode != CommandMode::Excite).then_some(setpoint),
-            predicted,
+        let rpm_pub = self
+            .session
+            .declare_publisher(keys::rpm(v))
+            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+            // A command is never dropped on the way out.
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .await
+            .map_err(|e| anyhow!("declaring the publisher of {}: {e}", keys::rpm(v)))?;
+        let slot = Arc::new(Slot {
+            vehicle: v.to_string(),
+            core: Mutex::new(core),
+            rpm_pub,
+            state_key: keys::state(v),
+            active: AtomicBool::new(!(self.standby && others.contains(v))),
+            model_payload: Mutex::new(model_payload),
+        });
+        self.fleet
+            .slots
+            .write()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(v.to_string(), slot.clone());
+        Ok(slot)
+    }
+}
+
+/// Asks for the latest model on `key` (a vehicle's, or `auv/*/model`); the
+/// replies go to the worker's mailbox.
+async fn query_models(session: &zenoh::Session, key: &str, mailbox: &Arc<Mailbox>) {
+    let mailbox = mailbox.clone();
+    let asked = session
+        .get(key)
+        .target(zenoh::query::QueryTarget::All)
+        .timeout(Duration::from_millis(500))
+        .callback(move |reply| {
+            if let Ok(sample) = reply.result() {
+                mailbox.push(sample.key_expr().as_str(), &sample.payload().to_bytes());
+            }
         })
+        .await;
+    if let Err(e) = asked {
+        warn!(key, error = %e, "model query failed");
+    }
+}
+
+/// Asks for `key`'s models and handles the replies at once (before serving).
+async fn query_models_now(session: &zenoh::Session, key: &str, fleet: &Arc<Fleet>) {
+    match session
+        .get(key)
+        .target(zenoh::query::QueryTarget::All)
+        .timeout(Duration::from_millis(500))
+        .await
+    {
+        Ok(replies) => {
+            let mut got = Vec::new();
+            while let Ok(reply) = replies.recv_async().await {
+                if let Ok(sample) = reply.result() {
+                    got.push((
+                        sample.key_expr().as_str().to_string(),
+                        sample.payload().to_bytes().to_vec(),
+                    ));
+                }
+            }
+            let fleet = fleet.clone();
+            let _ = tokio::task::spawn_blocking(move || {
+                for (k, p) in got {
+                    fleet.slow_path(&k, &p);
+                }
+            })
+            .await;
+        }
+        Err(e) => warn!(key, error = %e, "model query failed"),
     }
 }
 
 /// Runs the controller until `shutdown` resolves.
-///
-/// States are answered inside the subscriber's callback, on Zenoh's receive
-/// thread: decode, MPC step, encode and put, with no task hand-off in between.
 pub async fn run(
     cfg: ControllerService,
     session: &zenoh::Session,
     shutdown: impl Future<Output = ()>,
-) -> Result<ControllerReport> {
+) -> Result<ControllerFleetReport> {
     cfg.settings.validate().map_err(|e| anyhow!("{e}"))?;
     cfg.reference.validate().map_err(|e| anyhow!("{e}"))?;
     if !(cfg.dither.is_finite() && cfg.dither >= 0.0) {
@@ -257,228 +385,338 @@ pub async fn run(
             cfg.dither
         ));
     }
-    keys::check_vehicle(&cfg.vehicle).map_err(anyhow::Error::msg)?;
-    let v = cfg.vehicle.clone();
-    let zerr = |e: zenoh::Error| anyhow!("{e}");
-    let (state_key, rpm_key, model_key, ref_key) = (
-        keys::state(&v),
-        keys::rpm(&v),
-        keys::model(&v),
-        keys::reference(&v),
-    );
-    let status_key = keys::status(&v, "controller");
-    let model_sub = session.declare_subscriber(&model_key).await.map_err(zerr)?;
-    let ref_sub = session.declare_subscriber(&ref_key).await.map_err(zerr)?;
-    let publisher = session
-        .declare_publisher(rpm_key.clone())
-        .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
-        .express(true)
-        // A command is never dropped on the way out.
-        .congestion_control(zenoh::qos::CongestionControl::Block)
-        .await
-        .map_err(zerr)?;
-
-    let core = std::sync::Arc::new(std::sync::Mutex::new(Core {
-        mpc: None,
-        pending: cfg.model.clone(),
-        excite: Excitation::new(cfg.excitation),
-        reference: cfg.reference.clone(),
-        preview: vec![0.0; cfg.settings.horizon],
-        run_id: String::new(),
-        report: ControllerReport::default(),
-        counters: Counters::default(),
-        state_key: state_key.clone(),
-        dither_rng: {
-            use rand::SeedableRng;
-            rand_chacha::ChaCha8Rng::seed_from_u64(cfg.excitation.seed ^ 0xd17e)
-        },
-        cfg,
-    }));
-    let lock = || core.lock().unwrap_or_else(|p| p.into_inner());
-    let (query_model, period) = {
-        let c = lock();
-        (c.cfg.query_model, c.cfg.status_period)
-    };
-    if query_model && lock().newest_model().is_none() {
-        // With other nodes on the network, a query sent right after opening
-        // can go out before this session has met the identifier (peers find
-        // each other by gossip after the first link): ask up to three times,
-        // 250 ms apart, before falling back to exciting the plant. Alone on
-        // the session, local answers are complete at once.
-        let info = session.info();
-        let remote =
-            info.peers_zid().await.next().is_some() || info.routers_zid().await.next().is_some();
-        let attempts = if remote { 3 } else { 1 };
-        for attempt in 0..attempts {
-            if attempt > 0 {
-                tokio::time::sleep(Duration::from_millis(250)).await;
-            }
-            match session
-                .get(&model_key)
-                .target(zenoh::query::QueryTarget::All)
-                .timeout(Duration::from_millis(500))
-                .await
-            {
-                Ok(replies) => {
-                    while let Ok(reply) = replies.recv_async().await {
-                        if let Ok(sample) = reply.result() {
-                            lock().offer_payload(&sample.payload().to_bytes());
-                        }
-                    }
-                }
-                Err(e) => warn!(error = %e, "model query failed"),
-            }
-            if lock().newest_model().is_some() {
-                break;
-            }
+    if let Some(l) = cfg.vehicles.list() {
+        if l.is_empty() {
+            return Err(anyhow!("controller: no vehicle to serve"));
+        }
+        for v in l {
+            keys::check_vehicle(v).map_err(|e| anyhow!("controller: {e}"))?;
         }
     }
-    let in_callback = lock().cfg.answer_in_callback;
-    let (callback_sub, channel_sub, channel_pub) = if in_callback {
-        let core = core.clone();
-        let sub = session
-            .declare_subscriber(&state_key)
+    if let Some(m) = &cfg.model {
+        Mpc::new(m.clone(), cfg.settings.clone()).map_err(|e| anyhow!("--model: {e}"))?;
+    }
+    let core_cfg = CoreConfig {
+        settings: cfg.settings.clone(),
+        excitation: cfg.excitation,
+        reference: cfg.reference.clone(),
+        preview: cfg.preview,
+        freeze_after_first: cfg.freeze_after_first,
+        dither: cfg.dither,
+        source: session.zid().to_string(),
+    };
+    let fleet = Arc::new(Fleet {
+        slots: RwLock::new(HashMap::new()),
+        settings: cfg.settings.clone(),
+        queries_answered: AtomicU64::new(0),
+    });
+    let started = Instant::now();
+
+    // Standby: which vehicles another controller serves, known before any
+    // vehicle is taken on.
+    let mut others: HashSet<String> = HashSet::new();
+    let mut ctl_presence = None;
+    if cfg.standby {
+        let (sub, rx) = fleet::watch_presence(session, "controller").await?;
+        let wanted: Vec<String> = cfg
+            .vehicles
+            .list()
+            .map(<[String]>::to_vec)
+            .unwrap_or_default();
+        others =
+            fleet::wait_alive(session, "controller", &wanted, Duration::from_millis(300)).await;
+        ctl_presence = Some((sub, rx));
+    }
+
+    // The worker: models and references, decoded and built off the state path.
+    let mailbox = Arc::new(Mailbox::default());
+    let worker = {
+        let fleet = fleet.clone();
+        spawn_worker(
+            "auvtwin-controller-models",
+            mailbox.clone(),
+            Duration::from_millis(100),
+            move |key, bytes| fleet.slow_path(key, bytes),
+            || {},
+        )?
+    };
+    let slow_sub = |kind: &'static str| {
+        let mailbox = mailbox.clone();
+        session
+            .declare_subscriber(keys::every(kind))
             .callback(move |sample| {
-                let msg = {
-                    let mut c = core.lock().unwrap_or_else(|p| p.into_inner());
-                    c.on_state(&sample.payload().to_bytes())
-                };
-                if let Some(msg) = msg {
-                    if let Err(e) = publisher.put(encode(&msg)).wait() {
-                        warn!(error = %e, "command put failed");
-                    }
-                }
+                mailbox.push(sample.key_expr().as_str(), &sample.payload().to_bytes())
             })
-            .await
-            .map_err(zerr)?;
-        (Some(sub), None, None)
-    } else {
-        let sub = session.declare_subscriber(&state_key).await.map_err(zerr)?;
-        (None, Some(sub), Some(publisher))
     };
-    let next_state = || async {
-        match &channel_sub {
-            Some(sub) => sub.recv_async().await.ok(),
-            None => std::future::pending().await,
-        }
+    let model_sub = slow_sub("model").await.map_err(zerr)?;
+    let ref_sub = slow_sub("reference").await.map_err(zerr)?;
+
+    let start = Start {
+        session,
+        fleet: &fleet,
+        core_cfg: &core_cfg,
+        model: cfg.model.as_ref(),
+        model_payload: cfg.model.as_ref().map(|m| {
+            encode(&ModelMsg {
+                schema: SCHEMA,
+                model: m.clone(),
+            })
+            .into()
+        }),
+        standby: cfg.standby,
     };
+
+    // States: answered in the handler that receives them.
+    let state_sub = session
+        .declare_subscriber(keys::every("state"))
+        .callback({
+            let fleet = fleet.clone();
+            move |sample| {
+                let Some(k) = keys::parse(sample.key_expr().as_str()) else {
+                    return;
+                };
+                let Some(slot) = fleet.get(k.vehicle) else {
+                    return;
+                };
+                if !slot.active.load(Ordering::Acquire) {
+                    return;
+                }
+                deliver(move || slot.on_state(&sample.payload().to_bytes()));
+            }
+        })
+        .await
+        .map_err(zerr)?;
 
     // The controller answers model queries with the model it holds, so a
     // restarted identifier continues the version numbers even when the
     // identifier that published it is gone.
-    let model_queryable = session.declare_queryable(&model_key).await.map_err(zerr)?;
-    // Declared last: its presence tells the twin the controller is ready.
-    let _token = session
-        .liveliness()
-        .declare_token(keys::alive(&v, "controller"))
+    let queryable = session
+        .declare_queryable(keys::every("model"))
+        .callback({
+            let fleet = fleet.clone();
+            move |query| {
+                let asked = query.key_expr().clone();
+                // One vehicle asked: look it up; a wildcard: every vehicle it covers.
+                let slots = match keys::parse(asked.as_str()) {
+                    Some(k) if k.kind == "model" && k.rest.is_empty() => {
+                        fleet.get(k.vehicle).into_iter().collect()
+                    }
+                    _ => fleet.all(),
+                };
+                for slot in slots {
+                    let Ok(ke) = zenoh::key_expr::KeyExpr::new(keys::model(&slot.vehicle)) else {
+                        continue;
+                    };
+                    if !asked.intersects(&ke) {
+                        continue;
+                    }
+                    let payload = slot
+                        .model_payload
+                        .lock()
+                        .unwrap_or_else(|p| p.into_inner())
+                        .clone();
+                    if let Some(p) = payload {
+                        match query
+                            .reply(ke, p)
+                            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+                            .wait()
+                        {
+                            Ok(()) => {
+                                fleet.queries_answered.fetch_add(1, Ordering::Relaxed);
+                            }
+                            Err(e) => warn!(error = %e, "model query reply failed"),
+                        }
+                    }
+                }
+            }
+        })
         .await
         .map_err(zerr)?;
-    let started = Instant::now();
-    let mut status_tick = tokio::time::interval(period);
+
+    // The vehicles served from the start.
+    let mut twin_presence = None;
+    match &cfg.vehicles {
+        Vehicles::List(list) => {
+            for v in list {
+                start.add(v, &others).await?;
+            }
+        }
+        Vehicles::Alive => twin_presence = Some(fleet::watch_presence(session, "twin").await?),
+    }
+    if cfg.query_model && cfg.model.is_none() && cfg.vehicles.list().is_some() {
+        // With other nodes on the network, a query sent right after opening
+        // can go out before this session has met the identifier (peers find
+        // each other by gossip after the first link): ask up to three times,
+        // 250 ms apart. Alone on the session, local answers are complete at once.
+        let info = session.info();
+        let remote =
+            info.peers_zid().await.next().is_some() || info.routers_zid().await.next().is_some();
+        for attempt in 0..if remote { 3 } else { 1 } {
+            if attempt > 0 {
+                tokio::time::sleep(Duration::from_millis(250)).await;
+            }
+            query_models_now(session, &keys::every("model"), &fleet).await;
+            if fleet.all().iter().all(|s| s.has_model()) {
+                break;
+            }
+        }
+    }
+    // Declared last: a token tells the twin this vehicle's controller is ready.
+    let mut tokens = Tokens::new("controller");
+    for slot in fleet.all() {
+        if slot.active.load(Ordering::Acquire) {
+            tokens.declare(session, &slot.vehicle).await?;
+        }
+    }
+    let mut status_tick = tokio::time::interval(cfg.status_period);
     // Without a model, ask again every second: the query at start can go out
     // before the identifier's queryable is known on this session (a joining
     // process), and a late answer beats exciting the plant again.
     let mut model_retry = tokio::time::interval(Duration::from_secs(1));
     model_retry.tick().await;
     tokio::pin!(shutdown);
-    info!("controller started");
+    let mut report = ControllerFleetReport::default();
+    let mut departed: Vec<ControllerReport> = Vec::new();
+    info!(vehicles = %cfg.vehicles, standby = cfg.standby, "controller started");
 
     loop {
         tokio::select! {
             biased;
             _ = &mut shutdown => break,
-            r = model_sub.recv_async() => {
-                let Ok(sample) = r else {
-                    warn!("model subscription closed");
-                    break;
-                };
-                lock().offer_payload(&sample.payload().to_bytes());
-            }
-            q = model_queryable.recv_async() => {
-                let Ok(query) = q else { break };
-                let held = lock().newest_model().cloned();
-                if let Some(model) = held {
-                    let bytes = encode(&ModelMsg { schema: SCHEMA, model });
-                    match query.reply(&model_key, bytes).encoding(zenoh::bytes::Encoding::APPLICATION_JSON).await {
-                        Ok(()) => lock().counters.inc("model_queries_answered"),
-                        Err(e) => warn!(error = %e, "model query reply failed"),
+            ev = next(&mut ctl_presence) => {
+                // Standby: another controller's token for a vehicle.
+                let Some(ev) = ev else { continue };
+                match ev {
+                    Presence::Joined(v) => {
+                        if !tokens.contains(&v) {
+                            others.insert(v);
+                        }
+                    }
+                    Presence::Left(v) => {
+                        if !others.remove(&v) {
+                            continue;
+                        }
+                        let Some(slot) = fleet.get(&v) else { continue };
+                        if slot.active.load(Ordering::Acquire) {
+                            continue;
+                        }
+                        slot.lock().forget_run();
+                        slot.active.store(true, Ordering::Release);
+                        info!(vehicle = %v, "taking the vehicle over");
+                        report.takeovers.push(Takeover { vehicle: v.clone(), at_s: started.elapsed().as_secs_f64() });
+                        tokens.declare(session, &v).await?;
+                        if !slot.has_model() && cfg.query_model {
+                            query_models(session, &keys::model(&v), &mailbox).await;
+                        }
                     }
                 }
             }
-            r = ref_sub.recv_async() => {
-                let Ok(sample) = r else { break };
-                match decode::<ReferenceMsg>(&sample.payload().to_bytes()) {
-                    Ok(m) => {
-                        let r = Reference { points: m.points, period: m.period };
-                        match r.validate() {
-                            Ok(()) => {
-                                info!("new reference");
-                                let mut c = lock();
-                                c.reference = r;
-                                c.counters.inc("references");
+            ev = next(&mut twin_presence) => {
+                // '*': a twin's vehicle joined or left.
+                let Some(ev) = ev else { continue };
+                match ev {
+                    Presence::Joined(v) => {
+                        // Take every join already queued at once: one query for all.
+                        let mut joined = vec![v];
+                        let mut left = Vec::new();
+                        if let Some((_, rx)) = twin_presence.as_mut() {
+                            while let Ok(ev) = rx.try_recv() {
+                                match ev {
+                                    Presence::Joined(v) => joined.push(v),
+                                    Presence::Left(v) => left.push(v),
+                                }
                             }
-                            Err(e) => warn!(error = %e, "reference rejected"),
+                        }
+                        let mut fresh = Vec::new();
+                        for v in joined {
+                            if fleet.get(&v).is_none() && !left.contains(&v) {
+                                fresh.push(start.add(&v, &others).await?);
+                                report.joined += 1;
+                                info!(vehicle = %v, "vehicle appeared");
+                            }
+                        }
+                        if cfg.query_model && cfg.model.is_none() && !fresh.is_empty() {
+                            let key = match fresh.as_slice() {
+                                [one] => keys::model(&one.vehicle),
+                                _ => keys::every("model"),
+                            };
+                            query_models_now(session, &key, &fleet).await;
+                        }
+                        for slot in &fresh {
+                            if slot.active.load(Ordering::Acquire) {
+                                tokens.declare(session, &slot.vehicle).await?;
+                            }
+                        }
+                        for v in left {
+                            if let Some(r) = leave(&fleet, &mut tokens, &v) {
+                                report.left += 1;
+                                departed.push(r);
+                            }
                         }
                     }
-                    Err(e) => lock().counters.reject(&ref_key, &e),
-                }
-            }
-            r = next_state() => {
-                let Some(sample) = r else { break };
-                let msg = lock().on_state(&sample.payload().to_bytes());
-                if let (Some(msg), Some(p)) = (msg, &channel_pub) {
-                    p.put(encode(&msg)).await.map_err(zerr)?;
-                }
-            }
-            _ = model_retry.tick(), if query_model => {
-                if lock().newest_model().is_some() {
-                    continue;
-                }
-                let core = core.clone();
-                let asked = session
-                    .get(&model_key)
-                    .target(zenoh::query::QueryTarget::All)
-                    .timeout(Duration::from_millis(500))
-                    .callback(move |reply| {
-                        if let Ok(sample) = reply.result() {
-                            let mut c = core.lock().unwrap_or_else(|p| p.into_inner());
-                            c.offer_payload(&sample.payload().to_bytes());
+                    Presence::Left(v) => {
+                        if let Some(r) = leave(&fleet, &mut tokens, &v) {
+                            report.left += 1;
+                            departed.push(r);
                         }
-                    })
-                    .await;
-                if let Err(e) = asked {
-                    warn!(error = %e, "model query failed");
+                    }
+                }
+            }
+            _ = model_retry.tick(), if cfg.query_model => {
+                for slot in fleet.all() {
+                    if slot.active.load(Ordering::Acquire) && !slot.has_model() {
+                        query_models(session, &keys::model(&slot.vehicle), &mailbox).await;
+                    }
                 }
             }
             _ = status_tick.tick() => {
-                let st = {
-                    let mut c = lock();
-                    let (n, ver, viol) = (c.report.commands, c.current_version(), c.report.violations);
-                    c.counters.set("commands", n as f64);
-                    c.counters.set("model_version", ver as f64);
-                    c.counters.set("violations", viol as f64);
-                    status_msg("controller", "running", started.elapsed().as_secs_f64(), &c.counters)
-                };
-                put(session, &status_key, &st).await?;
+                let uptime = started.elapsed().as_secs_f64();
+                for slot in fleet.all() {
+                    if !slot.active.load(Ordering::Acquire) {
+                        continue;
+                    }
+                    let st = slot.lock().status("running", uptime);
+                    if let Err(e) = auvtwin_protocol::put(session, &keys::status(&slot.vehicle, "controller"), &st).await {
+                        warn!(error = %format!("{e:#}"), "status put failed");
+                    }
+                }
             }
         }
     }
-    drop(callback_sub);
-    drop(channel_sub);
-    let (report, st) = {
-        let mut c = lock();
-        let n = c.report.commands as f64;
-        c.counters.set("commands", n);
-        let st = status_msg(
-            "controller",
-            "stopping",
-            started.elapsed().as_secs_f64(),
-            &c.counters,
-        );
-        c.report.rejected = c.counters.get("rejected") as u64;
-        (std::mem::take(&mut c.report), st)
-    };
-    put(session, &status_key, &st).await?;
+    drop(state_sub);
+    drop(model_sub);
+    drop(ref_sub);
+    drop(queryable);
+    drop(twin_presence);
+    drop(ctl_presence);
+    mailbox.close();
+    let _ = tokio::task::spawn_blocking(move || worker.join()).await;
+    let uptime = started.elapsed().as_secs_f64();
+    let mut slots = fleet.all();
+    slots.sort_by(|a, b| a.vehicle.cmp(&b.vehicle));
+    for slot in &slots {
+        if slot.active.load(Ordering::Acquire) {
+            let st = slot.lock().status("stopping", uptime);
+            auvtwin_protocol::put(session, &keys::status(&slot.vehicle, "controller"), &st).await?;
+        }
+    }
+    drop(tokens);
+    let mut per_vehicle: Vec<ControllerReport> = slots.iter().map(|s| s.lock().report()).collect();
+    per_vehicle.extend(departed);
+    report.vehicles = per_vehicle.len();
+    for r in &per_vehicle {
+        report.commands += r.commands;
+        report.mpc_steps += r.mpc_steps;
+        report.excite_steps += r.excite_steps;
+        report.fallback_steps += r.fallback_steps;
+        report.violations += r.violations;
+        report.models_rejected += r.models_rejected;
+        report.rejected += r.rejected;
+        report.restarts_seen += r.restarts_seen;
+        report.solve_us.merge(&r.solve_us);
+    }
+    report.model_queries_answered = fleet.queries_answered.load(Ordering::Relaxed);
+    report.per_vehicle = per_vehicle;
     info!(commands = report.commands, "controller stopped");
     Ok(report)
 }

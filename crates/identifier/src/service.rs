@@ -1,73 +1,304 @@
-//! The identifier as a Zenoh service: pairs the state stream, refits,
-//! publishes versioned models and answers queries for the latest.
+//! The identifier's Zenoh driver: one per process, for every vehicle it
+//! serves. The callbacks only copy states and models into a mailbox; a
+//! worker thread pairs, fits, writes the history and publishes, so nothing
+//! of it is on the loop's path.
 
+use std::collections::{HashMap, HashSet};
 use std::future::Future;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
-use auvtwin_koopman::KoopmanModel;
-use auvtwin_protocol::{
-    decode, encode, keys, put, status_msg, Counters, ModelMsg, StateMsg, SCHEMA,
-};
+use auvtwin_protocol::dispatch::{spawn_worker, Mailbox};
+use auvtwin_protocol::fleet::{self, Presence, Tokens};
+use auvtwin_protocol::{decode, encode, keys, ModelMsg, StateMsg, Vehicles, SCHEMA};
 use serde::Serialize;
 use tracing::{info, warn};
+use zenoh::Wait;
 
+use crate::core::{IdentifierCore, IdentifierReport};
 use crate::history::ModelHistory;
-use crate::policy::{FitOutcome, IdentConfig, Identifier};
+use crate::policy::IdentConfig;
 
 /// Settings of the identifier service.
 #[derive(Debug, Clone)]
 pub struct IdentifierService {
-    pub vehicle: String,
+    /// The vehicles served: a list, or every vehicle whose twin is alive.
+    pub vehicles: Vehicles,
     pub ident: IdentConfig,
     /// Ask for the latest model at start, to continue its version numbers.
     pub query_model: bool,
     /// Publish only the first model (for comparisons).
     pub freeze_after_first: bool,
     pub status_period: Duration,
-    /// Keep every published model in this directory and start from the newest.
-    pub history: Option<std::path::PathBuf>,
+    /// Keep every published model in `DIR/{vehicle}/` and start from the newest.
+    pub history: Option<PathBuf>,
+    /// Publish for no vehicle while another identifier's token for it is
+    /// alive (keep its data warm); take over when that token disappears.
+    pub standby: bool,
 }
 
 impl IdentifierService {
     pub fn new(vehicle: &str, ident: IdentConfig) -> Self {
+        Self::fleet(Vehicles::List(vec![vehicle.to_string()]), ident)
+    }
+
+    pub fn fleet(vehicles: Vehicles, ident: IdentConfig) -> Self {
         IdentifierService {
-            vehicle: vehicle.to_string(),
+            vehicles,
             ident,
             query_model: true,
             freeze_after_first: false,
             status_period: Duration::from_secs(1),
             history: None,
+            standby: false,
         }
     }
 }
 
-/// A model the identifier published.
-#[derive(Debug, Clone, Serialize)]
-pub struct Published {
-    pub version: u64,
-    /// Step of the newest state when it was published.
-    pub k: u64,
-    pub holdout_rel_rmse: f64,
-}
-
-/// What an identifier run did.
+/// What an identifier run did: fleet totals and each vehicle's figures.
 #[derive(Debug, Clone, Default, Serialize)]
-pub struct IdentifierReport {
+pub struct IdentifierFleetReport {
+    pub vehicles: usize,
     pub samples: u64,
-    pub published: Vec<Published>,
+    pub models: usize,
     pub rejected_candidates: u64,
     pub failed_fits: u64,
     pub queries_answered: u64,
     pub rejected: u64,
-    /// Version of the model the run started from (history or query), if any.
-    pub resumed_from: Option<u64>,
-    /// Models in the history at start.
-    pub history_models: usize,
-    /// Models that could not be written to the history.
     pub history_errors: u64,
-    /// Twin runs seen (a change of run id is a twin restart: never paired across).
-    pub runs_seen: u64,
+    pub joined: u64,
+    pub left: u64,
+    /// Vehicles taken over from another identifier (standby).
+    pub takeovers: Vec<String>,
+    pub per_vehicle: Vec<IdentifierReport>,
+}
+
+impl IdentifierFleetReport {
+    pub fn vehicle(&self, v: &str) -> Option<&IdentifierReport> {
+        self.per_vehicle.iter().find(|r| r.vehicle == v)
+    }
+}
+
+/// One vehicle identified (or watched, in standby).
+struct Slot {
+    vehicle: String,
+    core: Mutex<IdentifierCore>,
+    model_pub: zenoh::pubsub::Publisher<'static>,
+    history: Option<ModelHistory>,
+    active: AtomicBool,
+    /// The newest model as a wire payload, for query replies.
+    latest: Mutex<Option<zenoh::bytes::ZBytes>>,
+}
+
+impl Slot {
+    fn lock(&self) -> std::sync::MutexGuard<'_, IdentifierCore> {
+        self.core.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn set_latest(&self, bytes: Vec<u8>) {
+        *self.latest.lock().unwrap_or_else(|p| p.into_inner()) = Some(bytes.into());
+    }
+
+    /// One state: pair, maybe fit; a new model goes to disk, then on the wire.
+    fn on_state(&self, payload: &[u8]) {
+        let st = decode::<StateMsg>(payload);
+        let t0 = Instant::now();
+        let mut c = self.lock();
+        let st = match st {
+            Ok(st) => st,
+            Err(e) => {
+                c.reject(&keys::state(&self.vehicle), &e);
+                return;
+            }
+        };
+        let Some(mut m) = c.on_state(&st, self.active.load(Ordering::Acquire)) else {
+            return;
+        };
+        m.provenance.fit_ms = t0.elapsed().as_secs_f64() * 1e3;
+        if let Some(h) = &self.history {
+            if let Err(e) = h.record(&m) {
+                c.history_error();
+                warn!(vehicle = %self.vehicle, error = %format!("{e:#}"), "model history");
+            }
+        }
+        drop(c);
+        let bytes = encode(&ModelMsg {
+            schema: SCHEMA,
+            model: m,
+        });
+        self.set_latest(bytes.clone());
+        if let Err(e) = self.model_pub.put(bytes).wait() {
+            warn!(vehicle = %self.vehicle, error = %e, "model put failed");
+        }
+    }
+
+    /// A model on the wire or in a reply: numbering continues after it.
+    fn on_model(&self, payload: &[u8], at_start: bool) {
+        match decode::<ModelMsg>(payload) {
+            Ok(m) => {
+                let mut c = self.lock();
+                let newer = c.current().is_none_or(|cur| m.model.version > cur.version);
+                if at_start {
+                    info!(vehicle = %self.vehicle, version = m.model.version, "continuing after an existing model");
+                    c.resume(m.model);
+                } else {
+                    c.seen(m.model);
+                }
+                drop(c);
+                if newer {
+                    self.set_latest(payload.to_vec());
+                }
+            }
+            Err(e) => self.lock().reject(&keys::model(&self.vehicle), &e),
+        }
+    }
+}
+
+struct Fleet {
+    slots: RwLock<HashMap<String, Arc<Slot>>>,
+}
+
+impl Fleet {
+    fn get(&self, v: &str) -> Option<Arc<Slot>> {
+        self.slots
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(v)
+            .cloned()
+    }
+
+    fn all(&self) -> Vec<Arc<Slot>> {
+        let mut v: Vec<Arc<Slot>> = self
+            .slots
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .values()
+            .cloned()
+            .collect();
+        v.sort_by(|a, b| a.vehicle.cmp(&b.vehicle));
+        v
+    }
+
+    /// A sample from the mailbox, on the worker thread.
+    fn handle(&self, key: &str, payload: &[u8]) {
+        let Some(k) = keys::parse(key) else { return };
+        let Some(slot) = self.get(k.vehicle) else {
+            return;
+        };
+        match k.kind {
+            "state" => slot.on_state(payload),
+            "model" => slot.on_model(payload, false),
+            _ => {}
+        }
+    }
+}
+
+fn zerr(e: zenoh::Error) -> anyhow::Error {
+    anyhow!("{e}")
+}
+
+type Watch = (
+    zenoh::pubsub::Subscriber<()>,
+    tokio::sync::mpsc::UnboundedReceiver<Presence>,
+);
+
+async fn next(watch: &mut Option<Watch>) -> Option<Presence> {
+    match watch {
+        Some((_, rx)) => rx.recv().await,
+        None => std::future::pending().await,
+    }
+}
+
+/// Asks for the latest models on `key` and resumes after each (at start).
+async fn resume_by_query(session: &zenoh::Session, key: &str, fleet: &Fleet) {
+    // The controller answers with the model it uses, a running identifier
+    // with its newest: versions continue after the highest.
+    let Ok(replies) = session
+        .get(key)
+        .target(zenoh::query::QueryTarget::All)
+        .timeout(Duration::from_millis(300))
+        .await
+    else {
+        return;
+    };
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result() {
+            if let Some(k) = keys::parse(sample.key_expr().as_str()) {
+                if let Some(slot) = fleet.get(k.vehicle) {
+                    slot.on_model(&sample.payload().to_bytes(), true);
+                }
+            }
+        }
+    }
+}
+
+struct Start<'a> {
+    session: &'a zenoh::Session,
+    fleet: &'a Fleet,
+    cfg: &'a IdentifierService,
+}
+
+impl Start<'_> {
+    /// Adds vehicle `v`, starting from its history (`DIR/{v}/`) if any.
+    async fn add(&self, v: &str, others: &HashSet<String>) -> Result<Arc<Slot>> {
+        let mut core = IdentifierCore::new(v, self.cfg.ident.clone(), self.cfg.freeze_after_first);
+        let mut latest = None;
+        let history = match &self.cfg.history {
+            Some(dir) => {
+                let h = ModelHistory::open(dir.join(v))?;
+                let scan = h.scan()?;
+                core.history_found(scan.models, scan.unreadable.len());
+                if let Some(m) = scan.newest {
+                    info!(vehicle = %v, version = m.version, dir = %h.dir().display(), "starting from the model history");
+                    latest = Some(
+                        encode(&ModelMsg {
+                            schema: SCHEMA,
+                            model: m.clone(),
+                        })
+                        .into(),
+                    );
+                    core.resume(m);
+                }
+                Some(h)
+            }
+            None => None,
+        };
+        let model_pub = fleet::publisher(
+            self.session,
+            keys::model(v),
+            zenoh::qos::CongestionControl::Block,
+        )
+        .await?;
+        let slot = Arc::new(Slot {
+            vehicle: v.to_string(),
+            core: Mutex::new(core),
+            model_pub,
+            history,
+            active: AtomicBool::new(!(self.cfg.standby && others.contains(v))),
+            latest: Mutex::new(latest),
+        });
+        self.fleet
+            .slots
+            .write()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(v.to_string(), slot.clone());
+        Ok(slot)
+    }
+}
+
+fn leave(fleet: &Fleet, tokens: &mut Tokens, v: &str) -> Option<IdentifierReport> {
+    let slot = fleet
+        .slots
+        .write()
+        .unwrap_or_else(|p| p.into_inner())
+        .remove(v)?;
+    tokens.remove(v);
+    info!(vehicle = %v, "vehicle left");
+    let r = slot.lock().report();
+    Some(r)
 }
 
 /// Runs the identifier until `shutdown` resolves.
@@ -75,157 +306,228 @@ pub async fn run(
     cfg: IdentifierService,
     session: &zenoh::Session,
     shutdown: impl Future<Output = ()>,
-) -> Result<IdentifierReport> {
+) -> Result<IdentifierFleetReport> {
     cfg.ident
         .validate()
         .map_err(|e| anyhow!("identifier config: {e}"))?;
-    keys::check_vehicle(&cfg.vehicle).map_err(anyhow::Error::msg)?;
-    let v = &cfg.vehicle;
-    let zerr = |e: zenoh::Error| anyhow!("{e}");
-    let (state_key, model_key) = (keys::state(v), keys::model(v));
-    let status_key = keys::status(v, "identifier");
-    let mut ident = Identifier::new(cfg.ident.clone());
-    let mut counters = Counters::default();
-    let mut report = IdentifierReport::default();
-
-    let history = match &cfg.history {
-        Some(dir) => {
-            let h = ModelHistory::open(dir)?;
-            let scan = h.scan()?;
-            report.history_models = scan.models;
-            counters.set("history_unreadable", scan.unreadable.len() as f64);
-            if let Some(m) = scan.newest {
-                info!(version = m.version, dir = %dir.display(), "starting from the model history");
-                ident.resume_after(m);
-            }
-            Some(h)
+    if let Some(l) = cfg.vehicles.list() {
+        if l.is_empty() {
+            return Err(anyhow!("identifier: no vehicle to serve"));
         }
-        None => None,
+        for v in l {
+            keys::check_vehicle(v).map_err(|e| anyhow!("identifier: {e}"))?;
+        }
+    }
+    let fleet = Arc::new(Fleet {
+        slots: RwLock::new(HashMap::new()),
+    });
+    let started = Instant::now();
+    let mut others: HashSet<String> = HashSet::new();
+    let mut peer_presence = None;
+    if cfg.standby {
+        let watch = fleet::watch_presence(session, "identifier").await?;
+        let wanted: Vec<String> = cfg
+            .vehicles
+            .list()
+            .map(<[String]>::to_vec)
+            .unwrap_or_default();
+        others =
+            fleet::wait_alive(session, "identifier", &wanted, Duration::from_millis(300)).await;
+        peer_presence = Some(watch);
+    }
+    let start = Start {
+        session,
+        fleet: &fleet,
+        cfg: &cfg,
     };
-    if cfg.query_model {
-        // The controller answers with the model it uses, a running
-        // identifier with its newest: versions continue after the highest.
-        if let Ok(replies) = session
-            .get(&model_key)
-            .target(zenoh::query::QueryTarget::All)
-            .timeout(Duration::from_millis(300))
-            .await
-        {
-            while let Ok(reply) = replies.recv_async().await {
-                if let Ok(sample) = reply.result() {
-                    match decode::<ModelMsg>(&sample.payload().to_bytes()) {
-                        Ok(m) => {
-                            info!(
-                                version = m.model.version,
-                                "continuing after an existing model"
-                            );
-                            ident.resume_after(m.model);
+    let mut twin_presence = None;
+    match &cfg.vehicles {
+        Vehicles::List(list) => {
+            for v in list {
+                start.add(v, &others).await?;
+            }
+            if cfg.query_model {
+                resume_by_query(session, &keys::every("model"), &fleet).await;
+            }
+        }
+        Vehicles::Alive => twin_presence = Some(fleet::watch_presence(session, "twin").await?),
+    }
+
+    let mailbox = Arc::new(Mailbox::default());
+    let worker = {
+        let fleet = fleet.clone();
+        spawn_worker(
+            "auvtwin-identifier",
+            mailbox.clone(),
+            Duration::from_millis(100),
+            move |key, bytes| fleet.handle(key, bytes),
+            || {},
+        )?
+    };
+    let sub = |kind: &'static str| {
+        let mailbox = mailbox.clone();
+        session
+            .declare_subscriber(keys::every(kind))
+            .callback(move |sample| {
+                mailbox.push(sample.key_expr().as_str(), &sample.payload().to_bytes())
+            })
+    };
+    let state_sub = sub("state").await.map_err(zerr)?;
+    let model_sub = sub("model").await.map_err(zerr)?;
+    let queryable = session
+        .declare_queryable(keys::every("model"))
+        .callback({
+            let fleet = fleet.clone();
+            move |query| {
+                let asked = query.key_expr().clone();
+                let slots = match keys::parse(asked.as_str()) {
+                    Some(k) if k.kind == "model" && k.rest.is_empty() => {
+                        fleet.get(k.vehicle).into_iter().collect()
+                    }
+                    _ => fleet.all(),
+                };
+                for slot in slots {
+                    let Ok(ke) = zenoh::key_expr::KeyExpr::new(keys::model(&slot.vehicle)) else {
+                        continue;
+                    };
+                    if !asked.intersects(&ke) {
+                        continue;
+                    }
+                    let latest = slot
+                        .latest
+                        .lock()
+                        .unwrap_or_else(|p| p.into_inner())
+                        .clone();
+                    if let Some(p) = latest {
+                        match query
+                            .reply(ke, p)
+                            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+                            .wait()
+                        {
+                            Ok(()) => slot.lock().query_answered(),
+                            Err(e) => warn!(error = %e, "query reply failed"),
                         }
-                        Err(e) => counters.reject(&model_key, &e),
                     }
                 }
             }
-        }
-    }
-
-    let _token = session
-        .liveliness()
-        .declare_token(keys::alive(v, "identifier"))
+        })
         .await
         .map_err(zerr)?;
-    let state_sub = session.declare_subscriber(&state_key).await.map_err(zerr)?;
-    let queryable = session.declare_queryable(&model_key).await.map_err(zerr)?;
-    let mut latest: Option<KoopmanModel> = ident.current().cloned();
-    report.resumed_from = latest.as_ref().map(|m| m.version);
-    let started = Instant::now();
-    let mut last_status = Instant::now();
+    let mut tokens = Tokens::new("identifier");
+    for slot in fleet.all() {
+        if slot.active.load(Ordering::Acquire) {
+            tokens.declare(session, &slot.vehicle).await?;
+        }
+    }
+    let mut report = IdentifierFleetReport::default();
+    let mut departed = Vec::new();
+    let mut status_tick = tokio::time::interval(cfg.status_period);
     tokio::pin!(shutdown);
-    info!("identifier started");
+    info!(vehicles = %cfg.vehicles, standby = cfg.standby, "identifier started");
 
     loop {
         tokio::select! {
             biased;
             _ = &mut shutdown => break,
-            q = queryable.recv_async() => {
-                let Ok(query) = q else { break };
-                if let Some(m) = &latest {
-                    let msg = ModelMsg { schema: SCHEMA, model: m.clone() };
-                    if let Err(e) = query.reply(&model_key, encode(&msg)).encoding(zenoh::bytes::Encoding::APPLICATION_JSON).await {
-                        warn!(error = %e, "query reply failed");
-                    } else {
-                        report.queries_answered += 1;
+            ev = next(&mut peer_presence) => {
+                let Some(ev) = ev else { continue };
+                match ev {
+                    Presence::Joined(v) => {
+                        if !tokens.contains(&v) {
+                            others.insert(v);
+                        }
+                    }
+                    Presence::Left(v) => {
+                        if !others.remove(&v) {
+                            continue;
+                        }
+                        let Some(slot) = fleet.get(&v) else { continue };
+                        if slot.active.swap(true, Ordering::AcqRel) {
+                            continue;
+                        }
+                        info!(vehicle = %v, "taking the vehicle over");
+                        report.takeovers.push(v.clone());
+                        tokens.declare(session, &v).await?;
                     }
                 }
             }
-            r = state_sub.recv_async() => {
-                let Ok(sample) = r else { break };
-                let st = match decode::<StateMsg>(&sample.payload().to_bytes()) {
-                    Ok(st) => st,
-                    Err(e) => { counters.reject(&state_key, &e); continue; }
-                };
-                let runs = ident.runs_seen();
-                ident.observe(&st.run_id, st.k, st.dt, st.v, st.s);
-                if ident.runs_seen() != runs {
-                    info!(run_id = %st.run_id, "twin run");
-                }
-                if cfg.freeze_after_first && !report.published.is_empty() {
-                    continue;
-                }
-                let t0 = Instant::now();
-                let (outcome, model) = ident.maybe_fit();
-                match outcome {
-                    FitOutcome::Waiting => {}
-                    FitOutcome::Accepted { candidate, current } => {
-                        let mut m = model.expect("accepted fits carry a model");
-                        m.provenance.fit_ms = t0.elapsed().as_secs_f64() * 1e3;
-                        m.provenance.last_step = Some(st.k);
-                        info!(version = m.version, k = st.k, candidate, ?current, "publishing model");
-                        if let Some(h) = &history {
-                            if let Err(e) = h.record(&m) {
-                                report.history_errors += 1;
-                                counters.inc("history_errors");
-                                warn!(error = %format!("{e:#}"), "model history");
-                            }
+            ev = next(&mut twin_presence) => {
+                let Some(ev) = ev else { continue };
+                match ev {
+                    Presence::Joined(v) => {
+                        if fleet.get(&v).is_some() {
+                            continue;
                         }
-                        put(session, &model_key, &ModelMsg { schema: SCHEMA, model: m.clone() }).await?;
-                        report.published.push(Published { version: m.version, k: st.k, holdout_rel_rmse: candidate });
-                        latest = Some(m);
+                        let slot = start.add(&v, &others).await?;
+                        report.joined += 1;
+                        info!(vehicle = %v, "vehicle appeared");
+                        if cfg.query_model {
+                            resume_by_query(session, &keys::model(&v), &fleet).await;
+                        }
+                        if slot.active.load(Ordering::Acquire) {
+                            tokens.declare(session, &v).await?;
+                        }
                     }
-                    FitOutcome::Rejected { candidate, current } => {
-                        report.rejected_candidates += 1;
-                        tracing::debug!(candidate, current, "candidate rejected by the gate");
-                    }
-                    FitOutcome::Failed(e) => {
-                        report.failed_fits += 1;
-                        warn!(error = %e, "fit failed");
+                    Presence::Left(v) => {
+                        if let Some(r) = leave(&fleet, &mut tokens, &v) {
+                            report.left += 1;
+                            departed.push(r);
+                        }
                     }
                 }
-                if last_status.elapsed() >= cfg.status_period {
-                    last_status = Instant::now();
-                    counters.set("samples", ident.samples_seen() as f64);
-                    counters.set("models", report.published.len() as f64);
-                    put(session, &status_key, &status_msg("identifier", "running", started.elapsed().as_secs_f64(), &counters)).await?;
+            }
+            _ = status_tick.tick() => {
+                let uptime = started.elapsed().as_secs_f64();
+                for slot in fleet.all() {
+                    if !slot.active.load(Ordering::Acquire) {
+                        continue;
+                    }
+                    let st = slot.lock().status("running", uptime);
+                    if let Err(e) = auvtwin_protocol::put(session, &keys::status(&slot.vehicle, "identifier"), &st).await {
+                        warn!(error = %format!("{e:#}"), "status put failed");
+                    }
                 }
             }
         }
     }
-    report.samples = ident.samples_seen();
-    report.runs_seen = ident.runs_seen();
-    report.rejected = counters.get("rejected") as u64;
-    put(
-        session,
-        &status_key,
-        &status_msg(
-            "identifier",
-            "stopping",
-            started.elapsed().as_secs_f64(),
-            &counters,
-        ),
-    )
-    .await?;
+    drop(state_sub);
+    drop(model_sub);
+    drop(queryable);
+    drop(twin_presence);
+    drop(peer_presence);
+    // What was received before the stop is still handled.
+    mailbox.close();
+    let _ = tokio::task::spawn_blocking(move || worker.join()).await;
+    let uptime = started.elapsed().as_secs_f64();
+    let slots = fleet.all();
+    for slot in &slots {
+        if slot.active.load(Ordering::Acquire) {
+            let st = slot.lock().status("stopping", uptime);
+            if let Err(e) =
+                auvtwin_protocol::put(session, &keys::status(&slot.vehicle, "identifier"), &st)
+                    .await
+            {
+                warn!(error = %format!("{e:#}"), "status put failed");
+            }
+        }
+    }
+    drop(tokens);
+    let mut per_vehicle: Vec<IdentifierReport> = slots.iter().map(|s| s.lock().report()).collect();
+    per_vehicle.extend(departed);
+    report.vehicles = per_vehicle.len();
+    for r in &per_vehicle {
+        report.samples += r.samples;
+        report.models += r.published.len();
+        report.rejected_candidates += r.rejected_candidates;
+        report.failed_fits += r.failed_fits;
+        report.queries_answered += r.queries_answered;
+        report.rejected += r.rejected;
+        report.history_errors += r.history_errors;
+    }
+    report.per_vehicle = per_vehicle;
     info!(
         samples = report.samples,
-        models = report.published.len(),
+        models = report.models,
         "identifier stopped"
     );
     Ok(report)

@@ -5,8 +5,13 @@
 //!   [`decode`] are the only codec entry points.
 //! - [`net`]: the Zenoh command-line block of every service and session set-up.
 //! - [`limits`]: actuator bounds on `s` and `Δs`, shared by twin and controller.
+//! - [`dispatch`]: how a driver hands samples to its cores (one rule, shared
+//!   session or not) and the mailbox of its worker thread.
+//! - [`fleet`]: vehicle options, presence, per-vehicle tokens and publishers.
 
 mod counters;
+pub mod dispatch;
+pub mod fleet;
 mod histogram;
 pub mod keys;
 mod limits;
@@ -14,7 +19,9 @@ mod messages;
 pub mod net;
 
 pub use counters::{status_msg, Counters};
+pub use fleet::{Presence, VehicleArgs};
 pub use histogram::Histogram;
+pub use keys::{Key, VehicleError, Vehicles};
 pub use limits::{Limits, LimitsError};
 pub use messages::{
     decode, encode, CommandMode, DecodeError, EventMsg, Message, ModelMsg, ReferenceMsg, RpmMsg,

@@ -197,6 +197,10 @@ pub struct RpmMsg {
     /// The MPC's predicted speeds for steps k+1 … k+Nh (empty when exciting).
     #[serde(default)]
     pub predicted: Vec<f64>,
+    /// Which controller sent it (an id per controller process); the twin
+    /// counts steps answered by more than one source as conflicts.
+    #[serde(default)]
+    pub source: String,
 }
 
 impl Message for RpmMsg {
@@ -216,6 +220,12 @@ impl Message for RpmMsg {
         }
         for p in &self.predicted {
             finite("predicted", *p)?;
+        }
+        if self.source.len() > 128 {
+            return Err(format!(
+                "`source` of {} characters (at most 128)",
+                self.source.len()
+            ));
         }
         Ok(())
     }

@@ -23,7 +23,7 @@ impl Mode {
 }
 
 /// Zenoh options shared by every service.
-#[derive(Debug, Clone, clap::Args)]
+#[derive(Debug, Clone, Default, clap::Args)]
 pub struct ZenohArgs {
     /// A Zenoh configuration file (json5): TLS, authentication, access control, …
     #[arg(short = 'c', long = "config", value_name = "FILE")]
@@ -40,22 +40,6 @@ pub struct ZenohArgs {
     /// Disable multicast scouting (find peers only through --connect/--listen).
     #[arg(long)]
     pub no_multicast_scouting: bool,
-    /// Vehicle id: every key is under auv/{vehicle}/.
-    #[arg(long, default_value = "auv1")]
-    pub vehicle: String,
-}
-
-impl Default for ZenohArgs {
-    fn default() -> Self {
-        ZenohArgs {
-            config: None,
-            connect: Vec::new(),
-            listen: Vec::new(),
-            mode: None,
-            no_multicast_scouting: false,
-            vehicle: "auv1".into(),
-        }
-    }
 }
 
 impl ZenohArgs {
@@ -72,7 +56,6 @@ impl ZenohArgs {
 
     /// The Zenoh configuration these options describe.
     pub fn to_config(&self) -> Result<zenoh::Config> {
-        crate::keys::check_vehicle(&self.vehicle).map_err(anyhow::Error::msg)?;
         let mut config = match &self.config {
             Some(p) => zenoh::Config::from_file(p)
                 .map_err(|e| anyhow::anyhow!("{e}"))

@@ -33,6 +33,7 @@ fn rpm() -> RpmMsg {
         mode: CommandMode::Mpc,
         r: Some(0.5),
         predicted: vec![0.3, 0.31],
+        source: "ctl-a".into(),
     }
 }
 

@@ -112,14 +112,20 @@ impl EventParameter {
 }
 
 /// At time `at`, multiply `parameter` by `scale` (relative to its nominal value).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Event {
     /// Simulated time (s) from which the change holds.
     pub at: f64,
     pub parameter: EventParameter,
     pub scale: f64,
+    /// The vehicles it applies to (None: every vehicle of the twin).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vehicles: Option<Vec<String>>,
 }
+
+/// Largest `spread` accepted: every factor stays positive.
+pub const MAX_SPREAD: f64 = 0.9;
 
 /// Everything the plant needs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -334,6 +340,56 @@ impl PlantConfig {
                     "must be finite and > 0",
                 ));
             }
+            for v in e.vehicles.iter().flatten() {
+                auvtwin_protocol::keys::check_vehicle(v).map_err(|err| ConfigError::Invalid {
+                    path: origin.to_string(),
+                    field: format!("events[{i}].vehicles"),
+                    value: format!("{v:?}"),
+                    why: err.to_string(),
+                })?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The plant of one vehicle of a fleet: its own seed (mixed from `seed`
+    /// and the id, so each vehicle draws its own noise), drag, thrust and
+    /// mass scaled by factors drawn uniformly in `[1 − spread, 1 + spread]`
+    /// from the seed and the id, and the events that apply to it.
+    pub fn for_vehicle(&self, vehicle: &str, spread: f64) -> PlantConfig {
+        use auvtwin_protocol::fleet::vehicle_seed;
+        use rand::{Rng, SeedableRng};
+        let mut c = self.clone();
+        c.seed = vehicle_seed(self.seed, vehicle);
+        if spread > 0.0 {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(vehicle_seed(
+                self.seed ^ 0x5eed_5a1e,
+                vehicle,
+            ));
+            let mut factor = || rng.gen_range(1.0 - spread..=1.0 + spread);
+            let (drag, thrust, mass) = (factor(), factor(), factor());
+            c.vehicle.drag *= drag;
+            c.vehicle.alpha1 *= thrust;
+            c.vehicle.alpha2 *= thrust;
+            c.vehicle.mass *= mass;
+        }
+        c.events.retain(|e| {
+            e.vehicles
+                .as_ref()
+                .is_none_or(|l| l.iter().any(|x| x == vehicle))
+        });
+        c
+    }
+
+    /// Checks a fleet spread: finite, in `[0, MAX_SPREAD]`.
+    pub fn check_spread(spread: f64) -> Result<(), ConfigError> {
+        if !(spread.is_finite() && (0.0..=MAX_SPREAD).contains(&spread)) {
+            return Err(ConfigError::Invalid {
+                path: "twin".into(),
+                field: "spread".into(),
+                value: spread.to_string(),
+                why: format!("must be in [0, {MAX_SPREAD}]"),
+            });
         }
         Ok(())
     }

@@ -1,18 +1,24 @@
-//! The twin: a simulated AUV surge-speed plant (DESIGN §1).
+//! The twin: simulated AUV surge-speed plants (DESIGN §1), one per vehicle.
 //!
-//! - [`config`]: presets `paper` and `lrauv`, TOML overrides, validation.
+//! - [`config`]: presets `paper` and `lrauv`, TOML overrides, validation,
+//!   each vehicle's plant of a fleet (seed, spread, events).
 //! - [`plant`]: the force balance, RK4, scenario events, noise, disturbance.
 //! - [`dataset`]: random identification trajectories as in the paper.
-//! - [`service`]: the twin as a Zenoh service (lockstep or realtime clock).
+//! - [`core`]: one vehicle's twin as a pure state machine (commands in,
+//!   states out, the failsafe, counters).
+//! - [`service`]: the Zenoh driver hosting many vehicles (lockstep or realtime clock).
 
 mod config;
+mod core;
 mod dataset;
 mod plant;
 mod service;
 
+pub use crate::core::{Command, TwinCore, TwinRow, VehicleReport};
 pub use config::{
     ConfigError, Disturbance, Event, EventParameter, Noise, PlantConfig, Preset, Vehicle,
+    MAX_SPREAD,
 };
 pub use dataset::{random_episodes, simulate, RandomDesign};
 pub use plant::{event_step, rk4, steady_speed, vdot, FiredEvent, Plant, Scales, StepReport};
-pub use service::{run, Clock, TwinReport, TwinRow, TwinService};
+pub use service::{run, Clock, TwinReport, TwinService};

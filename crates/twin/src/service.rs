@@ -1,18 +1,24 @@
-//! The twin as a Zenoh service: publishes state, applies commands, keeps the clock.
+//! The twin's Zenoh driver: one per process, for every vehicle it hosts.
+//! It subscribes to `auv/*/rpm`, routes each command to its vehicle's
+//! [`TwinCore`] and publishes the states the cores produce, through one
+//! publisher per vehicle; a clock thread runs the failsafe (lockstep) or the
+//! ticks (realtime).
 
+use std::collections::HashMap;
 use std::future::Future;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
-use auvtwin_protocol::{
-    decode, keys, put, status_msg, Counters, EventMsg, RpmMsg, StateMsg, SCHEMA,
-};
+use auvtwin_protocol::dispatch::{deliver, frame};
+use auvtwin_protocol::{decode, encode, fleet, keys, Histogram, RpmMsg};
 use serde::Serialize;
-use tracing::{debug, info, warn};
+use tracing::{info, warn};
 use zenoh::Wait;
 
 use crate::config::PlantConfig;
-use crate::plant::Plant;
+use crate::core::{Command, TwinCore, TwinRow, VehicleReport};
 
 /// How the twin keeps time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
@@ -28,28 +34,29 @@ pub enum Clock {
 #[derive(Debug, Clone)]
 pub struct TwinService {
     pub plant: PlantConfig,
-    pub vehicle: String,
+    /// The vehicles this twin hosts (each gets its own plant).
+    pub vehicles: Vec<String>,
+    /// Each vehicle's drag, thrust and mass scaled by factors drawn from the
+    /// seed and its id, uniform in `[1 − spread, 1 + spread]` (0: identical).
+    pub spread: f64,
     pub clock: Clock,
-    /// Steps to run (None: until shutdown).
+    /// Steps to run per vehicle (None: until shutdown).
     pub steps: Option<u64>,
     /// With no command for this long the failsafe ramps s to 0 within the Δs
     /// limit: in lockstep per step, in realtime since the last command.
     pub command_timeout: Duration,
-    /// Wall-clock period of the status message.
+    /// Wall-clock period of the status messages.
     pub status_period: Duration,
     /// Run id (None: derived from the seed and the wall clock).
     pub run_id: Option<String>,
     /// Keep the per-step log in the report.
     pub keep_log: bool,
     /// Before the first step, wait up to this long for the liveliness tokens
-    /// of the services in `wait_for` (so lockstep does not start on the failsafe).
+    /// of the services in `wait_for`, for every vehicle (so lockstep does not
+    /// start on the failsafe).
     pub wait_for_controller: Option<Duration>,
     /// Services to wait for (default: the controller).
     pub wait_for: Vec<String>,
-    /// Lockstep: answer each command inside Zenoh's subscriber callback
-    /// (lowest latency when the controller is on another session). Must be
-    /// off when the controller shares this session.
-    pub answer_in_callback: bool,
     /// Realtime: simulated seconds per wall second (1 = real time; 10 runs
     /// the 100 Hz loop at 1 kHz of wall clock). Ignored in lockstep.
     pub speedup: f64,
@@ -58,9 +65,15 @@ pub struct TwinService {
 impl TwinService {
     /// Defaults: lockstep, 500 ms command timeout, status every second.
     pub fn new(plant: PlantConfig, vehicle: &str) -> Self {
+        Self::fleet(plant, vec![vehicle.to_string()])
+    }
+
+    /// As [`TwinService::new`], for several vehicles.
+    pub fn fleet(plant: PlantConfig, vehicles: Vec<String>) -> Self {
         TwinService {
             plant,
-            vehicle: vehicle.to_string(),
+            vehicles,
+            spread: 0.0,
             clock: Clock::Lockstep,
             steps: None,
             command_timeout: Duration::from_millis(500),
@@ -69,482 +82,404 @@ impl TwinService {
             keep_log: true,
             wait_for_controller: Some(Duration::from_secs(10)),
             wait_for: vec!["controller".into()],
-            answer_in_callback: true,
             speedup: 1.0,
         }
     }
 }
 
-/// One step of the twin's log.
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct TwinRow {
-    pub k: u64,
-    pub t: f64,
-    pub v: f64,
-    pub v_true: f64,
-    /// Input applied over [k, k+1].
-    pub s: f64,
-    pub failsafe: bool,
-}
-
-/// What a twin run did.
+/// What a twin run did: fleet totals and each vehicle's figures.
 #[derive(Debug, Clone, Serialize)]
 pub struct TwinReport {
     pub run_id: String,
+    pub vehicles: usize,
+    /// Steps per vehicle (the most any vehicle ran).
     pub steps: u64,
+    /// Steps of every vehicle together.
+    pub total_steps: u64,
     pub wall_s: f64,
-    /// Commands outside the actuator limits (clamped before use).
     pub clamped: u64,
-    /// Steps run on the failsafe.
     pub failsafe_steps: u64,
-    /// Realtime: steps at whose tick the command for the previous state had
-    /// not arrived. Lockstep: steps whose command timed out.
+    pub failsafe_after_model: u64,
     pub late_commands: u64,
-    /// Latency from publishing a state to receiving its command (µs).
-    #[serde(skip)]
-    pub latency: auvtwin_protocol::Histogram,
+    pub conflicts: u64,
+    pub stale_commands: u64,
+    pub rejected: u64,
+    /// Over every vehicle's state→command latency (µs).
     pub latency_us_p50: f64,
     pub latency_us_p99: f64,
     pub latency_us_max: f64,
+    #[serde(skip)]
+    pub latency: Histogram,
     /// Realtime: how late the twin's own ticks fired (µs), p99 and max. A
     /// late command during a late tick comes from this host's scheduling.
     pub tick_lag_us_p99: f64,
     pub tick_lag_us_max: f64,
-    pub rejected: u64,
-    #[serde(skip)]
-    pub log: Vec<TwinRow>,
+    pub per_vehicle: Vec<VehicleReport>,
 }
 
-/// The twin's state between steps, shared by its drivers.
-struct Core {
-    plant: Plant,
-    run_id: String,
-    keep_log: bool,
-    counters: Counters,
-    log: Vec<TwinRow>,
-    clamped: u64,
-    failsafe_steps: u64,
-    late: u64,
-    latency: auvtwin_protocol::Histogram,
-    /// Events of the step that led to the current state, and whether it ran
-    /// on the failsafe (both go out with the next state).
-    events: Vec<EventMsg>,
-    failsafe: bool,
-    /// When the current state was published.
-    published: Instant,
-    /// Realtime: the newest command of this run and when it arrived, and
-    /// whether one answering the current state has arrived.
-    latest: Option<(f64, Instant)>,
-    answered: bool,
+impl TwinReport {
+    /// The figures of one vehicle.
+    pub fn vehicle(&self, v: &str) -> Option<&VehicleReport> {
+        self.per_vehicle.iter().find(|r| r.vehicle == v)
+    }
+
+    /// The log of the first vehicle (the only one of a one-vehicle twin).
+    pub fn log(&self) -> &[TwinRow] {
+        self.per_vehicle.first().map_or(&[], |r| &r.log)
+    }
 }
 
-impl Core {
-    fn state_msg(&mut self) -> StateMsg {
-        let plant = &self.plant;
-        StateMsg {
-            schema: SCHEMA,
-            run_id: self.run_id.clone(),
-            k: plant.k(),
-            t: plant.t(),
-            dt: plant.config().dt,
-            v: plant.v_measured(),
-            s: plant.s_applied(),
-            events: std::mem::take(&mut self.events),
-            failsafe: self.failsafe,
-            limits: plant
-                .k()
-                .is_multiple_of(100)
-                .then_some(plant.config().limits),
+/// One hosted vehicle: its core and its publishers.
+struct Slot {
+    core: Mutex<TwinCore>,
+    state_pub: zenoh::pubsub::Publisher<'static>,
+    rpm_key: String,
+    finished: AtomicBool,
+}
+
+/// What every slot's handler needs.
+struct Shared {
+    clock: Clock,
+    steps: Option<u64>,
+    /// Vehicles that reached `steps`.
+    finished: AtomicUsize,
+    done: tokio::sync::Notify,
+    stop: AtomicBool,
+}
+
+impl Slot {
+    fn lock(&self) -> std::sync::MutexGuard<'_, TwinCore> {
+        self.core.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn put(&self, bytes: Vec<u8>) {
+        if let Err(e) = self.state_pub.put(bytes).wait() {
+            warn!(key = %self.state_pub.key_expr(), error = %e, "state put failed");
         }
     }
 
-    /// Applies `command` (clamped into the limits) or, with none, the
-    /// failsafe ramp towards 0 within the rate limit; advances one step.
-    fn step(&mut self, command: Option<f64>) {
-        let limits = self.plant.config().limits;
-        let s_prev = self.plant.s_applied();
-        let (k, t, v) = (self.plant.k(), self.plant.t(), self.plant.v_measured());
-        self.failsafe = command.is_none();
-        let s = match command {
-            Some(s) => {
-                let (c, changed) = limits.clamp(s, s_prev);
-                if changed && (c - s).abs() > 1e-9 {
-                    self.clamped += 1;
-                    self.counters.inc("clamped");
-                }
-                c
-            }
-            None => {
-                self.failsafe_steps += 1;
-                self.counters.inc("failsafe_steps");
-                limits.clamp(0.0, s_prev).0
+    /// Marks the vehicle finished once it has run every step.
+    fn check_finished(&self, core: &TwinCore, shared: &Shared) {
+        if shared.steps.is_some_and(|n| core.k() >= n)
+            && !self.finished.swap(true, Ordering::SeqCst)
+        {
+            shared.finished.fetch_add(1, Ordering::SeqCst);
+            shared.done.notify_one();
+        }
+    }
+
+    /// A command for this vehicle. In lockstep, one that answers the current
+    /// state steps the plant and publishes the next state, here.
+    fn on_command(&self, payload: &[u8], shared: &Shared) {
+        let now = Instant::now();
+        let msg = decode::<RpmMsg>(payload);
+        let mut c = self.lock();
+        let m = match msg {
+            Ok(m) => m,
+            Err(e) => {
+                c.reject(&self.rpm_key, &e);
+                return;
             }
         };
-        let v_true = self.plant.v_true();
-        let report = self.plant.step(s);
-        self.events = report
-            .events
-            .iter()
-            .map(|e| EventMsg {
-                parameter: e.parameter.name().to_string(),
-                scale: e.scale,
-            })
-            .collect();
-        if !self.events.is_empty() {
-            info!(k = report.k, events = ?self.events, "plant event");
+        let outcome = c.on_command(&m, now);
+        if shared.clock != Clock::Lockstep || shared.stop.load(Ordering::Relaxed) {
+            return;
         }
-        if self.keep_log {
-            self.log.push(TwinRow {
-                k,
-                t,
-                v,
-                v_true,
-                s,
-                failsafe: self.failsafe,
-            });
+        let Command::Current(s) = outcome else {
+            return;
+        };
+        if shared.steps.is_some_and(|n| c.k() >= n) {
+            return;
         }
+        c.step(Some(s));
+        let bytes = encode(&c.state(Instant::now()));
+        self.check_finished(&c, shared);
+        drop(c);
+        self.put(bytes);
     }
 
-    /// A command answering the current state, or None (counted) otherwise.
-    fn accept(&mut self, key: &str, payload: &[u8]) -> Option<RpmMsg> {
-        self.classify(key, payload)
-            .and_then(|(m, current)| current.then_some(m))
-    }
-
-    /// Decodes a command of this run: (command, whether it answers the
-    /// current state). Commands for another step are counted stale, other
-    /// runs' are dropped, bad payloads rejected and counted.
-    fn classify(&mut self, key: &str, payload: &[u8]) -> Option<(RpmMsg, bool)> {
-        match decode::<RpmMsg>(payload) {
-            Ok(m) if m.run_id == self.run_id => {
-                let current = m.k == self.plant.k();
-                if current {
-                    self.latency
-                        .record(self.published.elapsed().as_secs_f64() * 1e6);
-                } else {
-                    self.counters.inc("stale_commands");
-                    debug!(k = m.k, expected = self.plant.k(), "stale command");
-                }
-                Some((m, current))
-            }
-            Ok(m) => {
-                self.counters.inc("stale_commands");
-                debug!(run_id = %m.run_id, "command of another run");
-                None
-            }
-            Err(e) => {
-                self.counters.reject(key, &e);
-                None
-            }
-        }
-    }
-
-    fn status(&mut self, state: &str, started: Instant) -> auvtwin_protocol::StatusMsg {
-        let (k, late) = (self.plant.k(), self.late);
-        self.counters.set("step", k as f64);
-        self.counters.set("late_commands", late as f64);
-        status_msg(
-            "twin",
-            state,
-            started.elapsed().as_secs_f64(),
-            &self.counters,
-        )
+    /// Publishes the current state.
+    fn publish(&self) {
+        let bytes = encode(&self.lock().state(Instant::now()));
+        self.put(bytes);
     }
 }
 
-fn lock(core: &std::sync::Mutex<Core>) -> std::sync::MutexGuard<'_, Core> {
-    core.lock().unwrap_or_else(|p| p.into_inner())
+fn zerr(e: zenoh::Error) -> anyhow::Error {
+    anyhow!("{e}")
 }
 
-/// Runs the twin until `steps` are done or `shutdown` resolves.
-pub async fn run(
-    cfg: TwinService,
-    session: &zenoh::Session,
-    shutdown: impl Future<Output = ()>,
-) -> Result<TwinReport> {
+/// Validates the settings before anything opens.
+fn validate(cfg: &TwinService) -> Result<()> {
     cfg.plant
         .validate("twin config")
         .map_err(|e| anyhow!("{e}"))?;
-    keys::check_vehicle(&cfg.vehicle).map_err(anyhow::Error::msg)?;
+    PlantConfig::check_spread(cfg.spread).map_err(|e| anyhow!("{e}"))?;
+    if cfg.vehicles.is_empty() {
+        return Err(anyhow!("twin: no vehicle to host"));
+    }
+    let mut seen = std::collections::HashSet::new();
+    for v in &cfg.vehicles {
+        keys::check_vehicle(v).map_err(|e| anyhow!("twin: {e}"))?;
+        if !seen.insert(v) {
+            return Err(anyhow!("twin: vehicle {v:?} listed twice"));
+        }
+    }
     if !(cfg.speedup.is_finite() && cfg.speedup > 0.0 && cfg.speedup <= 1e4) {
         return Err(anyhow!(
             "twin: speedup = {} must be finite, > 0 and <= 10000",
             cfg.speedup
         ));
     }
-    let v = &cfg.vehicle;
+    if cfg.command_timeout.is_zero() {
+        return Err(anyhow!("twin: the command timeout must be > 0"));
+    }
+    Ok(())
+}
+
+/// Runs the twin until every vehicle has run `steps` or `shutdown` resolves.
+pub async fn run(
+    cfg: TwinService,
+    session: &zenoh::Session,
+    shutdown: impl Future<Output = ()>,
+) -> Result<TwinReport> {
+    validate(&cfg)?;
     let run_id = cfg.run_id.clone().unwrap_or_else(|| {
         let nanos = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_nanos());
         format!("{:x}-{:x}", cfg.plant.seed, nanos)
     });
-    let state_key = keys::state(v);
-    let rpm_key = keys::rpm(v);
-    let status_key = keys::status(v, "twin");
-    let zerr = |e: zenoh::Error| anyhow!("{e}");
-    let _token = session
-        .liveliness()
-        .declare_token(keys::alive(v, "twin"))
-        .await
-        .map_err(zerr)?;
-    let publisher = session
-        .declare_publisher(state_key.clone())
-        .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
-        // Express: sent at once, not batched (the loop waits on every message).
-        .express(true)
-        // Lockstep never drops a state (a lost one would stall the loop until
-        // the failsafe); realtime prefers the freshest.
-        .congestion_control(match cfg.clock {
-            Clock::Lockstep => zenoh::qos::CongestionControl::Block,
-            Clock::Realtime => zenoh::qos::CongestionControl::Drop,
+    // Lockstep never drops a state (a lost one would stall that vehicle's
+    // loop until the failsafe); realtime prefers the freshest.
+    let congestion = match cfg.clock {
+        Clock::Lockstep => zenoh::qos::CongestionControl::Block,
+        Clock::Realtime => zenoh::qos::CongestionControl::Drop,
+    };
+    let mut slots: Vec<Arc<Slot>> = Vec::with_capacity(cfg.vehicles.len());
+    for v in &cfg.vehicles {
+        let plant = cfg.plant.for_vehicle(v, cfg.spread);
+        slots.push(Arc::new(Slot {
+            core: Mutex::new(TwinCore::new(v, plant, &run_id, cfg.keep_log)),
+            state_pub: fleet::publisher(session, keys::state(v), congestion).await?,
+            rpm_key: keys::rpm(v),
+            finished: AtomicBool::new(false),
+        }));
+    }
+    let by_vehicle: Arc<HashMap<String, Arc<Slot>>> = Arc::new(
+        cfg.vehicles
+            .iter()
+            .cloned()
+            .zip(slots.iter().cloned())
+            .collect(),
+    );
+    let mut tokens = fleet::Tokens::new("twin");
+    for v in &cfg.vehicles {
+        tokens.declare(session, v).await?;
+    }
+    let shared = Arc::new(Shared {
+        clock: cfg.clock,
+        steps: cfg.steps,
+        finished: AtomicUsize::new(0),
+        done: tokio::sync::Notify::new(),
+        stop: AtomicBool::new(false),
+    });
+    let rpm_sub = session
+        .declare_subscriber(keys::every("rpm"))
+        .callback({
+            let (by_vehicle, shared) = (by_vehicle.clone(), shared.clone());
+            move |sample| {
+                let Some(k) = keys::parse(sample.key_expr().as_str()) else {
+                    return;
+                };
+                // Another twin's vehicle.
+                let Some(slot) = by_vehicle.get(k.vehicle).cloned() else {
+                    return;
+                };
+                let shared = shared.clone();
+                deliver(move || slot.on_command(&sample.payload().to_bytes(), &shared));
+            }
         })
         .await
         .map_err(zerr)?;
-    let core = std::sync::Arc::new(std::sync::Mutex::new(Core {
-        plant: Plant::new(cfg.plant.clone()),
-        run_id: run_id.clone(),
-        keep_log: cfg.keep_log,
-        counters: Counters::default(),
-        log: Vec::new(),
-        clamped: 0,
-        failsafe_steps: 0,
-        late: 0,
-        latency: auvtwin_protocol::Histogram::default(),
-        events: Vec::new(),
-        failsafe: false,
-        published: Instant::now(),
-        latest: None,
-        answered: false,
-    }));
-    let callback = cfg.clock == Clock::Lockstep && cfg.answer_in_callback;
-    let finished = std::sync::Arc::new(tokio::sync::Notify::new());
-    let publisher = std::sync::Arc::new(publisher);
-    // Lockstep with the controller on another session: each command is
-    // answered inside the subscriber callback (step, then put the next
-    // state), with no task hand-off. Otherwise commands go through a channel.
-    let (callback_sub, channel_sub) = if callback {
-        let (core, publisher, finished, key, steps) = (
-            core.clone(),
-            publisher.clone(),
-            finished.clone(),
-            rpm_key.clone(),
-            cfg.steps,
-        );
-        let sub = session
-            .declare_subscriber(&rpm_key)
-            .callback(move |sample| {
-                let mut c = lock(&core);
-                if steps.is_some_and(|n| c.plant.k() >= n) {
-                    return;
-                }
-                let Some(m) = c.accept(&key, &sample.payload().to_bytes()) else {
-                    return;
-                };
-                c.step(Some(m.s));
-                let msg = c.state_msg();
-                c.published = Instant::now();
-                let done = steps.is_some_and(|n| c.plant.k() >= n);
-                drop(c);
-                if let Err(e) = publisher.put(auvtwin_protocol::encode(&msg)).wait() {
-                    warn!(error = %e, "state put failed");
-                }
-                if done {
-                    finished.notify_one();
-                }
-            })
-            .await
-            .map_err(zerr)?;
-        (Some(sub), None)
-    } else if cfg.clock == Clock::Realtime {
-        // Realtime: the callback only notes the newest command and when it
-        // came (so "late" is measured on arrival, not on when this task
-        // wakes); the tick applies it. It never puts, so it is safe on a
-        // session shared with the controller.
-        let (core, key) = (core.clone(), rpm_key.clone());
-        let sub = session
-            .declare_subscriber(&rpm_key)
-            .callback(move |sample| {
-                let mut c = lock(&core);
-                if let Some((m, current)) = c.classify(&key, &sample.payload().to_bytes()) {
-                    c.answered |= current;
-                    c.latest = Some((m.s, Instant::now()));
-                }
-            })
-            .await
-            .map_err(zerr)?;
-        (Some(sub), None)
-    } else {
-        (
-            None,
-            Some(session.declare_subscriber(&rpm_key).await.map_err(zerr)?),
-        )
-    };
     if let Some(wait) = cfg.wait_for_controller {
-        let until = Instant::now() + wait;
         for service in &cfg.wait_for {
-            let key = keys::alive(v, service);
-            'wait: while Instant::now() < until {
-                if let Ok(replies) = session
-                    .liveliness()
-                    .get(&key)
-                    .timeout(Duration::from_millis(200))
-                    .await
-                {
-                    while let Ok(reply) = replies.recv_async().await {
-                        if reply.result().is_ok() {
-                            break 'wait;
-                        }
-                    }
-                }
-                tokio::time::sleep(Duration::from_millis(50)).await;
+            let found = fleet::wait_alive(session, service, &cfg.vehicles, wait).await;
+            let missing = cfg.vehicles.iter().filter(|v| !found.contains(*v)).count();
+            if missing > 0 {
+                warn!(
+                    service = %service,
+                    missing,
+                    "starting without a {service} for every vehicle"
+                );
             }
         }
     }
-    info!(run_id = %run_id, clock = ?cfg.clock, "twin started");
+    info!(run_id = %run_id, clock = ?cfg.clock, vehicles = cfg.vehicles.len(), "twin started");
 
-    let dt = cfg.plant.dt;
     let started = Instant::now();
-    let mut last_status = Instant::now();
-    tokio::pin!(shutdown);
-    let mut tick_lag = auvtwin_protocol::Histogram::default();
-    let publish = |core: &std::sync::Mutex<Core>| {
-        let mut c = lock(core);
-        let msg = c.state_msg();
-        c.published = Instant::now();
-        auvtwin_protocol::encode(&msg)
+    let clock = {
+        let (slots, shared, cfg) = (slots.clone(), shared.clone(), cfg.clone());
+        std::thread::Builder::new()
+            .name("auvtwin-twin-clock".into())
+            .spawn(move || match cfg.clock {
+                Clock::Lockstep => {
+                    lockstep_clock(&slots, &shared, &cfg);
+                    Histogram::default()
+                }
+                Clock::Realtime => realtime_clock(&slots, &shared, &cfg),
+            })?
     };
-    let done = |core: &std::sync::Mutex<Core>| cfg.steps.is_some_and(|n| lock(core).plant.k() >= n);
-
-    match (cfg.clock, channel_sub) {
-        (Clock::Lockstep, None) => {
-            // Callback-driven: this task fires the failsafe and reports status.
-            publisher.put(publish(&core)).await.map_err(zerr)?;
-            let poll = (cfg.command_timeout / 4)
-                .clamp(Duration::from_millis(1), Duration::from_millis(50));
-            loop {
-                if done(&core) {
-                    break;
-                }
-                tokio::select! {
-                    biased;
-                    _ = &mut shutdown => break,
-                    _ = finished.notified() => break,
-                    _ = tokio::time::sleep(poll) => {}
-                }
-                let fire = {
-                    let mut c = lock(&core);
-                    let due = c.published.elapsed() >= cfg.command_timeout
-                        && cfg.steps.is_none_or(|n| c.plant.k() < n);
-                    if due {
-                        c.late += 1;
-                        c.step(None);
-                        let msg = c.state_msg();
-                        c.published = Instant::now();
-                        Some(auvtwin_protocol::encode(&msg))
-                    } else {
-                        None
-                    }
-                };
-                if let Some(bytes) = fire {
-                    publisher.put(bytes).await.map_err(zerr)?;
-                }
-                if last_status.elapsed() >= cfg.status_period {
-                    last_status = Instant::now();
-                    let st = lock(&core).status("running", started);
-                    put(session, &status_key, &st).await?;
-                }
-            }
+    tokio::pin!(shutdown);
+    let mut status_tick = tokio::time::interval(cfg.status_period);
+    status_tick.tick().await;
+    let n = slots.len();
+    loop {
+        if cfg.steps.is_some() && shared.finished.load(Ordering::SeqCst) >= n {
+            break;
         }
-        (Clock::Lockstep, Some(sub)) => loop {
-            publisher.put(publish(&core)).await.map_err(zerr)?;
-            if done(&core) {
-                break;
-            }
-            let deadline = tokio::time::sleep(cfg.command_timeout);
-            tokio::pin!(deadline);
-            let mut command = None;
-            let mut stop = false;
-            while command.is_none() {
-                tokio::select! {
-                    biased;
-                    _ = &mut shutdown => { stop = true; break; }
-                    r = sub.recv_async() => {
-                        let Ok(sample) = r else { stop = true; break; };
-                        command = lock(&core).accept(&rpm_key, &sample.payload().to_bytes()).map(|m| m.s);
-                    }
-                    _ = &mut deadline => { lock(&core).late += 1; break; }
-                }
-            }
-            if stop {
-                break;
-            }
-            lock(&core).step(command);
-            if last_status.elapsed() >= cfg.status_period {
-                last_status = Instant::now();
-                let st = lock(&core).status("running", started);
-                put(session, &status_key, &st).await?;
-            }
-        },
-        (Clock::Realtime, _) => {
-            let mut interval = tokio::time::interval(Duration::from_secs_f64(dt / cfg.speedup));
-            let lag = &mut tick_lag;
-            interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
-            interval.tick().await;
-            loop {
-                publisher.put(publish(&core)).await.map_err(zerr)?;
-                if done(&core) {
-                    break;
-                }
-                tokio::select! {
-                    biased;
-                    _ = &mut shutdown => break,
-                    due = interval.tick() => {
-                        lag.record(due.elapsed().as_secs_f64() * 1e6);
-                    }
-                }
-                {
-                    let mut c = lock(&core);
-                    if c.plant.k() > 0 && !c.answered {
-                        c.late += 1;
-                    }
-                    c.answered = false;
-                    let command = c
-                        .latest
-                        .filter(|(_, at)| at.elapsed() <= cfg.command_timeout)
-                        .map(|(s, _)| s);
-                    c.step(command);
-                }
-                if last_status.elapsed() >= cfg.status_period {
-                    last_status = Instant::now();
-                    let st = lock(&core).status("running", started);
-                    put(session, &status_key, &st).await?;
-                }
-            }
+        tokio::select! {
+            biased;
+            _ = &mut shutdown => break,
+            _ = shared.done.notified() => {}
+            _ = status_tick.tick() => publish_status(session, &slots, "running", started).await,
         }
     }
-    drop(callback_sub);
-    let st = lock(&core).status("stopping", started);
-    put(session, &status_key, &st).await?;
-    let mut c = lock(&core);
-    let latency = std::mem::take(&mut c.latency);
-    let (latency_us_p50, latency_us_p99) = (latency.percentile(50.0), latency.percentile(99.0));
-    let latency_us_max = latency.max();
-    info!(steps = c.plant.k(), "twin stopped");
-    Ok(TwinReport {
+    shared.stop.store(true, Ordering::SeqCst);
+    let tick_lag = tokio::task::spawn_blocking(move || clock.join())
+        .await
+        .map_err(|e| anyhow!("twin clock: {e}"))?
+        .map_err(|_| anyhow!("twin clock thread panicked"))?;
+    drop(rpm_sub);
+    publish_status(session, &slots, "stopping", started).await;
+    drop(tokens);
+    let wall_s = started.elapsed().as_secs_f64();
+    let per_vehicle: Vec<VehicleReport> = slots.iter().map(|s| s.lock().report()).collect();
+    let mut latency = Histogram::default();
+    for r in &per_vehicle {
+        latency.merge(&r.latency);
+    }
+    let sum = |f: fn(&VehicleReport) -> u64| per_vehicle.iter().map(f).sum::<u64>();
+    let report = TwinReport {
         run_id,
-        steps: c.plant.k(),
-        wall_s: started.elapsed().as_secs_f64(),
-        clamped: c.clamped,
-        failsafe_steps: c.failsafe_steps,
-        late_commands: c.late,
+        vehicles: per_vehicle.len(),
+        steps: per_vehicle.iter().map(|r| r.steps).max().unwrap_or(0),
+        total_steps: sum(|r| r.steps),
+        wall_s,
+        clamped: sum(|r| r.clamped),
+        failsafe_steps: sum(|r| r.failsafe_steps),
+        failsafe_after_model: sum(|r| r.failsafe_after_model),
+        late_commands: sum(|r| r.late_commands),
+        conflicts: sum(|r| r.conflicts),
+        stale_commands: sum(|r| r.stale_commands),
+        rejected: sum(|r| r.rejected),
+        latency_us_p50: latency.percentile(50.0),
+        latency_us_p99: latency.percentile(99.0),
+        latency_us_max: latency.max(),
         latency,
-        latency_us_p50,
-        latency_us_p99,
-        latency_us_max,
         tick_lag_us_p99: tick_lag.percentile(99.0),
         tick_lag_us_max: tick_lag.max(),
-        rejected: c.counters.get("rejected") as u64,
-        log: std::mem::take(&mut c.log),
-    })
+        per_vehicle,
+    };
+    info!(steps = report.total_steps, "twin stopped");
+    Ok(report)
+}
+
+/// Puts every vehicle's status.
+async fn publish_status(
+    session: &zenoh::Session,
+    slots: &[Arc<Slot>],
+    state: &str,
+    started: Instant,
+) {
+    let uptime = started.elapsed().as_secs_f64();
+    for slot in slots {
+        let (v, st) = {
+            let mut c = slot.lock();
+            (c.vehicle().to_string(), c.status(state, uptime))
+        };
+        if let Err(e) = auvtwin_protocol::put(session, &keys::status(&v, "twin"), &st).await {
+            warn!(error = %format!("{e:#}"), "status put failed");
+        }
+    }
+}
+
+/// Lockstep: publishes every vehicle's first state, then fires the failsafe
+/// for each vehicle whose command is late. Commands advance the vehicles in
+/// the subscriber's handler.
+fn lockstep_clock(slots: &[Arc<Slot>], shared: &Shared, cfg: &TwinService) {
+    // One handler for the whole kick-off: on a shared session the answers
+    // it causes run after it, every vehicle's first state already out.
+    frame(|| {
+        for slot in slots {
+            slot.publish();
+        }
+    });
+    let poll = (cfg.command_timeout / 4).clamp(Duration::from_millis(1), Duration::from_millis(50));
+    while !shared.stop.load(Ordering::SeqCst) {
+        std::thread::sleep(poll);
+        let now = Instant::now();
+        frame(|| {
+            for slot in slots {
+                let mut c = slot.lock();
+                if shared.steps.is_some_and(|n| c.k() >= n) || !c.due(now, cfg.command_timeout) {
+                    continue;
+                }
+                c.time_out();
+                let bytes = encode(&c.state(Instant::now()));
+                slot.check_finished(&c, shared);
+                drop(c);
+                slot.put(bytes);
+            }
+        });
+    }
+}
+
+/// Realtime: every vehicle ticks at Ts (of wall clock, divided by the
+/// speedup). The fleet is spread over phase groups about 1 ms apart, so a
+/// tick publishes a few states rather than all of them at once. Returns how
+/// late the ticks fired.
+fn realtime_clock(slots: &[Arc<Slot>], shared: &Shared, cfg: &TwinService) -> Histogram {
+    let mut lag = Histogram::default();
+    let period = Duration::from_secs_f64(cfg.plant.dt / cfg.speedup);
+    let groups = ((period.as_secs_f64() * 1e3).floor() as usize).clamp(1, slots.len().max(1));
+    let start = Instant::now();
+    frame(|| {
+        for slot in slots {
+            slot.publish();
+        }
+    });
+    let mut tick: u64 = 1;
+    'ticks: loop {
+        for g in 0..groups {
+            if shared.stop.load(Ordering::SeqCst) {
+                break 'ticks;
+            }
+            let due = start + period.mul_f64(tick as f64 + g as f64 / groups as f64);
+            let now = Instant::now();
+            if due > now {
+                std::thread::sleep(due - now);
+            }
+            let now = Instant::now();
+            lag.record(now.saturating_duration_since(due).as_secs_f64() * 1e6);
+            frame(|| {
+                for slot in slots.iter().skip(g).step_by(groups) {
+                    let mut c = slot.lock();
+                    if shared.steps.is_some_and(|n| c.k() >= n) {
+                        continue;
+                    }
+                    c.tick(now, cfg.command_timeout);
+                    let bytes = encode(&c.state(Instant::now()));
+                    slot.check_finished(&c, shared);
+                    drop(c);
+                    slot.put(bytes);
+                }
+            });
+        }
+        if shared.steps.is_some_and(|n| tick >= n) {
+            break;
+        }
+        tick += 1;
+    }
+    lag
 }

@@ -74,6 +74,7 @@ fn scenario_event_takes_effect_at_its_step() {
         at: 0.25,
         parameter: EventParameter::Drag,
         scale: 1.6,
+        vehicles: None,
     }];
     assert_eq!(event_step(0.25, 0.01), 25);
     assert_eq!(event_step(0.255, 0.01), 26);

@@ -12,6 +12,6 @@ mod service;
 mod sinks;
 
 pub use blueprint::blueprint;
-pub use logger::{path, LogCounts, Logger};
+pub use logger::{fleet_path, path, LogCounts, Logger};
 pub use service::{run, VisualizerReport, VisualizerService};
 pub use sinks::Sinks;

@@ -28,6 +28,29 @@ pub fn path(vehicle: &str, item: &str) -> String {
     format!("vehicles/{vehicle}/{item}")
 }
 
+/// Entity path of a fleet overview item (each vehicle a child of it).
+pub fn fleet_path(item: &str) -> String {
+    format!("fleet/{item}")
+}
+
+/// A colour per vehicle for the overview, from its id.
+fn colour(vehicle: &str) -> rerun::Color {
+    let h = auvtwin_protocol::fleet::vehicle_hash(vehicle);
+    // A hue from the hash, at full saturation and medium lightness.
+    let hue = (h % 360) as f64 / 60.0;
+    let x = 1.0 - (hue % 2.0 - 1.0).abs();
+    let (r, g, b) = match hue as u32 {
+        0 => (1.0, x, 0.0),
+        1 => (x, 1.0, 0.0),
+        2 => (0.0, 1.0, x),
+        3 => (0.0, x, 1.0),
+        4 => (x, 0.0, 1.0),
+        _ => (1.0, 0.0, x),
+    };
+    let c = |v: f64| (40.0 + 180.0 * v) as u8;
+    rerun::Color::from_rgb(c(r), c(g), c(b))
+}
+
 /// The series of one vehicle.
 #[derive(Debug, Default)]
 struct Vehicle {
@@ -41,6 +64,10 @@ struct Vehicle {
     failsafe: bool,
     rows: usize,
     speed_samples: u64,
+    /// (k, v) of the newest state, for the tracking error when its command comes.
+    last_state: Option<(u64, f64)>,
+    /// The vehicle's series in the fleet overview (`fleet/{item}/{vehicle}`).
+    overview: BTreeMap<&'static str, Series>,
 }
 
 /// What the logger received and logged, for reports and tests.
@@ -86,6 +113,21 @@ impl Logger {
         self.vehicles.get(vehicle).map_or(0, |v| v.speed_samples)
     }
 
+    /// The vehicles logged so far, in order of id.
+    pub fn vehicles(&self) -> impl Iterator<Item = &str> {
+        self.vehicles.keys().map(String::as_str)
+    }
+
+    /// Whether `vehicle` has been logged.
+    pub fn knows(&self, vehicle: &str) -> bool {
+        self.vehicles.contains_key(vehicle)
+    }
+
+    /// The recording stream.
+    pub fn stream(&self) -> &rerun::RecordingStream {
+        &self.rec
+    }
+
     fn vehicle(&mut self, v: &str) -> Result<&mut Vehicle> {
         if !self.vehicles.contains_key(v) {
             self.log_styles(v)?;
@@ -103,7 +145,7 @@ impl Logger {
 
     /// Names and colours of every series, once, static.
     fn log_styles(&self, v: &str) -> Result<()> {
-        let styles: [(&str, &str, [u8; 3], f32); 12] = [
+        let styles: [(&str, &str, [u8; 3], f32); 13] = [
             ("speed/actual", "speed v (m/s)", [31, 119, 180], 2.0),
             ("speed/reference", "reference (m/s)", [255, 127, 14], 1.5),
             (
@@ -131,6 +173,12 @@ impl Logger {
                 1.0,
             ),
             ("mpc/solve_us", "solve time (µs)", [127, 127, 127], 1.0),
+            (
+                "speed/error",
+                "tracking error v − r (m/s)",
+                [214, 39, 40],
+                1.0,
+            ),
         ];
         for (item, name, rgb, width) in styles {
             self.rec.log_static(
@@ -145,6 +193,20 @@ impl Logger {
             path(v, "model/version"),
             &rerun::SeriesPoints::new()
                 .with_names(["model version"])
+                .with_marker_sizes([3.0]),
+        )?;
+        self.rec.log_static(
+            format!("{}/{v}", fleet_path("tracking_error")),
+            &rerun::SeriesLines::new()
+                .with_names([v])
+                .with_colors([colour(v)])
+                .with_widths([1.0]),
+        )?;
+        self.rec.log_static(
+            format!("{}/{v}", fleet_path("model_version")),
+            &rerun::SeriesPoints::new()
+                .with_names([v])
+                .with_colors([colour(v)])
                 .with_marker_sizes([3.0]),
         )?;
         Ok(())
@@ -206,6 +268,7 @@ impl Logger {
                 veh.limits = Some(l);
             }
         }
+        veh.last_state = Some((st.k, st.v));
         let s = &mut veh.series;
         s.entry("speed/actual").or_default().push(st.t, st.v);
         veh.speed_samples += 1;
@@ -245,6 +308,15 @@ impl Logger {
         s.entry("mpc/solve_us").or_default().push(t, c.solve_us);
         if let Some(r) = c.r {
             s.entry("speed/reference").or_default().push(t, r);
+            if let Some((k, v)) = veh.last_state {
+                if k == c.k {
+                    s.entry("speed/error").or_default().push(t, v - r);
+                    veh.overview
+                        .entry("tracking_error")
+                        .or_default()
+                        .push(t, v - r);
+                }
+            }
         }
         if c.mode == CommandMode::Mpc {
             if let Some(&p) = c.predicted.first() {
@@ -260,6 +332,10 @@ impl Logger {
         if c.model_version != veh.model_version {
             veh.model_version = c.model_version;
             s.entry("model/version")
+                .or_default()
+                .push(t, c.model_version as f64);
+            veh.overview
+                .entry("model_version")
                 .or_default()
                 .push(t, c.model_version as f64);
         }
@@ -312,6 +388,19 @@ impl Logger {
             let times = rerun::TimeColumn::new_duration_secs("sim_time", t);
             self.rec.send_columns(
                 path(vehicle, item),
+                [times],
+                rerun::Scalars::new(y).columns_of_unit_batches()?,
+            )?;
+        }
+        for (item, series) in veh.overview.iter_mut() {
+            if series.t.is_empty() {
+                continue;
+            }
+            let t = std::mem::take(&mut series.t);
+            let y = std::mem::take(&mut series.y);
+            let times = rerun::TimeColumn::new_duration_secs("sim_time", t);
+            self.rec.send_columns(
+                format!("{}/{vehicle}", fleet_path(item)),
                 [times],
                 rerun::Scalars::new(y).columns_of_unit_batches()?,
             )?;

@@ -1,11 +1,17 @@
-//! The visualizer as a Zenoh service: subscribes to `auv/**`, logs to rerun.
+//! The visualizer's Zenoh driver: subscribes to `auv/**`, logs every vehicle
+//! it serves to rerun, each in its own entity tree.
 
 use std::future::Future;
 use std::sync::mpsc;
+use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{anyhow, Result};
-use auvtwin_protocol::{decode, keys, put, status_msg, Counters, ModelMsg, RpmMsg, StateMsg};
+use auvtwin_protocol::dispatch::Mailbox;
+use auvtwin_protocol::fleet::{self, Presence, Tokens};
+use auvtwin_protocol::{
+    decode, keys, put, status_msg, Counters, ModelMsg, RpmMsg, StateMsg, Vehicles,
+};
 use tracing::{info, warn};
 
 use crate::logger::{LogCounts, Logger};
@@ -14,10 +20,24 @@ use crate::sinks::Sinks;
 /// Settings of the visualizer service.
 #[derive(Debug, Clone)]
 pub struct VisualizerService {
-    /// The vehicle the blueprint lays out (every vehicle is logged).
-    pub vehicle: String,
+    /// The vehicles logged: a list, or every vehicle on the wire (`'*'`).
+    pub vehicles: Vehicles,
+    /// The vehicle whose detail the layout shows (default: the first listed,
+    /// or with `'*'` the first to appear).
+    pub focus: Option<String>,
     pub sinks: Sinks,
     pub status_period: Duration,
+}
+
+impl VisualizerService {
+    pub fn new(vehicles: Vehicles, sinks: Sinks) -> Self {
+        VisualizerService {
+            vehicles,
+            focus: None,
+            sinks,
+            status_period: Duration::from_secs(1),
+        }
+    }
 }
 
 /// What a visualizer run logged.
@@ -25,16 +45,26 @@ pub struct VisualizerService {
 pub struct VisualizerReport {
     pub counts: LogCounts,
     pub rejected: u64,
-    /// Speed samples logged for the blueprint's vehicle.
+    /// Speed samples logged for the focus vehicle.
     pub speed_samples: u64,
+    /// The vehicle the layout shows in detail.
+    pub focus: Option<String>,
+}
+
+/// What the worker shares with the status timer.
+#[derive(Debug, Clone, Default)]
+struct Progress {
+    counters: Counters,
+    counts: LogCounts,
+    vehicles: Vec<String>,
 }
 
 /// Runs until `shutdown` resolves, then drains what was received, flushes
 /// every sink and returns.
 ///
-/// Samples are taken off Zenoh in a callback that only queues the bytes, so
-/// the visualizer never holds up the loop, and nothing is dropped: the queue
-/// is unbounded and is drained completely before returning.
+/// Samples are taken off Zenoh in a callback that only copies the bytes into
+/// a mailbox, so the visualizer never holds up the loop, and nothing is
+/// dropped: the mailbox is drained completely before returning.
 pub async fn run(
     cfg: VisualizerService,
     session: &zenoh::Session,
@@ -45,73 +75,122 @@ pub async fn run(
             "visualizer: no sink (use --spawn, --connect URL or --save FILE.rrd)"
         ));
     }
-    keys::check_vehicle(&cfg.vehicle).map_err(anyhow::Error::msg)?;
+    if let Some(f) = &cfg.focus {
+        keys::check_vehicle(f).map_err(|e| anyhow!("visualizer --focus: {e}"))?;
+        if !cfg.vehicles.contains(f) {
+            return Err(anyhow!(
+                "visualizer --focus: {f:?} is not among the vehicles served ({})",
+                cfg.vehicles
+            ));
+        }
+    }
     let zerr = |e: zenoh::Error| anyhow!("{e}");
+    let fleet_layout = cfg.vehicles.list().is_none_or(|l| l.len() > 1);
+    let focus = cfg
+        .focus
+        .clone()
+        .or_else(|| cfg.vehicles.first().map(str::to_string));
     // The callback runs on the publisher's path when the loop shares this
-    // session: it only appends the key and the payload's bytes to an inbox
+    // session: it only appends the key and the payload's bytes to a mailbox
     // (one uncontended lock, a copy into a buffer whose capacity is kept: no
     // allocation per sample, and the sample is freed on the thread that
-    // allocated it). The worker swaps the inbox for an empty buffer.
-    let inbox = std::sync::Arc::new(Inbox::default());
+    // allocated it). The worker swaps the mailbox for an empty buffer.
+    let mailbox = Arc::new(Mailbox::polled());
     let sub = session
         .declare_subscriber("auv/**")
         .callback({
-            let inbox = inbox.clone();
-            move |sample| inbox.push(sample.key_expr().as_str(), &sample.payload().to_bytes())
+            let mailbox = mailbox.clone();
+            let vehicles = cfg.vehicles.clone();
+            move |sample| {
+                let key = sample.key_expr().as_str();
+                if keys::parse(key).is_some_and(|k| vehicles.contains(k.vehicle)) {
+                    mailbox.push(key, &sample.payload().to_bytes())
+                }
+            }
         })
         .await
         .map_err(zerr)?;
-    let _token = session
-        .liveliness()
-        .declare_token(keys::alive(&cfg.vehicle, "visualizer"))
-        .await
-        .map_err(zerr)?;
-    let status_key = keys::status(&cfg.vehicle, "visualizer");
+    let mut tokens = Tokens::new("visualizer");
+    let mut presence = None;
+    match &cfg.vehicles {
+        Vehicles::List(l) => {
+            for v in l {
+                tokens.declare(session, v).await?;
+            }
+        }
+        Vehicles::Alive => presence = Some(fleet::watch_presence(session, "twin").await?),
+    }
     let started = std::time::Instant::now();
-    info!("visualizer started");
+    info!(vehicles = %cfg.vehicles, "visualizer started");
 
     // The logger runs on its own thread at the lowest scheduling priority:
     // rerun's calls are synchronous, and plotting is background work that
     // must not take CPU from the loop (it catches up whenever the loop waits).
-    let (stop_tx, stop_rx) = mpsc::channel::<()>();
     let (opened_tx, opened_rx) = mpsc::channel::<Result<()>>();
-    let (sinks, blueprint) = (cfg.sinks.clone(), crate::blueprint::blueprint(&cfg.vehicle));
-    let worker = std::thread::Builder::new()
-        .name("auvtwin-visualizer".into())
-        .spawn(move || -> Result<(Logger, Counters)> {
-            lower_thread_priority();
-            // Opened here so that rerun's own threads (batcher, sinks) inherit
-            // the low priority.
-            let rec = match sinks.open("auvtwin", blueprint) {
-                Ok(r) => {
-                    let _ = opened_tx.send(Ok(()));
-                    r
+    let progress = Arc::new(std::sync::Mutex::new(Progress::default()));
+    let sinks = cfg.sinks.clone();
+    let worker = {
+        let (mailbox, progress, focus) = (mailbox.clone(), progress.clone(), focus.clone());
+        std::thread::Builder::new()
+            .name("auvtwin-visualizer".into())
+            .spawn(move || -> Result<(Logger, Counters, Option<String>)> {
+                lower_thread_priority();
+                // Opened here so that rerun's own threads (batcher, sinks)
+                // inherit the low priority. With a focus known the layout is
+                // the recording's default; with '*' it is sent when the first
+                // vehicle appears.
+                let layout = focus
+                    .as_deref()
+                    .map(|f| crate::blueprint::blueprint(f, fleet_layout));
+                let rec = match sinks.open("auvtwin", layout) {
+                    Ok(r) => {
+                        let _ = opened_tx.send(Ok(()));
+                        r
+                    }
+                    Err(e) => {
+                        let msg = format!("{e:#}");
+                        let _ = opened_tx.send(Err(e));
+                        return Err(anyhow!(msg));
+                    }
+                };
+                let mut logger = Logger::new(rec);
+                let mut counters = Counters::default();
+                let mut focus = focus;
+                let mut batch = Vec::new();
+                loop {
+                    let more = mailbox.take_into(&mut batch, Duration::from_millis(2));
+                    for (key, bytes) in Mailbox::entries(&batch) {
+                        handle(&mut logger, &mut counters, key, bytes);
+                    }
+                    if focus.is_none() {
+                        if let Some(v) = logger.vehicles().next().map(str::to_string) {
+                            let activation = rerun::blueprint::BlueprintActivation {
+                                make_active: true,
+                                make_default: true,
+                            };
+                            if let Err(e) = crate::blueprint::blueprint(&v, fleet_layout)
+                                .send(logger.stream(), activation)
+                            {
+                                warn!(error = %e, "sending the layout");
+                            }
+                            focus = Some(v);
+                        }
+                    }
+                    if let Ok(mut p) = progress.lock() {
+                        p.counters = counters.clone();
+                        p.counts = logger.counts().clone();
+                        if p.vehicles.len() != logger.counts().vehicles {
+                            p.vehicles = logger.vehicles().map(str::to_string).collect();
+                        }
+                    }
+                    if !more {
+                        break;
+                    }
                 }
-                Err(e) => {
-                    let msg = format!("{e:#}");
-                    let _ = opened_tx.send(Err(e));
-                    return Err(anyhow!(msg));
-                }
-            };
-            let mut logger = Logger::new(rec);
-            let mut counters = Counters::default();
-            let mut batch = Vec::new();
-            loop {
-                // Checked before draining: whatever was queued before the stop
-                // request is handled by this last drain.
-                let stopping = !matches!(stop_rx.try_recv(), Err(mpsc::TryRecvError::Empty));
-                inbox.take_into(&mut batch);
-                for (key, bytes) in Inbox::entries(&batch) {
-                    handle(&mut logger, &mut counters, key, bytes);
-                }
-                if stopping {
-                    break;
-                }
-                std::thread::sleep(Duration::from_millis(2));
-            }
-            logger.flush()?;
-            Ok((logger, counters))
-        })?;
+                logger.flush()?;
+                Ok((logger, counters, focus))
+            })?
+    };
     let opened = tokio::task::spawn_blocking(move || opened_rx.recv())
         .await
         .map_err(|e| anyhow!("visualizer worker: {e}"))?;
@@ -128,79 +207,61 @@ pub async fn run(
     tokio::pin!(shutdown);
     let mut tick = tokio::time::interval(cfg.status_period);
     loop {
+        let ev = async {
+            match presence.as_mut() {
+                Some((_, rx)) => rx.recv().await,
+                None => std::future::pending().await,
+            }
+        };
         tokio::select! {
             _ = &mut shutdown => break,
+            ev = ev => match ev {
+                Some(Presence::Joined(v)) => tokens.declare(session, &v).await?,
+                Some(Presence::Left(v)) => tokens.remove(&v),
+                None => {}
+            },
             _ = tick.tick() => {
-                let st = status_msg("visualizer", "running", started.elapsed().as_secs_f64(), &Counters::default());
-                if let Err(e) = put(session, &status_key, &st).await {
-                    warn!(error = %e, "status put failed");
+                let p = progress.lock().map(|p| p.clone()).unwrap_or_default();
+                let mut c = p.counters;
+                c.set("states", p.counts.states as f64);
+                c.set("commands", p.counts.commands as f64);
+                c.set("models", p.counts.models as f64);
+                c.set("vehicles", p.counts.vehicles as f64);
+                c.set("queued_bytes", mailbox.pending_bytes() as f64);
+                let st = status_msg("visualizer", "running", started.elapsed().as_secs_f64(), &c);
+                for v in &p.vehicles {
+                    if let Err(e) = put(session, &keys::status(v, "visualizer"), &st).await {
+                        warn!(error = %format!("{e:#}"), "status put failed");
+                    }
                 }
             }
         }
     }
-    // No more samples: undeclare, then let the worker drain the queue.
+    // No more samples: undeclare, then let the worker drain the mailbox.
     sub.undeclare().await.map_err(zerr)?;
-    let _ = stop_tx.send(());
-    let (logger, counters) = tokio::task::spawn_blocking(move || worker.join())
+    drop(presence);
+    mailbox.close();
+    let (logger, counters, focus) = tokio::task::spawn_blocking(move || worker.join())
         .await
         .map_err(|e| anyhow!("visualizer worker: {e}"))?
         .map_err(|_| anyhow!("visualizer worker panicked"))??;
+    drop(tokens);
     info!(states = logger.counts().states, "visualizer stopped");
     Ok(VisualizerReport {
         counts: logger.counts().clone(),
         rejected: counters.get("rejected") as u64,
-        speed_samples: logger.speed_samples(&cfg.vehicle),
+        speed_samples: focus.as_deref().map_or(0, |f| logger.speed_samples(f)),
+        focus,
     })
-}
-
-/// Samples received and not yet logged, as `[key len u32][key][payload len
-/// u32][payload]` records in one buffer.
-#[derive(Default)]
-struct Inbox {
-    buf: std::sync::Mutex<Vec<u8>>,
-}
-
-impl Inbox {
-    fn push(&self, key: &str, payload: &[u8]) {
-        let mut b = self.buf.lock().unwrap_or_else(|p| p.into_inner());
-        b.extend_from_slice(&(key.len() as u32).to_le_bytes());
-        b.extend_from_slice(key.as_bytes());
-        b.extend_from_slice(&(payload.len() as u32).to_le_bytes());
-        b.extend_from_slice(payload);
-    }
-
-    /// Moves everything received into `out` (cleared first; both buffers
-    /// keep their capacity).
-    fn take_into(&self, out: &mut Vec<u8>) {
-        out.clear();
-        let mut b = self.buf.lock().unwrap_or_else(|p| p.into_inner());
-        std::mem::swap(&mut *b, out);
-    }
-
-    fn entries(mut buf: &[u8]) -> impl Iterator<Item = (&str, &[u8])> {
-        std::iter::from_fn(move || {
-            let mut field = || -> Option<&[u8]> {
-                let n = u32::from_le_bytes(buf.get(..4)?.try_into().ok()?) as usize;
-                let f = buf.get(4..4 + n)?;
-                buf = &buf[4 + n..];
-                Some(f)
-            };
-            let key = std::str::from_utf8(field()?).unwrap_or("");
-            Some((key, field()?))
-        })
-    }
 }
 
 /// Routes one sample by key: `auv/{v}/state`, `auv/{v}/rpm`, `auv/{v}/model`.
 fn handle(logger: &mut Logger, counters: &mut Counters, key: &str, bytes: &[u8]) {
-    let mut parts = key.split('/');
-    let (Some("auv"), Some(v), Some(kind)) = (parts.next(), parts.next(), parts.next()) else {
+    let Some(k) = keys::parse(key) else {
         return;
     };
-    if keys::check_vehicle(v).is_err() {
-        return;
-    }
-    let result = match kind {
+    let v = k.vehicle;
+    let result = match k.kind {
         "state" => match decode::<StateMsg>(bytes) {
             Ok(m) => logger.state(v, &m),
             Err(e) => {
@@ -253,33 +314,3 @@ fn lower_thread_priority() {
 
 #[cfg(not(unix))]
 fn lower_thread_priority() {}
-
-#[cfg(test)]
-mod tests {
-    use super::Inbox;
-
-    #[test]
-    fn the_inbox_hands_over_every_sample_once_in_order() {
-        let inbox = Inbox::default();
-        let mut batch = Vec::new();
-        for i in 0..1000u32 {
-            let payload = vec![i as u8; (i % 7) as usize];
-            inbox.push(&format!("auv/v{}/state", i % 3), &payload);
-        }
-        inbox.take_into(&mut batch);
-        let got: Vec<(String, Vec<u8>)> = Inbox::entries(&batch)
-            .map(|(k, b)| (k.to_string(), b.to_vec()))
-            .collect();
-        assert_eq!(got.len(), 1000);
-        for (i, (k, b)) in got.iter().enumerate() {
-            assert_eq!(k, &format!("auv/v{}/state", i % 3));
-            assert_eq!(b, &vec![i as u8; i % 7]);
-        }
-        // Nothing twice.
-        inbox.push("auv/a/rpm", b"x");
-        inbox.take_into(&mut batch);
-        assert_eq!(Inbox::entries(&batch).count(), 1);
-        inbox.take_into(&mut batch);
-        assert_eq!(Inbox::entries(&batch).count(), 0);
-    }
-}

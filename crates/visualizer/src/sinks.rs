@@ -25,7 +25,7 @@ impl Sinks {
     pub fn open(
         &self,
         application: &'static str,
-        blueprint: rerun::blueprint::Blueprint,
+        blueprint: Option<rerun::blueprint::Blueprint>,
     ) -> Result<rerun::RecordingStream> {
         use rerun::sink::LogSink;
         let mut sinks: Vec<Box<dyn LogSink>> = Vec::new();
@@ -48,8 +48,11 @@ impl Sinks {
             })?;
             sinks.push(Box::new(rerun::sink::GrpcSink::new(uri)));
         }
-        rerun::RecordingStreamBuilder::new(application)
-            .with_default_blueprint(blueprint)
+        let mut builder = rerun::RecordingStreamBuilder::new(application);
+        if let Some(b) = blueprint {
+            builder = builder.with_default_blueprint(b);
+        }
+        builder
             .set_sinks(sinks)
             .context("opening the rerun recording")
     }

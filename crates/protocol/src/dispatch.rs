@@ -1,0 +1,293 @@
+//! How a service's driver hands Zenoh samples to its per-vehicle cores.
+//!
+//! One rule holds whether the services share a Zenoh session or not: a
+//! sample is handled on the thread that delivers it, except while that thread
+//! is already inside a handler. A put made by a handler is delivered at once,
+//! on the same thread, to every subscriber of the same session; such a
+//! delivery is deferred and run, in order, when the outer handler returns
+//! ([`deliver`], [`frame`]). Handlers never nest, the stack does not grow with
+//! the length of a lockstep loop, and across sessions nothing is handed to
+//! another thread (the answer to a state is computed and sent in the callback
+//! that received it).
+//!
+//! Work that must stay off that path (fits, history writes, model decoding,
+//! rerun logging) goes through a [`Mailbox`] to a worker thread: the callback
+//! only copies the bytes.
+
+use std::cell::RefCell;
+use std::collections::VecDeque;
+use std::sync::{Condvar, Mutex};
+use std::time::Duration;
+
+type Job = Box<dyn FnOnce()>;
+
+thread_local! {
+    /// Deliveries deferred while this thread runs a handler (None: not in one).
+    static DEFERRED: RefCell<Option<VecDeque<Job>>> = const { RefCell::new(None) };
+}
+
+/// Leaves the frame even if a handler panics.
+struct FrameGuard;
+
+impl Drop for FrameGuard {
+    fn drop(&mut self) {
+        DEFERRED.with(|d| *d.borrow_mut() = None);
+    }
+}
+
+/// Whether this thread is inside a handler.
+pub fn in_frame() -> bool {
+    DEFERRED.with(|d| d.borrow().is_some())
+}
+
+/// Runs `f` as a handler: deliveries made on this thread meanwhile are
+/// deferred, and run in order (each possibly deferring more) before this
+/// returns. Inside a handler already, `f` just runs.
+pub fn frame<R>(f: impl FnOnce() -> R) -> R {
+    let outer = DEFERRED.with(|d| {
+        let mut d = d.borrow_mut();
+        if d.is_none() {
+            *d = Some(VecDeque::new());
+            true
+        } else {
+            false
+        }
+    });
+    if !outer {
+        return f();
+    }
+    let _guard = FrameGuard;
+    let r = f();
+    while let Some(job) = DEFERRED.with(|d| d.borrow_mut().as_mut().and_then(VecDeque::pop_front)) {
+        job();
+    }
+    r
+}
+
+/// Handles a delivery: at once as a new handler, or deferred if this thread
+/// is inside one.
+pub fn deliver(f: impl FnOnce() + 'static) {
+    if in_frame() {
+        DEFERRED.with(|d| {
+            if let Some(q) = d.borrow_mut().as_mut() {
+                q.push_back(Box::new(f));
+            }
+        });
+    } else {
+        frame(f);
+    }
+}
+
+/// Samples received and not yet handled, as `[key len u32][key][payload len
+/// u32][payload]` records in one buffer: a push is one lock and a copy (no
+/// allocation once the buffer has grown, and the sample is freed on the
+/// thread that made it); the worker swaps the whole buffer out.
+#[derive(Debug, Default)]
+pub struct Mailbox {
+    inner: Mutex<Inner>,
+    ready: Condvar,
+    /// Never wake the worker: it polls (a push costs no system call).
+    polled: bool,
+}
+
+#[derive(Debug, Default)]
+struct Inner {
+    buf: Vec<u8>,
+    closed: bool,
+}
+
+impl Mailbox {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
+        self.inner.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// A mailbox whose worker polls at its own pace (see
+    /// [`Mailbox::take_into`]): pushes never wake it, so a push on the loop's
+    /// path costs one uncontended lock and a copy.
+    pub fn polled() -> Self {
+        Mailbox {
+            polled: true,
+            ..Mailbox::default()
+        }
+    }
+
+    /// Appends one sample; wakes the worker if the mailbox was empty.
+    pub fn push(&self, key: &str, payload: &[u8]) {
+        let mut g = self.lock();
+        let was_empty = g.buf.is_empty();
+        g.buf.extend_from_slice(&(key.len() as u32).to_le_bytes());
+        g.buf.extend_from_slice(key.as_bytes());
+        g.buf
+            .extend_from_slice(&(payload.len() as u32).to_le_bytes());
+        g.buf.extend_from_slice(payload);
+        drop(g);
+        if was_empty && !self.polled {
+            self.ready.notify_one();
+        }
+    }
+
+    /// Bytes waiting.
+    pub fn pending_bytes(&self) -> usize {
+        self.lock().buf.len()
+    }
+
+    /// No more pushes will be handled: the worker drains what is left and stops.
+    pub fn close(&self) {
+        self.lock().closed = true;
+        self.ready.notify_all();
+    }
+
+    /// Moves everything received into `out` (cleared first; both buffers
+    /// keep their capacity), waiting up to `wait` for something to arrive.
+    /// Returns false once the mailbox is closed and empty.
+    pub fn take_into(&self, out: &mut Vec<u8>, wait: Duration) -> bool {
+        out.clear();
+        let mut g = self.lock();
+        if self.polled && !g.closed {
+            drop(g);
+            std::thread::sleep(wait);
+            g = self.lock();
+        } else if g.buf.is_empty() && !g.closed {
+            g = self
+                .ready
+                .wait_timeout(g, wait)
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
+        }
+        std::mem::swap(&mut g.buf, out);
+        !(g.closed && out.is_empty())
+    }
+
+    /// The records of a buffer filled by [`Mailbox::take_into`].
+    pub fn entries(mut buf: &[u8]) -> impl Iterator<Item = (&str, &[u8])> {
+        std::iter::from_fn(move || {
+            let mut field = || -> Option<&[u8]> {
+                let n = u32::from_le_bytes(buf.get(..4)?.try_into().ok()?) as usize;
+                let f = buf.get(4..4 + n)?;
+                buf = &buf[4 + n..];
+                Some(f)
+            };
+            let key = std::str::from_utf8(field()?).unwrap_or("");
+            Some((key, field()?))
+        })
+    }
+}
+
+/// Runs `handle` on every sample of `mailbox` on a thread of its own until the
+/// mailbox is closed and drained; `idle` runs whenever `every` has passed
+/// without it (timers of the worker). Each sample is handled as a [`frame`].
+pub fn spawn_worker(
+    name: &str,
+    mailbox: std::sync::Arc<Mailbox>,
+    every: Duration,
+    mut handle: impl FnMut(&str, &[u8]) + Send + 'static,
+    mut idle: impl FnMut() + Send + 'static,
+) -> std::io::Result<std::thread::JoinHandle<()>> {
+    std::thread::Builder::new()
+        .name(name.to_string())
+        .spawn(move || {
+            let mut batch = Vec::new();
+            let mut last_idle = std::time::Instant::now();
+            loop {
+                let more = mailbox.take_into(&mut batch, every);
+                for (key, bytes) in Mailbox::entries(&batch) {
+                    frame(|| handle(key, bytes));
+                }
+                if last_idle.elapsed() >= every {
+                    last_idle = std::time::Instant::now();
+                    frame(&mut idle);
+                }
+                if !more {
+                    break;
+                }
+            }
+        })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::Arc;
+
+    #[test]
+    fn the_mailbox_hands_over_every_sample_once_in_order() {
+        let mb = Mailbox::default();
+        let mut batch = Vec::new();
+        for i in 0..1000u32 {
+            let payload = vec![i as u8; (i % 7) as usize];
+            mb.push(&format!("auv/v{}/state", i % 3), &payload);
+        }
+        assert!(mb.take_into(&mut batch, Duration::ZERO));
+        let got: Vec<(String, Vec<u8>)> = Mailbox::entries(&batch)
+            .map(|(k, b)| (k.to_string(), b.to_vec()))
+            .collect();
+        assert_eq!(got.len(), 1000);
+        for (i, (k, b)) in got.iter().enumerate() {
+            assert_eq!(k, &format!("auv/v{}/state", i % 3));
+            assert_eq!(b, &vec![i as u8; i % 7]);
+        }
+        mb.push("auv/a/rpm", b"x");
+        mb.take_into(&mut batch, Duration::ZERO);
+        assert_eq!(Mailbox::entries(&batch).count(), 1);
+        mb.take_into(&mut batch, Duration::ZERO);
+        assert_eq!(Mailbox::entries(&batch).count(), 0);
+        mb.push("auv/a/rpm", b"y");
+        mb.close();
+        assert!(
+            mb.take_into(&mut batch, Duration::ZERO),
+            "drains after close"
+        );
+        assert!(!mb.take_into(&mut batch, Duration::ZERO), "then stops");
+    }
+
+    #[test]
+    fn deliveries_inside_a_handler_run_after_it_in_order_never_nested() {
+        let log = Arc::new(Mutex::new(Vec::new()));
+        // A chain like lockstep on one session: each handler "puts", which
+        // delivers the next step to the other side on the same thread.
+        fn step(n: u32, depth: Arc<std::sync::atomic::AtomicU32>, log: Arc<Mutex<Vec<u32>>>) {
+            let d = depth.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            assert_eq!(d, 0, "handlers nested");
+            log.lock().unwrap().push(n);
+            if n < 100_000 {
+                let (depth2, log2) = (depth.clone(), log.clone());
+                deliver(move || step(n + 1, depth2, log2));
+            }
+            depth.fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
+        }
+        let depth = Arc::new(std::sync::atomic::AtomicU32::new(0));
+        deliver({
+            let (d, l) = (depth.clone(), log.clone());
+            move || step(0, d, l)
+        });
+        let log = log.lock().unwrap();
+        assert_eq!(log.len(), 100_001);
+        assert!(log.windows(2).all(|w| w[1] == w[0] + 1));
+        assert!(!in_frame());
+    }
+
+    #[test]
+    fn a_worker_handles_every_sample_and_stops_when_closed() {
+        let mb = Arc::new(Mailbox::default());
+        let seen = Arc::new(Mutex::new(Vec::new()));
+        let worker = spawn_worker(
+            "test-worker",
+            mb.clone(),
+            Duration::from_millis(1),
+            {
+                let seen = seen.clone();
+                move |k, b| seen.lock().unwrap().push((k.to_string(), b.len()))
+            },
+            || {},
+        )
+        .unwrap();
+        for i in 0..500 {
+            mb.push("auv/a/state", &vec![0; i]);
+        }
+        mb.close();
+        worker.join().unwrap();
+        let seen = seen.lock().unwrap();
+        assert_eq!(seen.len(), 500);
+        assert!(seen.iter().enumerate().all(|(i, (_, n))| *n == i));
+    }
+}

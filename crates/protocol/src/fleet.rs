@@ -1,0 +1,193 @@
+//! What every service's driver shares for a fleet: the vehicle options,
+//! presence (which vehicles have a live twin, which have a live controller),
+//! per-vehicle liveliness tokens and publishers.
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Result};
+use tokio::sync::mpsc;
+
+use crate::keys::{self, Vehicles};
+
+/// The vehicles a service serves, as every service takes them.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct VehicleArgs {
+    /// One vehicle: every key is under auv/{vehicle}/ (default auv1).
+    #[arg(long, value_name = "ID", conflicts_with = "vehicles")]
+    pub vehicle: Option<String>,
+    /// Vehicles served: ids separated by commas, each with at most one brace
+    /// range, e.g. 'auv{1..100}' or 'a1,b{1..3}'; '*' serves every vehicle
+    /// whose twin is alive, as they join and leave (not for the twin).
+    #[arg(long, value_name = "SPEC")]
+    pub vehicles: Option<String>,
+}
+
+impl VehicleArgs {
+    /// One vehicle.
+    pub fn one(v: &str) -> Self {
+        VehicleArgs {
+            vehicle: Some(v.to_string()),
+            vehicles: None,
+        }
+    }
+
+    /// The set these options name (default: `auv1`).
+    pub fn resolve(&self) -> Result<Vehicles> {
+        match (&self.vehicle, &self.vehicles) {
+            (_, Some(spec)) => Ok(Vehicles::parse(spec).map_err(|e| anyhow!("--vehicles: {e}"))?),
+            (Some(v), None) => Ok(Vehicles::one(v).map_err(|e| anyhow!("--vehicle: {e}"))?),
+            (None, None) => Ok(Vehicles::List(vec!["auv1".into()])),
+        }
+    }
+}
+
+/// A vehicle whose token appeared or disappeared.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Presence {
+    Joined(String),
+    Left(String),
+}
+
+/// Watches liveliness `auv/*/alive/{service}` (tokens already there first):
+/// every appearance and disappearance, in order, on the returned channel.
+pub async fn watch_presence(
+    session: &zenoh::Session,
+    service: &str,
+) -> Result<(
+    zenoh::pubsub::Subscriber<()>,
+    mpsc::UnboundedReceiver<Presence>,
+)> {
+    let (tx, rx) = mpsc::unbounded_channel();
+    let sub = session
+        .liveliness()
+        .declare_subscriber(keys::every_alive(service))
+        .history(true)
+        .callback(move |sample| {
+            let Some(k) = keys::parse(sample.key_expr().as_str()) else {
+                return;
+            };
+            let ev = match sample.kind() {
+                zenoh::sample::SampleKind::Put => Presence::Joined(k.vehicle.to_string()),
+                zenoh::sample::SampleKind::Delete => Presence::Left(k.vehicle.to_string()),
+            };
+            let _ = tx.send(ev);
+        })
+        .await
+        .map_err(|e| anyhow!("watching liveliness of {service}: {e}"))?;
+    Ok((sub, rx))
+}
+
+/// The vehicles among `wanted` that have a live `service` token, asked until
+/// all have one or `wait` has passed.
+pub async fn wait_alive(
+    session: &zenoh::Session,
+    service: &str,
+    wanted: &[String],
+    wait: Duration,
+) -> std::collections::HashSet<String> {
+    let until = Instant::now() + wait;
+    let mut found = std::collections::HashSet::new();
+    loop {
+        if let Ok(replies) = session
+            .liveliness()
+            .get(keys::every_alive(service))
+            .timeout(Duration::from_millis(200))
+            .await
+        {
+            while let Ok(reply) = replies.recv_async().await {
+                if let Ok(sample) = reply.result() {
+                    if let Some(k) = keys::parse(sample.key_expr().as_str()) {
+                        found.insert(k.vehicle.to_string());
+                    }
+                }
+            }
+        }
+        if wanted.iter().all(|v| found.contains(v)) || Instant::now() >= until {
+            return found;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// Liveliness tokens `auv/{v}/alive/{service}`, one per vehicle served.
+#[derive(Debug)]
+pub struct Tokens {
+    service: String,
+    tokens: HashMap<String, zenoh::liveliness::LivelinessToken>,
+}
+
+impl Tokens {
+    pub fn new(service: &str) -> Self {
+        Tokens {
+            service: service.to_string(),
+            tokens: HashMap::new(),
+        }
+    }
+
+    /// Declares the token of `v` (once).
+    pub async fn declare(&mut self, session: &zenoh::Session, v: &str) -> Result<()> {
+        if self.tokens.contains_key(v) {
+            return Ok(());
+        }
+        let t = session
+            .liveliness()
+            .declare_token(keys::alive(v, &self.service))
+            .await
+            .map_err(|e| anyhow!("declaring {}: {e}", keys::alive(v, &self.service)))?;
+        self.tokens.insert(v.to_string(), t);
+        Ok(())
+    }
+
+    /// Undeclares the token of `v`, if any.
+    pub fn remove(&mut self, v: &str) {
+        self.tokens.remove(v);
+    }
+
+    pub fn contains(&self, v: &str) -> bool {
+        self.tokens.contains_key(v)
+    }
+
+    pub fn len(&self) -> usize {
+        self.tokens.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.tokens.is_empty()
+    }
+}
+
+/// Declares the publisher of one vehicle's key, encoding `application/json`.
+pub async fn publisher(
+    session: &zenoh::Session,
+    key: String,
+    congestion: zenoh::qos::CongestionControl,
+) -> Result<zenoh::pubsub::Publisher<'static>> {
+    session
+        .declare_publisher(key.clone())
+        .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+        .congestion_control(congestion)
+        .await
+        .map_err(|e| anyhow!("declaring the publisher of {key}: {e}"))
+}
+
+/// A stable 64-bit hash of a vehicle id (FNV-1a), to derive per-vehicle seeds.
+pub fn vehicle_hash(v: &str) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in v.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
+
+/// `seed` mixed with a vehicle id: each vehicle's draws differ, and the same
+/// seed and id give the same draws.
+pub fn vehicle_seed(seed: u64, v: &str) -> u64 {
+    // splitmix64 of the combination, so nearby seeds and ids spread out.
+    let mut z = seed ^ vehicle_hash(v).rotate_left(17);
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
