@@ -16,6 +16,7 @@ use auvtwin_twin::{PlantConfig, Preset, TwinService};
 static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
 mod faults;
+mod fleet;
 mod netns;
 mod security;
 

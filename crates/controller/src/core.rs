@@ -142,6 +142,11 @@ impl ControllerCore {
         }
     }
 
+    /// Starts from this model (given at start, whatever its version).
+    pub fn start_with(&mut self, mpc: Box<Mpc>) {
+        self.pending = Some(mpc);
+    }
+
     /// A model that could not be built or checked.
     pub fn model_rejected(&mut self) {
         self.report.models_rejected += 1;

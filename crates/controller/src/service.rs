@@ -121,6 +121,8 @@ struct Slot {
     core: Mutex<ControllerCore>,
     rpm_pub: zenoh::pubsub::Publisher<'static>,
     state_key: String,
+    /// The state and model keys, declared so their samples take cached routes.
+    _keys: [zenoh::key_expr::KeyExpr<'static>; 2],
     /// Answering states (false: standby, another controller serves it).
     active: AtomicBool,
     /// The wire payload of the newest model held, for query replies.
@@ -294,22 +296,26 @@ impl Start<'_> {
         if let Some(m) = self.model {
             let mpc = Mpc::new(m.clone(), self.core_cfg.settings.clone())
                 .map_err(|e| anyhow!("--model: {e}"))?;
-            core.offer(Box::new(mpc));
+            core.start_with(Box::new(mpc));
             model_payload = self.model_payload.clone();
         }
-        let rpm_pub = self
-            .session
-            .declare_publisher(keys::rpm(v))
-            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
-            // A command is never dropped on the way out.
-            .congestion_control(zenoh::qos::CongestionControl::Block)
-            .await
-            .map_err(|e| anyhow!("declaring the publisher of {}: {e}", keys::rpm(v)))?;
+        // A command is never dropped on the way out.
+        let rpm_pub = fleet::publisher(
+            self.session,
+            keys::rpm(v),
+            zenoh::qos::CongestionControl::Block,
+        )
+        .await?;
+        let declared = [
+            fleet::declare_key(self.session, keys::state(v)).await?,
+            fleet::declare_key(self.session, keys::model(v)).await?,
+        ];
         let slot = Arc::new(Slot {
             vehicle: v.to_string(),
             core: Mutex::new(core),
             rpm_pub,
             state_key: keys::state(v),
+            _keys: declared,
             active: AtomicBool::new(!(self.standby && others.contains(v))),
             model_payload: Mutex::new(model_payload),
         });

@@ -87,6 +87,8 @@ struct Slot {
     vehicle: String,
     core: Mutex<IdentifierCore>,
     model_pub: zenoh::pubsub::Publisher<'static>,
+    /// The state key, declared so its samples take a cached route.
+    _state_ke: zenoh::key_expr::KeyExpr<'static>,
     history: Option<ModelHistory>,
     active: AtomicBool,
     /// The newest model as a wire payload, for query replies.
@@ -276,6 +278,7 @@ impl Start<'_> {
             vehicle: v.to_string(),
             core: Mutex::new(core),
             model_pub,
+            _state_ke: fleet::declare_key(self.session, keys::state(v)).await?,
             history,
             active: AtomicBool::new(!(self.cfg.standby && others.contains(v))),
             latest: Mutex::new(latest),

@@ -157,14 +157,30 @@ impl Tokens {
     }
 }
 
-/// Declares the publisher of one vehicle's key, encoding `application/json`.
+/// Declares one vehicle's key to the session (and its peers): samples on it
+/// are then routed by a cached route and sent under a short numeric id,
+/// instead of matching the key against every subscription of the fleet on
+/// each message.
+pub async fn declare_key(
+    session: &zenoh::Session,
+    key: String,
+) -> Result<zenoh::key_expr::KeyExpr<'static>> {
+    session
+        .declare_keyexpr(key.clone())
+        .await
+        .map_err(|e| anyhow!("declaring the key {key}: {e}"))
+}
+
+/// Declares the publisher of one vehicle's key (the key declared first, see
+/// [`declare_key`]), encoding `application/json`.
 pub async fn publisher(
     session: &zenoh::Session,
     key: String,
     congestion: zenoh::qos::CongestionControl,
 ) -> Result<zenoh::pubsub::Publisher<'static>> {
+    let ke = declare_key(session, key.clone()).await?;
     session
-        .declare_publisher(key.clone())
+        .declare_publisher(ke)
         .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
         .congestion_control(congestion)
         .await

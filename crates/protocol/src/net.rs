@@ -88,6 +88,21 @@ impl ZenohArgs {
         if self.no_multicast_scouting {
             set(&mut config, "scouting/multicast/enabled", "false".into())?;
         }
+        // Zenoh holds a batch back for up to this many ms while messages keep
+        // arriving (its timer has 1 ms resolution, so up to ~2 ms per hop):
+        // across a router that is several ms on every state and command of
+        // a fleet whose ticks come in bursts. At 0 a batch goes as soon as
+        // the link is free, carrying whatever queued while it was busy.
+        if config
+            .get_json("transport/link/tx/queue/batching/time_limit")
+            .is_ok_and(|v| v == "1")
+        {
+            set(
+                &mut config,
+                "transport/link/tx/queue/batching/time_limit",
+                "0".into(),
+            )?;
+        }
         Ok(config)
     }
 

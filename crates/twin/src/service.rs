@@ -134,6 +134,8 @@ struct Slot {
     core: Mutex<TwinCore>,
     state_pub: zenoh::pubsub::Publisher<'static>,
     rpm_key: String,
+    /// The command key, declared so its samples take a cached route.
+    _rpm_ke: zenoh::key_expr::KeyExpr<'static>,
     finished: AtomicBool,
 }
 
@@ -263,6 +265,7 @@ pub async fn run(
             core: Mutex::new(TwinCore::new(v, plant, &run_id, cfg.keep_log)),
             state_pub: fleet::publisher(session, keys::state(v), congestion).await?,
             rpm_key: keys::rpm(v),
+            _rpm_ke: fleet::declare_key(session, keys::rpm(v)).await?,
             finished: AtomicBool::new(false),
         }));
     }

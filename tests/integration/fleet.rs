@@ -1,0 +1,493 @@
+//! A fleet over real Zenoh sessions and processes: ten vehicles that differ,
+//! vehicles joining and leaving a `'*'` controller, two controllers
+//! splitting a fleet with a standby taking over a killed one, per-vehicle
+//! model histories, and bad vehicle sets.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::{Arc, Mutex};
+
+use auvtwin_protocol::{decode, keys, ModelMsg, Vehicles};
+
+use super::*;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ten_vehicles_that_differ_each_get_a_model_track_and_recover_after_the_drift() {
+    let _serial = SERIAL.lock().await;
+    let dir = std::env::temp_dir().join(format!("auvtwin-fleet10-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("fleet.rrd");
+    let session = demo::loopback_session().await.unwrap();
+    // The newest model of every vehicle, as it went out on the wire.
+    let models: Arc<Mutex<BTreeMap<String, auvtwin_koopman::KoopmanModel>>> = Arc::default();
+    let _watch = session
+        .declare_subscriber(keys::every("model"))
+        .callback({
+            let models = models.clone();
+            move |s| {
+                let v = keys::parse(s.key_expr().as_str())
+                    .unwrap()
+                    .vehicle
+                    .to_string();
+                let m = decode::<ModelMsg>(&s.payload().to_bytes()).unwrap();
+                models.lock().unwrap().insert(v, m.model);
+            }
+        })
+        .await
+        .unwrap();
+    let mut opts = drift_options(false);
+    opts.vehicles = demo::fleet_ids(10);
+    opts.spread = 0.2;
+    opts.sinks.save = Some(file.clone());
+    let run = within(120.0, "fleet of ten", demo::run(&opts, &session))
+        .await
+        .unwrap();
+    drop(_watch);
+    within(5.0, "close", async { session.close().await })
+        .await
+        .unwrap();
+    let r = &run.report;
+    assert_eq!(r.vehicles, 10);
+    assert_eq!(run.twin.total_steps, 10 * 9000);
+    assert_eq!(r.violations, 0);
+    assert_eq!(run.twin.conflicts, 0);
+    for v in &r.per_vehicle {
+        let (before, after) = (
+            v.rmse_settled_before
+                .expect("a settled RMSE before the event"),
+            v.rmse_settled_after.expect("a settled RMSE after it"),
+        );
+        eprintln!(
+            "{}: models {}, MPC from {:?}, before {before:.5}, after {after:.5}, recovery {:?}",
+            v.vehicle, v.model_versions, v.first_mpc_step, v.recovery_s
+        );
+        assert!(
+            v.model_versions >= 2,
+            "{}: {} models",
+            v.vehicle,
+            v.model_versions
+        );
+        // Tracks (the whole run under the MPC, first models included), is at
+        // the noise floor (σ = 0.002 m/s) after the refits, and recovered.
+        assert!(
+            v.rmse_settled <= 0.015,
+            "{}: rmse_settled {}",
+            v.vehicle,
+            v.rmse_settled
+        );
+        assert!(after <= 0.005, "{}: after {after}", v.vehicle);
+        assert!(
+            after <= 1.5 * before,
+            "{}: after {after} vs before {before}",
+            v.vehicle
+        );
+        assert!(
+            v.recovery_s.is_some_and(|r| r <= 4.0),
+            "{}: recovery {:?}",
+            v.vehicle,
+            v.recovery_s
+        );
+    }
+    // Each vehicle has its own model: the plants differ, so do the fits.
+    let models = models.lock().unwrap();
+    assert_eq!(models.len(), 10, "{:?}", models.keys());
+    let list: Vec<_> = models.values().collect();
+    for (i, a) in list.iter().enumerate() {
+        for b in &list[i + 1..] {
+            let diff = (&a.a - &b.a).abs().max() + (&a.b - &b.b).abs().max();
+            assert!(diff > 1e-4, "two vehicles got the same model (diff {diff})");
+        }
+    }
+    // The recording holds every vehicle in the fleet overview and its own tree.
+    if let Some(rerun) = rerun_cli() {
+        let rows = rrd_rows(&rerun, &file);
+        for v in &opts.vehicles {
+            for entity in [
+                format!("/fleet/tracking_error/{v}"),
+                format!("/vehicles/{v}/speed/actual"),
+            ] {
+                assert!(
+                    rows.get(&entity).is_some_and(|n| *n > 1000),
+                    "{entity}: {:?}",
+                    rows.get(&entity)
+                );
+            }
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn vehicles_join_and_leave_while_a_controller_serves_every_live_twin() {
+    let _serial = SERIAL.lock().await;
+    let port = free_port();
+    let ctl_s = listener(port).await;
+    let twin_s = connector(port).await;
+    let watch_s = connector(port).await;
+    let (stop, sd) = demo::shutdown_pair();
+    let ctl = tokio::spawn({
+        let s = ctl_s.clone();
+        async move {
+            let cfg = ControllerService::fleet(
+                Vehicles::Alive,
+                MpcSettings::default(),
+                paper_reference(),
+            );
+            auvtwin_controller::run(cfg, &s, sd.wait()).await
+        }
+    });
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let twin = |vehicles: &[&str], run: &str, steps: u64| {
+        let mut t = TwinService::fleet(
+            PlantConfig::preset(Preset::Paper),
+            vehicles.iter().map(|v| v.to_string()).collect(),
+        );
+        t.steps = Some(steps);
+        t.run_id = Some(run.into());
+        t.command_timeout = Duration::from_millis(200);
+        t
+    };
+    // Twin A hosts a1 and a2; while it runs, twin B brings b1; A ends first.
+    let a = tokio::spawn({
+        let (s, t) = (twin_s.clone(), twin(&["a1", "a2"], "A", 3000));
+        async move { auvtwin_twin::run(t, &s, std::future::pending()).await }
+    });
+    tokio::time::sleep(Duration::from_millis(30)).await;
+    let b = auvtwin_twin::run(twin(&["b1"], "B", 6000), &twin_s, std::future::pending());
+    let (ra, rb) = within(60.0, "twins A and B", async { tokio::join!(a, b) }).await;
+    let (ra, rb) = (ra.unwrap().unwrap(), rb.unwrap());
+    let alive = |v: &'static str| {
+        let s = watch_s.clone();
+        async move {
+            let replies = s
+                .liveliness()
+                .get(keys::alive(v, "controller"))
+                .timeout(Duration::from_millis(300))
+                .await
+                .unwrap();
+            let mut n = 0;
+            while let Ok(r) = replies.recv_async().await {
+                n += r.result().is_ok() as usize;
+            }
+            n > 0
+        }
+    };
+    // Every vehicle was commanded from its first step, by the one controller.
+    for (r, vs) in [(&ra, ["a1", "a2"].as_slice()), (&rb, ["b1"].as_slice())] {
+        for v in vs {
+            let f = r.vehicle(v).unwrap();
+            assert_eq!(f.failsafe_steps, 0, "{v} fell to the failsafe");
+            assert!(
+                f.latency.count() >= f.steps,
+                "{v}: {} answers",
+                f.latency.count()
+            );
+        }
+    }
+    // With both twins gone, the controller has let go of their vehicles.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    for v in ["a1", "a2", "b1"] {
+        assert!(!alive(v).await, "the controller still holds {v}");
+    }
+    stop.fire();
+    let report = within(5.0, "controller stop", ctl).await.unwrap().unwrap();
+    assert_eq!((report.joined, report.left), (3, 3), "{report:?}");
+    let served: BTreeSet<&str> = report
+        .per_vehicle
+        .iter()
+        .map(|r| r.vehicle.as_str())
+        .collect();
+    assert_eq!(served, BTreeSet::from(["a1", "a2", "b1"]));
+    assert_eq!(report.violations, 0);
+    for r in &report.per_vehicle {
+        assert!(r.commands >= 3000, "{}: {} commands", r.vehicle, r.commands);
+    }
+    for s in [ctl_s, twin_s, watch_s] {
+        within(5.0, "close", async { s.close().await })
+            .await
+            .unwrap();
+    }
+}
+
+#[test]
+fn two_controllers_split_a_fleet_and_a_standby_takes_over_a_killed_one() {
+    let _serial = SERIAL.blocking_lock();
+    let dir = std::env::temp_dir().join(format!("auvtwin-failover-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let (model, log) = (dir.join("model.json"), dir.join("twin.csv"));
+    let mut fit = spawn(&["fit", "--out", model.to_str().unwrap(), "--json"]);
+    assert_eq!(wait_exit(&mut fit, 60.0), Some(0), "fit");
+    let port = free_port();
+    let ep = endpoint(port);
+    let mut router = spawn(&["router", "-l", &ep, "--no-multicast-scouting"]);
+    std::thread::sleep(Duration::from_millis(300));
+    let client = ["--mode", "client", "--no-multicast-scouting", "-e", &ep];
+    let args = |head: &[&str]| -> Vec<String> {
+        head.iter()
+            .chain(client.iter())
+            .map(|s| s.to_string())
+            .collect()
+    };
+    let run = |a: Vec<String>| spawn(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    // 100 Hz for 8 s; the failsafe two periods after the last command.
+    let mut twin = run(args(&[
+        "twin",
+        "--vehicles",
+        "auv{1..4}",
+        "--clock",
+        "realtime",
+        "--steps",
+        "800",
+        "--timeout-ms",
+        "20",
+        "--log-out",
+        log.to_str().unwrap(),
+        "--json",
+    ]));
+    let m = model.to_str().unwrap();
+    let mut ctl_a = run(args(&[
+        "controller",
+        "--vehicles",
+        "auv1,auv2",
+        "--model",
+        m,
+        "--json",
+    ]));
+    let mut ctl_b = run(args(&[
+        "controller",
+        "--vehicles",
+        "auv{3..4}",
+        "--model",
+        m,
+        "--json",
+    ]));
+    std::thread::sleep(Duration::from_millis(1500));
+    // The standby has no model of its own: it asks the others.
+    let mut standby = run(args(&[
+        "controller",
+        "--vehicles",
+        "*",
+        "--standby",
+        "--json",
+    ]));
+    std::thread::sleep(Duration::from_millis(2500));
+    ctl_a.kill().unwrap();
+    ctl_a.wait().unwrap();
+    assert_eq!(wait_exit(&mut twin, 60.0), Some(0), "twin exit status");
+    let twin_report = json_of(twin);
+    for c in [&mut ctl_b, &mut standby] {
+        assert_eq!(interrupt(c).0, Some(0));
+    }
+    let (report_b, report_s) = (json_of(ctl_b), json_of(standby));
+    assert_eq!(interrupt(&mut router).0, Some(0));
+
+    eprintln!("twin {twin_report}\nstandby {report_s}");
+    assert_eq!(
+        twin_report["conflicts"], 0,
+        "two controllers commanded one vehicle"
+    );
+    let takeovers: BTreeSet<&str> = report_s["takeovers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["vehicle"].as_str().unwrap())
+        .collect();
+    assert_eq!(takeovers, BTreeSet::from(["auv1", "auv2"]));
+    // The standby commanded only what it took over; B kept its half.
+    for v in report_s["per_vehicle"].as_array().unwrap() {
+        let n = v["commands"].as_u64().unwrap();
+        match v["vehicle"].as_str().unwrap() {
+            "auv1" | "auv2" => assert!(n >= 300, "{v}"),
+            _ => assert_eq!(n, 0, "{v}"),
+        }
+        assert_eq!(
+            v["excite_steps"], 0,
+            "the standby took the model by query: {v}"
+        );
+    }
+    assert!(report_b["commands"].as_u64().unwrap() >= 1500);
+    assert_eq!(report_b["violations"], 0);
+    assert_eq!(report_s["violations"], 0);
+    let limits = auvtwin_protocol::Limits::PAPER;
+    for (i, v) in ["auv1", "auv2", "auv3", "auv4"].iter().enumerate() {
+        let rows = twin_csv_of(&log, v);
+        assert_eq!(rows.len(), 800, "{v}");
+        for w in rows.windows(2) {
+            assert!(
+                limits.admits(w[1].s, w[0].s),
+                "{v}: {} -> {}",
+                w[0].s,
+                w[1].s
+            );
+        }
+        let failsafe = twin_report["per_vehicle"][i]["failsafe_steps"]
+            .as_u64()
+            .unwrap();
+        assert!(
+            failsafe <= 2,
+            "{v}: {failsafe} failsafe steps (two periods at most)"
+        );
+        // Tracking to the end.
+        let tail: Vec<(f64, f64)> = rows
+            .iter()
+            .filter(|r| r.t >= 6.0)
+            .map(|r| (r.t, r.v))
+            .collect();
+        let rmse = settled_after(&paper_reference(), &tail, 6.0);
+        assert!(rmse <= 0.02, "{v}: rmse_settled {rmse} at the end");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn each_vehicles_model_history_survives_an_identifier_restart() {
+    let _serial = SERIAL.lock().await;
+    let dir = std::env::temp_dir().join(format!("auvtwin-fleet-history-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let history = dir.join("models");
+    let ident_cfg = || {
+        let mut c = IdentifierService::fleet(
+            Vehicles::parse("auv{1..2}").unwrap(),
+            IdentConfig {
+                first_fit: 300,
+                refit_every: 200,
+                holdout: 200,
+                val_horizon: 50,
+                ..IdentConfig::default()
+            },
+        );
+        c.history = Some(history.clone());
+        c
+    };
+    let port = free_port();
+    let twin_s = listener(port).await;
+    let ident_s = connector(port).await;
+    let ctl_s = connector(port).await;
+    let (stop, sd) = demo::shutdown_pair();
+    let ident = tokio::spawn({
+        let (s, c) = (ident_s.clone(), ident_cfg());
+        async move { auvtwin_identifier::run(c, &s, sd.wait()).await }
+    });
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let mut twin = TwinService::fleet(PlantConfig::preset(Preset::Paper), demo::fleet_ids(2));
+    twin.steps = Some(2500);
+    twin.spread = 0.1;
+    let (stop_c, sdc) = demo::shutdown_pair();
+    let ctl = tokio::spawn({
+        let s = ctl_s.clone();
+        async move {
+            let cfg = ControllerService::fleet(
+                Vehicles::parse("auv1,auv2").unwrap(),
+                MpcSettings::default(),
+                paper_reference(),
+            );
+            auvtwin_controller::run(cfg, &s, sdc.wait()).await
+        }
+    });
+    within(
+        60.0,
+        "twin",
+        auvtwin_twin::run(twin, &twin_s, std::future::pending()),
+    )
+    .await
+    .unwrap();
+    stop.fire();
+    stop_c.fire();
+    let first = within(5.0, "identifier stop", ident)
+        .await
+        .unwrap()
+        .unwrap();
+    within(5.0, "controller stop", ctl).await.unwrap().unwrap();
+    for s in [twin_s, ident_s, ctl_s] {
+        within(5.0, "close", async { s.close().await })
+            .await
+            .unwrap();
+    }
+    let on_disk = |v: &str| -> BTreeSet<u64> {
+        std::fs::read_dir(history.join(v))
+            .unwrap()
+            .filter_map(|e| {
+                let name = e.unwrap().file_name().into_string().unwrap();
+                name.strip_prefix("model-")?
+                    .strip_suffix(".json")?
+                    .parse()
+                    .ok()
+            })
+            .collect()
+    };
+    let mut newest = BTreeMap::new();
+    for v in ["auv1", "auv2"] {
+        let published: BTreeSet<u64> = first
+            .vehicle(v)
+            .unwrap()
+            .published
+            .iter()
+            .map(|p| p.version)
+            .collect();
+        assert!(published.len() >= 2, "{v}: {published:?}");
+        assert_eq!(on_disk(v), published, "{v}: history vs published");
+        newest.insert(v, *published.iter().max().unwrap());
+    }
+    // A new identifier, alone on a new session (nobody to answer a query):
+    // it starts from each vehicle's own history.
+    let alone = demo::loopback_session().await.unwrap();
+    let (stop, sd) = demo::shutdown_pair();
+    let second = tokio::spawn({
+        let (s, c) = (alone.clone(), ident_cfg());
+        async move { auvtwin_identifier::run(c, &s, sd.wait()).await }
+    });
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    stop.fire();
+    let second = within(5.0, "second identifier", second)
+        .await
+        .unwrap()
+        .unwrap();
+    within(5.0, "close", async { alone.close().await })
+        .await
+        .unwrap();
+    for v in ["auv1", "auv2"] {
+        let r = second.vehicle(v).unwrap();
+        assert_eq!(r.resumed_from, Some(newest[v]), "{v}");
+        assert_eq!(r.history_models, on_disk(v).len(), "{v}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_malformed_vehicle_id_or_set_is_a_clear_error_naming_it() {
+    for (args, needle) in [
+        (
+            vec!["controller", "--vehicles", "auv{1.."],
+            "\"auv{1..\": \"auv{1..\": '{' is not closed",
+        ),
+        (vec!["identifier", "--vehicles", "a,,b"], "item 2 is empty"),
+        (
+            vec!["twin", "--vehicles", "auv{3..1}"],
+            "the range runs backwards (3 > 1)",
+        ),
+        (
+            vec!["twin", "--vehicles", "*"],
+            "the twin defines its vehicles",
+        ),
+        (
+            vec!["controller", "--vehicle", "auv/1"],
+            "vehicle id \"auv/1\"",
+        ),
+        (
+            vec!["visualizer", "--vehicles", "a1,a1", "--save", "x.rrd"],
+            "\"a1\" is listed twice",
+        ),
+        (vec!["demo", "--vehicles", "0", "--no-save"], "--vehicles 0"),
+    ] {
+        let mut cmd = Command::new(binary());
+        cmd.args(&args);
+        if args[0] != "demo" {
+            cmd.arg("--no-multicast-scouting");
+        }
+        let out = cmd.output().expect("run auvtwin");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} succeeded");
+        assert!(err.contains(needle), "{args:?}: {err}");
+    }
+}
