@@ -114,7 +114,11 @@ pub fn loop_processes(duration_s: f64, clock: Clock) -> Result<LoopFigures> {
 /// Per-step MPC timing in the paper's closed loop on the true plant.
 #[derive(Debug, Clone, Serialize)]
 pub struct MpcFigures {
+    /// The default: the shortcut, then the certified active-set path, then clarabel.
     pub with_shortcut: SimReport,
+    /// The shortcut, then clarabel on every constrained step.
+    pub shortcut_and_clarabel: SimReport,
+    /// clarabel on every step.
     pub always_clarabel: SimReport,
 }
 
@@ -127,16 +131,18 @@ pub fn mpc(repeats: u32) -> Result<MpcFigures> {
         ..Reference::paper()
     };
     let steps = 800 * repeats as u64;
-    let run = |shortcut: bool| {
+    let run = |shortcut: bool, active_set: bool| {
         let settings = MpcSettings {
             unconstrained_shortcut: shortcut,
+            active_set,
             ..MpcSettings::default()
         };
         closed_loop::run(&plant, model.clone(), settings, &reference, steps, false).map(|r| r.0)
     };
     Ok(MpcFigures {
-        with_shortcut: run(true)?,
-        always_clarabel: run(false)?,
+        with_shortcut: run(true, true)?,
+        shortcut_and_clarabel: run(true, false)?,
+        always_clarabel: run(false, false)?,
     })
 }
 

@@ -37,9 +37,14 @@ pub struct SimReport {
     pub qp_solve_us_p50: f64,
     pub qp_solve_us_p99: f64,
     pub solver_failures: u64,
-    /// Steps answered by the unconstrained shortcut / by clarabel.
+    /// Steps answered by the unconstrained shortcut; constrained steps
+    /// (`qp_steps`), answered by the certified active-set path or by clarabel.
     pub unconstrained_steps: u64,
     pub qp_steps: u64,
+    pub active_set_steps: u64,
+    pub clarabel_steps: u64,
+    /// Active-set answers that failed the KKT certificate (clarabel solved them).
+    pub certificate_failures: u64,
     pub model_input_map: String,
     pub model_lifted_dim: usize,
 }
@@ -121,6 +126,7 @@ pub fn run(
     let mut times = Vec::with_capacity(steps as usize);
     let mut qp_times = Vec::new();
     let (mut violations, mut unconstrained, mut qp) = (0u64, 0u64, 0u64);
+    let (mut dense, mut clarabel) = (0u64, 0u64);
     let (mut max_u, mut max_du) = (0.0f64, 0.0f64);
     let mut s_prev = plant.s_applied();
     for _ in 0..steps {
@@ -138,8 +144,14 @@ pub fn run(
         times.push(us);
         match cmd.outcome {
             Outcome::Unconstrained => unconstrained += 1,
+            Outcome::ActiveSet => {
+                qp += 1;
+                dense += 1;
+                qp_times.push(us);
+            }
             Outcome::Solved => {
                 qp += 1;
+                clarabel += 1;
                 qp_times.push(us);
             }
             Outcome::Fallback => {}
@@ -188,6 +200,9 @@ pub fn run(
         solver_failures: mpc.failures(),
         unconstrained_steps: unconstrained,
         qp_steps: qp,
+        active_set_steps: dense,
+        clarabel_steps: clarabel,
+        certificate_failures: mpc.certificate_failures(),
         model_input_map: map.name().to_string(),
         model_lifted_dim: dim,
     };

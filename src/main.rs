@@ -594,11 +594,14 @@ fn sim(a: SimArgs) -> Result<()> {
             report.max_abs_u, report.max_abs_du, report.violations
         );
         println!(
-            "solve         p50 {:.1} us, p99 {:.1} us; {} unconstrained, {} QP, {} failures",
+            "solve         p50 {:.1} us, p99 {:.1} us; {} unconstrained, {} QP ({} active set, {} clarabel, {} certificate failures), {} failures",
             report.solve_us_p50,
             report.solve_us_p99,
             report.unconstrained_steps,
             report.qp_steps,
+            report.active_set_steps,
+            report.clarabel_steps,
+            report.certificate_failures,
             report.solver_failures
         );
     }
@@ -1011,12 +1014,13 @@ fn bench(b: BenchCommand) -> Result<()> {
                 println!("{}", serde_json::to_string(&f)?);
             } else {
                 for (name, r) in [
-                    ("with shortcut", &f.with_shortcut),
+                    ("shortcut + active set", &f.with_shortcut),
+                    ("shortcut + clarabel", &f.shortcut_and_clarabel),
                     ("always clarabel", &f.always_clarabel),
                 ] {
                     println!(
-                        "{name:<16} {} steps: per step p50 {:.1} us, p99 {:.1} us; clarabel steps ({}) p50 {:.1} us, p99 {:.1} us; rmse_settled {:.5}, violations {}",
-                        r.steps, r.solve_us_p50, r.solve_us_p99, r.qp_steps, r.qp_solve_us_p50, r.qp_solve_us_p99, r.rmse_settled, r.violations
+                        "{name:<22} {} steps: per step p50 {:.1} us, p99 {:.1} us; constrained steps ({}: {} active set, {} clarabel, {} certificate failures) p50 {:.1} us, p99 {:.1} us; rmse_settled {:.5}, violations {}",
+                        r.steps, r.solve_us_p50, r.solve_us_p99, r.qp_steps, r.active_set_steps, r.clarabel_steps, r.certificate_failures, r.qp_solve_us_p50, r.qp_solve_us_p99, r.rmse_settled, r.violations
                     );
                 }
             }

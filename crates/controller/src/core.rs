@@ -36,6 +36,14 @@ pub struct ControllerReport {
     pub vehicle: String,
     pub commands: u64,
     pub mpc_steps: u64,
+    /// MPC steps answered by the unconstrained shortcut, by the certified
+    /// active-set path, and by clarabel.
+    pub unconstrained_steps: u64,
+    pub active_set_steps: u64,
+    pub clarabel_steps: u64,
+    /// Constrained steps whose active-set answer failed its KKT certificate
+    /// (clarabel solved them).
+    pub certificate_failures: u64,
     pub excite_steps: u64,
     pub fallback_steps: u64,
     /// Commands outside the bounds (the controller checks itself; must stay 0).
@@ -225,6 +233,18 @@ impl ControllerCore {
                     self.preview.fill(setpoint);
                 }
                 let c = m.step(st.v, st.s, &self.preview);
+                let r = &mut self.report;
+                match c.outcome {
+                    Outcome::Unconstrained => r.unconstrained_steps += 1,
+                    Outcome::ActiveSet => r.active_set_steps += 1,
+                    Outcome::Solved => {
+                        r.clarabel_steps += 1;
+                        if m.has_active_set() {
+                            r.certificate_failures += 1;
+                        }
+                    }
+                    Outcome::Fallback => {}
+                }
                 let mode = if c.outcome == Outcome::Fallback {
                     CommandMode::Fallback
                 } else {
@@ -287,6 +307,11 @@ impl ControllerCore {
         self.counters.set("commands", n as f64);
         self.counters.set("model_version", ver as f64);
         self.counters.set("violations", viol as f64);
+        let r = &self.report;
+        let (a, c, f) = (r.active_set_steps, r.clarabel_steps, r.certificate_failures);
+        self.counters.set("active_set_steps", a as f64);
+        self.counters.set("clarabel_steps", c as f64);
+        self.counters.set("certificate_failures", f as f64);
         status_msg("controller", state, uptime_s, &self.counters)
     }
 

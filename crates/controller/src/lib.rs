@@ -3,6 +3,8 @@
 //!
 //! - [`settings`]: weights, horizon, bounds and solver tuning, validated.
 //! - [`mpc`]: the condensed Δu QP, built once per model, updated per step.
+//! - [`qp`]: the dense active-set (Goldfarb–Idnani) solve of constrained
+//!   steps, certified by its KKT conditions, clarabel as the fallback.
 //! - [`excite`]: bounded, seeded excitation used until a model arrives.
 //! - [`reference`]: piecewise-constant setpoint schedules and their preview.
 //! - [`core`]: one vehicle's controller as a pure state machine.
@@ -11,13 +13,15 @@
 mod core;
 mod excite;
 mod mpc;
+mod qp;
 mod reference;
 mod service;
 mod settings;
 
 pub use crate::core::{ControllerCore, ControllerReport, CoreConfig};
 pub use excite::{Excitation, ExcitationConfig};
-pub use mpc::{Command, Mpc, Outcome};
+pub use mpc::{Command, Mpc, Outcome, MAX_DENSE};
+pub use qp::{DenseQp, QpFailure};
 pub use reference::{Reference, ReferenceError};
 pub use service::{run, ControllerFleetReport, ControllerService, Takeover};
 pub use settings::{MpcSettings, SettingsError, SolverTuning, MAX_HORIZON};

@@ -40,6 +40,9 @@ use crate::settings::{MpcSettings, SettingsError};
 pub enum Outcome {
     /// The unconstrained optimum was feasible, hence optimal.
     Unconstrained,
+    /// The dense active-set method solved the QP and its answer passed the
+    /// KKT certificate.
+    ActiveSet,
     /// clarabel solved the QP.
     Solved,
     /// clarabel failed; the shifted previous plan (clamped) was sent.
@@ -81,6 +84,12 @@ pub struct Mpc {
     q_d: DMatrix<f64>,
     /// −P⁻¹ for the decision block (None if P is singular).
     neg_p_inv: Option<DMatrix<f64>>,
+    /// The dense active-set path: the solver, and −P⁻¹ of the whole decision
+    /// (slack included) for its starting point.
+    fast: Option<(crate::qp::DenseQp, DMatrix<f64>)>,
+    x0: Vec<f64>,
+    /// Steps the active-set answer failed its certificate (clarabel solved them).
+    certificate_failures: u64,
     solver: DefaultSolver<f64>,
     // Per-step buffers, allocated once.
     z0: Vec<f64>,
@@ -169,6 +178,20 @@ impl Mpc {
         let p = build_p(&p_dec, &settings, nx);
         let a_con = build_a(&s_mat, nh, soft);
         let m = a_con.m;
+        // The dense path, for horizons where its n × n workspace is small.
+        let fast = if settings.active_set && nx <= MAX_DENSE {
+            let p_full = csc_to_dense_sym(&p);
+            let a_full = csc_to_dense(&a_con);
+            match (
+                crate::qp::DenseQp::new(&p_full, &a_full),
+                p_full.cholesky().map(|ch| -ch.inverse()),
+            ) {
+                (Some(qp), Some(inv)) if inv.iter().all(|v| v.is_finite()) => Some((qp, inv)),
+                _ => None,
+            }
+        } else {
+            None
+        };
 
         let t = &settings.solver;
         let cl_settings = DefaultSettingsBuilder::default()
@@ -206,6 +229,9 @@ impl Mpc {
             psi,
             q_d,
             neg_p_inv,
+            fast,
+            x0: vec![0.0; nx],
+            certificate_failures: 0,
             solver,
             z0: vec![0.0; big_n],
             z_last: vec![0.0; big_n],
@@ -244,6 +270,17 @@ impl Mpc {
     /// Solver failures so far (each answered by the fallback).
     pub fn failures(&self) -> u64 {
         self.failures
+    }
+
+    /// Constrained steps whose active-set answer failed the KKT certificate
+    /// (or did not finish) and went to clarabel.
+    pub fn certificate_failures(&self) -> u64 {
+        self.certificate_failures
+    }
+
+    /// Whether the dense active-set path is set up.
+    pub fn has_active_set(&self) -> bool {
+        self.fast.is_some()
     }
 
     /// Predicted speeds `v̂_1 … v̂_Nh` of the last plan.
@@ -392,6 +429,26 @@ impl Mpc {
             }
         }
         if outcome.is_none() {
+            if let Some((qp, inv)) = self.fast.as_mut() {
+                let nx = self.nx;
+                for i in 0..nx {
+                    let mut acc = 0.0;
+                    for j in 0..nx {
+                        acc += inv[(i, j)] * self.q[j];
+                    }
+                    self.x0[i] = acc;
+                }
+                let solved = qp.solve(&self.q, &self.b, &self.x0).is_ok();
+                if solved && qp.certify(&self.q, &self.b) {
+                    self.delta.copy_from_slice(&qp.x()[..nh]);
+                    iterations = qp.iterations();
+                    outcome = Some(Outcome::ActiveSet);
+                } else {
+                    self.certificate_failures += 1;
+                }
+            }
+        }
+        if outcome.is_none() {
             let ok = self.solver.update_q(&self.q).is_ok() && self.solver.update_b(&self.b).is_ok();
             if ok {
                 self.solver.solve();
@@ -513,6 +570,10 @@ impl Mpc {
         &self.delta
     }
 }
+
+/// Largest decision size for the dense active-set path (its workspace is
+/// a few n × n matrices).
+pub const MAX_DENSE: usize = 201;
 
 /// Stage weights `w_j` (Q, …, Q, Q_N).
 fn weights(st: &MpcSettings) -> DVector<f64> {

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
 use auvtwin_koopman::KoopmanModel;
-use auvtwin_protocol::dispatch::{deliver, spawn_worker, Mailbox};
+use auvtwin_protocol::dispatch::{deliver, spawn_worker, Mailbox, Priority};
 use auvtwin_protocol::fleet::{self, Presence, Tokens};
 use auvtwin_protocol::{decode, encode, keys, ModelMsg, ReferenceMsg, StateMsg, Vehicles, SCHEMA};
 use serde::Serialize;
@@ -83,6 +83,9 @@ pub struct ControllerFleetReport {
     pub vehicles: usize,
     pub commands: u64,
     pub mpc_steps: u64,
+    pub active_set_steps: u64,
+    pub clarabel_steps: u64,
+    pub certificate_failures: u64,
     pub excite_steps: u64,
     pub fallback_steps: u64,
     pub violations: u64,
@@ -303,6 +306,7 @@ impl Start<'_> {
         let rpm_pub = fleet::publisher(
             self.session,
             keys::rpm(v),
+            fleet::Traffic::Loop,
             zenoh::qos::CongestionControl::Block,
         )
         .await?;
@@ -440,6 +444,7 @@ pub async fn run(
         let fleet = fleet.clone();
         spawn_worker(
             "auvtwin-controller-models",
+            Priority::Background,
             mailbox.clone(),
             Duration::from_millis(100),
             move |key, bytes| fleet.slow_path(key, bytes),
@@ -574,7 +579,8 @@ pub async fn run(
             tokens.declare(session, &slot.vehicle).await?;
         }
     }
-    let mut status_tick = tokio::time::interval(cfg.status_period);
+    let mut status_clock = fleet::StatusClock::new(cfg.status_period);
+    let mut statuses = fleet::Statuses::new("controller");
     // Without a model, ask again every second: the query at start can go out
     // before the identifier's queryable is known on this session (a joining
     // process), and a late answer beats exciting the plant again.
@@ -662,6 +668,7 @@ pub async fn run(
                     }
                     Presence::Left(v) => {
                         if let Some(r) = leave(&fleet, &mut tokens, &v) {
+                            statuses.remove(&v);
                             report.left += 1;
                             departed.push(r);
                         }
@@ -669,22 +676,30 @@ pub async fn run(
                 }
             }
             _ = model_retry.tick(), if cfg.query_model => {
-                for slot in fleet.all() {
-                    if slot.active.load(Ordering::Acquire) && !slot.has_model() {
+                // A few vehicles without a model: ask for each; many: one
+                // query for every vehicle's (the replies of those that have
+                // one are dropped as stale).
+                let missing: Vec<Arc<Slot>> = fleet
+                    .all()
+                    .into_iter()
+                    .filter(|s| s.active.load(Ordering::Acquire) && !s.has_model())
+                    .collect();
+                if missing.len() > 8 {
+                    query_models(session, &keys::every("model"), &mailbox).await;
+                } else {
+                    for slot in missing {
                         query_models(session, &keys::model(&slot.vehicle), &mailbox).await;
                     }
                 }
             }
-            _ = status_tick.tick() => {
+            due = status_clock.tick() => {
                 let uptime = started.elapsed().as_secs_f64();
                 for slot in fleet.all() {
-                    if !slot.active.load(Ordering::Acquire) {
+                    if !slot.active.load(Ordering::Acquire) || !due.includes(&slot.vehicle) {
                         continue;
                     }
                     let st = slot.lock().status("running", uptime);
-                    if let Err(e) = auvtwin_protocol::put(session, &keys::status(&slot.vehicle, "controller"), &st).await {
-                        warn!(error = %format!("{e:#}"), "status put failed");
-                    }
+                    statuses.put(session, &slot.vehicle, &st).await;
                 }
             }
         }
@@ -703,7 +718,7 @@ pub async fn run(
     for slot in &slots {
         if slot.active.load(Ordering::Acquire) {
             let st = slot.lock().status("stopping", uptime);
-            auvtwin_protocol::put(session, &keys::status(&slot.vehicle, "controller"), &st).await?;
+            statuses.put(session, &slot.vehicle, &st).await;
         }
     }
     drop(tokens);
@@ -713,6 +728,9 @@ pub async fn run(
     for r in &per_vehicle {
         report.commands += r.commands;
         report.mpc_steps += r.mpc_steps;
+        report.active_set_steps += r.active_set_steps;
+        report.clarabel_steps += r.clarabel_steps;
+        report.certificate_failures += r.certificate_failures;
         report.excite_steps += r.excite_steps;
         report.fallback_steps += r.fallback_steps;
         report.violations += r.violations;

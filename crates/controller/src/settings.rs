@@ -56,7 +56,15 @@ pub struct MpcSettings {
     /// Skip the interior-point solve when the unconstrained optimum is feasible
     /// (it is then the exact solution of the QP).
     pub unconstrained_shortcut: bool,
+    /// Solve constrained steps with the dense active-set method first, using
+    /// its answer only when it passes the KKT certificate (else clarabel).
+    #[serde(default = "yes")]
+    pub active_set: bool,
     pub solver: SolverTuning,
+}
+
+fn yes() -> bool {
+    true
 }
 
 impl Default for MpcSettings {
@@ -73,6 +81,7 @@ impl Default for MpcSettings {
             slack_quadratic: 1.0,
             disturbance_gain: 0.5,
             unconstrained_shortcut: true,
+            active_set: true,
             solver: SolverTuning::default(),
         }
     }

@@ -28,7 +28,7 @@ fn unconstrained_solution_equals_the_closed_form_least_squares() {
         (3, InputMap::SignedSquare),
     ] {
         let m = random_model(5, 0, map, seed);
-        for shortcut in [false, true] {
+        for (shortcut, active_set) in [(false, false), (false, true), (true, true)] {
             let settings = MpcSettings {
                 horizon: 8,
                 q: 2000.0,
@@ -36,6 +36,7 @@ fn unconstrained_solution_equals_the_closed_form_least_squares() {
                 r: 0.5,
                 limits: wide_limits(),
                 unconstrained_shortcut: shortcut,
+                active_set,
                 ..MpcSettings::default()
             };
             let mut mpc = Mpc::new(m.clone(), settings.clone()).unwrap();
@@ -44,10 +45,10 @@ fn unconstrained_solution_equals_the_closed_form_least_squares() {
             let cmd = mpc.step(v, s_prev, &r);
             assert_eq!(
                 cmd.outcome,
-                if shortcut {
-                    Outcome::Unconstrained
-                } else {
-                    Outcome::Solved
+                match (shortcut, active_set) {
+                    (true, _) => Outcome::Unconstrained,
+                    (false, true) => Outcome::ActiveSet,
+                    (false, false) => Outcome::Solved,
                 }
             );
             // Independent closed form: Δ = −(SᵀWS + R I)⁻¹ SᵀW (f − r).
@@ -82,6 +83,14 @@ fn unconstrained_solution_equals_the_closed_form_least_squares() {
 
 #[test]
 fn constrained_solutions_satisfy_kkt_and_match_an_active_set_reference() {
+    for dense in [false, true] {
+        constrained_solutions_match_the_reference(dense);
+    }
+}
+
+/// clarabel (`dense` false) or the certified dense active-set path.
+fn constrained_solutions_match_the_reference(dense: bool) {
+    let solver = if dense { "active set" } else { "clarabel" };
     let mut checked = 0;
     let mut active_seen = 0;
     for seed in 0..40u64 {
@@ -105,13 +114,19 @@ fn constrained_solutions_satisfy_kkt_and_match_an_active_set_reference() {
                 ds_max: 1.5,
             },
             unconstrained_shortcut: false,
+            active_set: dense,
             ..MpcSettings::default()
         };
         let mut mpc = Mpc::new(m.clone(), settings).unwrap();
         let s_prev = -4.0 + (seed % 9) as f64;
         let r = vec![if seed % 2 == 0 { 3.0 } else { -2.0 }; nh];
         let cmd = mpc.step(0.1 * (seed % 5) as f64 - 0.2, s_prev, &r);
-        assert_eq!(cmd.outcome, Outcome::Solved, "seed {seed}");
+        let expected = if dense {
+            Outcome::ActiveSet
+        } else {
+            Outcome::Solved
+        };
+        assert_eq!(cmd.outcome, expected, "seed {seed}");
         let (p, q, a, b) = mpc.last_qp();
         // Independent check of the QP's Hessian against simulated prediction matrices.
         let (_, s) = prediction(&m, 0.0, 0.0, nh);
@@ -151,11 +166,14 @@ fn constrained_solutions_satisfy_kkt_and_match_an_active_set_reference() {
             dist_p <= allowed,
             "seed {seed}: P-norm distance {dist_p} > {allowed}"
         );
-        if kind != 2 {
+        // The dense path is a direct method: it meets the reference
+        // elementwise on every kind.
+        if kind != 2 || dense {
+            let tol = if dense { 1e-7 } else { 1e-5 };
             for (got, want) in x.iter().zip(x_ref.iter()) {
                 assert!(
-                    (got - want).abs() <= 1e-5 * want.abs().max(1.0),
-                    "seed {seed}: clarabel {got} vs active-set reference {want}"
+                    (got - want).abs() <= tol * want.abs().max(1.0),
+                    "seed {seed}: {solver} {got} vs the enumerated reference {want}"
                 );
             }
         }
@@ -321,4 +339,99 @@ proptest! {
             s_prev = cmd.s;
         }
     }
+}
+
+#[test]
+fn the_active_set_path_agrees_with_clarabel_on_closed_loop_qps() {
+    use rand::{Rng, SeedableRng};
+    // Closed loops on the paper's plant with random setpoints: on every
+    // constrained step both solvers see the same QP; the certified dense
+    // answer (exact up to rounding) must match clarabel's first move and be
+    // at least as good in objective.
+    let mut compared = 0;
+    let mut worst = 0.0f64;
+    for (nh, map, bounds, seed) in [
+        (10, InputMap::Identity, None, 1u64),
+        (10, InputMap::SignedSquare, None, 2),
+        (10, InputMap::Identity, Some((-0.6, 0.9)), 3),
+        (50, InputMap::Identity, None, 4),
+        (50, InputMap::SignedSquare, Some((-0.6, 0.9)), 5),
+    ] {
+        let model = common::plant_model(map);
+        let settings = |active_set| MpcSettings {
+            horizon: nh,
+            output_bounds: bounds,
+            active_set,
+            ..MpcSettings::default()
+        };
+        let mut dense = Mpc::new(model.clone(), settings(true)).unwrap();
+        let mut clar = Mpc::new(model, settings(false)).unwrap();
+        let mut plant = auvtwin_twin::Plant::new(auvtwin_twin::PlantConfig::preset(
+            auvtwin_twin::Preset::Paper,
+        ));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let (mut s_prev, mut r) = (0.0, 0.5);
+        for k in 0..1200 {
+            if k % 150 == 0 {
+                r = rng.gen_range(-1.2..1.2);
+            }
+            let v = plant.v_measured();
+            let refs = vec![r; nh];
+            let a = dense.step(v, s_prev, &refs);
+            let (p, q, a_con, b_con) = dense.last_qp();
+            let x_dense = DVector::from_column_slice(dense.last_delta());
+            let b = clar.step(v, s_prev, &refs);
+            if a.outcome == Outcome::ActiveSet && b.outcome == Outcome::Solved {
+                let x_clar = DVector::from_column_slice(clar.last_delta());
+                let d0 = (x_dense[0] - x_clar[0]).abs() / x_clar[0].abs().max(1.0);
+                // The objective of Δ with its best slack (the largest
+                // output-bound violation, or none).
+                let obj = |x: &DVector<f64>| {
+                    let n = x.len();
+                    let mut full = DVector::zeros(q.len());
+                    full.rows_mut(0, n).copy_from(x);
+                    if q.len() > n {
+                        let mut eps = 0.0f64;
+                        for row in 4 * n..a_con.nrows() {
+                            let lhs = (a_con.row(row).columns(0, n) * x)[(0, 0)];
+                            eps = eps.max(lhs - b_con[row]);
+                        }
+                        full[n] = eps;
+                    }
+                    0.5 * (full.transpose() * &p * &full)[(0, 0)] + q.dot(&full)
+                };
+                // clarabel stops at a relative gap and feasibility of 1e-8.
+                // Without soft bounds the exact answer is never worse than
+                // that; with them (a linear penalty of 1e5 on the slack)
+                // clarabel's small infeasibilities move the objective by
+                // more, and only the first moves are compared.
+                let (od, oc) = (obj(&x_dense), obj(&x_clar));
+                if bounds.is_none() {
+                    assert!(
+                        od <= oc + 1e-9 * oc.abs().max(1.0),
+                        "Nh {nh} {map} step {k}: objective {od} above clarabel's {oc}"
+                    );
+                }
+                let tol = if bounds.is_none() { 1e-4 } else { 1e-3 };
+                assert!(
+                    d0 <= tol,
+                    "Nh {nh} {map} {bounds:?} step {k}: first move differs by {d0}"
+                );
+                worst = worst.max(d0);
+                compared += 1;
+            }
+            assert_ne!(
+                a.outcome,
+                Outcome::Solved,
+                "Nh {nh} {map} step {k}: certificate failed"
+            );
+            plant.step(b.s);
+            s_prev = b.s;
+        }
+    }
+    eprintln!("{compared} constrained steps compared, worst first-move difference {worst:e}");
+    assert!(
+        compared >= 500,
+        "only {compared} constrained steps compared"
+    );
 }

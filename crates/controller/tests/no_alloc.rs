@@ -1,6 +1,7 @@
 //! The MPC step allocates nothing of its own in the steady state: a counting
-//! allocator around each of many steps, with constraints active (clarabel
-//! runs) and inactive (the unconstrained shortcut answers).
+//! allocator around each of many steps, with constraints active (the dense
+//! active-set path answers, or clarabel with it switched off) and inactive
+//! (the unconstrained shortcut answers).
 //!
 //! clarabel 0.11 itself makes exactly one small allocation per solve: its
 //! internal timers clear a map of sub-timers at the start of each solve and
@@ -53,10 +54,12 @@ static GLOBAL: Counting = Counting;
 #[test]
 fn mpc_step_does_not_allocate() {
     TRACK.with(|t| t.set(true));
-    for (map, bounds) in [
-        (InputMap::Identity, None),
-        (InputMap::SignedSquare, None),
-        (InputMap::Identity, Some((-0.3, 0.3))),
+    for (map, bounds, active_set) in [
+        (InputMap::Identity, None, true),
+        (InputMap::SignedSquare, None, true),
+        (InputMap::Identity, Some((-0.3, 0.3)), true),
+        (InputMap::Identity, None, false),
+        (InputMap::Identity, Some((-0.3, 0.3)), false),
     ] {
         let m = common::plant_model(map);
         let mut plant = auvtwin_twin::Plant::new(auvtwin_twin::PlantConfig::preset(
@@ -64,6 +67,7 @@ fn mpc_step_does_not_allocate() {
         ));
         let settings = MpcSettings {
             output_bounds: bounds,
+            active_set,
             ..MpcSettings::default()
         };
         let mut mpc = Mpc::new(m, settings).unwrap();
@@ -76,7 +80,7 @@ fn mpc_step_does_not_allocate() {
             s_prev = c.s;
             v = plant.step(c.s).v;
         }
-        let (mut solved, mut shortcut) = (0, 0);
+        let (mut solved, mut shortcut, mut dense) = (0, 0, 0);
         for k in 0..500 {
             // Alternate far references (bounds active: clarabel) and near ones.
             let r = if k % 100 < 50 {
@@ -95,6 +99,13 @@ fn mpc_step_does_not_allocate() {
                         "{map} {bounds:?} step {k}: {n} allocations in a solver step"
                     );
                 }
+                Outcome::ActiveSet => {
+                    dense += 1;
+                    assert_eq!(
+                        n, 0,
+                        "{map} {bounds:?} step {k}: {n} allocations in an active-set step"
+                    );
+                }
                 Outcome::Unconstrained => {
                     shortcut += 1;
                     assert_eq!(
@@ -107,10 +118,17 @@ fn mpc_step_does_not_allocate() {
             v = plant.step(c.s).v;
             s_prev = c.s;
         }
-        assert!(
-            solved > 0,
-            "{map}: clarabel never ran; the test would prove nothing"
-        );
+        if active_set {
+            assert!(
+                dense > 0,
+                "{map} {bounds:?}: the active-set path never ran; the test would prove nothing"
+            );
+        } else {
+            assert!(
+                solved > 0,
+                "{map} {bounds:?}: clarabel never ran; the test would prove nothing"
+            );
+        }
         assert!(shortcut > 0, "{map}: the shortcut never ran");
     }
 }

@@ -49,10 +49,15 @@ pub struct IdentifierCore {
 }
 
 impl IdentifierCore {
+    /// A vehicle's identifier. Its refits are shifted by a phase drawn from
+    /// its id, so a fleet's refits (and the model builds they cause
+    /// downstream) spread over the refit period instead of falling on one step.
     pub fn new(vehicle: &str, cfg: IdentConfig, freeze_after_first: bool) -> Self {
+        let mut policy = Identifier::new(cfg);
+        policy.set_refit_phase(auvtwin_protocol::fleet::vehicle_hash(vehicle));
         IdentifierCore {
             vehicle: vehicle.to_string(),
-            policy: Identifier::new(cfg),
+            policy,
             freeze_after_first,
             report: IdentifierReport {
                 vehicle: vehicle.to_string(),

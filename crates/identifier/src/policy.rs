@@ -140,6 +140,9 @@ pub struct Identifier {
     /// A gap since the newest held-out sample.
     gap: bool,
     since_fit: u64,
+    /// Samples the refits after the first one are shifted by (see
+    /// [`Identifier::set_refit_phase`]).
+    refit_phase: u64,
     samples_seen: u64,
     runs_seen: u64,
     current: Option<KoopmanModel>,
@@ -158,11 +161,20 @@ impl Identifier {
             last: None,
             gap: false,
             since_fit: 0,
+            refit_phase: 0,
             samples_seen: 0,
             runs_seen: 0,
             current: None,
             next_version: 1,
         }
+    }
+
+    /// Shifts the refit schedule by `phase` samples (taken modulo
+    /// `refit_every`): the refits after the first fit come `refit_every −
+    /// phase` samples after it, then every `refit_every`. Vehicles of a fleet
+    /// given different phases do not all refit on the same step.
+    pub fn set_refit_phase(&mut self, phase: u64) {
+        self.refit_phase = phase % self.cfg.refit_every.max(1);
     }
 
     /// Continue numbering after `model.version` (a model found at start); the
@@ -286,7 +298,12 @@ impl Identifier {
         if !due {
             return (FitOutcome::Waiting, None);
         }
-        self.since_fit = 0;
+        // The first fit starts the shifted schedule; later ones keep it.
+        self.since_fit = if self.current.is_none() {
+            self.refit_phase
+        } else {
+            0
+        };
         let mut sums = self.fit_sums();
         let mut model = match KoopmanModel::fit(&mut sums, self.cfg.alpha, dt) {
             Ok(m) => m,

@@ -11,7 +11,7 @@ use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
-use auvtwin_protocol::dispatch::{spawn_worker, Mailbox};
+use auvtwin_protocol::dispatch::{spawn_worker, Mailbox, Priority};
 use auvtwin_protocol::fleet::{self, Presence, Tokens};
 use auvtwin_protocol::{decode, encode, keys, ModelMsg, StateMsg, Vehicles, SCHEMA};
 use serde::Serialize;
@@ -271,6 +271,7 @@ impl Start<'_> {
         let model_pub = fleet::publisher(
             self.session,
             keys::model(v),
+            fleet::Traffic::Model,
             zenoh::qos::CongestionControl::Block,
         )
         .await?;
@@ -356,13 +357,17 @@ pub async fn run(
         Vehicles::Alive => twin_presence = Some(fleet::watch_presence(session, "twin").await?),
     }
 
-    let mailbox = Arc::new(Mailbox::default());
+    // Polled every 2 ms: states arrive at fleet rates, and waking the worker
+    // for each would cost a context switch per state; a model may go out
+    // 2 ms later.
+    let mailbox = Arc::new(Mailbox::polled());
     let worker = {
         let fleet = fleet.clone();
         spawn_worker(
             "auvtwin-identifier",
+            Priority::Background,
             mailbox.clone(),
-            Duration::from_millis(100),
+            Duration::from_millis(2),
             move |key, bytes| fleet.handle(key, bytes),
             || {},
         )?
@@ -424,7 +429,8 @@ pub async fn run(
     }
     let mut report = IdentifierFleetReport::default();
     let mut departed = Vec::new();
-    let mut status_tick = tokio::time::interval(cfg.status_period);
+    let mut status_clock = fleet::StatusClock::new(cfg.status_period);
+    let mut statuses = fleet::Statuses::new("identifier");
     tokio::pin!(shutdown);
     info!(vehicles = %cfg.vehicles, standby = cfg.standby, "identifier started");
 
@@ -473,22 +479,21 @@ pub async fn run(
                     }
                     Presence::Left(v) => {
                         if let Some(r) = leave(&fleet, &mut tokens, &v) {
+                            statuses.remove(&v);
                             report.left += 1;
                             departed.push(r);
                         }
                     }
                 }
             }
-            _ = status_tick.tick() => {
+            due = status_clock.tick() => {
                 let uptime = started.elapsed().as_secs_f64();
                 for slot in fleet.all() {
-                    if !slot.active.load(Ordering::Acquire) {
+                    if !slot.active.load(Ordering::Acquire) || !due.includes(&slot.vehicle) {
                         continue;
                     }
                     let st = slot.lock().status("running", uptime);
-                    if let Err(e) = auvtwin_protocol::put(session, &keys::status(&slot.vehicle, "identifier"), &st).await {
-                        warn!(error = %format!("{e:#}"), "status put failed");
-                    }
+                    statuses.put(session, &slot.vehicle, &st).await;
                 }
             }
         }
@@ -506,12 +511,7 @@ pub async fn run(
     for slot in &slots {
         if slot.active.load(Ordering::Acquire) {
             let st = slot.lock().status("stopping", uptime);
-            if let Err(e) =
-                auvtwin_protocol::put(session, &keys::status(&slot.vehicle, "identifier"), &st)
-                    .await
-            {
-                warn!(error = %format!("{e:#}"), "status put failed");
-            }
+            statuses.put(session, &slot.vehicle, &st).await;
         }
     }
     drop(tokens);

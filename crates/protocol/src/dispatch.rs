@@ -173,11 +173,60 @@ impl Mailbox {
     }
 }
 
-/// Runs `handle` on every sample of `mailbox` on a thread of its own until the
-/// mailbox is closed and drained; `idle` runs whenever `every` has passed
-/// without it (timers of the worker). Each sample is handled as a [`frame`].
+/// How much CPU a worker thread may take from the loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Priority {
+    /// As the loop's threads.
+    Normal,
+    /// Background work that must keep up (fits, model builds): nice 10,
+    /// so the loop's threads win whenever both want a core.
+    Background,
+    /// Work that may wait for idle CPU (plots): `SCHED_IDLE` on Linux.
+    Idle,
+}
+
+/// Gives the calling thread `priority` (per thread on Linux; elsewhere the
+/// nice value applies to the process, so only `Idle` is applied there, as
+/// nice 19). A failure leaves the thread as it was.
+#[allow(unsafe_code)]
+pub fn set_thread_priority(priority: Priority) {
+    #[cfg(target_os = "linux")]
+    match priority {
+        Priority::Normal => {}
+        Priority::Background => {
+            // SAFETY: gettid takes no arguments; setpriority only reads its
+            // integer arguments (on Linux a thread id selects that thread).
+            let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as _, 10) };
+            if rc != 0 {
+                tracing::warn!("could not lower a worker thread's priority");
+            }
+        }
+        Priority::Idle => {
+            let param = libc::sched_param { sched_priority: 0 };
+            // SAFETY: sched_setscheduler reads `param` for the duration of
+            // the call; pid 0 is the calling thread.
+            let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) };
+            if rc != 0 {
+                tracing::warn!("could not lower a worker thread's priority");
+            }
+        }
+    }
+    #[cfg(all(unix, not(target_os = "linux")))]
+    if priority == Priority::Idle {
+        // SAFETY: setpriority only reads its integer arguments.
+        let _ = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 19) };
+    }
+    #[cfg(not(unix))]
+    let _ = priority;
+}
+
+/// Runs `handle` on every sample of `mailbox` on a thread of its own at
+/// `priority` until the mailbox is closed and drained; `idle` runs whenever
+/// `every` has passed without it (timers of the worker). Each sample is
+/// handled as a [`frame`].
 pub fn spawn_worker(
     name: &str,
+    priority: Priority,
     mailbox: std::sync::Arc<Mailbox>,
     every: Duration,
     mut handle: impl FnMut(&str, &[u8]) + Send + 'static,
@@ -186,6 +235,7 @@ pub fn spawn_worker(
     std::thread::Builder::new()
         .name(name.to_string())
         .spawn(move || {
+            set_thread_priority(priority);
             let mut batch = Vec::new();
             let mut last_idle = std::time::Instant::now();
             loop {
@@ -272,6 +322,7 @@ mod tests {
         let seen = Arc::new(Mutex::new(Vec::new()));
         let worker = spawn_worker(
             "test-worker",
+            Priority::Normal,
             mb.clone(),
             Duration::from_millis(1),
             {

@@ -171,17 +171,42 @@ pub async fn declare_key(
         .map_err(|e| anyhow!("declaring the key {key}: {e}"))
 }
 
+/// What a publisher carries, which sets its Zenoh priority: the loop's
+/// states and commands go ahead of models, statuses last, in every queue on
+/// the way (a burst of models never delays a command).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Traffic {
+    /// States and commands: `InteractiveHigh`.
+    Loop,
+    /// Models: `DataLow`.
+    Model,
+    /// Statuses: `Background`.
+    Status,
+}
+
+impl Traffic {
+    pub fn priority(self) -> zenoh::qos::Priority {
+        match self {
+            Traffic::Loop => zenoh::qos::Priority::InteractiveHigh,
+            Traffic::Model => zenoh::qos::Priority::DataLow,
+            Traffic::Status => zenoh::qos::Priority::Background,
+        }
+    }
+}
+
 /// Declares the publisher of one vehicle's key (the key declared first, see
 /// [`declare_key`]), encoding `application/json`.
 pub async fn publisher(
     session: &zenoh::Session,
     key: String,
+    traffic: Traffic,
     congestion: zenoh::qos::CongestionControl,
 ) -> Result<zenoh::pubsub::Publisher<'static>> {
     let ke = declare_key(session, key.clone()).await?;
     session
         .declare_publisher(ke)
         .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+        .priority(traffic.priority())
         .congestion_control(congestion)
         .await
         .map_err(|e| anyhow!("declaring the publisher of {key}: {e}"))
@@ -206,4 +231,97 @@ pub fn vehicle_seed(seed: u64, v: &str) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
     z ^ (z >> 31)
+}
+
+/// Ticks of the status timer per status period.
+const STATUS_SLICES: u64 = 20;
+
+/// Spreads a fleet's statuses over the status period: the timer ticks
+/// [`STATUS_SLICES`] times a period, and each vehicle's status goes out on
+/// the tick its id falls on, so a thousand vehicles' statuses are not one
+/// burst beside the loop's traffic.
+#[derive(Debug)]
+pub struct StatusClock {
+    interval: tokio::time::Interval,
+    n: u64,
+}
+
+/// The vehicles whose status is due on one tick of a [`StatusClock`].
+#[derive(Debug, Clone, Copy)]
+pub struct StatusSlice {
+    index: u64,
+}
+
+impl StatusClock {
+    pub fn new(period: Duration) -> Self {
+        let mut interval = tokio::time::interval(period / STATUS_SLICES as u32);
+        interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        StatusClock { interval, n: 0 }
+    }
+
+    /// Waits for the next tick.
+    pub async fn tick(&mut self) -> StatusSlice {
+        self.interval.tick().await;
+        self.n += 1;
+        StatusSlice {
+            index: self.n % STATUS_SLICES,
+        }
+    }
+}
+
+impl StatusSlice {
+    /// Whether `vehicle`'s status is due now.
+    pub fn includes(&self, vehicle: &str) -> bool {
+        vehicle_hash(vehicle) % STATUS_SLICES == self.index
+    }
+}
+
+/// The status publishers of one service, one per vehicle, declared on first
+/// use (a declared key is routed without matching it against the fleet's
+/// keys on every message). Statuses go out at priority `Background`.
+#[derive(Debug)]
+pub struct Statuses {
+    service: String,
+    publishers: HashMap<String, zenoh::pubsub::Publisher<'static>>,
+}
+
+impl Statuses {
+    pub fn new(service: &str) -> Self {
+        Statuses {
+            service: service.to_string(),
+            publishers: HashMap::new(),
+        }
+    }
+
+    /// Puts `st` on `auv/{vehicle}/status/{service}`; a failure is logged.
+    pub async fn put(&mut self, session: &zenoh::Session, vehicle: &str, st: &crate::StatusMsg) {
+        if !self.publishers.contains_key(vehicle) {
+            match publisher(
+                session,
+                keys::status(vehicle, &self.service),
+                Traffic::Status,
+                zenoh::qos::CongestionControl::Drop,
+            )
+            .await
+            {
+                Ok(p) => {
+                    self.publishers.insert(vehicle.to_string(), p);
+                }
+                Err(e) => {
+                    tracing::warn!(error = %format!("{e:#}"), "status publisher");
+                    return;
+                }
+            }
+        }
+        if let Some(p) = self.publishers.get(vehicle) {
+            if let Err(e) = p.put(crate::encode(st)).await {
+                tracing::warn!(key = %p.key_expr(), error = %e, "status put failed");
+            }
+        }
+    }
+
+    /// Forgets a vehicle that left.
+    pub fn remove(&mut self, vehicle: &str) {
+        self.publishers.remove(vehicle);
+    }
 }

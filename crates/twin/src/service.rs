@@ -106,7 +106,9 @@ pub struct TwinReport {
     pub rejected: u64,
     /// Over every vehicle's state→command latency (µs).
     pub latency_us_p50: f64,
+    pub latency_us_p90: f64,
     pub latency_us_p99: f64,
+    pub latency_us_p999: f64,
     pub latency_us_max: f64,
     #[serde(skip)]
     pub latency: Histogram,
@@ -263,7 +265,8 @@ pub async fn run(
         let plant = cfg.plant.for_vehicle(v, cfg.spread);
         slots.push(Arc::new(Slot {
             core: Mutex::new(TwinCore::new(v, plant, &run_id, cfg.keep_log)),
-            state_pub: fleet::publisher(session, keys::state(v), congestion).await?,
+            state_pub: fleet::publisher(session, keys::state(v), fleet::Traffic::Loop, congestion)
+                .await?,
             rpm_key: keys::rpm(v),
             _rpm_ke: fleet::declare_key(session, keys::rpm(v)).await?,
             finished: AtomicBool::new(false),
@@ -334,8 +337,8 @@ pub async fn run(
             })?
     };
     tokio::pin!(shutdown);
-    let mut status_tick = tokio::time::interval(cfg.status_period);
-    status_tick.tick().await;
+    let mut status_clock = fleet::StatusClock::new(cfg.status_period);
+    let mut statuses = fleet::Statuses::new("twin");
     let n = slots.len();
     loop {
         if cfg.steps.is_some() && shared.finished.load(Ordering::SeqCst) >= n {
@@ -345,7 +348,7 @@ pub async fn run(
             biased;
             _ = &mut shutdown => break,
             _ = shared.done.notified() => {}
-            _ = status_tick.tick() => publish_status(session, &slots, "running", started).await,
+            due = status_clock.tick() => publish_status(session, &mut statuses, &slots, Some(due), started).await,
         }
     }
     shared.stop.store(true, Ordering::SeqCst);
@@ -354,7 +357,7 @@ pub async fn run(
         .map_err(|e| anyhow!("twin clock: {e}"))?
         .map_err(|_| anyhow!("twin clock thread panicked"))?;
     drop(rpm_sub);
-    publish_status(session, &slots, "stopping", started).await;
+    publish_status(session, &mut statuses, &slots, None, started).await;
     drop(tokens);
     let wall_s = started.elapsed().as_secs_f64();
     let per_vehicle: Vec<VehicleReport> = slots.iter().map(|s| s.lock().report()).collect();
@@ -377,7 +380,9 @@ pub async fn run(
         stale_commands: sum(|r| r.stale_commands),
         rejected: sum(|r| r.rejected),
         latency_us_p50: latency.percentile(50.0),
+        latency_us_p90: latency.percentile(90.0),
         latency_us_p99: latency.percentile(99.0),
+        latency_us_p999: latency.percentile(99.9),
         latency_us_max: latency.max(),
         latency,
         tick_lag_us_p99: tick_lag.percentile(99.0),
@@ -388,22 +393,25 @@ pub async fn run(
     Ok(report)
 }
 
-/// Puts every vehicle's status.
+/// Puts the status of the vehicles due (all of them, `stopping`, with no slice).
 async fn publish_status(
     session: &zenoh::Session,
+    statuses: &mut fleet::Statuses,
     slots: &[Arc<Slot>],
-    state: &str,
+    due: Option<fleet::StatusSlice>,
     started: Instant,
 ) {
     let uptime = started.elapsed().as_secs_f64();
+    let state = if due.is_some() { "running" } else { "stopping" };
     for slot in slots {
         let (v, st) = {
             let mut c = slot.lock();
+            if due.is_some_and(|d| !d.includes(c.vehicle())) {
+                continue;
+            }
             (c.vehicle().to_string(), c.status(state, uptime))
         };
-        if let Err(e) = auvtwin_protocol::put(session, &keys::status(&v, "twin"), &st).await {
-            warn!(error = %format!("{e:#}"), "status put failed");
-        }
+        statuses.put(session, &v, &st).await;
     }
 }
 

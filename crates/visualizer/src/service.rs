@@ -7,11 +7,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{anyhow, Result};
-use auvtwin_protocol::dispatch::Mailbox;
+use auvtwin_protocol::dispatch::{set_thread_priority, Mailbox, Priority};
 use auvtwin_protocol::fleet::{self, Presence, Tokens};
-use auvtwin_protocol::{
-    decode, keys, put, status_msg, Counters, ModelMsg, RpmMsg, StateMsg, Vehicles,
-};
+use auvtwin_protocol::{decode, keys, status_msg, Counters, ModelMsg, RpmMsg, StateMsg, Vehicles};
 use tracing::{info, warn};
 
 use crate::logger::{LogCounts, Logger};
@@ -134,7 +132,7 @@ pub async fn run(
         std::thread::Builder::new()
             .name("auvtwin-visualizer".into())
             .spawn(move || -> Result<(Logger, Counters, Option<String>)> {
-                lower_thread_priority();
+                set_thread_priority(Priority::Idle);
                 // Opened here so that rerun's own threads (batcher, sinks)
                 // inherit the low priority. With a focus known the layout is
                 // the recording's default; with '*' it is sent when the first
@@ -206,6 +204,7 @@ pub async fn run(
 
     tokio::pin!(shutdown);
     let mut tick = tokio::time::interval(cfg.status_period);
+    let mut statuses = fleet::Statuses::new("visualizer");
     loop {
         let ev = async {
             match presence.as_mut() {
@@ -230,9 +229,7 @@ pub async fn run(
                 c.set("queued_bytes", mailbox.pending_bytes() as f64);
                 let st = status_msg("visualizer", "running", started.elapsed().as_secs_f64(), &c);
                 for v in &p.vehicles {
-                    if let Err(e) = put(session, &keys::status(v, "visualizer"), &st).await {
-                        warn!(error = %format!("{e:#}"), "status put failed");
-                    }
+                    statuses.put(session, v, &st).await;
                 }
             }
         }
@@ -289,28 +286,3 @@ fn handle(logger: &mut Logger, counters: &mut Counters, key: &str, bytes: &[u8])
         warn!(key, error = %e, "rerun logging failed");
     }
 }
-
-/// Gives the calling thread the lowest CPU priority: `SCHED_IDLE` on Linux
-/// (it runs only on otherwise idle CPU), nice 19 elsewhere. Both are per
-/// thread, so only the visualizer's worker is affected.
-#[cfg(target_os = "linux")]
-#[allow(unsafe_code)]
-fn lower_thread_priority() {
-    let param = libc::sched_param { sched_priority: 0 };
-    // SAFETY: sched_setscheduler reads `param` for the duration of the call;
-    // pid 0 is the calling thread. A failure leaves the policy unchanged.
-    let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) };
-    if rc != 0 {
-        warn!("could not lower the visualizer thread's priority");
-    }
-}
-
-#[cfg(all(unix, not(target_os = "linux")))]
-#[allow(unsafe_code)]
-fn lower_thread_priority() {
-    // SAFETY: setpriority only reads its integer arguments.
-    let _ = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 19) };
-}
-
-#[cfg(not(unix))]
-fn lower_thread_priority() {}
