@@ -491,3 +491,104 @@ fn a_malformed_vehicle_id_or_set_is_a_clear_error_naming_it() {
         assert!(err.contains(needle), "{args:?}: {err}");
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_standby_identifier_takes_over_and_the_versions_continue() {
+    let _serial = SERIAL.lock().await;
+    let port = free_port();
+    let twin_s = listener(port).await;
+    let ident_s = connector(port).await;
+    let standby_s = connector(port).await;
+    let ctl_s = connector(port).await;
+    let quick = IdentConfig {
+        first_fit: 300,
+        refit_every: 100,
+        holdout: 100,
+        val_horizon: 50,
+        margin: 0.0,
+        ..IdentConfig::default()
+    };
+    let vehicles = Vehicles::parse("auv{1..2}").unwrap();
+    let (stop_a, sda) = demo::shutdown_pair();
+    let ident_a = tokio::spawn({
+        let (s, c) = (
+            ident_s.clone(),
+            IdentifierService::fleet(vehicles.clone(), quick.clone()),
+        );
+        async move { auvtwin_identifier::run(c, &s, sda.wait()).await }
+    });
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let (stop_s, sds) = demo::shutdown_pair();
+    let standby = tokio::spawn({
+        let mut c = IdentifierService::fleet(Vehicles::Alive, quick.clone());
+        c.standby = true;
+        let s = standby_s.clone();
+        async move { auvtwin_identifier::run(c, &s, sds.wait()).await }
+    });
+    let (stop_c, sdc) = demo::shutdown_pair();
+    let ctl = tokio::spawn({
+        let s = ctl_s.clone();
+        let cfg =
+            ControllerService::fleet(vehicles.clone(), MpcSettings::default(), paper_reference());
+        async move { auvtwin_controller::run(cfg, &s, sdc.wait()).await }
+    });
+    // The twin paced at 10x real time: 600 steps (first models) in 0.6 s.
+    let mut twin = TwinService::fleet(PlantConfig::preset(Preset::Paper), demo::fleet_ids(2));
+    twin.clock = auvtwin_twin::Clock::Realtime;
+    twin.speedup = 10.0;
+    twin.steps = Some(3000);
+    let twin_task = tokio::spawn({
+        let s = twin_s.clone();
+        async move { auvtwin_twin::run(twin, &s, std::future::pending()).await }
+    });
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+    // The active identifier stops (its tokens go); the standby takes over.
+    stop_a.fire();
+    let a = within(5.0, "identifier A stop", ident_a)
+        .await
+        .unwrap()
+        .unwrap();
+    within(30.0, "twin", twin_task).await.unwrap().unwrap();
+    stop_s.fire();
+    stop_c.fire();
+    let s = within(5.0, "standby stop", standby).await.unwrap().unwrap();
+    let c = within(5.0, "controller stop", ctl).await.unwrap().unwrap();
+    for sess in [twin_s, ident_s, standby_s, ctl_s] {
+        within(5.0, "close", async { sess.close().await })
+            .await
+            .unwrap();
+    }
+    let taken: BTreeSet<&str> = s.takeovers.iter().map(String::as_str).collect();
+    assert_eq!(taken, BTreeSet::from(["auv1", "auv2"]));
+    for v in ["auv1", "auv2"] {
+        let before: Vec<u64> = a
+            .vehicle(v)
+            .unwrap()
+            .published
+            .iter()
+            .map(|p| p.version)
+            .collect();
+        let after: Vec<u64> = s
+            .vehicle(v)
+            .unwrap()
+            .published
+            .iter()
+            .map(|p| p.version)
+            .collect();
+        eprintln!("{v}: A published {before:?}, the standby {after:?}");
+        assert!(
+            !before.is_empty() && !after.is_empty(),
+            "{v}: {before:?} then {after:?}"
+        );
+        assert!(
+            after[0] > *before.iter().max().unwrap(),
+            "{v}: the standby's versions {after:?} do not continue after {before:?}"
+        );
+        // The controller took the standby's models too.
+        let swaps = &c.vehicle(v).unwrap().model_swaps;
+        assert!(
+            swaps.iter().any(|(_, ver)| after.contains(ver)),
+            "{v}: swaps {swaps:?}"
+        );
+    }
+}

@@ -444,7 +444,7 @@ pub async fn run(
         let fleet = fleet.clone();
         spawn_worker(
             "auvtwin-controller-models",
-            Priority::Background,
+            Priority::Normal,
             mailbox.clone(),
             Duration::from_millis(100),
             move |key, bytes| fleet.slow_path(key, bytes),

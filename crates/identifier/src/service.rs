@@ -357,17 +357,17 @@ pub async fn run(
         Vehicles::Alive => twin_presence = Some(fleet::watch_presence(session, "twin").await?),
     }
 
-    // Polled every 2 ms: states arrive at fleet rates, and waking the worker
-    // for each would cost a context switch per state; a model may go out
-    // 2 ms later.
-    let mailbox = Arc::new(Mailbox::polled());
+    // Woken by the first state after each drain (one wake per burst of a
+    // fleet's states): in lockstep the loop runs as fast as it can, and a
+    // model that waits for a poll comes hundreds of steps late.
+    let mailbox = Arc::new(Mailbox::default());
     let worker = {
         let fleet = fleet.clone();
         spawn_worker(
             "auvtwin-identifier",
-            Priority::Background,
+            Priority::Normal,
             mailbox.clone(),
-            Duration::from_millis(2),
+            Duration::from_millis(100),
             move |key, bytes| fleet.handle(key, bytes),
             || {},
         )?

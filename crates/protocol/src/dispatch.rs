@@ -176,31 +176,20 @@ impl Mailbox {
 /// How much CPU a worker thread may take from the loop.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Priority {
-    /// As the loop's threads.
+    /// As the loop's threads (fits and model builds: in lockstep the loop
+    /// runs as fast as it can, and work that lags it changes the run).
     Normal,
-    /// Background work that must keep up (fits, model builds): nice 10,
-    /// so the loop's threads win whenever both want a core.
-    Background,
     /// Work that may wait for idle CPU (plots): `SCHED_IDLE` on Linux.
     Idle,
 }
 
-/// Gives the calling thread `priority` (per thread on Linux; elsewhere the
-/// nice value applies to the process, so only `Idle` is applied there, as
-/// nice 19). A failure leaves the thread as it was.
+/// Gives the calling thread `priority` (per thread on Linux; elsewhere
+/// `Idle` is nice 19 for the process). A failure leaves the thread as it was.
 #[allow(unsafe_code)]
 pub fn set_thread_priority(priority: Priority) {
     #[cfg(target_os = "linux")]
     match priority {
         Priority::Normal => {}
-        Priority::Background => {
-            // SAFETY: gettid takes no arguments; setpriority only reads its
-            // integer arguments (on Linux a thread id selects that thread).
-            let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as _, 10) };
-            if rc != 0 {
-                tracing::warn!("could not lower a worker thread's priority");
-            }
-        }
         Priority::Idle => {
             let param = libc::sched_param { sched_priority: 0 };
             // SAFETY: sched_setscheduler reads `param` for the duration of

@@ -33,22 +33,30 @@ pub fn fleet_path(item: &str) -> String {
     format!("fleet/{item}")
 }
 
-/// A colour per vehicle for the overview, from its id.
-fn colour(vehicle: &str) -> rerun::Color {
-    let h = auvtwin_protocol::fleet::vehicle_hash(vehicle);
-    // A hue from the hash, at full saturation and medium lightness.
-    let hue = (h % 360) as f64 / 60.0;
-    let x = 1.0 - (hue % 2.0 - 1.0).abs();
-    let (r, g, b) = match hue as u32 {
-        0 => (1.0, x, 0.0),
-        1 => (x, 1.0, 0.0),
-        2 => (0.0, 1.0, x),
-        3 => (0.0, x, 1.0),
-        4 => (x, 0.0, 1.0),
-        _ => (1.0, 0.0, x),
+/// The overview colour of the `i`-th vehicle to appear: ten distinct
+/// colours, then the same hues lighter, then darker.
+fn colour(i: usize) -> rerun::Color {
+    const PALETTE: [[u8; 3]; 10] = [
+        [31, 119, 180],
+        [255, 127, 14],
+        [44, 160, 44],
+        [214, 39, 40],
+        [148, 103, 189],
+        [140, 86, 75],
+        [227, 119, 194],
+        [127, 127, 127],
+        [188, 189, 34],
+        [23, 190, 207],
+    ];
+    let [r, g, b] = PALETTE[i % 10];
+    let shade = |c: u8| -> u8 {
+        match (i / 10) % 3 {
+            0 => c,
+            1 => c + (255 - c) / 2,
+            _ => c / 2,
+        }
     };
-    let c = |v: f64| (40.0 + 180.0 * v) as u8;
-    rerun::Color::from_rgb(c(r), c(g), c(b))
+    rerun::Color::from_rgb(shade(r), shade(g), shade(b))
 }
 
 /// The series of one vehicle.
@@ -130,7 +138,7 @@ impl Logger {
 
     fn vehicle(&mut self, v: &str) -> Result<&mut Vehicle> {
         if !self.vehicles.contains_key(v) {
-            self.log_styles(v)?;
+            self.log_styles(v, self.vehicles.len())?;
             self.vehicles.insert(v.to_string(), Vehicle::default());
             self.counts.vehicles = self.vehicles.len();
             self.text(
@@ -144,8 +152,8 @@ impl Logger {
     }
 
     /// Names and colours of every series, once, static.
-    fn log_styles(&self, v: &str) -> Result<()> {
-        let styles: [(&str, &str, [u8; 3], f32); 13] = [
+    fn log_styles(&self, v: &str, index: usize) -> Result<()> {
+        let styles: [(&str, &str, [u8; 3], f32); 12] = [
             ("speed/actual", "speed v (m/s)", [31, 119, 180], 2.0),
             ("speed/reference", "reference (m/s)", [255, 127, 14], 1.5),
             (
@@ -173,12 +181,6 @@ impl Logger {
                 1.0,
             ),
             ("mpc/solve_us", "solve time (µs)", [127, 127, 127], 1.0),
-            (
-                "speed/error",
-                "tracking error v − r (m/s)",
-                [214, 39, 40],
-                1.0,
-            ),
         ];
         for (item, name, rgb, width) in styles {
             self.rec.log_static(
@@ -199,14 +201,14 @@ impl Logger {
             format!("{}/{v}", fleet_path("tracking_error")),
             &rerun::SeriesLines::new()
                 .with_names([v])
-                .with_colors([colour(v)])
+                .with_colors([colour(index)])
                 .with_widths([1.0]),
         )?;
         self.rec.log_static(
             format!("{}/{v}", fleet_path("model_version")),
             &rerun::SeriesPoints::new()
                 .with_names([v])
-                .with_colors([colour(v)])
+                .with_colors([colour(index)])
                 .with_marker_sizes([3.0]),
         )?;
         Ok(())
@@ -310,7 +312,6 @@ impl Logger {
             s.entry("speed/reference").or_default().push(t, r);
             if let Some((k, v)) = veh.last_state {
                 if k == c.k {
-                    s.entry("speed/error").or_default().push(t, v - r);
                     veh.overview
                         .entry("tracking_error")
                         .or_default()
