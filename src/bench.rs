@@ -32,6 +32,8 @@ pub async fn loop_in_process(duration_s: f64, clock: Clock) -> Result<LoopFigure
     let mut opts = DemoOptions::paper();
     opts.duration_s = duration_s;
     opts.clock = clock;
+    // The loop as fast as it goes (the demo waits for the workers each step).
+    opts.settle = false;
     let session = demo::loopback_session().await?;
     let run = demo::run(&opts, &session).await?;
     session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;

@@ -67,6 +67,10 @@ pub struct DemoOptions {
     pub disturbance_gain: f64,
     /// Scenario name, for the report.
     pub scenario: Option<String>,
+    /// Lockstep: the twin waits for this process's workers before each step
+    /// (same seed, same run). Off: the loop runs as fast as it can and the
+    /// step a model reaches the controller depends on scheduling.
+    pub settle: bool,
 }
 
 /// Fleet ids `auv1` … `auv{n}`.
@@ -96,6 +100,7 @@ impl DemoOptions {
             dither: 0.0,
             disturbance_gain: MpcSettings::default().disturbance_gain,
             scenario: None,
+            settle: true,
         }
     }
 }
@@ -313,6 +318,10 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
         twin.wait_for.push("visualizer".into());
     }
     twin.clock = opts.clock;
+    // Every service in this process: in lockstep the twin waits for the
+    // identifier's and controller's workers before each step, so the same
+    // seed gives the same run.
+    twin.settle = opts.settle;
     twin.steps = Some(steps);
     twin.run_id = Some(format!("demo-{}", opts.plant.seed));
 

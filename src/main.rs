@@ -125,6 +125,11 @@ struct DemoArgs {
     /// Pace the twin with the wall clock (default: lockstep, as fast as the loop goes).
     #[arg(long)]
     realtime: bool,
+    /// Lockstep: do not wait for the identifier's and controller's workers
+    /// before each step (faster; the step at which a model reaches the
+    /// controller then depends on how the host schedules them).
+    #[arg(long)]
+    no_settle: bool,
     /// Vehicles in the fleet (auv1 … auvN), each with its own plant,
     /// controller and identifier core; the scenario applies to all.
     #[arg(long, default_value_t = 1)]
@@ -703,6 +708,7 @@ async fn demo(a: DemoArgs) -> Result<()> {
     };
     opts.input_map = a.input_map;
     opts.preview = a.preview;
+    opts.settle = !a.no_settle;
     if a.vehicles == 0 || a.vehicles > auvtwin_protocol::keys::MAX_VEHICLES {
         anyhow::bail!(
             "--vehicles {}: must be 1 to {}",

@@ -592,3 +592,51 @@ async fn a_standby_identifier_takes_over_and_the_versions_continue() {
         );
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_same_seed_gives_the_same_run_in_one_process() {
+    let _serial = SERIAL.lock().await;
+    // Three vehicles that differ, every service in one process, lockstep:
+    // the twin settles the workers before each step, so models are taken
+    // at the same steps and every speed is the same, bit for bit.
+    let mut opts = DemoOptions::paper();
+    opts.vehicles = demo::fleet_ids(3);
+    opts.spread = 0.2;
+    opts.duration_s = 25.0;
+    let session = demo::loopback_session().await.unwrap();
+    let mut runs = Vec::new();
+    for _ in 0..2 {
+        runs.push(
+            within(60.0, "demo", demo::run(&opts, &session))
+                .await
+                .unwrap(),
+        );
+    }
+    within(5.0, "close", async { session.close().await })
+        .await
+        .unwrap();
+    let (a, b) = (&runs[0], &runs[1]);
+    assert_eq!(a.twin.unsettled + b.twin.unsettled, 0);
+    for v in &opts.vehicles {
+        let (la, lb) = (
+            &a.twin.vehicle(v).unwrap().log,
+            &b.twin.vehicle(v).unwrap().log,
+        );
+        assert_eq!(la.len(), 2500);
+        let same = la
+            .iter()
+            .zip(lb.iter())
+            .all(|(x, y)| x.v.to_bits() == y.v.to_bits() && x.s.to_bits() == y.s.to_bits());
+        assert!(same, "{v}: the two runs differ");
+        let (sa, sb) = (
+            &a.controller.vehicle(v).unwrap().model_swaps,
+            &b.controller.vehicle(v).unwrap().model_swaps,
+        );
+        assert!(!sa.is_empty(), "{v}: no model taken");
+        assert_eq!(sa, sb, "{v}: models taken at other steps");
+    }
+    assert_eq!(
+        a.report.rmse_settled.to_bits(),
+        b.report.rmse_settled.to_bits()
+    );
+}

@@ -206,8 +206,14 @@ impl ControllerCore {
             return None;
         }
         self.last_k = Some(st.k);
-        // Swap models only here, between two steps.
-        if let Some(mpc) = self.pending.take() {
+        // Swap models only here, between two steps; a model fitted on the
+        // data up to this very state is used from the next one (whether it
+        // is here already depends only on how fast the identifier was).
+        let fitted_here = self
+            .pending
+            .as_deref()
+            .is_some_and(|m| m.model().provenance.last_step == Some(st.k));
+        if let Some(mpc) = self.pending.take_if(|_| !fitted_here) {
             let model = mpc.model();
             if (model.dt - st.dt).abs() > 1e-9 * st.dt {
                 warn!(

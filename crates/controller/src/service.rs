@@ -439,7 +439,7 @@ pub async fn run(
     }
 
     // The worker: models and references, decoded and built off the state path.
-    let mailbox = Arc::new(Mailbox::default());
+    let mailbox = Arc::new(Mailbox::tracked());
     let worker = {
         let fleet = fleet.clone();
         spawn_worker(

@@ -360,7 +360,7 @@ pub async fn run(
     // Woken by the first state after each drain (one wake per burst of a
     // fleet's states): in lockstep the loop runs as fast as it can, and a
     // model that waits for a poll comes hundreds of steps late.
-    let mailbox = Arc::new(Mailbox::default());
+    let mailbox = Arc::new(Mailbox::tracked());
     let worker = {
         let fleet = fleet.clone();
         spawn_worker(

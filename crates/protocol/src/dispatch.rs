@@ -16,8 +16,9 @@
 
 use std::cell::RefCell;
 use std::collections::VecDeque;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Condvar, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 type Job = Box<dyn FnOnce()>;
 
@@ -88,6 +89,59 @@ pub struct Mailbox {
     ready: Condvar,
     /// Never wake the worker: it polls (a push costs no system call).
     polled: bool,
+    /// Count its samples in [`pending`] until handled (see [`settle`]).
+    tracked: bool,
+}
+
+/// Samples pushed to tracked mailboxes of this process and not yet handled.
+static PENDING: AtomicU64 = AtomicU64::new(0);
+static SETTLED: (Mutex<()>, Condvar) = (Mutex::new(()), Condvar::new());
+
+/// Samples queued to this process's tracked mailboxes and not yet handled.
+pub fn pending() -> u64 {
+    PENDING.load(Ordering::Acquire)
+}
+
+/// Waits until every tracked mailbox of this process is drained and handled
+/// (or `timeout` passes; returns whether it settled). A twin in lockstep
+/// settles before each step when its identifier and controller share its
+/// process, so models fitted on the states so far are built and offered
+/// before the next state: the run no longer depends on how the host
+/// schedules those workers.
+pub fn settle(timeout: Duration) -> bool {
+    if pending() == 0 {
+        return true;
+    }
+    let until = Instant::now() + timeout;
+    // A worker usually needs a few µs: spin before sleeping.
+    let spin_until = Instant::now() + Duration::from_micros(50);
+    while Instant::now() < spin_until {
+        if pending() == 0 {
+            return true;
+        }
+        std::hint::spin_loop();
+    }
+    let mut g = SETTLED.0.lock().unwrap_or_else(|p| p.into_inner());
+    while pending() > 0 {
+        let now = Instant::now();
+        if now >= until {
+            return false;
+        }
+        g = SETTLED
+            .1
+            .wait_timeout(g, until - now)
+            .unwrap_or_else(|p| p.into_inner())
+            .0;
+    }
+    true
+}
+
+/// One tracked sample handled.
+fn handled() {
+    if PENDING.fetch_sub(1, Ordering::AcqRel) == 1 {
+        let _g = SETTLED.0.lock().unwrap_or_else(|p| p.into_inner());
+        SETTLED.1.notify_all();
+    }
 }
 
 #[derive(Debug, Default)]
@@ -111,9 +165,25 @@ impl Mailbox {
         }
     }
 
-    /// Appends one sample; wakes the worker if the mailbox was empty.
+    /// A mailbox whose samples count as pending work until its worker has
+    /// handled them (see [`settle`]); its worker is woken as by default.
+    pub fn tracked() -> Self {
+        Mailbox {
+            tracked: true,
+            ..Mailbox::default()
+        }
+    }
+
+    /// Appends one sample; wakes the worker if the mailbox was empty. Once
+    /// the mailbox is closed, samples are dropped (nothing will handle them).
     pub fn push(&self, key: &str, payload: &[u8]) {
         let mut g = self.lock();
+        if g.closed {
+            return;
+        }
+        if self.tracked {
+            PENDING.fetch_add(1, Ordering::AcqRel);
+        }
         let was_empty = g.buf.is_empty();
         g.buf.extend_from_slice(&(key.len() as u32).to_le_bytes());
         g.buf.extend_from_slice(key.as_bytes());
@@ -231,6 +301,9 @@ pub fn spawn_worker(
                 let more = mailbox.take_into(&mut batch, every);
                 for (key, bytes) in Mailbox::entries(&batch) {
                     frame(|| handle(key, bytes));
+                    if mailbox.tracked {
+                        handled();
+                    }
                 }
                 if last_idle.elapsed() >= every {
                     last_idle = std::time::Instant::now();
@@ -277,6 +350,8 @@ mod tests {
             "drains after close"
         );
         assert!(!mb.take_into(&mut batch, Duration::ZERO), "then stops");
+        mb.push("auv/a/rpm", b"too late");
+        assert_eq!(mb.pending_bytes(), 0, "a closed mailbox takes nothing");
     }
 
     #[test]
@@ -303,6 +378,33 @@ mod tests {
         assert_eq!(log.len(), 100_001);
         assert!(log.windows(2).all(|w| w[1] == w[0] + 1));
         assert!(!in_frame());
+    }
+
+    #[test]
+    fn settle_waits_for_tracked_work_only() {
+        let (tracked, polled) = (Arc::new(Mailbox::tracked()), Arc::new(Mailbox::polled()));
+        let slow = spawn_worker(
+            "test-slow",
+            Priority::Normal,
+            tracked.clone(),
+            Duration::from_millis(1),
+            |_, _| std::thread::sleep(Duration::from_millis(20)),
+            || {},
+        )
+        .unwrap();
+        let before = pending();
+        polled.push("auv/a/state", b"never handled");
+        tracked.push("auv/a/state", b"x");
+        tracked.push("auv/a/state", b"y");
+        assert!(pending() >= before + 2);
+        let t0 = Instant::now();
+        assert!(settle(Duration::from_secs(5)));
+        assert!(
+            t0.elapsed() >= Duration::from_millis(30),
+            "did not wait for the work"
+        );
+        tracked.close();
+        slow.join().unwrap();
     }
 
     #[test]

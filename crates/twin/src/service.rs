@@ -11,7 +11,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
-use auvtwin_protocol::dispatch::{deliver, frame};
+use auvtwin_protocol::dispatch::{self, deliver, frame};
 use auvtwin_protocol::{decode, encode, fleet, keys, Histogram, RpmMsg};
 use serde::Serialize;
 use tracing::{info, warn};
@@ -60,6 +60,11 @@ pub struct TwinService {
     /// Realtime: simulated seconds per wall second (1 = real time; 10 runs
     /// the 100 Hz loop at 1 kHz of wall clock). Ignored in lockstep.
     pub speedup: f64,
+    /// Lockstep: before each step, wait until the identifier and controller
+    /// workers of this process have handled what the states so far caused
+    /// (models fitted, built and offered), so that a run of every service in
+    /// one process is the same each time. No effect on services elsewhere.
+    pub settle: bool,
 }
 
 impl TwinService {
@@ -83,6 +88,7 @@ impl TwinService {
             wait_for_controller: Some(Duration::from_secs(10)),
             wait_for: vec!["controller".into()],
             speedup: 1.0,
+            settle: false,
         }
     }
 }
@@ -104,6 +110,9 @@ pub struct TwinReport {
     pub conflicts: u64,
     pub stale_commands: u64,
     pub rejected: u64,
+    /// Lockstep with `settle`: steps taken although this process's workers
+    /// had not settled within a second.
+    pub unsettled: u64,
     /// Over every vehicle's state→command latency (µs).
     pub latency_us_p50: f64,
     pub latency_us_p90: f64,
@@ -145,6 +154,9 @@ struct Slot {
 struct Shared {
     clock: Clock,
     steps: Option<u64>,
+    settle: bool,
+    /// Settles that timed out (a worker stuck for a second).
+    unsettled: std::sync::atomic::AtomicU64,
     /// Vehicles that reached `steps`.
     finished: AtomicUsize,
     done: tokio::sync::Notify,
@@ -177,6 +189,9 @@ impl Slot {
     fn on_command(&self, payload: &[u8], shared: &Shared) {
         let now = Instant::now();
         let msg = decode::<RpmMsg>(payload);
+        if shared.settle && !dispatch::settle(Duration::from_secs(1)) {
+            shared.unsettled.fetch_add(1, Ordering::Relaxed);
+        }
         let mut c = self.lock();
         let m = match msg {
             Ok(m) => m,
@@ -286,6 +301,8 @@ pub async fn run(
     let shared = Arc::new(Shared {
         clock: cfg.clock,
         steps: cfg.steps,
+        settle: cfg.settle && cfg.clock == Clock::Lockstep,
+        unsettled: std::sync::atomic::AtomicU64::new(0),
         finished: AtomicUsize::new(0),
         done: tokio::sync::Notify::new(),
         stop: AtomicBool::new(false),
@@ -379,6 +396,7 @@ pub async fn run(
         conflicts: sum(|r| r.conflicts),
         stale_commands: sum(|r| r.stale_commands),
         rejected: sum(|r| r.rejected),
+        unsettled: shared.unsettled.load(Ordering::Relaxed),
         latency_us_p50: latency.percentile(50.0),
         latency_us_p90: latency.percentile(90.0),
         latency_us_p99: latency.percentile(99.0),
