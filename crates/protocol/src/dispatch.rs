@@ -93,61 +93,42 @@ pub struct Mailbox {
     tracked: bool,
 }
 
-/// Samples pushed to tracked mailboxes of this process and not yet handled.
-static PENDING: AtomicU64 = AtomicU64::new(0);
-static SETTLED: (Mutex<()>, Condvar) = (Mutex::new(()), Condvar::new());
-
-/// Samples queued to this process's tracked mailboxes and not yet handled.
-pub fn pending() -> u64 {
-    PENDING.load(Ordering::Acquire)
-}
-
-/// Waits until every tracked mailbox of this process is drained and handled
-/// (or `timeout` passes; returns whether it settled). A twin in lockstep
-/// settles before each step when its identifier and controller share its
-/// process, so models fitted on the states so far are built and offered
-/// before the next state: the run no longer depends on how the host
-/// schedules those workers.
-pub fn settle(timeout: Duration) -> bool {
-    if pending() == 0 {
-        return true;
-    }
-    let until = Instant::now() + timeout;
-    // A worker usually needs a few µs: spin before sleeping.
-    let spin_until = Instant::now() + Duration::from_micros(50);
-    while Instant::now() < spin_until {
-        if pending() == 0 {
-            return true;
-        }
-        std::hint::spin_loop();
-    }
-    let mut g = SETTLED.0.lock().unwrap_or_else(|p| p.into_inner());
-    while pending() > 0 {
-        let now = Instant::now();
-        if now >= until {
-            return false;
-        }
-        g = SETTLED
-            .1
-            .wait_timeout(g, until - now)
-            .unwrap_or_else(|p| p.into_inner())
-            .0;
-    }
-    true
-}
-
-/// One tracked sample handled.
-fn handled() {
-    if PENDING.fetch_sub(1, Ordering::AcqRel) == 1 {
-        let _g = SETTLED.0.lock().unwrap_or_else(|p| p.into_inner());
-        SETTLED.1.notify_all();
-    }
-}
-
 #[derive(Debug, Default)]
 struct Inner {
     buf: Vec<u8>,
     closed: bool,
+}
+
+/// Samples pushed to tracked mailboxes of this process and not yet handled.
+static PENDING: AtomicU64 = AtomicU64::new(0);
+
+/// The workers of tracked mailboxes, for [`settle`].
+static TRACKED: Mutex<Vec<std::sync::Weak<Worker>>> = Mutex::new(Vec::new());
+
+/// Settling twins in this process. While there is one, pushes to tracked
+/// mailboxes do not wake their workers: the twin drains them itself before
+/// each step (their workers still look every `every`).
+static SETTLERS: AtomicU64 = AtomicU64::new(0);
+
+/// Marks this process as having a settling twin while the guard lives.
+pub fn settling() -> SettleGuard {
+    SETTLERS.fetch_add(1, Ordering::AcqRel);
+    SettleGuard(())
+}
+
+/// See [`settling`].
+#[derive(Debug)]
+pub struct SettleGuard(());
+
+impl Drop for SettleGuard {
+    fn drop(&mut self) {
+        SETTLERS.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+/// Samples queued to this process's tracked mailboxes and not yet handled.
+pub fn pending() -> u64 {
+    PENDING.load(Ordering::Acquire)
 }
 
 impl Mailbox {
@@ -165,8 +146,8 @@ impl Mailbox {
         }
     }
 
-    /// A mailbox whose samples count as pending work until its worker has
-    /// handled them (see [`settle`]); its worker is woken as by default.
+    /// A mailbox whose samples count as pending work until handled (see
+    /// [`settle`]); its worker is woken as by default.
     pub fn tracked() -> Self {
         Mailbox {
             tracked: true,
@@ -191,7 +172,8 @@ impl Mailbox {
             .extend_from_slice(&(payload.len() as u32).to_le_bytes());
         g.buf.extend_from_slice(payload);
         drop(g);
-        if was_empty && !self.polled {
+        let settled_here = self.tracked && SETTLERS.load(Ordering::Acquire) > 0;
+        if was_empty && !self.polled && !settled_here {
             self.ready.notify_one();
         }
     }
@@ -207,11 +189,9 @@ impl Mailbox {
         self.ready.notify_all();
     }
 
-    /// Moves everything received into `out` (cleared first; both buffers
-    /// keep their capacity), waiting up to `wait` for something to arrive.
+    /// Waits up to `wait` for something to arrive (polled: sleeps `wait`).
     /// Returns false once the mailbox is closed and empty.
-    pub fn take_into(&self, out: &mut Vec<u8>, wait: Duration) -> bool {
-        out.clear();
+    fn wait(&self, wait: Duration) -> bool {
         let mut g = self.lock();
         if self.polled && !g.closed {
             drop(g);
@@ -224,8 +204,17 @@ impl Mailbox {
                 .unwrap_or_else(|p| p.into_inner())
                 .0;
         }
-        std::mem::swap(&mut g.buf, out);
-        !(g.closed && out.is_empty())
+        !(g.closed && g.buf.is_empty())
+    }
+
+    /// Moves everything received into `out` (cleared first; both buffers
+    /// keep their capacity), waiting up to `wait` for something to arrive.
+    /// Returns false once the mailbox is closed and empty.
+    pub fn take_into(&self, out: &mut Vec<u8>, wait: Duration) -> bool {
+        out.clear();
+        let more = self.wait(wait);
+        std::mem::swap(&mut self.lock().buf, out);
+        more || !out.is_empty()
     }
 
     /// The records of a buffer filled by [`Mailbox::take_into`].
@@ -240,6 +229,71 @@ impl Mailbox {
             let key = std::str::from_utf8(field()?).unwrap_or("");
             Some((key, field()?))
         })
+    }
+}
+
+type Handler = Box<dyn FnMut(&str, &[u8]) + Send>;
+
+/// A mailbox with its handler: run by the worker's thread, and by [`settle`]
+/// on the settling thread (whoever holds the handler takes and handles, so
+/// samples are handled in order, once).
+struct Worker {
+    mailbox: std::sync::Arc<Mailbox>,
+    handler: Mutex<(Handler, Vec<u8>)>,
+}
+
+impl Worker {
+    /// Takes what is queued and handles it, holding the handler. Returns
+    /// how many samples it handled.
+    fn drain(&self, guard: &mut (Handler, Vec<u8>)) -> u64 {
+        let (handle, batch) = guard;
+        batch.clear();
+        std::mem::swap(&mut self.mailbox.lock().buf, batch);
+        let mut n = 0;
+        for (key, bytes) in Mailbox::entries(batch) {
+            frame(|| handle(key, bytes));
+            if self.mailbox.tracked {
+                PENDING.fetch_sub(1, Ordering::AcqRel);
+            }
+            n += 1;
+        }
+        n
+    }
+}
+
+/// Until every tracked mailbox of this process is drained (or `timeout`
+/// passes; returns whether it settled), handles their samples on the
+/// calling thread — or waits for their workers where those are at it. A
+/// twin in lockstep settles before each step when its identifier and
+/// controller share its process: models fitted on the states so far are
+/// then built and offered before the next state, whatever the host's
+/// scheduling, so the same seed gives the same run (and no thread is woken
+/// per step).
+pub fn settle(timeout: Duration) -> bool {
+    if pending() == 0 {
+        return true;
+    }
+    let until = Instant::now() + timeout;
+    loop {
+        let workers: Vec<std::sync::Arc<Worker>> = TRACKED
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .iter()
+            .filter_map(std::sync::Weak::upgrade)
+            .collect();
+        for w in &workers {
+            if let Ok(mut g) = w.handler.try_lock() {
+                w.drain(&mut g);
+            }
+        }
+        if pending() == 0 {
+            return true;
+        }
+        if Instant::now() >= until {
+            return false;
+        }
+        // A worker holds its handler: it is handling; let it.
+        std::thread::yield_now();
     }
 }
 
@@ -258,16 +312,13 @@ pub enum Priority {
 #[allow(unsafe_code)]
 pub fn set_thread_priority(priority: Priority) {
     #[cfg(target_os = "linux")]
-    match priority {
-        Priority::Normal => {}
-        Priority::Idle => {
-            let param = libc::sched_param { sched_priority: 0 };
-            // SAFETY: sched_setscheduler reads `param` for the duration of
-            // the call; pid 0 is the calling thread.
-            let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) };
-            if rc != 0 {
-                tracing::warn!("could not lower a worker thread's priority");
-            }
+    if priority == Priority::Idle {
+        let param = libc::sched_param { sched_priority: 0 };
+        // SAFETY: sched_setscheduler reads `param` for the duration of the
+        // call; pid 0 is the calling thread.
+        let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) };
+        if rc != 0 {
+            tracing::warn!("could not lower a worker thread's priority");
         }
     }
     #[cfg(all(unix, not(target_os = "linux")))]
@@ -282,34 +333,41 @@ pub fn set_thread_priority(priority: Priority) {
 /// Runs `handle` on every sample of `mailbox` on a thread of its own at
 /// `priority` until the mailbox is closed and drained; `idle` runs whenever
 /// `every` has passed without it (timers of the worker). Each sample is
-/// handled as a [`frame`].
+/// handled as a [`frame`]. The samples of a tracked mailbox may also be
+/// handled by [`settle`], on the settling thread.
 pub fn spawn_worker(
     name: &str,
     priority: Priority,
     mailbox: std::sync::Arc<Mailbox>,
     every: Duration,
-    mut handle: impl FnMut(&str, &[u8]) + Send + 'static,
+    handle: impl FnMut(&str, &[u8]) + Send + 'static,
     mut idle: impl FnMut() + Send + 'static,
 ) -> std::io::Result<std::thread::JoinHandle<()>> {
+    let worker = std::sync::Arc::new(Worker {
+        mailbox,
+        handler: Mutex::new((Box::new(handle), Vec::new())),
+    });
+    if worker.mailbox.tracked {
+        let mut t = TRACKED.lock().unwrap_or_else(|p| p.into_inner());
+        t.retain(|w| w.strong_count() > 0);
+        t.push(std::sync::Arc::downgrade(&worker));
+    }
     std::thread::Builder::new()
         .name(name.to_string())
         .spawn(move || {
             set_thread_priority(priority);
-            let mut batch = Vec::new();
-            let mut last_idle = std::time::Instant::now();
+            let mut last_idle = Instant::now();
             loop {
-                let more = mailbox.take_into(&mut batch, every);
-                for (key, bytes) in Mailbox::entries(&batch) {
-                    frame(|| handle(key, bytes));
-                    if mailbox.tracked {
-                        handled();
-                    }
+                let more = worker.mailbox.wait(every);
+                {
+                    let mut g = worker.handler.lock().unwrap_or_else(|p| p.into_inner());
+                    worker.drain(&mut g);
                 }
                 if last_idle.elapsed() >= every {
-                    last_idle = std::time::Instant::now();
+                    last_idle = Instant::now();
                     frame(&mut idle);
                 }
-                if !more {
+                if !more && worker.mailbox.pending_bytes() == 0 {
                     break;
                 }
             }

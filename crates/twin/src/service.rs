@@ -341,6 +341,7 @@ pub async fn run(
     info!(run_id = %run_id, clock = ?cfg.clock, vehicles = cfg.vehicles.len(), "twin started");
 
     let started = Instant::now();
+    let _settling = shared.settle.then(dispatch::settling);
     let clock = {
         let (slots, shared, cfg) = (slots.clone(), shared.clone(), cfg.clone());
         std::thread::Builder::new()
