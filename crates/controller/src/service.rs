@@ -5,10 +5,10 @@
 //! checks and builds them off the state path and hands the result over
 //! between two steps.
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashSet;
 use std::future::Future;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, RwLock};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
@@ -18,6 +18,7 @@ use auvtwin_protocol::fleet::{self, Presence, Tokens};
 use auvtwin_protocol::{decode, encode, keys, ModelMsg, ReferenceMsg, StateMsg, Vehicles, SCHEMA};
 use serde::Serialize;
 use tracing::{info, warn};
+use zenoh::bytes::ZBytes;
 use zenoh::Wait;
 
 use crate::core::{ControllerCore, ControllerReport, CoreConfig};
@@ -194,29 +195,56 @@ impl Slot {
     }
 }
 
+impl fleet::Served for Slot {
+    fn vehicle(&self) -> &str {
+        &self.vehicle
+    }
+    fn serving(&self) -> bool {
+        self.active.load(Ordering::Acquire)
+    }
+    fn status(&self, state: &str, uptime_s: f64) -> auvtwin_protocol::StatusMsg {
+        self.lock().status(state, uptime_s)
+    }
+}
+
 /// Everything the callbacks and the worker share.
 struct Fleet {
-    slots: RwLock<HashMap<String, Arc<Slot>>>,
+    slots: fleet::Slots<Slot>,
     settings: MpcSettings,
     queries_answered: AtomicU64,
 }
 
+impl fleet::HeldModels for Fleet {
+    fn held(&self, asked: &zenoh::key_expr::KeyExpr<'_>) -> Vec<(String, Option<ZBytes>)> {
+        let slots = match fleet::asked_vehicle(asked) {
+            Some(v) => self.get(v).into_iter().collect(),
+            None => self.all(),
+        };
+        slots
+            .into_iter()
+            .map(|s| {
+                let p = s
+                    .model_payload
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .clone();
+                (s.vehicle.clone(), p)
+            })
+            .collect()
+    }
+
+    fn answered(&self, _vehicle: &str) {
+        self.queries_answered.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
 impl Fleet {
     fn get(&self, v: &str) -> Option<Arc<Slot>> {
-        self.slots
-            .read()
-            .unwrap_or_else(|p| p.into_inner())
-            .get(v)
-            .cloned()
+        self.slots.get(v)
     }
 
     fn all(&self) -> Vec<Arc<Slot>> {
-        self.slots
-            .read()
-            .unwrap_or_else(|p| p.into_inner())
-            .values()
-            .cloned()
-            .collect()
+        self.slots.all().into_iter().map(|(_, s)| s).collect()
     }
 
     /// A model or reference payload, on the worker thread.
@@ -252,27 +280,9 @@ fn zerr(e: zenoh::Error) -> anyhow::Error {
     anyhow!("{e}")
 }
 
-/// A presence watch: its subscriber and the events it sends.
-type Watch = (
-    zenoh::pubsub::Subscriber<()>,
-    tokio::sync::mpsc::UnboundedReceiver<Presence>,
-);
-
-/// The next presence event of `watch` (never, without one).
-async fn next(watch: &mut Option<Watch>) -> Option<Presence> {
-    match watch {
-        Some((_, rx)) => rx.recv().await,
-        None => std::future::pending().await,
-    }
-}
-
 /// A vehicle whose twin left: its slot and token go; returns its figures.
 fn leave(fleet: &Fleet, tokens: &mut Tokens, v: &str) -> Option<ControllerReport> {
-    let slot = fleet
-        .slots
-        .write()
-        .unwrap_or_else(|p| p.into_inner())
-        .remove(v)?;
+    let slot = fleet.slots.remove(v)?;
     tokens.remove(v);
     info!(vehicle = %v, "vehicle left");
     let r = slot.lock().report();
@@ -323,11 +333,7 @@ impl Start<'_> {
             active: AtomicBool::new(!(self.standby && others.contains(v))),
             model_payload: Mutex::new(model_payload),
         });
-        self.fleet
-            .slots
-            .write()
-            .unwrap_or_else(|p| p.into_inner())
-            .insert(v.to_string(), slot.clone());
+        self.fleet.slots.insert(v, slot.clone());
         Ok(slot)
     }
 }
@@ -416,7 +422,7 @@ pub async fn run(
         source: session.zid().to_string(),
     };
     let fleet = Arc::new(Fleet {
-        slots: RwLock::new(HashMap::new()),
+        slots: fleet::Slots::default(),
         settings: cfg.settings.clone(),
         queries_answered: AtomicU64::new(0),
     });
@@ -451,16 +457,8 @@ pub async fn run(
             || {},
         )?
     };
-    let slow_sub = |kind: &'static str| {
-        let mailbox = mailbox.clone();
-        session
-            .declare_subscriber(keys::every(kind))
-            .callback(move |sample| {
-                mailbox.push(sample.key_expr().as_str(), &sample.payload().to_bytes())
-            })
-    };
-    let model_sub = slow_sub("model").await.map_err(zerr)?;
-    let ref_sub = slow_sub("reference").await.map_err(zerr)?;
+    let model_sub = fleet::into_mailbox(session, "model", &mailbox).await?;
+    let ref_sub = fleet::into_mailbox(session, "reference", &mailbox).await?;
 
     let start = Start {
         session,
@@ -501,48 +499,7 @@ pub async fn run(
     // The controller answers model queries with the model it holds, so a
     // restarted identifier continues the version numbers even when the
     // identifier that published it is gone.
-    let queryable = session
-        .declare_queryable(keys::every("model"))
-        .callback({
-            let fleet = fleet.clone();
-            move |query| {
-                let asked = query.key_expr().clone();
-                // One vehicle asked: look it up; a wildcard: every vehicle it covers.
-                let slots = match keys::parse(asked.as_str()) {
-                    Some(k) if k.kind == "model" && k.rest.is_empty() => {
-                        fleet.get(k.vehicle).into_iter().collect()
-                    }
-                    _ => fleet.all(),
-                };
-                for slot in slots {
-                    let Ok(ke) = zenoh::key_expr::KeyExpr::new(keys::model(&slot.vehicle)) else {
-                        continue;
-                    };
-                    if !asked.intersects(&ke) {
-                        continue;
-                    }
-                    let payload = slot
-                        .model_payload
-                        .lock()
-                        .unwrap_or_else(|p| p.into_inner())
-                        .clone();
-                    if let Some(p) = payload {
-                        match query
-                            .reply(ke, p)
-                            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
-                            .wait()
-                        {
-                            Ok(()) => {
-                                fleet.queries_answered.fetch_add(1, Ordering::Relaxed);
-                            }
-                            Err(e) => warn!(error = %e, "model query reply failed"),
-                        }
-                    }
-                }
-            }
-        })
-        .await
-        .map_err(zerr)?;
+    let queryable = fleet::model_queryable(session, fleet.clone()).await?;
 
     // The vehicles served from the start.
     let mut twin_presence = None;
@@ -595,7 +552,7 @@ pub async fn run(
         tokio::select! {
             biased;
             _ = &mut shutdown => break,
-            ev = next(&mut ctl_presence) => {
+            ev = fleet::next(&mut ctl_presence) => {
                 // Standby: another controller's token for a vehicle.
                 let Some(ev) = ev else { continue };
                 match ev {
@@ -623,7 +580,7 @@ pub async fn run(
                     }
                 }
             }
-            ev = next(&mut twin_presence) => {
+            ev = fleet::next(&mut twin_presence) => {
                 // '*': a twin's vehicle joined or left.
                 let Some(ev) = ev else { continue };
                 match ev {
@@ -694,13 +651,7 @@ pub async fn run(
             }
             due = status_clock.tick() => {
                 let uptime = started.elapsed().as_secs_f64();
-                for slot in fleet.all() {
-                    if !slot.active.load(Ordering::Acquire) || !due.includes(&slot.vehicle) {
-                        continue;
-                    }
-                    let st = slot.lock().status("running", uptime);
-                    statuses.put(session, &slot.vehicle, &st).await;
-                }
+                statuses.put_due(session, &fleet.all(), Some(due), uptime).await;
             }
         }
     }
@@ -712,15 +663,9 @@ pub async fn run(
     drop(ctl_presence);
     mailbox.close();
     let _ = tokio::task::spawn_blocking(move || worker.join()).await;
+    let slots = fleet.all();
     let uptime = started.elapsed().as_secs_f64();
-    let mut slots = fleet.all();
-    slots.sort_by(|a, b| a.vehicle.cmp(&b.vehicle));
-    for slot in &slots {
-        if slot.active.load(Ordering::Acquire) {
-            let st = slot.lock().status("stopping", uptime);
-            statuses.put(session, &slot.vehicle, &st).await;
-        }
-    }
+    statuses.put_due(session, &slots, None, uptime).await;
     drop(tokens);
     let mut per_vehicle: Vec<ControllerReport> = slots.iter().map(|s| s.lock().report()).collect();
     per_vehicle.extend(departed);

@@ -3,11 +3,11 @@
 //! worker thread pairs, fits, writes the history and publishes, so nothing
 //! of it is on the loop's path.
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashSet;
 use std::future::Future;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, RwLock};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
@@ -16,6 +16,7 @@ use auvtwin_protocol::fleet::{self, Presence, Tokens};
 use auvtwin_protocol::{decode, encode, keys, ModelMsg, StateMsg, Vehicles, SCHEMA};
 use serde::Serialize;
 use tracing::{info, warn};
+use zenoh::bytes::ZBytes;
 use zenoh::Wait;
 
 use crate::core::{IdentifierCore, IdentifierReport};
@@ -159,29 +160,51 @@ impl Slot {
     }
 }
 
+impl fleet::Served for Slot {
+    fn vehicle(&self) -> &str {
+        &self.vehicle
+    }
+    fn serving(&self) -> bool {
+        self.active.load(Ordering::Acquire)
+    }
+    fn status(&self, state: &str, uptime_s: f64) -> auvtwin_protocol::StatusMsg {
+        self.lock().status(state, uptime_s)
+    }
+}
+
 struct Fleet {
-    slots: RwLock<HashMap<String, Arc<Slot>>>,
+    slots: fleet::Slots<Slot>,
+}
+
+impl fleet::HeldModels for Fleet {
+    fn held(&self, asked: &zenoh::key_expr::KeyExpr<'_>) -> Vec<(String, Option<ZBytes>)> {
+        let slots = match fleet::asked_vehicle(asked) {
+            Some(v) => self.get(v).into_iter().collect(),
+            None => self.all(),
+        };
+        slots
+            .into_iter()
+            .map(|s| {
+                let p = s.latest.lock().unwrap_or_else(|p| p.into_inner()).clone();
+                (s.vehicle.clone(), p)
+            })
+            .collect()
+    }
+
+    fn answered(&self, vehicle: &str) {
+        if let Some(s) = self.get(vehicle) {
+            s.lock().query_answered();
+        }
+    }
 }
 
 impl Fleet {
     fn get(&self, v: &str) -> Option<Arc<Slot>> {
-        self.slots
-            .read()
-            .unwrap_or_else(|p| p.into_inner())
-            .get(v)
-            .cloned()
+        self.slots.get(v)
     }
 
     fn all(&self) -> Vec<Arc<Slot>> {
-        let mut v: Vec<Arc<Slot>> = self
-            .slots
-            .read()
-            .unwrap_or_else(|p| p.into_inner())
-            .values()
-            .cloned()
-            .collect();
-        v.sort_by(|a, b| a.vehicle.cmp(&b.vehicle));
-        v
+        self.slots.all().into_iter().map(|(_, s)| s).collect()
     }
 
     /// A sample from the mailbox, on the worker thread.
@@ -195,22 +218,6 @@ impl Fleet {
             "model" => slot.on_model(payload, false),
             _ => {}
         }
-    }
-}
-
-fn zerr(e: zenoh::Error) -> anyhow::Error {
-    anyhow!("{e}")
-}
-
-type Watch = (
-    zenoh::pubsub::Subscriber<()>,
-    tokio::sync::mpsc::UnboundedReceiver<Presence>,
-);
-
-async fn next(watch: &mut Option<Watch>) -> Option<Presence> {
-    match watch {
-        Some((_, rx)) => rx.recv().await,
-        None => std::future::pending().await,
     }
 }
 
@@ -284,21 +291,13 @@ impl Start<'_> {
             active: AtomicBool::new(!(self.cfg.standby && others.contains(v))),
             latest: Mutex::new(latest),
         });
-        self.fleet
-            .slots
-            .write()
-            .unwrap_or_else(|p| p.into_inner())
-            .insert(v.to_string(), slot.clone());
+        self.fleet.slots.insert(v, slot.clone());
         Ok(slot)
     }
 }
 
 fn leave(fleet: &Fleet, tokens: &mut Tokens, v: &str) -> Option<IdentifierReport> {
-    let slot = fleet
-        .slots
-        .write()
-        .unwrap_or_else(|p| p.into_inner())
-        .remove(v)?;
+    let slot = fleet.slots.remove(v)?;
     tokens.remove(v);
     info!(vehicle = %v, "vehicle left");
     let r = slot.lock().report();
@@ -323,7 +322,7 @@ pub async fn run(
         }
     }
     let fleet = Arc::new(Fleet {
-        slots: RwLock::new(HashMap::new()),
+        slots: fleet::Slots::default(),
     });
     let started = Instant::now();
     let mut others: HashSet<String> = HashSet::new();
@@ -372,55 +371,9 @@ pub async fn run(
             || {},
         )?
     };
-    let sub = |kind: &'static str| {
-        let mailbox = mailbox.clone();
-        session
-            .declare_subscriber(keys::every(kind))
-            .callback(move |sample| {
-                mailbox.push(sample.key_expr().as_str(), &sample.payload().to_bytes())
-            })
-    };
-    let state_sub = sub("state").await.map_err(zerr)?;
-    let model_sub = sub("model").await.map_err(zerr)?;
-    let queryable = session
-        .declare_queryable(keys::every("model"))
-        .callback({
-            let fleet = fleet.clone();
-            move |query| {
-                let asked = query.key_expr().clone();
-                let slots = match keys::parse(asked.as_str()) {
-                    Some(k) if k.kind == "model" && k.rest.is_empty() => {
-                        fleet.get(k.vehicle).into_iter().collect()
-                    }
-                    _ => fleet.all(),
-                };
-                for slot in slots {
-                    let Ok(ke) = zenoh::key_expr::KeyExpr::new(keys::model(&slot.vehicle)) else {
-                        continue;
-                    };
-                    if !asked.intersects(&ke) {
-                        continue;
-                    }
-                    let latest = slot
-                        .latest
-                        .lock()
-                        .unwrap_or_else(|p| p.into_inner())
-                        .clone();
-                    if let Some(p) = latest {
-                        match query
-                            .reply(ke, p)
-                            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
-                            .wait()
-                        {
-                            Ok(()) => slot.lock().query_answered(),
-                            Err(e) => warn!(error = %e, "query reply failed"),
-                        }
-                    }
-                }
-            }
-        })
-        .await
-        .map_err(zerr)?;
+    let state_sub = fleet::into_mailbox(session, "state", &mailbox).await?;
+    let model_sub = fleet::into_mailbox(session, "model", &mailbox).await?;
+    let queryable = fleet::model_queryable(session, fleet.clone()).await?;
     let mut tokens = Tokens::new("identifier");
     for slot in fleet.all() {
         if slot.active.load(Ordering::Acquire) {
@@ -438,7 +391,7 @@ pub async fn run(
         tokio::select! {
             biased;
             _ = &mut shutdown => break,
-            ev = next(&mut peer_presence) => {
+            ev = fleet::next(&mut peer_presence) => {
                 let Some(ev) = ev else { continue };
                 match ev {
                     Presence::Joined(v) => {
@@ -460,7 +413,7 @@ pub async fn run(
                     }
                 }
             }
-            ev = next(&mut twin_presence) => {
+            ev = fleet::next(&mut twin_presence) => {
                 let Some(ev) = ev else { continue };
                 match ev {
                     Presence::Joined(v) => {
@@ -488,13 +441,7 @@ pub async fn run(
             }
             due = status_clock.tick() => {
                 let uptime = started.elapsed().as_secs_f64();
-                for slot in fleet.all() {
-                    if !slot.active.load(Ordering::Acquire) || !due.includes(&slot.vehicle) {
-                        continue;
-                    }
-                    let st = slot.lock().status("running", uptime);
-                    statuses.put(session, &slot.vehicle, &st).await;
-                }
+                statuses.put_due(session, &fleet.all(), Some(due), uptime).await;
             }
         }
     }
@@ -506,14 +453,9 @@ pub async fn run(
     // What was received before the stop is still handled.
     mailbox.close();
     let _ = tokio::task::spawn_blocking(move || worker.join()).await;
-    let uptime = started.elapsed().as_secs_f64();
     let slots = fleet.all();
-    for slot in &slots {
-        if slot.active.load(Ordering::Acquire) {
-            let st = slot.lock().status("stopping", uptime);
-            statuses.put(session, &slot.vehicle, &st).await;
-        }
-    }
+    let uptime = started.elapsed().as_secs_f64();
+    statuses.put_due(session, &slots, None, uptime).await;
     drop(tokens);
     let mut per_vehicle: Vec<IdentifierReport> = slots.iter().map(|s| s.lock().report()).collect();
     per_vehicle.extend(departed);

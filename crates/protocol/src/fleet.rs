@@ -324,4 +324,170 @@ impl Statuses {
     pub fn remove(&mut self, vehicle: &str) {
         self.publishers.remove(vehicle);
     }
+
+    /// Puts the status of each vehicle served that is due now (every one,
+    /// `stopping`, when `due` is None).
+    pub async fn put_due<S: Served>(
+        &mut self,
+        session: &zenoh::Session,
+        slots: &[std::sync::Arc<S>],
+        due: Option<StatusSlice>,
+        uptime_s: f64,
+    ) {
+        let state = if due.is_some() { "running" } else { "stopping" };
+        for slot in slots {
+            let v = slot.vehicle();
+            if !slot.serving() || due.is_some_and(|d| !d.includes(v)) {
+                continue;
+            }
+            let st = slot.status(state, uptime_s);
+            self.put(session, v, &st).await;
+        }
+    }
+}
+
+/// A driver's slot for one vehicle, as the status loop sees it.
+pub trait Served {
+    fn vehicle(&self) -> &str;
+    /// Whether this service serves the vehicle now (a standby does not).
+    fn serving(&self) -> bool;
+    fn status(&self, state: &str, uptime_s: f64) -> crate::StatusMsg;
+}
+
+/// A presence watch: its subscriber and the events it sends.
+pub type Watch = (
+    zenoh::pubsub::Subscriber<()>,
+    mpsc::UnboundedReceiver<Presence>,
+);
+
+/// The next event of `watch` (never, without one): for `select!` loops.
+pub async fn next(watch: &mut Option<Watch>) -> Option<Presence> {
+    match watch {
+        Some((_, rx)) => rx.recv().await,
+        None => std::future::pending().await,
+    }
+}
+
+/// A driver's per-vehicle state, by vehicle id: read by the callbacks,
+/// changed as vehicles join and leave.
+#[derive(Debug)]
+pub struct Slots<S> {
+    map: std::sync::RwLock<HashMap<String, std::sync::Arc<S>>>,
+}
+
+impl<S> Default for Slots<S> {
+    fn default() -> Self {
+        Slots {
+            map: std::sync::RwLock::new(HashMap::new()),
+        }
+    }
+}
+
+impl<S> Slots<S> {
+    pub fn get(&self, v: &str) -> Option<std::sync::Arc<S>> {
+        self.map
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(v)
+            .cloned()
+    }
+
+    /// Every slot, in order of vehicle id.
+    pub fn all(&self) -> Vec<(String, std::sync::Arc<S>)> {
+        let mut v: Vec<(String, std::sync::Arc<S>)> = self
+            .map
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .iter()
+            .map(|(k, s)| (k.clone(), s.clone()))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    pub fn insert(&self, v: &str, slot: std::sync::Arc<S>) {
+        self.map
+            .write()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(v.to_string(), slot);
+    }
+
+    pub fn remove(&self, v: &str) -> Option<std::sync::Arc<S>> {
+        self.map
+            .write()
+            .unwrap_or_else(|p| p.into_inner())
+            .remove(v)
+    }
+}
+
+/// The newest model payload a service holds for each vehicle, to answer
+/// model queries with.
+pub trait HeldModels: Send + Sync + 'static {
+    /// The vehicles a query `asked` (a key expression) may cover, with
+    /// their held payload, if any.
+    fn held(
+        &self,
+        asked: &zenoh::key_expr::KeyExpr<'_>,
+    ) -> Vec<(String, Option<zenoh::bytes::ZBytes>)>;
+    /// A reply went out for `vehicle`.
+    fn answered(&self, vehicle: &str);
+}
+
+/// The vehicles a query on `asked` names: one vehicle's model key names
+/// that vehicle; anything else may cover every vehicle.
+pub fn asked_vehicle<'a>(asked: &'a zenoh::key_expr::KeyExpr<'_>) -> Option<&'a str> {
+    keys::parse(asked.as_str())
+        .filter(|k| k.kind == "model" && k.rest.is_empty())
+        .map(|k| k.vehicle)
+}
+
+/// Declares the queryable `auv/*/model`: each query is answered, for every
+/// vehicle it covers, with the model `holder` holds (same payload as the
+/// model key's).
+pub async fn model_queryable(
+    session: &zenoh::Session,
+    holder: std::sync::Arc<dyn HeldModels>,
+) -> Result<zenoh::query::Queryable<()>> {
+    use zenoh::Wait;
+    session
+        .declare_queryable(keys::every("model"))
+        .callback(move |query| {
+            let asked = query.key_expr().clone();
+            for (v, payload) in holder.held(&asked) {
+                let Some(p) = payload else { continue };
+                let Ok(ke) = zenoh::key_expr::KeyExpr::new(keys::model(&v)) else {
+                    continue;
+                };
+                if !asked.intersects(&ke) {
+                    continue;
+                }
+                match query
+                    .reply(ke, p)
+                    .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+                    .wait()
+                {
+                    Ok(()) => holder.answered(&v),
+                    Err(e) => tracing::warn!(vehicle = %v, error = %e, "model query reply failed"),
+                }
+            }
+        })
+        .await
+        .map_err(|e| anyhow!("declaring the model queryable: {e}"))
+}
+
+/// Subscribes to `auv/*/{kind}`, copying every sample into `mailbox` (for
+/// work that must stay off the loop's path).
+pub async fn into_mailbox(
+    session: &zenoh::Session,
+    kind: &str,
+    mailbox: &std::sync::Arc<crate::dispatch::Mailbox>,
+) -> Result<zenoh::pubsub::Subscriber<()>> {
+    let mailbox = mailbox.clone();
+    session
+        .declare_subscriber(keys::every(kind))
+        .callback(move |sample| {
+            mailbox.push(sample.key_expr().as_str(), &sample.payload().to_bytes())
+        })
+        .await
+        .map_err(|e| anyhow!("subscribing to {}: {e}", keys::every(kind)))
 }

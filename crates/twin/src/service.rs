@@ -142,6 +142,7 @@ impl TwinReport {
 
 /// One hosted vehicle: its core and its publishers.
 struct Slot {
+    vehicle: String,
     core: Mutex<TwinCore>,
     state_pub: zenoh::pubsub::Publisher<'static>,
     rpm_key: String,
@@ -224,6 +225,18 @@ impl Slot {
     }
 }
 
+impl fleet::Served for Slot {
+    fn vehicle(&self) -> &str {
+        &self.vehicle
+    }
+    fn serving(&self) -> bool {
+        true
+    }
+    fn status(&self, state: &str, uptime_s: f64) -> auvtwin_protocol::StatusMsg {
+        self.lock().status(state, uptime_s)
+    }
+}
+
 fn zerr(e: zenoh::Error) -> anyhow::Error {
     anyhow!("{e}")
 }
@@ -279,6 +292,7 @@ pub async fn run(
     for v in &cfg.vehicles {
         let plant = cfg.plant.for_vehicle(v, cfg.spread);
         slots.push(Arc::new(Slot {
+            vehicle: v.clone(),
             core: Mutex::new(TwinCore::new(v, plant, &run_id, cfg.keep_log)),
             state_pub: fleet::publisher(session, keys::state(v), fleet::Traffic::Loop, congestion)
                 .await?,
@@ -366,7 +380,9 @@ pub async fn run(
             biased;
             _ = &mut shutdown => break,
             _ = shared.done.notified() => {}
-            due = status_clock.tick() => publish_status(session, &mut statuses, &slots, Some(due), started).await,
+            due = status_clock.tick() => {
+                statuses.put_due(session, &slots, Some(due), started.elapsed().as_secs_f64()).await;
+            }
         }
     }
     shared.stop.store(true, Ordering::SeqCst);
@@ -375,7 +391,9 @@ pub async fn run(
         .map_err(|e| anyhow!("twin clock: {e}"))?
         .map_err(|_| anyhow!("twin clock thread panicked"))?;
     drop(rpm_sub);
-    publish_status(session, &mut statuses, &slots, None, started).await;
+    statuses
+        .put_due(session, &slots, None, started.elapsed().as_secs_f64())
+        .await;
     drop(tokens);
     let wall_s = started.elapsed().as_secs_f64();
     let per_vehicle: Vec<VehicleReport> = slots.iter().map(|s| s.lock().report()).collect();
@@ -410,28 +428,6 @@ pub async fn run(
     };
     info!(steps = report.total_steps, "twin stopped");
     Ok(report)
-}
-
-/// Puts the status of the vehicles due (all of them, `stopping`, with no slice).
-async fn publish_status(
-    session: &zenoh::Session,
-    statuses: &mut fleet::Statuses,
-    slots: &[Arc<Slot>],
-    due: Option<fleet::StatusSlice>,
-    started: Instant,
-) {
-    let uptime = started.elapsed().as_secs_f64();
-    let state = if due.is_some() { "running" } else { "stopping" };
-    for slot in slots {
-        let (v, st) = {
-            let mut c = slot.lock();
-            if due.is_some_and(|d| !d.includes(c.vehicle())) {
-                continue;
-            }
-            (c.vehicle().to_string(), c.status(state, uptime))
-        };
-        statuses.put(session, &v, &st).await;
-    }
 }
 
 /// Lockstep: publishes every vehicle's first state, then fires the failsafe

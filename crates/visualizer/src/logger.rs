@@ -23,6 +23,22 @@ impl Series {
     }
 }
 
+/// Sends a series' buffered rows as one column chunk on `sim_time`.
+fn send(rec: &rerun::RecordingStream, entity: String, series: &mut Series) -> Result<()> {
+    if series.t.is_empty() {
+        return Ok(());
+    }
+    let t = std::mem::take(&mut series.t);
+    let y = std::mem::take(&mut series.y);
+    let times = rerun::TimeColumn::new_duration_secs("sim_time", t);
+    rec.send_columns(
+        entity,
+        [times],
+        rerun::Scalars::new(y).columns_of_unit_batches()?,
+    )?;
+    Ok(())
+}
+
 /// Entity path of a vehicle's item.
 pub fn path(vehicle: &str, item: &str) -> String {
     format!("vehicles/{vehicle}/{item}")
@@ -381,30 +397,10 @@ impl Logger {
             return Ok(());
         };
         for (item, series) in veh.series.iter_mut() {
-            if series.t.is_empty() {
-                continue;
-            }
-            let t = std::mem::take(&mut series.t);
-            let y = std::mem::take(&mut series.y);
-            let times = rerun::TimeColumn::new_duration_secs("sim_time", t);
-            self.rec.send_columns(
-                path(vehicle, item),
-                [times],
-                rerun::Scalars::new(y).columns_of_unit_batches()?,
-            )?;
+            send(&self.rec, path(vehicle, item), series)?;
         }
         for (item, series) in veh.overview.iter_mut() {
-            if series.t.is_empty() {
-                continue;
-            }
-            let t = std::mem::take(&mut series.t);
-            let y = std::mem::take(&mut series.y);
-            let times = rerun::TimeColumn::new_duration_secs("sim_time", t);
-            self.rec.send_columns(
-                format!("{}/{vehicle}", fleet_path(item)),
-                [times],
-                rerun::Scalars::new(y).columns_of_unit_batches()?,
-            )?;
+            send(&self.rec, format!("{}/{vehicle}", fleet_path(item)), series)?;
         }
         veh.rows = 0;
         Ok(())
