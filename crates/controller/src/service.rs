@@ -581,54 +581,35 @@ pub async fn run(
                 }
             }
             ev = fleet::next(&mut twin_presence) => {
-                // '*': a twin's vehicle joined or left.
+                // '*': twins' vehicles joined or left; every event already
+                // queued is taken at once (one model query for all joins).
                 let Some(ev) = ev else { continue };
-                match ev {
-                    Presence::Joined(v) => {
-                        // Take every join already queued at once: one query for all.
-                        let mut joined = vec![v];
-                        let mut left = Vec::new();
-                        if let Some((_, rx)) = twin_presence.as_mut() {
-                            while let Ok(ev) = rx.try_recv() {
-                                match ev {
-                                    Presence::Joined(v) => joined.push(v),
-                                    Presence::Left(v) => left.push(v),
-                                }
-                            }
-                        }
-                        let mut fresh = Vec::new();
-                        for v in joined {
-                            if fleet.get(&v).is_none() && !left.contains(&v) {
-                                fresh.push(start.add(&v, &others).await?);
-                                report.joined += 1;
-                                info!(vehicle = %v, "vehicle appeared");
-                            }
-                        }
-                        if cfg.query_model && cfg.model.is_none() && !fresh.is_empty() {
-                            let key = match fresh.as_slice() {
-                                [one] => keys::model(&one.vehicle),
-                                _ => keys::every("model"),
-                            };
-                            query_models_now(session, &key, &fleet).await;
-                        }
-                        for slot in &fresh {
-                            if slot.active.load(Ordering::Acquire) {
-                                tokens.declare(session, &slot.vehicle).await?;
-                            }
-                        }
-                        for v in left {
-                            if let Some(r) = leave(&fleet, &mut tokens, &v) {
-                                report.left += 1;
-                                departed.push(r);
-                            }
-                        }
+                let (joined, left) = fleet::drain_presence(ev, &mut twin_presence);
+                for v in left {
+                    if let Some(r) = leave(&fleet, &mut tokens, &v) {
+                        statuses.remove(&v);
+                        report.left += 1;
+                        departed.push(r);
                     }
-                    Presence::Left(v) => {
-                        if let Some(r) = leave(&fleet, &mut tokens, &v) {
-                            statuses.remove(&v);
-                            report.left += 1;
-                            departed.push(r);
-                        }
+                }
+                let mut fresh = Vec::new();
+                for v in joined {
+                    if fleet.get(&v).is_none() {
+                        fresh.push(start.add(&v, &others).await?);
+                        report.joined += 1;
+                        info!(vehicle = %v, "vehicle appeared");
+                    }
+                }
+                if cfg.query_model && cfg.model.is_none() && !fresh.is_empty() {
+                    let key = match fresh.as_slice() {
+                        [one] => keys::model(&one.vehicle),
+                        _ => keys::every("model"),
+                    };
+                    query_models_now(session, &key, &fleet).await;
+                }
+                for slot in &fresh {
+                    if slot.active.load(Ordering::Acquire) {
+                        tokens.declare(session, &slot.vehicle).await?;
                     }
                 }
             }

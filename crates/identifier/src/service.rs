@@ -221,8 +221,9 @@ impl Fleet {
     }
 }
 
-/// Asks for the latest models on `key` and resumes after each (at start).
-async fn resume_by_query(session: &zenoh::Session, key: &str, fleet: &Fleet) {
+/// Asks for the latest models on `key` and resumes the vehicles in `fresh`
+/// after each (at start, or as they join).
+async fn resume_by_query(session: &zenoh::Session, key: &str, fresh: &[Arc<Slot>]) {
     // The controller answers with the model it uses, a running identifier
     // with its newest: versions continue after the highest.
     let Ok(replies) = session
@@ -236,7 +237,7 @@ async fn resume_by_query(session: &zenoh::Session, key: &str, fleet: &Fleet) {
     while let Ok(reply) = replies.recv_async().await {
         if let Ok(sample) = reply.result() {
             if let Some(k) = keys::parse(sample.key_expr().as_str()) {
-                if let Some(slot) = fleet.get(k.vehicle) {
+                if let Some(slot) = fresh.iter().find(|s| s.vehicle == k.vehicle) {
                     slot.on_model(&sample.payload().to_bytes(), true);
                 }
             }
@@ -350,7 +351,7 @@ pub async fn run(
                 start.add(v, &others).await?;
             }
             if cfg.query_model {
-                resume_by_query(session, &keys::every("model"), &fleet).await;
+                resume_by_query(session, &keys::every("model"), &fleet.all()).await;
             }
         }
         Vehicles::Alive => twin_presence = Some(fleet::watch_presence(session, "twin").await?),
@@ -415,27 +416,32 @@ pub async fn run(
             }
             ev = fleet::next(&mut twin_presence) => {
                 let Some(ev) = ev else { continue };
-                match ev {
-                    Presence::Joined(v) => {
-                        if fleet.get(&v).is_some() {
-                            continue;
-                        }
-                        let slot = start.add(&v, &others).await?;
+                let (joined, left) = fleet::drain_presence(ev, &mut twin_presence);
+                for v in left {
+                    if let Some(r) = leave(&fleet, &mut tokens, &v) {
+                        statuses.remove(&v);
+                        report.left += 1;
+                        departed.push(r);
+                    }
+                }
+                let mut fresh = Vec::new();
+                for v in joined {
+                    if fleet.get(&v).is_none() {
+                        fresh.push(start.add(&v, &others).await?);
                         report.joined += 1;
                         info!(vehicle = %v, "vehicle appeared");
-                        if cfg.query_model {
-                            resume_by_query(session, &keys::model(&v), &fleet).await;
-                        }
-                        if slot.active.load(Ordering::Acquire) {
-                            tokens.declare(session, &v).await?;
-                        }
                     }
-                    Presence::Left(v) => {
-                        if let Some(r) = leave(&fleet, &mut tokens, &v) {
-                            statuses.remove(&v);
-                            report.left += 1;
-                            departed.push(r);
-                        }
+                }
+                if cfg.query_model && !fresh.is_empty() {
+                    let key = match fresh.as_slice() {
+                        [one] => keys::model(&one.vehicle),
+                        _ => keys::every("model"),
+                    };
+                    resume_by_query(session, &key, &fresh).await;
+                }
+                for slot in &fresh {
+                    if slot.active.load(Ordering::Acquire) {
+                        tokens.declare(session, &slot.vehicle).await?;
                     }
                 }
             }

@@ -491,3 +491,71 @@ pub async fn into_mailbox(
         .await
         .map_err(|e| anyhow!("subscribing to {}: {e}", keys::every(kind)))
 }
+
+/// Presence events folded in order: the vehicles that joined (and have not
+/// left again) and those that left (and have not come back).
+pub fn fold_presence(events: impl IntoIterator<Item = Presence>) -> (Vec<String>, Vec<String>) {
+    let (mut joined, mut left): (Vec<String>, Vec<String>) = (Vec::new(), Vec::new());
+    for ev in events {
+        match ev {
+            Presence::Joined(v) => {
+                left.retain(|x| x != &v);
+                if !joined.contains(&v) {
+                    joined.push(v);
+                }
+            }
+            Presence::Left(v) => {
+                if let Some(i) = joined.iter().position(|x| x == &v) {
+                    joined.remove(i);
+                } else if !left.contains(&v) {
+                    left.push(v);
+                }
+            }
+        }
+    }
+    (joined, left)
+}
+
+/// `first` and the events already queued behind it, folded
+/// ([`fold_presence`]): a driver takes joins in one batch (one model query
+/// for all).
+pub fn drain_presence(first: Presence, watch: &mut Option<Watch>) -> (Vec<String>, Vec<String>) {
+    let mut events = vec![first];
+    if let Some((_, rx)) = watch.as_mut() {
+        while let Ok(ev) = rx.try_recv() {
+            events.push(ev);
+        }
+    }
+    fold_presence(events)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn queued_presence_folds_in_order() {
+        let j = |v: &str| Presence::Joined(v.into());
+        let l = |v: &str| Presence::Left(v.into());
+        // b comes and goes, c goes and comes back, d goes, e and a come.
+        let (joined, left) = fold_presence([
+            j("a"),
+            j("b"),
+            l("b"),
+            l("c"),
+            j("c"),
+            l("d"),
+            j("e"),
+            j("a"),
+        ]);
+        assert_eq!(joined, ["a", "c", "e"]);
+        assert_eq!(left, ["d"]);
+    }
+
+    #[test]
+    fn vehicle_seeds_differ_by_id_and_repeat() {
+        assert_eq!(vehicle_seed(1, "auv1"), vehicle_seed(1, "auv1"));
+        assert_ne!(vehicle_seed(1, "auv1"), vehicle_seed(1, "auv2"));
+        assert_ne!(vehicle_seed(1, "auv1"), vehicle_seed(2, "auv1"));
+    }
+}
