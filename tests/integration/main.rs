@@ -363,14 +363,23 @@ fn rerun_cli() -> Option<PathBuf> {
     if found.is_some() {
         return Some(PathBuf::from("rerun"));
     }
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "rerun 0.36 is not on the PATH; .ci/run installs it with pip install rerun-sdk==0.36.3"
-    );
-    eprintln!(
-        "skipping the .rrd checks: rerun 0.36 not on the PATH (pip install rerun-sdk==0.36.3)"
+    skipped(
+        "the .rrd checks",
+        "rerun 0.36 is not on the PATH (.ci/run installs it: pip install rerun-sdk==0.36.3)",
     );
     None
+}
+
+/// A check that cannot run here: under CI (`CI` set) that is a failure;
+/// elsewhere a "SKIPPED" line goes straight to the terminal, past the test
+/// harness's output capture, so a passing run still shows what it left out.
+fn skipped(what: &str, why: &str) {
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "{what} cannot run under CI: {why}"
+    );
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr().lock(), "SKIPPED {what}: {why}");
 }
 
 /// Data rows (scalars and text logs, not static styles) per entity path in a

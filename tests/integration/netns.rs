@@ -17,6 +17,7 @@ struct Hosts {
 impl Hosts {
     /// `n` namespaces, host i at 10.213.i.2 and the router side at 10.213.i.1.
     fn make(n: usize) -> Result<Hosts, String> {
+        remove_stale();
         let tag = std::process::id() % 100_000;
         let mut hosts = Hosts {
             names: Vec::new(),
@@ -86,6 +87,34 @@ impl Drop for Hosts {
     }
 }
 
+/// Namespaces (and with them their veth pairs) left by an earlier run of
+/// this test that was killed before its `Drop`: their router-side addresses
+/// would shadow this run's routes and no client could reach the router.
+fn remove_stale() {
+    let Ok(out) = Command::new("ip").args(["netns", "list"]).output() else {
+        return;
+    };
+    let own = std::process::id() % 100_000;
+    for line in String::from_utf8_lossy(&out.stdout).lines() {
+        let Some(name) = line.split_whitespace().next() else {
+            continue;
+        };
+        let Some(tag) = name
+            .strip_prefix("auvt")
+            .and_then(|rest| rest.split_once('n'))
+            .and_then(|(tag, _)| tag.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if tag != own && !std::path::Path::new(&format!("/proc/{tag}")).exists() {
+            for i in 0..8 {
+                let _ = ip(&["link", "del", &format!("av{tag}r{i}")]);
+            }
+            let _ = ip(&["netns", "del", name]);
+        }
+    }
+}
+
 fn ip(args: &[&str]) -> Result<(), String> {
     let out = Command::new("ip")
         .args(args)
@@ -108,7 +137,10 @@ fn three_hosts_over_a_router_ride_out_a_cut_link() {
     let hosts = match Hosts::make(3) {
         Ok(h) => h,
         Err(e) => {
-            eprintln!("SKIPPED three_hosts_over_a_router_ride_out_a_cut_link: cannot make network namespaces here (needs root and `ip netns`): {e}");
+            skipped(
+                "three_hosts_over_a_router_ride_out_a_cut_link",
+                &format!("cannot make network namespaces here (needs root and `ip netns`): {e}"),
+            );
             return;
         }
     };
