@@ -28,7 +28,12 @@ pub struct TwinRow {
 pub enum Command {
     /// It answers the current state: apply `s` (lockstep: step now).
     Current(f64),
-    /// It answers an earlier step of this run (late, or a second source).
+    /// It answers the step before the current one (it came after its
+    /// tick): realtime holds it for the next tick if nothing newer comes;
+    /// lockstep ignores it. Not counted stale.
+    Previous,
+    /// It answers an older step of this run (a burst after a stall): never
+    /// applied, counted in `stale_commands`.
     Stale,
     /// It belongs to another run of the twin.
     OtherRun,
@@ -53,7 +58,7 @@ pub struct VehicleReport {
     pub late_commands: u64,
     /// Steps answered by more than one command source (two controllers).
     pub conflicts: u64,
-    /// Commands for a step other than the current one.
+    /// Commands older than the previous step, or of another run: never applied.
     pub stale_commands: u64,
     pub rejected: u64,
     pub latency_us_p50: f64,
@@ -89,9 +94,10 @@ pub struct TwinCore {
     failsafe: bool,
     /// When the current state was published.
     published: Option<Instant>,
-    /// Realtime: the newest command of this run and when it arrived, and
-    /// whether one answering the current state has arrived.
-    latest: Option<(f64, Instant)>,
+    /// Realtime: the newest command of this run for the current or the
+    /// previous step (step, s, arrival), and whether one answering the
+    /// current state has arrived.
+    latest: Option<(u64, f64, Instant)>,
     answered: bool,
     /// (step, hash of the source, conflict counted) of the newest answers.
     answers: [(u64, u64, bool); ANSWERS],
@@ -174,14 +180,22 @@ impl TwinCore {
         if m.model_version > 0 {
             self.model_seen = true;
         }
-        self.latest = Some((m.s, now));
-        if m.k == self.plant.k() {
+        let k = self.plant.k();
+        let newer = self.latest.is_none_or(|(lk, _, _)| m.k >= lk);
+        if m.k == k {
             if let Some(p) = self.published {
                 self.latency
                     .record(now.saturating_duration_since(p).as_secs_f64() * 1e6);
             }
             self.answered = true;
+            self.latest = Some((m.k, m.s, now));
             Command::Current(m.s)
+        } else if m.k.checked_add(1) == Some(k) {
+            if newer {
+                self.latest = Some((m.k, m.s, now));
+            }
+            self.counters.inc("previous_step_commands");
+            Command::Previous
         } else {
             self.counters.inc("stale_commands");
             self.stale += 1;
@@ -224,16 +238,20 @@ impl TwinCore {
     }
 
     /// Realtime tick at `now`: counts a late command, applies the newest
-    /// command if it came within `timeout` (else the failsafe), steps.
+    /// command if it answers the current or the previous step and came
+    /// within `timeout` (else the failsafe), steps.
     pub fn tick(&mut self, now: Instant, timeout: Duration) {
-        if self.plant.k() > 0 && !self.answered {
+        let k = self.plant.k();
+        if k > 0 && !self.answered {
             self.late += 1;
         }
         self.answered = false;
         let command = self
             .latest
-            .filter(|(_, at)| now.saturating_duration_since(*at) <= timeout)
-            .map(|(s, _)| s);
+            .filter(|(lk, _, at)| {
+                lk.saturating_add(1) >= k && now.saturating_duration_since(*at) <= timeout
+            })
+            .map(|(_, s, _)| s);
         self.step(command);
     }
 

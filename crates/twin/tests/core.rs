@@ -41,12 +41,18 @@ fn a_command_for_the_current_state_is_taken_others_are_counted() {
     );
     c.step(Some(10.0));
     assert_eq!(c.k(), 1);
-    // Late (for step 0 again) and of another run.
-    assert_eq!(c.on_command(&cmd("run", 0, 10.0, "a"), now), Command::Stale);
+    // For the previous step (held, not stale), and of another run.
+    assert_eq!(
+        c.on_command(&cmd("run", 0, 10.0, "a"), now),
+        Command::Previous
+    );
     assert_eq!(
         c.on_command(&cmd("old", 1, 10.0, "a"), now),
         Command::OtherRun
     );
+    c.step(Some(10.0));
+    // Two steps old: stale.
+    assert_eq!(c.on_command(&cmd("run", 0, 10.0, "a"), now), Command::Stale);
     let r = c.report();
     assert_eq!(r.stale_commands, 2);
     assert_eq!(r.conflicts, 0, "the same source twice is no conflict");
@@ -56,8 +62,56 @@ fn a_command_for_the_current_state_is_taken_others_are_counted() {
         "{}",
         r.latency_us_p50
     );
-    assert_eq!(r.log.len(), 1);
+    assert_eq!(r.log.len(), 2);
     assert_eq!(r.log[0].s, 10.0);
+}
+
+#[test]
+fn after_a_stall_a_burst_of_old_commands_is_counted_stale_and_never_applied() {
+    let mut c = core();
+    let timeout = Duration::from_millis(30);
+    let t0 = Instant::now();
+    let ms = |n: u64| t0 + Duration::from_millis(n);
+    // Steps 0..3 answered in time.
+    for k in 0..3u64 {
+        c.state(ms(10 * k));
+        c.on_command(&cmd("run", k, 5.0, "a"), ms(10 * k + 1));
+        c.tick(ms(10 * k + 10), timeout);
+    }
+    // A stall: no command for steps 3..7; the held one runs out, the failsafe steps.
+    for k in 3..7u64 {
+        c.state(ms(10 * k));
+        c.tick(ms(10 * k + 10), timeout);
+    }
+    assert_eq!(c.k(), 7);
+    let before = c.report().stale_commands;
+    // The stalled commands for steps 3..=5 arrive at once, fresh in time.
+    c.state(ms(70));
+    for k in 3..=5u64 {
+        assert_eq!(
+            c.on_command(&cmd("run", k, 20.0, "a"), ms(71)),
+            Command::Stale,
+            "k = {k}"
+        );
+    }
+    c.tick(ms(75), timeout);
+    let r = c.report();
+    assert_eq!(r.stale_commands - before, 3);
+    let last = r.log.last().unwrap();
+    assert!(last.failsafe, "no command answers step 7 or 6: {last:?}");
+    assert!(
+        r.log.iter().all(|row| row.s <= 5.0),
+        "a stale command was applied: {:?}",
+        r.log
+    );
+    // The one for the previous step (6) is still taken at the next tick.
+    c.state(ms(80));
+    assert_eq!(
+        c.on_command(&cmd("run", 7, 4.0, "a"), ms(81)),
+        Command::Previous
+    );
+    c.tick(ms(85), timeout);
+    assert_eq!(c.plant().s_applied(), 4.0);
 }
 
 #[test]
@@ -72,8 +126,14 @@ fn two_sources_answering_one_step_are_a_conflict_counted_once() {
     c.step(Some(5.0));
     c.state(now);
     // A second controller answers step 0 too (twice), then step 1 first.
-    assert_eq!(c.on_command(&cmd("run", 0, 7.0, "b"), now), Command::Stale);
-    assert_eq!(c.on_command(&cmd("run", 0, 7.0, "b"), now), Command::Stale);
+    assert_eq!(
+        c.on_command(&cmd("run", 0, 7.0, "b"), now),
+        Command::Previous
+    );
+    assert_eq!(
+        c.on_command(&cmd("run", 0, 7.0, "b"), now),
+        Command::Previous
+    );
     assert_eq!(
         c.on_command(&cmd("run", 1, 7.0, "b"), now),
         Command::Current(7.0)
