@@ -29,8 +29,12 @@ pub struct SimReport {
     pub rmse_settled: f64,
     pub max_abs_u: f64,
     pub max_abs_du: f64,
-    /// Commands outside the s or Δs bounds.
-    pub violations: u64,
+    /// Commands where the optimiser's answer (shortcut, active set or
+    /// clarabel), before the MPC's final clamp, broke a bound on s or Δs by
+    /// more than 1e-6.
+    pub qp_clamped: u64,
+    /// Steps that sent the shifted previous plan (the optimiser failed).
+    pub fallbacks: u64,
     pub solve_us_p50: f64,
     pub solve_us_p99: f64,
     /// Percentiles over the steps clarabel solved (shortcut steps excluded).
@@ -117,7 +121,6 @@ pub fn run(
 ) -> Result<(SimReport, Vec<SimRow>)> {
     let map = model.input_map;
     let dim = model.lifted_dim();
-    let limits = settings.limits;
     let mut mpc = Mpc::new(model, settings).context("building the MPC")?;
     let mut plant = Plant::new(plant_cfg.clone());
     let dt = plant_cfg.dt;
@@ -125,7 +128,8 @@ pub fn run(
     let mut rows = Vec::with_capacity(steps as usize + 1);
     let mut times = Vec::with_capacity(steps as usize);
     let mut qp_times = Vec::new();
-    let (mut violations, mut unconstrained, mut qp) = (0u64, 0u64, 0u64);
+    let (mut qp_clamped, mut fallbacks) = (0u64, 0u64);
+    let (mut unconstrained, mut qp) = (0u64, 0u64);
     let (mut dense, mut clarabel) = (0u64, 0u64);
     let (mut max_u, mut max_du) = (0.0f64, 0.0f64);
     let mut s_prev = plant.s_applied();
@@ -154,10 +158,10 @@ pub fn run(
                 clarabel += 1;
                 qp_times.push(us);
             }
-            Outcome::Fallback => {}
+            Outcome::Fallback => fallbacks += 1,
         }
-        if !limits.admits(cmd.s, s_prev) {
-            violations += 1;
+        if cmd.clamped && cmd.outcome != Outcome::Fallback {
+            qp_clamped += 1;
         }
         max_u = max_u.max(cmd.s.abs());
         max_du = max_du.max(cmd.ds.abs());
@@ -192,7 +196,8 @@ pub fn run(
         rmse_settled: tr.rmse_settled,
         max_abs_u: max_u,
         max_abs_du: max_du,
-        violations,
+        qp_clamped,
+        fallbacks,
         solve_us_p50: percentile(&times, 50.0),
         solve_us_p99: percentile(&times, 99.0),
         qp_solve_us_p50: percentile(&qp_times, 50.0),

@@ -117,6 +117,12 @@ pub struct VehicleFigures {
     pub recovery_s: Option<f64>,
     pub rmse_settled_after_frozen: Option<f64>,
     pub after_vs_frozen: Option<f64>,
+    /// Commands the optimiser's answer needed the controller's final clamp for.
+    pub qp_clamped: u64,
+    /// Steps that sent the shifted previous plan.
+    pub fallbacks: u64,
+    /// Commands that arrived at the twin outside the limits (the twin's
+    /// own observation, before its clamp).
     pub violations: u64,
     pub late_commands: u64,
     pub failsafe_steps: u64,
@@ -140,8 +146,13 @@ pub struct DemoReport {
     /// RMSE over the second half of each reference segment, from the first
     /// full segment under MPC to the end.
     pub rmse_settled: f64,
-    /// Commands outside the bounds: the controller's own check plus commands
-    /// the twin had to clamp.
+    /// Commands where the optimiser's answer, before the controller's final
+    /// clamp, broke a bound on s or Δs by more than 1e-6.
+    pub qp_clamped: u64,
+    /// Steps that sent the shifted previous plan (the optimiser failed).
+    pub fallbacks: u64,
+    /// Commands that arrived at the twin outside the limits (what the twin
+    /// saw, before its own clamp).
     pub violations: u64,
     pub late_commands: u64,
     pub failsafe_steps: u64,
@@ -389,7 +400,9 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
             recovery_s: drift.and_then(|d| d.recovery_s),
             rmse_settled_after_frozen: None,
             after_vs_frozen: None,
-            violations: c.violations + tw.clamped,
+            qp_clamped: c.qp_clamped,
+            fallbacks: c.fallbacks,
+            violations: tw.clamped,
             late_commands: tw.late_commands,
             failsafe_steps: tw.failsafe_steps,
         });
@@ -419,7 +432,9 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
             .collect::<Option<Vec<u64>>>()
             .and_then(|v| v.into_iter().max()),
         rmse_settled: worst(per_vehicle.iter().map(|v| v.rmse_settled)),
-        violations: ctl_r.violations + twin_r.clamped,
+        qp_clamped: ctl_r.qp_clamped,
+        fallbacks: ctl_r.fallbacks,
+        violations: twin_r.clamped,
         late_commands: twin_r.late_commands,
         failsafe_steps: twin_r.failsafe_steps,
         latency_us_p50: twin_r.latency.percentile(50.0),

@@ -595,8 +595,8 @@ fn sim(a: SimArgs) -> Result<()> {
             report.rmse, report.rmse_settled
         );
         println!(
-            "max |s|       {:.3}  max |ds| {:.3}  violations {}",
-            report.max_abs_u, report.max_abs_du, report.violations
+            "max |s|       {:.3}  max |ds| {:.3}  qp_clamped {}  fallbacks {}",
+            report.max_abs_u, report.max_abs_du, report.qp_clamped, report.fallbacks
         );
         println!(
             "solve         p50 {:.1} us, p99 {:.1} us; {} unconstrained, {} QP ({} active set, {} clarabel, {} certificate failures), {} failures",
@@ -773,8 +773,8 @@ async fn demo(a: DemoArgs) -> Result<()> {
             println!("frozen model  settled RMSE {fz:.5} over the last 20 s; re-identified / frozen = {ratio:.3}");
         }
         println!(
-            "safety        violations {}, late commands {}, failsafe steps {}",
-            r.violations, r.late_commands, r.failsafe_steps
+            "safety        qp_clamped {}, fallbacks {}, commands the twin clamped {}, late commands {}, failsafe steps {}",
+            r.qp_clamped, r.fallbacks, r.violations, r.late_commands, r.failsafe_steps
         );
         println!("latency       state -> command p50 {:.0} us, p99 {:.0} us; solve p50 {:.1} us, p99 {:.1} us", r.latency_us_p50, r.latency_us_p99, r.solve_us_p50, r.solve_us_p99);
         if let Some(p) = &r.recording {
@@ -1025,8 +1025,8 @@ fn bench(b: BenchCommand) -> Result<()> {
                     ("always clarabel", &f.always_clarabel),
                 ] {
                     println!(
-                        "{name:<22} {} steps: per step p50 {:.1} us, p99 {:.1} us; constrained steps ({}: {} active set, {} clarabel, {} certificate failures) p50 {:.1} us, p99 {:.1} us; rmse_settled {:.5}, violations {}",
-                        r.steps, r.solve_us_p50, r.solve_us_p99, r.qp_steps, r.active_set_steps, r.clarabel_steps, r.certificate_failures, r.qp_solve_us_p50, r.qp_solve_us_p99, r.rmse_settled, r.violations
+                        "{name:<22} {} steps: per step p50 {:.1} us, p99 {:.1} us; constrained steps ({}: {} active set, {} clarabel, {} certificate failures) p50 {:.1} us, p99 {:.1} us; rmse_settled {:.5}, qp_clamped {}, fallbacks {}",
+                        r.steps, r.solve_us_p50, r.solve_us_p99, r.qp_steps, r.active_set_steps, r.clarabel_steps, r.certificate_failures, r.qp_solve_us_p50, r.qp_solve_us_p99, r.rmse_settled, r.qp_clamped, r.fallbacks
                     );
                 }
             }

@@ -178,7 +178,13 @@ async fn killed_identifier_restarts_from_its_history_and_versions_never_go_back(
     assert_eq!(on_disk, wire, "history on disk vs models on the wire");
     // The controller kept its model and tracked while the identifier was
     // gone, took the new models, and never left its bounds.
-    assert_eq!(ctl_report["violations"], 0);
+    assert_eq!(
+        (
+            ctl_report["qp_clamped"].as_u64(),
+            ctl_report["fallbacks"].as_u64()
+        ),
+        (Some(0), Some(0))
+    );
     let swaps: Vec<u64> = ctl_report["per_vehicle"][0]["model_swaps"]
         .as_array()
         .unwrap()
@@ -296,7 +302,13 @@ fn a_restarted_twin_is_noticed_and_no_sample_pairs_across_it() {
         rmse <= 0.02,
         "tracking in the second run: rmse_settled {rmse}"
     );
-    assert_eq!(ctl_report["violations"], 0);
+    assert_eq!(
+        (
+            ctl_report["qp_clamped"].as_u64(),
+            ctl_report["fallbacks"].as_u64()
+        ),
+        (Some(0), Some(0))
+    );
     eprintln!(
         "twin restart: runs {}, controller restarts_seen {}, samples {samples}, second run rmse_settled {rmse:.4}",
         ident_report["per_vehicle"][0]["runs_seen"], ctl_report["restarts_seen"]
@@ -461,7 +473,7 @@ async fn a_stalling_and_cut_link_fires_the_failsafe_and_the_loop_recovers() {
         rmse <= 0.02,
         "tracking after the faults: rmse_settled {rmse}"
     );
-    assert_eq!(rc.violations, 0);
+    assert_eq!((rc.qp_clamped, rc.fallbacks), (0, 0));
     eprintln!(
         "faults {windows:?}: failsafe steps {}, late {}, tail {:?}",
         tr.failsafe_steps, tr.late_commands, tail_wall
@@ -540,7 +552,13 @@ fn a_killed_controller_process_fires_the_failsafe_and_a_new_one_takes_over() {
         excited <= 550,
         "the new controller excited {excited} steps: {report_b}"
     );
-    assert_eq!(report_b["violations"], 0);
+    assert_eq!(
+        (
+            report_b["qp_clamped"].as_u64(),
+            report_b["fallbacks"].as_u64()
+        ),
+        (Some(0), Some(0))
+    );
     let tail: Vec<(f64, f64)> = rows
         .iter()
         .filter(|r| r.t >= 50.0)

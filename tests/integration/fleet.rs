@@ -49,7 +49,7 @@ async fn ten_vehicles_that_differ_each_get_a_model_track_and_recover_after_the_d
     let r = &run.report;
     assert_eq!(r.vehicles, 10);
     assert_eq!(run.twin.total_steps, 10 * 9000);
-    assert_eq!(r.violations, 0);
+    assert_eq!((r.qp_clamped, r.fallbacks, r.violations), (0, 0, 0));
     assert_eq!(run.twin.conflicts, 0);
     for v in &r.per_vehicle {
         let (before, after) = (
@@ -198,7 +198,7 @@ async fn vehicles_join_and_leave_while_a_controller_serves_every_live_twin() {
         .map(|r| r.vehicle.as_str())
         .collect();
     assert_eq!(served, BTreeSet::from(["a1", "a2", "b1"]));
-    assert_eq!(report.violations, 0);
+    assert_eq!((report.qp_clamped, report.fallbacks), (0, 0));
     for r in &report.per_vehicle {
         assert!(r.commands >= 3000, "{}: {} commands", r.vehicle, r.commands);
     }
@@ -307,8 +307,20 @@ fn two_controllers_split_a_fleet_and_a_standby_takes_over_a_killed_one() {
         );
     }
     assert!(report_b["commands"].as_u64().unwrap() >= 1500);
-    assert_eq!(report_b["violations"], 0);
-    assert_eq!(report_s["violations"], 0);
+    assert_eq!(
+        (
+            report_b["qp_clamped"].as_u64(),
+            report_b["fallbacks"].as_u64()
+        ),
+        (Some(0), Some(0))
+    );
+    assert_eq!(
+        (
+            report_s["qp_clamped"].as_u64(),
+            report_s["fallbacks"].as_u64()
+        ),
+        (Some(0), Some(0))
+    );
     let limits = auvtwin_protocol::Limits::PAPER;
     for (i, v) in ["auv1", "auv2", "auv3", "auv4"].iter().enumerate() {
         let rows = twin_csv_of(&log, v);

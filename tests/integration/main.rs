@@ -56,7 +56,7 @@ async fn in_process_loop_from_excitation_to_tracking() {
         "MPC before the first fit could exist"
     );
     assert!(r.rmse_settled <= 0.02, "rmse_settled {}", r.rmse_settled);
-    assert_eq!(r.violations, 0);
+    assert_eq!((r.qp_clamped, r.fallbacks, r.violations), (0, 0, 0));
     // Models arrive in increasing versions.
     let versions: Vec<u64> = run.identifier.per_vehicle[0]
         .published
@@ -320,7 +320,10 @@ fn separate_processes_track_and_shut_down_cleanly() {
     assert_eq!(code, Some(0), "identifier exit status");
     assert!(secs <= 2.0, "identifier took {secs} s to exit");
 
-    assert_eq!(report["violations"], 0);
+    assert_eq!(
+        (report["qp_clamped"].as_u64(), report["fallbacks"].as_u64()),
+        (Some(0), Some(0))
+    );
     let first = report["per_vehicle"][0]["first_mpc_step"]
         .as_u64()
         .expect("the MPC ran");
@@ -585,8 +588,15 @@ async fn drift_scenario_reidentifies_and_recovers_in_process() {
     );
     let recovery = r.recovery_s.expect("recovered");
     assert!(recovery <= 10.0, "recovery {recovery} s");
-    assert_eq!(r.violations, 0);
-    assert_eq!(frozen.report.violations, 0);
+    assert_eq!((r.qp_clamped, r.fallbacks, r.violations), (0, 0, 0));
+    assert_eq!(
+        (
+            frozen.report.qp_clamped,
+            frozen.report.fallbacks,
+            frozen.report.violations
+        ),
+        (0, 0, 0)
+    );
     // Models were published after the event, and the frozen run used one only.
     assert!(live.identifier.per_vehicle[0]
         .published
@@ -688,8 +698,17 @@ fn drift_scenario_reidentifies_and_recovers_across_processes() {
         "recovery {:?}",
         live.recovery_s
     );
-    assert_eq!(report["violations"], 0);
-    assert_eq!(frozen_report["violations"], 0);
+    assert_eq!(
+        (report["qp_clamped"].as_u64(), report["fallbacks"].as_u64()),
+        (Some(0), Some(0))
+    );
+    assert_eq!(
+        (
+            frozen_report["qp_clamped"].as_u64(),
+            frozen_report["fallbacks"].as_u64()
+        ),
+        (Some(0), Some(0))
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -775,7 +794,14 @@ async fn bad_payloads_on_every_key_are_rejected_counted_and_change_nothing() {
         .iter()
         .all(|(_, v)| published.contains(v)));
     assert!(!published.contains(&98) && !published.contains(&99));
-    assert_eq!(run.report.violations, 0);
+    assert_eq!(
+        (
+            run.report.qp_clamped,
+            run.report.fallbacks,
+            run.report.violations
+        ),
+        (0, 0, 0)
+    );
     assert!(
         run.report.rmse_settled <= 0.02,
         "rmse_settled {}",
@@ -878,5 +904,8 @@ async fn controller_loss_fires_the_failsafe_ramp_and_a_restarted_controller_resu
         rmse <= 0.02,
         "tracking after the restart: rmse_settled {rmse}"
     );
-    assert_eq!(ra.violations + rb.violations, 0);
+    assert_eq!(
+        ra.qp_clamped + rb.qp_clamped + ra.fallbacks + rb.fallbacks,
+        0
+    );
 }

@@ -238,7 +238,13 @@ fn three_hosts_over_a_router_ride_out_a_cut_link() {
     );
     let rmse = settled_after(&paper_reference(), &tail, 60.0);
     assert!(rmse <= 0.05, "tracking after the cut: rmse_settled {rmse}");
-    assert_eq!(ctl_report["violations"], 0);
+    assert_eq!(
+        (
+            ctl_report["qp_clamped"].as_u64(),
+            ctl_report["fallbacks"].as_u64()
+        ),
+        (Some(0), Some(0))
+    );
     eprintln!(
         "netns: failsafe steps {} (during the cut {cut_failsafe}), late {}, tail rmse_settled {rmse:.4}",
         report["failsafe_steps"], report["late_commands"]

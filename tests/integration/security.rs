@@ -196,7 +196,13 @@ async fn secured_loop_runs_over_tls_and_only_the_controller_commands_the_twin() 
         .as_array()
         .unwrap();
     assert!(!swaps.is_empty(), "no model reached the controller");
-    assert_eq!(ctl_report["violations"], 0);
+    assert_eq!(
+        (
+            ctl_report["qp_clamped"].as_u64(),
+            ctl_report["fallbacks"].as_u64()
+        ),
+        (Some(0), Some(0))
+    );
 
     // An intruder with valid credentials of a role that may not command
     // (the visualizer): its puts on auv/auv1/rpm never reach the twin.

@@ -45,9 +45,16 @@ pub struct ControllerReport {
     /// (clarabel solved them).
     pub certificate_failures: u64,
     pub excite_steps: u64,
-    pub fallback_steps: u64,
-    /// Commands outside the bounds (the controller checks itself; must stay 0).
-    pub violations: u64,
+    /// Steps that sent the shifted previous plan (the optimiser failed).
+    pub fallbacks: u64,
+    /// Commands where the optimiser's answer (shortcut, active set or
+    /// clarabel), before the final clamp, broke a bound on s or Δs by more
+    /// than 1e-6. The clamp makes every command admissible; this counts
+    /// whether the MPC needed it.
+    pub qp_clamped: u64,
+    /// Times the limits the twin advertises differed from the controller's
+    /// own (the intersection is used).
+    pub limits_narrowed: u64,
     /// (step, version) at each model swap.
     pub model_swaps: Vec<(u64, u64)>,
     /// Step of the first MPC command.
@@ -75,6 +82,10 @@ pub struct ControllerCore {
     preview: Vec<f64>,
     run_id: String,
     last_k: Option<u64>,
+    /// The limits the twin advertised last, and the ones in force (the
+    /// controller's own intersected with the twin's).
+    twin_limits: Option<auvtwin_protocol::Limits>,
+    limits: auvtwin_protocol::Limits,
     report: ControllerReport,
     counters: Counters,
     dither_rng: rand_chacha::ChaCha8Rng,
@@ -98,6 +109,8 @@ impl ControllerCore {
             preview: vec![0.0; cfg.settings.horizon],
             run_id: String::new(),
             last_k: None,
+            twin_limits: None,
+            limits: cfg.settings.limits,
             report: ControllerReport {
                 vehicle: vehicle.to_string(),
                 ..ControllerReport::default()
@@ -205,7 +218,12 @@ impl ControllerCore {
             self.counters.inc("stale_states");
             return None;
         }
+        // A state missing before this one: no disturbance update across it.
+        let gap = self.last_k.is_some_and(|k| k.checked_add(1) != Some(st.k));
         self.last_k = Some(st.k);
+        if let Some(tl) = st.limits {
+            self.take_twin_limits(tl);
+        }
         // Swap models only here, between two steps; a model fitted on the
         // data up to this very state is used from the next one (whether it
         // is here already depends only on how fast the identifier was).
@@ -226,10 +244,17 @@ impl ControllerCore {
             } else {
                 info!(vehicle = %self.vehicle, version = model.version, k = st.k, "model in use");
                 self.report.model_swaps.push((st.k, model.version));
-                self.mpc = Some(*mpc);
+                let mut mpc = *mpc;
+                mpc.set_limits(self.limits);
+                self.mpc = Some(mpc);
             }
         }
-        let limits = self.cfg.settings.limits;
+        if gap {
+            if let Some(m) = self.mpc.as_mut() {
+                m.skip_estimate();
+            }
+        }
+        let limits = self.limits;
         let setpoint = self.reference.at(st.t);
         let (s, mode, version) = match self.mpc.as_mut() {
             Some(m) => {
@@ -240,6 +265,9 @@ impl ControllerCore {
                 }
                 let c = m.step(st.v, st.s, &self.preview);
                 let r = &mut self.report;
+                if c.clamped && c.outcome != Outcome::Fallback {
+                    r.qp_clamped += 1;
+                }
                 match c.outcome {
                     Outcome::Unconstrained => r.unconstrained_steps += 1,
                     Outcome::ActiveSet => r.active_set_steps += 1,
@@ -269,9 +297,6 @@ impl ControllerCore {
             None => (self.excite.next(&limits, st.s), CommandMode::Excite, 0),
         };
         let r = &mut self.report;
-        if !limits.admits(s, st.s) {
-            r.violations += 1;
-        }
         match mode {
             CommandMode::Mpc => {
                 if r.first_mpc_step.is_none() {
@@ -280,12 +305,14 @@ impl ControllerCore {
                 r.mpc_steps += 1;
                 r.first_mpc_step.get_or_insert(st.k);
             }
-            CommandMode::Fallback => r.fallback_steps += 1,
+            CommandMode::Fallback => r.fallbacks += 1,
             CommandMode::Excite => r.excite_steps += 1,
         }
         r.commands += 1;
         let predicted = match (&self.mpc, mode) {
-            (Some(m), CommandMode::Mpc) => m.predicted().to_vec(),
+            (Some(m), CommandMode::Mpc) if m.predicted().iter().all(|p| p.is_finite()) => {
+                m.predicted().to_vec()
+            }
             _ => Vec::new(),
         };
         Some(RpmMsg {
@@ -303,17 +330,53 @@ impl ControllerCore {
         })
     }
 
+    /// The limits the twin advertises: the controller's own intersected with
+    /// them are used from this step on (logged when they differ).
+    fn take_twin_limits(&mut self, tl: auvtwin_protocol::Limits) {
+        if self.twin_limits == Some(tl) {
+            return;
+        }
+        self.twin_limits = Some(tl);
+        let own = self.cfg.settings.limits;
+        let limits = own.intersect(&tl);
+        if limits != own {
+            warn!(
+                vehicle = %self.vehicle,
+                own = ?own,
+                twin = ?tl,
+                used = ?limits,
+                "the twin's limits differ from the controller's: using their intersection"
+            );
+            self.report.limits_narrowed += 1;
+            self.counters.inc("limits_narrowed");
+        }
+        if limits != self.limits {
+            self.limits = limits;
+            for m in self.mpc.iter_mut().chain(self.pending.as_deref_mut()) {
+                m.set_limits(limits);
+            }
+        }
+    }
+
+    /// The MPC in use, if any.
+    pub fn mpc(&self) -> Option<&Mpc> {
+        self.mpc.as_ref()
+    }
+
+    /// The limits in force (the controller's own, narrowed by the twin's).
+    pub fn limits(&self) -> auvtwin_protocol::Limits {
+        self.limits
+    }
+
     /// The status message of this vehicle's controller.
     pub fn status(&mut self, state: &str, uptime_s: f64) -> auvtwin_protocol::StatusMsg {
-        let (n, ver, viol) = (
-            self.report.commands,
-            self.newest_version(),
-            self.report.violations,
-        );
+        let (n, ver) = (self.report.commands, self.newest_version());
         self.counters.set("commands", n as f64);
         self.counters.set("model_version", ver as f64);
-        self.counters.set("violations", viol as f64);
         let r = &self.report;
+        let (qc, fb) = (r.qp_clamped, r.fallbacks);
+        self.counters.set("qp_clamped", qc as f64);
+        self.counters.set("fallbacks", fb as f64);
         let (a, c, f) = (r.active_set_steps, r.clarabel_steps, r.certificate_failures);
         self.counters.set("active_set_steps", a as f64);
         self.counters.set("clarabel_steps", c as f64);

@@ -59,7 +59,9 @@ pub struct Command {
     pub outcome: Outcome,
     /// Interior-point iterations (0 for the shortcut and the fallback).
     pub iterations: u32,
-    /// Whether the final safety clamp changed the solver's command by more than 1e-6.
+    /// Whether the final safety clamp changed the optimiser's answer by more
+    /// than 1e-6 (on a fallback step: the shifted plan's). Counted before
+    /// the clamp hides it: `qp_clamped` in the reports.
     pub clamped: bool,
 }
 
@@ -84,6 +86,9 @@ pub struct Mpc {
     q_d: DMatrix<f64>,
     /// −P⁻¹ for the decision block (None if P is singular).
     neg_p_inv: Option<DMatrix<f64>>,
+    /// The weight on Δu² in model-input units (from the configured limits;
+    /// kept when [`Mpc::set_limits`] narrows the bounds).
+    r_u: f64,
     /// The dense active-set path: the solver, and −P⁻¹ of the whole decision
     /// (slack included) for its starting point.
     fast: Option<(crate::qp::DenseQp, DMatrix<f64>)>,
@@ -166,12 +171,22 @@ impl Mpc {
         let s_mat = DMatrix::from_fn(nh, nh, |j, l| if l <= j { cum[j - l] } else { 0.0 });
         let g = DVector::from_fn(nh, |j, _| cum[j]);
         let swt = s_mat.transpose() * DMatrix::from_diagonal(&weights(&settings)); // Sᵀ W
-        let p_dec = hessian(&s_mat, &settings, model.input_map);
+        let r_u = input_weight(&settings, model.input_map);
+        let p_dec = hessian(&s_mat, &settings, r_u);
         let q_z = &swt * &phi * 2.0;
         let q_u = &swt * &g * 2.0;
         let q_r = &swt * 2.0;
         let q_d = &swt * &psi * 2.0;
         let neg_p_inv = p_dec.clone().cholesky().map(|ch| -ch.inverse());
+        check_matrices(&[
+            ("Φ", &phi),
+            ("Ψ", &psi),
+            ("S", &s_mat),
+            ("P", &p_dec),
+            ("2SᵀWΦ", &q_z),
+            ("2SᵀWΨ", &q_d),
+        ])?;
+        check_conditioning(&p_dec)?;
 
         let soft = settings.output_bounds.is_some();
         let nx = nh + usize::from(soft);
@@ -229,6 +244,7 @@ impl Mpc {
             psi,
             q_d,
             neg_p_inv,
+            r_u,
             fast,
             x0: vec![0.0; nx],
             certificate_failures: 0,
@@ -283,9 +299,30 @@ impl Mpc {
         self.fast.is_some()
     }
 
+    /// The lifted disturbance estimate (constant over the horizon).
+    pub fn disturbance(&self) -> &[f64] {
+        &self.dz
+    }
+
     /// Predicted speeds `v̂_1 … v̂_Nh` of the last plan.
     pub fn predicted(&self) -> &[f64] {
         &self.predicted
+    }
+
+    /// Narrows the bounds on s and Δs (the cost and the QP's matrices do not
+    /// change): the controller uses its own limits intersected with those
+    /// the twin advertises. `limits` must be valid.
+    pub fn set_limits(&mut self, limits: auvtwin_protocol::Limits) {
+        self.settings.limits = limits;
+        self.u_min = self.model.input_map.apply(limits.s_min);
+        self.u_max = self.model.input_map.apply(limits.s_max);
+    }
+
+    /// A state is missing before the next one: the lifted one-step error
+    /// cannot be formed across the gap, so the next step does not update the
+    /// disturbance estimate (it keeps its value).
+    pub fn skip_estimate(&mut self) {
+        self.have_last = false;
     }
 
     /// Forgets the previous plan (after a plant restart, say).
@@ -371,8 +408,25 @@ impl Mpc {
             }
             self.q[l] = acc;
         }
-        if self.nx > nh {
-            self.q[nh] = self.settings.slack_linear;
+        if let Some((vlo, vhi)) = self.settings.output_bounds {
+            // The ℓ1 penalty is exact while it exceeds the sum of the
+            // output-bound multipliers, which the tracking cost's gradient
+            // bounds: Σ_j 2 w_j |v̂_j − r_j| with v̂_j on a bound.
+            let mut sum = 0.0;
+            for j in 0..nh {
+                let w = if j + 1 == nh {
+                    self.settings.q_terminal
+                } else {
+                    self.settings.q
+                };
+                let rj = r_at(j);
+                let gap = (rj - vlo)
+                    .abs()
+                    .max((rj - vhi).abs())
+                    .max((self.f[j] - rj).abs());
+                sum += 2.0 * w * gap;
+            }
+            self.q[nh] = self.settings.slack_linear.max(EXACT_PENALTY_FACTOR * sum);
         }
 
         // Bounds.
@@ -464,6 +518,9 @@ impl Mpc {
             }
         }
 
+        if outcome.is_some() && !self.delta.iter().all(|d| d.is_finite()) {
+            outcome = None;
+        }
         let outcome = match outcome {
             Some(o) => {
                 // New plan: u_j = u_prev + Σ_{l≤j} Δ_l.
@@ -504,8 +561,13 @@ impl Mpc {
         }
 
         let s_raw = map.invert(self.plan_u[0]);
-        let (s, changed) = limits.clamp(s_raw, s_prev);
-        let clamped = changed && (s - s_raw).abs() > 1e-6;
+        let (s, changed) = if s_raw.is_finite() {
+            limits.clamp(s_raw, s_prev)
+        } else {
+            (limits.clamp(s_prev, s_prev).0, true)
+        };
+        let clamped = changed && !((s - s_raw).abs() <= 1e-6);
+
         if clamped || outcome == Outcome::Fallback {
             // Keep the plan consistent with what is actually sent.
             self.plan_u[0] = map.apply(s);
@@ -526,10 +588,11 @@ impl Mpc {
         for j in 0..nh {
             let d = self.delta[j];
             cum += d;
-            if d > self.b[j]
-                || -d > self.b[nh + j]
-                || cum > self.b[2 * nh + j]
-                || -cum > self.b[3 * nh + j]
+            // Written so that a NaN fails every row.
+            if !(d <= self.b[j]
+                && -d <= self.b[nh + j]
+                && cum <= self.b[2 * nh + j]
+                && -cum <= self.b[3 * nh + j])
             {
                 return false;
             }
@@ -540,7 +603,7 @@ impl Mpc {
                 for l in 0..=j {
                     sd += self.s_mat[(j, l)] * self.delta[l];
                 }
-                if sd > self.b[4 * nh + j] || -sd > self.b[5 * nh + j] {
+                if !(sd <= self.b[4 * nh + j] && -sd <= self.b[5 * nh + j]) {
                     return false;
                 }
             }
@@ -552,7 +615,7 @@ impl Mpc {
     /// `(P, q, A, b)` dense, with `½xᵀPx + qᵀx` s.t. `Ax ≤ b`.
     pub fn last_qp(&self) -> (DMatrix<f64>, DVector<f64>, DMatrix<f64>, DVector<f64>) {
         let p = csc_to_dense_sym(&build_p(
-            &hessian(&self.s_mat, &self.settings, self.model.input_map),
+            &hessian(&self.s_mat, &self.settings, self.r_u),
             &self.settings,
             self.nx,
         ));
@@ -594,10 +657,54 @@ pub(crate) fn input_weight(st: &MpcSettings, map: InputMap) -> f64 {
     }
 }
 
+/// Multiple of the multipliers' bound used as the exact ℓ1 slack penalty.
+const EXACT_PENALTY_FACTOR: f64 = 4.0;
+
+/// Largest condition number (estimated from the Cholesky factor) of the
+/// decision Hessian a model may give.
+pub const MAX_CONDITION: f64 = 1e13;
+
+/// Every built matrix must be finite (a model with huge entries overflows).
+fn check_matrices(mats: &[(&str, &DMatrix<f64>)]) -> Result<(), SettingsError> {
+    for (name, m) in mats {
+        if let Some(bad) = m.iter().find(|x| !x.is_finite()) {
+            return Err(SettingsError::Model(format!(
+                "the MPC matrix {name} has a non-finite entry ({bad}): the model's entries are too large"
+            )));
+        }
+        let big = m.iter().fold(0.0f64, |a, x| a.max(x.abs()));
+        if big > 1e100 {
+            return Err(SettingsError::Model(format!(
+                "the MPC matrix {name} has an entry of magnitude {big:e}: the model's entries are too large"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// The decision Hessian must be positive definite and reasonably conditioned.
+fn check_conditioning(p: &DMatrix<f64>) -> Result<(), SettingsError> {
+    let Some(ch) = p.clone().cholesky() else {
+        return Err(SettingsError::Model(
+            "the MPC Hessian is not positive definite".into(),
+        ));
+    };
+    let l = ch.l();
+    let (lo, hi) = (0..l.nrows()).fold((f64::INFINITY, 0.0f64), |(lo, hi), i| {
+        (lo.min(l[(i, i)]), hi.max(l[(i, i)]))
+    });
+    let cond = (hi / lo).powi(2);
+    if !(cond.is_finite() && cond <= MAX_CONDITION) {
+        return Err(SettingsError::Model(format!(
+            "the MPC Hessian's condition number (about {cond:e}) exceeds {MAX_CONDITION:e}"
+        )));
+    }
+    Ok(())
+}
+
 /// `P = 2 (Sᵀ W S + R_u I)`, symmetrised.
-fn hessian(s_mat: &DMatrix<f64>, st: &MpcSettings, map: InputMap) -> DMatrix<f64> {
+fn hessian(s_mat: &DMatrix<f64>, st: &MpcSettings, r_u: f64) -> DMatrix<f64> {
     let nh = s_mat.nrows();
-    let r_u = input_weight(st, map);
     let mut p = s_mat.transpose() * DMatrix::from_diagonal(&weights(st)) * s_mat * 2.0;
     for i in 0..nh {
         p[(i, i)] += 2.0 * r_u;

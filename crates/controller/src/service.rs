@@ -88,8 +88,11 @@ pub struct ControllerFleetReport {
     pub clarabel_steps: u64,
     pub certificate_failures: u64,
     pub excite_steps: u64,
-    pub fallback_steps: u64,
-    pub violations: u64,
+    /// Steps that sent the shifted previous plan.
+    pub fallbacks: u64,
+    /// Commands the optimiser's answer needed the final clamp for.
+    pub qp_clamped: u64,
+    pub limits_narrowed: u64,
     pub models_rejected: u64,
     pub rejected: u64,
     pub restarts_seen: u64,
@@ -658,8 +661,9 @@ pub async fn run(
         report.clarabel_steps += r.clarabel_steps;
         report.certificate_failures += r.certificate_failures;
         report.excite_steps += r.excite_steps;
-        report.fallback_steps += r.fallback_steps;
-        report.violations += r.violations;
+        report.fallbacks += r.fallbacks;
+        report.qp_clamped += r.qp_clamped;
+        report.limits_narrowed += r.limits_narrowed;
         report.models_rejected += r.models_rejected;
         report.rejected += r.rejected;
         report.restarts_seen += r.restarts_seen;

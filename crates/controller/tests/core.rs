@@ -69,7 +69,10 @@ fn it_excites_inside_the_bounds_until_a_model_then_swaps_between_steps() {
     let r = c.report();
     assert_eq!(r.model_swaps, vec![(50, 1)]);
     assert_eq!(r.first_mpc_step, Some(50));
-    assert_eq!((r.excite_steps, r.mpc_steps, r.violations), (50, 1, 0));
+    assert_eq!(
+        (r.excite_steps, r.mpc_steps, r.qp_clamped, r.fallbacks),
+        (50, 1, 0, 0)
+    );
 }
 
 #[test]
@@ -127,4 +130,87 @@ fn each_vehicle_excites_with_its_own_draws() {
     }
     assert_eq!(sa, sa2, "same seed and id, same excitation");
     assert_ne!(sa, sb, "another vehicle, other draws");
+}
+
+#[test]
+fn a_missing_state_does_not_update_the_disturbance_estimate_across_the_gap() {
+    let mut c = ControllerCore::new("auv1", config());
+    c.offer(mpc(1));
+    let mut s = 0.0;
+    for k in 0..5 {
+        s = c
+            .on_state(&state("r", k, 0.3 + 0.01 * k as f64, s))
+            .unwrap()
+            .s;
+    }
+    let before = c.mpc().unwrap().disturbance().to_vec();
+    // State 5 is lost; state 6 comes with a speed far from any prediction.
+    c.on_state(&state("r", 6, 0.9, s)).unwrap();
+    assert_eq!(
+        c.mpc().unwrap().disturbance(),
+        &before[..],
+        "φ(v_6) must not be paired with φ(v_4) and u_5"
+    );
+    // The next consecutive state updates it again.
+    c.on_state(&state("r", 7, 0.9, s)).unwrap();
+    assert_ne!(c.mpc().unwrap().disturbance(), &before[..]);
+}
+
+#[test]
+fn the_twins_narrower_limits_are_intersected_with_the_controllers() {
+    let mut c = ControllerCore::new("auv1", config());
+    c.offer(mpc(1));
+    let twin = Limits {
+        s_min: -5.0,
+        s_max: 12.0,
+        ds_min: -3.0,
+        ds_max: 60.0,
+    };
+    let mut s = 0.0;
+    for k in 0..200 {
+        let mut st = state("r", k, 0.0, s);
+        st.t = 1.0; // the paper schedule's setpoint is high there
+        if k % 100 == 0 {
+            st.limits = Some(twin);
+        }
+        let cmd = c.on_state(&st).unwrap();
+        assert!(
+            cmd.s <= 12.0 + 1e-9 && cmd.s - s <= 20.0 + 1e-9 && cmd.s - s >= -3.0 - 1e-9,
+            "k {k}: {s} -> {}",
+            cmd.s
+        );
+        s = cmd.s;
+    }
+    assert!(s > 11.9, "rides the twin's s_max: {s}");
+    let used = c.limits();
+    assert_eq!(
+        (used.s_min, used.s_max, used.ds_min, used.ds_max),
+        (-5.0, 12.0, -3.0, 20.0)
+    );
+    let r = c.report();
+    assert_eq!(r.limits_narrowed, 1, "logged once, not every 100 steps");
+    assert_eq!((r.qp_clamped, r.fallbacks), (0, 0));
+}
+
+#[test]
+fn a_solver_that_fails_is_counted_as_a_fallback() {
+    let mut settings = MpcSettings {
+        unconstrained_shortcut: false,
+        active_set: false,
+        ..MpcSettings::default()
+    };
+    settings.solver.max_iter = 1;
+    let mut m = common::plant_model(InputMap::Identity);
+    m.version = 1;
+    let mut c = ControllerCore::new("auv1", config());
+    c.offer(Box::new(Mpc::new(m, settings).unwrap()));
+    let mut s = 0.0;
+    for k in 0..3 {
+        let cmd = c.on_state(&state("r", k, 0.2, s)).unwrap();
+        assert_eq!(cmd.mode, CommandMode::Fallback);
+        assert!(Limits::PAPER.admits(cmd.s, s));
+        s = cmd.s;
+    }
+    let r = c.report();
+    assert_eq!((r.fallbacks, r.mpc_steps), (3, 0));
 }

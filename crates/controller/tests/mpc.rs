@@ -333,6 +333,10 @@ proptest! {
         let mut v = v;
         for k in 0..5 {
             let cmd = mpc.step(v, s_prev, &refs);
+            // Every problem here is feasible (the output bounds are soft):
+            // the optimiser itself must respect the bounds and never fail.
+            prop_assert!(!cmd.clamped, "step {}: the optimiser's answer needed the clamp ({:?})", k, cmd.outcome);
+            prop_assert_ne!(cmd.outcome, Outcome::Fallback, "step {}", k);
             prop_assert!(limits.admits(cmd.s, s_prev), "step {}: s {} after {} under {:?}", k, cmd.s, s_prev, limits);
             prop_assert!((cmd.ds - (cmd.s - s_prev)).abs() < 1e-12);
             v = 0.9 * v + 0.01 * cmd.s;
@@ -434,4 +438,52 @@ fn the_active_set_path_agrees_with_clarabel_on_closed_loop_qps() {
         compared >= 500,
         "only {compared} constrained steps compared"
     );
+}
+
+#[test]
+fn a_model_with_huge_entries_is_refused_at_set_up_not_turned_into_nan_commands() {
+    // Nilpotent A (spectral radius 0, within any limit) with entries near
+    // 1e300: A² overflows.
+    let mut a = DMatrix::zeros(3, 3);
+    a[(0, 1)] = 1e300;
+    a[(1, 2)] = 1e300;
+    let b = DMatrix::from_column_slice(3, 1, &[1.0, 1.0, 1.0]);
+    let mut m = common::model(a, b, InputMap::Identity, 1);
+    m.c = DMatrix::from_row_slice(1, 3, &[1.0, 0.0, 0.0]);
+    m.validate()
+        .expect("the model itself is finite and passes validation");
+    let e = Mpc::new(m, MpcSettings::default()).unwrap_err().to_string();
+    assert!(e.contains("too large") || e.contains("condition"), "{e}");
+}
+
+#[test]
+fn a_soft_output_bound_holds_with_the_reference_far_past_it() {
+    // v⁺ = 0.95 v + 0.01 s; the reference is 4 m/s, 3 past the bound of 1.
+    let m = common::model(
+        DMatrix::from_element(1, 1, 0.95),
+        DMatrix::from_element(1, 1, 0.01),
+        InputMap::Identity,
+        1,
+    );
+    let settings = MpcSettings {
+        output_bounds: Some((-1.0, 1.0)),
+        disturbance_gain: 0.0,
+        ..MpcSettings::default()
+    };
+    let mut mpc = Mpc::new(m, settings).unwrap();
+    let (mut v, mut s_prev) = (0.0, 0.0);
+    for k in 0..400 {
+        let cmd = mpc.step(v, s_prev, &[4.0; 10]);
+        assert_ne!(cmd.outcome, Outcome::Fallback);
+        assert!(!cmd.clamped, "step {k}");
+        let worst = mpc.predicted().iter().fold(f64::MIN, |a, &p| a.max(p));
+        assert!(
+            worst <= 1.0 + 1e-6,
+            "step {k}: the plan crosses the bound: {worst}"
+        );
+        v = 0.95 * v + 0.01 * cmd.s;
+        s_prev = cmd.s;
+        assert!(v <= 1.0 + 1e-6, "step {k}: speed {v} above the bound");
+    }
+    assert!(v > 0.99, "should ride the bound, got {v}");
 }

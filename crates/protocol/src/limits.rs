@@ -117,6 +117,17 @@ impl Limits {
         (c, c != s)
     }
 
+    /// The bounds both `self` and `other` allow (valid whenever both are:
+    /// each holds 0 in both intervals).
+    pub fn intersect(&self, other: &Limits) -> Limits {
+        Limits {
+            s_min: self.s_min.max(other.s_min),
+            s_max: self.s_max.min(other.s_max),
+            ds_min: self.ds_min.max(other.ds_min),
+            ds_max: self.ds_max.min(other.ds_max),
+        }
+    }
+
     /// Whether `s` after `s_prev` respects both bounds (with a tolerance of
     /// 1e-9 for rounding).
     #[inline]
