@@ -11,13 +11,13 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use anyhow::{anyhow, Result};
+use anyhow::{anyhow, Context, Result};
 use auvtwin_koopman::KoopmanModel;
 use auvtwin_protocol::dispatch::{deliver, spawn_worker, Mailbox, Priority};
 use auvtwin_protocol::fleet::{self, Presence, Tokens};
 use auvtwin_protocol::{decode, encode, keys, ModelMsg, ReferenceMsg, StateMsg, Vehicles, SCHEMA};
 use serde::Serialize;
-use tracing::{info, warn};
+use tracing::{error, info, warn};
 use zenoh::bytes::ZBytes;
 use zenoh::Wait;
 
@@ -158,8 +158,15 @@ impl Slot {
         };
         c.record_solve(t0.elapsed().as_secs_f64() * 1e6, &mut msg);
         drop(c);
-        if let Err(e) = self.rpm_pub.put(encode(&msg)).wait() {
-            warn!(vehicle = %self.vehicle, error = %e, "command put failed");
+        match encode(&msg) {
+            Ok(bytes) => {
+                if let Err(e) = self.rpm_pub.put(bytes).wait() {
+                    warn!(vehicle = %self.vehicle, error = %e, "command put failed");
+                }
+            }
+            // The core never makes such a command; if it did, the twin's
+            // failsafe is safer than a payload it would reject.
+            Err(e) => error!(vehicle = %self.vehicle, error = %e, "command not sent"),
         }
     }
 
@@ -468,13 +475,17 @@ pub async fn run(
         fleet: &fleet,
         core_cfg: &core_cfg,
         model: cfg.model.as_ref(),
-        model_payload: cfg.model.as_ref().map(|m| {
-            encode(&ModelMsg {
-                schema: SCHEMA,
-                model: m.clone(),
-            })
-            .into()
-        }),
+        model_payload: match cfg.model.as_ref() {
+            Some(m) => Some(
+                encode(&ModelMsg {
+                    schema: SCHEMA,
+                    model: m.clone(),
+                })
+                .context("the model given at start")?
+                .into(),
+            ),
+            None => None,
+        },
         standby: cfg.standby,
     };
 

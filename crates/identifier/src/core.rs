@@ -36,6 +36,8 @@ pub struct IdentifierReport {
     pub history_errors: u64,
     /// Twin runs seen (a change of run id is a twin restart: never paired across).
     pub runs_seen: u64,
+    /// Models from the history or the wire refused for their dimensions.
+    pub models_refused: u64,
 }
 
 /// The identifier of one vehicle.
@@ -78,24 +80,44 @@ impl IdentifierCore {
 
     /// Starts from a model found at start (history or query): numbering
     /// continues after it.
-    pub fn resume(&mut self, model: KoopmanModel) {
+    /// A model of the wrong dimensions is refused (counted, logged): false.
+    pub fn resume(&mut self, model: KoopmanModel) -> bool {
         let v = model.version;
-        self.policy.resume_after(model);
+        if !self.take(model) {
+            return false;
+        }
         if self.report.resumed_from.is_none_or(|r| v > r) {
             self.report.resumed_from = Some(v);
+        }
+        true
+    }
+
+    /// Hands a model to the policy; refuses (counts, logs) one it cannot use.
+    fn take(&mut self, model: KoopmanModel) -> bool {
+        match self.policy.resume_after(model) {
+            Ok(()) => true,
+            Err(why) => {
+                warn!(vehicle = %self.vehicle, error = %why, "model refused");
+                self.report.models_refused += 1;
+                self.counters.inc("models_refused");
+                false
+            }
         }
     }
 
     /// A model seen on the wire (another identifier's, or this one's own):
     /// versions here continue after the highest.
-    pub fn seen(&mut self, model: KoopmanModel) {
+    /// Whether it was taken (newer than the current one, and usable).
+    pub fn seen(&mut self, model: KoopmanModel) -> bool {
         if self
             .policy
             .current()
             .is_none_or(|c| model.version > c.version)
         {
             debug!(vehicle = %self.vehicle, version = model.version, "model seen elsewhere");
-            self.policy.resume_after(model);
+            self.take(model)
+        } else {
+            false
         }
     }
 

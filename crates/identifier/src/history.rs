@@ -90,7 +90,8 @@ impl ModelHistory {
         let bytes = encode(&ModelMsg {
             schema: SCHEMA,
             model: model.clone(),
-        });
+        })
+        .with_context(|| format!("encoding model version {}", model.version))?;
         let write = || -> std::io::Result<()> {
             let mut f = fs::File::create(&tmp)?;
             f.write_all(&bytes)?;

@@ -14,5 +14,5 @@ mod service;
 
 pub use crate::core::{IdentifierCore, IdentifierReport, Published};
 pub use history::{ModelHistory, Scan};
-pub use policy::{FitOutcome, IdentConfig, Identifier};
+pub use policy::{FitOutcome, IdentConfig, Identifier, FIRST_MODEL_MAX_REL_RMSE};
 pub use service::{run, IdentifierFleetReport, IdentifierService};

@@ -27,9 +27,11 @@ pub struct IdentConfig {
     pub val_horizon: usize,
     /// Exponential forgetting per sample (1 = none).
     pub forgetting: f64,
-    /// Sliding window: fit only the newest this many samples (None: all,
-    /// or as weighted by `forgetting`). Kept as blocks of `refit_every`
-    /// samples, so the window moves in whole blocks.
+    /// Sliding window of about this many samples (None: all, or as weighted
+    /// by `forgetting`). Kept as ⌊window / refit_every⌋ whole blocks of
+    /// `refit_every` samples plus the block being filled, so a fit holds
+    /// between that many blocks' worth and `refit_every − 1` samples more,
+    /// and the window moves in whole blocks.
     #[serde(default)]
     pub window: Option<u64>,
     /// A candidate replaces the current model only if its held-out error is
@@ -110,6 +112,10 @@ struct Sample {
     continues: bool,
 }
 
+/// The first model is accepted only if its held-out multi-step relative
+/// RMSE is finite and at most this; otherwise the controller keeps exciting.
+pub const FIRST_MODEL_MAX_REL_RMSE: f64 = 0.5;
+
 /// What happened to a candidate.
 #[derive(Debug, Clone, PartialEq)]
 pub enum FitOutcome {
@@ -177,10 +183,19 @@ impl Identifier {
         self.refit_phase = phase % self.cfg.refit_every.max(1);
     }
 
-    /// Continue numbering after `model.version` (a model found at start); the
-    /// newest model found becomes the current one.
-    pub fn resume_after(&mut self, model: KoopmanModel) {
-        self.next_version = self.next_version.max(model.version + 1);
+    /// Continue numbering after `model.version` (a model found at start or
+    /// seen on the wire); the newest model found becomes the current one.
+    /// A model this identifier cannot validate against (another state or
+    /// input dimension) is refused, naming the dimension.
+    pub fn resume_after(&mut self, model: KoopmanModel) -> Result<(), String> {
+        let (n, m) = (model.state_dim(), model.b.ncols());
+        if n != 1 || m != 1 {
+            return Err(format!(
+                "model version {} has state dimension {n} and {m} inputs; the speed loop's are 1 and 1",
+                model.version
+            ));
+        }
+        self.next_version = self.next_version.max(model.version.saturating_add(1));
         if self
             .current
             .as_ref()
@@ -188,6 +203,7 @@ impl Identifier {
         {
             self.current = Some(model);
         }
+        Ok(())
     }
 
     pub fn current(&self) -> Option<&KoopmanModel> {
@@ -228,18 +244,22 @@ impl Identifier {
     pub fn observe(&mut self, run_id: &str, k: u64, dt: f64, v: f64, s: f64) -> bool {
         let mut formed = false;
         if self.dt.is_some_and(|d| (d - dt).abs() > 1e-9 * d) {
-            // A different sample time: start over.
+            // A different sample time: start over, sums and pairing both
+            // (the previous state was sampled at the old rate).
             self.holdout.clear();
             self.acc.clear();
             self.blocks.clear();
             self.current = None;
+            self.last = None;
+            self.gap = false;
+            self.since_fit = 0;
         }
         self.dt = Some(dt);
         if self.last.as_ref().is_none_or(|(rid, _, _)| rid != run_id) {
             self.runs_seen += 1;
         }
         if let Some((rid, k0, v0)) = &self.last {
-            if rid == run_id && *k0 + 1 == k {
+            if rid == run_id && k0.checked_add(1) == Some(k) {
                 let continues = !self.gap && self.holdout.back().is_some();
                 self.gap = false;
                 self.holdout.push_back(Sample {
@@ -305,6 +325,16 @@ impl Identifier {
             0
         };
         let mut sums = self.fit_sums();
+        if !sums.is_finite() {
+            // A sample overflowed the sums: start them afresh rather than
+            // fail every later fit.
+            self.acc.clear();
+            self.blocks.clear();
+            return (
+                FitOutcome::Failed("the sums are not finite; they were reset".into()),
+                None,
+            );
+        }
         let mut model = match KoopmanModel::fit(&mut sums, self.cfg.alpha, dt) {
             Ok(m) => m,
             Err(e) => return (FitOutcome::Failed(e.to_string()), None),
@@ -315,7 +345,7 @@ impl Identifier {
         let candidate = self.holdout_error(&model);
         let current = self.current.as_ref().map(|m| self.holdout_error(m));
         let accept = match current {
-            None => true,
+            None => candidate.is_finite() && candidate <= FIRST_MODEL_MAX_REL_RMSE,
             Some(c) => {
                 candidate.is_finite() && (!c.is_finite() || candidate < (1.0 - self.cfg.margin) * c)
             }
@@ -324,13 +354,13 @@ impl Identifier {
             return (
                 FitOutcome::Rejected {
                     candidate,
-                    current: current.unwrap_or(f64::NAN),
+                    current: current.unwrap_or(FIRST_MODEL_MAX_REL_RMSE),
                 },
                 None,
             );
         }
         model.version = self.next_version;
-        self.next_version += 1;
+        self.next_version = self.next_version.saturating_add(1);
         model.provenance.validation_rel_rmse = Some(candidate);
         model.provenance.source = format!(
             "online: {} samples, holdout {}, {}",

@@ -128,10 +128,16 @@ impl Slot {
             }
         }
         drop(c);
-        let bytes = encode(&ModelMsg {
+        let bytes = match encode(&ModelMsg {
             schema: SCHEMA,
             model: m,
-        });
+        }) {
+            Ok(b) => b,
+            Err(e) => {
+                warn!(vehicle = %self.vehicle, error = %e, "model not published");
+                return;
+            }
+        };
         self.set_latest(bytes.clone());
         if let Err(e) = self.model_pub.put(bytes).wait() {
             warn!(vehicle = %self.vehicle, error = %e, "model put failed");
@@ -143,15 +149,17 @@ impl Slot {
         match decode::<ModelMsg>(payload) {
             Ok(m) => {
                 let mut c = self.lock();
-                let newer = c.current().is_none_or(|cur| m.model.version > cur.version);
-                if at_start {
-                    info!(vehicle = %self.vehicle, version = m.model.version, "continuing after an existing model");
-                    c.resume(m.model);
+                let version = m.model.version;
+                let taken = if at_start {
+                    c.resume(m.model)
                 } else {
-                    c.seen(m.model);
-                }
+                    c.seen(m.model)
+                };
                 drop(c);
-                if newer {
+                if taken {
+                    if at_start {
+                        info!(vehicle = %self.vehicle, version, "continuing after an existing model");
+                    }
                     self.set_latest(payload.to_vec());
                 }
             }
@@ -262,15 +270,15 @@ impl Start<'_> {
                 let scan = h.scan()?;
                 core.history_found(scan.models, scan.unreadable.len());
                 if let Some(m) = scan.newest {
-                    info!(vehicle = %v, version = m.version, dir = %h.dir().display(), "starting from the model history");
-                    latest = Some(
-                        encode(&ModelMsg {
-                            schema: SCHEMA,
-                            model: m.clone(),
-                        })
-                        .into(),
-                    );
-                    core.resume(m);
+                    let bytes = encode(&ModelMsg {
+                        schema: SCHEMA,
+                        model: m.clone(),
+                    })?;
+                    let version = m.version;
+                    if core.resume(m) {
+                        info!(vehicle = %v, version, dir = %h.dir().display(), "starting from the model history");
+                        latest = Some(bytes.into());
+                    }
                 }
                 Some(h)
             }

@@ -2,23 +2,13 @@
 
 use auvtwin_identifier::{FitOutcome, IdentConfig, Identifier, ModelHistory};
 
-fn plant_step(v: f64, s: f64) -> f64 {
-    v + 0.01 * (0.0019 * s.abs() * s - 0.04 * v.abs() * v)
-}
+mod common;
 
-/// Feeds `n` states of run `run` from step `k0`; returns the models accepted.
+use common::{feed as feed_drag, rollout_rel_rmse, DRAG};
+
+/// Feeds `n` states of run `run` from step `k0` (see `common::feed`).
 fn feed(id: &mut Identifier, run: &str, k0: u64, n: u64) -> Vec<auvtwin_koopman::KoopmanModel> {
-    let mut v = 0.0;
-    let mut out = Vec::new();
-    for k in k0..k0 + n {
-        let s = (((k * 7919) % 101) as f64 - 50.0) * 0.8;
-        id.observe(run, k, 0.01, v, s);
-        v = plant_step(v, s);
-        if let (FitOutcome::Accepted { .. }, Some(m)) = id.maybe_fit() {
-            out.push(m);
-        }
-    }
-    out
+    feed_drag(id, run, k0, n, DRAG)
 }
 
 /// Small windows, and every candidate accepted (margin −1), so a short run
@@ -30,6 +20,8 @@ fn quick() -> IdentConfig {
         holdout: 200,
         val_horizon: 50,
         margin: -1.0,
+        // The plant is quadratic in s: the paper's signed-square input map.
+        input_map: auvtwin_koopman::InputMap::SignedSquare,
         ..IdentConfig::default()
     }
 }
@@ -103,8 +95,8 @@ fn a_resumed_identifier_continues_the_versions_and_waits_for_data() {
     let last = models.last().unwrap().clone();
     let mut second = Identifier::new(quick());
     // An older model offered after the newest does not replace it.
-    second.resume_after(last.clone());
-    second.resume_after(models[0].clone());
+    second.resume_after(last.clone()).unwrap();
+    second.resume_after(models[0].clone()).unwrap();
     assert_eq!(second.current().unwrap().version, last.version);
     // No refit from a handful of samples: the first one comes after as
     // much data as a first fit.
@@ -113,4 +105,15 @@ fn a_resumed_identifier_continues_the_versions_and_waits_for_data() {
     let later = feed(&mut second, "r2", 450, 600);
     assert!(!later.is_empty());
     assert!(later.iter().all(|m| m.version > last.version));
+    // Fitted on correctly paired samples, every model predicts the plant.
+    for m in models.iter().chain(&later) {
+        let e = rollout_rel_rmse(m, DRAG);
+        assert!(
+            e <= 0.2,
+            "model {}: rollout relative RMSE {e}, held out {:?}, samples {}",
+            m.version,
+            m.provenance.validation_rel_rmse,
+            m.provenance.samples
+        );
+    }
 }

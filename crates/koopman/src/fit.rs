@@ -192,6 +192,13 @@ impl GramAccumulator {
         self.samples += other.samples;
     }
 
+    /// Whether every sum is finite (a huge sample can overflow them to ∞,
+    /// after which every fit on them fails until they are cleared).
+    pub fn is_finite(&mut self) -> bool {
+        self.flush();
+        self.g.iter().chain(self.h.iter()).all(|x| x.is_finite())
+    }
+
     /// Empties the sums, keeping the lifting and the buffers.
     pub fn clear(&mut self) {
         self.g.fill(0.0);

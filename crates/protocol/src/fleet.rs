@@ -314,8 +314,13 @@ impl Statuses {
             }
         }
         if let Some(p) = self.publishers.get(vehicle) {
-            if let Err(e) = p.put(crate::encode(st)).await {
-                tracing::warn!(key = %p.key_expr(), error = %e, "status put failed");
+            match crate::encode(st) {
+                Ok(bytes) => {
+                    if let Err(e) = p.put(bytes).await {
+                        tracing::warn!(key = %p.key_expr(), error = %e, "status put failed");
+                    }
+                }
+                Err(e) => tracing::error!(key = %p.key_expr(), error = %e, "status not sent"),
             }
         }
     }

@@ -25,6 +25,6 @@ pub use keys::{Key, VehicleError, Vehicles};
 pub use limits::{Limits, LimitsError};
 pub use messages::{
     decode, encode, CommandMode, DecodeError, EventMsg, Message, ModelMsg, ReferenceMsg, RpmMsg,
-    StateMsg, StatusMsg, MAX_PAYLOAD, SCHEMA,
+    StateMsg, StatusMsg, MAX_ABS_PROPELLER, MAX_ABS_SPEED, MAX_PAYLOAD, MAX_WIRE_INT, SCHEMA,
 };
 pub use net::{put, Mode, ZenohArgs};

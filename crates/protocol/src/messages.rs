@@ -14,6 +14,15 @@ pub const SCHEMA: u32 = 1;
 pub const MAX_PAYLOAD: usize = 8 * 1024 * 1024;
 /// Largest horizon of predictions carried in a command.
 pub const MAX_PREDICTED: usize = 1000;
+/// Largest step index or model version on the wire: 2^53, where JSON
+/// integers stop being exact (and far from wrapping when incremented).
+pub const MAX_WIRE_INT: u64 = 1 << 53;
+/// Largest plausible |v| (m/s): 100× any AUV's speed range. A state beyond
+/// it is a broken sensor or a forged payload, and would overflow the
+/// identifier's sums.
+pub const MAX_ABS_SPEED: f64 = 100.0;
+/// Largest plausible |s| (rpm or rad/s): 100× the largest preset's limit.
+pub const MAX_ABS_PROPELLER: f64 = 15_000.0;
 
 /// A payload that is rejected, saying why.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -41,9 +50,13 @@ struct Envelope {
     schema: Option<serde_json::Value>,
 }
 
-/// Encodes a message as JSON bytes.
-pub fn encode<T: Message>(msg: &T) -> Vec<u8> {
-    serde_json::to_vec(msg).expect("messages serialise")
+/// Encodes a message as JSON bytes, after the same checks [`decode`]
+/// applies: a payload never carries `null` where a number belongs (JSON
+/// has no NaN) or a value a receiver would reject.
+pub fn encode<T: Message>(msg: &T) -> Result<Vec<u8>, DecodeError> {
+    msg.check()
+        .map_err(|why| DecodeError::Invalid { what: T::WHAT, why })?;
+    serde_json::to_vec(msg).map_err(|e| DecodeError::Json(e.to_string()))
 }
 
 /// Decodes and validates a message.
@@ -84,6 +97,23 @@ pub fn decode<T: Message>(bytes: &[u8]) -> Result<T, DecodeError> {
     msg.check()
         .map_err(|why| DecodeError::Invalid { what: T::WHAT, why })?;
     Ok(msg)
+}
+
+fn wire_int(name: &str, v: u64) -> Result<(), String> {
+    if v <= MAX_WIRE_INT {
+        Ok(())
+    } else {
+        Err(format!("`{name}` = {v} exceeds 2^53"))
+    }
+}
+
+fn plausible(name: &str, v: f64, max: f64) -> Result<(), String> {
+    finite(name, v)?;
+    if v.abs() <= max {
+        Ok(())
+    } else {
+        Err(format!("`{name}` = {v} is implausible (|{name}| <= {max})"))
+    }
 }
 
 fn finite(name: &str, v: f64) -> Result<(), String> {
@@ -138,9 +168,10 @@ pub struct StateMsg {
 impl Message for StateMsg {
     const WHAT: &'static str = "state";
     fn check(&self) -> Result<(), String> {
+        wire_int("k", self.k)?;
         finite("t", self.t)?;
-        finite("v", self.v)?;
-        finite("s", self.s)?;
+        plausible("v", self.v, MAX_ABS_SPEED)?;
+        plausible("s", self.s, MAX_ABS_PROPELLER)?;
         finite("dt", self.dt)?;
         if self.dt <= 0.0 {
             return Err(format!("`dt` = {} must be > 0", self.dt));
@@ -206,7 +237,9 @@ pub struct RpmMsg {
 impl Message for RpmMsg {
     const WHAT: &'static str = "rpm";
     fn check(&self) -> Result<(), String> {
-        finite("s", self.s)?;
+        wire_int("k", self.k)?;
+        wire_int("model_version", self.model_version)?;
+        plausible("s", self.s, MAX_ABS_PROPELLER)?;
         finite("ds", self.ds)?;
         finite("solve_us", self.solve_us)?;
         if let Some(r) = self.r {
@@ -280,6 +313,10 @@ pub struct ModelMsg {
 impl Message for ModelMsg {
     const WHAT: &'static str = "model";
     fn check(&self) -> Result<(), String> {
+        wire_int("model.version", self.model.version)?;
+        if let Some(k) = self.model.provenance.last_step {
+            wire_int("model.provenance.last_step", k)?;
+        }
         self.model.validate().map_err(|e| e.to_string())
     }
 }
@@ -304,6 +341,11 @@ impl Message for StatusMsg {
         finite("uptime_s", self.uptime_s)?;
         if self.counters.len() > 256 {
             return Err("too many counters".into());
+        }
+        for (name, v) in &self.counters {
+            if !v.is_finite() {
+                return Err(format!("counter `{name}` = {v} is not finite"));
+            }
         }
         Ok(())
     }

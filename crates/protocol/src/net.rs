@@ -119,8 +119,9 @@ impl ZenohArgs {
 
 /// Puts a message on a key with encoding `application/json`.
 pub async fn put<T: crate::Message>(session: &zenoh::Session, key: &str, msg: &T) -> Result<()> {
+    let bytes = crate::encode(msg).with_context(|| format!("encoding for {key}"))?;
     session
-        .put(key, crate::encode(msg))
+        .put(key, bytes)
         .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))

@@ -39,14 +39,17 @@ fn rpm() -> RpmMsg {
 
 #[test]
 fn round_trips() {
-    assert_eq!(decode::<StateMsg>(&encode(&state())).unwrap(), state());
-    assert_eq!(decode::<RpmMsg>(&encode(&rpm())).unwrap(), rpm());
+    assert_eq!(
+        decode::<StateMsg>(&encode(&state()).unwrap()).unwrap(),
+        state()
+    );
+    assert_eq!(decode::<RpmMsg>(&encode(&rpm()).unwrap()).unwrap(), rpm());
     let r = ReferenceMsg {
         schema: SCHEMA,
         points: vec![(0.0, 0.5), (2.0, 1.0)],
         period: Some(4.0),
     };
-    assert_eq!(decode::<ReferenceMsg>(&encode(&r)).unwrap(), r);
+    assert_eq!(decode::<ReferenceMsg>(&encode(&r).unwrap()).unwrap(), r);
 }
 
 #[test]
@@ -78,11 +81,11 @@ fn each_kind_of_bad_input_gets_its_error() {
         .to_string()
         .contains("missing `schema`"));
     // Non-finite: JSON has no NaN; overflowing literals and nulls are rejected.
-    let text = String::from_utf8(encode(&state()))
+    let text = String::from_utf8(encode(&state()).unwrap())
         .unwrap()
         .replace("\"v\":0.3", "\"v\":1e999");
     assert!(decode::<StateMsg>(text.as_bytes()).is_err());
-    let text = String::from_utf8(encode(&state()))
+    let text = String::from_utf8(encode(&state()).unwrap())
         .unwrap()
         .replace("\"v\":0.3", "\"v\":null");
     assert!(decode::<StateMsg>(text.as_bytes())
@@ -92,13 +95,13 @@ fn each_kind_of_bad_input_gets_its_error() {
     // Semantic checks name the field.
     let mut bad = state();
     bad.dt = 0.0;
-    assert!(decode::<StateMsg>(&encode(&bad))
+    assert!(decode::<StateMsg>(&raw(&bad))
         .unwrap_err()
         .to_string()
         .contains("dt"));
     let mut bad = rpm();
     bad.predicted = vec![0.0; 5000];
-    assert!(decode::<RpmMsg>(&encode(&bad))
+    assert!(decode::<RpmMsg>(&raw(&bad))
         .unwrap_err()
         .to_string()
         .contains("predictions"));
@@ -107,7 +110,7 @@ fn each_kind_of_bad_input_gets_its_error() {
         points: vec![(1.0, 0.5), (0.5, 1.0)],
         period: None,
     };
-    assert!(decode::<ReferenceMsg>(&encode(&bad))
+    assert!(decode::<ReferenceMsg>(&raw(&bad))
         .unwrap_err()
         .to_string()
         .contains("not after"));
@@ -138,6 +141,61 @@ fn each_kind_of_bad_input_gets_its_error() {
     assert!(decode::<StatusMsg>(b"{\"schema\":1}").is_err());
 }
 
+/// Bytes as serde_json writes them, without the encoder's checks.
+fn raw<T: serde::Serialize>(m: &T) -> Vec<u8> {
+    serde_json::to_vec(m).unwrap()
+}
+
+#[test]
+fn wire_integers_and_implausible_values_are_bounded_and_nan_is_never_encoded() {
+    // Step and version beyond 2^53 (where JSON integers stop being exact,
+    // and where `k + 1` came close to wrapping).
+    let mut st = state();
+    st.k = u64::MAX;
+    let e = decode::<StateMsg>(&raw(&st)).unwrap_err().to_string();
+    assert!(e.contains("`k`") && e.contains("2^53"), "{e}");
+    st.k = auvtwin_protocol::MAX_WIRE_INT;
+    assert!(decode::<StateMsg>(&raw(&st)).is_ok(), "2^53 itself is fine");
+    let mut c = rpm();
+    c.model_version = u64::MAX - 1;
+    let e = decode::<RpmMsg>(&raw(&c)).unwrap_err().to_string();
+    assert!(e.contains("model_version"), "{e}");
+    let mut m = ModelMsg {
+        schema: SCHEMA,
+        model: serde_json::from_str(MODEL).unwrap(),
+    };
+    m.model.version = u64::MAX;
+    let e = decode::<ModelMsg>(&raw(&m)).unwrap_err().to_string();
+    assert!(e.contains("model.version"), "{e}");
+    // A speed of 1e200 (it would overflow the identifier's Gram sums).
+    let mut st = state();
+    st.v = 1e200;
+    let e = decode::<StateMsg>(&raw(&st)).unwrap_err().to_string();
+    assert!(e.contains("`v`") && e.contains("implausible"), "{e}");
+    st.v = 0.3;
+    st.s = -1e7;
+    let e = decode::<StateMsg>(&raw(&st)).unwrap_err().to_string();
+    assert!(e.contains("`s`") && e.contains("implausible"), "{e}");
+    // The encoder refuses what the decoder would: no `null` for a NaN.
+    let mut c = rpm();
+    c.predicted = vec![0.5, f64::NAN];
+    let e = encode(&c).unwrap_err().to_string();
+    assert!(e.contains("predicted") && e.contains("NaN"), "{e}");
+    let mut status = StatusMsg {
+        schema: SCHEMA,
+        service: "controller".into(),
+        state: "running".into(),
+        uptime_s: 1.0,
+        counters: Default::default(),
+    };
+    status.counters.insert("qp_clamped".into(), f64::NAN);
+    let e = encode(&status).unwrap_err().to_string();
+    assert!(e.contains("qp_clamped"), "{e}");
+}
+
+/// A valid one-RBF model.
+const MODEL: &str = r#"{"version":1,"dt":0.01,"lifting":{"state_dim":1,"centers":[[0.5]],"sigma":1.0},"input_map":"identity","a":[[0.9,0.0],[0.0,0.5]],"b":[[0.1],[0.0]],"c":[[1.0,0.0]],"provenance":{"samples":1,"alpha":0.0}}"#;
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 2000, ..ProptestConfig::default() })]
 
@@ -152,7 +210,7 @@ proptest! {
 
     #[test]
     fn mutated_valid_payloads_never_panic(pos in 0usize..400, byte in any::<u8>(), which in 0u8..2) {
-        let mut bytes = if which == 0 { encode(&state()) } else { encode(&rpm()) };
+        let mut bytes = if which == 0 { encode(&state()).unwrap() } else { encode(&rpm()).unwrap() };
         let i = pos % bytes.len();
         bytes[i] = byte;
         let _ = decode::<StateMsg>(&bytes);
@@ -166,7 +224,7 @@ proptest! {
         st.s = s;
         st.t = t;
         // serde_json writes non-finite numbers as null: never accepted.
-        if let Ok(d) = decode::<StateMsg>(&encode(&st)) {
+        if let Ok(d) = decode::<StateMsg>(&raw(&st)) {
             prop_assert!(d.v.is_finite() && d.s.is_finite() && d.t.is_finite());
         }
     }

@@ -127,7 +127,8 @@ fn wire<T: Message + PartialEq + std::fmt::Debug>(bytes: &[u8]) -> bool {
     match decode::<T>(bytes) {
         Ok(m) => {
             assert!(m.check().is_ok(), "decoded but fails its checks: {m:?}");
-            let again: T = decode(&encode(&m)).expect("a decoded message re-encodes and decodes");
+            let again: T =
+                decode(&encode(&m).expect("a decoded message re-encodes")).expect("and decodes");
             assert_eq!(again, m, "round trip changed the message");
             true
         }

@@ -14,7 +14,7 @@ use anyhow::{anyhow, Result};
 use auvtwin_protocol::dispatch::{self, deliver, frame};
 use auvtwin_protocol::{decode, encode, fleet, keys, Histogram, RpmMsg};
 use serde::Serialize;
-use tracing::{info, warn};
+use tracing::{error, info, warn};
 use zenoh::Wait;
 
 use crate::config::PlantConfig;
@@ -169,9 +169,14 @@ impl Slot {
         self.core.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    fn put(&self, bytes: Vec<u8>) {
-        if let Err(e) = self.state_pub.put(bytes).wait() {
-            warn!(key = %self.state_pub.key_expr(), error = %e, "state put failed");
+    fn put(&self, bytes: Result<Vec<u8>, auvtwin_protocol::DecodeError>) {
+        match bytes {
+            Ok(bytes) => {
+                if let Err(e) = self.state_pub.put(bytes).wait() {
+                    warn!(key = %self.state_pub.key_expr(), error = %e, "state put failed");
+                }
+            }
+            Err(e) => error!(key = %self.state_pub.key_expr(), error = %e, "state not sent"),
         }
     }
 
