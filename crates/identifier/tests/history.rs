@@ -1,6 +1,6 @@
 //! The model history on disk, and an identifier starting from it.
 
-use auvtwin_identifier::{FitOutcome, IdentConfig, Identifier, ModelHistory};
+use auvtwin_identifier::{IdentConfig, Identifier, ModelHistory};
 
 mod common;
 

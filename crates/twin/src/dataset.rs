@@ -64,11 +64,23 @@ pub fn simulate(cfg: &PlantConfig, v0: f64, inputs: &[f64], id: &str) -> Episode
 pub fn random_episodes(cfg: &PlantConfig, design: &RandomDesign, mut each: impl FnMut(Episode)) {
     let mut rng = ChaCha8Rng::seed_from_u64(design.seed);
     let mut inputs = vec![0.0; design.steps];
+    let mut c = cfg.clone();
     for i in 0..design.trajectories {
         let v0 = rng.gen_range(-design.v0_amp..=design.v0_amp);
         for s in inputs.iter_mut() {
             *s = rng.gen_range(-design.s_amp..=design.s_amp);
         }
-        each(simulate(cfg, v0, &inputs, &i.to_string()));
+        // Each trajectory draws its own measurement noise and disturbance.
+        c.seed = trajectory_seed(cfg.seed, i as u64);
+        each(simulate(&c, v0, &inputs, &i.to_string()));
     }
+}
+
+/// The plant seed of trajectory `i` (splitmix64 of the config's seed and
+/// `i`): distinct per trajectory, the same for the same seed.
+pub fn trajectory_seed(seed: u64, i: u64) -> u64 {
+    let mut z = seed ^ (i.wrapping_add(1)).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
 }

@@ -203,3 +203,27 @@ fn toml_overrides_a_preset_and_bad_values_are_named() {
         .to_string();
     assert!(e.contains("vehicle.drag"), "{e}");
 }
+
+#[test]
+fn each_generated_trajectory_draws_its_own_noise() {
+    let mut cfg = auvtwin_twin::PlantConfig::preset(auvtwin_twin::Preset::Paper);
+    cfg.noise.speed_std = 0.01;
+    // No input and v0 = 0: trajectories differ only by their noise.
+    let design = auvtwin_twin::RandomDesign {
+        trajectories: 3,
+        steps: 50,
+        s_amp: 0.0,
+        v0_amp: 0.0,
+        seed: 1,
+    };
+    let mut eps = Vec::new();
+    auvtwin_twin::random_episodes(&cfg, &design, |e| eps.push(e.v));
+    assert_ne!(
+        eps[0], eps[1],
+        "trajectories 0 and 1 share one noise sequence"
+    );
+    assert_ne!(eps[1], eps[2]);
+    let mut again = Vec::new();
+    auvtwin_twin::random_episodes(&cfg, &design, |e| again.push(e.v));
+    assert_eq!(eps, again, "the same seed gives the same data");
+}
