@@ -91,6 +91,10 @@ pub struct Mailbox {
     polled: bool,
     /// Count its samples in [`pending`] until handled (see [`settle`]).
     tracked: bool,
+    /// Largest number of bytes waiting (0: no bound); samples that would
+    /// exceed it are dropped and counted.
+    max_bytes: usize,
+    dropped: AtomicU64,
 }
 
 #[derive(Debug, Default)]
@@ -155,11 +159,27 @@ impl Mailbox {
         }
     }
 
+    /// Holds at most `max_bytes` waiting; a sample that would go past it is
+    /// dropped and counted in [`Mailbox::dropped`] (the pusher never waits).
+    pub fn bounded(mut self, max_bytes: usize) -> Self {
+        self.max_bytes = max_bytes;
+        self
+    }
+
+    /// Samples dropped because the mailbox was full.
+    pub fn dropped(&self) -> u64 {
+        self.dropped.load(Ordering::Relaxed)
+    }
+
     /// Appends one sample; wakes the worker if the mailbox was empty. Once
     /// the mailbox is closed, samples are dropped (nothing will handle them).
     pub fn push(&self, key: &str, payload: &[u8]) {
         let mut g = self.lock();
         if g.closed {
+            return;
+        }
+        if self.max_bytes > 0 && g.buf.len() + 8 + key.len() + payload.len() > self.max_bytes {
+            self.dropped.fetch_add(1, Ordering::Relaxed);
             return;
         }
         if self.tracked {
@@ -381,6 +401,10 @@ mod tests {
 
     #[test]
     fn the_mailbox_hands_over_every_sample_once_in_order() {
+        let bounded = Mailbox::default().bounded(100);
+        bounded.push("k", &[0u8; 60]);
+        bounded.push("k", &[0u8; 60]);
+        assert_eq!((bounded.dropped(), bounded.pending_bytes()), (1, 69));
         let mb = Mailbox::default();
         let mut batch = Vec::new();
         for i in 0..1000u32 {

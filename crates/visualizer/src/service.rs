@@ -47,6 +47,10 @@ pub struct VisualizerReport {
     pub speed_samples: u64,
     /// The vehicle the layout shows in detail.
     pub focus: Option<String>,
+    /// Samples dropped because the logger's queue was full, and samples of
+    /// vehicles past [`MAX_VEHICLES`].
+    pub dropped_samples: u64,
+    pub dropped_vehicles: u64,
 }
 
 /// What the worker shares with the status timer.
@@ -93,7 +97,7 @@ pub async fn run(
     // (one uncontended lock, a copy into a buffer whose capacity is kept: no
     // allocation per sample, and the sample is freed on the thread that
     // allocated it). The worker swaps the mailbox for an empty buffer.
-    let mailbox = Arc::new(Mailbox::polled());
+    let mailbox = Arc::new(Mailbox::polled().bounded(MAX_QUEUED_BYTES));
     let sub = session
         .declare_subscriber("auv/**")
         .callback({
@@ -227,6 +231,7 @@ pub async fn run(
                 c.set("models", p.counts.models as f64);
                 c.set("vehicles", p.counts.vehicles as f64);
                 c.set("queued_bytes", mailbox.pending_bytes() as f64);
+                c.set("dropped_samples", mailbox.dropped() as f64);
                 let st = status_msg("visualizer", "running", started.elapsed().as_secs_f64(), &c);
                 for v in &p.vehicles {
                     statuses.put(session, v, &st).await;
@@ -247,10 +252,20 @@ pub async fn run(
     Ok(VisualizerReport {
         counts: logger.counts().clone(),
         rejected: counters.get("rejected") as u64,
+        dropped_samples: mailbox.dropped(),
+        dropped_vehicles: counters.get("dropped_vehicles") as u64,
         speed_samples: focus.as_deref().map_or(0, |f| logger.speed_samples(f)),
         focus,
     })
 }
+
+/// Bytes of samples waiting for the logger at most (a flood on `auv/**`
+/// past it is dropped and counted, `dropped_samples`; the loop never waits).
+pub const MAX_QUEUED_BYTES: usize = 64 * 1024 * 1024;
+
+/// Vehicles logged at most; samples of further vehicles are dropped and
+/// counted (`dropped_vehicles`).
+pub const MAX_VEHICLES: usize = 4096;
 
 /// Routes one sample by key: `auv/{v}/state`, `auv/{v}/rpm`, `auv/{v}/model`.
 fn handle(logger: &mut Logger, counters: &mut Counters, key: &str, bytes: &[u8]) {
@@ -258,6 +273,10 @@ fn handle(logger: &mut Logger, counters: &mut Counters, key: &str, bytes: &[u8])
         return;
     };
     let v = k.vehicle;
+    if !logger.knows(v) && logger.counts().vehicles >= MAX_VEHICLES {
+        counters.inc("dropped_vehicles");
+        return;
+    }
     let result = match k.kind {
         "state" => match decode::<StateMsg>(bytes) {
             Ok(m) => logger.state(v, &m),
