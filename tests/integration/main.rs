@@ -17,6 +17,7 @@ static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
 mod faults;
 mod fleet;
+mod headline;
 mod netns;
 mod security;
 
@@ -581,13 +582,15 @@ async fn drift_scenario_reidentifies_and_recovers_in_process() {
         r.rmse_settled_after.unwrap(),
     );
     let after_frozen = frozen.report.rmse_settled_after.unwrap();
-    assert!(after <= 1.5 * before, "after {after} vs before {before}");
+    // The README's headline (0.00227 / 0.00486 = 0.47, 0.307, 2.0 s), with
+    // margins that a regression of 1.5x would cross.
+    assert!(after <= 0.7 * before, "after {after} vs before {before}");
     assert!(
-        after < after_frozen,
-        "re-identified {after} should beat frozen {after_frozen}"
+        after <= 0.5 * after_frozen,
+        "re-identified {after} vs frozen {after_frozen}"
     );
     let recovery = r.recovery_s.expect("recovered");
-    assert!(recovery <= 10.0, "recovery {recovery} s");
+    assert!(recovery <= 4.0, "recovery {recovery} s");
     assert_eq!((r.qp_clamped, r.fallbacks, r.violations), (0, 0, 0));
     assert_eq!(
         (
@@ -681,20 +684,22 @@ fn drift_scenario_reidentifies_and_recovers_across_processes() {
             .map(Vec::len),
         Some(1)
     );
+    // The README's headline across processes (after/before 0.47, ratio
+    // 0.307, recovery 2.0 s), with the same margins as in one process.
     assert!(
-        live.after <= 1.5 * live.before,
+        live.after <= 0.7 * live.before,
         "after {} vs before {}",
         live.after,
         live.before
     );
     assert!(
-        live.after < frozen.after,
-        "re-identified {} should beat frozen {}",
+        live.after <= 0.5 * frozen.after,
+        "re-identified {} vs frozen {}",
         live.after,
         frozen.after
     );
     assert!(
-        live.recovery_s.is_some_and(|r| r <= 10.0),
+        live.recovery_s.is_some_and(|r| r <= 4.0),
         "recovery {:?}",
         live.recovery_s
     );
