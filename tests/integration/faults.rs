@@ -212,6 +212,42 @@ async fn killed_identifier_restarts_from_its_history_and_versions_never_go_back(
         rmse <= 0.02,
         "tracking without the identifier: rmse_settled {rmse}"
     );
+    // The history alone, without a controller to answer the start-up
+    // query: an identifier on its own network resumes from the newest file
+    // on disk. What a kill inside a write leaves (the temporary file, cut
+    // short) is ignored.
+    let newest_on_disk = *on_disk.iter().max().unwrap();
+    let dir_v = history.join("auv1");
+    let full = std::fs::read(dir_v.join(format!("model-{newest_on_disk:010}.json"))).unwrap();
+    std::fs::write(
+        dir_v.join(format!("model-{:010}.json.tmp", newest_on_disk + 1)),
+        &full[..full.len() / 2],
+    )
+    .unwrap();
+    let alone_ep = endpoint(free_port());
+    let mut alone = spawn(&[
+        "identifier",
+        "--mode",
+        "peer",
+        "--no-multicast-scouting",
+        "-l",
+        &alone_ep,
+        "--history",
+        history.to_str().unwrap(),
+        "--json",
+    ]);
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    assert_eq!(interrupt(&mut alone).0, Some(0));
+    let alone_report = json_of(alone);
+    assert_eq!(
+        alone_report["per_vehicle"][0]["resumed_from"].as_u64(),
+        Some(newest_on_disk),
+        "{alone_report}"
+    );
+    assert_eq!(
+        alone_report["per_vehicle"][0]["history_models"].as_u64(),
+        Some(on_disk.len() as u64)
+    );
     eprintln!(
         "identifier killed at k {killed_at} after v{before_kill}, restarted at k {restarted_at}: \
          resumed from v{before_kill}, then published {published_b:?}; models on the wire {seen:?}; \
@@ -474,9 +510,26 @@ async fn a_stalling_and_cut_link_fires_the_failsafe_and_the_loop_recovers() {
         "tracking after the faults: rmse_settled {rmse}"
     );
     assert_eq!((rc.qp_clamped, rc.fallbacks), (0, 0));
+    // The stall held the controller's answers for ~20 failsafe steps; once
+    // released they arrived for old steps: counted stale, and none of them
+    // was applied — every step that did not run on the failsafe took a
+    // command answering its own step, so applied + stale fit in what the
+    // controller sent.
+    assert!(
+        tr.stale_commands >= 5,
+        "the stall released only {} stale commands",
+        tr.stale_commands
+    );
+    let applied = tr.steps - tr.failsafe_steps;
+    assert!(
+        applied + tr.stale_commands <= rc.commands,
+        "applied {applied} + stale {} > sent {}",
+        tr.stale_commands,
+        rc.commands
+    );
     eprintln!(
-        "faults {windows:?}: failsafe steps {}, late {}, tail {:?}",
-        tr.failsafe_steps, tr.late_commands, tail_wall
+        "faults {windows:?}: failsafe steps {}, late {}, stale {}, tail {:?}",
+        tr.failsafe_steps, tr.late_commands, tr.stale_commands, tail_wall
     );
 }
 

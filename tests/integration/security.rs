@@ -4,12 +4,12 @@
 //! temporary directory for each test; nothing secret is committed.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use auvtwin_protocol::{CommandMode, RpmMsg, StateMsg, ZenohArgs, SCHEMA};
 
-use super::{free_port, interrupt, json_of, spawn_in, twin_csv, wait_exit, within, SERIAL};
+use super::{binary, free_port, interrupt, json_of, spawn_in, twin_csv, wait_exit, within, SERIAL};
 
 /// A deployment's secrets and configs, made by the shipped script.
 struct Secrets {
@@ -50,10 +50,18 @@ impl Secrets {
 
     /// Starts the router and waits until it accepts TLS clients.
     fn router(&self) -> std::process::Child {
-        let router = spawn_in(
-            &self.dir,
-            &["router", "-c", self.config("router").to_str().unwrap()],
-        );
+        let log = std::fs::File::create(self.dir.join("router.log")).unwrap();
+        let router = Command::new(binary())
+            .current_dir(&self.dir)
+            .args(["router", "-c", self.config("router").to_str().unwrap()])
+            .env(
+                "RUST_LOG",
+                "warn,zenoh_transport=debug,zenoh_link_tls=debug",
+            )
+            .stdout(Stdio::piped())
+            .stderr(log)
+            .spawn()
+            .expect("spawn the router");
         let t0 = std::time::Instant::now();
         while std::net::TcpStream::connect(("127.0.0.1", self.port)).is_err() {
             assert!(
@@ -63,6 +71,25 @@ impl Secrets {
             std::thread::sleep(Duration::from_millis(50));
         }
         router
+    }
+
+    /// Waits up to 5 s for the router's log (written by [`Secrets::router`])
+    /// to say `reason` after byte `*from`; moves `*from` past it.
+    fn router_said(&self, from: &mut usize, reason: &str) {
+        let t0 = std::time::Instant::now();
+        loop {
+            let log = std::fs::read_to_string(self.dir.join("router.log")).unwrap_or_default();
+            if let Some(i) = log.get(*from..).and_then(|new| new.find(reason)) {
+                *from += i + reason.len();
+                return;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(5),
+                "the router did not refuse for {reason:?}; its log since: {}",
+                log.get(*from..).unwrap_or("")
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
     }
 
     /// The password `setup.sh` gave `role`.
@@ -250,8 +277,10 @@ async fn clients_with_a_wrong_certificate_password_or_transport_cannot_join() {
             (other.password("controller"), sec.password("controller")),
         ],
     );
+    let mut seen = 0;
     let res = within(10.0, "wrong certificate", wrong_cert.open()).await;
     assert!(res.is_err(), "a client with a foreign certificate joined");
+    sec.router_said(&mut seen, "invalid peer certificate: BadSignature");
 
     // The right certificate with a wrong password, and a user the router
     // does not know.
@@ -263,6 +292,7 @@ async fn clients_with_a_wrong_certificate_password_or_transport_cannot_join() {
     );
     let res = within(10.0, "wrong password", wrong_pw.open()).await;
     assert!(res.is_err(), "a client with a wrong password joined");
+    sec.router_said(&mut seen, "Invalid password");
     let unknown = sec.variant(
         "controller",
         "unknown-user",
@@ -270,6 +300,7 @@ async fn clients_with_a_wrong_certificate_password_or_transport_cannot_join() {
     );
     let res = within(10.0, "unknown user", unknown.open()).await;
     assert!(res.is_err(), "a client with an unknown user joined");
+    sec.router_said(&mut seen, "Invalid user");
 
     // Plain TCP to the TLS port.
     let plain = ZenohArgs {
@@ -283,5 +314,6 @@ async fn clients_with_a_wrong_certificate_password_or_transport_cannot_join() {
         res.is_err(),
         "a plain TCP client joined the TLS-only router"
     );
+    sec.router_said(&mut seen, "corrupt message");
     assert_eq!(interrupt(&mut router).0, Some(0));
 }

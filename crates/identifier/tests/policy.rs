@@ -46,9 +46,14 @@ fn samples_pair_only_consecutive_steps_of_one_run() {
     assert!(!id.observe("b", 61, 0.01, v, 1.0));
     assert!(!id.observe("b", 60, 0.01, v, 1.0));
     assert_eq!(id.samples_seen(), 151);
+    // Another run continuing the very next k: only the run id separates
+    // them, and it does.
+    assert!(!id.observe("c", 62, 0.01, v, 1.0), "paired across runs");
+    assert!(id.observe("c", 63, 0.01, v, 1.0));
+    assert_eq!(id.runs_seen(), 3);
     // k at the top of the range: no wrap, no sample.
-    assert!(!id.observe("b", u64::MAX, 0.01, v, 1.0));
-    assert!(!id.observe("b", 0, 0.01, v, 1.0));
+    assert!(!id.observe("c", u64::MAX, 0.01, v, 1.0));
+    assert!(!id.observe("c", 0, 0.01, v, 1.0));
 }
 
 #[test]
