@@ -566,7 +566,7 @@ impl Mpc {
         } else {
             (limits.clamp(s_prev, s_prev).0, true)
         };
-        let clamped = changed && !((s - s_raw).abs() <= 1e-6);
+        let clamped = changed && ((s - s_raw).abs() > 1e-6 || s_raw.is_nan());
 
         if clamped || outcome == Outcome::Fallback {
             // Keep the plan consistent with what is actually sent.

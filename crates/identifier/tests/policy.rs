@@ -182,7 +182,10 @@ fn the_first_model_must_be_finite_and_good_enough() {
                 published += 1;
             }
             (FitOutcome::Rejected { candidate, .. }, _) => {
-                assert!(!(candidate <= FIRST_MODEL_MAX_REL_RMSE), "{candidate}");
+                assert!(
+                    candidate > FIRST_MODEL_MAX_REL_RMSE || candidate.is_nan(),
+                    "{candidate}"
+                );
             }
             _ => {}
         }
