@@ -41,7 +41,8 @@ pub struct SimReport {
     pub qp_solve_us_p50: f64,
     pub qp_solve_us_p99: f64,
     pub solver_failures: u64,
-    /// Steps answered by the unconstrained shortcut; constrained steps
+    /// Steps answered without a QP (the unconstrained shortcut, or bounds
+    /// that pin every move so that holding is the only plan); constrained steps
     /// (`qp_steps`), answered by the certified active-set path or by clarabel.
     pub unconstrained_steps: u64,
     pub qp_steps: u64,
@@ -147,7 +148,7 @@ pub fn run(
         let us = t0.elapsed().as_secs_f64() * 1e6;
         times.push(us);
         match cmd.outcome {
-            Outcome::Unconstrained => unconstrained += 1,
+            Outcome::Unconstrained | Outcome::Pinned => unconstrained += 1,
             Outcome::ActiveSet => {
                 qp += 1;
                 dense += 1;

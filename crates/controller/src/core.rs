@@ -36,8 +36,9 @@ pub struct ControllerReport {
     pub vehicle: String,
     pub commands: u64,
     pub mpc_steps: u64,
-    /// MPC steps answered by the unconstrained shortcut, by the certified
-    /// active-set path, and by clarabel.
+    /// MPC steps answered without a QP (the unconstrained shortcut, or the
+    /// bounds pinning every move so that holding is the only plan), by the
+    /// certified active-set path, and by clarabel.
     pub unconstrained_steps: u64,
     pub active_set_steps: u64,
     pub clarabel_steps: u64,
@@ -269,7 +270,7 @@ impl ControllerCore {
                     r.qp_clamped += 1;
                 }
                 match c.outcome {
-                    Outcome::Unconstrained => r.unconstrained_steps += 1,
+                    Outcome::Unconstrained | Outcome::Pinned => r.unconstrained_steps += 1,
                     Outcome::ActiveSet => r.active_set_steps += 1,
                     Outcome::Solved => {
                         r.clarabel_steps += 1;

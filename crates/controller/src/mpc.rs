@@ -40,6 +40,11 @@ use crate::settings::{MpcSettings, SettingsError};
 pub enum Outcome {
     /// The unconstrained optimum was feasible, hence optimal.
     Unconstrained,
+    /// The bounds pin every move at 0 (e.g. at s_max with no room to slow
+    /// down): holding is the only admissible plan, hence optimal. Such a
+    /// feasible set has no interior, which interior-point and active-set
+    /// solvers alike can fail on.
+    Pinned,
     /// The dense active-set method solved the QP and its answer passed the
     /// KKT certificate.
     ActiveSet,
@@ -468,7 +473,11 @@ impl Mpc {
         // Shortcut: the unconstrained optimum, if it is feasible, is the solution.
         let mut outcome = None;
         let mut iterations = 0;
-        if self.settings.unconstrained_shortcut {
+        if self.pinned() {
+            self.delta.fill(0.0);
+            outcome = Some(Outcome::Pinned);
+        }
+        if outcome.is_none() && self.settings.unconstrained_shortcut {
             if let Some(k) = &self.neg_p_inv {
                 for i in 0..nh {
                     let mut acc = 0.0;
@@ -579,6 +588,17 @@ impl Mpc {
             iterations,
             clamped,
         }
+    }
+
+    /// Whether the bounds admit only Δ = 0: with every earlier move at 0,
+    /// move j is bounded above by min(Δ⁺_j, u_max − u_prev) and below by
+    /// −min(−Δ⁻_j, u_prev − u_min); both 0 for every j pins the plan.
+    /// Room below 1e-9 of the input range counts as none (a sliver of a
+    /// feasible set is as hard for the solvers as a point).
+    fn pinned(&self) -> bool {
+        let (nh, b) = (self.nh, &self.b);
+        let tol = 1e-9 * (self.u_max - self.u_min).abs().max(1.0);
+        (0..nh).all(|j| b[j].min(b[2 * nh + j]) <= tol && b[nh + j].min(b[3 * nh + j]) <= tol)
     }
 
     /// Whether `self.delta` (with slack 0) satisfies every row `A x ≤ b`.

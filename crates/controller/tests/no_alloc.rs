@@ -106,7 +106,7 @@ fn mpc_step_does_not_allocate() {
                         "{map} {bounds:?} step {k}: {n} allocations in an active-set step"
                     );
                 }
-                Outcome::Unconstrained => {
+                Outcome::Unconstrained | Outcome::Pinned => {
                     shortcut += 1;
                     assert_eq!(
                         n, 0,
