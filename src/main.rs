@@ -213,6 +213,10 @@ struct TwinArgs {
     /// Steps to run (default: until Ctrl-C).
     #[arg(long)]
     steps: Option<u64>,
+    /// Number the steps from K (t = K·Ts): a twin restarted mid-mission
+    /// continues the clock; --steps are run from there.
+    #[arg(long, value_name = "K", default_value_t = 0, value_parser = clap::value_parser!(u64).range(..=auvtwin_protocol::MAX_WIRE_INT))]
+    first_step: u64,
     /// Command timeout before the failsafe ramps s to 0, in ms.
     #[arg(long, default_value_t = 500)]
     timeout_ms: u64,
@@ -832,6 +836,7 @@ async fn twin(a: TwinArgs) -> Result<()> {
     cfg.spread = a.spread;
     cfg.clock = a.clock;
     cfg.steps = a.steps;
+    cfg.first_step = a.first_step;
     cfg.command_timeout = std::time::Duration::from_millis(a.timeout_ms);
     cfg.speedup = a.speedup;
     cfg.wait_for_controller = (a.wait_for_controller > 0.0)

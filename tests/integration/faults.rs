@@ -278,7 +278,10 @@ fn a_restarted_twin_is_noticed_and_no_sample_pairs_across_it() {
         .concat(),
     );
     std::thread::sleep(Duration::from_millis(500));
-    let twin = |log: &Path| {
+    // The second twin continues the first's clock: its first state is
+    // k = 2501, right after the first run's last (k = 2500), so only the
+    // run id keeps a sample from pairing the two runs.
+    let twin = |log: &Path, first_step: &str| {
         spawn(
             &[
                 &[
@@ -289,6 +292,8 @@ fn a_restarted_twin_is_noticed_and_no_sample_pairs_across_it() {
                     &ep_c,
                     "--steps",
                     "2500",
+                    "--first-step",
+                    first_step,
                     "--log-out",
                     log.to_str().unwrap(),
                     "--json",
@@ -298,10 +303,10 @@ fn a_restarted_twin_is_noticed_and_no_sample_pairs_across_it() {
             .concat(),
         )
     };
-    let mut a = twin(&log_a);
+    let mut a = twin(&log_a, "0");
     assert_eq!(wait_exit(&mut a, 120.0), Some(0), "first twin");
     let report_a = json_of(a);
-    let mut b = twin(&log_b);
+    let mut b = twin(&log_b, "2501");
     assert_eq!(wait_exit(&mut b, 120.0), Some(0), "second twin");
     let report_b = json_of(b);
     std::thread::sleep(Duration::from_millis(200));
@@ -325,15 +330,21 @@ fn a_restarted_twin_is_noticed_and_no_sample_pairs_across_it() {
     );
     // The second run tracks from its start with the model the controller
     // kept: no new excitation.
+    let rows_a = twin_csv(&log_a);
     let rows_b = twin_csv(&log_b);
     assert_eq!(rows_b.len(), 2500);
+    assert_eq!(
+        (rows_a.last().unwrap().k + 1, rows_b[0].k),
+        (2500, 2501),
+        "the second run continues the first's steps"
+    );
     let first_b_cmd = rows_b
         .iter()
         .position(|r| !r.failsafe)
         .expect("commands in run b");
     assert!(first_b_cmd <= 2, "second run started on the failsafe");
     let tb = speeds(&rows_b);
-    let rmse = settled_after(&paper_reference(), &tb, 0.0);
+    let rmse = settled_after(&paper_reference(), &tb, rows_b[0].t);
     assert!(
         rmse <= 0.02,
         "tracking in the second run: rmse_settled {rmse}"

@@ -76,6 +76,8 @@ pub struct VehicleReport {
 pub struct TwinCore {
     vehicle: String,
     plant: Plant,
+    /// The step the run started at (0 unless restarted mid-mission).
+    first_step: u64,
     run_id: String,
     keep_log: bool,
     counters: Counters,
@@ -106,9 +108,22 @@ pub struct TwinCore {
 impl TwinCore {
     /// A vehicle at step 0 (the config is assumed validated).
     pub fn new(vehicle: &str, plant: PlantConfig, run_id: &str, keep_log: bool) -> Self {
+        TwinCore::starting_at(vehicle, plant, run_id, keep_log, 0)
+    }
+
+    /// A vehicle whose steps are numbered from `first_step` (see
+    /// [`Plant::starting_at`]).
+    pub fn starting_at(
+        vehicle: &str,
+        plant: PlantConfig,
+        run_id: &str,
+        keep_log: bool,
+        first_step: u64,
+    ) -> Self {
         TwinCore {
             vehicle: vehicle.to_string(),
-            plant: Plant::new(plant),
+            plant: Plant::starting_at(plant, first_step),
+            first_step,
             run_id: run_id.to_string(),
             keep_log,
             counters: Counters::default(),
@@ -324,7 +339,7 @@ impl TwinCore {
         let latency = std::mem::take(&mut self.latency);
         VehicleReport {
             vehicle: self.vehicle.clone(),
-            steps: self.plant.k(),
+            steps: self.plant.k() - self.first_step,
             clamped: self.clamped,
             failsafe_steps: self.failsafe_steps,
             failsafe_after_model: self.failsafe_after_model,

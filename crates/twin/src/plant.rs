@@ -119,6 +119,13 @@ pub fn event_step(at: f64, dt: f64) -> u64 {
 impl Plant {
     /// A plant at step 0 with `v = v0` (the config is assumed validated).
     pub fn new(cfg: PlantConfig) -> Self {
+        Plant::starting_at(cfg, 0)
+    }
+
+    /// A plant whose clock starts at step `k0` (t = k0·dt), with `v = v0`:
+    /// a twin restarted mid-mission continues its step numbering. Events
+    /// scheduled before `k0` take effect on the first step.
+    pub fn starting_at(cfg: PlantConfig, k0: u64) -> Self {
         let mut schedule: Vec<(u64, FiredEvent)> = cfg
             .events
             .iter()
@@ -142,7 +149,7 @@ impl Plant {
             schedule,
             next_event: 0,
             scales: Scales::default(),
-            k: 0,
+            k: k0,
             v,
             v_meas: v,
             s_applied: 0.0,

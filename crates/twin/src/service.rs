@@ -42,6 +42,9 @@ pub struct TwinService {
     pub clock: Clock,
     /// Steps to run per vehicle (None: until shutdown).
     pub steps: Option<u64>,
+    /// Number the steps from this one (t = first_step·dt): a twin restarted
+    /// mid-mission continues the clock; `steps` are run from here.
+    pub first_step: u64,
     /// With no command for this long the failsafe ramps s to 0 within the Δs
     /// limit: in lockstep per step, in realtime since the last command.
     pub command_timeout: Duration,
@@ -81,6 +84,7 @@ impl TwinService {
             spread: 0.0,
             clock: Clock::Lockstep,
             steps: None,
+            first_step: 0,
             command_timeout: Duration::from_millis(500),
             status_period: Duration::from_secs(1),
             run_id: None,
@@ -154,6 +158,7 @@ struct Slot {
 /// What every slot's handler needs.
 struct Shared {
     clock: Clock,
+    /// The step at which each vehicle is done (first_step + steps).
     steps: Option<u64>,
     settle: bool,
     /// Settles that timed out (a worker stuck for a second).
@@ -298,7 +303,13 @@ pub async fn run(
         let plant = cfg.plant.for_vehicle(v, cfg.spread);
         slots.push(Arc::new(Slot {
             vehicle: v.clone(),
-            core: Mutex::new(TwinCore::new(v, plant, &run_id, cfg.keep_log)),
+            core: Mutex::new(TwinCore::starting_at(
+                v,
+                plant,
+                &run_id,
+                cfg.keep_log,
+                cfg.first_step,
+            )),
             state_pub: fleet::publisher(session, keys::state(v), fleet::Traffic::Loop, congestion)
                 .await?,
             rpm_key: keys::rpm(v),
@@ -319,7 +330,7 @@ pub async fn run(
     }
     let shared = Arc::new(Shared {
         clock: cfg.clock,
-        steps: cfg.steps,
+        steps: cfg.steps.map(|n| cfg.first_step.saturating_add(n)),
         settle: cfg.settle && cfg.clock == Clock::Lockstep,
         unsettled: std::sync::atomic::AtomicU64::new(0),
         finished: AtomicUsize::new(0),
@@ -507,7 +518,7 @@ fn realtime_clock(slots: &[Arc<Slot>], shared: &Shared, cfg: &TwinService) -> Hi
                 }
             });
         }
-        if shared.steps.is_some_and(|n| tick >= n) {
+        if cfg.steps.is_some_and(|n| tick >= n) {
             break;
         }
         tick += 1;

@@ -267,3 +267,25 @@ fn an_event_naming_a_bad_vehicle_is_a_config_error() {
         "{e}"
     );
 }
+
+#[test]
+fn a_twin_restarted_mid_mission_continues_the_step_numbering() {
+    let mut c = TwinCore::starting_at(
+        "auv1",
+        PlantConfig::preset(Preset::Paper),
+        "run2",
+        true,
+        2501,
+    );
+    let now = Instant::now();
+    let st = c.state(now);
+    assert_eq!(st.k, 2501);
+    assert!((st.t - 25.01).abs() < 1e-9, "t = k·dt: {}", st.t);
+    assert_eq!(
+        c.on_command(&cmd("run2", 2501, 3.0, "a"), now),
+        Command::Current(3.0)
+    );
+    c.step(Some(3.0));
+    let r = c.report();
+    assert_eq!((r.steps, r.log[0].k), (1, 2501));
+}
