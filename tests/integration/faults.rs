@@ -640,3 +640,97 @@ fn a_killed_controller_process_fires_the_failsafe_and_a_new_one_takes_over() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Polls `cond` every 20 ms for up to `secs` (a blocking wait for process tests).
+fn poll_until(secs: f64, what: &str, mut cond: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !cond() {
+        assert!(
+            t0.elapsed().as_secs_f64() < secs,
+            "timed out waiting for {what}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn an_identifier_killed_inside_a_history_write_leaves_nothing_half_read() {
+    let _serial = SERIAL.blocking_lock();
+    let ep = endpoint(free_port());
+    let dir = std::env::temp_dir().join(format!("auvtwin-kill-write-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let history = dir.join("models");
+    let veh_dir = history.join("auv1");
+    let common = ["--no-multicast-scouting", "--mode", "peer"];
+    let with = |head: &[&str]| -> Vec<String> {
+        head.iter()
+            .chain(common.iter())
+            .map(|s| s.to_string())
+            .collect()
+    };
+    let identifier = |pause_ms: Option<&str>| {
+        let args = with(&[
+            "identifier",
+            "-e",
+            &ep,
+            "--history",
+            history.to_str().unwrap(),
+            "--first-fit",
+            "300",
+            "--json",
+        ]);
+        let mut c = Command::new(binary());
+        c.args(&args)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit());
+        if let Some(ms) = pause_ms {
+            c.env("AUVTWIN_FAULT_HISTORY_WRITE_PAUSE_MS", ms);
+        }
+        c.spawn().expect("spawn the identifier")
+    };
+    let twin_args = with(&["twin", "-l", &ep, "--steps", "200000"]);
+    let mut twin = spawn(&twin_args.iter().map(String::as_str).collect::<Vec<_>>());
+    std::thread::sleep(Duration::from_millis(300));
+    let ctl_args = with(&["controller", "-e", &ep]);
+    let mut ctl = spawn(&ctl_args.iter().map(String::as_str).collect::<Vec<_>>());
+    // The first identifier writes its first model with a 60 s pause halfway.
+    let mut a = identifier(Some("60000"));
+    let tmp = veh_dir.join("model-0000000001.json.tmp");
+    let done = veh_dir.join("model-0000000001.json");
+    poll_until(60.0, "the first history write", || {
+        std::fs::metadata(&tmp).is_ok_and(|m| m.len() > 0)
+    });
+    a.kill().unwrap();
+    a.wait().unwrap();
+    // Killed inside the write: the temporary file is cut short and nothing
+    // else is on disk.
+    let cut = std::fs::read(&tmp).unwrap();
+    assert!(
+        decode::<ModelMsg>(&cut).is_err(),
+        "the temporary file should be cut short"
+    );
+    assert!(!done.exists(), "a model file appeared from a killed write");
+
+    // A new identifier on the same history reads nothing of it, starts
+    // afresh, and writes version 1 whole.
+    let mut b = identifier(None);
+    poll_until(60.0, "the restarted identifier's first model", || {
+        done.exists()
+    });
+    assert_eq!(interrupt(&mut b).0, Some(0));
+    assert_eq!(interrupt(&mut ctl).0, Some(0));
+    assert_eq!(interrupt(&mut twin).0, Some(0));
+    let report = json_of(b);
+    let r = &report["per_vehicle"][0];
+    assert_eq!(r["history_models"].as_u64(), Some(0), "{report}");
+    assert!(r["resumed_from"].is_null(), "{report}");
+    assert_eq!(r["published"][0]["version"].as_u64(), Some(1), "{report}");
+    let m = decode::<ModelMsg>(&std::fs::read(&done).unwrap()).expect("a whole model on disk");
+    assert_eq!(m.model.version, 1);
+    assert!(
+        !tmp.exists(),
+        "the temporary file was replaced by the rename"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -83,7 +83,9 @@ impl ModelHistory {
         Ok(scan)
     }
 
-    /// Writes `model` durably (temporary file, fsync, rename).
+    /// Writes `model` durably (temporary file, fsync, rename): a process
+    /// killed inside the write leaves only the temporary file, which
+    /// [`ModelHistory::scan`] does not read.
     pub fn record(&self, model: &KoopmanModel) -> Result<PathBuf> {
         let path = self.path_of(model.version);
         let tmp = path.with_extension("json.tmp");
@@ -94,7 +96,18 @@ impl ModelHistory {
         .with_context(|| format!("encoding model version {}", model.version))?;
         let write = || -> std::io::Result<()> {
             let mut f = fs::File::create(&tmp)?;
-            f.write_all(&bytes)?;
+            match write_pause() {
+                Some(pause) => {
+                    // Fault injection: half the file on disk, then a pause in
+                    // which a test can kill the process inside the write.
+                    let half = bytes.len() / 2;
+                    f.write_all(&bytes[..half])?;
+                    f.sync_all()?;
+                    std::thread::sleep(pause);
+                    f.write_all(&bytes[half..])?;
+                }
+                None => f.write_all(&bytes)?,
+            }
             f.sync_all()?;
             fs::rename(&tmp, &path)?;
             if let Ok(d) = fs::File::open(&self.dir) {
@@ -106,4 +119,15 @@ impl ModelHistory {
             .with_context(|| format!("writing model {} to {}", model.version, path.display()))?;
         Ok(path)
     }
+}
+
+/// Fault injection for the tests of a kill inside a history write:
+/// `AUVTWIN_FAULT_HISTORY_WRITE_PAUSE_MS=N` pauses every write for N ms with
+/// half of the file written. Unset (the default), writes do not pause.
+fn write_pause() -> Option<std::time::Duration> {
+    std::env::var("AUVTWIN_FAULT_HISTORY_WRITE_PAUSE_MS")
+        .ok()?
+        .parse()
+        .ok()
+        .map(std::time::Duration::from_millis)
 }
