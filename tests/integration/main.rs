@@ -495,8 +495,29 @@ async fn visualizer_survives_a_twin_restart_and_a_new_vehicle() {
             },
         );
         cfg.focus = Some("auv1".into());
+        cfg.status_period = Duration::from_millis(50);
         async move { auvtwin_visualizer::run(cfg, &s, sd.wait()).await }
     });
+    // The visualizer's own status, per vehicle it logs.
+    let statuses = std::sync::Arc::new(std::sync::Mutex::new(std::collections::BTreeMap::<
+        String,
+        auvtwin_protocol::StatusMsg,
+    >::new()));
+    let _status_sub = session
+        .declare_subscriber("auv/*/status/visualizer")
+        .callback({
+            let statuses = statuses.clone();
+            move |sample| {
+                let key = sample.key_expr().as_str().to_string();
+                if let Ok(st) = auvtwin_protocol::decode::<auvtwin_protocol::StatusMsg>(
+                    &sample.payload().to_bytes(),
+                ) {
+                    statuses.lock().unwrap().insert(key, st);
+                }
+            }
+        })
+        .await
+        .unwrap();
     tokio::time::sleep(Duration::from_millis(200)).await;
     // Twins with no controller run on the failsafe; 1 ms timeout per step.
     let twin = |vehicle: &str, run: &str, steps: u64| {
@@ -522,10 +543,21 @@ async fn visualizer_survives_a_twin_restart_and_a_new_vehicle() {
     .await;
     a.unwrap();
     b.unwrap();
-    tokio::time::sleep(Duration::from_millis(100)).await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
     stop.fire();
     let report = within(10.0, "visualizer stop", viz).await.unwrap().unwrap();
     assert_eq!(report.counts.vehicles, 2);
+    // Its status carries real counters, for each vehicle it logs.
+    let st = statuses.lock().unwrap().clone();
+    let auv1 = &st
+        .get("auv/auv1/status/visualizer")
+        .unwrap_or_else(|| panic!("no status for auv1: {st:?}"))
+        .counters;
+    assert!(auv1.get("states").is_some_and(|&n| n >= 500.0), "{auv1:?}");
+    assert_eq!(auv1.get("vehicles"), Some(&2.0), "{auv1:?}");
+    assert_eq!(auv1.get("dropped_samples"), Some(&0.0), "{auv1:?}");
+    assert!(st.contains_key("auv/auv2/status/visualizer"), "{st:?}");
+    assert_eq!((report.dropped_samples, report.dropped_vehicles), (0, 0));
     assert_eq!(report.counts.states, 301 + 301 + 201);
     assert_eq!(report.speed_samples, 602);
     within(5.0, "close", async { session.close().await })
