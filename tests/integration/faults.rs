@@ -595,10 +595,22 @@ fn a_killed_controller_process_fires_the_failsafe_and_a_new_one_takes_over() {
     let rows = twin_csv(&log);
     assert_eq!(rows.len(), 6000);
     let limits = auvtwin_protocol::Limits::PAPER;
-    let first_fs = rows
-        .iter()
-        .position(|r| r.t > 20.0 && r.failsafe)
-        .expect("failsafe steps after the kill");
+    // The kill's failsafe run: the longest after t = 20 s (a host stall
+    // can make an isolated failsafe step elsewhere).
+    let mut first_fs = None;
+    let (mut i, mut best) = (0, 0);
+    while i < rows.len() {
+        if rows[i].t > 20.0 && rows[i].failsafe {
+            let n = rows[i..].iter().take_while(|r| r.failsafe).count();
+            if n > best {
+                (first_fs, best) = (Some(i), n);
+            }
+            i += n;
+        } else {
+            i += 1;
+        }
+    }
+    let first_fs = first_fs.expect("failsafe steps after the kill");
     let run: Vec<_> = rows[first_fs..].iter().take_while(|r| r.failsafe).collect();
     assert!(run.len() >= 100, "failsafe run of {} steps", run.len());
     let mut prev = rows[first_fs - 1].s;

@@ -224,6 +224,13 @@ impl Mpc {
             .tol_gap_rel(t.tol)
             .tol_feas(t.tol)
             .tol_ktratio(t.tol.sqrt().min(1e-4))
+            // The QP is feasible and bounded by construction (every move is
+            // boxed, the output bounds are soft): an infeasibility verdict
+            // can only be a false one, which badly scaled data (a large
+            // exact penalty on the slack against a small P) used to give
+            // after one iteration. Ask for a near-exact certificate.
+            .tol_infeas_abs(1e-14)
+            .tol_infeas_rel(1e-14)
             .max_iter(t.max_iter)
             .build()
             .map_err(|e| SettingsError::Model(format!("solver settings: {e:?}")))?;
@@ -425,11 +432,7 @@ impl Mpc {
                     self.settings.q
                 };
                 let rj = r_at(j);
-                let gap = (rj - vlo)
-                    .abs()
-                    .max((rj - vhi).abs())
-                    .max((self.f[j] - rj).abs());
-                sum += 2.0 * w * gap;
+                sum += 2.0 * w * (rj - vlo).abs().max((rj - vhi).abs());
             }
             self.q[nh] = self.settings.slack_linear.max(EXACT_PENALTY_FACTOR * sum);
         }
@@ -569,6 +572,22 @@ impl Mpc {
             self.predicted[j] = acc;
         }
 
+        if outcome != Outcome::Fallback {
+            // The optimiser meets the first move's bounds (exact, in model
+            // input units) within its feasibility tolerance; snap an answer
+            // within that tolerance onto the bound, so that the inverse map
+            // (a square root for signed-square, steep near 0) does not turn
+            // 1e-9 in u into 3e-5 in s. A larger miss is left for the final
+            // clamp, and counted.
+            let (ulo, uhi) = (map.apply(lo0), map.apply(hi0));
+            let tol = 1e-9 * ulo.abs().max(uhi.abs()).max(1.0);
+            let u0 = self.plan_u[0];
+            if u0 < ulo && u0 >= ulo - tol {
+                self.plan_u[0] = ulo;
+            } else if u0 > uhi && u0 <= uhi + tol {
+                self.plan_u[0] = uhi;
+            }
+        }
         let s_raw = map.invert(self.plan_u[0]);
         let (s, changed) = if s_raw.is_finite() {
             limits.clamp(s_raw, s_prev)
@@ -678,7 +697,7 @@ pub(crate) fn input_weight(st: &MpcSettings, map: InputMap) -> f64 {
 }
 
 /// Multiple of the multipliers' bound used as the exact ℓ1 slack penalty.
-const EXACT_PENALTY_FACTOR: f64 = 4.0;
+const EXACT_PENALTY_FACTOR: f64 = 2.0;
 
 /// Largest condition number (estimated from the Cholesky factor) of the
 /// decision Hessian a model may give.

@@ -335,13 +335,12 @@ proptest! {
             let cmd = mpc.step(v, s_prev, &refs);
             // Every problem here is feasible (the output bounds are soft):
             // the optimiser itself must respect the bounds and never fail.
-            // Known limits, found by this test and left open: a nearly
+            // Known limit, found by this test and left open: a nearly
             // uncontrollable model (kind 2, B 1e-6 off C's reach) far from
-            // its reference gives q/P ratios of 1e8, and signed-square plans
-            // whose later rate bounds are taken around the shifted plan can
-            // leave a sliver of a feasible set; both solvers can fail there,
-            // and the fallback answers (counted in `fallbacks`).
-            if kind < 2 && !signed {
+            // its reference makes the QP an LP in all but name (|q| 1e7
+            // against P 0.02), on which both solvers can fail; the fallback
+            // answers (counted in `fallbacks`).
+            if kind < 2 {
                 prop_assert!(!cmd.clamped, "step {}: the optimiser's answer needed the clamp ({:?})", k, cmd.outcome);
                 prop_assert_ne!(cmd.outcome, Outcome::Fallback, "step {}", k);
             } else if cmd.outcome != Outcome::Fallback {
@@ -426,10 +425,14 @@ fn the_active_set_path_agrees_with_clarabel_on_closed_loop_qps() {
                         "Nh {nh} {map} step {k}: objective {od} above clarabel's {oc}"
                     );
                 }
+                // With soft bounds the exact penalty grows with the gap
+                // between the reference and the bounds, and clarabel's
+                // answer loses accuracy with it: there the certified dense
+                // answer must agree or be the better one.
                 let tol = if bounds.is_none() { 1e-4 } else { 1e-3 };
                 assert!(
-                    d0 <= tol,
-                    "Nh {nh} {map} {bounds:?} step {k}: first move differs by {d0}"
+                    d0 <= tol || (bounds.is_some() && od <= oc),
+                    "Nh {nh} {map} {bounds:?} step {k}: first move differs by {d0} (objective dense {od}, clarabel {oc})"
                 );
                 worst = worst.max(d0);
                 compared += 1;

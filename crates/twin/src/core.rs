@@ -96,9 +96,9 @@ pub struct TwinCore {
     failsafe: bool,
     /// When the current state was published.
     published: Option<Instant>,
-    /// Realtime: the newest command of this run for the current or the
-    /// previous step (step, s, arrival), and whether one answering the
-    /// current state has arrived.
+    /// Realtime: the newest command of this run that answered the current
+    /// or the previous step when it arrived (step, s, arrival), held until
+    /// the timeout; and whether one answering the current state has arrived.
     latest: Option<(u64, f64, Instant)>,
     answered: bool,
     /// (step, hash of the source, conflict counted) of the newest answers.
@@ -253,19 +253,17 @@ impl TwinCore {
     }
 
     /// Realtime tick at `now`: counts a late command, applies the newest
-    /// command if it answers the current or the previous step and came
-    /// within `timeout` (else the failsafe), steps.
+    /// command taken (one that answered the current or the previous step
+    /// when it arrived) if it came within `timeout`, else the failsafe;
+    /// steps.
     pub fn tick(&mut self, now: Instant, timeout: Duration) {
-        let k = self.plant.k();
-        if k > 0 && !self.answered {
+        if self.plant.k() > 0 && !self.answered {
             self.late += 1;
         }
         self.answered = false;
         let command = self
             .latest
-            .filter(|(lk, _, at)| {
-                lk.saturating_add(1) >= k && now.saturating_duration_since(*at) <= timeout
-            })
+            .filter(|(_, _, at)| now.saturating_duration_since(*at) <= timeout)
             .map(|(_, s, _)| s);
         self.step(command);
     }
