@@ -305,3 +305,47 @@ fn handle(logger: &mut Logger, counters: &mut Counters, key: &str, bytes: &[u8])
         warn!(key, error = %e, "rerun logging failed");
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use auvtwin_protocol::{encode, SCHEMA};
+
+    fn state(k: u64) -> Vec<u8> {
+        encode(&StateMsg {
+            schema: SCHEMA,
+            run_id: "r".into(),
+            k,
+            t: k as f64 * 0.01,
+            dt: 0.01,
+            v: 0.1,
+            s: 1.0,
+            events: vec![],
+            failsafe: false,
+            limits: None,
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn vehicles_past_the_bound_are_dropped_and_counted() {
+        let (rec, _storage) = rerun::RecordingStreamBuilder::new("test")
+            .memory()
+            .expect("an in-memory recording");
+        let mut logger = Logger::new(rec);
+        let mut counters = Counters::default();
+        for i in 0..MAX_VEHICLES + 3 {
+            handle(
+                &mut logger,
+                &mut counters,
+                &format!("auv/v{i}/state"),
+                &state(0),
+            );
+        }
+        assert_eq!(logger.counts().vehicles, MAX_VEHICLES);
+        assert_eq!(counters.get("dropped_vehicles"), 3.0);
+        // A vehicle already logged is still served.
+        handle(&mut logger, &mut counters, "auv/v0/state", &state(1));
+        assert_eq!(logger.counts().states, MAX_VEHICLES as u64 + 1);
+    }
+}
