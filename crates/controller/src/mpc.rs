@@ -505,7 +505,13 @@ impl Mpc {
                     self.x0[i] = acc;
                 }
                 let solved = qp.solve(&self.q, &self.b, &self.x0).is_ok();
-                if solved && qp.certify(&self.q, &self.b) {
+                // A far start (a nearly uncontrollable model far from its
+                // reference) leaves rounding the certificate rejects: polish
+                // the working set once and certify again.
+                if solved
+                    && (qp.certify(&self.q, &self.b)
+                        || (qp.polish(&self.q, &self.b) && qp.certify(&self.q, &self.b)))
+                {
                     self.delta.copy_from_slice(&qp.x()[..nh]);
                     iterations = qp.iterations();
                     outcome = Some(Outcome::ActiveSet);

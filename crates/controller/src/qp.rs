@@ -55,6 +55,10 @@ pub struct DenseQp {
     nact: usize,
     iterations: u32,
     max_iter: u32,
+    /// The KKT system of the working set for [`DenseQp::polish`]
+    /// ((n + n)², its right-hand side and pivots), allocated once.
+    kkt: Vec<f64>,
+    kkt_rhs: Vec<f64>,
 }
 
 #[inline]
@@ -111,6 +115,8 @@ impl DenseQp {
             nact: 0,
             iterations: 0,
             max_iter: (3 * (n + m)).max(50) as u32,
+            kkt: vec![0.0; 4 * n * n],
+            kkt_rhs: vec![0.0; 2 * n],
         })
     }
 
@@ -379,6 +385,82 @@ impl DenseQp {
             worst = worst.max((gx + q[r] + at).abs());
         }
         worst <= KKT_REL_TOL * scale
+    }
+
+    /// Re-solves the last working set's KKT system from scratch,
+    /// `[G A_Wᵀ; A_W 0] [x; λ] = [−q; b_W]` (dense LU with partial pivoting in
+    /// a workspace allocated once), and takes its `x` and `λ`: this removes
+    /// the rounding the updates accumulate when the start (the unconstrained
+    /// optimum) lies far from the answer. False if the system is singular.
+    /// Certify the result as any other.
+    pub fn polish(&mut self, q: &[f64], b: &[f64]) -> bool {
+        let (n, na) = (self.n, self.nact);
+        let dim = n + na;
+        let k = &mut self.kkt[..dim * dim];
+        k.fill(0.0);
+        for r in 0..n {
+            k[r * dim..r * dim + n].copy_from_slice(&self.g[r * n..(r + 1) * n]);
+        }
+        for (j, &i) in self.active[..na].iter().enumerate() {
+            for c in 0..n {
+                let a = self.a[i * n + c];
+                k[(n + j) * dim + c] = a;
+                k[c * dim + n + j] = a;
+            }
+        }
+        let rhs = &mut self.kkt_rhs[..dim];
+        for r in 0..n {
+            rhs[r] = -q[r];
+        }
+        for (j, &i) in self.active[..na].iter().enumerate() {
+            rhs[n + j] = b[i];
+        }
+        // Gaussian elimination with partial pivoting, rows swapped in place.
+        let scale = k
+            .iter()
+            .fold(0.0f64, |m, v| m.max(v.abs()))
+            .max(f64::MIN_POSITIVE);
+        for col in 0..dim {
+            let (mut piv, mut best) = (col, 0.0);
+            for r in col..dim {
+                let v = k[r * dim + col].abs();
+                if v > best {
+                    (piv, best) = (r, v);
+                }
+            }
+            if best <= 1e-14 * scale || best.is_nan() {
+                return false;
+            }
+            if piv != col {
+                for c in 0..dim {
+                    k.swap(piv * dim + c, col * dim + c);
+                }
+                rhs.swap(piv, col);
+            }
+            let d = k[col * dim + col];
+            for r in col + 1..dim {
+                let f = k[r * dim + col] / d;
+                if f != 0.0 {
+                    for c in col..dim {
+                        k[r * dim + c] -= f * k[col * dim + c];
+                    }
+                    rhs[r] -= f * rhs[col];
+                }
+            }
+        }
+        for col in (0..dim).rev() {
+            let mut acc = rhs[col];
+            for c in col + 1..dim {
+                acc -= k[col * dim + c] * rhs[c];
+            }
+            rhs[col] = acc / k[col * dim + col];
+        }
+        if !rhs.iter().all(|v| v.is_finite()) {
+            return false;
+        }
+        self.x.copy_from_slice(&rhs[..n]);
+        self.u[..na].copy_from_slice(&rhs[n..dim]);
+        true
     }
 
     /// The multiplier of each constraint at the last solution (0 if inactive).

@@ -335,17 +335,8 @@ proptest! {
             let cmd = mpc.step(v, s_prev, &refs);
             // Every problem here is feasible (the output bounds are soft):
             // the optimiser itself must respect the bounds and never fail.
-            // Known limit, found by this test and left open: a nearly
-            // uncontrollable model (kind 2, B 1e-6 off C's reach) far from
-            // its reference makes the QP an LP in all but name (|q| 1e7
-            // against P 0.02), on which both solvers can fail; the fallback
-            // answers (counted in `fallbacks`).
-            if kind < 2 {
-                prop_assert!(!cmd.clamped, "step {}: the optimiser's answer needed the clamp ({:?})", k, cmd.outcome);
-                prop_assert_ne!(cmd.outcome, Outcome::Fallback, "step {}", k);
-            } else if cmd.outcome != Outcome::Fallback {
-                prop_assert!(!cmd.clamped, "step {}: the optimiser's answer needed the clamp ({:?})", k, cmd.outcome);
-            }
+            prop_assert!(!cmd.clamped, "step {}: the optimiser's answer needed the clamp ({:?})", k, cmd.outcome);
+            prop_assert_ne!(cmd.outcome, Outcome::Fallback, "step {}", k);
             prop_assert!(limits.admits(cmd.s, s_prev), "step {}: s {} after {} under {:?}", k, cmd.s, s_prev, limits);
             prop_assert!((cmd.ds - (cmd.s - s_prev)).abs() < 1e-12);
             v = 0.9 * v + 0.01 * cmd.s;
