@@ -746,3 +746,61 @@ fn an_identifier_killed_inside_a_history_write_leaves_nothing_half_read() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_slow_model_build_never_holds_up_the_commands() {
+    let _serial = SERIAL.blocking_lock();
+    let ep = endpoint(free_port());
+    let common = ["--no-multicast-scouting", "--mode", "peer"];
+    let with = |head: &[&str]| -> Vec<String> {
+        head.iter()
+            .chain(common.iter())
+            .map(|s| s.to_string())
+            .collect()
+    };
+    // Lockstep with the default 500 ms command timeout; the controller takes
+    // 3 s to build the MPC of the model it receives (at step ~600, long
+    // before the run's end). If that build held what the state path needs,
+    // the twin would time out and fall to the failsafe.
+    let twin_args = with(&["twin", "-l", &ep, "--steps", "50000", "--json"]);
+    let mut twin = spawn(&twin_args.iter().map(String::as_str).collect::<Vec<_>>());
+    std::thread::sleep(Duration::from_millis(300));
+    // One model only (no refits): one slow build.
+    let ident_args = with(&[
+        "identifier",
+        "-e",
+        &ep,
+        "--first-fit",
+        "300",
+        "--refit-every",
+        "1000000",
+    ]);
+    let mut ident = spawn(&ident_args.iter().map(String::as_str).collect::<Vec<_>>());
+    let ctl_args = with(&["controller", "-e", &ep, "--json"]);
+    let mut ctl = Command::new(binary())
+        .args(&ctl_args)
+        .env("RUST_LOG", "warn")
+        .env(auvtwin_controller::MODEL_BUILD_PAUSE, "3000")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn the controller");
+    assert_eq!(wait_exit(&mut twin, 120.0), Some(0), "twin exit status");
+    let twin_report = json_of(twin);
+    assert_eq!(interrupt(&mut ctl).0, Some(0));
+    assert_eq!(interrupt(&mut ident).0, Some(0));
+    let ctl_report = json_of(ctl);
+    assert_eq!(
+        (
+            twin_report["failsafe_steps"].as_u64(),
+            twin_report["late_commands"].as_u64()
+        ),
+        (Some(0), Some(0)),
+        "the state path waited for a model build: {twin_report}"
+    );
+    // The builds did happen, slowly, and the models were taken.
+    let swaps = ctl_report["per_vehicle"][0]["model_swaps"]
+        .as_array()
+        .unwrap();
+    assert!(!swaps.is_empty(), "{ctl_report}");
+}

@@ -23,5 +23,5 @@ pub use excite::{Excitation, ExcitationConfig};
 pub use mpc::{Command, Mpc, Outcome, MAX_DENSE};
 pub use qp::{DenseQp, QpFailure};
 pub use reference::{Reference, ReferenceError};
-pub use service::{run, ControllerFleetReport, ControllerService, Takeover};
+pub use service::{run, ControllerFleetReport, ControllerService, Takeover, MODEL_BUILD_PAUSE};
 pub use settings::{MpcSettings, SettingsError, SolverTuning, MAX_HORIZON};

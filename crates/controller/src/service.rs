@@ -78,6 +78,11 @@ impl ControllerService {
     }
 }
 
+/// Fault injection: with this variable set to N, building the MPC for each
+/// model received pauses N ms, off the state path (see
+/// [`auvtwin_protocol::fault`]).
+pub const MODEL_BUILD_PAUSE: &str = "AUVTWIN_FAULT_MODEL_BUILD_PAUSE_MS";
+
 /// What a controller run did: fleet totals and each vehicle's figures.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct ControllerFleetReport {
@@ -184,6 +189,8 @@ impl Slot {
         if !self.lock().wants(version) {
             return;
         }
+        // Fault injection: a slow build (no lock is held here).
+        auvtwin_protocol::fault::pause(MODEL_BUILD_PAUSE);
         match Mpc::new(m, settings.clone()) {
             Ok(mpc) => {
                 let taken = self.lock().offer(Box::new(mpc));

@@ -96,7 +96,7 @@ impl ModelHistory {
         .with_context(|| format!("encoding model version {}", model.version))?;
         let write = || -> std::io::Result<()> {
             let mut f = fs::File::create(&tmp)?;
-            match write_pause() {
+            match auvtwin_protocol::fault::pause_of(WRITE_PAUSE) {
                 Some(pause) => {
                     // Fault injection: half the file on disk, then a pause in
                     // which a test can kill the process inside the write.
@@ -121,13 +121,6 @@ impl ModelHistory {
     }
 }
 
-/// Fault injection for the tests of a kill inside a history write:
-/// `AUVTWIN_FAULT_HISTORY_WRITE_PAUSE_MS=N` pauses every write for N ms with
-/// half of the file written. Unset (the default), writes do not pause.
-fn write_pause() -> Option<std::time::Duration> {
-    std::env::var("AUVTWIN_FAULT_HISTORY_WRITE_PAUSE_MS")
-        .ok()?
-        .parse()
-        .ok()
-        .map(std::time::Duration::from_millis)
-}
+/// Fault injection: with this variable set to N, every history write pauses
+/// N ms with half of the file written (see [`auvtwin_protocol::fault`]).
+pub const WRITE_PAUSE: &str = "AUVTWIN_FAULT_HISTORY_WRITE_PAUSE_MS";

@@ -11,6 +11,7 @@
 
 mod counters;
 pub mod dispatch;
+pub mod fault;
 pub mod fleet;
 mod histogram;
 pub mod keys;
