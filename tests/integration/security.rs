@@ -134,10 +134,12 @@ async fn twin_under_commands_from(sec: &Secrets, role: &str, tag: &str) -> f64 {
             "twin",
             "-c",
             sec.config("twin").to_str().unwrap(),
+            // 200 Hz: a command must arrive within a step of its state
+            // (over TLS and the router) to be taken.
             "--clock",
             "realtime",
             "--speedup",
-            "10",
+            "2",
             "--steps",
             "600",
             "--timeout-ms",
