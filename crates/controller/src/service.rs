@@ -496,27 +496,6 @@ pub async fn run(
         standby: cfg.standby,
     };
 
-    // States: answered in the handler that receives them.
-    let state_sub = session
-        .declare_subscriber(keys::every("state"))
-        .callback({
-            let fleet = fleet.clone();
-            move |sample| {
-                let Some(k) = keys::parse(sample.key_expr().as_str()) else {
-                    return;
-                };
-                let Some(slot) = fleet.get(k.vehicle) else {
-                    return;
-                };
-                if !slot.active.load(Ordering::Acquire) {
-                    return;
-                }
-                deliver(move || slot.on_state(&sample.payload().to_bytes()));
-            }
-        })
-        .await
-        .map_err(zerr)?;
-
     // The controller answers model queries with the model it holds, so a
     // restarted identifier continues the version numbers even when the
     // identifier that published it is gone.
@@ -550,6 +529,30 @@ pub async fn run(
             }
         }
     }
+    // States are taken only now, after the start-up query: a controller
+    // joining a running loop starts from the model it found, not with a
+    // step of excitation before the reply is in. Each state is answered in
+    // the handler that receives it.
+    let state_sub = session
+        .declare_subscriber(keys::every("state"))
+        .callback({
+            let fleet = fleet.clone();
+            move |sample| {
+                let Some(k) = keys::parse(sample.key_expr().as_str()) else {
+                    return;
+                };
+                let Some(slot) = fleet.get(k.vehicle) else {
+                    return;
+                };
+                if !slot.active.load(Ordering::Acquire) {
+                    return;
+                }
+                deliver(move || slot.on_state(&sample.payload().to_bytes()));
+            }
+        })
+        .await
+        .map_err(zerr)?;
+
     // Declared last: a token tells the twin this vehicle's controller is ready.
     let mut tokens = Tokens::new("controller");
     for slot in fleet.all() {
