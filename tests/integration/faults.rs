@@ -653,6 +653,28 @@ fn a_killed_controller_process_fires_the_failsafe_and_a_new_one_takes_over() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// `head` followed by the flags of a loopback peer without scouting.
+fn peer_args(head: &[&str]) -> Vec<String> {
+    head.iter()
+        .chain(["--no-multicast-scouting", "--mode", "peer"].iter())
+        .map(|s| s.to_string())
+        .collect()
+}
+
+/// Spawns the binary with `args` and, if given, one environment variable
+/// (a fault-injection point).
+fn spawn_env(args: &[String], var: Option<(&str, &str)>) -> Child {
+    let mut c = Command::new(binary());
+    c.args(args)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit());
+    if let Some((k, v)) = var {
+        c.env(k, v);
+    }
+    c.spawn().expect("spawn auvtwin")
+}
+
 /// Polls `cond` every 20 ms for up to `secs` (a blocking wait for process tests).
 fn poll_until(secs: f64, what: &str, mut cond: impl FnMut() -> bool) {
     let t0 = Instant::now();
@@ -673,15 +695,8 @@ fn an_identifier_killed_inside_a_history_write_leaves_nothing_half_read() {
     let _ = std::fs::remove_dir_all(&dir);
     let history = dir.join("models");
     let veh_dir = history.join("auv1");
-    let common = ["--no-multicast-scouting", "--mode", "peer"];
-    let with = |head: &[&str]| -> Vec<String> {
-        head.iter()
-            .chain(common.iter())
-            .map(|s| s.to_string())
-            .collect()
-    };
     let identifier = |pause_ms: Option<&str>| {
-        let args = with(&[
+        let args = peer_args(&[
             "identifier",
             "-e",
             &ep,
@@ -691,21 +706,16 @@ fn an_identifier_killed_inside_a_history_write_leaves_nothing_half_read() {
             "300",
             "--json",
         ]);
-        let mut c = Command::new(binary());
-        c.args(&args)
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit());
-        if let Some(ms) = pause_ms {
-            c.env("AUVTWIN_FAULT_HISTORY_WRITE_PAUSE_MS", ms);
-        }
-        c.spawn().expect("spawn the identifier")
+        spawn_env(
+            &args,
+            pause_ms.map(|ms| (auvtwin_identifier::WRITE_PAUSE, ms)),
+        )
     };
-    let twin_args = with(&["twin", "-l", &ep, "--steps", "200000"]);
-    let mut twin = spawn(&twin_args.iter().map(String::as_str).collect::<Vec<_>>());
+    let twin_args = peer_args(&["twin", "-l", &ep, "--steps", "200000"]);
+    let mut twin = spawn_env(&twin_args, None);
     std::thread::sleep(Duration::from_millis(300));
-    let ctl_args = with(&["controller", "-e", &ep]);
-    let mut ctl = spawn(&ctl_args.iter().map(String::as_str).collect::<Vec<_>>());
+    let ctl_args = peer_args(&["controller", "-e", &ep]);
+    let mut ctl = spawn_env(&ctl_args, None);
     // The first identifier writes its first model with a 60 s pause halfway.
     let mut a = identifier(Some("60000"));
     let tmp = veh_dir.join("model-0000000001.json.tmp");
@@ -751,22 +761,15 @@ fn an_identifier_killed_inside_a_history_write_leaves_nothing_half_read() {
 fn a_slow_model_build_never_holds_up_the_commands() {
     let _serial = SERIAL.blocking_lock();
     let ep = endpoint(free_port());
-    let common = ["--no-multicast-scouting", "--mode", "peer"];
-    let with = |head: &[&str]| -> Vec<String> {
-        head.iter()
-            .chain(common.iter())
-            .map(|s| s.to_string())
-            .collect()
-    };
     // Lockstep with the default 500 ms command timeout; the controller takes
     // 3 s to build the MPC of the model it receives (at step ~600, long
     // before the run's end). If that build held what the state path needs,
     // the twin would time out and fall to the failsafe.
-    let twin_args = with(&["twin", "-l", &ep, "--steps", "50000", "--json"]);
-    let mut twin = spawn(&twin_args.iter().map(String::as_str).collect::<Vec<_>>());
+    let twin_args = peer_args(&["twin", "-l", &ep, "--steps", "50000", "--json"]);
+    let mut twin = spawn_env(&twin_args, None);
     std::thread::sleep(Duration::from_millis(300));
     // One model only (no refits): one slow build.
-    let ident_args = with(&[
+    let ident_args = peer_args(&[
         "identifier",
         "-e",
         &ep,
@@ -775,16 +778,12 @@ fn a_slow_model_build_never_holds_up_the_commands() {
         "--refit-every",
         "1000000",
     ]);
-    let mut ident = spawn(&ident_args.iter().map(String::as_str).collect::<Vec<_>>());
-    let ctl_args = with(&["controller", "-e", &ep, "--json"]);
-    let mut ctl = Command::new(binary())
-        .args(&ctl_args)
-        .env("RUST_LOG", "warn")
-        .env(auvtwin_controller::MODEL_BUILD_PAUSE, "3000")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("spawn the controller");
+    let mut ident = spawn_env(&ident_args, None);
+    let ctl_args = peer_args(&["controller", "-e", &ep, "--json"]);
+    let mut ctl = spawn_env(
+        &ctl_args,
+        Some((auvtwin_controller::MODEL_BUILD_PAUSE, "3000")),
+    );
     assert_eq!(wait_exit(&mut twin, 120.0), Some(0), "twin exit status");
     let twin_report = json_of(twin);
     assert_eq!(interrupt(&mut ctl).0, Some(0));

@@ -233,15 +233,20 @@ fn infeasible_output_bounds_still_give_an_admissible_command() {
     }
 }
 
-#[test]
-fn output_bounds_are_respected_when_reachable() {
-    // A first-order model v⁺ = 0.95 v + 0.01 s; reference 2.0 but v ≤ 1.0.
-    let m = common::model(
+/// The first-order model v⁺ = 0.95 v + 0.01 s.
+fn first_order() -> auvtwin_koopman::KoopmanModel {
+    common::model(
         DMatrix::from_element(1, 1, 0.95),
         DMatrix::from_element(1, 1, 0.01),
         InputMap::Identity,
         1,
-    );
+    )
+}
+
+#[test]
+fn output_bounds_are_respected_when_reachable() {
+    // Reference 2.0 but v ≤ 1.0.
+    let m = first_order();
     let settings = MpcSettings {
         output_bounds: Some((-1.0, 1.0)),
         ..MpcSettings::default()
@@ -462,13 +467,8 @@ fn a_model_with_huge_entries_is_refused_at_set_up_not_turned_into_nan_commands()
 
 #[test]
 fn a_soft_output_bound_holds_with_the_reference_far_past_it() {
-    // v⁺ = 0.95 v + 0.01 s; the reference is 4 m/s, 3 past the bound of 1.
-    let m = common::model(
-        DMatrix::from_element(1, 1, 0.95),
-        DMatrix::from_element(1, 1, 0.01),
-        InputMap::Identity,
-        1,
-    );
+    // The reference is 4 m/s, 3 past the bound of 1.
+    let m = first_order();
     let settings = MpcSettings {
         output_bounds: Some((-1.0, 1.0)),
         disturbance_gain: 0.0,

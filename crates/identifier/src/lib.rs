@@ -13,6 +13,6 @@ mod policy;
 mod service;
 
 pub use crate::core::{IdentifierCore, IdentifierReport, Published};
-pub use history::{ModelHistory, Scan};
+pub use history::{ModelHistory, Scan, WRITE_PAUSE};
 pub use policy::{FitOutcome, IdentConfig, Identifier, FIRST_MODEL_MAX_REL_RMSE};
 pub use service::{run, IdentifierFleetReport, IdentifierService};

@@ -15,14 +15,8 @@ fn feed(id: &mut Identifier, run: &str, k0: u64, n: u64) -> Vec<auvtwin_koopman:
 /// publishes several models.
 fn quick() -> IdentConfig {
     IdentConfig {
-        first_fit: 300,
-        refit_every: 100,
-        holdout: 200,
-        val_horizon: 50,
         margin: -1.0,
-        // The plant is quadratic in s: the paper's signed-square input map.
-        input_map: auvtwin_koopman::InputMap::SignedSquare,
-        ..IdentConfig::default()
+        ..common::quick()
     }
 }
 

@@ -5,19 +5,7 @@ mod common;
 
 use auvtwin_identifier::{FitOutcome, IdentConfig, Identifier, FIRST_MODEL_MAX_REL_RMSE};
 use auvtwin_koopman::KoopmanModel;
-use common::{feed, input, plant_step, rollout_rel_rmse, DRAG};
-
-fn quick() -> IdentConfig {
-    IdentConfig {
-        first_fit: 300,
-        refit_every: 100,
-        holdout: 200,
-        val_horizon: 50,
-        // The plant is quadratic in s: the paper's signed-square input map.
-        input_map: auvtwin_koopman::InputMap::SignedSquare,
-        ..IdentConfig::default()
-    }
-}
+use common::{feed, input, plant_step, quick, rollout_rel_rmse, DRAG};
 
 #[test]
 fn samples_pair_only_consecutive_steps_of_one_run() {

@@ -7,8 +7,8 @@ use std::time::Duration;
 
 /// Pauses for `$var` ms if the variable is set to a number.
 pub fn pause(var: &str) {
-    if let Some(ms) = std::env::var(var).ok().and_then(|v| v.parse::<u64>().ok()) {
-        std::thread::sleep(Duration::from_millis(ms));
+    if let Some(d) = pause_of(var) {
+        std::thread::sleep(d);
     }
 }
 
