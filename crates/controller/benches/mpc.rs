@@ -3,7 +3,7 @@
 
 use std::hint::black_box;
 
-use auvtwin_controller::{Mpc, MpcSettings};
+use auvtwin_controller::{Mpc, MpcSettings, Outcome, QpPath};
 use auvtwin_koopman::{GramAccumulator, InputMap, KoopmanModel, Lifting};
 use auvtwin_twin::{random_episodes, PlantConfig, Preset, RandomDesign};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
@@ -24,7 +24,7 @@ fn model(rbf: usize) -> KoopmanModel {
 
 /// A closed-loop-like sequence of (v, s_prev, r) that keeps bounds active
 /// part of the time: step changes of the reference.
-fn run(mpc: &mut Mpc, state: &mut (f64, f64, u64)) {
+fn run(mpc: &mut Mpc, state: &mut (f64, f64, u64)) -> Outcome {
     let (v, s_prev, k) = state;
     let r = if (*k / 100) % 2 == 0 { 1.0 } else { -0.4 };
     let preview = [r; 100];
@@ -33,7 +33,7 @@ fn run(mpc: &mut Mpc, state: &mut (f64, f64, u64)) {
     *v += 0.01 * (0.0019 * cmd.s.abs() * cmd.s - 0.04 * v.abs() * *v);
     *s_prev = cmd.s;
     *k += 1;
-    black_box(cmd);
+    black_box(cmd).outcome
 }
 
 fn bench_step(c: &mut Criterion) {
@@ -94,5 +94,44 @@ fn bench_grid(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench_step, bench_grid);
+/// The constrained steps of a closed loop at each horizon, replayed: the
+/// certified active-set path against clarabel on the same QPs.
+fn bench_constrained(c: &mut Criterion) {
+    let m = model(4);
+    let mut g = c.benchmark_group("constrained_qp");
+    g.sample_size(10);
+    for nh in [10usize, 50, 100] {
+        let settings = MpcSettings {
+            horizon: nh,
+            ..MpcSettings::default()
+        };
+        let mut mpc = Mpc::new(m.clone(), settings).unwrap();
+        let mut st = (0.0, 0.0, 0u64);
+        let mut qps = Vec::new();
+        while qps.len() < 50 && st.2 < 100_000 {
+            if matches!(run(&mut mpc, &mut st), Outcome::ActiveSet | Outcome::Solved) {
+                let (q, b, c0) = mpc.last_qp_vectors();
+                qps.push((q.to_vec(), b.to_vec(), c0));
+            }
+        }
+        assert!(!qps.is_empty(), "no constrained step at Nh = {nh}");
+        for (name, path) in [
+            ("active_set", QpPath::ActiveSet),
+            ("clarabel", QpPath::Clarabel),
+        ] {
+            let mut i = 0;
+            g.bench_with_input(BenchmarkId::new(name, nh), &nh, |b, _| {
+                b.iter(|| {
+                    let (q, bb, c0) = &qps[i % qps.len()];
+                    i += 1;
+                    mpc.load_qp(q, bb, *c0).unwrap();
+                    black_box(mpc.resolve(path))
+                })
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench_step, bench_grid, bench_constrained);
 criterion_main!(benches);

@@ -20,8 +20,8 @@ mod settings;
 
 pub use crate::core::{ControllerCore, ControllerReport, CoreConfig};
 pub use excite::{Excitation, ExcitationConfig};
-pub use mpc::{Command, Mpc, Outcome, MAX_DENSE};
-pub use qp::{DenseQp, QpFailure};
+pub use mpc::{Command, Mpc, Outcome, QpAnswer, QpPath, MAX_DENSE};
+pub use qp::{DenseQp, Kkt, QpFailure};
 pub use reference::{Reference, ReferenceError};
 pub use service::{run, ControllerFleetReport, ControllerService, Takeover, MODEL_BUILD_PAUSE};
 pub use settings::{MpcSettings, SettingsError, SolverTuning, MAX_HORIZON};

@@ -70,6 +70,38 @@ pub struct Command {
     pub clamped: bool,
 }
 
+/// The optimiser [`Mpc::resolve`] asks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum QpPath {
+    /// The certified dense active-set path.
+    ActiveSet,
+    /// clarabel.
+    Clarabel,
+    /// clarabel, then its answer made exact on the active set it found
+    /// (rows whose multiplier exceeds their slack): the KKT system of that
+    /// set solved directly, the set corrected until the answer is certified
+    /// as the active-set path's answers are ([`crate::DenseQp::crossover`]). Interior-point answers are accurate in the objective but, along
+    /// a QP's flat directions, not in the moves; this is the reference the
+    /// agreement checks use.
+    ClarabelPolished,
+}
+
+/// One optimiser's answer to a step's QP, from [`Mpc::resolve`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct QpAnswer {
+    /// The first move Δu₀ (model-input units).
+    pub first_move: f64,
+    /// The MPC's cost at the answer: `½ xᵀ P x + qᵀ x + c₀` with `c₀ =
+    /// Σ w_j (f_j − r_j)²` the tracking cost of moving nothing, i.e.
+    /// `Σ w_j (v̂_j − r_j)² + R_u ‖Δ‖²` plus the slack's penalty (≥ 0).
+    pub objective: f64,
+    /// Active-set changes or interior-point iterations.
+    pub iterations: u32,
+    /// The answer's KKT residuals, where it comes from the dense solver
+    /// (the active-set path, or clarabel's polished answer).
+    pub kkt: Option<crate::qp::Kkt>,
+}
+
 /// A constrained MPC for one model; rebuild it when the model changes.
 pub struct Mpc {
     settings: MpcSettings,
@@ -80,7 +112,13 @@ pub struct Mpc {
     /// 2 Sᵀ W Φ (Nh × N), 2 Sᵀ W g (Nh), 2 Sᵀ W (Nh × Nh).
     q_z: DMatrix<f64>,
     q_u: DVector<f64>,
-    q_r: DMatrix<f64>,
+    /// 2 SᵀW and S row-major, for the per-step products.
+    q_r_rm: Vec<f64>,
+    s_rm: Vec<f64>,
+    /// The reference preview padded to Nh.
+    r_buf: Vec<f64>,
+    /// The last step's cost of zero moves (the QP's constant term).
+    c0: f64,
     /// Φ (Nh × N), g (Nh), S (Nh × Nh).
     phi: DMatrix<f64>,
     g: DVector<f64>,
@@ -89,14 +127,17 @@ pub struct Mpc {
     /// lifted disturbance; and 2 Sᵀ W Ψ.
     psi: DMatrix<f64>,
     q_d: DMatrix<f64>,
-    /// −P⁻¹ for the decision block (None if P is singular).
-    neg_p_inv: Option<DMatrix<f64>>,
+    /// L⁻¹ (row-major) of the decision block's Cholesky factor `P = L Lᵀ`,
+    /// for the unconstrained minimum `−P⁻¹ q = −L⁻ᵀ L⁻¹ q`.
+    p_inv_factor: Vec<f64>,
+    /// P of the decision block (Nh × Nh), for objective values.
+    p_dec: DMatrix<f64>,
     /// The weight on Δu² in model-input units (from the configured limits;
     /// kept when [`Mpc::set_limits`] narrows the bounds).
     r_u: f64,
-    /// The dense active-set path: the solver, and −P⁻¹ of the whole decision
-    /// (slack included) for its starting point.
-    fast: Option<(crate::qp::DenseQp, DMatrix<f64>)>,
+    /// The dense active-set path (its factor of the whole decision, slack
+    /// included, gives its starting point).
+    fast: Option<crate::qp::DenseQp>,
     x0: Vec<f64>,
     /// Steps the active-set answer failed its certificate (clarabel solved them).
     certificate_failures: u64,
@@ -175,14 +216,15 @@ impl Mpc {
         }
         let s_mat = DMatrix::from_fn(nh, nh, |j, l| if l <= j { cum[j - l] } else { 0.0 });
         let g = DVector::from_fn(nh, |j, _| cum[j]);
-        let swt = s_mat.transpose() * DMatrix::from_diagonal(&weights(&settings)); // Sᵀ W
+        // Sᵀ W, formed directly (W is diagonal).
+        let w = weights(&settings);
+        let swt = DMatrix::from_fn(nh, nh, |l, j| s_mat[(j, l)] * w[j]);
         let r_u = input_weight(&settings, model.input_map);
         let p_dec = hessian(&s_mat, &settings, r_u);
         let q_z = &swt * &phi * 2.0;
         let q_u = &swt * &g * 2.0;
         let q_r = &swt * 2.0;
         let q_d = &swt * &psi * 2.0;
-        let neg_p_inv = p_dec.clone().cholesky().map(|ch| -ch.inverse());
         check_matrices(&[
             ("Φ", &phi),
             ("Ψ", &psi),
@@ -191,7 +233,7 @@ impl Mpc {
             ("2SᵀWΦ", &q_z),
             ("2SᵀWΨ", &q_d),
         ])?;
-        check_conditioning(&p_dec)?;
+        let p_inv_factor = check_conditioning(&p_dec)?;
 
         let soft = settings.output_bounds.is_some();
         let nx = nh + usize::from(soft);
@@ -202,13 +244,15 @@ impl Mpc {
         let fast = if settings.active_set && nx <= MAX_DENSE {
             let p_full = csc_to_dense_sym(&p);
             let a_full = csc_to_dense(&a_con);
-            match (
-                crate::qp::DenseQp::new(&p_full, &a_full),
-                p_full.cholesky().map(|ch| -ch.inverse()),
-            ) {
-                (Some(qp), Some(inv)) if inv.iter().all(|v| v.is_finite()) => Some((qp, inv)),
-                _ => None,
+            // G = blockdiag(P_dec, 2ρ₂): its factor's inverse from P_dec's.
+            let mut l_inv = vec![0.0; nx * nx];
+            for i in 0..nh {
+                l_inv[i * nx..i * nx + nh].copy_from_slice(&p_inv_factor[i * nh..(i + 1) * nh]);
             }
+            if soft {
+                l_inv[nh * nx + nh] = 1.0 / p_full[(nh, nh)].sqrt();
+            }
+            crate::qp::DenseQp::with_factor(&p_full, &a_full, l_inv)
         } else {
             None
         };
@@ -245,17 +289,21 @@ impl Mpc {
             model.input_map.apply(settings.limits.s_max),
         );
         Ok(Mpc {
+            q_r_rm: crate::qp::row_major(&q_r),
+            s_rm: crate::qp::row_major(&s_mat),
+            r_buf: vec![0.0; nh],
+            c0: 0.0,
             nh,
             nx,
             q_z,
             q_u,
-            q_r,
             phi,
             g,
             s_mat,
             psi,
             q_d,
-            neg_p_inv,
+            p_inv_factor,
+            p_dec,
             r_u,
             fast,
             x0: vec![0.0; nx],
@@ -400,12 +448,13 @@ impl Mpc {
             self.f[j] = acc;
         }
         // q = 2SᵀW(Φ z0 + g u_prev) − 2SᵀW r.
-        let r_at = |j: usize| -> f64 {
-            match r.len() {
+        for j in 0..nh {
+            self.r_buf[j] = match r.len() {
                 0 => v,
                 n => r[j.min(n - 1)],
-            }
-        };
+            };
+        }
+        let r_at = |j: usize| self.r_buf[j];
         for l in 0..nh {
             let mut acc = self.q_u[l] * u_prev;
             for (i, z) in self.z0.iter().enumerate() {
@@ -414,10 +463,8 @@ impl Mpc {
             for (i, d) in self.dz.iter().enumerate() {
                 acc += self.q_d[(l, i)] * d;
             }
-            for j in l..nh {
-                // Sᵀ is upper triangular: (SᵀW)_{lj} = 0 for j < l.
-                acc -= self.q_r[(l, j)] * r_at(j);
-            }
+            // Sᵀ is upper triangular: (SᵀW)_{lj} = 0 for j < l.
+            acc -= crate::qp::dot(&self.q_r_rm[l * nh + l..(l + 1) * nh], &self.r_buf[l..]);
             self.q[l] = acc;
         }
         if let Some((vlo, vhi)) = self.settings.output_bounds {
@@ -426,16 +473,19 @@ impl Mpc {
             // bounds: Σ_j 2 w_j |v̂_j − r_j| with v̂_j on a bound.
             let mut sum = 0.0;
             for j in 0..nh {
-                let w = if j + 1 == nh {
-                    self.settings.q_terminal
-                } else {
-                    self.settings.q
-                };
+                let w = stage_weight(&self.settings, j);
                 let rj = r_at(j);
                 sum += 2.0 * w * (rj - vlo).abs().max((rj - vhi).abs());
             }
             self.q[nh] = self.settings.slack_linear.max(EXACT_PENALTY_FACTOR * sum);
         }
+        // The cost of moving nothing, Σ_j w_j (f_j − r_j)²: the QP's
+        // objective plus this is the MPC's cost.
+        let mut c0 = 0.0;
+        for j in 0..nh {
+            c0 += stage_weight(&self.settings, j) * (self.f[j] - self.r_buf[j]).powi(2);
+        }
+        self.c0 = c0;
 
         // Bounds.
         let (lo0, hi0) = limits.interval(s_prev);
@@ -481,57 +531,26 @@ impl Mpc {
             outcome = Some(Outcome::Pinned);
         }
         if outcome.is_none() && self.settings.unconstrained_shortcut {
-            if let Some(k) = &self.neg_p_inv {
-                for i in 0..nh {
-                    let mut acc = 0.0;
-                    for j in 0..nh {
-                        acc += k[(i, j)] * self.q[j];
-                    }
-                    self.delta[i] = acc;
-                }
-                if self.feasible() {
-                    outcome = Some(Outcome::Unconstrained);
-                }
+            crate::qp::unconstrained(&self.p_inv_factor, nh, &self.q, &mut self.delta);
+            if self.feasible() {
+                outcome = Some(Outcome::Unconstrained);
+            }
+        }
+        if outcome.is_none() && self.fast.is_some() {
+            if let Some(it) = self.solve_active_set() {
+                self.delta
+                    .copy_from_slice(&self.fast.as_ref().expect("checked").x()[..nh]);
+                iterations = it;
+                outcome = Some(Outcome::ActiveSet);
+            } else {
+                self.certificate_failures += 1;
             }
         }
         if outcome.is_none() {
-            if let Some((qp, inv)) = self.fast.as_mut() {
-                let nx = self.nx;
-                for i in 0..nx {
-                    let mut acc = 0.0;
-                    for j in 0..nx {
-                        acc += inv[(i, j)] * self.q[j];
-                    }
-                    self.x0[i] = acc;
-                }
-                let solved = qp.solve(&self.q, &self.b, &self.x0).is_ok();
-                // A far start (a nearly uncontrollable model far from its
-                // reference) leaves rounding the certificate rejects: polish
-                // the working set once and certify again.
-                if solved
-                    && (qp.certify(&self.q, &self.b)
-                        || (qp.polish(&self.q, &self.b) && qp.certify(&self.q, &self.b)))
-                {
-                    self.delta.copy_from_slice(&qp.x()[..nh]);
-                    iterations = qp.iterations();
-                    outcome = Some(Outcome::ActiveSet);
-                } else {
-                    self.certificate_failures += 1;
-                }
-            }
-        }
-        if outcome.is_none() {
-            let ok = self.solver.update_q(&self.q).is_ok() && self.solver.update_b(&self.b).is_ok();
-            if ok {
-                self.solver.solve();
-            }
-            iterations = self.solver.info.iterations;
-            let x = &self.solver.solution.x;
-            if ok
-                && self.solver.solution.status == SolverStatus::Solved
-                && x[..nh].iter().all(|d| d.is_finite())
-            {
-                self.delta.copy_from_slice(&x[..nh]);
+            let (solved, it) = self.solve_clarabel();
+            iterations = it;
+            if solved {
+                self.delta.copy_from_slice(&self.solver.solution.x[..nh]);
                 outcome = Some(Outcome::Solved);
             }
         }
@@ -571,11 +590,8 @@ impl Mpc {
 
         // Predicted speeds of the plan.
         for j in 0..nh {
-            let mut acc = self.f[j];
-            for l in 0..=j {
-                acc += self.s_mat[(j, l)] * self.delta[l];
-            }
-            self.predicted[j] = acc;
+            self.predicted[j] =
+                self.f[j] + crate::qp::dot(&self.s_rm[j * nh..j * nh + j + 1], &self.delta);
         }
 
         if outcome != Outcome::Fallback {
@@ -615,6 +631,122 @@ impl Mpc {
         }
     }
 
+    /// The dense active-set solve of the current `q`, `b` from the
+    /// unconstrained minimum, polished once if needed; Some(iterations) when
+    /// its answer (in the solver's `x`) passed the KKT certificate.
+    fn solve_active_set(&mut self) -> Option<u32> {
+        let warm = self.settings.warm_start;
+        let qp = self.fast.as_mut()?;
+        qp.unconstrained(&self.q, &mut self.x0);
+        let (q, b) = (&self.q, &self.b);
+        // A far start (a nearly uncontrollable model far from its
+        // reference) leaves rounding the certificate rejects: polish the
+        // working set once and certify again.
+        let certified =
+            |qp: &mut crate::qp::DenseQp| qp.certify(q, b) || (qp.polish(q, b) && qp.certify(q, b));
+        if warm && qp.solve_warm(q, b, &self.x0).is_ok() && certified(qp) {
+            return Some(qp.iterations());
+        }
+        let ok = qp.solve(q, b, &self.x0).is_ok() && certified(qp);
+        ok.then(|| qp.iterations())
+    }
+
+    /// clarabel's solve of the current `q`, `b`: (solved with a finite
+    /// answer, in the solver's solution; iterations).
+    fn solve_clarabel(&mut self) -> (bool, u32) {
+        let ok = self.solver.update_q(&self.q).is_ok() && self.solver.update_b(&self.b).is_ok();
+        if ok {
+            self.solver.solve();
+        }
+        let x = &self.solver.solution.x;
+        let solved = ok
+            && self.solver.solution.status == SolverStatus::Solved
+            && x[..self.nh].iter().all(|d| d.is_finite());
+        (solved, self.solver.info.iterations)
+    }
+
+    /// Solves the last step's QP again with `path`, for benchmarks and
+    /// agreement checks: the plan, the estimate and the counters are left as
+    /// they are. None if that optimiser is not set up, fails, or (active
+    /// set) its answer fails the certificate. Never allocates.
+    pub fn resolve(&mut self, path: QpPath) -> Option<QpAnswer> {
+        let nh = self.nh;
+        let (x, iterations, kkt): (&[f64], u32, _) = match path {
+            QpPath::ActiveSet => {
+                let it = self.solve_active_set()?;
+                let qp = self.fast.as_ref()?;
+                (qp.x(), it, Some(qp.kkt(&self.q, &self.b)))
+            }
+            QpPath::Clarabel => match self.solve_clarabel() {
+                (true, it) => (&self.solver.solution.x[..], it, None),
+                _ => return None,
+            },
+            QpPath::ClarabelPolished => {
+                let (true, it) = self.solve_clarabel() else {
+                    return None;
+                };
+                let sol = &self.solver.solution;
+                let qp = self.fast.as_mut()?;
+                let rows = (0..sol.z.len()).filter(|&i| sol.z[i] > sol.s[i]);
+                if !qp.crossover(rows, &self.q, &self.b, 50) {
+                    return None;
+                }
+                (qp.x(), it, Some(qp.kkt(&self.q, &self.b)))
+            }
+        };
+        // ½ xᵀ P x + qᵀ x + c₀ with P's block structure: the decision block,
+        // then the slack's own diagonal entry.
+        let mut obj = self.c0;
+        for i in 0..nh {
+            let mut px = 0.0;
+            for j in 0..nh {
+                px += self.p_dec[(i, j)] * x[j];
+            }
+            obj += 0.5 * x[i] * px + self.q[i] * x[i];
+        }
+        if self.nx > nh {
+            let e = x[nh];
+            obj += self.settings.slack_quadratic * e * e + self.q[nh] * e;
+        }
+        Some(QpAnswer {
+            first_move: x[0],
+            objective: obj,
+            iterations,
+            kkt,
+        })
+    }
+
+    /// Sets the QP's linear term `q`, bounds `b` and constant (as
+    /// [`Mpc::last_qp_vectors`] gives them, possibly from another MPC built
+    /// for the same model and settings), for [`Mpc::resolve`] on a recorded
+    /// QP. Refuses vectors of the wrong length or with a NaN.
+    pub fn load_qp(&mut self, q: &[f64], b: &[f64], constant: f64) -> Result<(), SettingsError> {
+        if q.len() != self.q.len() || b.len() != self.b.len() {
+            return Err(SettingsError::Model(format!(
+                "a recorded QP has {} linear terms and {} bounds, this MPC {} and {}",
+                q.len(),
+                b.len(),
+                self.q.len(),
+                self.b.len()
+            )));
+        }
+        if let Some(bad) = q.iter().chain(b).chain([&constant]).find(|v| v.is_nan()) {
+            return Err(SettingsError::Model(format!(
+                "a recorded QP has a non-number entry ({bad})"
+            )));
+        }
+        self.q.copy_from_slice(q);
+        self.b.copy_from_slice(b);
+        self.c0 = constant;
+        Ok(())
+    }
+
+    /// The last step's linear term `q`, bounds `b` (of `A x ≤ b`; the
+    /// matrices are in [`Mpc::last_qp`]) and constant term `c₀`.
+    pub fn last_qp_vectors(&self) -> (&[f64], &[f64], f64) {
+        (&self.q, &self.b, self.c0)
+    }
+
     /// Whether the bounds admit only Δ = 0: with every earlier move at 0,
     /// move j is bounded above by min(Δ⁺_j, u_max − u_prev) and below by
     /// −min(−Δ⁻_j, u_prev − u_min); both 0 for every j pins the plan.
@@ -644,10 +776,7 @@ impl Mpc {
         }
         if self.settings.output_bounds.is_some() {
             for j in 0..nh {
-                let mut sd = 0.0;
-                for l in 0..=j {
-                    sd += self.s_mat[(j, l)] * self.delta[l];
-                }
+                let sd = crate::qp::dot(&self.s_rm[j * nh..j * nh + j + 1], &self.delta);
                 if !(sd <= self.b[4 * nh + j] && -sd <= self.b[5 * nh + j]) {
                     return false;
                 }
@@ -683,10 +812,18 @@ impl Mpc {
 /// a few n × n matrices).
 pub const MAX_DENSE: usize = 201;
 
+/// Stage weight `w_j`: Q, and Q_N for the last step of the horizon.
+fn stage_weight(st: &MpcSettings, j: usize) -> f64 {
+    if j + 1 == st.horizon {
+        st.q_terminal
+    } else {
+        st.q
+    }
+}
+
 /// Stage weights `w_j` (Q, …, Q, Q_N).
 fn weights(st: &MpcSettings) -> DVector<f64> {
-    let nh = st.horizon;
-    DVector::from_fn(nh, |j, _| if j + 1 == nh { st.q_terminal } else { st.q })
+    DVector::from_fn(st.horizon, |j, _| stage_weight(st, j))
 }
 
 /// The weight on Δu² in model-input units: `R` is given for Δs, and Δu is
@@ -727,34 +864,57 @@ fn check_matrices(mats: &[(&str, &DMatrix<f64>)]) -> Result<(), SettingsError> {
     Ok(())
 }
 
-/// The decision Hessian must be positive definite and reasonably conditioned.
-fn check_conditioning(p: &DMatrix<f64>) -> Result<(), SettingsError> {
-    let Some(ch) = p.clone().cholesky() else {
+/// The decision Hessian must be positive definite and reasonably
+/// conditioned; returns L⁻¹ (row-major) of its Cholesky factor.
+fn check_conditioning(p: &DMatrix<f64>) -> Result<Vec<f64>, SettingsError> {
+    let n = p.nrows();
+    let rm: Vec<f64> = (0..n * n).map(|i| p[(i / n, i % n)]).collect();
+    let Some((inv, lo, hi)) = crate::qp::cholesky_inverse(&rm, n) else {
         return Err(SettingsError::Model(
             "the MPC Hessian is not positive definite".into(),
         ));
     };
-    let l = ch.l();
-    let (lo, hi) = (0..l.nrows()).fold((f64::INFINITY, 0.0f64), |(lo, hi), i| {
-        (lo.min(l[(i, i)]), hi.max(l[(i, i)]))
-    });
     let cond = (hi / lo).powi(2);
     if !(cond.is_finite() && cond <= MAX_CONDITION) {
         return Err(SettingsError::Model(format!(
             "the MPC Hessian's condition number (about {cond:e}) exceeds {MAX_CONDITION:e}"
         )));
     }
-    Ok(())
+    Ok(inv)
 }
 
-/// `P = 2 (Sᵀ W S + R_u I)`, symmetrised.
+/// `P = 2 (Sᵀ W S + R_u I)`. `S` is lower triangular Toeplitz (`S_{jl} =
+/// c_{j−l}`, the step response) and `W` is `Q` but for its last entry
+/// `Q_N`, so `T = Sᵀ W S` follows its diagonals from the bottom right,
+/// `T_{ab} = T_{a+1,b+1} + (Q − Q_N) c_{Nh−2−a} c_{Nh−2−b} + Q_N c_{Nh−1−a} c_{Nh−1−b}`
+/// with `T_{Nh−1,b} = Q_N c_0 c_{Nh−1−b}`: O(Nh²), sums of the same terms as
+/// the product.
 fn hessian(s_mat: &DMatrix<f64>, st: &MpcSettings, r_u: f64) -> DMatrix<f64> {
     let nh = s_mat.nrows();
-    let mut p = s_mat.transpose() * DMatrix::from_diagonal(&weights(st)) * s_mat * 2.0;
-    for i in 0..nh {
-        p[(i, i)] += 2.0 * r_u;
+    let c: Vec<f64> = (0..nh).map(|j| s_mat[(j, 0)]).collect();
+    let (q, qn) = (st.q, st.q_terminal);
+    let mut t = DMatrix::zeros(nh, nh);
+    for b in 0..nh {
+        t[(nh - 1, b)] = qn * c[0] * c[nh - 1 - b];
     }
-    (&p + p.transpose()) * 0.5
+    for a in (0..nh.saturating_sub(1)).rev() {
+        t[(a, nh - 1)] = qn * c[nh - 1 - a] * c[0];
+        for b in (a..nh - 1).rev() {
+            t[(a, b)] = t[(a + 1, b + 1)]
+                + (q - qn) * c[nh - 2 - a] * c[nh - 2 - b]
+                + qn * c[nh - 1 - a] * c[nh - 1 - b];
+        }
+    }
+    let mut p = DMatrix::zeros(nh, nh);
+    for a in 0..nh {
+        for b in a..nh {
+            let v = 2.0 * t[(a, b)];
+            p[(a, b)] = v;
+            p[(b, a)] = v;
+        }
+        p[(a, a)] += 2.0 * r_u;
+    }
+    p
 }
 
 /// `P` (upper triangle) for the decision `[Δ; ε]`.
@@ -770,6 +930,11 @@ fn build_p(p_dec: &DMatrix<f64>, st: &MpcSettings, nx: usize) -> CscMatrix<f64> 
 
 /// Constraint rows `[I; −I; L; −L]` (+ `[S −1; −S −1; 0 −1]`).
 fn build_a(s_mat: &DMatrix<f64>, nh: usize, soft: bool) -> CscMatrix<f64> {
+    dense_to_csc(&constraint_rows(s_mat, nh, soft))
+}
+
+/// [`build_a`]'s rows, dense.
+pub(crate) fn constraint_rows(s_mat: &DMatrix<f64>, nh: usize, soft: bool) -> DMatrix<f64> {
     let nx = nh + usize::from(soft);
     let m = 4 * nh + if soft { 2 * nh + 1 } else { 0 };
     let mut a = DMatrix::zeros(m, nx);
@@ -790,7 +955,7 @@ fn build_a(s_mat: &DMatrix<f64>, nh: usize, soft: bool) -> CscMatrix<f64> {
             a[(r, nh)] = -1.0;
         }
     }
-    dense_to_csc(&a)
+    a
 }
 
 fn dense_to_csc(d: &DMatrix<f64>) -> CscMatrix<f64> {

@@ -60,6 +60,11 @@ pub struct MpcSettings {
     /// its answer only when it passes the KKT certificate (else clarabel).
     #[serde(default = "yes")]
     pub active_set: bool,
+    /// Start the active-set path from the last solve's working set (its
+    /// factors reused) instead of the unconstrained minimum; a warm answer
+    /// that fails the certificate is solved again cold before clarabel.
+    #[serde(default = "yes")]
+    pub warm_start: bool,
     pub solver: SolverTuning,
 }
 
@@ -82,6 +87,7 @@ impl Default for MpcSettings {
             disturbance_gain: 0.5,
             unconstrained_shortcut: true,
             active_set: true,
+            warm_start: true,
             solver: SolverTuning::default(),
         }
     }

@@ -15,7 +15,7 @@ mod common;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use auvtwin_controller::{Mpc, MpcSettings, Outcome};
+use auvtwin_controller::{Mpc, MpcSettings, Outcome, QpPath};
 use auvtwin_koopman::InputMap;
 
 struct Counting;
@@ -80,7 +80,7 @@ fn mpc_step_does_not_allocate() {
             s_prev = c.s;
             v = plant.step(c.s).v;
         }
-        let (mut solved, mut shortcut, mut dense) = (0, 0, 0);
+        let (mut solved, mut shortcut, mut dense, mut resolved) = (0, 0, 0, 0);
         for k in 0..500 {
             // Alternate far references (bounds active: clarabel) and near ones.
             let r = if k % 100 < 50 {
@@ -91,6 +91,26 @@ fn mpc_step_does_not_allocate() {
             let a0 = ALLOCS.load(Ordering::SeqCst);
             let c = mpc.step(v, s_prev, r);
             let n = ALLOCS.load(Ordering::SeqCst) - a0;
+            if active_set && matches!(c.outcome, Outcome::ActiveSet) {
+                // The same QP again, as the benchmark and the agreement
+                // checks solve it: the active-set path allocates nothing,
+                // clarabel's polished answer only clarabel's own timers.
+                let a0 = ALLOCS.load(Ordering::SeqCst);
+                assert!(mpc.resolve(QpPath::ActiveSet).is_some());
+                assert_eq!(
+                    ALLOCS.load(Ordering::SeqCst) - a0,
+                    0,
+                    "{map} {bounds:?}: resolve"
+                );
+                let a0 = ALLOCS.load(Ordering::SeqCst);
+                let polished = mpc.resolve(QpPath::ClarabelPolished);
+                let n = ALLOCS.load(Ordering::SeqCst) - a0;
+                assert!(
+                    n <= 3,
+                    "{map} {bounds:?}: {n} allocations in a polished re-solve"
+                );
+                resolved += usize::from(polished.is_some());
+            }
             match c.outcome {
                 Outcome::Solved => {
                     solved += 1;
@@ -119,6 +139,10 @@ fn mpc_step_does_not_allocate() {
             s_prev = c.s;
         }
         if active_set {
+            assert!(
+                resolved > 0,
+                "{map} {bounds:?}: no polished re-solve succeeded; the check would prove nothing"
+            );
             assert!(
                 dense > 0,
                 "{map} {bounds:?}: the active-set path never ran; the test would prove nothing"

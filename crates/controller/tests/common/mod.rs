@@ -145,14 +145,20 @@ pub fn active_set_reference(
 
 /// A model fitted on the paper's plant (200 random trajectories).
 pub fn plant_model(map: InputMap) -> KoopmanModel {
+    plant_model_for(auvtwin_twin::Preset::Paper, map)
+}
+
+/// [`plant_model`] for a preset's plant (random inputs over its whole range).
+pub fn plant_model_for(preset: auvtwin_twin::Preset, map: InputMap) -> KoopmanModel {
     use auvtwin_koopman::GramAccumulator;
-    use auvtwin_twin::{random_episodes, PlantConfig, Preset, RandomDesign};
-    let cfg = PlantConfig::preset(Preset::Paper);
+    use auvtwin_twin::{random_episodes, PlantConfig, RandomDesign};
+    let cfg = PlantConfig::preset(preset);
     let mut acc = GramAccumulator::new(Lifting::random(1, 4, 1.0, 1), map);
     random_episodes(
         &cfg,
         &RandomDesign {
             trajectories: 200,
+            s_amp: cfg.limits.s_max,
             ..RandomDesign::paper(5)
         },
         |e| e.accumulate(&mut acc).unwrap(),
