@@ -111,7 +111,10 @@ pub fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[rank.clamp(1, sorted.len()) - 1]
 }
 
-/// Runs the loop for `steps` steps from the plant's initial state.
+/// Runs the loop for `steps` steps from the plant's initial state, calling
+/// `on_qp(mpc, cmd)` after every constrained step (answered by the
+/// active-set path or clarabel), outside the step's timing: the benchmark
+/// records that step's QP there for the other optimisers.
 pub fn run(
     plant_cfg: &PlantConfig,
     model: KoopmanModel,
@@ -119,6 +122,7 @@ pub fn run(
     reference: &Reference,
     steps: u64,
     preview_on: bool,
+    mut on_qp: impl FnMut(&mut Mpc, &auvtwin_controller::Command),
 ) -> Result<(SimReport, Vec<SimRow>)> {
     let map = model.input_map;
     let dim = model.lifted_dim();
@@ -160,6 +164,9 @@ pub fn run(
                 qp_times.push(us);
             }
             Outcome::Fallback => fallbacks += 1,
+        }
+        if matches!(cmd.outcome, Outcome::ActiveSet | Outcome::Solved) {
+            on_qp(&mut mpc, &cmd);
         }
         if cmd.clamped && cmd.outcome != Outcome::Fallback {
             qp_clamped += 1;

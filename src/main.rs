@@ -106,6 +106,9 @@ enum BenchCommand {
         /// Repeats of the 8 s paper run.
         #[arg(long, default_value_t = 25)]
         repeats: u32,
+        /// Horizons Nh to measure (comma-separated).
+        #[arg(long, value_delimiter = ',', default_value = "10,50,100")]
+        horizons: Vec<usize>,
         #[arg(long)]
         json: bool,
     },
@@ -581,7 +584,15 @@ fn sim(a: SimArgs) -> Result<()> {
         anyhow::bail!("--duration must be > 0, got {duration}");
     }
     let steps = (duration / plant.dt).round() as u64;
-    let (report, rows) = closed_loop::run(&plant, model, settings, &reference, steps, a.preview)?;
+    let (report, rows) = closed_loop::run(
+        &plant,
+        model,
+        settings,
+        &reference,
+        steps,
+        a.preview,
+        |_, _| {},
+    )?;
     if let Some(p) = &a.csv_out {
         let mut w =
             csv::Writer::from_path(p).with_context(|| format!("creating {}", p.display()))?;
@@ -1019,15 +1030,39 @@ fn bench(b: BenchCommand) -> Result<()> {
                 }
             }
         }
-        BenchCommand::Mpc { repeats, json } => {
-            let f = auvtwin::bench::mpc(repeats)?;
+        BenchCommand::Mpc {
+            repeats,
+            horizons,
+            json,
+        } => {
+            if let Some(bad) = horizons
+                .iter()
+                .find(|&&n| n == 0 || n > auvtwin_controller::MAX_HORIZON)
+            {
+                anyhow::bail!(
+                    "bench mpc --horizons: {bad} is not a horizon in 1..={}",
+                    auvtwin_controller::MAX_HORIZON
+                );
+            }
+            let f = auvtwin::bench::mpc_bench(&horizons, repeats)?;
             if json {
                 println!("{}", serde_json::to_string(&f)?);
             } else {
+                for h in &f.horizons {
+                    let osqp = match (h.osqp_qp_us_p50, h.osqp_qp_us_p99) {
+                        (Some(a), Some(b)) => format!("; osqp p50 {a:.1} us, p99 {b:.1} us"),
+                        _ => String::new(),
+                    };
+                    println!(
+                        "Nh = {:<4} {} constrained of {} steps ({} active set, {} clarabel, {} certificate failures): p50 {:.1} us, p99 {:.1} us (cold start {:.1}, {:.1}); clarabel same QPs p50 {:.1} us, p99 {:.1} us{osqp}; vs the reference max |first move diff| {:.1e} (clarabel's own {:.1e}), cost rel diff {:.1e}, {} without reference; set-up {:.2} ms",
+                        h.nh, h.qp_steps, h.steps, h.active_set_steps, h.clarabel_steps, h.certificate_failures, h.qp_us_p50, h.qp_us_p99, h.cold_qp_us_p50, h.cold_qp_us_p99, h.clarabel_qp_us_p50, h.clarabel_qp_us_p99, h.max_abs_diff_first_move, h.clarabel_max_abs_diff_first_move, h.max_rel_diff_objective, h.reference_failures, h.setup_ms
+                    );
+                }
+                let m = &f.modes;
                 for (name, r) in [
-                    ("shortcut + active set", &f.with_shortcut),
-                    ("shortcut + clarabel", &f.shortcut_and_clarabel),
-                    ("always clarabel", &f.always_clarabel),
+                    ("shortcut + active set", &m.with_shortcut),
+                    ("shortcut + clarabel", &m.shortcut_and_clarabel),
+                    ("always clarabel", &m.always_clarabel),
                 ] {
                     println!(
                         "{name:<22} {} steps: per step p50 {:.1} us, p99 {:.1} us; constrained steps ({}: {} active set, {} clarabel, {} certificate failures) p50 {:.1} us, p99 {:.1} us; rmse_settled {:.5}, qp_clamped {}, fallbacks {}",

@@ -56,3 +56,52 @@ fn sim_tracks_the_paper_reference_without_clamping_or_fallbacks() {
         );
     }
 }
+
+#[test]
+fn bench_mpc_reports_one_object_per_horizon_with_clarabel_on_the_same_qps() {
+    let f = cli_json(&[
+        "bench",
+        "mpc",
+        "--repeats",
+        "1",
+        "--horizons",
+        "10,50",
+        "--json",
+    ]);
+    let hs = f["horizons"].as_array().expect("`horizons` is a list");
+    assert_eq!(hs.len(), 2, "{f}");
+    for (h, nh) in hs.iter().zip([10, 50]) {
+        assert_eq!(h["nh"].as_u64(), Some(nh), "{h}");
+        let qp_steps = num(h, "qp_steps");
+        assert!(qp_steps > 0.0, "{h}");
+        // Every constrained step answered by the certified fast path.
+        assert_eq!(num(h, "active_set_steps"), qp_steps, "{h}");
+        assert_eq!(num(h, "certificate_failures"), 0.0, "{h}");
+        for key in [
+            "qp_us_p50",
+            "qp_us_p99",
+            "clarabel_qp_us_p50",
+            "clarabel_qp_us_p99",
+            "setup_ms",
+        ] {
+            let v = num(h, key);
+            assert!(v.is_finite() && v > 0.0, "{key} = {v} in {h}");
+        }
+        assert!(num(h, "max_abs_diff_first_move") <= 1e-6, "{h}");
+        assert!(num(h, "max_rel_diff_objective") <= 1e-8, "{h}");
+        assert_eq!(num(h, "reference_failures"), 0.0, "{h}");
+        assert_eq!(num(h, "qp_clamped") + num(h, "fallbacks"), 0.0, "{h}");
+    }
+    assert!(
+        f["modes"]["with_shortcut"]["steps"].as_u64().unwrap() > 0,
+        "{f}"
+    );
+    // A horizon the MPC cannot take is refused by name.
+    let out = Command::new(binary())
+        .args(["bench", "mpc", "--horizons", "10,0"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--horizons") && err.contains('0'), "{err}");
+}
