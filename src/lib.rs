@@ -5,9 +5,11 @@
 //! - [`demo`]: every service in one process over one loopback Zenoh peer.
 //! - [`bench`]: loop and per-step MPC figures for `auvtwin bench`.
 //! - [`scenario`]: scenario files for `auvtwin demo --scenario`.
+//! - [`wire_tools`]: `echo`, `status` and `set-reference` on a running system.
 
 pub mod bench;
 pub mod closed_loop;
 pub mod demo;
 pub mod identify;
 pub mod scenario;
+pub mod wire_tools;

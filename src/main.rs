@@ -45,6 +45,12 @@ enum Command {
     /// A Zenoh router (no zenohd needed): the meeting point of a multi-host
     /// deployment, and where access control is enforced (see configs/zenoh/).
     Router(RouterArgs),
+    /// Print the samples on a key expression, decoded (like `ros2 topic echo`).
+    Echo(auvtwin::wire_tools::EchoArgs),
+    /// Print every live service's status per vehicle, and exit.
+    Status(auvtwin::wire_tools::StatusArgs),
+    /// Give a running vehicle a new reference.
+    SetReference(auvtwin::wire_tools::SetReferenceArgs),
     /// Benchmarks that need a running loop.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -291,7 +297,9 @@ struct ControllerArgs {
     standby: bool,
     #[command(flatten)]
     plant: PlantArgs,
-    /// Start from this model (JSON) instead of asking for the latest.
+    /// Start from this model file instead of asking for the latest (what
+    /// `fit --out` writes, an identifier's history file, a model payload or
+    /// a bare model).
     #[arg(long)]
     model: Option<PathBuf>,
     /// Reference (file or inline t:v,...; default: the paper's, repeated every 8 s).
@@ -413,7 +421,8 @@ struct SimArgs {
     plant: PlantArgs,
     #[command(flatten)]
     ident: IdentArgs,
-    /// Use this model (JSON) instead of fitting one.
+    /// Use this model file instead of fitting one (what `fit --out` writes,
+    /// an identifier's history file, a model payload or a bare model).
     #[arg(long)]
     model: Option<PathBuf>,
     /// Prediction horizon Nh.
@@ -468,6 +477,14 @@ fn main() -> std::process::ExitCode {
         Some(Command::Controller(a)) => runtime().and_then(|rt| rt.block_on(controller(a))),
         Some(Command::Visualizer(a)) => runtime().and_then(|rt| rt.block_on(visualizer(a))),
         Some(Command::Router(a)) => runtime().and_then(|rt| rt.block_on(router(a))),
+        Some(Command::Echo(a)) => runtime()
+            .and_then(|rt| rt.block_on(async { auvtwin::wire_tools::run_echo(a, ctrl_c()).await })),
+        Some(Command::Status(a)) => {
+            runtime().and_then(|rt| rt.block_on(auvtwin::wire_tools::run_status(a)))
+        }
+        Some(Command::SetReference(a)) => {
+            runtime().and_then(|rt| rt.block_on(auvtwin::wire_tools::run_set_reference(a)))
+        }
         Some(Command::Bench(b)) => bench(b),
         None => runtime().and_then(|rt| rt.block_on(demo(DemoArgs::parse_from(["auvtwin-demo"])))),
     };
@@ -485,8 +502,7 @@ fn fit(a: FitArgs) -> Result<()> {
     let opts = a.ident.options(plant, !a.json);
     let fitted = identify::fit(&opts)?;
     if let Some(p) = &a.out {
-        let text = serde_json::to_string_pretty(&fitted.model)?;
-        std::fs::write(p, text).with_context(|| format!("writing {}", p.display()))?;
+        auvtwin_protocol::write_model_file(p, &fitted.model)?;
     }
     if let Some(p) = &a.data_out {
         identify::write_data(p, &fitted.episodes)?;
@@ -527,9 +543,11 @@ fn fit(a: FitArgs) -> Result<()> {
     Ok(())
 }
 
-fn parse_reference(arg: Option<&str>) -> Result<Reference> {
+/// `--reference`: a TOML or JSON file, or `t:v,t:v,…`; without one, the
+/// plant's default (see [`auvtwin::scenario::default_reference`]).
+fn parse_reference(arg: Option<&str>, plant: &PlantConfig) -> Result<Reference> {
     let Some(arg) = arg else {
-        return Ok(Reference::paper());
+        return Ok(auvtwin::scenario::default_reference(plant));
     };
     let path = std::path::Path::new(arg);
     if path.exists() {
@@ -543,6 +561,19 @@ fn parse_reference(arg: Option<&str>) -> Result<Reference> {
         Ok(r)
     } else {
         Ok(Reference::parse_inline(arg).with_context(|| format!("--reference {arg:?}"))?)
+    }
+}
+
+/// The time to run a reference through once: a period, or the last
+/// setpoint's time plus the last segment's length (2 s without one).
+fn once_through(r: &Reference) -> f64 {
+    if let Some(p) = r.period {
+        return p;
+    }
+    match r.points.as_slice() {
+        [.., (a, _), (b, _)] => b + (b - a),
+        [(t, _)] => t + 2.0,
+        [] => 2.0,
     }
 }
 
@@ -563,7 +594,11 @@ fn parse_bounds(arg: &str) -> Result<(f64, f64)> {
 
 fn sim(a: SimArgs) -> Result<()> {
     let plant = a.plant.load()?;
-    let reference = parse_reference(a.reference.as_deref())?;
+    let mut reference = parse_reference(a.reference.as_deref(), &plant)?;
+    if a.reference.is_none() {
+        // The paper's run: the schedule once, not repeating.
+        reference.period = None;
+    }
     let model = match &a.model {
         Some(p) => load_model(p)?,
         None => identify::fit(&a.ident.options(plant.clone(), false))?.model,
@@ -578,8 +613,9 @@ fn sim(a: SimArgs) -> Result<()> {
         output_bounds: a.output_bounds.as_deref().map(parse_bounds).transpose()?,
         ..MpcSettings::default()
     };
-    let last = reference.points.last().map_or(0.0, |p| p.0);
-    let duration = a.duration.unwrap_or(last + 2.0);
+    // By default one pass over the reference: its last setpoint held as long
+    // as the one before it (a repeating reference: one period).
+    let duration = a.duration.unwrap_or_else(|| once_through(&reference));
     if !(duration.is_finite() && duration > 0.0) {
         anyhow::bail!("--duration must be > 0, got {duration}");
     }
@@ -684,11 +720,8 @@ async fn demo(a: DemoArgs) -> Result<()> {
     let mut opts = DemoOptions::paper();
     if a.scenario == "none" {
         let plant = a.plant.load()?;
+        opts.reference = auvtwin::scenario::default_reference(&plant);
         if plant.preset == Preset::Lrauv {
-            opts.reference = Reference {
-                points: vec![(0.0, 0.2), (20.0, 0.3), (40.0, 0.1), (60.0, -0.2)],
-                period: Some(80.0),
-            };
             opts.ident.first_fit = 300;
             opts.ident.refit_every = 200;
             opts.ident.holdout = 100;
@@ -913,12 +946,9 @@ async fn controller(a: ControllerArgs) -> Result<()> {
         None => a.plant.load()?,
     };
     let reference = match (a.reference.as_deref(), &scenario) {
-        (Some(r), _) => parse_reference(Some(r))?,
+        (Some(r), _) => parse_reference(Some(r), &plant)?,
         (None, Some(sc)) => sc.reference.clone(),
-        (None, None) => Reference {
-            period: Some(8.0),
-            ..Reference::paper()
-        },
+        (None, None) => auvtwin::scenario::default_reference(&plant),
     };
     let settings = MpcSettings {
         horizon: a.horizon,
@@ -1102,11 +1132,8 @@ async fn visualizer(a: VisualizerArgs) -> Result<()> {
     Ok(())
 }
 
-/// Reads, parses and validates a model JSON file.
+/// Reads and validates a model file: what `fit --out` writes, an
+/// identifier's history file, or a bare model.
 fn load_model(p: &std::path::Path) -> Result<KoopmanModel> {
-    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-    let m: KoopmanModel =
-        serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
-    m.validate().with_context(|| p.display().to_string())?;
-    Ok(m)
+    Ok(auvtwin_protocol::read_model_file(p)?)
 }

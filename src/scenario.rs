@@ -15,6 +15,23 @@ pub const SHIPPED: [(&str, &str); 3] = [
     ("lrauv-wear", include_str!("../scenarios/lrauv-wear.toml")),
 ];
 
+/// The reference a plant's runs use by default: the paper's (0.5, 1.0, 0.2,
+/// −0.4 m/s, 2 s each, repeating every 8 s) for the paper's 100 Hz vehicle;
+/// for the LRAUV's 10 Hz one, whose speeds are lower and slower to reach,
+/// (0.2, 0.3, 0.1, −0.2 m/s) held 20 s each, repeating every 80 s.
+pub fn default_reference(plant: &PlantConfig) -> Reference {
+    match plant.preset {
+        auvtwin_twin::Preset::Paper => Reference {
+            period: Some(8.0),
+            ..Reference::paper()
+        },
+        auvtwin_twin::Preset::Lrauv => Reference {
+            points: vec![(0.0, 0.2), (20.0, 0.3), (40.0, 0.1), (60.0, -0.2)],
+            period: Some(80.0),
+        },
+    }
+}
+
 /// A loaded scenario.
 #[derive(Debug, Clone)]
 pub struct Scenario {
@@ -92,14 +109,18 @@ impl Scenario {
             }
             false => None,
         };
+        let plant = match table.remove("plant") {
+            Some(toml::Value::Table(t)) => {
+                PlantConfig::from_toml_str(&toml::to_string(&t)?, &format!("{origin} [plant]"))?
+            }
+            None => PlantConfig::preset(auvtwin_twin::Preset::Paper),
+            Some(v) => bail!("{origin}: [plant] must be a table, got {v}"),
+        };
         let reference: Reference = match table.remove("reference") {
             Some(v) => v
                 .try_into()
                 .with_context(|| format!("{origin}: [reference]"))?,
-            None => Reference {
-                period: Some(8.0),
-                ..Reference::paper()
-            },
+            None => default_reference(&plant),
         };
         reference
             .validate()
@@ -117,13 +138,6 @@ impl Scenario {
             .validate()
             .map_err(anyhow::Error::msg)
             .with_context(|| format!("{origin}: [identifier]"))?;
-        let plant = match table.remove("plant") {
-            Some(toml::Value::Table(t)) => {
-                PlantConfig::from_toml_str(&toml::to_string(&t)?, &format!("{origin} [plant]"))?
-            }
-            None => PlantConfig::preset(auvtwin_twin::Preset::Paper),
-            Some(v) => bail!("{origin}: [plant] must be a table, got {v}"),
-        };
         Ok(Scenario {
             name,
             duration_s,

@@ -105,3 +105,14 @@ fn bench_mpc_reports_one_object_per_horizon_with_clarabel_on_the_same_qps() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--horizons") && err.contains('0'), "{err}");
 }
+
+#[test]
+fn sim_of_the_lrauv_uses_a_reference_its_10_hz_dynamics_can_follow() {
+    // README: 20 s segments (0.2, 0.3, 0.1, −0.2 m/s), rmse_settled 3.4e-5
+    // (the paper's 2 s segments gave 0.115: 20 steps are too few).
+    let r = cli_json(&["sim", "--preset", "lrauv", "--json"]);
+    assert_eq!(r["steps"].as_u64(), Some(800), "{r}");
+    let e = num(&r, "rmse_settled");
+    assert!(e <= 1e-4, "lrauv rmse_settled {e}");
+    assert_eq!(num(&r, "qp_clamped") + num(&r, "fallbacks"), 0.0, "{r}");
+}

@@ -18,8 +18,10 @@ static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 mod faults;
 mod fleet;
 mod headline;
+mod model_file;
 mod netns;
 mod security;
+mod wire_tools;
 
 fn paper_reference() -> Reference {
     Reference {

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use auvtwin_koopman::KoopmanModel;
-use auvtwin_protocol::{decode, encode, ModelMsg, SCHEMA};
+use auvtwin_protocol::{model_file_bytes, read_model_file};
 use tracing::warn;
 
 /// A directory of published models.
@@ -60,23 +60,16 @@ impl ModelHistory {
             if !(name.starts_with("model-") && name.ends_with(".json")) {
                 continue;
             }
-            let read = fs::read(&path)
-                .map_err(|e| e.to_string())
-                .and_then(|bytes| decode::<ModelMsg>(&bytes).map_err(|e| e.to_string()));
-            match read {
+            match read_model_file(&path) {
                 Ok(m) => {
                     scan.models += 1;
-                    if scan
-                        .newest
-                        .as_ref()
-                        .is_none_or(|n| m.model.version > n.version)
-                    {
-                        scan.newest = Some(m.model);
+                    if scan.newest.as_ref().is_none_or(|n| m.version > n.version) {
+                        scan.newest = Some(m);
                     }
                 }
                 Err(e) => {
                     warn!(file = %path.display(), error = %e, "model history: unreadable file skipped");
-                    scan.unreadable.push((path, e));
+                    scan.unreadable.push((path, e.to_string()));
                 }
             }
         }
@@ -89,11 +82,8 @@ impl ModelHistory {
     pub fn record(&self, model: &KoopmanModel) -> Result<PathBuf> {
         let path = self.path_of(model.version);
         let tmp = path.with_extension("json.tmp");
-        let bytes = encode(&ModelMsg {
-            schema: SCHEMA,
-            model: model.clone(),
-        })
-        .with_context(|| format!("encoding model version {}", model.version))?;
+        let bytes = model_file_bytes(model)
+            .with_context(|| format!("encoding model version {}", model.version))?;
         let write = || -> std::io::Result<()> {
             let mut f = fs::File::create(&tmp)?;
             match auvtwin_protocol::fault::pause_of(WRITE_PAUSE) {

@@ -17,6 +17,7 @@ mod histogram;
 pub mod keys;
 mod limits;
 mod messages;
+pub mod model_file;
 pub mod net;
 
 pub use counters::{status_msg, Counters};
@@ -27,5 +28,8 @@ pub use limits::{Limits, LimitsError};
 pub use messages::{
     decode, encode, CommandMode, DecodeError, EventMsg, Message, ModelMsg, ReferenceMsg, RpmMsg,
     StateMsg, StatusMsg, MAX_ABS_PROPELLER, MAX_ABS_SPEED, MAX_PAYLOAD, MAX_WIRE_INT, SCHEMA,
+};
+pub use model_file::{
+    model_file_bytes, parse_model, read_model_file, write_model_file, ModelFileError,
 };
 pub use net::{put, Mode, ZenohArgs};

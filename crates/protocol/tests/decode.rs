@@ -193,6 +193,50 @@ fn wire_integers_and_implausible_values_are_bounded_and_nan_is_never_encoded() {
     assert!(e.contains("qp_clamped"), "{e}");
 }
 
+#[test]
+fn a_model_file_is_read_enveloped_or_bare_and_written_in_one_form() {
+    use auvtwin_protocol::{model_file_bytes, parse_model, read_model_file, write_model_file};
+    let model: auvtwin_koopman::KoopmanModel = serde_json::from_str(MODEL).unwrap();
+    // Bare, and in the envelope the writer, the history and the wire use.
+    assert_eq!(parse_model(MODEL.as_bytes()).unwrap(), model);
+    let bytes = model_file_bytes(&model).unwrap();
+    assert_eq!(
+        bytes,
+        encode(&ModelMsg {
+            schema: SCHEMA,
+            model: model.clone()
+        })
+        .unwrap()
+    );
+    assert_eq!(parse_model(&bytes).unwrap(), model);
+    // Validated either way: a bare model with a NaN, an envelope of another
+    // schema, and not JSON.
+    let nan = MODEL.replace("0.9", "NaN");
+    assert!(parse_model(nan.as_bytes()).is_err());
+    let bad = MODEL.replace("[[0.9,0.0],[0.0,0.5]]", "[[0.9],[0.0,0.5]]");
+    let e = parse_model(bad.as_bytes()).unwrap_err().to_string();
+    assert!(e.contains("row 0"), "{e}");
+    let other = format!(r#"{{"schema":9,"model":{MODEL}}}"#);
+    let e = parse_model(other.as_bytes()).unwrap_err().to_string();
+    assert!(e.contains('9'), "{e}");
+    assert!(parse_model(b"model").is_err());
+    // The file functions name the file.
+    let dir = std::env::temp_dir().join(format!("auvtwin-model-file-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("m.json");
+    write_model_file(&path, &model).unwrap();
+    assert_eq!(std::fs::read(&path).unwrap(), bytes);
+    assert_eq!(read_model_file(&path).unwrap(), model);
+    let e = read_model_file(&dir.join("none.json"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("none.json"), "{e}");
+    std::fs::write(&path, b"{}").unwrap();
+    let e = read_model_file(&path).unwrap_err().to_string();
+    assert!(e.contains("m.json") && e.contains("invalid model"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// A valid one-RBF model.
 const MODEL: &str = r#"{"version":1,"dt":0.01,"lifting":{"state_dim":1,"centers":[[0.5]],"sigma":1.0},"input_map":"identity","a":[[0.9,0.0],[0.0,0.5]],"b":[[0.1],[0.0]],"c":[[1.0,0.0]],"provenance":{"samples":1,"alpha":0.0}}"#;
 

@@ -1,0 +1,120 @@
+//! `echo`, `status` and `set-reference` against a running loop of separate
+//! processes: no Python needed to watch or drive a vehicle.
+
+use std::process::Command;
+
+use auvtwin_tests::free_port;
+
+use super::{binary, interrupt, spawn, SERIAL};
+
+/// Runs a wire tool against `ep`; (success, stdout, stderr).
+fn tool(ep: &str, args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(binary())
+        .args(args)
+        .args(["-e", ep, "--no-multicast-scouting", "--mode", "peer"])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// The loop's processes, stopped however the test ends.
+struct Loop(Vec<std::process::Child>);
+
+impl Drop for Loop {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn echo_status_and_set_reference_work_on_a_running_loop() {
+    let _serial = SERIAL.lock().await;
+    let port = free_port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let peer = ["--no-multicast-scouting", "--mode", "peer"];
+    // Lockstep: the loop runs as fast as it goes, so the first model comes
+    // within a second; the twin is stopped at the end.
+    let twin = spawn(&[&["twin", "-l", &ep, "--steps", "100000000"][..], &peer[..]].concat());
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    let ctl = spawn(&[&["controller", "-e", &ep][..], &peer[..]].concat());
+    let ident = spawn(&[&["identifier", "-e", &ep][..], &peer[..]].concat());
+    let mut procs = Loop(vec![ctl, ident, twin]);
+
+    // echo: decoded lines, one per sample, until --count.
+    let (ok, out, err) = tool(&ep, &["echo", "auv/auv1/state", "--count", "3"]);
+    assert!(ok, "{err}");
+    let lines: Vec<&str> = out.lines().collect();
+    assert_eq!(lines.len(), 3, "{out}");
+    assert!(
+        lines
+            .iter()
+            .all(|l| l.starts_with("auv/auv1/state run ") && l.contains(" k ")),
+        "{out}"
+    );
+    let (ok, out, err) = tool(&ep, &["echo", "auv/auv1/rpm", "--count", "1", "--json"]);
+    assert!(ok, "{err}");
+    let payload = out.trim().strip_prefix("auv/auv1/rpm ").expect("key first");
+    let v: serde_json::Value = serde_json::from_str(payload).expect("--json prints the payload");
+    assert!(v["s"].is_number(), "{v}");
+
+    // status: every service of the vehicle, from their status messages.
+    let (ok, out, err) = tool(&ep, &["status", "--json"]);
+    assert!(ok, "{err}");
+    let doc: serde_json::Value = serde_json::from_str(&out).unwrap();
+    for service in ["twin", "controller", "identifier"] {
+        assert_eq!(doc["auv1"][service]["state"], "running", "{service}: {doc}");
+    }
+
+    // set-reference: the controller tracks the new setpoint (the rpm it
+    // sends carries it) once it has a model.
+    let (ok, _, err) = tool(
+        &ep,
+        &["set-reference", "--vehicle", "auv1", "--from-now", "0:0.35"],
+    );
+    assert!(ok, "{err}");
+    assert!(err.contains("auv/auv1/reference"), "{err}");
+    let (ok, out, err) = tool(
+        &ep,
+        &[
+            "echo",
+            "auv/auv1/rpm",
+            "--duration",
+            "10",
+            "--count",
+            "5000",
+        ],
+    );
+    assert!(ok, "{err}");
+    assert!(
+        out.lines().any(|l| l.contains(" r 0.350")),
+        "no command tracks 0.35: {out}"
+    );
+    // Bad input is refused by name, nothing is sent.
+    let (ok, _, err) = tool(&ep, &["set-reference", "--vehicle", "auv1", "0:0.3,0:0.4"]);
+    assert!(!ok && err.contains("set-reference"), "{err}");
+    let (ok, _, err) = tool(
+        &ep,
+        &[
+            "set-reference",
+            "--vehicle",
+            "nobody",
+            "--wait",
+            "0.5",
+            "0:0.3",
+        ],
+    );
+    assert!(!ok && err.contains("no controller serves nobody"), "{err}");
+
+    // The services still stop cleanly on SIGINT.
+    for child in &mut procs.0[..2] {
+        assert_eq!(interrupt(child).0, Some(0));
+    }
+}
