@@ -24,6 +24,52 @@ use clap::{Args, Parser, Subcommand};
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
+    /// More log output (-v: debug, -vv: trace). Services log their
+    /// lifecycle at info by default, the other commands only warnings;
+    /// RUST_LOG (e.g. `RUST_LOG=auvtwin_controller=debug`) overrides both.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
+    /// Only errors.
+    #[arg(short, long, global = true, conflicts_with = "verbose")]
+    quiet: bool,
+}
+
+impl Cli {
+    /// The log filter when RUST_LOG is not set: the project's crates at the
+    /// chosen level, Zenoh's one level quieter.
+    fn log_level(&self) -> String {
+        let service = matches!(
+            self.command,
+            Some(
+                Command::Twin(_)
+                    | Command::Identifier(_)
+                    | Command::Controller(_)
+                    | Command::Visualizer(_)
+                    | Command::Router(_)
+            )
+        );
+        let (ours, others) = match (self.quiet, self.verbose, service) {
+            (true, _, _) => ("error", "error"),
+            (false, 0, true) => ("info", "warn"),
+            (false, 0, false) => ("warn", "warn"),
+            (false, 1, _) => ("debug", "info"),
+            (false, _, _) => ("trace", "debug"),
+        };
+        let crates = [
+            "auvtwin",
+            "auvtwin_protocol",
+            "auvtwin_koopman",
+            "auvtwin_twin",
+            "auvtwin_identifier",
+            "auvtwin_controller",
+            "auvtwin_visualizer",
+        ];
+        let mut filter = others.to_string();
+        for c in crates {
+            filter.push_str(&format!(",{c}={ours}"));
+        }
+        filter
+    }
 }
 
 #[derive(Subcommand, Debug)]
@@ -460,14 +506,14 @@ struct SimArgs {
 }
 
 fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(cli.log_level())),
         )
         .with_writer(std::io::stderr)
         .init();
-    let cli = Cli::parse();
     let result = match cli.command {
         Some(Command::Fit(a)) => fit(a),
         Some(Command::Sim(a)) => sim(a),

@@ -118,3 +118,49 @@ async fn echo_status_and_set_reference_work_on_a_running_loop() {
         assert_eq!(interrupt(child).0, Some(0));
     }
 }
+
+/// A service alone logs its lifecycle at info by default; `-q` silences it;
+/// Ctrl-C stops a twin still waiting for its controller.
+#[test]
+fn a_service_logs_its_lifecycle_by_default_and_quiet_silences_it() {
+    for quiet in [false, true] {
+        let port = free_port();
+        let ep = format!("tcp/127.0.0.1:{port}");
+        let mut cmd = Command::new(binary());
+        if quiet {
+            cmd.arg("-q");
+        }
+        let mut child = cmd
+            .args([
+                "twin",
+                "-l",
+                &ep,
+                "--no-multicast-scouting",
+                "--clock",
+                "realtime",
+            ])
+            .env_remove("RUST_LOG")
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(700));
+        // SIGINT while the twin waits for a controller ends it at once (it
+        // used to sit out the whole 10 s wait).
+        let (code, secs) = interrupt(&mut child);
+        assert_eq!(code, Some(0));
+        assert!(secs < 5.0, "{secs} s to stop");
+        let mut err = String::new();
+        std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+        if quiet {
+            assert!(!err.contains("INFO") && !err.contains("WARN"), "-q: {err}");
+        } else {
+            assert!(
+                err.contains("twin started") && err.contains("twin stopped"),
+                "{err}"
+            );
+            // Zenoh's own info lines stay out of it.
+            assert!(!err.contains("Using ZID"), "{err}");
+        }
+    }
+}

@@ -355,9 +355,18 @@ pub async fn run(
         })
         .await
         .map_err(zerr)?;
+    // A shutdown during the wait for the other services ends the run at once.
+    tokio::pin!(shutdown);
+    let mut stopped = false;
     if let Some(wait) = cfg.wait_for_controller {
         for service in &cfg.wait_for {
-            let found = fleet::wait_alive(session, service, &cfg.vehicles, wait).await;
+            let found = tokio::select! {
+                found = fleet::wait_alive(session, service, &cfg.vehicles, wait) => found,
+                _ = &mut shutdown => {
+                    stopped = true;
+                    break;
+                }
+            };
             let missing = cfg.vehicles.iter().filter(|v| !found.contains(*v)).count();
             if missing > 0 {
                 warn!(
@@ -384,12 +393,11 @@ pub async fn run(
                 Clock::Realtime => realtime_clock(&slots, &shared, &cfg),
             })?
     };
-    tokio::pin!(shutdown);
     let mut status_clock = fleet::StatusClock::new(cfg.status_period);
     let mut statuses = fleet::Statuses::new("twin");
     let n = slots.len();
     loop {
-        if cfg.steps.is_some() && shared.finished.load(Ordering::SeqCst) >= n {
+        if stopped || (cfg.steps.is_some() && shared.finished.load(Ordering::SeqCst) >= n) {
             break;
         }
         tokio::select! {
