@@ -31,6 +31,9 @@ pub struct FitOptions {
     /// Amplitude of the random s in the identification data (None: preset default).
     pub s_amp: Option<f64>,
     pub csv: Option<PathBuf>,
+    /// With `csv`: the fraction of episodes, the last ones, held out to
+    /// validate the model on the user's own data (0: none).
+    pub holdout: f64,
     pub progress: bool,
 }
 
@@ -48,6 +51,7 @@ impl FitOptions {
             steps: 100,
             s_amp: None,
             csv: None,
+            holdout: DEFAULT_HOLDOUT,
             progress: false,
         }
     }
@@ -88,7 +92,18 @@ pub struct FitReport {
     /// Median multi-step relative RMSE over 200 fresh random trajectories.
     pub random_rel_rmse_median: f64,
     pub spectral_radius: f64,
+    /// With `--csv`: episodes held out (the last ones), and the median
+    /// relative RMSE of the model's multi-step prediction over windows of
+    /// 1 s (or the episode's length) of them; None without held-out data.
+    pub holdout_episodes: usize,
+    pub holdout_rel_rmse: Option<f64>,
+    /// Time gaps larger than 1.5 dt inside an episode: samples are never
+    /// paired across one (the episode is split there).
+    pub gaps: usize,
 }
+
+/// Default fraction of a CSV's episodes held out for validation.
+pub const DEFAULT_HOLDOUT: f64 = 0.2;
 
 /// The data and the model of one fit.
 #[derive(Debug)]
@@ -128,13 +143,28 @@ pub fn fit(opts: &FitOptions) -> Result<Fitted> {
         bail!("--alpha must be finite and >= 0, got {}", opts.alpha);
     }
     let lifting = Lifting::random(1, opts.rbf, opts.sigma, opts.seed);
+    if !(opts.holdout.is_finite() && (0.0..1.0).contains(&opts.holdout)) {
+        bail!("--holdout must be in [0, 1), got {}", opts.holdout);
+    }
+    let (mut gaps, mut held) = (0, Vec::new());
     let (episodes, source, dt) = match &opts.csv {
         Some(path) => {
             let name = path.display().to_string();
             let file = std::fs::File::open(path).with_context(|| format!("opening {name}"))?;
             let eps = read_csv(std::io::BufReader::new(file), &name)?;
-            check_usable(&eps, lifting.dim(), &name)?;
             let dt = median_dt(&eps).with_context(|| format!("{name}: no time steps"))?;
+            // The last episodes validate; the others fit.
+            let n_hold = if eps.len() >= 2 {
+                ((eps.len() as f64 * opts.holdout).floor() as usize)
+                    .max(usize::from(opts.holdout > 0.0))
+            } else {
+                0
+            };
+            let mut eps = eps;
+            held = eps.split_off(eps.len() - n_hold);
+            let (eps, g) = split_at_gaps(eps, dt);
+            gaps = g;
+            check_usable(&eps, lifting.dim(), &name)?;
             (eps, name, dt)
         }
         None => {
@@ -186,6 +216,9 @@ pub fn fit(opts: &FitOptions) -> Result<Fitted> {
     model.provenance.fit_ms = fit_ms;
     model.validate().context("the fitted model is not valid")?;
 
+    let (held, held_gaps) = split_at_gaps(held, dt);
+    gaps += held_gaps;
+    let holdout_rel_rmse = holdout_rmse(&model, &held);
     let square = square_wave_rmse(&model, opts);
     let random = random_rmse_median(&model, opts);
     model.provenance.validation_rel_rmse = Some(random);
@@ -201,12 +234,70 @@ pub fn fit(opts: &FitOptions) -> Result<Fitted> {
         square_wave_rel_rmse: square,
         random_rel_rmse_median: random,
         spectral_radius: model.spectral_radius(),
+        holdout_episodes: held.len(),
+        holdout_rel_rmse,
+        gaps,
     };
     Ok(Fitted {
         model,
         episodes,
         report,
     })
+}
+
+/// Splits each episode where consecutive samples are more than 1.5 dt
+/// apart (a logger that dropped samples, a pause): no sample pairs across
+/// such a gap. Returns the pieces and the number of gaps.
+pub fn split_at_gaps(eps: Vec<Episode>, dt: f64) -> (Vec<Episode>, usize) {
+    let mut out = Vec::with_capacity(eps.len());
+    let mut gaps = 0;
+    for e in eps {
+        let mut start = 0;
+        for i in 1..=e.t.len() {
+            let cut = i == e.t.len() || e.t[i] - e.t[i - 1] > 1.5 * dt;
+            if cut {
+                if i < e.t.len() {
+                    gaps += 1;
+                }
+                let piece = Episode {
+                    id: if start == 0 && i == e.t.len() {
+                        e.id.clone()
+                    } else {
+                        format!("{}@{}", e.id, e.t[start])
+                    },
+                    t: e.t[start..i].to_vec(),
+                    v: e.v[start..i].to_vec(),
+                    s: e.s[start..i].to_vec(),
+                };
+                out.push(piece);
+                start = i;
+            }
+        }
+    }
+    (out, gaps)
+}
+
+/// Median relative RMSE of the multi-step prediction over windows of 1 s
+/// (or an episode's whole length) of the held-out episodes: from each
+/// window's first speed, under the recorded propeller speeds.
+pub fn holdout_rmse(model: &KoopmanModel, held: &[Episode]) -> Option<f64> {
+    let h = ((1.0 / model.dt).round() as usize).max(1);
+    let mut errs = Vec::new();
+    for e in held {
+        let n = e.samples();
+        let mut i = 0;
+        while i < n {
+            let len = h.min(n - i);
+            let pred = predict(model, &[e.v[i]], &e.s[i..i + len]);
+            errs.push(rel_rmse(&e.v[i + 1..=i + len], &pred));
+            i += len;
+        }
+    }
+    if errs.is_empty() {
+        return None;
+    }
+    errs.sort_by(f64::total_cmp);
+    Some(errs[errs.len() / 2])
 }
 
 fn median_dt(eps: &[Episode]) -> Option<f64> {

@@ -424,6 +424,10 @@ struct IdentArgs {
     /// Fit a log instead of generated data: CSV with columns episode,t,v,s.
     #[arg(long)]
     csv: Option<PathBuf>,
+    /// With --csv: the fraction of episodes (the last ones) held out to
+    /// validate the model on that data (`holdout_rel_rmse`).
+    #[arg(long, default_value_t = identify::DEFAULT_HOLDOUT)]
+    holdout: f64,
 }
 
 impl IdentArgs {
@@ -439,6 +443,7 @@ impl IdentArgs {
             steps: self.steps,
             s_amp: self.s_amp,
             csv: self.csv.clone(),
+            holdout: self.holdout,
             progress,
         }
     }
@@ -571,6 +576,15 @@ fn fit(a: FitArgs) -> Result<()> {
             r.fit_ms
         );
         println!("spectral rad. {:.6}", r.spectral_radius);
+        if let Some(e) = r.holdout_rel_rmse {
+            println!(
+                "held out      rel. RMSE {e:.4} (median over 1 s windows of the last {} episodes)",
+                r.holdout_episodes
+            );
+        }
+        if r.gaps > 0 {
+            println!("gaps          {} (no sample paired across one)", r.gaps);
+        }
         println!(
             "square wave   rel. RMSE {:.4} (v0 = 0), {:.4} (v0 = -0.1)",
             r.square_wave_rel_rmse[0], r.square_wave_rel_rmse[1]

@@ -116,3 +116,48 @@ fn sim_of_the_lrauv_uses_a_reference_its_10_hz_dynamics_can_follow() {
     assert!(e <= 1e-4, "lrauv rmse_settled {e}");
     assert_eq!(num(&r, "qp_clamped") + num(&r, "fallbacks"), 0.0, "{r}");
 }
+
+#[test]
+fn fit_on_a_csv_validates_on_its_last_episodes_and_never_pairs_across_a_gap() {
+    let dir = std::env::temp_dir().join(format!("auvtwin-holdout-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let data = dir.join("data.csv");
+    let data_s = data.to_str().unwrap();
+    cli_json(&["fit", "--json", "--data-out", data_s]);
+    // README: 200 of 1000 episodes held out, relative RMSE 0.122 on them
+    // (the built-in test gives 0.114 on the same plant).
+    let r = cli_json(&["fit", "--json", "--csv", data_s]);
+    assert_eq!(r["holdout_episodes"].as_u64(), Some(200), "{r}");
+    assert_eq!(r["episodes"].as_u64(), Some(800), "{r}");
+    let e = num(&r, "holdout_rel_rmse");
+    assert!(e > 0.0 && e <= 0.135, "holdout_rel_rmse {e}");
+    assert_eq!(r["gaps"].as_u64(), Some(0), "{r}");
+    // Every seventh row of episode 3 dropped: each drop is a gap of 2 dt, and
+    // the samples across it are not paired.
+    let text = std::fs::read_to_string(&data).unwrap();
+    let mut dropped = 0;
+    let kept: Vec<&str> = text
+        .lines()
+        .enumerate()
+        .filter(|(i, l)| {
+            let drop = *i > 0 && l.starts_with("3,") && i % 7 == 0;
+            dropped += usize::from(drop);
+            !drop
+        })
+        .map(|(_, l)| l)
+        .collect();
+    let gappy = dir.join("gappy.csv");
+    std::fs::write(&gappy, kept.join("\n") + "\n").unwrap();
+    let g = cli_json(&["fit", "--json", "--csv", gappy.to_str().unwrap()]);
+    assert_eq!(g["gaps"].as_u64(), Some(dropped as u64), "{g}");
+    // Each dropped row costs its two pairs (v_{k−1}→v_k, v_k→v_{k+1}).
+    let lost = num(&r, "samples") - num(&g, "samples");
+    assert_eq!(lost, 2.0 * dropped as f64, "{g}");
+    // A bad fraction is refused by name.
+    let out = Command::new(binary())
+        .args(["fit", "--csv", data_s, "--holdout", "1.5"])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--holdout"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
