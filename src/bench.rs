@@ -10,7 +10,7 @@ use crate::closed_loop::{self, SimReport};
 use crate::demo::{self, DemoOptions};
 use crate::identify::{self, FitOptions};
 use auvtwin_controller::{MpcSettings, Reference};
-use auvtwin_twin::{Clock, PlantConfig, Preset, TwinReport};
+use auvtwin_twin::{Clock, PlantConfig, Preset};
 
 /// Loop figures of one configuration.
 #[derive(Debug, Clone, Serialize)]
@@ -497,24 +497,6 @@ pub async fn visualizer_cost(runs: usize, duration_s: f64) -> Result<VisualizerC
         all_without: without,
         all_with: with,
     })
-}
-
-/// Writes a twin's per-step log as CSV: `vehicle,k,t,v,v_true,s,failsafe`.
-pub fn write_twin_log(path: &std::path::Path, report: &TwinReport) -> Result<()> {
-    let mut w =
-        csv::Writer::from_path(path).with_context(|| format!("creating {}", path.display()))?;
-    let werr = |e: csv::Error| anyhow::anyhow!("writing {}: {e}", path.display());
-    w.write_record(["vehicle", "k", "t", "v", "v_true", "s", "failsafe"])
-        .map_err(werr)?;
-    for v in &report.per_vehicle {
-        for r in &v.log {
-            w.serialize((&v.vehicle, r.k, r.t, r.v, r.v_true, r.s, r.failsafe))
-                .map_err(werr)?;
-        }
-    }
-    w.flush()
-        .with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
 }
 
 /// User + system CPU seconds a process has used so far (from /proc; NaN

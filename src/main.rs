@@ -281,7 +281,8 @@ struct TwinArgs {
     /// Seconds to wait for the controller before the first step.
     #[arg(long, default_value_t = 10.0)]
     wait_for_controller: f64,
-    /// Write the per-step log as CSV on exit (vehicle,k,t,v,v_true,s,failsafe).
+    /// Append the per-step log to this CSV as the run goes, flushed every
+    /// second (episode,vehicle,k,t,v,v_true,s,failsafe; `fit --csv` takes it).
     #[arg(long)]
     log_out: Option<PathBuf>,
     /// Print the run's report as JSON on exit.
@@ -945,13 +946,11 @@ async fn twin(a: TwinArgs) -> Result<()> {
     cfg.speedup = a.speedup;
     cfg.wait_for_controller = (a.wait_for_controller > 0.0)
         .then(|| std::time::Duration::from_secs_f64(a.wait_for_controller));
-    cfg.keep_log = a.log_out.is_some();
+    cfg.keep_log = false;
+    cfg.log_out = a.log_out.clone();
     let report = auvtwin_twin::run(cfg, &session, stop).await;
     close(session).await?;
     let report = report?;
-    if let Some(p) = &a.log_out {
-        auvtwin::bench::write_twin_log(p, &report)?;
-    }
     if a.json {
         let mut v = serde_json::to_value(&report)?;
         v["cpu_s"] = serde_json::json!(auvtwin::bench::cpu_seconds(std::process::id()));

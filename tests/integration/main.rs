@@ -226,23 +226,23 @@ fn interrupt(child: &mut Child) -> (Option<i32>, f64) {
     }
 }
 
-/// The rows of a twin's `--log-out` CSV (vehicle,k,t,v,v_true,s,failsafe)
-/// for one vehicle.
+/// The rows of a twin's `--log-out` CSV
+/// (episode,vehicle,k,t,v,v_true,s,failsafe) for one vehicle.
 fn twin_csv_of(path: &std::path::Path, vehicle: &str) -> Vec<auvtwin_twin::TwinRow> {
     let text = std::fs::read_to_string(path)
         .unwrap_or_else(|e| panic!("twin log {}: {e}", path.display()));
     let mut lines = text.lines();
-    assert_eq!(lines.next(), Some("vehicle,k,t,v,v_true,s,failsafe"));
+    assert_eq!(lines.next(), Some(auvtwin_twin::LOG_HEADER));
     lines
         .map(|l| l.split(',').collect::<Vec<&str>>())
-        .filter(|f| f[0] == vehicle)
+        .filter(|f| f[1] == vehicle)
         .map(|f| auvtwin_twin::TwinRow {
-            k: f[1].parse().unwrap(),
-            t: f[2].parse().unwrap(),
-            v: f[3].parse().unwrap(),
-            v_true: f[4].parse().unwrap(),
-            s: f[5].parse().unwrap(),
-            failsafe: f[6] == "true",
+            k: f[2].parse().unwrap(),
+            t: f[3].parse().unwrap(),
+            v: f[4].parse().unwrap(),
+            v_true: f[5].parse().unwrap(),
+            s: f[6].parse().unwrap(),
+            failsafe: f[7] == "true",
         })
         .collect()
 }

@@ -164,3 +164,61 @@ fn a_service_logs_its_lifecycle_by_default_and_quiet_silences_it() {
         }
     }
 }
+
+/// The twin's `--log-out` is written as the run goes and `fit --csv` takes
+/// it as it is: a killed twin leaves its rows up to the last second, and a
+/// model fitted on the loop's own log predicts the plant.
+#[test]
+fn the_twins_streamed_log_survives_a_kill_and_fits_a_model() {
+    let _serial = SERIAL.blocking_lock();
+    let dir = std::env::temp_dir().join(format!("auvtwin-twin-log-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let log = dir.join("twin.csv");
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let peer = ["--no-multicast-scouting", "--mode", "peer"];
+    let twin = spawn(
+        &[
+            &["twin", "-l", &ep, "--clock", "realtime", "--speedup", "10"][..],
+            &["--log-out", log.to_str().unwrap()][..],
+            &peer[..],
+        ]
+        .concat(),
+    );
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    let ctl = spawn(&[&["controller", "-e", &ep][..], &peer[..]].concat());
+    let ident = spawn(&[&["identifier", "-e", &ep][..], &peer[..]].concat());
+    let mut procs = Loop(vec![twin, ctl, ident]);
+    // About 4 s of wall clock at 1 kHz, then SIGKILL: no exit path runs.
+    std::thread::sleep(std::time::Duration::from_secs(4));
+    procs.0[0].kill().unwrap();
+    procs.0[0].wait().unwrap();
+    let rows = super::twin_csv(&log);
+    // At least 2 s of the run's 4 (1 s start-up, 1 s unflushed at most).
+    assert!(rows.len() >= 2000, "{} rows survived the kill", rows.len());
+    assert!(
+        rows.windows(2).all(|w| w[1].k == w[0].k + 1),
+        "rows out of order"
+    );
+    let out = Command::new(binary())
+        .args(["fit", "--json", "--csv", log.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["episodes"].as_u64(), Some(1), "{r}");
+    assert_eq!(r["samples"].as_u64(), Some(rows.len() as u64 - 1), "{r}");
+    // README: 0.17. The loop's own data (excitation, then the MPC) gives a model that
+    // predicts fresh random trajectories of the plant.
+    let e = r["random_rel_rmse_median"].as_f64().unwrap();
+    assert!(
+        e <= 0.25,
+        "random_rel_rmse_median {e} of a model fitted on the twin's log"
+    );
+    drop(procs);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,8 +1,8 @@
 //! Episodes of logged samples and the CSV format `fit --csv` reads.
 //!
 //! Columns (header required, any order, extra columns ignored):
-//! `episode` (any text; rows of one episode are contiguous), `t` (seconds,
-//! strictly increasing inside an episode), `v` (surge speed, m/s) and `s`
+//! `episode` (any text; rows of several episodes may interleave, as in a
+//! fleet's log), `t` (seconds, strictly increasing inside an episode), `v` (surge speed, m/s) and `s`
 //! (propeller speed applied from this row's time to the next row's). Each
 //! pair of consecutive rows of one episode gives one sample
 //! `(v_k, s_k, v_{k+1})`; rows of different episodes are never paired.
@@ -71,12 +71,6 @@ pub enum CsvError {
         t: f64,
         prev: f64,
     },
-    #[error("{source_name}:{line}: episode {episode:?} resumes after other episodes; keep each episode's rows together")]
-    EpisodeSplit {
-        source_name: String,
-        line: u64,
-        episode: String,
-    },
     #[error("{source_name}: only {usable} usable samples (consecutive row pairs inside an episode); a lifted dimension of {lifted_dim} needs at least {needed}")]
     TooFewRows {
         source_name: String,
@@ -112,6 +106,7 @@ pub fn read_csv<R: Read>(reader: R, source_name: &str) -> Result<Vec<Episode>, C
     };
     let (ie, it, iv, is) = (col("episode")?, col("t")?, col("v")?, col("s")?);
     let mut episodes: Vec<Episode> = Vec::new();
+    let mut index: std::collections::HashMap<String, usize> = std::collections::HashMap::new();
     let mut record = csv::StringRecord::new();
     loop {
         let more = rdr.read_record(&mut record).map_err(|e| CsvError::Io {
@@ -142,21 +137,23 @@ pub fn read_csv<R: Read>(reader: R, source_name: &str) -> Result<Vec<Episode>, C
         };
         let id = record.get(ie).unwrap_or("").to_string();
         let (t, v, s) = (field(it, "t")?, field(iv, "v")?, field(is, "s")?);
-        let same = episodes.last().is_some_and(|e| e.id == id);
-        if !same {
-            if episodes.iter().any(|e| e.id == id) {
-                return Err(CsvError::EpisodeSplit {
-                    source_name: name,
-                    line,
-                    episode: id,
-                });
-            }
-            episodes.push(Episode {
-                id: id.clone(),
-                ..Episode::default()
-            });
-        }
-        let ep = episodes.last_mut().expect("pushed above");
+        // Rows of several episodes may interleave (a fleet's log): each row
+        // joins its own episode, in which time must increase.
+        let at = match episodes.last() {
+            Some(e) if e.id == id => episodes.len() - 1,
+            _ => match index.get(&id) {
+                Some(&i) => i,
+                None => {
+                    index.insert(id.clone(), episodes.len());
+                    episodes.push(Episode {
+                        id: id.clone(),
+                        ..Episode::default()
+                    });
+                    episodes.len() - 1
+                }
+            },
+        };
+        let ep = &mut episodes[at];
         if let Some(&prev) = ep.t.last() {
             if t <= prev {
                 return Err(CsvError::TimeBackwards {

@@ -77,9 +77,17 @@ fn time_going_backwards_names_line_and_times() {
 }
 
 #[test]
-fn split_episode_is_rejected() {
-    let e = read("episode,t,v,s\na,0,1,2\nb,0,1,2\na,1,1,2\n").unwrap_err();
-    assert!(e.contains("log.csv:4") && e.contains("\"a\""), "{e}");
+fn interleaved_episodes_are_kept_apart_and_each_must_run_forward() {
+    // A fleet's log: rows of two vehicles interleave; each row joins its own
+    // episode, so `a`'s two rows pair with each other, never with `b`'s.
+    let eps = read("episode,t,v,s\na,0,1,2\nb,0,3,4\na,1,5,6\nb,1,7,8\n").unwrap();
+    assert_eq!(eps.len(), 2);
+    assert_eq!((eps[0].id.as_str(), &eps[0].v[..]), ("a", &[1.0, 5.0][..]));
+    assert_eq!((eps[1].id.as_str(), &eps[1].v[..]), ("b", &[3.0, 7.0][..]));
+    // An episode that comes back with earlier times (two logs concatenated)
+    // is refused, naming the line and the episode.
+    let e = read("episode,t,v,s\na,0,1,2\na,1,1,2\nb,0,1,2\na,0.5,1,2\n").unwrap_err();
+    assert!(e.contains("log.csv:5") && e.contains("\"a\""), "{e}");
 }
 
 #[test]

@@ -332,6 +332,11 @@ impl TwinCore {
         status_msg("twin", state, uptime_s, &self.counters)
     }
 
+    /// The rows logged since the last call (the log moves out).
+    pub fn drain_log(&mut self) -> Vec<TwinRow> {
+        std::mem::take(&mut self.log)
+    }
+
     /// The figures so far; the log moves out.
     pub fn report(&mut self) -> VehicleReport {
         let latency = std::mem::take(&mut self.latency);

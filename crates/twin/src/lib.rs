@@ -21,4 +21,4 @@ pub use config::{
 };
 pub use dataset::{random_episodes, simulate, RandomDesign};
 pub use plant::{event_step, rk4, steady_speed, vdot, FiredEvent, Plant, Scales, StepReport};
-pub use service::{run, Clock, TwinReport, TwinService};
+pub use service::{run, Clock, LogFile, TwinReport, TwinService, LOG_HEADER};

@@ -54,6 +54,9 @@ pub struct TwinService {
     pub run_id: Option<String>,
     /// Keep the per-step log in the report.
     pub keep_log: bool,
+    /// Write the per-step log to this CSV as the run goes (appended, flushed
+    /// every second; see [`LogFile`]) instead of keeping it in the report.
+    pub log_out: Option<std::path::PathBuf>,
     /// Before the first step, wait up to this long for the liveliness tokens
     /// of the services in `wait_for`, for every vehicle (so lockstep does not
     /// start on the failsafe).
@@ -89,6 +92,7 @@ impl TwinService {
             status_period: Duration::from_secs(1),
             run_id: None,
             keep_log: true,
+            log_out: None,
             wait_for_controller: Some(Duration::from_secs(10)),
             wait_for: vec!["controller".into()],
             speedup: 1.0,
@@ -141,6 +145,75 @@ impl TwinReport {
     /// The log of the first vehicle (the only one of a one-vehicle twin).
     pub fn log(&self) -> &[TwinRow] {
         self.per_vehicle.first().map_or(&[], |r| &r.log)
+    }
+}
+
+/// The twin's per-step log as a CSV that `fit --csv` takes as it is:
+/// `episode,vehicle,k,t,v,v_true,s,failsafe`, with `episode` =
+/// `{vehicle}/{run_id}` (a restarted twin appends a new episode; samples are
+/// never paired across runs) and `s` the speed applied from the row to the
+/// next. Rows are written and flushed every second, so a killed twin loses
+/// at most the last second.
+pub struct LogFile {
+    path: std::path::PathBuf,
+    out: std::io::BufWriter<std::fs::File>,
+    run_id: String,
+}
+
+impl std::fmt::Debug for LogFile {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LogFile").field("path", &self.path).finish()
+    }
+}
+
+/// The log's header.
+pub const LOG_HEADER: &str = "episode,vehicle,k,t,v,v_true,s,failsafe";
+
+impl LogFile {
+    /// Opens `path` for appending (the header first if it is new or empty).
+    pub fn open(path: &std::path::Path, run_id: &str) -> Result<Self> {
+        use std::io::Write;
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(|e| anyhow!("--log-out {}: {e}", path.display()))?;
+        let empty = file.metadata().map(|m| m.len() == 0).unwrap_or(true);
+        let mut out = std::io::BufWriter::new(file);
+        if empty {
+            writeln!(out, "{LOG_HEADER}").map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        }
+        Ok(LogFile {
+            path: path.to_owned(),
+            out,
+            run_id: run_id.to_string(),
+        })
+    }
+
+    /// Appends a vehicle's rows.
+    pub fn write(&mut self, vehicle: &str, rows: &[TwinRow]) -> Result<()> {
+        use std::io::Write;
+        for r in rows {
+            writeln!(
+                self.out,
+                "{vehicle}/{},{vehicle},{},{},{},{},{},{}",
+                self.run_id, r.k, r.t, r.v, r.v_true, r.s, r.failsafe
+            )
+            .map_err(|e| anyhow!("{}: {e}", self.path.display()))?;
+        }
+        Ok(())
+    }
+
+    /// Writes every slot's new rows and flushes.
+    fn drain(&mut self, slots: &[Arc<Slot>]) -> Result<()> {
+        use std::io::Write;
+        for slot in slots {
+            let rows = slot.lock().drain_log();
+            self.write(&slot.vehicle, &rows)?;
+        }
+        self.out
+            .flush()
+            .map_err(|e| anyhow!("{}: {e}", self.path.display()))
     }
 }
 
@@ -307,7 +380,7 @@ pub async fn run(
                 v,
                 plant,
                 &run_id,
-                cfg.keep_log,
+                cfg.keep_log || cfg.log_out.is_some(),
                 cfg.first_step,
             )),
             state_pub: fleet::publisher(session, keys::state(v), fleet::Traffic::Loop, congestion)
@@ -395,6 +468,13 @@ pub async fn run(
     };
     let mut status_clock = fleet::StatusClock::new(cfg.status_period);
     let mut statuses = fleet::Statuses::new("twin");
+    let mut log = cfg
+        .log_out
+        .as_deref()
+        .map(|p| LogFile::open(p, &run_id))
+        .transpose()?;
+    let mut log_clock = tokio::time::interval(Duration::from_secs(1));
+    log_clock.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let n = slots.len();
     loop {
         if stopped || (cfg.steps.is_some() && shared.finished.load(Ordering::SeqCst) >= n) {
@@ -407,6 +487,14 @@ pub async fn run(
             due = status_clock.tick() => {
                 statuses.put_due(session, &slots, Some(due), started.elapsed().as_secs_f64()).await;
             }
+            _ = log_clock.tick(), if log.is_some() => {
+                if let Some(l) = log.as_mut() {
+                    if let Err(e) = l.drain(&slots) {
+                        error!(error = %e, "twin log: writing stopped");
+                        log = None;
+                    }
+                }
+            }
         }
     }
     shared.stop.store(true, Ordering::SeqCst);
@@ -415,6 +503,9 @@ pub async fn run(
         .map_err(|e| anyhow!("twin clock: {e}"))?
         .map_err(|_| anyhow!("twin clock thread panicked"))?;
     drop(rpm_sub);
+    if let Some(l) = log.as_mut() {
+        l.drain(&slots)?;
+    }
     statuses
         .put_due(session, &slots, None, started.elapsed().as_secs_f64())
         .await;
