@@ -6,20 +6,6 @@
 
 use super::*;
 
-fn cli_json(args: &[&str]) -> serde_json::Value {
-    let out = Command::new(binary())
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("run auvtwin");
-    assert!(
-        out.status.success(),
-        "auvtwin {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("a JSON report")
-}
-
 fn num(v: &serde_json::Value, key: &str) -> f64 {
     v[key].as_f64().unwrap_or_else(|| panic!("`{key}` in {v}"))
 }

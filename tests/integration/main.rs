@@ -189,6 +189,22 @@ fn binary() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_auvtwin"))
 }
 
+/// Runs the binary to completion and parses the JSON it prints; panics with
+/// its stderr if it fails.
+fn cli_json(args: &[&str]) -> serde_json::Value {
+    let out = Command::new(binary())
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run auvtwin");
+    assert!(
+        out.status.success(),
+        "auvtwin {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("a JSON report")
+}
+
 fn spawn(args: &[&str]) -> Child {
     spawn_in(&std::env::current_dir().expect("current dir"), args)
 }

@@ -36,16 +36,7 @@ fn sim_with(path: &std::path::Path) -> Result<serde_json::Value, String> {
 fn every_model_flag_takes_each_form_of_model_file() {
     let dir = scratch("forms");
     let fitted = dir.join("fitted.json");
-    let out = Command::new(binary())
-        .args(["fit", "--json", "--out"])
-        .arg(&fitted)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    super::cli_json(&["fit", "--json", "--out", fitted.to_str().unwrap()]);
     // fit --out writes the wire's envelope.
     let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&fitted).unwrap()).unwrap();
     assert_eq!(doc["schema"], 1, "{doc}");

@@ -200,16 +200,7 @@ fn the_twins_streamed_log_survives_a_kill_and_fits_a_model() {
         rows.windows(2).all(|w| w[1].k == w[0].k + 1),
         "rows out of order"
     );
-    let out = Command::new(binary())
-        .args(["fit", "--json", "--csv", log.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let r = super::cli_json(&["fit", "--json", "--csv", log.to_str().unwrap()]);
     assert_eq!(r["episodes"].as_u64(), Some(1), "{r}");
     assert_eq!(r["samples"].as_u64(), Some(rows.len() as u64 - 1), "{r}");
     // README: 0.17. The loop's own data (excitation, then the MPC) gives a model that
