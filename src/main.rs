@@ -542,12 +542,30 @@ fn main() -> std::process::ExitCode {
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) if e.is::<Interrupted>() => {
+            eprintln!("interrupted");
+            std::process::ExitCode::from(130)
+        }
         Err(e) => {
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE
         }
     }
 }
+
+/// A run the user stopped with Ctrl-C before it finished: exit code 130, as
+/// a shell reports a command SIGINT ended. (The services treat Ctrl-C as
+/// their normal stop and exit 0.)
+#[derive(Debug)]
+struct Interrupted;
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("interrupted")
+    }
+}
+
+impl std::error::Error for Interrupted {}
 
 fn fit(a: FitArgs) -> Result<()> {
     let plant = a.plant.load()?;
@@ -836,7 +854,7 @@ async fn demo(a: DemoArgs) -> Result<()> {
     let session = demo_mod::loopback_session().await?;
     let run = tokio::select! {
         r = demo_mod::run(&opts, &session) => r?,
-        _ = ctrl_c() => { close(session).await?; anyhow::bail!("interrupted"); }
+        _ = ctrl_c() => { close(session).await?; return Err(Interrupted.into()); }
     };
     let mut run = run;
     if a.compare {

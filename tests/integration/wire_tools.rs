@@ -213,3 +213,20 @@ fn the_twins_streamed_log_survives_a_kill_and_fits_a_model() {
     drop(procs);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Ctrl-C ends an unfinished demo with exit code 130 (a service's Ctrl-C is
+/// its normal stop, exit 0: above).
+#[test]
+fn an_interrupted_demo_exits_with_130() {
+    let _serial = SERIAL.blocking_lock();
+    let mut demo = spawn(&[
+        "demo",
+        "--scenario",
+        "none",
+        "--duration",
+        "100000",
+        "--no-save",
+    ]);
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    assert_eq!(interrupt(&mut demo).0, Some(130));
+}
