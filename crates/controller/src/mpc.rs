@@ -637,16 +637,17 @@ impl Mpc {
     fn solve_active_set(&mut self) -> Option<u32> {
         let warm = self.settings.warm_start;
         let qp = self.fast.as_mut()?;
-        qp.unconstrained(&self.q, &mut self.x0);
         let (q, b) = (&self.q, &self.b);
         // A far start (a nearly uncontrollable model far from its
         // reference) leaves rounding the certificate rejects: polish the
         // working set once and certify again.
         let certified =
             |qp: &mut crate::qp::DenseQp| qp.certify(q, b) || (qp.polish(q, b) && qp.certify(q, b));
-        if warm && qp.solve_warm(q, b, &self.x0).is_ok() && certified(qp) {
+        if warm && qp.solve_warm(q, b).is_ok() && certified(qp) {
             return Some(qp.iterations());
         }
+        // Cold: from the unconstrained minimum (only computed here).
+        qp.unconstrained(q, &mut self.x0);
         let ok = qp.solve(q, b, &self.x0).is_ok() && certified(qp);
         ok.then(|| qp.iterations())
     }

@@ -24,6 +24,9 @@ pub enum QpFailure {
     Infeasible,
     /// The iteration bound was reached.
     Iterations,
+    /// [`DenseQp::solve_warm`] had no usable working set (none yet, a
+    /// refresh due, or a nearly dependent one): solve cold.
+    NoWarmStart,
 }
 
 /// Warm solves in a row before [`DenseQp::solve_warm`] starts afresh.
@@ -405,11 +408,11 @@ impl DenseQp {
     /// negative leave, most negative first, until the start is dual
     /// feasible, and the dual iterations go on from there. Without a
     /// usable last solve, or every [`WARM_REFRESH`] warm solves (rounding
-    /// in the updated factors), it is [`DenseQp::solve`] from `x0 = −G⁻¹ q`.
-    /// Never allocates.
-    pub fn solve_warm(&mut self, q: &[f64], b: &[f64], x0: &[f64]) -> Result<(), QpFailure> {
+    /// in the updated factors), it returns [`QpFailure::NoWarmStart`] and
+    /// the caller solves cold ([`DenseQp::solve`]). Never allocates.
+    pub fn solve_warm(&mut self, q: &[f64], b: &[f64]) -> Result<(), QpFailure> {
         if !self.warm || self.warm_solves >= WARM_REFRESH {
-            return self.solve(q, b, x0);
+            return Err(QpFailure::NoWarmStart);
         }
         self.warm_solves += 1;
         self.iterations = 0;
@@ -419,7 +422,8 @@ impl DenseQp {
             for k in 0..self.nact {
                 if !self.u[k].is_finite() {
                     // A nearly dependent set: start afresh.
-                    return self.solve(q, b, x0);
+                    self.warm = false;
+                    return Err(QpFailure::NoWarmStart);
                 }
                 if self.u[k] < worst {
                     (worst, l) = (self.u[k], k);
