@@ -468,6 +468,7 @@ async fn each_vehicles_model_history_survives_an_identifier_restart() {
 
 #[test]
 fn a_malformed_vehicle_id_or_set_is_a_clear_error_naming_it() {
+    let _serial = super::SERIAL.blocking_lock();
     for (args, needle) in [
         (
             vec!["controller", "--vehicles", "auv{1.."],

@@ -11,8 +11,9 @@ use auvtwin_identifier::{IdentConfig, IdentifierService};
 use auvtwin_tests::{connector, endpoint, free_port, listener, within};
 use auvtwin_twin::{PlantConfig, Preset, TwinService};
 
-/// The tests measure tracking and timing on a 2-core machine: they run one at
-/// a time so that none starves another into failsafe steps.
+/// The tests measure tracking and timing on a 2-core machine: every test in
+/// this binary takes this lock first, so that none (a CPU-bound `fit` or
+/// `bench` included) starves a realtime one into failsafe steps.
 static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
 mod faults;

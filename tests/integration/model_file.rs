@@ -34,6 +34,7 @@ fn sim_with(path: &std::path::Path) -> Result<serde_json::Value, String> {
 
 #[test]
 fn every_model_flag_takes_each_form_of_model_file() {
+    let _serial = super::SERIAL.blocking_lock();
     let dir = scratch("forms");
     let fitted = dir.join("fitted.json");
     super::cli_json(&["fit", "--json", "--out", fitted.to_str().unwrap()]);
@@ -99,6 +100,7 @@ fn vectors() -> serde_json::Value {
 
 #[test]
 fn the_python_reader_reproduces_the_rust_prediction() {
+    let _serial = super::SERIAL.blocking_lock();
     let doc = vectors();
     let cases = doc["cases"].as_array().unwrap();
     assert_eq!(cases.len(), 2);

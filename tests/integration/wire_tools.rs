@@ -123,6 +123,7 @@ async fn echo_status_and_set_reference_work_on_a_running_loop() {
 /// Ctrl-C stops a twin still waiting for its controller.
 #[test]
 fn a_service_logs_its_lifecycle_by_default_and_quiet_silences_it() {
+    let _serial = super::SERIAL.blocking_lock();
     for quiet in [false, true] {
         let port = free_port();
         let ep = format!("tcp/127.0.0.1:{port}");
