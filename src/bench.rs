@@ -145,7 +145,7 @@ pub fn mpc(repeats: u32) -> Result<MpcFigures> {
             settings,
             &reference,
             steps,
-            false,
+            closed_loop::LoopOptions::default(),
             |_, _| {},
         )
         .map(|r| r.0)
@@ -266,7 +266,7 @@ pub fn mpc_horizon(
         settings.clone(),
         &reference,
         800 * repeats as u64,
-        false,
+        closed_loop::LoopOptions::default(),
         |mpc, _| {
             let (q, b, c) = mpc.last_qp_vectors();
             recorded.push((q.to_vec(), b.to_vec(), c, mpc.last_delta()[0]));
@@ -281,7 +281,7 @@ pub fn mpc_horizon(
         },
         &reference,
         800 * repeats as u64,
-        false,
+        closed_loop::LoopOptions::default(),
         |_, _| {},
     )?;
     let mut mpc = Mpc::new(model.clone(), settings)?;
@@ -893,4 +893,61 @@ pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
     fig.setup
         .push_str(" (latency: the worst twin's percentiles)");
     Ok(fig)
+}
+
+impl std::fmt::Display for LoopFigures {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "{:<45} {:>6} steps  {:>9.0} steps/s  latency p50 {:>6.0} us  p99 {:>6.0} us  max {:>7.0} us  late {}  failsafe {}",
+            self.setup, self.steps, self.steps_per_s, self.latency_us_p50, self.latency_us_p99, self.latency_us_max, self.late_commands, self.failsafe_steps
+        )?;
+        if self.tick_lag_us_max > 0.0 {
+            writeln!(
+                f,
+                "{:<45} twin tick lag p99 {:>6.0} us  max {:>7.0} us",
+                "", self.tick_lag_us_p99, self.tick_lag_us_max
+            )?;
+        }
+        Ok(())
+    }
+}
+
+impl std::fmt::Display for VisualizerCost {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "demo {} steps, median of {} interleaved runs: {:.0} steps/s without the visualizer, {:.0} with (ratio {:.3})",
+            self.steps, self.runs, self.steps_per_s_without, self.steps_per_s_with, self.ratio
+        )
+    }
+}
+
+impl std::fmt::Display for MpcBench {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        for h in &self.horizons {
+            let osqp = match (h.osqp_qp_us_p50, h.osqp_qp_us_p99) {
+                (Some(a), Some(b)) => format!("; osqp p50 {a:.1} us, p99 {b:.1} us"),
+                _ => String::new(),
+            };
+            writeln!(
+                f,
+                "Nh = {:<4} {} constrained of {} steps ({} active set, {} clarabel, {} certificate failures): p50 {:.1} us, p99 {:.1} us (cold start {:.1}, {:.1}); clarabel same QPs p50 {:.1} us, p99 {:.1} us{osqp}; vs the reference max |first move diff| {:.1e} (clarabel's own {:.1e}), cost rel diff {:.1e}, {} without reference; set-up {:.2} ms",
+                h.nh, h.qp_steps, h.steps, h.active_set_steps, h.clarabel_steps, h.certificate_failures, h.qp_us_p50, h.qp_us_p99, h.cold_qp_us_p50, h.cold_qp_us_p99, h.clarabel_qp_us_p50, h.clarabel_qp_us_p99, h.max_abs_diff_first_move, h.clarabel_max_abs_diff_first_move, h.max_rel_diff_objective, h.reference_failures, h.setup_ms
+            )?;
+        }
+        let m = &self.modes;
+        for (name, r) in [
+            ("shortcut + active set", &m.with_shortcut),
+            ("shortcut + clarabel", &m.shortcut_and_clarabel),
+            ("always clarabel", &m.always_clarabel),
+        ] {
+            writeln!(
+                f,
+                "{name:<22} {} steps: per step p50 {:.1} us, p99 {:.1} us; constrained steps ({}: {} active set, {} clarabel, {} certificate failures) p50 {:.1} us, p99 {:.1} us; rmse_settled {:.5}, qp_clamped {}, fallbacks {}",
+                r.steps, r.solve_us_p50, r.solve_us_p99, r.qp_steps, r.active_set_steps, r.clarabel_steps, r.certificate_failures, r.qp_solve_us_p50, r.qp_solve_us_p99, r.rmse_settled, r.qp_clamped, r.fallbacks
+            )?;
+        }
+        Ok(())
+    }
 }

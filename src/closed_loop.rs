@@ -3,7 +3,7 @@
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use auvtwin_controller::{Mpc, MpcSettings, Outcome, Reference};
+use auvtwin_controller::{Dither, Mpc, MpcSettings, Outcome, Reference};
 use auvtwin_koopman::KoopmanModel;
 use auvtwin_twin::{Plant, PlantConfig};
 use serde::Serialize;
@@ -111,6 +111,17 @@ pub fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[rank.clamp(1, sorted.len()) - 1]
 }
 
+/// How the offline loop feeds the MPC: the reference over the horizon
+/// (`preview`) or the current setpoint held; a uniform dither of amplitude
+/// `dither` (units of s, inside the bounds, drawn from `seed`) on its
+/// commands.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct LoopOptions {
+    pub preview: bool,
+    pub dither: f64,
+    pub seed: u64,
+}
+
 /// Runs the loop for `steps` steps from the plant's initial state, calling
 /// `on_qp(mpc, cmd)` after every constrained step (answered by the
 /// active-set path or clarabel), outside the step's timing: the benchmark
@@ -121,7 +132,7 @@ pub fn run(
     settings: MpcSettings,
     reference: &Reference,
     steps: u64,
-    preview_on: bool,
+    options: LoopOptions,
     mut on_qp: impl FnMut(&mut Mpc, &auvtwin_controller::Command),
 ) -> Result<(SimReport, Vec<SimRow>)> {
     let map = model.input_map;
@@ -138,11 +149,13 @@ pub fn run(
     let (mut dense, mut clarabel) = (0u64, 0u64);
     let (mut max_u, mut max_du) = (0.0f64, 0.0f64);
     let mut s_prev = plant.s_applied();
+    let limits = plant_cfg.limits;
+    let mut dither = Dither::new(options.dither, options.seed);
     for _ in 0..steps {
         let k = plant.k();
         let t = plant.t();
         let v = plant.v_measured();
-        if preview_on {
+        if options.preview {
             reference.preview(t, dt, &mut preview);
         } else {
             preview.fill(reference.at(t));
@@ -171,19 +184,23 @@ pub fn run(
         if cmd.clamped && cmd.outcome != Outcome::Fallback {
             qp_clamped += 1;
         }
-        max_u = max_u.max(cmd.s.abs());
-        max_du = max_du.max(cmd.ds.abs());
+        let s = match cmd.outcome {
+            Outcome::Fallback => cmd.s,
+            _ => dither.apply(cmd.s, s_prev, &limits),
+        };
+        max_u = max_u.max(s.abs());
+        max_du = max_du.max((s - s_prev).abs());
         rows.push(SimRow {
             k,
             t,
             v,
             r: reference.at(t),
-            s: cmd.s,
-            ds: cmd.ds,
+            s,
+            ds: s - s_prev,
             solve_us: us,
         });
-        plant.step(cmd.s);
-        s_prev = cmd.s;
+        plant.step(s);
+        s_prev = s;
     }
     // The final state, for the metrics.
     rows.push(SimRow {
@@ -220,4 +237,33 @@ pub fn run(
         model_lifted_dim: dim,
     };
     Ok((report, rows))
+}
+
+impl std::fmt::Display for SimReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let r = self;
+        writeln!(f, "steps         {}", r.steps)?;
+        writeln!(
+            f,
+            "rmse          {:.5} m/s (settled {:.5})",
+            r.rmse, r.rmse_settled
+        )?;
+        writeln!(
+            f,
+            "max |s|       {:.3}  max |ds| {:.3}  qp_clamped {}  fallbacks {}",
+            r.max_abs_u, r.max_abs_du, r.qp_clamped, r.fallbacks
+        )?;
+        writeln!(
+            f,
+            "solve         p50 {:.1} us, p99 {:.1} us; {} unconstrained, {} QP ({} active set, {} clarabel, {} certificate failures), {} failures",
+            r.solve_us_p50,
+            r.solve_us_p99,
+            r.unconstrained_steps,
+            r.qp_steps,
+            r.active_set_steps,
+            r.clarabel_steps,
+            r.certificate_failures,
+            r.solver_failures
+        )
+    }
 }

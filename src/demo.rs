@@ -5,13 +5,13 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use auvtwin_controller::{ControllerFleetReport, ControllerService, MpcSettings, Reference};
 use auvtwin_identifier::{IdentConfig, IdentifierFleetReport, IdentifierService};
-use auvtwin_koopman::InputMap;
 use auvtwin_protocol::{Vehicles, ZenohArgs};
 use auvtwin_twin::{Clock, PlantConfig, TwinReport, TwinService};
 use auvtwin_visualizer::{Sinks, VisualizerReport, VisualizerService};
 use serde::Serialize;
 
 use crate::closed_loop::{is_settled, tracking};
+use crate::scenario::{default_reference, Scenario};
 
 /// A shutdown signal that many services can wait on.
 #[derive(Debug, Clone)]
@@ -50,7 +50,6 @@ pub struct DemoOptions {
     pub plant: PlantConfig,
     pub duration_s: f64,
     pub clock: Clock,
-    pub input_map: InputMap,
     pub reference: Reference,
     pub preview: bool,
     /// The fleet: one plant, controller and identifier core per vehicle.
@@ -63,8 +62,8 @@ pub struct DemoOptions {
     pub sinks: Sinks,
     /// Dither on MPC commands (units of s).
     pub dither: f64,
-    /// The MPC's offset-free correction gain (0 = the paper's MPC).
-    pub disturbance_gain: f64,
+    /// The MPC (its limits are the plant's).
+    pub mpc: MpcSettings,
     /// Scenario name, for the report.
     pub scenario: Option<String>,
     /// Lockstep: the twin waits for this process's workers before each step
@@ -86,7 +85,6 @@ impl DemoOptions {
             plant,
             duration_s: 60.0,
             clock: Clock::Lockstep,
-            input_map: InputMap::Identity,
             reference: Reference {
                 period: Some(8.0),
                 ..Reference::paper()
@@ -98,10 +96,28 @@ impl DemoOptions {
             freeze_after_first: false,
             sinks: Sinks::default(),
             dither: 0.0,
-            disturbance_gain: MpcSettings::default().disturbance_gain,
+            mpc: MpcSettings::default(),
             scenario: None,
             settle: true,
         }
+    }
+
+    /// The paper's defaults with a scenario's settings over them: its
+    /// plant and events, duration, reference (else the plant's default),
+    /// identification policy, dither and correction gain.
+    pub fn from_scenario(sc: &Scenario) -> Self {
+        let mut opts = DemoOptions::paper();
+        opts.reference = sc
+            .reference
+            .clone()
+            .unwrap_or_else(|| default_reference(&sc.plant));
+        opts.plant = sc.plant.clone();
+        opts.duration_s = sc.duration_s.unwrap_or(opts.duration_s);
+        opts.ident = sc.ident.clone();
+        opts.dither = sc.dither.unwrap_or(opts.dither);
+        opts.mpc.disturbance_gain = sc.disturbance_gain.unwrap_or(opts.mpc.disturbance_gain);
+        opts.scenario = Some(sc.name.clone());
+        opts
     }
 }
 
@@ -137,6 +153,8 @@ pub struct DemoReport {
     pub spread: f64,
     /// Steps per vehicle.
     pub steps: u64,
+    /// Simulated seconds per vehicle.
+    pub simulated_s: f64,
     pub wall_s: f64,
     pub steps_per_s: f64,
     /// Models the identifier published.
@@ -305,8 +323,7 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
     let (trigger, shutdown) = shutdown_pair();
     let settings = MpcSettings {
         limits: opts.plant.limits,
-        disturbance_gain: opts.disturbance_gain,
-        ..MpcSettings::default()
+        ..opts.mpc.clone()
     };
     let vehicles = Vehicles::List(opts.vehicles.clone());
     let mut ctl = ControllerService::fleet(vehicles.clone(), settings, opts.reference.clone());
@@ -314,13 +331,7 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
     ctl.excitation.seed = opts.plant.seed.wrapping_add(7);
     ctl.freeze_after_first = opts.freeze_after_first;
     ctl.dither = opts.dither;
-    let mut idc = IdentifierService::fleet(
-        vehicles.clone(),
-        IdentConfig {
-            input_map: opts.input_map,
-            ..opts.ident.clone()
-        },
-    );
+    let mut idc = IdentifierService::fleet(vehicles.clone(), opts.ident.clone());
     idc.freeze_after_first = opts.freeze_after_first;
     let mut twin = TwinService::fleet(opts.plant.clone(), opts.vehicles.clone());
     twin.spread = opts.spread;
@@ -423,6 +434,7 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
         vehicles: opts.vehicles.len(),
         spread: opts.spread,
         steps: twin_r.steps,
+        simulated_s: twin_r.steps as f64 * opts.plant.dt,
         wall_s,
         steps_per_s: twin_r.total_steps as f64 / twin_r.wall_s.max(1e-9),
         model_versions: ident_r.models,
@@ -466,4 +478,78 @@ pub async fn loopback_session() -> Result<zenoh::Session> {
     ZenohArgs::loopback(vec!["tcp/127.0.0.1:0".into()], vec![])
         .open()
         .await
+}
+
+impl std::fmt::Display for DemoReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let r = self;
+        if r.vehicles > 1 {
+            writeln!(
+                f,
+                "fleet         {} vehicles, spread {}; tracking figures below are the worst vehicle's",
+                r.vehicles, r.spread
+            )?;
+        }
+        writeln!(
+            f,
+            "demo          {} steps ({:.1} s simulated) per vehicle in {:.2} s wall, {:.0} steps/s",
+            r.steps, r.simulated_s, r.wall_s, r.steps_per_s
+        )?;
+        writeln!(
+            f,
+            "models        {} published; MPC from step {}",
+            r.model_versions,
+            r.first_mpc_step.map_or("-".into(), |k| k.to_string())
+        )?;
+        writeln!(f, "tracking      rmse_settled {:.5} m/s", r.rmse_settled)?;
+        if let (Some(ev), Some(b), Some(af)) =
+            (r.event_t, r.rmse_settled_before, r.rmse_settled_after)
+        {
+            writeln!(
+                f,
+                "plant change  at {ev} s: settled RMSE {b:.5} before, {af:.5} over the last 20 s; recovered in {}",
+                r.recovery_s.map_or("(never)".to_string(), |x| format!("{x:.2} s"))
+            )?;
+        }
+        if let (Some(fz), Some(ratio)) = (r.rmse_settled_after_frozen, r.after_vs_frozen) {
+            writeln!(f, "frozen model  settled RMSE {fz:.5} over the last 20 s; re-identified / frozen = {ratio:.3}")?;
+        }
+        writeln!(
+            f,
+            "safety        qp_clamped {}, fallbacks {}, commands the twin clamped {}, late commands {}, failsafe steps {}",
+            r.qp_clamped, r.fallbacks, r.violations, r.late_commands, r.failsafe_steps
+        )?;
+        writeln!(
+            f,
+            "latency       state -> command p50 {:.0} us, p99 {:.0} us; solve p50 {:.1} us, p99 {:.1} us",
+            r.latency_us_p50, r.latency_us_p99, r.solve_us_p50, r.solve_us_p99
+        )?;
+        if let Some(p) = &r.recording {
+            writeln!(
+                f,
+                "recording     {p} (view it: pip install rerun-sdk==0.36.3, then rerun {p})"
+            )?;
+        }
+        if r.vehicles > 1 {
+            writeln!(
+                f,
+                "per vehicle   models  first MPC  rmse_settled  before    after     recovery_s"
+            )?;
+            let opt = |x: Option<f64>| x.map_or("-".to_string(), |x| format!("{x:.5}"));
+            for v in &r.per_vehicle {
+                writeln!(
+                    f,
+                    "  {:<10}  {:>6}  {:>9}  {:>12.5}  {:<8}  {:<8}  {}",
+                    v.vehicle,
+                    v.model_versions,
+                    v.first_mpc_step.map_or("-".into(), |k| k.to_string()),
+                    v.rmse_settled,
+                    opt(v.rmse_settled_before),
+                    opt(v.rmse_settled_after),
+                    v.recovery_s.map_or("-".into(), |x| format!("{x:.2}"))
+                )?;
+            }
+        }
+        Ok(())
+    }
 }

@@ -351,3 +351,45 @@ pub fn write_data(path: &std::path::Path, episodes: &[Episode]) -> Result<()> {
     write_csv(episodes, std::io::BufWriter::new(f))
         .with_context(|| format!("writing {}", path.display()))
 }
+
+impl std::fmt::Display for FitReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let r = self;
+        writeln!(f, "data          {}", r.source)?;
+        writeln!(f, "samples       {} in {} episodes", r.samples, r.episodes)?;
+        writeln!(
+            f,
+            "model         N = {} (state + {} RBFs), input map {}, alpha {:e}",
+            r.lifted_dim,
+            r.lifted_dim - 1,
+            r.input_map,
+            r.alpha
+        )?;
+        writeln!(
+            f,
+            "fit           {:.2} ms (lifting + Gram accumulation + solve)",
+            r.fit_ms
+        )?;
+        writeln!(f, "spectral rad. {:.6}", r.spectral_radius)?;
+        if let Some(e) = r.holdout_rel_rmse {
+            writeln!(
+                f,
+                "held out      rel. RMSE {e:.4} (median over 1 s windows of the last {} episodes)",
+                r.holdout_episodes
+            )?;
+        }
+        if r.gaps > 0 {
+            writeln!(f, "gaps          {} (no sample paired across one)", r.gaps)?;
+        }
+        writeln!(
+            f,
+            "square wave   rel. RMSE {:.4} (v0 = 0), {:.4} (v0 = -0.1)",
+            r.square_wave_rel_rmse[0], r.square_wave_rel_rmse[1]
+        )?;
+        writeln!(
+            f,
+            "random test   median rel. RMSE {:.4} over 200 fresh trajectories",
+            r.random_rel_rmse_median
+        )
+    }
+}

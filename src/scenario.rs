@@ -32,16 +32,38 @@ pub fn default_reference(plant: &PlantConfig) -> Reference {
     }
 }
 
-/// A loaded scenario.
+/// The identification policy a plant's runs use by default: the
+/// identifier's defaults for the paper's vehicle (first fit after 10 s at
+/// 100 Hz); for the LRAUV's 10 Hz one, the first fit after 30 s, a refit every
+/// 20 s, validated on the newest 10 s in windows of 5 s.
+pub fn default_ident(plant: &PlantConfig) -> IdentConfig {
+    match plant.preset {
+        auvtwin_twin::Preset::Paper => IdentConfig::default(),
+        auvtwin_twin::Preset::Lrauv => IdentConfig {
+            first_fit: 300,
+            refit_every: 200,
+            holdout: 100,
+            val_horizon: 50,
+            ..IdentConfig::default()
+        },
+    }
+}
+
+/// A loaded scenario. What the file does not set is None (the plant's and
+/// the commands' defaults apply); flags typed on the command line win over
+/// all of it.
 #[derive(Debug, Clone)]
 pub struct Scenario {
     pub name: String,
-    pub duration_s: f64,
-    pub dither: f64,
-    /// The MPC's offset-free correction gain (None: the controller's default).
+    pub duration_s: Option<f64>,
+    pub dither: Option<f64>,
+    /// The MPC's offset-free correction gain.
     pub disturbance_gain: Option<f64>,
-    pub reference: Reference,
+    pub reference: Option<Reference>,
+    /// The identifier's defaults for the scenario's plant, with the file's
+    /// `[identifier]` keys over them.
     pub ident: IdentConfig,
+    /// The scenario's plant (the paper's preset without a `[plant]` table).
     pub plant: PlantConfig,
 }
 
@@ -83,32 +105,26 @@ impl Scenario {
             None => origin.to_string(),
             Some(v) => bail!("{origin}: `name` must be a string, got {v}"),
         };
-        let num = |t: &mut toml::Table, key: &str, default: f64| -> Result<f64> {
+        let num = |t: &mut toml::Table, key: &str| -> Result<Option<f64>> {
             match t.remove(key) {
-                None => Ok(default),
-                Some(toml::Value::Float(f)) => Ok(f),
-                Some(toml::Value::Integer(i)) => Ok(i as f64),
+                None => Ok(None),
+                Some(toml::Value::Float(f)) => Ok(Some(f)),
+                Some(toml::Value::Integer(i)) => Ok(Some(i as f64)),
                 Some(v) => bail!("{origin}: `{key}` must be a number, got {v}"),
             }
         };
-        let duration_s = num(&mut table, "duration", 60.0)?;
-        if !(duration_s.is_finite() && duration_s > 0.0) {
-            bail!("{origin}: `duration` = {duration_s} must be > 0");
+        let duration_s = num(&mut table, "duration")?;
+        if let Some(d) = duration_s.filter(|d| !(d.is_finite() && *d > 0.0)) {
+            bail!("{origin}: `duration` = {d} must be > 0");
         }
-        let dither = num(&mut table, "dither", 0.0)?;
-        if !(dither.is_finite() && dither >= 0.0) {
-            bail!("{origin}: `dither` = {dither} must be >= 0");
+        let dither = num(&mut table, "dither")?;
+        if let Some(d) = dither.filter(|d| !(d.is_finite() && *d >= 0.0)) {
+            bail!("{origin}: `dither` = {d} must be >= 0");
         }
-        let disturbance_gain = match table.contains_key("disturbance_gain") {
-            true => {
-                let g = num(&mut table, "disturbance_gain", 0.0)?;
-                if !(0.0..=1.0).contains(&g) {
-                    bail!("{origin}: `disturbance_gain` = {g} must be in [0, 1]");
-                }
-                Some(g)
-            }
-            false => None,
-        };
+        let disturbance_gain = num(&mut table, "disturbance_gain")?;
+        if let Some(g) = disturbance_gain.filter(|g| !(0.0..=1.0).contains(g)) {
+            bail!("{origin}: `disturbance_gain` = {g} must be in [0, 1]");
+        }
         let plant = match table.remove("plant") {
             Some(toml::Value::Table(t)) => {
                 PlantConfig::from_toml_str(&toml::to_string(&t)?, &format!("{origin} [plant]"))?
@@ -116,27 +132,28 @@ impl Scenario {
             None => PlantConfig::preset(auvtwin_twin::Preset::Paper),
             Some(v) => bail!("{origin}: [plant] must be a table, got {v}"),
         };
-        let reference: Reference = match table.remove("reference") {
-            Some(v) => v
-                .try_into()
-                .with_context(|| format!("{origin}: [reference]"))?,
-            None => default_reference(&plant),
-        };
-        reference
-            .validate()
-            .with_context(|| format!("{origin}: [reference]"))?;
-        let mut ident_table = toml::Table::try_from(IdentConfig::default())?;
-        if let Some(toml::Value::Table(t)) = table.remove("identifier") {
-            for (k, v) in t {
-                ident_table.insert(k, v);
+        let reference: Option<Reference> = match table.remove("reference") {
+            Some(v) => {
+                let r: Reference = v
+                    .try_into()
+                    .with_context(|| format!("{origin}: [reference]"))?;
+                r.validate()
+                    .with_context(|| format!("{origin}: [reference]"))?;
+                Some(r)
             }
+            None => None,
+        };
+        let mut ident_table = toml::Table::try_from(default_ident(&plant))?;
+        match table.remove("identifier") {
+            Some(toml::Value::Table(t)) => ident_table.extend(t),
+            None => {}
+            Some(v) => bail!("{origin}: [identifier] must be a table, got {v}"),
         }
         let ident: IdentConfig = toml::Value::Table(ident_table)
             .try_into()
             .with_context(|| format!("{origin}: [identifier]"))?;
         ident
             .validate()
-            .map_err(anyhow::Error::msg)
             .with_context(|| format!("{origin}: [identifier]"))?;
         Ok(Scenario {
             name,

@@ -1,7 +1,7 @@
 """Load an auvtwin model file and predict the vehicle's speed, with the
 standard library only.
 
-A model file is what `auvtwin fit --out` writes, an identifier's history file
+A model file is what `auvtwin fit --model-out` writes, an identifier's history file
 (`model-*.json`) or a model payload off the wire (all `{"schema": 1, "model":
 {...}}`); a bare model object is taken too. The model is the lifted linear
 predictor of docs/PROTOCOL.md: z = phi(v) (the speed, then Gaussian RBFs

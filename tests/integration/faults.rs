@@ -207,7 +207,11 @@ async fn killed_identifier_restarts_from_its_history_and_versions_never_go_back(
         .count();
     assert_eq!(failsafe_in_outage, 0, "the loop fell to the failsafe");
     let sc = auvtwin::scenario::Scenario::load("drift").unwrap();
-    let rmse = settled_after(&sc.reference, &outage, killed_at as f64 * 0.01);
+    let rmse = settled_after(
+        sc.reference.as_ref().unwrap(),
+        &outage,
+        killed_at as f64 * 0.01,
+    );
     assert!(
         rmse <= 0.02,
         "tracking without the identifier: rmse_settled {rmse}"

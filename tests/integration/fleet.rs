@@ -216,7 +216,7 @@ fn two_controllers_split_a_fleet_and_a_standby_takes_over_a_killed_one() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let (model, log) = (dir.join("model.json"), dir.join("twin.csv"));
-    let mut fit = spawn(&["fit", "--out", model.to_str().unwrap(), "--json"]);
+    let mut fit = spawn(&["fit", "--model-out", model.to_str().unwrap(), "--json"]);
     assert_eq!(wait_exit(&mut fit, 60.0), Some(0), "fit");
     let port = free_port();
     let ep = endpoint(port);
@@ -488,10 +488,10 @@ fn a_malformed_vehicle_id_or_set_is_a_clear_error_naming_it() {
             "vehicle id \"auv/1\"",
         ),
         (
-            vec!["visualizer", "--vehicles", "a1,a1", "--save", "x.rrd"],
+            vec!["visualizer", "--vehicles", "a1,a1", "--rrd-out", "x.rrd"],
             "\"a1\" is listed twice",
         ),
-        (vec!["demo", "--vehicles", "0", "--no-save"], "--vehicles 0"),
+        (vec!["demo", "--vehicles", "0", "--no-rrd"], "--vehicles 0"),
     ] {
         let mut cmd = Command::new(binary());
         cmd.args(&args);

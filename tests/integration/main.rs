@@ -599,13 +599,7 @@ async fn visualizer_survives_a_twin_restart_and_a_new_vehicle() {
 
 fn drift_options(frozen: bool) -> DemoOptions {
     let sc = auvtwin::scenario::Scenario::load("drift").unwrap();
-    let mut opts = DemoOptions::paper();
-    opts.plant = sc.plant;
-    opts.duration_s = sc.duration_s;
-    opts.reference = sc.reference;
-    opts.ident = sc.ident;
-    opts.dither = sc.dither;
-    opts.disturbance_gain = sc.disturbance_gain.unwrap_or(opts.disturbance_gain);
+    let mut opts = DemoOptions::from_scenario(&sc);
     opts.freeze_after_first = frozen;
     opts
 }
@@ -710,7 +704,7 @@ fn drift_processes(frozen: bool) -> (demo::DriftMetrics, serde_json::Value) {
         * 0.01;
     let sc = auvtwin::scenario::Scenario::load("drift").unwrap();
     (
-        demo::drift_metrics(&sc.reference, &rows, first, 30.0, 20.0),
+        demo::drift_metrics(sc.reference.as_ref().unwrap(), &rows, first, 30.0, 20.0),
         report,
     )
 }

@@ -1,4 +1,4 @@
-//! One model file: what `fit --out` writes, an identifier's history file, a
+//! One model file: what `fit --model-out` writes, an identifier's history file, a
 //! model payload off the wire and a bare model are all taken by `--model`;
 //! the Python reader in examples/python reproduces the Rust prediction.
 
@@ -37,8 +37,8 @@ fn every_model_flag_takes_each_form_of_model_file() {
     let _serial = super::SERIAL.blocking_lock();
     let dir = scratch("forms");
     let fitted = dir.join("fitted.json");
-    super::cli_json(&["fit", "--json", "--out", fitted.to_str().unwrap()]);
-    // fit --out writes the wire's envelope.
+    super::cli_json(&["fit", "--json", "--model-out", fitted.to_str().unwrap()]);
+    // fit --model-out writes the wire's envelope.
     let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&fitted).unwrap()).unwrap();
     assert_eq!(doc["schema"], 1, "{doc}");
     let model: KoopmanModel = serde_json::from_value(doc["model"].clone()).unwrap();

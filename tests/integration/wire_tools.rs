@@ -226,7 +226,7 @@ fn an_interrupted_demo_exits_with_130() {
         "none",
         "--duration",
         "100000",
-        "--no-save",
+        "--no-rrd",
     ]);
     std::thread::sleep(std::time::Duration::from_millis(1500));
     assert_eq!(interrupt(&mut demo).0, Some(130));

@@ -4,11 +4,10 @@
 
 use auvtwin_koopman::KoopmanModel;
 use auvtwin_protocol::{status_msg, CommandMode, Counters, RpmMsg, StateMsg, SCHEMA};
-use rand::SeedableRng;
 use serde::Serialize;
 use tracing::{info, warn};
 
-use crate::excite::{Excitation, ExcitationConfig};
+use crate::excite::{Dither, Excitation, ExcitationConfig};
 use crate::mpc::{Mpc, Outcome};
 use crate::reference::Reference;
 use crate::settings::MpcSettings;
@@ -89,7 +88,7 @@ pub struct ControllerCore {
     limits: auvtwin_protocol::Limits,
     report: ControllerReport,
     counters: Counters,
-    dither_rng: rand_chacha::ChaCha8Rng,
+    dither: Dither,
 }
 
 impl ControllerCore {
@@ -117,10 +116,10 @@ impl ControllerCore {
                 ..ControllerReport::default()
             },
             counters: Counters::default(),
-            dither_rng: rand_chacha::ChaCha8Rng::seed_from_u64(vehicle_seed(
-                cfg.excitation.seed ^ 0xd17e,
-                vehicle,
-            )),
+            dither: Dither::new(
+                cfg.dither,
+                vehicle_seed(cfg.excitation.seed ^ 0xd17e, vehicle),
+            ),
             cfg,
         }
     }
@@ -285,11 +284,8 @@ impl ControllerCore {
                 } else {
                     CommandMode::Mpc
                 };
-                let d = self.cfg.dither;
-                let s = if d > 0.0 && mode == CommandMode::Mpc {
-                    use rand::Rng;
-                    let x: f64 = self.dither_rng.gen_range(-d..=d);
-                    limits.clamp(c.s + x, st.s).0
+                let s = if mode == CommandMode::Mpc {
+                    self.dither.apply(c.s, st.s, &limits)
                 } else {
                     c.s
                 };

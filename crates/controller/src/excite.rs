@@ -75,3 +75,32 @@ impl Excitation {
         limits.clamp(self.bias + noise, s_prev).0
     }
 }
+
+/// A uniform dither on MPC commands, amplitude `d` (units of s), kept inside
+/// the limits: the command plus U(−d, d), clamped against the previous one.
+/// Persistent excitation for the identifier while the MPC is in control.
+#[derive(Debug, Clone)]
+pub struct Dither {
+    amplitude: f64,
+    rng: ChaCha8Rng,
+}
+
+impl Dither {
+    pub fn new(amplitude: f64, seed: u64) -> Self {
+        Dither {
+            amplitude,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+
+    /// `s` dithered, within `limits` from `s_prev` (`s` itself with no dither).
+    pub fn apply(&mut self, s: f64, s_prev: f64, limits: &Limits) -> f64 {
+        let d = self.amplitude;
+        if d > 0.0 {
+            let x: f64 = self.rng.gen_range(-d..=d);
+            limits.clamp(s + x, s_prev).0
+        } else {
+            s
+        }
+    }
+}

@@ -19,7 +19,7 @@ mod service;
 mod settings;
 
 pub use crate::core::{ControllerCore, ControllerReport, CoreConfig};
-pub use excite::{Excitation, ExcitationConfig};
+pub use excite::{Dither, Excitation, ExcitationConfig};
 pub use mpc::{Command, Mpc, Outcome, QpAnswer, QpPath, MAX_DENSE};
 pub use qp::{DenseQp, Kkt, QpFailure};
 pub use reference::{Reference, ReferenceError};

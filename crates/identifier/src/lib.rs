@@ -14,5 +14,7 @@ mod service;
 
 pub use crate::core::{IdentifierCore, IdentifierReport, Published};
 pub use history::{ModelHistory, Scan, WRITE_PAUSE};
-pub use policy::{FitOutcome, IdentConfig, Identifier, FIRST_MODEL_MAX_REL_RMSE};
+pub use policy::{
+    FitOutcome, IdentConfig, IdentConfigError, Identifier, ResumeError, FIRST_MODEL_MAX_REL_RMSE,
+};
 pub use service::{run, IdentifierFleetReport, IdentifierService};

@@ -59,47 +59,98 @@ impl Default for IdentConfig {
 }
 
 impl IdentConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    /// Rejects settings the policy cannot run with, naming the field and
+    /// its value.
+    pub fn validate(&self) -> Result<(), IdentConfigError> {
+        let bad = |field: &'static str, value: String, why: String| {
+            Err(IdentConfigError::Invalid { field, value, why })
+        };
         if self.rbf + 1 > auvtwin_koopman::MAX_LIFTED_DIM {
-            return Err(format!("rbf = {} is too large", self.rbf));
+            return bad(
+                "rbf",
+                self.rbf.to_string(),
+                format!("at most {}", auvtwin_koopman::MAX_LIFTED_DIM - 1),
+            );
         }
         if !(self.sigma.is_finite() && self.sigma > 0.0) {
-            return Err(format!("sigma = {} must be > 0", self.sigma));
+            return bad("sigma", self.sigma.to_string(), "must be > 0".into());
         }
         if !(self.alpha.is_finite() && self.alpha >= 0.0) {
-            return Err(format!("alpha = {} must be >= 0", self.alpha));
+            return bad("alpha", self.alpha.to_string(), "must be >= 0".into());
         }
         if !(self.forgetting.is_finite() && self.forgetting > 0.0 && self.forgetting <= 1.0) {
-            return Err(format!(
-                "forgetting = {} must be in (0, 1]",
-                self.forgetting
-            ));
+            return bad(
+                "forgetting",
+                self.forgetting.to_string(),
+                "must be in (0, 1]".into(),
+            );
         }
         if !(self.margin.is_finite() && (0.0..1.0).contains(&self.margin)) {
-            return Err(format!("margin = {} must be in [0, 1)", self.margin));
+            return bad(
+                "margin",
+                self.margin.to_string(),
+                "must be in [0, 1)".into(),
+            );
         }
         if self.val_horizon == 0 || self.holdout < self.val_horizon {
-            return Err(format!(
-                "holdout ({}) must hold at least one validation window ({})",
-                self.holdout, self.val_horizon
-            ));
+            return bad(
+                "holdout",
+                self.holdout.to_string(),
+                format!(
+                    "must hold at least one validation window (val_horizon = {})",
+                    self.val_horizon
+                ),
+            );
         }
         if self.refit_every == 0 {
-            return Err("refit_every must be >= 1".into());
+            return bad("refit_every", "0".into(), "must be >= 1".into());
         }
         if let Some(w) = self.window {
             if w < self.refit_every || w < self.first_fit {
-                return Err(format!(
-                    "window ({w}) must hold at least refit_every ({}) and first_fit ({}) samples",
-                    self.refit_every, self.first_fit
-                ));
+                return bad(
+                    "window",
+                    w.to_string(),
+                    format!(
+                        "must hold at least refit_every ({}) and first_fit ({}) samples",
+                        self.refit_every, self.first_fit
+                    ),
+                );
             }
             if self.forgetting < 1.0 {
-                return Err("use either a window or forgetting, not both".into());
+                return bad(
+                    "window",
+                    w.to_string(),
+                    format!(
+                        "use either a window or forgetting (= {}), not both",
+                        self.forgetting
+                    ),
+                );
             }
         }
         Ok(())
     }
+}
+
+/// Settings the identification policy cannot run with.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum IdentConfigError {
+    #[error("identifier setting `{field}` = {value}: {why}")]
+    Invalid {
+        field: &'static str,
+        value: String,
+        why: String,
+    },
+}
+
+/// A model the policy cannot continue from.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ResumeError {
+    #[error("model version {version} has state dimension {state} and {inputs} inputs; the speed loop's are 1 and 1")]
+    Dimensions {
+        version: u64,
+        state: usize,
+        inputs: usize,
+    },
 }
 
 /// One sample: speed, the propeller speed over the step, the next speed, and
@@ -187,13 +238,14 @@ impl Identifier {
     /// seen on the wire); the newest model found becomes the current one.
     /// A model this identifier cannot validate against (another state or
     /// input dimension) is refused, naming the dimension.
-    pub fn resume_after(&mut self, model: KoopmanModel) -> Result<(), String> {
+    pub fn resume_after(&mut self, model: KoopmanModel) -> Result<(), ResumeError> {
         let (n, m) = (model.state_dim(), model.b.ncols());
         if n != 1 || m != 1 {
-            return Err(format!(
-                "model version {} has state dimension {n} and {m} inputs; the speed loop's are 1 and 1",
-                model.version
-            ));
+            return Err(ResumeError::Dimensions {
+                version: model.version,
+                state: n,
+                inputs: m,
+            });
         }
         self.next_version = self.next_version.max(model.version.saturating_add(1));
         if self

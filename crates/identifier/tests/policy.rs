@@ -110,7 +110,7 @@ fn a_model_of_other_dimensions_is_refused_where_it_enters() {
     wrong.version = 7;
     assert_eq!(wrong.state_dim(), 2);
     let mut id = Identifier::new(quick());
-    let e = id.resume_after(wrong).unwrap_err();
+    let e = id.resume_after(wrong).unwrap_err().to_string();
     assert!(e.contains("state dimension 2"), "{e}");
     assert!(id.current().is_none());
     // Refits go on (before the fix the next fit panicked in the prediction).

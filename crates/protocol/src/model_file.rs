@@ -1,9 +1,9 @@
 //! Model files: one format written, one reader for every `--model`.
 //!
 //! A model file is the wire's `ModelMsg` (`{"schema": 1, "model": {…}}`), so
-//! what `fit --out` writes, the identifier's history files and a model payload
+//! what `fit --model-out` writes, the identifier's history files and a model payload
 //! copied off the wire are the same bytes. The reader also takes a bare model
-//! (the object inside `model`), as older `fit --out` files and hand-written
+//! (the object inside `model`), as older `fit --model-out` files and hand-written
 //! models are. Every model read is validated.
 
 use std::path::{Path, PathBuf};

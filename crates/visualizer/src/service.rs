@@ -74,7 +74,7 @@ pub async fn run(
 ) -> Result<VisualizerReport> {
     if cfg.sinks.is_empty() {
         return Err(anyhow!(
-            "visualizer: no sink (use --spawn, --connect URL or --save FILE.rrd)"
+            "visualizer: no sink (use --spawn-viewer, --connect-viewer URL or --rrd-out FILE.rrd)"
         ));
     }
     if let Some(f) = &cfg.focus {

@@ -1,0 +1,150 @@
+//! `auvtwin bench`: figures that need a running loop or many MPC steps.
+
+use anyhow::Result;
+use auvtwin::bench;
+use auvtwin_twin::Preset;
+use clap::Subcommand;
+
+use super::args::{preset_parser, ClockArgs};
+
+#[derive(Subcommand, Debug)]
+pub enum BenchCommand {
+    /// The control loop over Zenoh: steps/s and state-to-command latency.
+    Loop {
+        /// Simulated seconds per configuration.
+        #[arg(long, default_value_t = 60.0)]
+        duration: f64,
+        #[command(flatten)]
+        clock: ClockArgs,
+        /// Only in one process (skip the three-process run).
+        #[arg(long)]
+        in_process_only: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Demo steps/s with and without the visualizer, interleaved runs.
+    Visualizer {
+        #[arg(long, default_value_t = 9)]
+        runs: usize,
+        /// Simulated seconds per run.
+        #[arg(long, default_value_t = 60.0)]
+        duration: f64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// A fleet: an auvtwin router on loopback, and twin, controller and
+    /// identifier as three client processes hosting every vehicle.
+    Fleet {
+        /// Vehicles in the fleet (auv1 … auvN).
+        #[arg(long, default_value_t = 100)]
+        vehicles: usize,
+        /// Plant preset: paper (100 Hz) or lrauv (10 Hz).
+        #[arg(long, default_value = "paper", value_parser = preset_parser())]
+        preset: Preset,
+        #[command(flatten)]
+        clock: ClockArgs,
+        /// Simulated seconds per vehicle (realtime: also wall seconds).
+        #[arg(long, default_value_t = 60.0)]
+        duration: f64,
+        /// Each vehicle's drag, thrust and mass scaled by factors in [1 − F, 1 + F].
+        #[arg(long, default_value_t = 0.0)]
+        spread: f64,
+        /// Also run the same fleet as three processes per vehicle (the old
+        /// deployment), for comparison.
+        #[arg(long)]
+        baseline: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Per-step MPC time in the paper's closed loop (p50, p99).
+    Mpc {
+        /// Repeats of the 8 s paper run.
+        #[arg(long, default_value_t = 25)]
+        repeats: u32,
+        /// Horizons Nh to measure (comma-separated).
+        #[arg(long, value_delimiter = ',', default_value = "10,50,100")]
+        horizons: Vec<usize>,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Prints a list of figures as one JSON array, or each as its `Display`.
+fn print_all<F: serde::Serialize + std::fmt::Display>(figures: &[F], json: bool) -> Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(figures)?);
+    } else {
+        figures.iter().for_each(|f| print!("{f}"));
+    }
+    Ok(())
+}
+
+pub fn run(b: BenchCommand) -> Result<()> {
+    match b {
+        BenchCommand::Loop {
+            duration,
+            clock,
+            in_process_only,
+            json,
+        } => {
+            let clock = clock.clock();
+            let mut figures =
+                vec![super::runtime()?.block_on(bench::loop_in_process(duration, clock))?];
+            if !in_process_only {
+                figures.push(bench::loop_processes(duration, clock)?);
+            }
+            print_all(&figures, json)
+        }
+        BenchCommand::Visualizer {
+            runs,
+            duration,
+            json,
+        } => {
+            let c = super::runtime()?.block_on(bench::visualizer_cost(runs.max(1), duration))?;
+            super::print_report(&c, json)
+        }
+        BenchCommand::Fleet {
+            vehicles,
+            preset,
+            clock,
+            duration,
+            spread,
+            baseline,
+            json,
+        } => {
+            let opts = bench::FleetBench {
+                vehicles,
+                preset,
+                clock: clock.clock(),
+                duration_s: duration,
+                spread,
+            };
+            let mut figures = vec![bench::fleet(&opts)?];
+            if baseline {
+                figures.push(bench::fleet_baseline(&opts)?);
+            }
+            if json {
+                println!("{}", serde_json::to_string(&figures)?);
+            } else {
+                figures.iter().for_each(|f| println!("{f}"));
+            }
+            Ok(())
+        }
+        BenchCommand::Mpc {
+            repeats,
+            horizons,
+            json,
+        } => {
+            if let Some(bad) = horizons
+                .iter()
+                .find(|&&n| n == 0 || n > auvtwin_controller::MAX_HORIZON)
+            {
+                anyhow::bail!(
+                    "bench mpc --horizons: {bad} is not a horizon in 1..={}",
+                    auvtwin_controller::MAX_HORIZON
+                );
+            }
+            super::print_report(&bench::mpc_bench(&horizons, repeats)?, json)
+        }
+    }
+}

@@ -1,0 +1,70 @@
+//! `auvtwin identifier`: online identification, alone.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use auvtwin_identifier::{IdentConfig, IdentifierService};
+use auvtwin_protocol::{VehicleArgs, ZenohArgs};
+use clap::Args;
+
+use super::args::{load_scenario, EdmdArgs, PolicyArgs, PRECEDENCE};
+
+#[derive(Args, Debug)]
+#[command(after_help = PRECEDENCE)]
+pub struct IdentifierArgs {
+    #[command(flatten)]
+    pub zenoh: ZenohArgs,
+    #[command(flatten)]
+    pub vehicles: VehicleArgs,
+    /// Publish for no vehicle while another identifier's token for it is
+    /// alive; take it over when that token disappears.
+    #[arg(long)]
+    pub standby: bool,
+    /// Take the identification policy from a scenario (name or file).
+    #[arg(long)]
+    pub scenario: Option<String>,
+    #[command(flatten)]
+    pub edmd: EdmdArgs,
+    #[command(flatten)]
+    pub policy: PolicyArgs,
+    /// Publish the first model only.
+    #[arg(long)]
+    pub freeze_after_first: bool,
+    /// Keep every published model in DIR/{vehicle}/ (one model file each)
+    /// and start from the newest.
+    #[arg(long, value_name = "DIR")]
+    pub history: Option<PathBuf>,
+    /// Print the run's report as JSON on exit.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl IdentifierArgs {
+    /// Defaults, then the scenario's `[identifier]`, then the typed flags.
+    pub fn config(&self) -> Result<IdentConfig> {
+        let mut c = match load_scenario(self.scenario.as_deref())? {
+            Some(sc) => sc.ident,
+            None => IdentConfig::default(),
+        };
+        self.edmd.apply_ident(&mut c);
+        self.policy.apply(&mut c);
+        c.validate()?;
+        Ok(c)
+    }
+}
+
+pub async fn run(a: IdentifierArgs) -> Result<()> {
+    let stop = super::ctrl_c();
+    let mut svc = IdentifierService::fleet(a.vehicles.resolve()?, a.config()?);
+    svc.freeze_after_first = a.freeze_after_first;
+    svc.standby = a.standby;
+    svc.history = a.history.clone();
+    let session = a.zenoh.open().await?;
+    let report = auvtwin_identifier::run(svc, &session, stop).await;
+    super::close(session).await?;
+    let report = report?;
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    }
+    Ok(())
+}

@@ -1,0 +1,102 @@
+//! One module per command; the shared argument groups in [`args`]; the
+//! runtime, signals and exit codes here.
+
+pub mod args;
+pub mod bench;
+pub mod controller;
+pub mod demo;
+pub mod fit;
+pub mod identifier;
+pub mod router;
+pub mod sim;
+pub mod twin;
+pub mod visualizer;
+
+use anyhow::{Context, Result};
+
+/// A run the user stopped with Ctrl-C before it finished: exit code 130, as
+/// a shell reports a command SIGINT ended. (The services treat Ctrl-C as
+/// their normal stop and exit 0.)
+#[derive(Debug)]
+pub struct Interrupted;
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("interrupted")
+    }
+}
+
+impl std::error::Error for Interrupted {}
+
+/// Runs `f` on the multi-threaded runtime (2 workers; `AUVTWIN_RT=N`).
+pub fn block_on<F: std::future::Future<Output = Result<()>>>(f: F) -> Result<()> {
+    runtime()?.block_on(f)
+}
+
+pub fn runtime() -> Result<tokio::runtime::Runtime> {
+    let workers: usize = std::env::var("AUVTWIN_RT")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2);
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(workers)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")
+}
+
+/// Resolves on Ctrl-C or SIGTERM. The handlers are installed when this is
+/// called (not when first awaited): call it before opening the session, so
+/// that a signal during start-up stops the service cleanly too.
+pub fn ctrl_c() -> impl std::future::Future<Output = ()> + 'static {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        let handlers = (
+            signal(SignalKind::interrupt()),
+            signal(SignalKind::terminate()),
+        );
+        async move {
+            match handlers {
+                (Ok(mut int), Ok(mut term)) => {
+                    tokio::select! {
+                        _ = int.recv() => {}
+                        _ = term.recv() => {}
+                    }
+                }
+                _ => {
+                    let _ = tokio::signal::ctrl_c().await;
+                }
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        async {
+            let _ = tokio::signal::ctrl_c().await;
+        }
+    }
+}
+
+pub async fn close(session: zenoh::Session) -> Result<()> {
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("closing the Zenoh session: {e}"))
+}
+
+/// Reads and validates a model file: what `fit --model-out` writes, an
+/// identifier's history file, a model payload or a bare model.
+pub fn load_model(p: &std::path::Path) -> Result<auvtwin_koopman::KoopmanModel> {
+    Ok(auvtwin_protocol::read_model_file(p)?)
+}
+
+/// Prints `report` as one JSON object, or as its `Display`.
+pub fn print_report<R: serde::Serialize + std::fmt::Display>(report: &R, json: bool) -> Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(report)?);
+    } else {
+        print!("{report}");
+    }
+    Ok(())
+}

@@ -1,0 +1,87 @@
+//! `auvtwin twin`: the vehicles' plants, alone.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Result;
+use auvtwin_protocol::{VehicleArgs, Vehicles, ZenohArgs};
+use auvtwin_twin::TwinService;
+use clap::Args;
+
+use super::args::{load_scenario, ClockArgs, PlantArgs, PRECEDENCE};
+
+#[derive(Args, Debug)]
+#[command(after_help = PRECEDENCE)]
+pub struct TwinArgs {
+    #[command(flatten)]
+    pub zenoh: ZenohArgs,
+    #[command(flatten)]
+    pub vehicles: VehicleArgs,
+    /// Take the plant and its events from a scenario (name or file).
+    #[arg(long)]
+    pub scenario: Option<String>,
+    #[command(flatten)]
+    pub plant: PlantArgs,
+    /// Each vehicle's drag, thrust and mass scaled by factors drawn from the
+    /// seed and its id, uniform in [1 − F, 1 + F].
+    #[arg(long, default_value_t = 0.0)]
+    pub spread: f64,
+    #[command(flatten)]
+    pub clock: ClockArgs,
+    /// Steps to run (default: until Ctrl-C).
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Number the steps from K (t = K·Ts): a twin restarted mid-mission
+    /// continues the clock; --steps are run from there.
+    #[arg(long, value_name = "K", default_value_t = 0, value_parser = clap::value_parser!(u64).range(..=auvtwin_protocol::MAX_WIRE_INT))]
+    pub first_step: u64,
+    /// Command timeout before the failsafe ramps s to 0, in ms.
+    #[arg(long, default_value_t = 500)]
+    pub timeout_ms: u64,
+    /// Realtime clock only: simulated seconds per wall second (10: 1 kHz ticks).
+    #[arg(long, default_value_t = 1.0)]
+    pub speedup: f64,
+    /// Seconds to wait for the controller before the first step.
+    #[arg(long, default_value_t = 10.0)]
+    pub wait_for_controller: f64,
+    /// Append the per-step log to this CSV as the run goes, flushed every
+    /// second (episode,vehicle,k,t,v,v_true,s,failsafe; `fit --csv` takes it).
+    #[arg(long, value_name = "FILE")]
+    pub log_out: Option<PathBuf>,
+    /// Print the run's report as JSON on exit.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub async fn run(a: TwinArgs) -> Result<()> {
+    let stop = super::ctrl_c();
+    let sc = load_scenario(a.scenario.as_deref())?;
+    let plant = a.plant.resolve(sc.as_ref().map(|s| &s.plant))?;
+    let vehicles = match a.vehicles.resolve()? {
+        Vehicles::List(l) => l,
+        Vehicles::Alive => anyhow::bail!(
+            "twin --vehicles '*': the twin defines its vehicles; give a list such as 'auv{{1..10}}'"
+        ),
+    };
+    let mut cfg = TwinService::fleet(plant, vehicles);
+    cfg.spread = a.spread;
+    cfg.clock = a.clock.clock();
+    cfg.steps = a.steps;
+    cfg.first_step = a.first_step;
+    cfg.command_timeout = Duration::from_millis(a.timeout_ms);
+    cfg.speedup = a.speedup;
+    cfg.wait_for_controller =
+        (a.wait_for_controller > 0.0).then(|| Duration::from_secs_f64(a.wait_for_controller));
+    cfg.keep_log = false;
+    cfg.log_out = a.log_out.clone();
+    let session = a.zenoh.open().await?;
+    let report = auvtwin_twin::run(cfg, &session, stop).await;
+    super::close(session).await?;
+    let report = report?;
+    if a.json {
+        let mut v = serde_json::to_value(&report)?;
+        v["cpu_s"] = serde_json::json!(auvtwin::bench::cpu_seconds(std::process::id()));
+        println!("{v}");
+    }
+    Ok(())
+}
