@@ -55,11 +55,12 @@ pub struct DemoArgs {
     /// after its first model, and report both.
     #[arg(long)]
     pub compare: bool,
-    /// Save the rerun recording here.
-    #[arg(long, value_name = "FILE.rrd", default_value = "auvtwin-demo.rrd")]
-    pub rrd_out: PathBuf,
+    /// Save the rerun recording here [default: auvtwin-demo.rrd; none in a
+    /// build without the `viewer` feature].
+    #[arg(long, value_name = "FILE.rrd")]
+    pub rrd_out: Option<PathBuf>,
     /// Do not save a recording.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "rrd_out")]
     pub no_rrd: bool,
     /// Start a rerun viewer and watch live (`pip install rerun-sdk==0.36.3`).
     #[arg(long)]
@@ -124,8 +125,19 @@ impl DemoArgs {
         opts.sinks = Sinks {
             spawn: self.spawn_viewer,
             connect: None,
-            save: (!self.no_rrd).then(|| self.rrd_out.clone()),
+            save: match (&self.rrd_out, self.no_rrd) {
+                (_, true) => None,
+                (Some(p), false) => Some(p.clone()),
+                (None, false) => cfg!(feature = "viewer").then(|| "auvtwin-demo.rrd".into()),
+            },
         };
+        #[cfg(not(feature = "viewer"))]
+        if !opts.sinks.is_empty() {
+            anyhow::bail!(
+                "demo {}: this build has no rerun; rebuild with the default `viewer` feature",
+                opts.sinks
+            );
+        }
         Ok(opts)
     }
 }

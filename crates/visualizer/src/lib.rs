@@ -4,14 +4,26 @@
 //! - [`sinks`]: spawn a viewer, connect to one, save a file, in any combination.
 //! - [`logger`]: per-vehicle series on the `sim_time` timeline, sent in columns.
 //! - [`blueprint`]: the layout the viewer opens on.
-//! - [`service`]: the Zenoh service subscribing to `auv/**`.
+//! - `service`: its settings and report; `driver`: the Zenoh driver
+//!   subscribing to `auv/**`.
 
+//!
+//! rerun is behind the `rerun` feature (on by default): without it the
+//! service and its report still exist, and `run` refuses with a clear error,
+//! so a vehicle computer builds the other services without rerun.
+
+#[cfg(feature = "rerun")]
 mod blueprint;
+#[cfg(feature = "rerun")]
+mod driver;
+#[cfg(feature = "rerun")]
 mod logger;
 mod service;
 mod sinks;
 
+#[cfg(feature = "rerun")]
 pub use blueprint::blueprint;
-pub use logger::{fleet_path, path, LogCounts, Logger};
-pub use service::{run, VisualizerReport, VisualizerService};
+#[cfg(feature = "rerun")]
+pub use logger::{fleet_path, path, Logger};
+pub use service::{run, LogCounts, VisualizerReport, VisualizerService};
 pub use sinks::Sinks;

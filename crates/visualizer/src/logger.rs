@@ -6,6 +6,8 @@ use std::collections::BTreeMap;
 use anyhow::Result;
 use auvtwin_protocol::{CommandMode, Limits, ModelMsg, RpmMsg, StateMsg};
 
+use crate::service::LogCounts;
+
 /// Rows buffered before a column chunk is sent.
 const FLUSH_ROWS: usize = 1000;
 
@@ -92,16 +94,6 @@ struct Vehicle {
     last_state: Option<(u64, f64)>,
     /// The vehicle's series in the fleet overview (`fleet/{item}/{vehicle}`).
     overview: BTreeMap<&'static str, Series>,
-}
-
-/// What the logger received and logged, for reports and tests.
-#[derive(Debug, Clone, Default, serde::Serialize)]
-pub struct LogCounts {
-    pub states: u64,
-    pub commands: u64,
-    pub models: u64,
-    pub texts: u64,
-    pub vehicles: usize,
 }
 
 /// Logs decoded messages to a recording stream.

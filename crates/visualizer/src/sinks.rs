@@ -2,6 +2,7 @@
 
 use std::path::PathBuf;
 
+#[cfg(feature = "rerun")]
 use anyhow::{Context, Result};
 
 /// The sinks of a recording; any combination.
@@ -22,6 +23,7 @@ impl Sinks {
     }
 
     /// A recording stream writing to every sink.
+    #[cfg(feature = "rerun")]
     pub fn open(
         &self,
         application: &'static str,
@@ -55,5 +57,25 @@ impl Sinks {
         builder
             .set_sinks(sinks)
             .context("opening the rerun recording")
+    }
+}
+
+impl std::fmt::Display for Sinks {
+    /// The sinks as their flags: `--spawn-viewer --connect-viewer URL --rrd-out FILE`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let mut parts = Vec::new();
+        if self.spawn {
+            parts.push("--spawn-viewer".to_string());
+        }
+        if let Some(u) = &self.connect {
+            parts.push(format!("--connect-viewer {u}"));
+        }
+        if let Some(p) = &self.save {
+            parts.push(format!("--rrd-out {}", p.display()));
+        }
+        match parts.is_empty() {
+            true => f.write_str("no sink"),
+            false => f.write_str(&parts.join(" ")),
+        }
     }
 }
