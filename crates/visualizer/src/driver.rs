@@ -12,6 +12,7 @@ use auvtwin_protocol::fleet::{self, Presence, Tokens};
 use auvtwin_protocol::{decode, keys, status_msg, Counters, ModelMsg, RpmMsg, StateMsg, Vehicles};
 use tracing::{info, warn};
 
+use crate::blueprint::TimeWindow;
 use crate::logger::Logger;
 use crate::service::{LogCounts, VisualizerReport, VisualizerService};
 
@@ -103,9 +104,13 @@ pub async fn run(
                 // inherit the low priority. With a focus known the layout is
                 // the recording's default; with '*' it is sent when the first
                 // vehicle appears.
+                let window = match sinks.is_live() {
+                    true => TimeWindow::LIVE,
+                    false => TimeWindow::WholeRun,
+                };
                 let layout = focus
                     .as_deref()
-                    .map(|f| crate::blueprint::blueprint(f, fleet_layout));
+                    .map(|f| crate::blueprint::blueprint(f, fleet_layout, window));
                 let rec = match sinks.open("auvtwin", layout) {
                     Ok(r) => {
                         let _ = opened_tx.send(Ok(()));
@@ -128,12 +133,8 @@ pub async fn run(
                     }
                     if focus.is_none() {
                         if let Some(v) = logger.vehicles().next().map(str::to_string) {
-                            let activation = rerun::blueprint::BlueprintActivation {
-                                make_active: true,
-                                make_default: true,
-                            };
-                            if let Err(e) = crate::blueprint::blueprint(&v, fleet_layout)
-                                .send(logger.stream(), activation)
+                            if let Err(e) = crate::blueprint::blueprint(&v, fleet_layout, window)
+                                .send(logger.stream(), true)
                             {
                                 warn!(error = %e, "sending the layout");
                             }

@@ -22,7 +22,7 @@ mod service;
 mod sinks;
 
 #[cfg(feature = "rerun")]
-pub use blueprint::blueprint;
+pub use blueprint::{blueprint, Layout, TimeWindow};
 #[cfg(feature = "rerun")]
 pub use logger::{fleet_path, path, Logger};
 pub use service::{run, LogCounts, VisualizerReport, VisualizerService};

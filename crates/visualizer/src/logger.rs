@@ -1,5 +1,8 @@
-//! Per-vehicle buffers of the wire's data, sent to rerun in columns on the
-//! `sim_time` timeline (the twin's clock).
+//! Per-vehicle buffers of the wire's data, sent to rerun in columns on two
+//! timelines: `sim_time`, the twin's clock, and `mission_time`, which is the
+//! same clock made to keep increasing across twin restarts (a run that
+//! starts its clock again is drawn after the one before, not over it). The
+//! layout plots on `mission_time`.
 
 use std::collections::BTreeMap;
 
@@ -25,17 +28,30 @@ impl Series {
     }
 }
 
-/// Sends a series' buffered rows as one column chunk on `sim_time`.
-fn send(rec: &rerun::RecordingStream, entity: String, series: &mut Series) -> Result<()> {
+/// The timeline that keeps increasing across twin restarts.
+pub const MISSION_TIME: &str = "mission_time";
+
+/// Sends a series' buffered rows as one column chunk on `sim_time` and on
+/// `mission_time` (`sim_time + offset`: the rows of one batch share a run).
+fn send(
+    rec: &rerun::RecordingStream,
+    entity: String,
+    series: &mut Series,
+    offset: f64,
+) -> Result<()> {
     if series.t.is_empty() {
         return Ok(());
     }
     let t = std::mem::take(&mut series.t);
     let y = std::mem::take(&mut series.y);
-    let times = rerun::TimeColumn::new_duration_secs("sim_time", t);
+    let mission: Vec<f64> = t.iter().map(|t| t + offset).collect();
+    let times = [
+        rerun::TimeColumn::new_duration_secs("sim_time", t),
+        rerun::TimeColumn::new_duration_secs(MISSION_TIME, mission),
+    ];
     rec.send_columns(
         entity,
-        [times],
+        times,
         rerun::Scalars::new(y).columns_of_unit_batches()?,
     )?;
     Ok(())
@@ -82,6 +98,10 @@ fn colour(i: usize) -> rerun::Color {
 struct Vehicle {
     series: BTreeMap<&'static str, Series>,
     run_id: String,
+    /// `mission_time − sim_time` for the current run, and the newest
+    /// `mission_time` logged.
+    offset: f64,
+    mission_end: f64,
     dt: f64,
     limits: Option<Limits>,
     /// One-step prediction v̂_{k+1|k} from the command at k, waiting for state k+1.
@@ -118,6 +138,11 @@ impl Logger {
             vehicles: BTreeMap::new(),
             counts: LogCounts::default(),
         }
+    }
+
+    /// `mission_time − sim_time` of a vehicle's current run.
+    pub fn mission_offset(&self, vehicle: &str) -> Option<f64> {
+        self.vehicles.get(vehicle).map(|v| v.offset)
     }
 
     pub fn counts(&self) -> &LogCounts {
@@ -223,7 +248,9 @@ impl Logger {
     }
 
     fn text(&mut self, v: &str, t: f64, level: &str, text: &str) -> Result<()> {
+        let offset = self.vehicles.get(v).map_or(0.0, |veh| veh.offset);
         self.rec.set_duration_secs("sim_time", t);
+        self.rec.set_duration_secs(MISSION_TIME, t + offset);
         self.rec
             .log(path(v, "log"), &rerun::TextLog::new(text).with_level(level))?;
         self.counts.texts += 1;
@@ -244,6 +271,12 @@ impl Logger {
             self.flush_vehicle(vehicle)?;
             let veh = self.vehicles.get_mut(vehicle).expect("exists");
             veh.pending_prediction = None;
+            // A clock that starts again (or goes back) continues one step
+            // after the last run on the mission timeline; one that goes on
+            // (`--first-step`) keeps its offset.
+            if st.t + veh.offset <= veh.mission_end {
+                veh.offset = veh.mission_end + st.dt - st.t;
+            }
             self.text(
                 vehicle,
                 st.t,
@@ -279,6 +312,7 @@ impl Logger {
             }
         }
         veh.last_state = Some((st.k, st.v));
+        veh.mission_end = veh.mission_end.max(st.t + veh.offset);
         let s = &mut veh.series;
         s.entry("speed/actual").or_default().push(st.t, st.v);
         veh.speed_samples += 1;
@@ -389,10 +423,15 @@ impl Logger {
             return Ok(());
         };
         for (item, series) in veh.series.iter_mut() {
-            send(&self.rec, path(vehicle, item), series)?;
+            send(&self.rec, path(vehicle, item), series, veh.offset)?;
         }
         for (item, series) in veh.overview.iter_mut() {
-            send(&self.rec, format!("{}/{vehicle}", fleet_path(item)), series)?;
+            send(
+                &self.rec,
+                format!("{}/{vehicle}", fleet_path(item)),
+                series,
+                veh.offset,
+            )?;
         }
         veh.rows = 0;
         Ok(())
@@ -406,5 +445,54 @@ impl Logger {
         }
         self.rec.flush_blocking()?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use auvtwin_protocol::SCHEMA;
+
+    fn state(run: &str, k: u64) -> StateMsg {
+        StateMsg {
+            schema: SCHEMA,
+            run_id: run.into(),
+            k,
+            t: k as f64 * 0.01,
+            dt: 0.01,
+            v: 0.1,
+            s: 1.0,
+            events: vec![],
+            failsafe: false,
+            limits: None,
+        }
+    }
+
+    #[test]
+    fn a_restarted_clock_continues_after_the_last_run_on_the_mission_timeline() {
+        let (rec, _storage) = rerun::RecordingStreamBuilder::new("test")
+            .memory()
+            .expect("an in-memory recording");
+        let mut logger = Logger::new(rec);
+        for k in 0..=100 {
+            logger.state("a1", &state("first", k)).unwrap();
+        }
+        assert_eq!(logger.mission_offset("a1"), Some(0.0));
+        // The twin starts again from t = 0: drawn one step after t = 1.
+        for k in 0..=50 {
+            logger.state("a1", &state("second", k)).unwrap();
+        }
+        let offset = logger.mission_offset("a1").unwrap();
+        assert!((offset - 1.01).abs() < 1e-12, "{offset}");
+        // A twin restarted with --first-step goes on from its clock: the
+        // offset stays.
+        for k in 60..=70 {
+            logger.state("a1", &state("third", k)).unwrap();
+        }
+        assert!((logger.mission_offset("a1").unwrap() - 1.01).abs() < 1e-12);
+        // Another vehicle keeps its own.
+        logger.state("a2", &state("first", 0)).unwrap();
+        assert_eq!(logger.mission_offset("a2"), Some(0.0));
+        logger.flush().unwrap();
     }
 }

@@ -27,7 +27,7 @@ impl Sinks {
     pub fn open(
         &self,
         application: &'static str,
-        blueprint: Option<rerun::blueprint::Blueprint>,
+        layout: Option<crate::blueprint::Layout>,
     ) -> Result<rerun::RecordingStream> {
         use rerun::sink::LogSink;
         let mut sinks: Vec<Box<dyn LogSink>> = Vec::new();
@@ -50,13 +50,19 @@ impl Sinks {
             })?;
             sinks.push(Box::new(rerun::sink::GrpcSink::new(uri)));
         }
-        let mut builder = rerun::RecordingStreamBuilder::new(application);
-        if let Some(b) = blueprint {
-            builder = builder.with_default_blueprint(b);
-        }
-        builder
+        let rec = rerun::RecordingStreamBuilder::new(application)
             .set_sinks(sinks)
-            .context("opening the rerun recording")
+            .context("opening the rerun recording")?;
+        if let Some(l) = layout {
+            l.send(&rec, true).context("sending the layout")?;
+        }
+        Ok(rec)
+    }
+
+    /// Whether a viewer watches live (then the plots follow the newest
+    /// 30 s; a saved file alone opens on the whole run).
+    pub fn is_live(&self) -> bool {
+        self.spawn || self.connect.is_some()
     }
 }
 
