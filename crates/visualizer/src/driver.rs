@@ -272,22 +272,10 @@ fn handle(logger: &mut Logger, counters: &mut Counters, key: &str, bytes: &[u8])
 #[cfg(test)]
 mod tests {
     use super::*;
-    use auvtwin_protocol::{encode, SCHEMA};
+    use auvtwin_protocol::encode;
 
     fn state(k: u64) -> Vec<u8> {
-        encode(&StateMsg {
-            schema: SCHEMA,
-            run_id: "r".into(),
-            k,
-            t: k as f64 * 0.01,
-            dt: 0.01,
-            v: 0.1,
-            s: 1.0,
-            events: vec![],
-            failsafe: false,
-            limits: None,
-        })
-        .unwrap()
+        encode(&crate::logger::tests::state("r", k)).unwrap()
     }
 
     #[test]

@@ -449,11 +449,12 @@ impl Logger {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use auvtwin_protocol::SCHEMA;
 
-    fn state(run: &str, k: u64) -> StateMsg {
+    /// A state of run `run` at step `k` (100 Hz).
+    pub(crate) fn state(run: &str, k: u64) -> StateMsg {
         StateMsg {
             schema: SCHEMA,
             run_id: run.into(),
