@@ -1,5 +1,7 @@
 //! `auvtwin demo`: every service in one process over one loopback Zenoh peer.
 
+use std::sync::atomic::AtomicU64;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
@@ -70,6 +72,8 @@ pub struct DemoOptions {
     /// (same seed, same run). Off: the loop runs as fast as it can and the
     /// step a model reaches the controller depends on scheduling.
     pub settle: bool,
+    /// A progress bar on stderr (when it is a terminal).
+    pub progress: bool,
 }
 
 /// Fleet ids `auv1` … `auv{n}`.
@@ -99,6 +103,7 @@ impl DemoOptions {
             mpc: MpcSettings::default(),
             scenario: None,
             settle: true,
+            progress: false,
         }
     }
 
@@ -335,6 +340,17 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
     idc.freeze_after_first = opts.freeze_after_first;
     let mut twin = TwinService::fleet(opts.plant.clone(), opts.vehicles.clone());
     twin.spread = opts.spread;
+    let stepped = Arc::new(AtomicU64::new(0));
+    twin.progress = Some(stepped.clone());
+    let _bar = crate::progress::Follow::new(
+        stepped,
+        steps * opts.vehicles.len() as u64,
+        opts.progress,
+        match opts.freeze_after_first {
+            true => "frozen",
+            false => "demo",
+        },
+    );
     let visualize = !opts.sinks.is_empty();
     if visualize {
         twin.wait_for.push("visualizer".into());
@@ -386,7 +402,13 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
         let id = ident_r.vehicle(v);
         let rows: Vec<(f64, f64)> = tw.log.iter().map(|r| (r.t, r.v)).collect();
         let plant = opts.plant.for_vehicle(v, opts.spread);
-        let event_t = plant.events.iter().map(|e| e.at).min_by(f64::total_cmp);
+        // An event the run does not reach has no before and after.
+        let event_t = plant
+            .events
+            .iter()
+            .map(|e| e.at)
+            .filter(|&at| at < opts.duration_s)
+            .min_by(f64::total_cmp);
         let rmse_settled = match c.first_mpc_step {
             Some(k) => settled_after(&opts.reference, &rows, k as f64 * dt),
             None => f64::NAN,
@@ -423,6 +445,7 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
         .events
         .iter()
         .map(|e| e.at)
+        .filter(|&at| at < opts.duration_s)
         .min_by(f64::total_cmp);
     let any_drift = per_vehicle.iter().any(|v| v.rmse_settled_before.is_some());
     let recovery_s = if per_vehicle.iter().all(|v| v.recovery_s.is_some()) {

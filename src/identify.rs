@@ -1,6 +1,5 @@
 //! The identification experiment of `auvtwin fit` (the paper's section 5.1).
 
-use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -113,20 +112,6 @@ pub struct Fitted {
     pub report: FitReport,
 }
 
-fn bar(len: u64, on: bool, what: &str) -> indicatif::ProgressBar {
-    if on && std::io::stderr().is_terminal() {
-        let pb = indicatif::ProgressBar::new(len);
-        pb.set_style(
-            indicatif::ProgressStyle::with_template("{msg:>10} [{bar:40}] {pos}/{len} ({eta})")
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
-        pb.set_message(what.to_string());
-        pb
-    } else {
-        indicatif::ProgressBar::hidden()
-    }
-}
-
 /// Generates (or reads) the data, fits, and evaluates.
 pub fn fit(opts: &FitOptions) -> Result<Fitted> {
     if opts.rbf + 1 > auvtwin_koopman::MAX_LIFTED_DIM {
@@ -175,7 +160,7 @@ pub fn fit(opts: &FitOptions) -> Result<Fitted> {
                     opts.steps
                 );
             }
-            let pb = bar(opts.trajectories as u64, opts.progress, "generate");
+            let pb = crate::progress::bar(opts.trajectories as u64, opts.progress, "generate");
             let mut eps = Vec::with_capacity(opts.trajectories);
             random_episodes(
                 &opts.plant,
@@ -201,7 +186,7 @@ pub fn fit(opts: &FitOptions) -> Result<Fitted> {
         }
     };
 
-    let pb = bar(episodes.len() as u64, opts.progress, "fit");
+    let pb = crate::progress::bar(episodes.len() as u64, opts.progress, "fit");
     let t0 = Instant::now();
     let mut acc = GramAccumulator::new(lifting, opts.input_map);
     for e in &episodes {

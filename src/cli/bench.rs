@@ -69,17 +69,41 @@ pub enum BenchCommand {
     },
 }
 
-/// Prints a list of figures as one JSON array, or each as its `Display`.
-fn print_all<F: serde::Serialize + std::fmt::Display>(figures: &[F], json: bool) -> Result<()> {
-    if json {
-        println!("{}", serde_json::to_string(figures)?);
-    } else {
-        figures.iter().for_each(|f| print!("{f}"));
-    }
-    Ok(())
+/// A list of figures as one JSON array, or each as its `Display`.
+fn render_all<F: serde::Serialize + std::fmt::Display>(
+    figures: &[F],
+    json: bool,
+) -> Result<String> {
+    Ok(match json {
+        true => format!("{}\n", serde_json::to_string(figures)?),
+        false => figures.iter().map(|f| f.to_string()).collect(),
+    })
+}
+
+/// One report as a JSON object, or as its `Display`.
+fn render<F: serde::Serialize + std::fmt::Display>(figures: &F, json: bool) -> Result<String> {
+    Ok(match json {
+        true => format!("{}\n", serde_json::to_string(figures)?),
+        false => figures.to_string(),
+    })
 }
 
 pub fn run(b: BenchCommand) -> Result<()> {
+    let what = match &b {
+        BenchCommand::Loop { .. } => "bench loop",
+        BenchCommand::Visualizer { .. } => "bench visualizer",
+        BenchCommand::Fleet { .. } => "bench fleet",
+        BenchCommand::Mpc { .. } => "bench mpc",
+    };
+    let spinner = auvtwin::progress::spinner(true, what);
+    let text = figures(b);
+    spinner.finish_and_clear();
+    print!("{}", text?);
+    Ok(())
+}
+
+/// Runs the bench; its figures as the text to print.
+fn figures(b: BenchCommand) -> Result<String> {
     match b {
         BenchCommand::Loop {
             duration,
@@ -93,7 +117,7 @@ pub fn run(b: BenchCommand) -> Result<()> {
             if !in_process_only {
                 figures.push(bench::loop_processes(duration, clock)?);
             }
-            print_all(&figures, json)
+            render_all(&figures, json)
         }
         BenchCommand::Visualizer {
             runs,
@@ -101,7 +125,7 @@ pub fn run(b: BenchCommand) -> Result<()> {
             json,
         } => {
             let c = super::runtime()?.block_on(bench::visualizer_cost(runs.max(1), duration))?;
-            super::print_report(&c, json)
+            render(&c, json)
         }
         BenchCommand::Fleet {
             vehicles,
@@ -123,12 +147,10 @@ pub fn run(b: BenchCommand) -> Result<()> {
             if baseline {
                 figures.push(bench::fleet_baseline(&opts)?);
             }
-            if json {
-                println!("{}", serde_json::to_string(&figures)?);
-            } else {
-                figures.iter().for_each(|f| println!("{f}"));
+            match json {
+                true => render_all(&figures, true),
+                false => Ok(figures.iter().map(|f| format!("{f}\n")).collect()),
             }
-            Ok(())
         }
         BenchCommand::Mpc {
             repeats,
@@ -144,7 +166,7 @@ pub fn run(b: BenchCommand) -> Result<()> {
                     auvtwin_controller::MAX_HORIZON
                 );
             }
-            super::print_report(&bench::mpc_bench(&horizons, repeats)?, json)
+            render(&bench::mpc_bench(&horizons, repeats)?, json)
         }
     }
 }

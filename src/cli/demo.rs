@@ -112,6 +112,7 @@ impl DemoArgs {
         }
         opts.preview = self.mpc.preview;
         opts.settle = !self.no_settle;
+        opts.progress = !self.json;
         if self.vehicles == 0 || self.vehicles > auvtwin_protocol::keys::MAX_VEHICLES {
             anyhow::bail!(
                 "--vehicles {}: must be 1 to {}",

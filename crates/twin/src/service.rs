@@ -71,6 +71,8 @@ pub struct TwinService {
     /// (models fitted, built and offered), so that a run of every service in
     /// one process is the same each time. No effect on services elsewhere.
     pub settle: bool,
+    /// Counts every vehicle's steps as they run (a progress bar reads it).
+    pub progress: Option<Arc<std::sync::atomic::AtomicU64>>,
 }
 
 impl TwinService {
@@ -97,6 +99,7 @@ impl TwinService {
             wait_for: vec!["controller".into()],
             speedup: 1.0,
             settle: false,
+            progress: None,
         }
     }
 }
@@ -240,6 +243,7 @@ struct Shared {
     finished: AtomicUsize,
     done: tokio::sync::Notify,
     stop: AtomicBool,
+    progress: Option<Arc<std::sync::atomic::AtomicU64>>,
 }
 
 impl Slot {
@@ -260,6 +264,9 @@ impl Slot {
 
     /// Marks the vehicle finished once it has run every step.
     fn check_finished(&self, core: &TwinCore, shared: &Shared) {
+        if let Some(p) = &shared.progress {
+            p.fetch_add(1, Ordering::Relaxed);
+        }
         if shared.steps.is_some_and(|n| core.k() >= n)
             && !self.finished.swap(true, Ordering::SeqCst)
         {
@@ -409,6 +416,7 @@ pub async fn run(
         finished: AtomicUsize::new(0),
         done: tokio::sync::Notify::new(),
         stop: AtomicBool::new(false),
+        progress: cfg.progress.clone(),
     });
     let rpm_sub = session
         .declare_subscriber(keys::every("rpm"))
