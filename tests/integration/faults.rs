@@ -12,7 +12,7 @@ use std::sync::atomic::AtomicU64;
 use std::sync::Mutex;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
-use super::*;
+use super::support::*;
 
 /// Keeps the newest step of `auv/auv1/state` in `k` (a callback: nothing
 /// queues up, nothing blocks the session while the test is elsewhere).
@@ -580,13 +580,13 @@ fn a_killed_controller_process_fires_the_failsafe_and_a_new_one_takes_over() {
         ]
         .concat(),
     );
-    std::thread::sleep(Duration::from_millis(300));
+    wait_for_port(port);
     let mut ident = spawn(&[&["identifier", "-e", &ep][..], &common[..]].concat());
     let controller = || spawn(&[&["controller", "-e", &ep, "--json"][..], &common[..]].concat());
     let mut ctl_a = controller();
-    // Tracking by t = 25 s (5 s of wall clock after the start), then SIGKILL:
-    // no last command, no clean undeclaration.
-    std::thread::sleep(Duration::from_millis(5_300));
+    // Tracking by t = 25 s (step 2500), then SIGKILL: no last command, no
+    // clean undeclaration.
+    wait_state(port, "auv1", 2500);
     ctl_a.kill().unwrap();
     ctl_a.wait().unwrap();
     std::thread::sleep(Duration::from_millis(1_500));
@@ -680,21 +680,12 @@ fn spawn_env(args: &[String], var: Option<(&str, &str)>) -> Child {
 }
 
 /// Polls `cond` every 20 ms for up to `secs` (a blocking wait for process tests).
-fn poll_until(secs: f64, what: &str, mut cond: impl FnMut() -> bool) {
-    let t0 = Instant::now();
-    while !cond() {
-        assert!(
-            t0.elapsed().as_secs_f64() < secs,
-            "timed out waiting for {what}"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
 
 #[test]
 fn an_identifier_killed_inside_a_history_write_leaves_nothing_half_read() {
     let _serial = SERIAL.blocking_lock();
-    let ep = endpoint(free_port());
+    let port = free_port();
+    let ep = endpoint(port);
     let dir = std::env::temp_dir().join(format!("auvtwin-kill-write-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let history = dir.join("models");
@@ -717,7 +708,7 @@ fn an_identifier_killed_inside_a_history_write_leaves_nothing_half_read() {
     };
     let twin_args = peer_args(&["twin", "-l", &ep, "--steps", "200000"]);
     let mut twin = spawn_env(&twin_args, None);
-    std::thread::sleep(Duration::from_millis(300));
+    wait_for_port(port);
     let ctl_args = peer_args(&["controller", "-e", &ep]);
     let mut ctl = spawn_env(&ctl_args, None);
     // The first identifier writes its first model with a 60 s pause halfway.
@@ -764,14 +755,15 @@ fn an_identifier_killed_inside_a_history_write_leaves_nothing_half_read() {
 #[test]
 fn a_slow_model_build_never_holds_up_the_commands() {
     let _serial = SERIAL.blocking_lock();
-    let ep = endpoint(free_port());
+    let port = free_port();
+    let ep = endpoint(port);
     // Lockstep with the default 500 ms command timeout; the controller takes
     // 3 s to build the MPC of the model it receives (at step ~600, long
     // before the run's end). If that build held what the state path needs,
     // the twin would time out and fall to the failsafe.
     let twin_args = peer_args(&["twin", "-l", &ep, "--steps", "50000", "--json"]);
     let mut twin = spawn_env(&twin_args, None);
-    std::thread::sleep(Duration::from_millis(300));
+    wait_for_port(port);
     // One model only (no refits): one slow build.
     let ident_args = peer_args(&[
         "identifier",

@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 
 use auvtwin_protocol::{decode, keys, ModelMsg, Vehicles};
 
-use super::*;
+use super::support::*;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ten_vehicles_that_differ_each_get_a_model_track_and_recover_after_the_drift() {
@@ -221,7 +221,7 @@ fn two_controllers_split_a_fleet_and_a_standby_takes_over_a_killed_one() {
     let port = free_port();
     let ep = endpoint(port);
     let mut router = spawn(&["router", "-l", &ep, "--no-multicast-scouting"]);
-    std::thread::sleep(Duration::from_millis(300));
+    wait_for_port(port);
     let client = ["--mode", "client", "--no-multicast-scouting", "-e", &ep];
     let args = |head: &[&str]| -> Vec<String> {
         head.iter()
@@ -262,7 +262,7 @@ fn two_controllers_split_a_fleet_and_a_standby_takes_over_a_killed_one() {
         m,
         "--json",
     ]));
-    std::thread::sleep(Duration::from_millis(1500));
+    wait_alive(port, "auv/*/alive/controller", 4);
     // The standby has no model of its own: it asks the others.
     let mut standby = run(args(&[
         "controller",
@@ -271,7 +271,8 @@ fn two_controllers_split_a_fleet_and_a_standby_takes_over_a_killed_one() {
         "--standby",
         "--json",
     ]));
-    std::thread::sleep(Duration::from_millis(2500));
+    // Half the run (t = 4 s) on A and B, then A is killed.
+    wait_state(port, "auv1", 400);
     ctl_a.kill().unwrap();
     ctl_a.wait().unwrap();
     assert_eq!(wait_exit(&mut twin, 60.0), Some(0), "twin exit status");
@@ -468,7 +469,7 @@ async fn each_vehicles_model_history_survives_an_identifier_restart() {
 
 #[test]
 fn a_malformed_vehicle_id_or_set_is_a_clear_error_naming_it() {
-    let _serial = super::SERIAL.blocking_lock();
+    let _serial = super::support::SERIAL.blocking_lock();
     for (args, needle) in [
         (
             vec!["controller", "--vehicles", "auv{1.."],

@@ -4,7 +4,7 @@
 //! `drift_scenario_reidentifies_and_recovers_in_process` and
 //! `…_across_processes`.
 
-use super::*;
+use super::support::*;
 
 fn num(v: &serde_json::Value, key: &str) -> f64 {
     v[key].as_f64().unwrap_or_else(|| panic!("`{key}` in {v}"))
@@ -12,7 +12,7 @@ fn num(v: &serde_json::Value, key: &str) -> f64 {
 
 #[test]
 fn fit_reaches_the_papers_accuracy_with_either_input_map() {
-    let _serial = super::SERIAL.blocking_lock();
+    let _serial = super::support::SERIAL.blocking_lock();
     // README: identity 0.1135, signed-square 0.0041.
     let identity = cli_json(&["fit", "--json"]);
     let e = num(&identity, "random_rel_rmse_median");
@@ -24,7 +24,7 @@ fn fit_reaches_the_papers_accuracy_with_either_input_map() {
 
 #[test]
 fn sim_tracks_the_paper_reference_without_clamping_or_fallbacks() {
-    let _serial = super::SERIAL.blocking_lock();
+    let _serial = super::support::SERIAL.blocking_lock();
     // README: 0.0049 without the offset-free correction, 0.00025 with it.
     let plain = cli_json(&["sim", "--json", "--disturbance-gain", "0"]);
     let e = num(&plain, "rmse_settled");
@@ -47,7 +47,7 @@ fn sim_tracks_the_paper_reference_without_clamping_or_fallbacks() {
 
 #[test]
 fn bench_mpc_reports_one_object_per_horizon_with_clarabel_on_the_same_qps() {
-    let _serial = super::SERIAL.blocking_lock();
+    let _serial = super::support::SERIAL.blocking_lock();
     let f = cli_json(&[
         "bench",
         "mpc",
@@ -97,7 +97,7 @@ fn bench_mpc_reports_one_object_per_horizon_with_clarabel_on_the_same_qps() {
 
 #[test]
 fn sim_of_the_lrauv_uses_a_reference_its_10_hz_dynamics_can_follow() {
-    let _serial = super::SERIAL.blocking_lock();
+    let _serial = super::support::SERIAL.blocking_lock();
     // README: 20 s segments (0.2, 0.3, 0.1, −0.2 m/s), rmse_settled 3.4e-5
     // (the paper's 2 s segments gave 0.115: 20 steps are too few).
     let r = cli_json(&["sim", "--preset", "lrauv", "--json"]);
@@ -109,7 +109,7 @@ fn sim_of_the_lrauv_uses_a_reference_its_10_hz_dynamics_can_follow() {
 
 #[test]
 fn fit_on_a_csv_validates_on_its_last_episodes_and_never_pairs_across_a_gap() {
-    let _serial = super::SERIAL.blocking_lock();
+    let _serial = super::support::SERIAL.blocking_lock();
     let dir = std::env::temp_dir().join(format!("auvtwin-holdout-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let data = dir.join("data.csv");

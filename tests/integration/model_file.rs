@@ -8,7 +8,7 @@ use auvtwin::identify::{self, FitOptions};
 use auvtwin_koopman::{predict, InputMap, KoopmanModel};
 use auvtwin_twin::{PlantConfig, Preset};
 
-use super::binary;
+use super::support::binary;
 
 fn scratch(name: &str) -> std::path::PathBuf {
     let dir =
@@ -34,10 +34,10 @@ fn sim_with(path: &std::path::Path) -> Result<serde_json::Value, String> {
 
 #[test]
 fn every_model_flag_takes_each_form_of_model_file() {
-    let _serial = super::SERIAL.blocking_lock();
+    let _serial = super::support::SERIAL.blocking_lock();
     let dir = scratch("forms");
     let fitted = dir.join("fitted.json");
-    super::cli_json(&["fit", "--json", "--model-out", fitted.to_str().unwrap()]);
+    super::support::cli_json(&["fit", "--json", "--model-out", fitted.to_str().unwrap()]);
     // fit --model-out writes the wire's envelope.
     let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&fitted).unwrap()).unwrap();
     assert_eq!(doc["schema"], 1, "{doc}");
@@ -100,7 +100,7 @@ fn vectors() -> serde_json::Value {
 
 #[test]
 fn the_python_reader_reproduces_the_rust_prediction() {
-    let _serial = super::SERIAL.blocking_lock();
+    let _serial = super::support::SERIAL.blocking_lock();
     let doc = vectors();
     let cases = doc["cases"].as_array().unwrap();
     assert_eq!(cases.len(), 2);
@@ -123,7 +123,7 @@ fn the_python_reader_reproduces_the_rust_prediction() {
     {
         Ok(out) => out,
         Err(e) => {
-            super::skipped("the Python model reader", &format!("python3: {e}"));
+            super::support::skipped("the Python model reader", &format!("python3: {e}"));
             return;
         }
     };

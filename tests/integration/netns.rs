@@ -6,7 +6,7 @@
 use std::process::Command;
 use std::time::Duration;
 
-use super::*;
+use super::support::*;
 
 /// The namespaces and links of one test; removed on drop.
 struct Hosts {

@@ -9,7 +9,9 @@ use std::time::Duration;
 
 use auvtwin_protocol::{CommandMode, RpmMsg, StateMsg, ZenohArgs, SCHEMA};
 
-use super::{binary, free_port, interrupt, json_of, spawn_in, twin_csv, wait_exit, within, SERIAL};
+use super::support::{
+    binary, free_port, interrupt, json_of, spawn_in, twin_csv, wait_exit, within, SERIAL,
+};
 
 /// A deployment's secrets and configs, made by the shipped script.
 struct Secrets {

@@ -5,7 +5,7 @@ use std::process::Command;
 
 use auvtwin_tests::free_port;
 
-use super::{binary, interrupt, spawn, SERIAL};
+use super::support::{binary, interrupt, spawn, SERIAL};
 
 /// Runs a wire tool against `ep`; (success, stdout, stderr).
 fn tool(ep: &str, args: &[&str]) -> (bool, String, String) {
@@ -123,7 +123,7 @@ async fn echo_status_and_set_reference_work_on_a_running_loop() {
 /// Ctrl-C stops a twin still waiting for its controller.
 #[test]
 fn a_service_logs_its_lifecycle_by_default_and_quiet_silences_it() {
-    let _serial = super::SERIAL.blocking_lock();
+    let _serial = super::support::SERIAL.blocking_lock();
     for quiet in [false, true] {
         let port = free_port();
         let ep = format!("tcp/127.0.0.1:{port}");
@@ -194,14 +194,14 @@ fn the_twins_streamed_log_survives_a_kill_and_fits_a_model() {
     std::thread::sleep(std::time::Duration::from_secs(4));
     procs.0[0].kill().unwrap();
     procs.0[0].wait().unwrap();
-    let rows = super::twin_csv(&log);
+    let rows = super::support::twin_csv(&log);
     // At least 2 s of the run's 4 (1 s start-up, 1 s unflushed at most).
     assert!(rows.len() >= 2000, "{} rows survived the kill", rows.len());
     assert!(
         rows.windows(2).all(|w| w[1].k == w[0].k + 1),
         "rows out of order"
     );
-    let r = super::cli_json(&["fit", "--json", "--csv", log.to_str().unwrap()]);
+    let r = super::support::cli_json(&["fit", "--json", "--csv", log.to_str().unwrap()]);
     assert_eq!(r["episodes"].as_u64(), Some(1), "{r}");
     assert_eq!(r["samples"].as_u64(), Some(rows.len() as u64 - 1), "{r}");
     // README: 0.17. The loop's own data (excitation, then the MPC) gives a model that

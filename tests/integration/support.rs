@@ -1,0 +1,346 @@
+//! What the integration tests share: the serial lock, starting services in
+//! this process, running the built binary, reading what it wrote, and
+//! waiting for something to be ready instead of sleeping.
+
+pub use std::path::PathBuf;
+pub use std::process::{Child, Command, Stdio};
+pub use std::time::{Duration, Instant};
+
+pub use auvtwin::demo::{self, settled_after, DemoOptions};
+pub use auvtwin_controller::{ControllerService, MpcSettings, Reference};
+pub use auvtwin_identifier::{IdentConfig, IdentifierService};
+pub use auvtwin_tests::{connector, endpoint, free_port, listener, within};
+pub use auvtwin_twin::{PlantConfig, Preset, TwinService};
+
+/// A service started in this process.
+pub type Task<T> = tokio::task::JoinHandle<anyhow::Result<T>>;
+
+/// The tests measure tracking and timing on a 2-core machine: every test in
+/// this binary takes this lock first, so that none (a CPU-bound `fit` or
+/// `bench` included) starves a realtime one into failsafe steps.
+pub static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+pub fn paper_reference() -> Reference {
+    Reference {
+        period: Some(8.0),
+        ..Reference::paper()
+    }
+}
+
+/// An identifier with default settings on `session`, and what stops it.
+pub fn start_identifier(
+    session: &zenoh::Session,
+) -> (
+    demo::Trigger,
+    Task<auvtwin_identifier::IdentifierFleetReport>,
+) {
+    let (stop, sd) = demo::shutdown_pair();
+    let s = session.clone();
+    let task = tokio::spawn(async move {
+        let cfg = IdentifierService::new("auv1", IdentConfig::default());
+        auvtwin_identifier::run(cfg, &s, sd.wait()).await
+    });
+    (stop, task)
+}
+
+/// The paper's controller (default settings, the paper's reference) on
+/// `session`, and what stops it.
+pub fn start_controller(
+    session: &zenoh::Session,
+) -> (
+    demo::Trigger,
+    Task<auvtwin_controller::ControllerFleetReport>,
+) {
+    let (stop, sd) = demo::shutdown_pair();
+    let s = session.clone();
+    let task = tokio::spawn(async move {
+        let cfg = ControllerService::new("auv1", MpcSettings::default(), paper_reference());
+        auvtwin_controller::run(cfg, &s, sd.wait()).await
+    });
+    (stop, task)
+}
+
+pub fn binary() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_auvtwin"))
+}
+
+/// Runs the binary to completion and parses the JSON it prints; panics with
+/// its stderr if it fails.
+pub fn cli_json(args: &[&str]) -> serde_json::Value {
+    let out = Command::new(binary())
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run auvtwin");
+    assert!(
+        out.status.success(),
+        "auvtwin {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("a JSON report")
+}
+
+pub fn spawn(args: &[&str]) -> Child {
+    spawn_in(&std::env::current_dir().expect("current dir"), args)
+}
+
+/// Runs the binary in `dir` (stdout piped, stderr inherited).
+pub fn spawn_in(dir: &std::path::Path, args: &[&str]) -> Child {
+    Command::new(binary())
+        .current_dir(dir)
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn auvtwin")
+}
+
+/// Sends SIGINT and waits for the exit; returns (status code, seconds taken).
+pub fn interrupt(child: &mut Child) -> (Option<i32>, f64) {
+    let t0 = Instant::now();
+    let ok = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .expect("kill")
+        .success();
+    assert!(ok, "kill -INT failed");
+    loop {
+        if let Some(st) = child.try_wait().expect("wait") {
+            return (st.code(), t0.elapsed().as_secs_f64());
+        }
+        if t0.elapsed() > Duration::from_secs(10) {
+            let _ = child.kill();
+            panic!("process {} did not exit within 10 s of SIGINT", child.id());
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// The rows of a twin's `--log-out` CSV
+/// (episode,vehicle,k,t,v,v_true,s,failsafe) for one vehicle.
+pub fn twin_csv_of(path: &std::path::Path, vehicle: &str) -> Vec<auvtwin_twin::TwinRow> {
+    let text = std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("twin log {}: {e}", path.display()));
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some(auvtwin_twin::LOG_HEADER));
+    lines
+        .map(|l| l.split(',').collect::<Vec<&str>>())
+        .filter(|f| f[1] == vehicle)
+        .map(|f| auvtwin_twin::TwinRow {
+            k: f[2].parse().unwrap(),
+            t: f[3].parse().unwrap(),
+            v: f[4].parse().unwrap(),
+            v_true: f[5].parse().unwrap(),
+            s: f[6].parse().unwrap(),
+            failsafe: f[7] == "true",
+        })
+        .collect()
+}
+
+/// The rows of `auv1` in a twin's `--log-out` CSV.
+pub fn twin_csv(path: &std::path::Path) -> Vec<auvtwin_twin::TwinRow> {
+    twin_csv_of(path, "auv1")
+}
+
+/// (t, v) of a twin's log, for the tracking metrics.
+pub fn speeds(rows: &[auvtwin_twin::TwinRow]) -> Vec<(f64, f64)> {
+    rows.iter().map(|r| (r.t, r.v)).collect()
+}
+
+/// The JSON report a finished child printed on stdout.
+pub fn json_of(child: Child) -> serde_json::Value {
+    let out = child.wait_with_output().unwrap();
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "JSON report: {e}: {:?}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    })
+}
+
+pub fn wait_exit(child: &mut Child, secs: f64) -> Option<i32> {
+    let t0 = Instant::now();
+    loop {
+        if let Some(st) = child.try_wait().expect("wait") {
+            return st.code();
+        }
+        if t0.elapsed().as_secs_f64() > secs {
+            let _ = child.kill();
+            panic!("process did not finish within {secs} s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// `rerun` from rerun-sdk 0.36.3, if installed; CI must have it.
+pub fn rerun_cli() -> Option<PathBuf> {
+    let found = Command::new("rerun")
+        .arg("--version")
+        .output()
+        .ok()
+        .filter(|o| o.status.success() && String::from_utf8_lossy(&o.stdout).contains("0.36"));
+    if found.is_some() {
+        return Some(PathBuf::from("rerun"));
+    }
+    skipped(
+        "the .rrd checks",
+        "rerun 0.36 is not on the PATH (.ci/run installs it: pip install rerun-sdk==0.36.3)",
+    );
+    None
+}
+
+/// A check that cannot run here: under CI (`CI` set) that is a failure;
+/// elsewhere a "SKIPPED" line goes straight to the terminal, past the test
+/// harness's output capture, so a passing run still shows what it left out.
+pub fn skipped(what: &str, why: &str) {
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "{what} cannot run under CI: {why}"
+    );
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr().lock(), "SKIPPED {what}: {why}");
+}
+
+/// Data rows (scalars and text logs, not static styles) per entity path in a
+/// recording, read back with `rerun rrd print`.
+pub fn rrd_rows(
+    rerun: &PathBuf,
+    path: &std::path::Path,
+) -> std::collections::BTreeMap<String, u64> {
+    let verify = Command::new(rerun)
+        .args(["rrd", "verify"])
+        .arg(path)
+        .output()
+        .expect("rerun rrd verify");
+    assert!(
+        verify.status.success(),
+        "rerun rrd verify failed: {}",
+        String::from_utf8_lossy(&verify.stderr)
+    );
+    let out = Command::new(rerun)
+        .args(["rrd", "print"])
+        .arg(path)
+        .output()
+        .expect("rerun rrd print");
+    assert!(out.status.success());
+    let mut rows = std::collections::BTreeMap::new();
+    for line in String::from_utf8_lossy(&out.stdout).lines() {
+        // Chunk(…) with 500 rows (9.5 KiB) - /vehicles/auv1/speed/actual - data columns: […]
+        let Some(rest) = line.strip_prefix("Chunk(") else {
+            continue;
+        };
+        let Some((_, after)) = rest.split_once(" with ") else {
+            continue;
+        };
+        let Some((n, after)) = after.split_once(" rows") else {
+            continue;
+        };
+        let Some(entity) = after.split(" - ").nth(1) else {
+            continue;
+        };
+        if !(after.contains("Scalars:scalars") || after.contains("TextLog:text")) {
+            continue;
+        }
+        *rows.entry(entity.trim().to_string()).or_insert(0) += n.trim().parse::<u64>().unwrap_or(0);
+    }
+    rows
+}
+
+pub fn drift_options(frozen: bool) -> DemoOptions {
+    let sc = auvtwin::scenario::Scenario::load("drift").unwrap();
+    let mut opts = DemoOptions::from_scenario(&sc);
+    opts.freeze_after_first = frozen;
+    opts
+}
+
+/// Polls `cond` every 20 ms until it holds; fails after `secs`, naming `what`.
+pub fn poll_until(secs: f64, what: &str, mut cond: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !cond() {
+        assert!(
+            t0.elapsed().as_secs_f64() < secs,
+            "timed out waiting for {what}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// A runtime for the waits of tests that are not async (Zenoh needs the
+/// multi-threaded scheduler).
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .expect("a runtime")
+}
+
+/// Waits until something accepts TCP connections on 127.0.0.1:`port` (a
+/// router or a service listening there); fails after 30 s.
+pub fn wait_for_port(port: u16) {
+    poll_until(30.0, &format!("a listener on port {port}"), || {
+        std::net::TcpStream::connect(("127.0.0.1", port)).is_ok()
+    });
+}
+
+/// Waits until at least `n` liveliness tokens match `key` (e.g.
+/// `auv/*/alive/controller`), seen from a session connected to `port`;
+/// fails after 30 s. From a test that is not async.
+pub fn wait_alive(port: u16, key: &str, n: usize) {
+    let rt = runtime();
+    rt.block_on(wait_alive_on(port, key, n));
+}
+
+/// As [`wait_alive`], inside a runtime.
+pub async fn wait_alive_on(port: u16, key: &str, n: usize) {
+    let session = connector(port).await;
+    let t0 = Instant::now();
+    loop {
+        let replies = session
+            .liveliness()
+            .get(key)
+            .timeout(Duration::from_millis(500))
+            .await
+            .expect("a liveliness query");
+        let mut seen = 0;
+        while let Ok(r) = replies.recv_async().await {
+            seen += usize::from(r.result().is_ok());
+        }
+        if seen >= n {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "timed out waiting for {n} tokens on {key} ({seen} seen)"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    session.close().await.expect("close");
+}
+
+/// Waits until `vehicle`'s twin publishes a state of step `k` or later,
+/// seen from a session connected to `port` (a loop that has run that far);
+/// fails after 60 s. From a test that is not async.
+pub fn wait_state(port: u16, vehicle: &str, k: u64) {
+    let rt = runtime();
+    rt.block_on(async {
+        let session = connector(port).await;
+        let sub = session
+            .declare_subscriber(format!("auv/{vehicle}/state"))
+            .await
+            .expect("a subscriber");
+        within(60.0, &format!("{vehicle} at step {k}"), async {
+            while let Ok(s) = sub.recv_async().await {
+                let st: auvtwin_protocol::StateMsg =
+                    auvtwin_protocol::decode(&s.payload().to_bytes()).expect("a state");
+                if st.k >= k {
+                    break;
+                }
+            }
+        })
+        .await;
+        drop(sub);
+        session.close().await.expect("close");
+    });
+}
