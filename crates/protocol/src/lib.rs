@@ -26,8 +26,9 @@ pub use histogram::Histogram;
 pub use keys::{Key, VehicleError, Vehicles};
 pub use limits::{Limits, LimitsError};
 pub use messages::{
-    decode, encode, CommandMode, DecodeError, EventMsg, Message, ModelMsg, ReferenceMsg, RpmMsg,
-    StateMsg, StatusMsg, MAX_ABS_PROPELLER, MAX_ABS_SPEED, MAX_PAYLOAD, MAX_WIRE_INT, SCHEMA,
+    decode, encode, CheckError, CommandMode, DecodeError, EventMsg, Message, ModelMsg,
+    ReferenceMsg, RpmMsg, StateMsg, StatusMsg, MAX_ABS_PROPELLER, MAX_ABS_SPEED, MAX_PAYLOAD,
+    MAX_WIRE_INT, SCHEMA,
 };
 pub use model_file::{
     model_file_bytes, parse_model, read_model_file, write_model_file, ModelFileError,

@@ -42,7 +42,23 @@ pub trait Message: Serialize + DeserializeOwned {
     /// Name used in errors and logs.
     const WHAT: &'static str;
     /// Semantic checks after parsing (finite numbers, sizes).
-    fn check(&self) -> Result<(), String>;
+    fn check(&self) -> Result<(), CheckError>;
+}
+
+/// A message that parses but does not make sense: the field, and what is
+/// wrong with it (the text names the value).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{why}")]
+pub struct CheckError {
+    pub field: &'static str,
+    pub why: String,
+}
+
+fn bad(field: &'static str, why: impl Into<String>) -> CheckError {
+    CheckError {
+        field,
+        why: why.into(),
+    }
 }
 
 #[derive(Deserialize)]
@@ -54,8 +70,10 @@ struct Envelope {
 /// applies: a payload never carries `null` where a number belongs (JSON
 /// has no NaN) or a value a receiver would reject.
 pub fn encode<T: Message>(msg: &T) -> Result<Vec<u8>, DecodeError> {
-    msg.check()
-        .map_err(|why| DecodeError::Invalid { what: T::WHAT, why })?;
+    msg.check().map_err(|e| DecodeError::Invalid {
+        what: T::WHAT,
+        why: e.to_string(),
+    })?;
     serde_json::to_vec(msg).map_err(|e| DecodeError::Json(e.to_string()))
 }
 
@@ -94,33 +112,38 @@ pub fn decode<T: Message>(bytes: &[u8]) -> Result<T, DecodeError> {
         what: T::WHAT,
         why: e.to_string(),
     })?;
-    msg.check()
-        .map_err(|why| DecodeError::Invalid { what: T::WHAT, why })?;
+    msg.check().map_err(|e| DecodeError::Invalid {
+        what: T::WHAT,
+        why: e.to_string(),
+    })?;
     Ok(msg)
 }
 
-fn wire_int(name: &str, v: u64) -> Result<(), String> {
+fn wire_int(name: &'static str, v: u64) -> Result<(), CheckError> {
     if v <= MAX_WIRE_INT {
         Ok(())
     } else {
-        Err(format!("`{name}` = {v} exceeds 2^53"))
+        Err(bad(name, format!("`{name}` = {v} exceeds 2^53")))
     }
 }
 
-fn plausible(name: &str, v: f64, max: f64) -> Result<(), String> {
+fn plausible(name: &'static str, v: f64, max: f64) -> Result<(), CheckError> {
     finite(name, v)?;
     if v.abs() <= max {
         Ok(())
     } else {
-        Err(format!("`{name}` = {v} is implausible (|{name}| <= {max})"))
+        Err(bad(
+            name,
+            format!("`{name}` = {v} is implausible (|{name}| <= {max})"),
+        ))
     }
 }
 
-fn finite(name: &str, v: f64) -> Result<(), String> {
+fn finite(name: &'static str, v: f64) -> Result<(), CheckError> {
     if v.is_finite() {
         Ok(())
     } else {
-        Err(format!("`{name}` = {v} is not finite"))
+        Err(bad(name, format!("`{name}` = {v} is not finite")))
     }
 }
 
@@ -167,26 +190,29 @@ pub struct StateMsg {
 
 impl Message for StateMsg {
     const WHAT: &'static str = "state";
-    fn check(&self) -> Result<(), String> {
+    fn check(&self) -> Result<(), CheckError> {
         wire_int("k", self.k)?;
         finite("t", self.t)?;
         plausible("v", self.v, MAX_ABS_SPEED)?;
         plausible("s", self.s, MAX_ABS_PROPELLER)?;
         finite("dt", self.dt)?;
         if self.dt <= 0.0 {
-            return Err(format!("`dt` = {} must be > 0", self.dt));
+            return Err(bad("dt", format!("`dt` = {} must be > 0", self.dt)));
         }
         if self.run_id.is_empty() || self.run_id.len() > 128 {
-            return Err("`run_id` must have 1 to 128 characters".into());
+            return Err(bad("run_id", "`run_id` must have 1 to 128 characters"));
         }
         if self.events.len() > 16 {
-            return Err(format!("{} events in one step", self.events.len()));
+            return Err(bad(
+                "events",
+                format!("{} events in one step", self.events.len()),
+            ));
         }
         for e in &self.events {
             finite("events.scale", e.scale)?;
         }
         if let Some(l) = &self.limits {
-            l.validate().map_err(|e| e.to_string())?;
+            l.validate().map_err(|e| bad("limits", e.to_string()))?;
         }
         Ok(())
     }
@@ -236,7 +262,7 @@ pub struct RpmMsg {
 
 impl Message for RpmMsg {
     const WHAT: &'static str = "rpm";
-    fn check(&self) -> Result<(), String> {
+    fn check(&self) -> Result<(), CheckError> {
         wire_int("k", self.k)?;
         wire_int("model_version", self.model_version)?;
         plausible("s", self.s, MAX_ABS_PROPELLER)?;
@@ -246,18 +272,21 @@ impl Message for RpmMsg {
             finite("r", r)?;
         }
         if self.predicted.len() > MAX_PREDICTED {
-            return Err(format!(
-                "{} predictions (at most {MAX_PREDICTED})",
-                self.predicted.len()
+            return Err(bad(
+                "predicted",
+                format!(
+                    "{} predictions (at most {MAX_PREDICTED})",
+                    self.predicted.len()
+                ),
             ));
         }
         for p in &self.predicted {
             finite("predicted", *p)?;
         }
         if self.source.len() > 128 {
-            return Err(format!(
-                "`source` of {} characters (at most 128)",
-                self.source.len()
+            return Err(bad(
+                "source",
+                format!("`source` of {} characters (at most 128)", self.source.len()),
             ));
         }
         Ok(())
@@ -278,23 +307,30 @@ pub struct ReferenceMsg {
 
 impl Message for ReferenceMsg {
     const WHAT: &'static str = "reference";
-    fn check(&self) -> Result<(), String> {
+    fn check(&self) -> Result<(), CheckError> {
         if self.points.is_empty() || self.points.len() > 100_000 {
-            return Err(format!("{} setpoints (1 to 100000)", self.points.len()));
+            return Err(bad(
+                "points",
+                format!("{} setpoints (1 to 100000)", self.points.len()),
+            ));
         }
         let mut prev = f64::NEG_INFINITY;
         for &(t, v) in &self.points {
             finite("points.t", t)?;
             finite("points.v", v)?;
             if t <= prev {
-                return Err(format!("setpoint time {t} is not after {prev}"));
+                return Err(bad(
+                    "points",
+                    format!("setpoint time {t} is not after {prev}"),
+                ));
             }
             prev = t;
         }
         if let Some(p) = self.period {
             if !(p.is_finite() && p > prev) {
-                return Err(format!(
-                    "`period` = {p} must be finite and after the last setpoint"
+                return Err(bad(
+                    "period",
+                    format!("`period` = {p} must be finite and after the last setpoint"),
                 ));
             }
         }
@@ -312,12 +348,14 @@ pub struct ModelMsg {
 
 impl Message for ModelMsg {
     const WHAT: &'static str = "model";
-    fn check(&self) -> Result<(), String> {
+    fn check(&self) -> Result<(), CheckError> {
         wire_int("model.version", self.model.version)?;
         if let Some(k) = self.model.provenance.last_step {
             wire_int("model.provenance.last_step", k)?;
         }
-        self.model.validate().map_err(|e| e.to_string())
+        self.model
+            .validate()
+            .map_err(|e| bad("model", e.to_string()))
     }
 }
 
@@ -337,14 +375,17 @@ pub struct StatusMsg {
 
 impl Message for StatusMsg {
     const WHAT: &'static str = "status";
-    fn check(&self) -> Result<(), String> {
+    fn check(&self) -> Result<(), CheckError> {
         finite("uptime_s", self.uptime_s)?;
         if self.counters.len() > 256 {
-            return Err("too many counters".into());
+            return Err(bad("counters", "too many counters"));
         }
         for (name, v) in &self.counters {
             if !v.is_finite() {
-                return Err(format!("counter `{name}` = {v} is not finite"));
+                return Err(bad(
+                    "counters",
+                    format!("counter `{name}` = {v} is not finite"),
+                ));
             }
         }
         Ok(())

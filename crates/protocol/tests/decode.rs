@@ -273,3 +273,19 @@ proptest! {
         }
     }
 }
+
+#[test]
+fn a_check_names_the_field_it_refuses() {
+    use auvtwin_protocol::Message;
+    let mut m = state();
+    m.dt = 0.0;
+    let e = m.check().unwrap_err();
+    assert_eq!(e.field, "dt");
+    assert!(e.to_string().contains("`dt` = 0 must be > 0"), "{e}");
+    let mut m = state();
+    m.v = f64::NAN;
+    assert_eq!(m.check().unwrap_err().field, "v");
+    let mut m = state();
+    m.run_id.clear();
+    assert_eq!(m.check().unwrap_err().field, "run_id");
+}
