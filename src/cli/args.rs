@@ -167,7 +167,7 @@ pub struct MpcArgs {
 impl MpcArgs {
     /// The typed settings over `base` (defaults, with a scenario's over
     /// them), checked.
-    pub fn settings(&self, base: MpcSettings) -> Result<MpcSettings> {
+    fn settings(&self, base: MpcSettings) -> Result<MpcSettings> {
         let q = self.q.unwrap_or(base.q);
         let s = MpcSettings {
             horizon: self.horizon.unwrap_or(base.horizon),

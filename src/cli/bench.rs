@@ -80,14 +80,6 @@ fn render_all<F: serde::Serialize + std::fmt::Display>(
     })
 }
 
-/// One report as a JSON object, or as its `Display`.
-fn render<F: serde::Serialize + std::fmt::Display>(figures: &F, json: bool) -> Result<String> {
-    Ok(match json {
-        true => format!("{}\n", serde_json::to_string(figures)?),
-        false => figures.to_string(),
-    })
-}
-
 pub fn run(b: BenchCommand) -> Result<()> {
     let what = match &b {
         BenchCommand::Loop { .. } => "bench loop",
@@ -125,7 +117,7 @@ fn figures(b: BenchCommand) -> Result<String> {
             json,
         } => {
             let c = super::runtime()?.block_on(bench::visualizer_cost(runs.max(1), duration))?;
-            render(&c, json)
+            super::render(&c, json)
         }
         BenchCommand::Fleet {
             vehicles,
@@ -166,7 +158,7 @@ fn figures(b: BenchCommand) -> Result<String> {
                     auvtwin_controller::MAX_HORIZON
                 );
             }
-            render(&bench::mpc_bench(&horizons, repeats)?, json)
+            super::render(&bench::mpc_bench(&horizons, repeats)?, json)
         }
     }
 }

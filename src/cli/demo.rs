@@ -4,8 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use auvtwin::demo::{self, DemoOptions};
-use auvtwin::scenario::{default_ident, default_reference, Scenario};
-use auvtwin_controller::MpcSettings;
+use auvtwin::scenario::{default_ident, Scenario};
 use auvtwin_koopman::InputMap;
 use auvtwin_twin::PlantConfig;
 use auvtwin_visualizer::Sinks;
@@ -82,9 +81,7 @@ impl DemoArgs {
             Some(sc) => DemoOptions::from_scenario(sc),
             None => DemoOptions::paper(),
         };
-        if sc.as_ref().is_none_or(|s| s.reference.is_none()) {
-            opts.reference = default_reference(&plant);
-        }
+        opts.reference = super::args::reference(None, sc.as_ref(), &plant)?;
         if sc.is_none() {
             opts.ident = default_ident(&plant);
         }
@@ -102,14 +99,8 @@ impl DemoArgs {
         opts.ident.input_map = self.input_map.unwrap_or(opts.ident.input_map);
         self.policy.apply(&mut opts.ident);
         opts.ident.validate()?;
-        opts.mpc = self.mpc.settings(MpcSettings {
-            limits: opts.plant.limits,
-            ..opts.mpc.clone()
-        })?;
-        opts.dither = self.mpc.dither.unwrap_or(opts.dither);
-        if !(opts.dither.is_finite() && opts.dither >= 0.0) {
-            anyhow::bail!("--dither {}: must be >= 0", opts.dither);
-        }
+        opts.mpc = self.mpc.resolve(opts.plant.limits, sc.as_ref())?;
+        opts.dither = self.mpc.dither(sc.as_ref())?;
         opts.preview = self.mpc.preview;
         opts.settle = !self.no_settle;
         opts.progress = !self.json;

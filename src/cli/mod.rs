@@ -91,12 +91,16 @@ pub fn load_model(p: &std::path::Path) -> Result<auvtwin_koopman::KoopmanModel> 
     Ok(auvtwin_protocol::read_model_file(p)?)
 }
 
-/// Prints `report` as one JSON object, or as its `Display`.
+/// `report` as one JSON object (a line), or as its `Display`.
+pub fn render<R: serde::Serialize + std::fmt::Display>(report: &R, json: bool) -> Result<String> {
+    Ok(match json {
+        true => format!("{}\n", serde_json::to_string(report)?),
+        false => report.to_string(),
+    })
+}
+
+/// Prints [`render`]'s text.
 pub fn print_report<R: serde::Serialize + std::fmt::Display>(report: &R, json: bool) -> Result<()> {
-    if json {
-        println!("{}", serde_json::to_string(report)?);
-    } else {
-        print!("{report}");
-    }
+    print!("{}", render(report, json)?);
     Ok(())
 }

@@ -59,13 +59,11 @@ pub fn run(a: SimArgs) -> Result<()> {
         // The paper's run: the schedule once, not repeating.
         reference.period = None;
     }
+    let mut fit = FitOptions::paper(plant.clone());
+    a.edmd.apply_fit(&mut fit);
     let model = match &a.model {
         Some(p) => super::load_model(p)?,
-        None => {
-            let mut o = FitOptions::paper(plant.clone());
-            a.edmd.apply_fit(&mut o);
-            auvtwin::identify::fit(&o)?.model
-        }
+        None => auvtwin::identify::fit(&fit)?.model,
     };
     let settings = a.mpc.resolve(plant.limits, None)?;
     let duration = a.duration.unwrap_or_else(|| once_through(&reference));
@@ -76,7 +74,7 @@ pub fn run(a: SimArgs) -> Result<()> {
     let options = LoopOptions {
         preview: a.mpc.preview,
         dither: a.mpc.dither(None)?,
-        seed: a.edmd.seed.unwrap_or(1),
+        seed: fit.seed,
     };
     let (report, rows) = closed_loop::run(
         &plant,

@@ -293,7 +293,7 @@ pub fn wait_alive(port: u16, key: &str, n: usize) {
 }
 
 /// As [`wait_alive`], inside a runtime.
-pub async fn wait_alive_on(port: u16, key: &str, n: usize) {
+async fn wait_alive_on(port: u16, key: &str, n: usize) {
     let session = connector(port).await;
     let t0 = Instant::now();
     loop {
