@@ -9,7 +9,8 @@ use serde::Serialize;
 use crate::closed_loop::{self, SimReport};
 use crate::demo::{self, DemoOptions};
 use crate::identify::{self, FitOptions};
-use auvtwin_controller::{MpcSettings, Reference};
+use auvtwin_controller::MpcSettings;
+use auvtwin_domain::Reference;
 use auvtwin_twin::{Clock, PlantConfig, Preset};
 
 /// Loop figures of one configuration.

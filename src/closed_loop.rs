@@ -3,7 +3,8 @@
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use auvtwin_controller::{Dither, Mpc, MpcSettings, Outcome, Reference};
+use auvtwin_controller::{Dither, Mpc, MpcSettings, Outcome};
+use auvtwin_domain::Reference;
 use auvtwin_koopman::KoopmanModel;
 use auvtwin_twin::{Plant, PlantConfig};
 use serde::Serialize;

@@ -5,11 +5,13 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use auvtwin_controller::{ControllerFleetReport, ControllerService, MpcSettings, Reference};
+use auvtwin_controller::{ControllerFleetReport, ControllerService, MpcSettings};
+use auvtwin_domain::Reference;
 use auvtwin_identifier::{IdentConfig, IdentifierFleetReport, IdentifierService};
-use auvtwin_protocol::{Vehicles, ZenohArgs};
+use auvtwin_node::ZenohArgs;
 use auvtwin_twin::{Clock, PlantConfig, TwinReport, TwinService};
 use auvtwin_visualizer::{Sinks, VisualizerReport, VisualizerService};
+use auvtwin_wire::Vehicles;
 use serde::Serialize;
 
 use crate::closed_loop::{is_settled, tracking};
@@ -498,9 +500,9 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
 
 /// The in-process session: a peer on loopback only, multicast scouting off.
 pub async fn loopback_session() -> Result<zenoh::Session> {
-    ZenohArgs::loopback(vec!["tcp/127.0.0.1:0".into()], vec![])
+    Ok(ZenohArgs::loopback(vec!["tcp/127.0.0.1:0".into()], vec![])
         .open()
-        .await
+        .await?)
 }
 
 impl std::fmt::Display for DemoReport {

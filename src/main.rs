@@ -80,7 +80,9 @@ impl Cli {
         };
         let crates = [
             "auvtwin",
-            "auvtwin_protocol",
+            "auvtwin_domain",
+            "auvtwin_wire",
+            "auvtwin_node",
             "auvtwin_koopman",
             "auvtwin_twin",
             "auvtwin_identifier",
@@ -115,7 +117,7 @@ fn main() -> std::process::ExitCode {
         Some(Command::Visualizer(a)) => cli::block_on(visualizer::run(a)),
         Some(Command::Router(a)) => cli::block_on(router::run(a)),
         Some(Command::Echo(a)) => {
-            cli::block_on(async { wire_tools::run_echo(a, cli::ctrl_c()).await })
+            cli::block_on(async { wire_tools::run_echo(a, auvtwin_node::shutdown::signal()).await })
         }
         Some(Command::Status(a)) => cli::block_on(wire_tools::run_status(a)),
         Some(Command::SetReference(a)) => cli::block_on(wire_tools::run_set_reference(a)),

@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use auvtwin_controller::Reference;
+use auvtwin_domain::Reference;
 use auvtwin_identifier::IdentConfig;
 use auvtwin_twin::PlantConfig;
 

@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use auvtwin_protocol::{
+use auvtwin_wire::{
     decode, keys, DecodeError, ModelMsg, ReferenceMsg, RpmMsg, StateMsg, StatusMsg, Vehicles,
     SCHEMA,
 };
@@ -216,7 +216,7 @@ pub async fn set_reference(
         points,
         period,
     };
-    let bytes = auvtwin_protocol::encode(&msg).context("the reference")?;
+    let bytes = auvtwin_wire::encode(&msg).context("the reference")?;
     let key = keys::reference(vehicle);
     let publisher = session
         .declare_publisher(key.clone())
@@ -262,7 +262,7 @@ pub async fn set_reference(
 #[derive(clap::Args, Debug)]
 pub struct EchoArgs {
     #[command(flatten)]
-    pub zenoh: auvtwin_protocol::ZenohArgs,
+    pub zenoh: auvtwin_node::ZenohArgs,
     /// Key expression, e.g. `auv/auv1/state`, `auv/*/rpm`, `auv/**`.
     pub keyexpr: String,
     /// Print each payload as received (JSON) instead of decoded.
@@ -280,10 +280,10 @@ pub struct EchoArgs {
 #[derive(clap::Args, Debug)]
 pub struct StatusArgs {
     #[command(flatten)]
-    pub zenoh: auvtwin_protocol::ZenohArgs,
+    pub zenoh: auvtwin_node::ZenohArgs,
     /// The vehicles to show (default: every vehicle heard from).
     #[command(flatten)]
-    pub vehicles: auvtwin_protocol::VehicleArgs,
+    pub vehicles: auvtwin_node::VehicleArgs,
     /// Seconds to listen (services publish their status every second).
     #[arg(long, default_value_t = 2.5)]
     pub wait: f64,
@@ -296,7 +296,7 @@ pub struct StatusArgs {
 #[derive(clap::Args, Debug)]
 pub struct SetReferenceArgs {
     #[command(flatten)]
-    pub zenoh: auvtwin_protocol::ZenohArgs,
+    pub zenoh: auvtwin_node::ZenohArgs,
     /// The vehicle.
     #[arg(long, value_name = "ID", default_value = "auv1")]
     pub vehicle: String,
@@ -356,9 +356,9 @@ pub async fn run_status(a: StatusArgs) -> Result<()> {
 
 /// Runs `auvtwin set-reference`.
 pub async fn run_set_reference(a: SetReferenceArgs) -> Result<()> {
-    let parsed = auvtwin_controller::Reference::parse_inline(&a.points)
+    let parsed = auvtwin_domain::Reference::parse_inline(&a.points)
         .with_context(|| format!("set-reference {:?}", a.points))?;
-    let checked = auvtwin_controller::Reference {
+    let checked = auvtwin_domain::Reference {
         period: a.period,
         ..parsed
     };

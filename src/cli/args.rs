@@ -9,7 +9,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use auvtwin::identify::FitOptions;
 use auvtwin::scenario::{default_reference, Scenario};
-use auvtwin_controller::{MpcSettings, Reference};
+use auvtwin_controller::MpcSettings;
+use auvtwin_domain::Reference;
 use auvtwin_identifier::IdentConfig;
 use auvtwin_koopman::InputMap;
 use auvtwin_twin::{Clock, PlantConfig, Preset};
@@ -25,6 +26,11 @@ neither sets a value.";
 pub fn preset_parser() -> impl TypedValueParser<Value = Preset> {
     PossibleValuesParser::new(["paper", "lrauv"])
         .map(|s| s.parse::<Preset>().expect("a listed preset"))
+}
+
+pub fn clock_parser() -> impl TypedValueParser<Value = Clock> {
+    PossibleValuesParser::new(["lockstep", "realtime"])
+        .map(|s| s.parse::<Clock>().expect("a listed clock"))
 }
 
 pub fn input_map_parser() -> impl TypedValueParser<Value = InputMap> {
@@ -185,7 +191,7 @@ impl MpcArgs {
     /// The MPC settings for `limits` with a scenario's correction gain, then the typed flags.
     pub fn resolve(
         &self,
-        limits: auvtwin_protocol::Limits,
+        limits: auvtwin_domain::Limits,
         sc: Option<&Scenario>,
     ) -> Result<MpcSettings> {
         let mut base = MpcSettings {
@@ -213,7 +219,7 @@ impl MpcArgs {
 pub struct ClockArgs {
     /// lockstep: advance on each command (as fast as the loop goes);
     /// realtime: a timer at Ts [default: lockstep].
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = clock_parser())]
     pub clock: Option<Clock>,
     /// The same as --clock realtime.
     #[arg(long, hide = true, conflicts_with = "clock")]
@@ -345,7 +351,7 @@ mod tests {
         let scaled: Vec<EventParameter> = o.plant.events.iter().map(|e| e.parameter).collect();
         assert_eq!(scaled, [EventParameter::Drag, EventParameter::Thrust]);
         assert_eq!(o.mpc.limits, o.plant.limits);
-        assert_ne!(o.plant.limits, auvtwin_protocol::Limits::PAPER);
+        assert_ne!(o.plant.limits, auvtwin_domain::Limits::PAPER);
         // The scenario's reference stays (it sets one).
         assert_eq!(o.reference.period, Some(8.0));
     }

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use auvtwin_controller::ControllerService;
-use auvtwin_protocol::{VehicleArgs, ZenohArgs};
+use auvtwin_node::{VehicleArgs, ZenohArgs};
 use clap::Args;
 
 use super::args::{load_scenario, MpcArgs, PlantArgs, PRECEDENCE};
@@ -66,12 +66,11 @@ impl ControllerArgs {
 }
 
 pub async fn run(a: ControllerArgs) -> Result<()> {
-    let stop = super::ctrl_c();
     let cfg = a.service()?;
-    let session = a.zenoh.open().await?;
-    let report = auvtwin_controller::run(cfg, &session, stop).await;
-    super::close(session).await?;
-    let report = report?;
+    let report = auvtwin_node::serve(&a.zenoh, async |session, stop| {
+        auvtwin_controller::run(cfg, session, stop).await
+    })
+    .await?;
     if a.json {
         println!("{}", serde_json::to_string(&report)?);
     }

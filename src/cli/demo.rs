@@ -104,11 +104,11 @@ impl DemoArgs {
         opts.preview = self.mpc.preview;
         opts.settle = !self.no_settle;
         opts.progress = !self.json;
-        if self.vehicles == 0 || self.vehicles > auvtwin_protocol::keys::MAX_VEHICLES {
+        if self.vehicles == 0 || self.vehicles > auvtwin_wire::keys::MAX_VEHICLES {
             anyhow::bail!(
                 "--vehicles {}: must be 1 to {}",
                 self.vehicles,
-                auvtwin_protocol::keys::MAX_VEHICLES
+                auvtwin_wire::keys::MAX_VEHICLES
             );
         }
         opts.vehicles = demo::fleet_ids(self.vehicles);
@@ -139,8 +139,8 @@ pub async fn run(a: DemoArgs) -> Result<()> {
     let session = demo::loopback_session().await?;
     let mut run = tokio::select! {
         r = demo::run(&opts, &session) => r?,
-        _ = super::ctrl_c() => {
-            super::close(session).await?;
+        _ = auvtwin_node::shutdown::signal() => {
+            auvtwin_node::shutdown::close(session).await?;
             return Err(super::Interrupted.into());
         }
     };
@@ -150,13 +150,13 @@ pub async fn run(a: DemoArgs) -> Result<()> {
         frozen.sinks = Sinks::default();
         let f = tokio::select! {
             r = demo::run(&frozen, &session) => r?,
-            _ = super::ctrl_c() => {
-                super::close(session).await?;
+            _ = auvtwin_node::shutdown::signal() => {
+                auvtwin_node::shutdown::close(session).await?;
                 return Err(super::Interrupted.into());
             }
         };
         run.report.compare_with(&f.report);
     }
-    super::close(session).await?;
+    auvtwin_node::shutdown::close(session).await?;
     super::print_report(&run.report, a.json)
 }

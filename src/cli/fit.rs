@@ -60,7 +60,7 @@ impl FitArgs {
 pub fn run(a: FitArgs) -> Result<()> {
     let fitted = identify::fit(&a.options(!a.json)?)?;
     if let Some(p) = &a.model_out {
-        auvtwin_protocol::write_model_file(p, &fitted.model)?;
+        auvtwin_wire::write_model_file(p, &fitted.model)?;
     }
     if let Some(p) = &a.data_out {
         identify::write_data(p, &fitted.episodes)?;

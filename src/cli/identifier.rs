@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use auvtwin_identifier::{IdentConfig, IdentifierService};
-use auvtwin_protocol::{VehicleArgs, ZenohArgs};
+use auvtwin_node::{VehicleArgs, ZenohArgs};
 use clap::Args;
 
 use super::args::{load_scenario, EdmdArgs, PolicyArgs, PRECEDENCE};
@@ -54,15 +54,14 @@ impl IdentifierArgs {
 }
 
 pub async fn run(a: IdentifierArgs) -> Result<()> {
-    let stop = super::ctrl_c();
     let mut svc = IdentifierService::fleet(a.vehicles.resolve()?, a.config()?);
     svc.freeze_after_first = a.freeze_after_first;
     svc.standby = a.standby;
     svc.history = a.history.clone();
-    let session = a.zenoh.open().await?;
-    let report = auvtwin_identifier::run(svc, &session, stop).await;
-    super::close(session).await?;
-    let report = report?;
+    let report = auvtwin_node::serve(&a.zenoh, async |session, stop| {
+        auvtwin_identifier::run(svc, session, stop).await
+    })
+    .await?;
     if a.json {
         println!("{}", serde_json::to_string(&report)?);
     }

@@ -45,50 +45,10 @@ pub fn runtime() -> Result<tokio::runtime::Runtime> {
         .context("starting the async runtime")
 }
 
-/// Resolves on Ctrl-C or SIGTERM. The handlers are installed when this is
-/// called (not when first awaited): call it before opening the session, so
-/// that a signal during start-up stops the service cleanly too.
-pub fn ctrl_c() -> impl std::future::Future<Output = ()> + 'static {
-    #[cfg(unix)]
-    {
-        use tokio::signal::unix::{signal, SignalKind};
-        let handlers = (
-            signal(SignalKind::interrupt()),
-            signal(SignalKind::terminate()),
-        );
-        async move {
-            match handlers {
-                (Ok(mut int), Ok(mut term)) => {
-                    tokio::select! {
-                        _ = int.recv() => {}
-                        _ = term.recv() => {}
-                    }
-                }
-                _ => {
-                    let _ = tokio::signal::ctrl_c().await;
-                }
-            }
-        }
-    }
-    #[cfg(not(unix))]
-    {
-        async {
-            let _ = tokio::signal::ctrl_c().await;
-        }
-    }
-}
-
-pub async fn close(session: zenoh::Session) -> Result<()> {
-    session
-        .close()
-        .await
-        .map_err(|e| anyhow::anyhow!("closing the Zenoh session: {e}"))
-}
-
 /// Reads and validates a model file: what `fit --model-out` writes, an
 /// identifier's history file, a model payload or a bare model.
 pub fn load_model(p: &std::path::Path) -> Result<auvtwin_koopman::KoopmanModel> {
-    Ok(auvtwin_protocol::read_model_file(p)?)
+    Ok(auvtwin_wire::read_model_file(p)?)
 }
 
 /// `report` as one JSON object (a line), or as its `Display`.

@@ -1,7 +1,7 @@
 //! `auvtwin router`: a Zenoh router, no zenohd needed.
 
 use anyhow::Result;
-use auvtwin_protocol::ZenohArgs;
+use auvtwin_node::ZenohArgs;
 use clap::Args;
 
 #[derive(Args, Debug)]
@@ -11,14 +11,17 @@ pub struct RouterArgs {
 }
 
 pub async fn run(mut a: RouterArgs) -> Result<()> {
-    let stop = super::ctrl_c();
     if a.zenoh.mode.is_none() {
-        a.zenoh.mode = Some(auvtwin_protocol::net::Mode::Router);
+        a.zenoh.mode = Some(auvtwin_node::net::Mode::Router);
     }
-    let session = a.zenoh.open().await?;
-    let zid = session.zid();
-    tracing::info!(%zid, listen = ?a.zenoh.listen, "router running");
-    eprintln!("auvtwin router {zid} running (Ctrl-C to stop)");
-    stop.await;
-    super::close(session).await
+    let listen = a.zenoh.listen.clone();
+    auvtwin_node::serve(&a.zenoh, async |session, stop| {
+        let zid = session.zid();
+        tracing::info!(%zid, ?listen, "router running");
+        eprintln!("auvtwin router {zid} running (Ctrl-C to stop)");
+        stop.await;
+        Ok::<(), auvtwin_node::NodeError>(())
+    })
+    .await?;
+    Ok(())
 }

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use auvtwin::closed_loop::{self, LoopOptions};
 use auvtwin::identify::FitOptions;
-use auvtwin_controller::Reference;
+use auvtwin_domain::Reference;
 use clap::Args;
 
 use super::args::{EdmdArgs, MpcArgs, PlantArgs};

@@ -4,8 +4,9 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Result;
-use auvtwin_protocol::{VehicleArgs, Vehicles, ZenohArgs};
+use auvtwin_node::{VehicleArgs, ZenohArgs};
 use auvtwin_twin::TwinService;
+use auvtwin_wire::Vehicles;
 use clap::Args;
 
 use super::args::{load_scenario, ClockArgs, PlantArgs, PRECEDENCE};
@@ -33,7 +34,7 @@ pub struct TwinArgs {
     pub steps: Option<u64>,
     /// Number the steps from K (t = K·Ts): a twin restarted mid-mission
     /// continues the clock; --steps are run from there.
-    #[arg(long, value_name = "K", default_value_t = 0, value_parser = clap::value_parser!(u64).range(..=auvtwin_protocol::MAX_WIRE_INT))]
+    #[arg(long, value_name = "K", default_value_t = 0, value_parser = clap::value_parser!(u64).range(..=auvtwin_wire::MAX_WIRE_INT))]
     pub first_step: u64,
     /// Command timeout before the failsafe ramps s to 0, in ms.
     #[arg(long, default_value_t = 500)]
@@ -54,7 +55,6 @@ pub struct TwinArgs {
 }
 
 pub async fn run(a: TwinArgs) -> Result<()> {
-    let stop = super::ctrl_c();
     let sc = load_scenario(a.scenario.as_deref())?;
     let plant = a.plant.resolve(sc.as_ref().map(|s| &s.plant))?;
     let vehicles = match a.vehicles.resolve()? {
@@ -74,10 +74,10 @@ pub async fn run(a: TwinArgs) -> Result<()> {
         (a.wait_for_controller > 0.0).then(|| Duration::from_secs_f64(a.wait_for_controller));
     cfg.keep_log = false;
     cfg.log_out = a.log_out.clone();
-    let session = a.zenoh.open().await?;
-    let report = auvtwin_twin::run(cfg, &session, stop).await;
-    super::close(session).await?;
-    let report = report?;
+    let report = auvtwin_node::serve(&a.zenoh, async |session, stop| {
+        auvtwin_twin::run(cfg, session, stop).await
+    })
+    .await?;
     if a.json {
         let mut v = serde_json::to_value(&report)?;
         v["cpu_s"] = serde_json::json!(auvtwin::bench::cpu_seconds(std::process::id()));

@@ -3,8 +3,9 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
-use auvtwin_protocol::{VehicleArgs, Vehicles, ZenohArgs};
+use auvtwin_node::{VehicleArgs, ZenohArgs};
 use auvtwin_visualizer::{Sinks, VisualizerService};
+use auvtwin_wire::Vehicles;
 use clap::Args;
 
 #[derive(Args, Debug)]
@@ -29,7 +30,6 @@ pub struct VisualizerArgs {
 }
 
 pub async fn run(a: VisualizerArgs) -> Result<()> {
-    let stop = super::ctrl_c();
     let vehicles = if a.vehicles.vehicle.is_none() && a.vehicles.vehicles.is_none() {
         Vehicles::Alive
     } else {
@@ -44,10 +44,10 @@ pub async fn run(a: VisualizerArgs) -> Result<()> {
         },
     );
     cfg.focus = a.focus;
-    let session = a.zenoh.open().await?;
-    let report = auvtwin_visualizer::run(cfg, &session, stop).await;
-    super::close(session).await?;
-    let report = report?;
+    let report = auvtwin_node::serve(&a.zenoh, async |session, stop| {
+        auvtwin_visualizer::run(cfg, session, stop).await
+    })
+    .await?;
     eprintln!(
         "visualizer: {} states, {} commands, {} models logged ({} rejected)",
         report.counts.states, report.counts.commands, report.counts.models, report.rejected

@@ -89,7 +89,6 @@ fn drift_processes(frozen: bool) -> (demo::DriftMetrics, serde_json::Value) {
     wait_alive(port, "auv/auv1/alive/identifier", 1);
     let mut ctl = spawn(&[&["controller", "-e", &ep, "--json"][..], &common[..]].concat());
     assert_eq!(wait_exit(&mut twin, 120.0), Some(0));
-    std::thread::sleep(Duration::from_millis(100));
     assert_eq!(interrupt(&mut ctl).0, Some(0));
     let out = ctl.wait_with_output().unwrap();
     assert_eq!(interrupt(&mut ident).0, Some(0));

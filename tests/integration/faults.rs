@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use auvtwin_protocol::{decode, ModelMsg, StateMsg};
+use auvtwin_wire::{decode, ModelMsg, StateMsg};
 use std::sync::atomic::AtomicU64;
 use std::sync::Mutex;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -103,7 +103,7 @@ async fn killed_identifier_restarts_from_its_history_and_versions_never_go_back(
         "--json",
     ]);
     let mut ident_a = run(&ident_args);
-    tokio::time::sleep(Duration::from_millis(200)).await;
+    alive(port, "auv/auv1/alive/identifier", 1).await;
     let mut ctl = run(&args(&["controller", "-e", &ep, "--json"]));
 
     let newest = || seen.lock().unwrap().iter().max().copied();
@@ -133,7 +133,6 @@ async fn killed_identifier_restarts_from_its_history_and_versions_never_go_back(
         .await
         .unwrap();
     assert_eq!(code, Some(0), "twin exit status");
-    tokio::time::sleep(Duration::from_millis(100)).await;
     assert_eq!(interrupt(&mut ctl).0, Some(0));
     assert_eq!(interrupt(&mut ident_b).0, Some(0));
     let ctl_report = json_of(ctl);
@@ -228,7 +227,8 @@ async fn killed_identifier_restarts_from_its_history_and_versions_never_go_back(
         &full[..full.len() / 2],
     )
     .unwrap();
-    let alone_ep = endpoint(free_port());
+    let alone_port = free_port();
+    let alone_ep = endpoint(alone_port);
     let mut alone = spawn(&[
         "identifier",
         "--mode",
@@ -240,7 +240,8 @@ async fn killed_identifier_restarts_from_its_history_and_versions_never_go_back(
         history.to_str().unwrap(),
         "--json",
     ]);
-    tokio::time::sleep(Duration::from_millis(1500)).await;
+    // Up (its token is declared once it has read its history).
+    alive(alone_port, "auv/auv1/alive/identifier", 1).await;
     assert_eq!(interrupt(&mut alone).0, Some(0));
     let alone_report = json_of(alone);
     assert_eq!(
@@ -281,7 +282,9 @@ fn a_restarted_twin_is_noticed_and_no_sample_pairs_across_it() {
         ]
         .concat(),
     );
-    std::thread::sleep(Duration::from_millis(500));
+    // Both up, and the controller joined to the identifier.
+    wait_alive(port_a, "auv/auv1/alive/identifier", 1);
+    wait_alive(port_b, "auv/auv1/alive/controller", 1);
     // The second twin continues the first's clock: its first state is
     // k = 2501, right after the first run's last (k = 2500), so only the
     // run id keeps a sample from pairing the two runs.
@@ -313,7 +316,6 @@ fn a_restarted_twin_is_noticed_and_no_sample_pairs_across_it() {
     let mut b = twin(&log_b, "2501");
     assert_eq!(wait_exit(&mut b, 120.0), Some(0), "second twin");
     let report_b = json_of(b);
-    std::thread::sleep(Duration::from_millis(200));
     assert_eq!(interrupt(&mut ctl).0, Some(0));
     assert_eq!(interrupt(&mut ident).0, Some(0));
     let ctl_report = json_of(ctl);
@@ -492,7 +494,7 @@ async fn a_stalling_and_cut_link_fires_the_failsafe_and_the_loop_recovers() {
     // No stall: every step ran; the fault windows fired the failsafe, each
     // failsafe step within the limits and never speeding the propeller up.
     assert_eq!(tr.steps, 9000);
-    let limits = auvtwin_protocol::Limits::PAPER;
+    let limits = auvtwin_domain::Limits::PAPER;
     for &(what, k0, k1) in &windows {
         let span = &tr.log()[k0 as usize..(k1 as usize).min(tr.log().len())];
         let fs = span.iter().filter(|r| r.failsafe).count();
@@ -598,7 +600,7 @@ fn a_killed_controller_process_fires_the_failsafe_and_a_new_one_takes_over() {
 
     let rows = twin_csv(&log);
     assert_eq!(rows.len(), 6000);
-    let limits = auvtwin_protocol::Limits::PAPER;
+    let limits = auvtwin_domain::Limits::PAPER;
     // The kill's failsafe run: the longest after t = 20 s (a host stall
     // can make an isolated failsafe step elsewhere).
     let mut first_fs = None;

@@ -6,7 +6,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::{Arc, Mutex};
 
-use auvtwin_protocol::{decode, keys, ModelMsg, Vehicles};
+use auvtwin_wire::{decode, keys, ModelMsg, Vehicles};
 
 use super::support::*;
 
@@ -322,7 +322,7 @@ fn two_controllers_split_a_fleet_and_a_standby_takes_over_a_killed_one() {
         ),
         (Some(0), Some(0))
     );
-    let limits = auvtwin_protocol::Limits::PAPER;
+    let limits = auvtwin_domain::Limits::PAPER;
     for (i, v) in ["auv1", "auv2", "auv3", "auv4"].iter().enumerate() {
         let rows = twin_csv_of(&log, v);
         assert_eq!(rows.len(), 800, "{v}");

@@ -245,8 +245,8 @@ async fn controller_loss_fires_the_failsafe_ramp_and_a_restarted_controller_resu
     let watch = ident_s.declare_subscriber("auv/auv1/state").await.unwrap();
     within(60.0, "step 3000", async {
         while let Ok(sample) = watch.recv_async().await {
-            let st: auvtwin_protocol::StateMsg =
-                auvtwin_protocol::decode(&sample.payload().to_bytes()).unwrap();
+            let st: auvtwin_wire::StateMsg =
+                auvtwin_wire::decode(&sample.payload().to_bytes()).unwrap();
             if st.k >= 3000 {
                 break;
             }
@@ -274,30 +274,44 @@ async fn controller_loss_fires_the_failsafe_ramp_and_a_restarted_controller_resu
         .unwrap()
         .unwrap();
 
-    // The failsafe held s within the rate limit and brought it to 0.
-    let limits = auvtwin_protocol::Limits::PAPER;
+    // Every failsafe run held s within the rate limit and never sped the
+    // propeller up; the run that covers the controller's loss (the longest:
+    // a loaded machine may add a short one where one command came late)
+    // brought s to 0.
+    let limits = auvtwin_domain::Limits::PAPER;
     let rows = tr.log();
-    let first_fs = rows
-        .iter()
-        .position(|r| r.failsafe)
-        .expect("failsafe steps");
-    let mut prev = rows[first_fs.saturating_sub(1)].s;
-    let mut reached_zero = false;
-    for r in rows[first_fs..].iter().take_while(|r| r.failsafe) {
-        assert!(
-            limits.admits(r.s, prev),
-            "failsafe step {} -> {} breaks the limits",
-            prev,
-            r.s
-        );
-        assert!(
-            r.s.abs() <= prev.abs() + 1e-12,
-            "failsafe must not speed the propeller up"
-        );
-        reached_zero |= r.s == 0.0;
-        prev = r.s;
+    let mut runs: Vec<std::ops::Range<usize>> = Vec::new();
+    for (i, r) in rows.iter().enumerate() {
+        match runs.last_mut() {
+            Some(run) if r.failsafe && run.end == i => run.end = i + 1,
+            _ if r.failsafe => runs.push(i..i + 1),
+            _ => {}
+        }
     }
-    assert!(reached_zero, "the failsafe ramp did not reach s = 0");
+    for run in &runs {
+        let mut prev = rows[run.start.saturating_sub(1)].s;
+        for r in &rows[run.clone()] {
+            assert!(
+                limits.admits(r.s, prev),
+                "failsafe step {} -> {} breaks the limits",
+                prev,
+                r.s
+            );
+            assert!(
+                r.s.abs() <= prev.abs() + 1e-12,
+                "failsafe must not speed the propeller up"
+            );
+            prev = r.s;
+        }
+    }
+    let outage = runs
+        .iter()
+        .max_by_key(|run| run.len())
+        .expect("failsafe steps");
+    assert!(
+        rows[outage.clone()].iter().any(|r| r.s == 0.0),
+        "the failsafe ramp did not reach s = 0 in steps {outage:?}"
+    );
     assert!(tr.failsafe_steps >= 10);
     // Controller B started from the published model and tracked to the end.
     assert!(rb.per_vehicle[0]

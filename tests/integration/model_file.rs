@@ -86,8 +86,7 @@ fn vectors() -> serde_json::Value {
             let inputs: Vec<f64> = (0..200).map(|k| 50.0 * (0.07 * k as f64).sin()).collect();
             let prediction = predict(&model, &[v0], &inputs);
             let file: serde_json::Value =
-                serde_json::from_slice(&auvtwin_protocol::model_file_bytes(&model).unwrap())
-                    .unwrap();
+                serde_json::from_slice(&auvtwin_wire::model_file_bytes(&model).unwrap()).unwrap();
             cases.push(serde_json::json!({
                 "model_file": file, "v0": v0, "inputs": inputs, "prediction": prediction,
             }));
@@ -107,7 +106,7 @@ fn the_python_reader_reproduces_the_rust_prediction() {
     for case in cases {
         // The vector is still what the Rust code predicts.
         let bytes = serde_json::to_vec(&case["model_file"]).unwrap();
-        let model = auvtwin_protocol::parse_model(&bytes).unwrap();
+        let model = auvtwin_wire::parse_model(&bytes).unwrap();
         let inputs: Vec<f64> = serde_json::from_value(case["inputs"].clone()).unwrap();
         let want: Vec<f64> = serde_json::from_value(case["prediction"].clone()).unwrap();
         let got = predict(&model, &[case["v0"].as_f64().unwrap()], &inputs);

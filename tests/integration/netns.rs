@@ -146,12 +146,14 @@ fn three_hosts_over_a_router_ride_out_a_cut_link() {
     };
     let port = free_port();
     let listen: Vec<String> = (0..3).map(|i| format!("tcp/10.213.{i}.1:{port}")).collect();
-    let mut router_args = vec!["router", "--no-multicast-scouting"];
+    // The router also listens on loopback, for this test's own session.
+    let local = endpoint(port);
+    let mut router_args = vec!["router", "--no-multicast-scouting", "-l", local.as_str()];
     for l in &listen {
         router_args.extend(["-l", l.as_str()]);
     }
     let mut router = spawn(&router_args);
-    std::thread::sleep(Duration::from_millis(500));
+    wait_for_port(port);
     let dir = std::env::temp_dir().join(format!("auvtwin-netns-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
@@ -189,8 +191,8 @@ fn three_hosts_over_a_router_ride_out_a_cut_link() {
         ],
         0,
     );
+    // The twin waits for its controller's token: the order of starts is free.
     let mut twin = hosts.spawn(0, &strs(&twin_args));
-    std::thread::sleep(Duration::from_millis(300));
     let ctl_args = with(&["controller", "--json"], 1);
     let mut ctl = hosts.spawn(1, &strs(&ctl_args));
     let ident_args = with(&["identifier"], 2);
@@ -198,7 +200,7 @@ fn three_hosts_over_a_router_ride_out_a_cut_link() {
 
     // Tracking by t = 30 s (7.5 s of wall clock); then the controller's
     // host drops off the network for 2 s and comes back.
-    std::thread::sleep(Duration::from_millis(7_500));
+    wait_state(port, "auv1", 3000);
     hosts.link(1, false);
     std::thread::sleep(Duration::from_millis(2_000));
     hosts.link(1, true);
@@ -213,7 +215,7 @@ fn three_hosts_over_a_router_ride_out_a_cut_link() {
     assert_eq!(rows.len(), 7000);
     // The failsafe held while the link was down: a run of failsafe steps,
     // each within the limits and never speeding the propeller up.
-    let limits = auvtwin_protocol::Limits::PAPER;
+    let limits = auvtwin_domain::Limits::PAPER;
     let cut_failsafe = rows.iter().filter(|r| r.t >= 28.0 && r.failsafe).count();
     assert!(
         cut_failsafe >= 100,

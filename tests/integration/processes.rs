@@ -32,7 +32,6 @@ fn separate_processes_track_and_shut_down_cleanly() {
     let mut ctl = spawn(&[&["controller", "-e", &ep, "--json"][..], &common[..]].concat());
 
     assert_eq!(wait_exit(&mut twin, 120.0), Some(0), "twin exit status");
-    std::thread::sleep(Duration::from_millis(100));
     let (code, secs) = interrupt(&mut ctl);
     assert_eq!(code, Some(0), "controller exit status");
     assert!(secs <= 2.0, "controller took {secs} s to exit");

@@ -62,7 +62,7 @@ async fn visualizer_survives_a_twin_restart_and_a_new_vehicle() {
     let viz = tokio::spawn({
         let s = session.clone();
         let mut cfg = VisualizerService::new(
-            auvtwin_protocol::Vehicles::Alive,
+            auvtwin_wire::Vehicles::Alive,
             Sinks {
                 save: Some(file.clone()),
                 ..Sinks::default()
@@ -75,7 +75,7 @@ async fn visualizer_survives_a_twin_restart_and_a_new_vehicle() {
     // The visualizer's own status, per vehicle it logs.
     let statuses = std::sync::Arc::new(std::sync::Mutex::new(std::collections::BTreeMap::<
         String,
-        auvtwin_protocol::StatusMsg,
+        auvtwin_wire::StatusMsg,
     >::new()));
     let _status_sub = session
         .declare_subscriber("auv/*/status/visualizer")
@@ -83,9 +83,9 @@ async fn visualizer_survives_a_twin_restart_and_a_new_vehicle() {
             let statuses = statuses.clone();
             move |sample| {
                 let key = sample.key_expr().as_str().to_string();
-                if let Ok(st) = auvtwin_protocol::decode::<auvtwin_protocol::StatusMsg>(
-                    &sample.payload().to_bytes(),
-                ) {
+                if let Ok(st) =
+                    auvtwin_wire::decode::<auvtwin_wire::StatusMsg>(&sample.payload().to_bytes())
+                {
                     statuses.lock().unwrap().insert(key, st);
                 }
             }

@@ -7,7 +7,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use auvtwin_protocol::{CommandMode, RpmMsg, StateMsg, ZenohArgs, SCHEMA};
+use auvtwin_node::ZenohArgs;
+use auvtwin_wire::{CommandMode, RpmMsg, StateMsg, SCHEMA};
 
 use super::support::{
     binary, free_port, interrupt, json_of, spawn_in, twin_csv, wait_exit, within, SERIAL,
@@ -158,7 +159,7 @@ async fn twin_under_commands_from(sec: &Secrets, role: &str, tag: &str) -> f64 {
     let states = sender.declare_subscriber("auv/auv1/state").await.unwrap();
     let pump = async {
         while let Ok(sample) = states.recv_async().await {
-            let Ok(st) = auvtwin_protocol::decode::<StateMsg>(&sample.payload().to_bytes()) else {
+            let Ok(st) = auvtwin_wire::decode::<StateMsg>(&sample.payload().to_bytes()) else {
                 continue;
             };
             let cmd = RpmMsg {
@@ -174,7 +175,7 @@ async fn twin_under_commands_from(sec: &Secrets, role: &str, tag: &str) -> f64 {
                 predicted: Vec::new(),
                 source: "intruder".into(),
             };
-            let _ = auvtwin_protocol::put(&sender, "auv/auv1/rpm", &cmd).await;
+            let _ = auvtwin_node::put(&sender, "auv/auv1/rpm", &cmd).await;
         }
     };
     tokio::select! {
@@ -208,7 +209,7 @@ async fn secured_loop_runs_over_tls_and_only_the_controller_commands_the_twin() 
         &sec.dir,
         &["twin", "-c", &twin_c, "--steps", "2500", "--json"],
     );
-    std::thread::sleep(Duration::from_millis(300));
+    // The twin waits for its controller's token: the order of starts is free.
     let mut ident = spawn_in(&sec.dir, &["identifier", "-c", &ident_c]);
     let mut ctl = spawn_in(&sec.dir, &["controller", "-c", &ctl_c, "--json"]);
     assert_eq!(wait_exit(&mut twin, 120.0), Some(0), "twin exit status");
@@ -309,7 +310,7 @@ async fn clients_with_a_wrong_certificate_password_or_transport_cannot_join() {
     // Plain TCP to the TLS port.
     let plain = ZenohArgs {
         connect: vec![format!("tcp/127.0.0.1:{port}")],
-        mode: Some(auvtwin_protocol::Mode::Client),
+        mode: Some(auvtwin_node::Mode::Client),
         no_multicast_scouting: true,
         ..ZenohArgs::default()
     };

@@ -7,13 +7,14 @@ pub use std::process::{Child, Command, Stdio};
 pub use std::time::{Duration, Instant};
 
 pub use auvtwin::demo::{self, settled_after, DemoOptions};
-pub use auvtwin_controller::{ControllerService, MpcSettings, Reference};
+pub use auvtwin_controller::{ControllerService, MpcSettings};
+pub use auvtwin_domain::Reference;
 pub use auvtwin_identifier::{IdentConfig, IdentifierService};
 pub use auvtwin_tests::{connector, endpoint, free_port, listener, within};
 pub use auvtwin_twin::{PlantConfig, Preset, TwinService};
 
-/// A service started in this process.
-pub type Task<T> = tokio::task::JoinHandle<anyhow::Result<T>>;
+/// A service started in this process, with the service's own error.
+pub type Task<T, E> = tokio::task::JoinHandle<Result<T, E>>;
 
 /// The tests measure tracking and timing on a 2-core machine: every test in
 /// this binary takes this lock first, so that none (a CPU-bound `fit` or
@@ -32,7 +33,7 @@ pub fn start_identifier(
     session: &zenoh::Session,
 ) -> (
     demo::Trigger,
-    Task<auvtwin_identifier::IdentifierFleetReport>,
+    Task<auvtwin_identifier::IdentifierFleetReport, auvtwin_identifier::IdentifierError>,
 ) {
     let (stop, sd) = demo::shutdown_pair();
     let s = session.clone();
@@ -49,7 +50,7 @@ pub fn start_controller(
     session: &zenoh::Session,
 ) -> (
     demo::Trigger,
-    Task<auvtwin_controller::ControllerFleetReport>,
+    Task<auvtwin_controller::ControllerFleetReport, auvtwin_controller::ControllerError>,
 ) {
     let (stop, sd) = demo::shutdown_pair();
     let s = session.clone();
@@ -289,11 +290,16 @@ pub fn wait_for_port(port: u16) {
 /// fails after 30 s. From a test that is not async.
 pub fn wait_alive(port: u16, key: &str, n: usize) {
     let rt = runtime();
-    rt.block_on(wait_alive_on(port, key, n));
+    rt.block_on(alive(port, key, n));
 }
 
 /// As [`wait_alive`], inside a runtime.
-async fn wait_alive_on(port: u16, key: &str, n: usize) {
+pub async fn alive(port: u16, key: &str, n: usize) {
+    wait_tokens(port, key, &format!("{n} tokens"), |seen| seen >= n).await
+}
+
+/// Asks for the tokens on `key` until their count passes `done`.
+async fn wait_tokens(port: u16, key: &str, what: &str, done: impl Fn(usize) -> bool) {
     let session = connector(port).await;
     let t0 = Instant::now();
     loop {
@@ -307,16 +313,38 @@ async fn wait_alive_on(port: u16, key: &str, n: usize) {
         while let Ok(r) = replies.recv_async().await {
             seen += usize::from(r.result().is_ok());
         }
-        if seen >= n {
+        if done(seen) {
             break;
         }
         assert!(
             t0.elapsed() < Duration::from_secs(30),
-            "timed out waiting for {n} tokens on {key} ({seen} seen)"
+            "timed out waiting for {what} on {key} ({seen} seen)"
         );
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     session.close().await.expect("close");
+}
+
+/// Reads the child's piped stderr until a line contains `text` (fails after
+/// `secs` or at the end of the stream), then keeps draining it on a thread
+/// so that the child never blocks on a full pipe.
+pub fn wait_stderr(child: &mut Child, text: &str, secs: f64) {
+    use std::io::BufRead;
+    let stderr = child.stderr.take().expect("a piped stderr");
+    let (tx, rx) = std::sync::mpsc::channel();
+    let text = text.to_string();
+    std::thread::spawn(move || {
+        let mut seen = false;
+        for line in std::io::BufReader::new(stderr).lines() {
+            let Ok(line) = line else { break };
+            if !seen && line.contains(&text) {
+                seen = true;
+                let _ = tx.send(());
+            }
+        }
+    });
+    rx.recv_timeout(Duration::from_secs_f64(secs))
+        .expect("the expected line on stderr");
 }
 
 /// Waits until `vehicle`'s twin publishes a state of step `k` or later,
@@ -332,8 +360,8 @@ pub fn wait_state(port: u16, vehicle: &str, k: u64) {
             .expect("a subscriber");
         within(60.0, &format!("{vehicle} at step {k}"), async {
             while let Ok(s) = sub.recv_async().await {
-                let st: auvtwin_protocol::StateMsg =
-                    auvtwin_protocol::decode(&s.payload().to_bytes()).expect("a state");
+                let st: auvtwin_wire::StateMsg =
+                    auvtwin_wire::decode(&s.payload().to_bytes()).expect("a state");
                 if st.k >= k {
                     break;
                 }

@@ -43,7 +43,7 @@ async fn echo_status_and_set_reference_work_on_a_running_loop() {
     // Lockstep: the loop runs as fast as it goes, so the first model comes
     // within a second; the twin is stopped at the end.
     let twin = spawn(&[&["twin", "-l", &ep, "--steps", "100000000"][..], &peer[..]].concat());
-    std::thread::sleep(std::time::Duration::from_millis(300));
+    super::support::wait_for_port(port);
     let ctl = spawn(&[&["controller", "-e", &ep][..], &peer[..]].concat());
     let ident = spawn(&[&["identifier", "-e", &ep][..], &peer[..]].concat());
     let mut procs = Loop(vec![ctl, ident, twin]);
@@ -145,9 +145,9 @@ fn a_service_logs_its_lifecycle_by_default_and_quiet_silences_it() {
             .stderr(std::process::Stdio::piped())
             .spawn()
             .unwrap();
-        std::thread::sleep(std::time::Duration::from_millis(700));
-        // SIGINT while the twin waits for a controller ends it at once (it
-        // used to sit out the whole 10 s wait).
+        // SIGINT while the twin waits for a controller (its token is out)
+        // ends it at once (it used to sit out the whole 10 s wait).
+        super::support::wait_alive(port, "auv/auv1/alive/twin", 1);
         let (code, secs) = interrupt(&mut child);
         assert_eq!(code, Some(0));
         assert!(secs < 5.0, "{secs} s to stop");
@@ -176,7 +176,8 @@ fn the_twins_streamed_log_survives_a_kill_and_fits_a_model() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let log = dir.join("twin.csv");
-    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let port = free_port();
+    let ep = format!("tcp/127.0.0.1:{port}");
     let peer = ["--no-multicast-scouting", "--mode", "peer"];
     let twin = spawn(
         &[
@@ -186,7 +187,7 @@ fn the_twins_streamed_log_survives_a_kill_and_fits_a_model() {
         ]
         .concat(),
     );
-    std::thread::sleep(std::time::Duration::from_millis(300));
+    super::support::wait_for_port(port);
     let ctl = spawn(&[&["controller", "-e", &ep][..], &peer[..]].concat());
     let ident = spawn(&[&["identifier", "-e", &ep][..], &peer[..]].concat());
     let mut procs = Loop(vec![twin, ctl, ident]);
@@ -220,14 +221,22 @@ fn the_twins_streamed_log_survives_a_kill_and_fits_a_model() {
 #[test]
 fn an_interrupted_demo_exits_with_130() {
     let _serial = SERIAL.blocking_lock();
-    let mut demo = spawn(&[
-        "demo",
-        "--scenario",
-        "none",
-        "--duration",
-        "100000",
-        "--no-rrd",
-    ]);
-    std::thread::sleep(std::time::Duration::from_millis(1500));
+    let mut demo = Command::new(binary())
+        .args([
+            "-v",
+            "demo",
+            "--scenario",
+            "none",
+            "--duration",
+            "100000",
+            "--no-rrd",
+        ])
+        .env_remove("RUST_LOG")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Interrupted once its loop runs (the twin logs its start).
+    super::support::wait_stderr(&mut demo, "twin started", 30.0);
     assert_eq!(interrupt(&mut demo).0, Some(130));
 }

@@ -6,7 +6,7 @@ use std::future::Future;
 use std::net::TcpListener;
 use std::time::Duration;
 
-use auvtwin_protocol::ZenohArgs;
+use auvtwin_node::ZenohArgs;
 
 /// A TCP port on 127.0.0.1 that was free a moment ago.
 pub fn free_port() -> u16 {

@@ -3,14 +3,14 @@
 //! between steps. No Zenoh, no tokio.
 
 use auvtwin_koopman::KoopmanModel;
-use auvtwin_protocol::{status_msg, CommandMode, Counters, RpmMsg, StateMsg, SCHEMA};
+use auvtwin_wire::{status_msg, CommandMode, Counters, RpmMsg, StateMsg, SCHEMA};
 use serde::Serialize;
 use tracing::{info, warn};
 
 use crate::excite::{Dither, Excitation, ExcitationConfig};
 use crate::mpc::{Mpc, Outcome};
-use crate::reference::Reference;
 use crate::settings::MpcSettings;
+use auvtwin_domain::Reference;
 
 /// How one vehicle's controller behaves (shared by the vehicles of a service).
 #[derive(Debug, Clone)]
@@ -66,7 +66,7 @@ pub struct ControllerReport {
     pub stale_states: u64,
     /// Time to compute each command (µs).
     #[serde(skip)]
-    pub solve_us: auvtwin_protocol::Histogram,
+    pub solve_us: auvtwin_wire::Histogram,
 }
 
 /// The controller of one vehicle between steps.
@@ -84,8 +84,8 @@ pub struct ControllerCore {
     last_k: Option<u64>,
     /// The limits the twin advertised last, and the ones in force (the
     /// controller's own intersected with the twin's).
-    twin_limits: Option<auvtwin_protocol::Limits>,
-    limits: auvtwin_protocol::Limits,
+    twin_limits: Option<auvtwin_domain::Limits>,
+    limits: auvtwin_domain::Limits,
     report: ControllerReport,
     counters: Counters,
     dither: Dither,
@@ -95,7 +95,7 @@ impl ControllerCore {
     /// A vehicle's controller with no model yet (it will excite). Its
     /// excitation and dither draw from seeds mixed with the vehicle id.
     pub fn new(vehicle: &str, cfg: CoreConfig) -> Self {
-        use auvtwin_protocol::fleet::vehicle_seed;
+        use auvtwin_domain::vehicle_seed;
         let excitation = ExcitationConfig {
             seed: vehicle_seed(cfg.excitation.seed, vehicle),
             ..cfg.excitation
@@ -174,7 +174,7 @@ impl ControllerCore {
     }
 
     /// A payload that did not decode.
-    pub fn reject(&mut self, key: &str, err: &auvtwin_protocol::DecodeError) {
+    pub fn reject(&mut self, key: &str, err: &auvtwin_wire::DecodeError) {
         self.counters.reject(key, err);
     }
 
@@ -329,7 +329,7 @@ impl ControllerCore {
 
     /// The limits the twin advertises: the controller's own intersected with
     /// them are used from this step on (logged when they differ).
-    fn take_twin_limits(&mut self, tl: auvtwin_protocol::Limits) {
+    fn take_twin_limits(&mut self, tl: auvtwin_domain::Limits) {
         if self.twin_limits == Some(tl) {
             return;
         }
@@ -361,12 +361,12 @@ impl ControllerCore {
     }
 
     /// The limits in force (the controller's own, narrowed by the twin's).
-    pub fn limits(&self) -> auvtwin_protocol::Limits {
+    pub fn limits(&self) -> auvtwin_domain::Limits {
         self.limits
     }
 
     /// The status message of this vehicle's controller.
-    pub fn status(&mut self, state: &str, uptime_s: f64) -> auvtwin_protocol::StatusMsg {
+    pub fn status(&mut self, state: &str, uptime_s: f64) -> auvtwin_wire::StatusMsg {
         let (n, ver) = (self.report.commands, self.newest_version());
         self.counters.set("commands", n as f64);
         self.counters.set("model_version", ver as f64);

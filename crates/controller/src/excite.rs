@@ -1,6 +1,6 @@
 //! Excitation used before a model exists: random inside every bound, seeded.
 
-use auvtwin_protocol::Limits;
+use auvtwin_domain::Limits;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};

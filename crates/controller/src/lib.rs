@@ -6,7 +6,6 @@
 //! - [`qp`]: the dense active-set (Goldfarb–Idnani) solve of constrained
 //!   steps, certified by its KKT conditions, clarabel as the fallback.
 //! - [`excite`]: bounded, seeded excitation used until a model arrives.
-//! - [`reference`]: piecewise-constant setpoint schedules and their preview.
 //! - [`core`]: one vehicle's controller as a pure state machine.
 //! - [`service`]: the Zenoh driver serving many vehicles (lists, `'*'`, standby).
 
@@ -14,7 +13,6 @@ mod core;
 mod excite;
 mod mpc;
 mod qp;
-mod reference;
 mod service;
 mod settings;
 
@@ -22,6 +20,7 @@ pub use crate::core::{ControllerCore, ControllerReport, CoreConfig};
 pub use excite::{Dither, Excitation, ExcitationConfig};
 pub use mpc::{Command, Mpc, Outcome, QpAnswer, QpPath, MAX_DENSE};
 pub use qp::{DenseQp, Kkt, QpFailure};
-pub use reference::{Reference, ReferenceError};
-pub use service::{run, ControllerFleetReport, ControllerService, Takeover, MODEL_BUILD_PAUSE};
+pub use service::{
+    run, ControllerError, ControllerFleetReport, ControllerService, Takeover, MODEL_BUILD_PAUSE,
+};
 pub use settings::{MpcSettings, SettingsError, SolverTuning, MAX_HORIZON};

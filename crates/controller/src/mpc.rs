@@ -372,7 +372,7 @@ impl Mpc {
     /// Narrows the bounds on s and Δs (the cost and the QP's matrices do not
     /// change): the controller uses its own limits intersected with those
     /// the twin advertises. `limits` must be valid.
-    pub fn set_limits(&mut self, limits: auvtwin_protocol::Limits) {
+    pub fn set_limits(&mut self, limits: auvtwin_domain::Limits) {
         self.settings.limits = limits;
         self.u_min = self.model.input_map.apply(limits.s_min);
         self.u_max = self.model.input_map.apply(limits.s_max);

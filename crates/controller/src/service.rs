@@ -5,17 +5,17 @@
 //! checks and builds them off the state path and hands the result over
 //! between two steps.
 
-use std::collections::HashSet;
 use std::future::Future;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use anyhow::{anyhow, Context, Result};
 use auvtwin_koopman::KoopmanModel;
-use auvtwin_protocol::dispatch::{deliver, spawn_worker, Mailbox, Priority};
-use auvtwin_protocol::fleet::{self, Presence, Tokens};
-use auvtwin_protocol::{decode, encode, keys, ModelMsg, ReferenceMsg, StateMsg, Vehicles, SCHEMA};
+use auvtwin_node::dispatch::{deliver, spawn_worker, Mailbox, Priority};
+use auvtwin_node::fleet;
+use auvtwin_node::membership::{Change, Membership};
+use auvtwin_node::NodeError;
+use auvtwin_wire::{decode, encode, keys, ModelMsg, ReferenceMsg, StateMsg, Vehicles, SCHEMA};
 use serde::Serialize;
 use tracing::{error, info, warn};
 use zenoh::bytes::ZBytes;
@@ -24,8 +24,27 @@ use zenoh::Wait;
 use crate::core::{ControllerCore, ControllerReport, CoreConfig};
 use crate::excite::ExcitationConfig;
 use crate::mpc::Mpc;
-use crate::reference::Reference;
-use crate::settings::MpcSettings;
+use crate::settings::{MpcSettings, SettingsError};
+use auvtwin_domain::{Reference, ReferenceError};
+
+/// What stops the controller, naming the setting or the Zenoh call.
+#[derive(Debug, thiserror::Error)]
+pub enum ControllerError {
+    #[error(transparent)]
+    Node(#[from] NodeError),
+    #[error(transparent)]
+    Settings(#[from] SettingsError),
+    #[error(transparent)]
+    Reference(#[from] ReferenceError),
+    #[error("controller: dither = {0} must be finite and >= 0")]
+    Dither(f64),
+    #[error("controller: {0}")]
+    Vehicle(#[from] auvtwin_wire::VehicleError),
+    #[error("--model")]
+    StartModel(#[source] SettingsError),
+    #[error("encoding the model given at start")]
+    EncodeStartModel(#[source] auvtwin_wire::DecodeError),
+}
 
 /// Settings of the controller service.
 #[derive(Debug, Clone)]
@@ -80,7 +99,7 @@ impl ControllerService {
 
 /// Fault injection: with this variable set to N, building the MPC for each
 /// model received pauses N ms, off the state path (see
-/// [`auvtwin_protocol::fault`]).
+/// [`auvtwin_node::fault`]).
 pub const MODEL_BUILD_PAUSE: &str = "AUVTWIN_FAULT_MODEL_BUILD_PAUSE_MS";
 
 /// What a controller run did: fleet totals and each vehicle's figures.
@@ -110,7 +129,7 @@ pub struct ControllerFleetReport {
     pub per_vehicle: Vec<ControllerReport>,
     /// Every command's compute time (µs).
     #[serde(skip)]
-    pub solve_us: auvtwin_protocol::Histogram,
+    pub solve_us: auvtwin_wire::Histogram,
 }
 
 impl ControllerFleetReport {
@@ -190,7 +209,7 @@ impl Slot {
             return;
         }
         // Fault injection: a slow build (no lock is held here).
-        auvtwin_protocol::fault::pause(MODEL_BUILD_PAUSE);
+        auvtwin_node::fault::pause(MODEL_BUILD_PAUSE);
         match Mpc::new(m, settings.clone()) {
             Ok(mpc) => {
                 let taken = self.lock().offer(Box::new(mpc));
@@ -219,7 +238,7 @@ impl fleet::Served for Slot {
     fn serving(&self) -> bool {
         self.active.load(Ordering::Acquire)
     }
-    fn status(&self, state: &str, uptime_s: f64) -> auvtwin_protocol::StatusMsg {
+    fn status(&self, state: &str, uptime_s: f64) -> auvtwin_wire::StatusMsg {
         self.lock().status(state, uptime_s)
     }
 }
@@ -273,18 +292,10 @@ impl Fleet {
         match k.kind {
             "model" => slot.adopt_model(payload, &self.settings),
             "reference" => match decode::<ReferenceMsg>(payload) {
+                // decode checked the schedule (Reference::check).
                 Ok(m) => {
-                    let r = Reference {
-                        points: m.points,
-                        period: m.period,
-                    };
-                    match r.validate() {
-                        Ok(()) => {
-                            info!(vehicle = %k.vehicle, "new reference");
-                            slot.lock().set_reference(r);
-                        }
-                        Err(e) => warn!(vehicle = %k.vehicle, error = %e, "reference rejected"),
-                    }
+                    info!(vehicle = %k.vehicle, "new reference");
+                    slot.lock().set_reference(Reference::from(m));
                 }
                 Err(e) => slot.lock().reject(key, &e),
             },
@@ -293,14 +304,10 @@ impl Fleet {
     }
 }
 
-fn zerr(e: zenoh::Error) -> anyhow::Error {
-    anyhow!("{e}")
-}
-
 /// A vehicle whose twin left: its slot and token go; returns its figures.
-fn leave(fleet: &Fleet, tokens: &mut Tokens, v: &str) -> Option<ControllerReport> {
+fn leave(fleet: &Fleet, members: &mut Membership, v: &str) -> Option<ControllerReport> {
     let slot = fleet.slots.remove(v)?;
-    tokens.remove(v);
+    members.leave(v);
     info!(vehicle = %v, "vehicle left");
     let r = slot.lock().report();
     Some(r)
@@ -314,18 +321,17 @@ struct Start<'a> {
     model: Option<&'a KoopmanModel>,
     /// The start model as a wire payload, for query replies.
     model_payload: Option<zenoh::bytes::ZBytes>,
-    standby: bool,
 }
 
 impl Start<'_> {
     /// Adds vehicle `v`: its core (with the start model, if any) and its
-    /// command publisher; active unless in standby with another controller on it.
-    async fn add(&self, v: &str, others: &HashSet<String>) -> Result<Arc<Slot>> {
+    /// command publisher; active unless another controller holds it.
+    async fn add(&self, v: &str, held_elsewhere: bool) -> Result<Arc<Slot>, ControllerError> {
         let mut core = ControllerCore::new(v, self.core_cfg.clone());
         let mut model_payload = None;
         if let Some(m) = self.model {
             let mpc = Mpc::new(m.clone(), self.core_cfg.settings.clone())
-                .map_err(|e| anyhow!("--model: {e}"))?;
+                .map_err(ControllerError::StartModel)?;
             core.start_with(Box::new(mpc));
             model_payload = self.model_payload.clone();
         }
@@ -347,7 +353,7 @@ impl Start<'_> {
             rpm_pub,
             state_key: keys::state(v),
             _keys: declared,
-            active: AtomicBool::new(!(self.standby && others.contains(v))),
+            active: AtomicBool::new(!held_elsewhere),
             model_payload: Mutex::new(model_payload),
         });
         self.fleet.slots.insert(v, slot.clone());
@@ -409,25 +415,15 @@ pub async fn run(
     cfg: ControllerService,
     session: &zenoh::Session,
     shutdown: impl Future<Output = ()>,
-) -> Result<ControllerFleetReport> {
-    cfg.settings.validate().map_err(|e| anyhow!("{e}"))?;
-    cfg.reference.validate().map_err(|e| anyhow!("{e}"))?;
+) -> Result<ControllerFleetReport, ControllerError> {
+    cfg.settings.validate()?;
+    cfg.reference.validate()?;
     if !(cfg.dither.is_finite() && cfg.dither >= 0.0) {
-        return Err(anyhow!(
-            "controller: dither = {} must be finite and >= 0",
-            cfg.dither
-        ));
+        return Err(ControllerError::Dither(cfg.dither));
     }
-    if let Some(l) = cfg.vehicles.list() {
-        if l.is_empty() {
-            return Err(anyhow!("controller: no vehicle to serve"));
-        }
-        for v in l {
-            keys::check_vehicle(v).map_err(|e| anyhow!("controller: {e}"))?;
-        }
-    }
+    cfg.vehicles.check()?;
     if let Some(m) = &cfg.model {
-        Mpc::new(m.clone(), cfg.settings.clone()).map_err(|e| anyhow!("--model: {e}"))?;
+        Mpc::new(m.clone(), cfg.settings.clone()).map_err(ControllerError::StartModel)?;
     }
     let core_cfg = CoreConfig {
         settings: cfg.settings.clone(),
@@ -446,20 +442,8 @@ pub async fn run(
     let started = Instant::now();
 
     // Standby: which vehicles another controller serves, known before any
-    // vehicle is taken on.
-    let mut others: HashSet<String> = HashSet::new();
-    let mut ctl_presence = None;
-    if cfg.standby {
-        let (sub, rx) = fleet::watch_presence(session, "controller").await?;
-        let wanted: Vec<String> = cfg
-            .vehicles
-            .list()
-            .map(<[String]>::to_vec)
-            .unwrap_or_default();
-        others =
-            fleet::wait_alive(session, "controller", &wanted, Duration::from_millis(300)).await;
-        ctl_presence = Some((sub, rx));
-    }
+    // vehicle is taken on; with '*', the twins as they come and go.
+    let mut members = Membership::start(session, "controller", &cfg.vehicles, cfg.standby).await?;
 
     // The worker: models and references, decoded and built off the state path.
     let mailbox = Arc::new(Mailbox::tracked());
@@ -488,12 +472,11 @@ pub async fn run(
                     schema: SCHEMA,
                     model: m.clone(),
                 })
-                .context("the model given at start")?
+                .map_err(ControllerError::EncodeStartModel)?
                 .into(),
             ),
             None => None,
         },
-        standby: cfg.standby,
     };
 
     // The controller answers model queries with the model it holds, so a
@@ -502,14 +485,8 @@ pub async fn run(
     let queryable = fleet::model_queryable(session, fleet.clone()).await?;
 
     // The vehicles served from the start.
-    let mut twin_presence = None;
-    match &cfg.vehicles {
-        Vehicles::List(list) => {
-            for v in list {
-                start.add(v, &others).await?;
-            }
-        }
-        Vehicles::Alive => twin_presence = Some(fleet::watch_presence(session, "twin").await?),
+    for v in cfg.vehicles.list().unwrap_or_default() {
+        start.add(v, members.held_elsewhere(v)).await?;
     }
     if cfg.query_model && cfg.model.is_none() && cfg.vehicles.list().is_some() {
         // With other nodes on the network, a query sent right after opening
@@ -551,13 +528,12 @@ pub async fn run(
             }
         })
         .await
-        .map_err(zerr)?;
+        .map_err(NodeError::zenoh("subscribing", keys::every("state")))?;
 
     // Declared last: a token tells the twin this vehicle's controller is ready.
-    let mut tokens = Tokens::new("controller");
     for slot in fleet.all() {
         if slot.active.load(Ordering::Acquire) {
-            tokens.declare(session, &slot.vehicle).await?;
+            members.serve(session, &slot.vehicle).await?;
         }
     }
     let mut status_clock = fleet::StatusClock::new(cfg.status_period);
@@ -576,41 +552,27 @@ pub async fn run(
         tokio::select! {
             biased;
             _ = &mut shutdown => break,
-            ev = fleet::next(&mut ctl_presence) => {
-                // Standby: another controller's token for a vehicle.
-                let Some(ev) = ev else { continue };
-                match ev {
-                    Presence::Joined(v) => {
-                        if !tokens.contains(&v) {
-                            others.insert(v);
-                        }
+            change = members.next() => match change {
+                Change::Freed(v) => {
+                    // Standby: the controller that held v is gone.
+                    let Some(slot) = fleet.get(&v) else { continue };
+                    if slot.active.load(Ordering::Acquire) {
+                        continue;
                     }
-                    Presence::Left(v) => {
-                        if !others.remove(&v) {
-                            continue;
-                        }
-                        let Some(slot) = fleet.get(&v) else { continue };
-                        if slot.active.load(Ordering::Acquire) {
-                            continue;
-                        }
-                        slot.lock().forget_run();
-                        slot.active.store(true, Ordering::Release);
-                        info!(vehicle = %v, "taking the vehicle over");
-                        report.takeovers.push(Takeover { vehicle: v.clone(), at_s: started.elapsed().as_secs_f64() });
-                        tokens.declare(session, &v).await?;
-                        if !slot.has_model() && cfg.query_model {
-                            query_models(session, &keys::model(&v), &mailbox).await;
-                        }
+                    slot.lock().forget_run();
+                    slot.active.store(true, Ordering::Release);
+                    info!(vehicle = %v, "taking the vehicle over");
+                    report.takeovers.push(Takeover { vehicle: v.clone(), at_s: started.elapsed().as_secs_f64() });
+                    members.serve(session, &v).await?;
+                    if !slot.has_model() && cfg.query_model {
+                        query_models(session, &keys::model(&v), &mailbox).await;
                     }
                 }
-            }
-            ev = fleet::next(&mut twin_presence) => {
-                // '*': twins' vehicles joined or left; every event already
-                // queued is taken at once (one model query for all joins).
-                let Some(ev) = ev else { continue };
-                let (joined, left) = fleet::drain_presence(ev, &mut twin_presence);
+                Change::Twins { joined, left } => {
+                // '*': twins' vehicles joined or left, taken in one batch
+                // (one model query for all joins).
                 for v in left {
-                    if let Some(r) = leave(&fleet, &mut tokens, &v) {
+                    if let Some(r) = leave(&fleet, &mut members, &v) {
                         statuses.remove(&v);
                         report.left += 1;
                         departed.push(r);
@@ -619,7 +581,7 @@ pub async fn run(
                 let mut fresh = Vec::new();
                 for v in joined {
                     if fleet.get(&v).is_none() {
-                        fresh.push(start.add(&v, &others).await?);
+                        fresh.push(start.add(&v, members.held_elsewhere(&v)).await?);
                         report.joined += 1;
                         info!(vehicle = %v, "vehicle appeared");
                     }
@@ -633,10 +595,11 @@ pub async fn run(
                 }
                 for slot in &fresh {
                     if slot.active.load(Ordering::Acquire) {
-                        tokens.declare(session, &slot.vehicle).await?;
+                        members.serve(session, &slot.vehicle).await?;
                     }
                 }
-            }
+                }
+            },
             _ = model_retry.tick(), if cfg.query_model => {
                 // A few vehicles without a model: ask for each; many: one
                 // query for every vehicle's (the replies of those that have
@@ -664,14 +627,12 @@ pub async fn run(
     drop(model_sub);
     drop(ref_sub);
     drop(queryable);
-    drop(twin_presence);
-    drop(ctl_presence);
     mailbox.close();
     let _ = tokio::task::spawn_blocking(move || worker.join()).await;
     let slots = fleet.all();
     let uptime = started.elapsed().as_secs_f64();
     statuses.put_due(session, &slots, None, uptime).await;
-    drop(tokens);
+    drop(members);
     let mut per_vehicle: Vec<ControllerReport> = slots.iter().map(|s| s.lock().report()).collect();
     per_vehicle.extend(departed);
     report.vehicles = per_vehicle.len();

@@ -1,6 +1,6 @@
 //! MPC settings with validation.
 
-use auvtwin_protocol::Limits;
+use auvtwin_domain::Limits;
 use serde::{Deserialize, Serialize};
 
 /// Interior-point tuning handed to clarabel.

@@ -4,11 +4,10 @@
 
 mod common;
 
-use auvtwin_controller::{
-    ControllerCore, CoreConfig, ExcitationConfig, Mpc, MpcSettings, Reference,
-};
+use auvtwin_controller::{ControllerCore, CoreConfig, ExcitationConfig, Mpc, MpcSettings};
+use auvtwin_domain::{Limits, Reference};
 use auvtwin_koopman::InputMap;
-use auvtwin_protocol::{CommandMode, Limits, StateMsg, SCHEMA};
+use auvtwin_wire::{CommandMode, StateMsg, SCHEMA};
 
 fn config() -> CoreConfig {
     CoreConfig {

@@ -21,7 +21,8 @@ mod common;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
-use auvtwin_controller::{Mpc, MpcSettings, Outcome, QpPath, Reference};
+use auvtwin_controller::{Mpc, MpcSettings, Outcome, QpPath};
+use auvtwin_domain::Reference;
 use auvtwin_koopman::{InputMap, KoopmanModel};
 use auvtwin_twin::{steady_speed, Event, EventParameter, Plant, PlantConfig, Preset, Scales};
 use rand::{Rng, SeedableRng};

@@ -4,8 +4,8 @@
 mod common;
 
 use auvtwin_controller::{Mpc, MpcSettings, Outcome};
+use auvtwin_domain::Limits;
 use auvtwin_koopman::InputMap;
-use auvtwin_protocol::Limits;
 use nalgebra::{DMatrix, DVector};
 use proptest::prelude::*;
 

@@ -3,7 +3,7 @@
 //! vehicle's report, its counters and the rule for models seen elsewhere.
 
 use auvtwin_koopman::KoopmanModel;
-use auvtwin_protocol::{status_msg, Counters, StateMsg};
+use auvtwin_wire::{status_msg, Counters, StateMsg};
 use serde::Serialize;
 use tracing::{debug, info, warn};
 
@@ -56,7 +56,7 @@ impl IdentifierCore {
     /// downstream) spread over the refit period instead of falling on one step.
     pub fn new(vehicle: &str, cfg: IdentConfig, freeze_after_first: bool) -> Self {
         let mut policy = Identifier::new(cfg);
-        policy.set_refit_phase(auvtwin_protocol::fleet::vehicle_hash(vehicle));
+        policy.set_refit_phase(auvtwin_domain::vehicle_hash(vehicle));
         IdentifierCore {
             vehicle: vehicle.to_string(),
             policy,
@@ -136,7 +136,7 @@ impl IdentifierCore {
         self.report.queries_answered += 1;
     }
 
-    pub fn reject(&mut self, key: &str, err: &auvtwin_protocol::DecodeError) {
+    pub fn reject(&mut self, key: &str, err: &auvtwin_wire::DecodeError) {
         self.counters.reject(key, err);
     }
 
@@ -179,7 +179,7 @@ impl IdentifierCore {
         }
     }
 
-    pub fn status(&mut self, state: &str, uptime_s: f64) -> auvtwin_protocol::StatusMsg {
+    pub fn status(&mut self, state: &str, uptime_s: f64) -> auvtwin_wire::StatusMsg {
         let (samples, models) = (self.policy.samples_seen(), self.report.published.len());
         self.counters.set("samples", samples as f64);
         self.counters.set("models", models as f64);

@@ -7,10 +7,40 @@ use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
 use auvtwin_koopman::KoopmanModel;
-use auvtwin_protocol::{model_file_bytes, read_model_file};
+use auvtwin_wire::{model_file_bytes, read_model_file, DecodeError};
 use tracing::warn;
+
+/// A history that cannot be opened, read or written: the directory or the
+/// file, and the I/O cause.
+#[derive(Debug, thiserror::Error)]
+pub enum HistoryError {
+    #[error("creating the model history {}", dir.display())]
+    Create {
+        dir: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("reading the model history {}", dir.display())]
+    Read {
+        dir: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("encoding model version {version}")]
+    Encode {
+        version: u64,
+        #[source]
+        source: DecodeError,
+    },
+    #[error("writing model {version} to {}", path.display())]
+    Write {
+        version: u64,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
 
 /// A directory of published models.
 #[derive(Debug, Clone)]
@@ -31,11 +61,12 @@ pub struct Scan {
 
 impl ModelHistory {
     /// Opens (creating if needed) the history in `dir`.
-    pub fn open(dir: impl Into<PathBuf>) -> Result<Self> {
+    pub fn open(dir: impl Into<PathBuf>) -> Result<Self, HistoryError> {
         let dir = dir.into();
-        fs::create_dir_all(&dir)
-            .with_context(|| format!("creating the model history {}", dir.display()))?;
-        Ok(ModelHistory { dir })
+        match fs::create_dir_all(&dir) {
+            Ok(()) => Ok(ModelHistory { dir }),
+            Err(source) => Err(HistoryError::Create { dir, source }),
+        }
     }
 
     pub fn dir(&self) -> &Path {
@@ -48,14 +79,14 @@ impl ModelHistory {
     }
 
     /// Reads every model file; the newest valid one is where to start.
-    pub fn scan(&self) -> Result<Scan> {
+    pub fn scan(&self) -> Result<Scan, HistoryError> {
         let mut scan = Scan::default();
-        let entries = fs::read_dir(&self.dir)
-            .with_context(|| format!("reading the model history {}", self.dir.display()))?;
-        for entry in entries {
-            let path = entry
-                .with_context(|| format!("reading the model history {}", self.dir.display()))?
-                .path();
+        let failed = |source| HistoryError::Read {
+            dir: self.dir.clone(),
+            source,
+        };
+        for entry in fs::read_dir(&self.dir).map_err(failed)? {
+            let path = entry.map_err(failed)?.path();
             let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
             if !(name.starts_with("model-") && name.ends_with(".json")) {
                 continue;
@@ -79,14 +110,15 @@ impl ModelHistory {
     /// Writes `model` durably (temporary file, fsync, rename): a process
     /// killed inside the write leaves only the temporary file, which
     /// [`ModelHistory::scan`] does not read.
-    pub fn record(&self, model: &KoopmanModel) -> Result<PathBuf> {
-        let path = self.path_of(model.version);
+    pub fn record(&self, model: &KoopmanModel) -> Result<PathBuf, HistoryError> {
+        let version = model.version;
+        let path = self.path_of(version);
         let tmp = path.with_extension("json.tmp");
-        let bytes = model_file_bytes(model)
-            .with_context(|| format!("encoding model version {}", model.version))?;
+        let bytes =
+            model_file_bytes(model).map_err(|source| HistoryError::Encode { version, source })?;
         let write = || -> std::io::Result<()> {
             let mut f = fs::File::create(&tmp)?;
-            match auvtwin_protocol::fault::pause_of(WRITE_PAUSE) {
+            match auvtwin_node::fault::pause_of(WRITE_PAUSE) {
                 Some(pause) => {
                     // Fault injection: half the file on disk, then a pause in
                     // which a test can kill the process inside the write.
@@ -105,12 +137,17 @@ impl ModelHistory {
             }
             Ok(())
         };
-        write()
-            .with_context(|| format!("writing model {} to {}", model.version, path.display()))?;
-        Ok(path)
+        match write() {
+            Ok(()) => Ok(path),
+            Err(source) => Err(HistoryError::Write {
+                version,
+                path,
+                source,
+            }),
+        }
     }
 }
 
 /// Fault injection: with this variable set to N, every history write pauses
-/// N ms with half of the file written (see [`auvtwin_protocol::fault`]).
+/// N ms with half of the file written (see [`auvtwin_node::fault`]).
 pub const WRITE_PAUSE: &str = "AUVTWIN_FAULT_HISTORY_WRITE_PAUSE_MS";

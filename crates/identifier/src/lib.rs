@@ -13,8 +13,8 @@ mod policy;
 mod service;
 
 pub use crate::core::{IdentifierCore, IdentifierReport, Published};
-pub use history::{ModelHistory, Scan, WRITE_PAUSE};
+pub use history::{HistoryError, ModelHistory, Scan, WRITE_PAUSE};
 pub use policy::{
     FitOutcome, IdentConfig, IdentConfigError, Identifier, ResumeError, FIRST_MODEL_MAX_REL_RMSE,
 };
-pub use service::{run, IdentifierFleetReport, IdentifierService};
+pub use service::{run, IdentifierError, IdentifierFleetReport, IdentifierService};

@@ -3,25 +3,44 @@
 //! worker thread pairs, fits, writes the history and publishes, so nothing
 //! of it is on the loop's path.
 
-use std::collections::HashSet;
 use std::future::Future;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use anyhow::{anyhow, Result};
-use auvtwin_protocol::dispatch::{spawn_worker, Mailbox, Priority};
-use auvtwin_protocol::fleet::{self, Presence, Tokens};
-use auvtwin_protocol::{decode, encode, keys, ModelMsg, StateMsg, Vehicles, SCHEMA};
+use auvtwin_node::dispatch::{spawn_worker, Mailbox, Priority};
+use auvtwin_node::fleet;
+use auvtwin_node::membership::{Change, Membership};
+use auvtwin_node::NodeError;
+use auvtwin_wire::{decode, encode, keys, ModelMsg, StateMsg, Vehicles, SCHEMA};
 use serde::Serialize;
 use tracing::{info, warn};
 use zenoh::bytes::ZBytes;
 use zenoh::Wait;
 
 use crate::core::{IdentifierCore, IdentifierReport};
-use crate::history::ModelHistory;
-use crate::policy::IdentConfig;
+use crate::history::{HistoryError, ModelHistory};
+use crate::policy::{IdentConfig, IdentConfigError};
+
+/// What stops the identifier, naming the setting, the history or the Zenoh call.
+#[derive(Debug, thiserror::Error)]
+pub enum IdentifierError {
+    #[error(transparent)]
+    Node(#[from] NodeError),
+    #[error(transparent)]
+    Config(#[from] IdentConfigError),
+    #[error(transparent)]
+    History(#[from] HistoryError),
+    #[error("identifier: {0}")]
+    Vehicle(#[from] auvtwin_wire::VehicleError),
+    #[error("encoding {vehicle}'s model from its history")]
+    Encode {
+        vehicle: String,
+        #[source]
+        source: auvtwin_wire::DecodeError,
+    },
+}
 
 /// Settings of the identifier service.
 #[derive(Debug, Clone)]
@@ -175,7 +194,7 @@ impl fleet::Served for Slot {
     fn serving(&self) -> bool {
         self.active.load(Ordering::Acquire)
     }
-    fn status(&self, state: &str, uptime_s: f64) -> auvtwin_protocol::StatusMsg {
+    fn status(&self, state: &str, uptime_s: f64) -> auvtwin_wire::StatusMsg {
         self.lock().status(state, uptime_s)
     }
 }
@@ -261,7 +280,7 @@ struct Start<'a> {
 
 impl Start<'_> {
     /// Adds vehicle `v`, starting from its history (`DIR/{v}/`) if any.
-    async fn add(&self, v: &str, others: &HashSet<String>) -> Result<Arc<Slot>> {
+    async fn add(&self, v: &str, held_elsewhere: bool) -> Result<Arc<Slot>, IdentifierError> {
         let mut core = IdentifierCore::new(v, self.cfg.ident.clone(), self.cfg.freeze_after_first);
         let mut latest = None;
         let history = match &self.cfg.history {
@@ -273,6 +292,10 @@ impl Start<'_> {
                     let bytes = encode(&ModelMsg {
                         schema: SCHEMA,
                         model: m.clone(),
+                    })
+                    .map_err(|source| IdentifierError::Encode {
+                        vehicle: v.to_string(),
+                        source,
                     })?;
                     let version = m.version;
                     if core.resume(m) {
@@ -297,7 +320,7 @@ impl Start<'_> {
             model_pub,
             _state_ke: fleet::declare_key(self.session, keys::state(v)).await?,
             history,
-            active: AtomicBool::new(!(self.cfg.standby && others.contains(v))),
+            active: AtomicBool::new(!held_elsewhere),
             latest: Mutex::new(latest),
         });
         self.fleet.slots.insert(v, slot.clone());
@@ -305,9 +328,9 @@ impl Start<'_> {
     }
 }
 
-fn leave(fleet: &Fleet, tokens: &mut Tokens, v: &str) -> Option<IdentifierReport> {
+fn leave(fleet: &Fleet, members: &mut Membership, v: &str) -> Option<IdentifierReport> {
     let slot = fleet.slots.remove(v)?;
-    tokens.remove(v);
+    members.leave(v);
     info!(vehicle = %v, "vehicle left");
     let r = slot.lock().report();
     Some(r)
@@ -318,51 +341,28 @@ pub async fn run(
     cfg: IdentifierService,
     session: &zenoh::Session,
     shutdown: impl Future<Output = ()>,
-) -> Result<IdentifierFleetReport> {
-    cfg.ident
-        .validate()
-        .map_err(|e| anyhow!("identifier config: {e}"))?;
-    if let Some(l) = cfg.vehicles.list() {
-        if l.is_empty() {
-            return Err(anyhow!("identifier: no vehicle to serve"));
-        }
-        for v in l {
-            keys::check_vehicle(v).map_err(|e| anyhow!("identifier: {e}"))?;
-        }
-    }
+) -> Result<IdentifierFleetReport, IdentifierError> {
+    cfg.ident.validate()?;
+    cfg.vehicles.check()?;
     let fleet = Arc::new(Fleet {
         slots: fleet::Slots::default(),
     });
     let started = Instant::now();
-    let mut others: HashSet<String> = HashSet::new();
-    let mut peer_presence = None;
-    if cfg.standby {
-        let watch = fleet::watch_presence(session, "identifier").await?;
-        let wanted: Vec<String> = cfg
-            .vehicles
-            .list()
-            .map(<[String]>::to_vec)
-            .unwrap_or_default();
-        others =
-            fleet::wait_alive(session, "identifier", &wanted, Duration::from_millis(300)).await;
-        peer_presence = Some(watch);
-    }
+    // Standby: which vehicles another identifier serves, known before any
+    // vehicle is taken on; with '*', the twins as they come and go.
+    let mut members = Membership::start(session, "identifier", &cfg.vehicles, cfg.standby).await?;
     let start = Start {
         session,
         fleet: &fleet,
         cfg: &cfg,
     };
-    let mut twin_presence = None;
-    match &cfg.vehicles {
-        Vehicles::List(list) => {
-            for v in list {
-                start.add(v, &others).await?;
-            }
-            if cfg.query_model {
-                resume_by_query(session, &keys::every("model"), &fleet.all()).await;
-            }
+    if let Some(list) = cfg.vehicles.list() {
+        for v in list {
+            start.add(v, members.held_elsewhere(v)).await?;
         }
-        Vehicles::Alive => twin_presence = Some(fleet::watch_presence(session, "twin").await?),
+        if cfg.query_model {
+            resume_by_query(session, &keys::every("model"), &fleet.all()).await;
+        }
     }
 
     // Woken by the first state after each drain (one wake per burst of a
@@ -383,10 +383,9 @@ pub async fn run(
     let state_sub = fleet::into_mailbox(session, "state", &mailbox).await?;
     let model_sub = fleet::into_mailbox(session, "model", &mailbox).await?;
     let queryable = fleet::model_queryable(session, fleet.clone()).await?;
-    let mut tokens = Tokens::new("identifier");
     for slot in fleet.all() {
         if slot.active.load(Ordering::Acquire) {
-            tokens.declare(session, &slot.vehicle).await?;
+            members.serve(session, &slot.vehicle).await?;
         }
     }
     let mut report = IdentifierFleetReport::default();
@@ -400,33 +399,20 @@ pub async fn run(
         tokio::select! {
             biased;
             _ = &mut shutdown => break,
-            ev = fleet::next(&mut peer_presence) => {
-                let Some(ev) = ev else { continue };
-                match ev {
-                    Presence::Joined(v) => {
-                        if !tokens.contains(&v) {
-                            others.insert(v);
-                        }
+            change = members.next() => match change {
+                Change::Freed(v) => {
+                    // Standby: the identifier that held v is gone.
+                    let Some(slot) = fleet.get(&v) else { continue };
+                    if slot.active.swap(true, Ordering::AcqRel) {
+                        continue;
                     }
-                    Presence::Left(v) => {
-                        if !others.remove(&v) {
-                            continue;
-                        }
-                        let Some(slot) = fleet.get(&v) else { continue };
-                        if slot.active.swap(true, Ordering::AcqRel) {
-                            continue;
-                        }
-                        info!(vehicle = %v, "taking the vehicle over");
-                        report.takeovers.push(v.clone());
-                        tokens.declare(session, &v).await?;
-                    }
+                    info!(vehicle = %v, "taking the vehicle over");
+                    report.takeovers.push(v.clone());
+                    members.serve(session, &v).await?;
                 }
-            }
-            ev = fleet::next(&mut twin_presence) => {
-                let Some(ev) = ev else { continue };
-                let (joined, left) = fleet::drain_presence(ev, &mut twin_presence);
+                Change::Twins { joined, left } => {
                 for v in left {
-                    if let Some(r) = leave(&fleet, &mut tokens, &v) {
+                    if let Some(r) = leave(&fleet, &mut members, &v) {
                         statuses.remove(&v);
                         report.left += 1;
                         departed.push(r);
@@ -435,7 +421,7 @@ pub async fn run(
                 let mut fresh = Vec::new();
                 for v in joined {
                     if fleet.get(&v).is_none() {
-                        fresh.push(start.add(&v, &others).await?);
+                        fresh.push(start.add(&v, members.held_elsewhere(&v)).await?);
                         report.joined += 1;
                         info!(vehicle = %v, "vehicle appeared");
                     }
@@ -449,10 +435,11 @@ pub async fn run(
                 }
                 for slot in &fresh {
                     if slot.active.load(Ordering::Acquire) {
-                        tokens.declare(session, &slot.vehicle).await?;
+                        members.serve(session, &slot.vehicle).await?;
                     }
                 }
-            }
+                }
+            },
             due = status_clock.tick() => {
                 let uptime = started.elapsed().as_secs_f64();
                 statuses.put_due(session, &fleet.all(), Some(due), uptime).await;
@@ -462,15 +449,13 @@ pub async fn run(
     drop(state_sub);
     drop(model_sub);
     drop(queryable);
-    drop(twin_presence);
-    drop(peer_presence);
     // What was received before the stop is still handled.
     mailbox.close();
     let _ = tokio::task::spawn_blocking(move || worker.join()).await;
     let slots = fleet.all();
     let uptime = started.elapsed().as_secs_f64();
     statuses.put_due(session, &slots, None, uptime).await;
-    drop(tokens);
+    drop(members);
     let mut per_vehicle: Vec<IdentifierReport> = slots.iter().map(|s| s.lock().report()).collect();
     per_vehicle.extend(departed);
     report.vehicles = per_vehicle.len();

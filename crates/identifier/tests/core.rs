@@ -3,7 +3,7 @@
 //! models seen elsewhere.
 
 use auvtwin_identifier::{IdentConfig, IdentifierCore};
-use auvtwin_protocol::{StateMsg, SCHEMA};
+use auvtwin_wire::{StateMsg, SCHEMA};
 
 fn plant_step(v: f64, s: f64) -> f64 {
     v + 0.01 * (0.0019 * s.abs() * s - 0.04 * v.abs() * v)

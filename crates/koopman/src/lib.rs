@@ -18,6 +18,6 @@ mod predict;
 
 pub use data::{check_usable, read_csv, write_csv, CsvError, Episode};
 pub use fit::{FitError, GramAccumulator};
-pub use lifting::{InputMap, Lifting};
+pub use lifting::{InputMap, Lifting, UnknownInputMap};
 pub use model::{KoopmanModel, ModelError, Provenance, MAX_LIFTED_DIM};
 pub use predict::{predict, rel_rmse};

@@ -43,15 +43,18 @@ impl InputMap {
     }
 }
 
+/// A name that is not an input map.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown input map {0:?} (expected \"identity\" or \"signed-square\")")]
+pub struct UnknownInputMap(pub String);
+
 impl std::str::FromStr for InputMap {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = UnknownInputMap;
+    fn from_str(s: &str) -> Result<Self, UnknownInputMap> {
         match s {
             "identity" => Ok(InputMap::Identity),
             "signed-square" => Ok(InputMap::SignedSquare),
-            other => Err(format!(
-                "unknown input map {other:?} (expected \"identity\" or \"signed-square\")"
-            )),
+            other => Err(UnknownInputMap(other.to_string())),
         }
     }
 }

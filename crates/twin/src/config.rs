@@ -2,7 +2,7 @@
 
 use std::path::Path;
 
-use auvtwin_protocol::Limits;
+use auvtwin_domain::Limits;
 use serde::{Deserialize, Serialize};
 
 /// Base parameter sets.
@@ -16,15 +16,18 @@ pub enum Preset {
     Lrauv,
 }
 
+/// A name that is not a preset.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown preset {0:?} (expected \"paper\" or \"lrauv\")")]
+pub struct UnknownPreset(pub String);
+
 impl std::str::FromStr for Preset {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = UnknownPreset;
+    fn from_str(s: &str) -> Result<Self, UnknownPreset> {
         match s {
             "paper" => Ok(Preset::Paper),
             "lrauv" => Ok(Preset::Lrauv),
-            other => Err(format!(
-                "unknown preset {other:?} (expected \"paper\" or \"lrauv\")"
-            )),
+            other => Err(UnknownPreset(other.to_string())),
         }
     }
 }
@@ -233,7 +236,9 @@ impl PlantConfig {
             .map_err(|e: toml::de::Error| parse_err(e.to_string()))?;
         let preset = match user.get("preset") {
             None => Preset::Paper,
-            Some(toml::Value::String(s)) => s.parse().map_err(parse_err)?,
+            Some(toml::Value::String(s)) => s
+                .parse()
+                .map_err(|e: UnknownPreset| parse_err(e.to_string()))?,
             Some(other) => {
                 return Err(parse_err(format!("`preset` must be a string, got {other}")))
             }
@@ -341,7 +346,7 @@ impl PlantConfig {
                 ));
             }
             for v in e.vehicles.iter().flatten() {
-                auvtwin_protocol::keys::check_vehicle(v).map_err(|err| ConfigError::Invalid {
+                auvtwin_wire::keys::check_vehicle(v).map_err(|err| ConfigError::Invalid {
                     path: origin.to_string(),
                     field: format!("events[{i}].vehicles"),
                     value: format!("{v:?}"),
@@ -357,7 +362,7 @@ impl PlantConfig {
     /// mass scaled by factors drawn uniformly in `[1 − spread, 1 + spread]`
     /// from the seed and the id, and the events that apply to it.
     pub fn for_vehicle(&self, vehicle: &str, spread: f64) -> PlantConfig {
-        use auvtwin_protocol::fleet::vehicle_seed;
+        use auvtwin_domain::vehicle_seed;
         use rand::{Rng, SeedableRng};
         let mut c = self.clone();
         c.seed = vehicle_seed(self.seed, vehicle);

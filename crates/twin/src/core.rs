@@ -4,7 +4,7 @@
 
 use std::time::{Duration, Instant};
 
-use auvtwin_protocol::{status_msg, Counters, EventMsg, Histogram, RpmMsg, StateMsg, SCHEMA};
+use auvtwin_wire::{status_msg, Counters, EventMsg, Histogram, RpmMsg, StateMsg, SCHEMA};
 use serde::Serialize;
 use tracing::{debug, info};
 
@@ -221,7 +221,7 @@ impl TwinCore {
 
     /// Counts a conflict the first time a step is answered by a second source.
     fn note_source(&mut self, k: u64, source: &str) {
-        let h = auvtwin_protocol::fleet::vehicle_hash(source);
+        let h = auvtwin_domain::vehicle_hash(source);
         if let Some(a) = self.answers.iter_mut().find(|a| a.0 == k) {
             if a.1 != h && !a.2 {
                 a.2 = true;
@@ -236,7 +236,7 @@ impl TwinCore {
     }
 
     /// A payload on the rpm key that did not decode.
-    pub fn reject(&mut self, key: &str, err: &auvtwin_protocol::DecodeError) {
+    pub fn reject(&mut self, key: &str, err: &auvtwin_wire::DecodeError) {
         self.counters.reject(key, err);
     }
 
@@ -324,7 +324,7 @@ impl TwinCore {
     }
 
     /// The status message of this vehicle's twin.
-    pub fn status(&mut self, state: &str, uptime_s: f64) -> auvtwin_protocol::StatusMsg {
+    pub fn status(&mut self, state: &str, uptime_s: f64) -> auvtwin_wire::StatusMsg {
         let (k, late, conflicts) = (self.plant.k(), self.late, self.conflicts);
         self.counters.set("step", k as f64);
         self.counters.set("late_commands", late as f64);

@@ -16,9 +16,9 @@ mod service;
 
 pub use crate::core::{Command, TwinCore, TwinRow, VehicleReport};
 pub use config::{
-    ConfigError, Disturbance, Event, EventParameter, Noise, PlantConfig, Preset, Vehicle,
-    MAX_SPREAD,
+    ConfigError, Disturbance, Event, EventParameter, Noise, PlantConfig, Preset, UnknownPreset,
+    Vehicle, MAX_SPREAD,
 };
 pub use dataset::{random_episodes, simulate, RandomDesign};
 pub use plant::{event_step, rk4, steady_speed, vdot, FiredEvent, Plant, Scales, StepReport};
-pub use service::{run, Clock, LogFile, TwinReport, TwinService, LOG_HEADER};
+pub use service::{run, Clock, LogFile, TwinReport, TwinService, UnknownClock, LOG_HEADER};

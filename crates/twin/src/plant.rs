@@ -197,7 +197,7 @@ impl Plant {
     }
 
     /// Advances one step under `s`, exactly as given (limits are the caller's
-    /// business: see [`auvtwin_protocol::Limits::clamp`]).
+    /// business: see [`auvtwin_domain::Limits::clamp`]).
     pub fn step(&mut self, s: f64) -> StepReport {
         let mut events = Vec::new();
         while let Some(&(ke, ev)) = self.schedule.get(self.next_event) {

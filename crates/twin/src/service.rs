@@ -10,24 +10,69 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use anyhow::{anyhow, Result};
-use auvtwin_protocol::dispatch::{self, deliver, frame};
-use auvtwin_protocol::{decode, encode, fleet, keys, Histogram, RpmMsg};
+use auvtwin_node::dispatch::{self, deliver, frame};
+use auvtwin_node::{fleet, NodeError};
+use auvtwin_wire::{decode, encode, keys, Histogram, RpmMsg};
 use serde::Serialize;
 use tracing::{error, info, warn};
 use zenoh::Wait;
 
-use crate::config::PlantConfig;
+use crate::config::{ConfigError, PlantConfig};
 use crate::core::{Command, TwinCore, TwinRow, VehicleReport};
 
+/// What stops the twin, naming the setting, the file or the Zenoh call.
+#[derive(Debug, thiserror::Error)]
+pub enum TwinError {
+    #[error(transparent)]
+    Node(#[from] NodeError),
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error("twin: {0}")]
+    Vehicle(#[from] auvtwin_wire::VehicleError),
+    #[error("twin: no vehicle to host")]
+    NoVehicle,
+    #[error("twin: vehicle {0:?} listed twice")]
+    Duplicate(String),
+    #[error("twin: speedup = {0} must be finite, > 0 and <= 10000")]
+    Speedup(f64),
+    #[error("twin: the command timeout must be > 0")]
+    CommandTimeout,
+    #[error("twin log {}", path.display())]
+    Log {
+        path: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("starting the twin's clock thread")]
+    ClockThread(#[source] std::io::Error),
+    #[error("the twin's clock thread panicked")]
+    ClockPanicked,
+}
+
 /// How the twin keeps time.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Clock {
     /// Step k advances when the command for k arrives (or the timeout fires the failsafe).
     Lockstep,
     /// A timer at Ts; the latest command holds.
     Realtime,
+}
+
+/// A name that is not a clock.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown clock {0:?} (expected \"lockstep\" or \"realtime\")")]
+pub struct UnknownClock(pub String);
+
+impl std::str::FromStr for Clock {
+    type Err = UnknownClock;
+    fn from_str(s: &str) -> Result<Self, UnknownClock> {
+        match s {
+            "lockstep" => Ok(Clock::Lockstep),
+            "realtime" => Ok(Clock::Realtime),
+            other => Err(UnknownClock(other.to_string())),
+        }
+    }
 }
 
 /// Settings of the twin service.
@@ -174,17 +219,23 @@ pub const LOG_HEADER: &str = "episode,vehicle,k,t,v,v_true,s,failsafe";
 
 impl LogFile {
     /// Opens `path` for appending (the header first if it is new or empty).
-    pub fn open(path: &std::path::Path, run_id: &str) -> Result<Self> {
+    pub fn open(path: &std::path::Path, run_id: &str) -> Result<Self, TwinError> {
         use std::io::Write;
         let file = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(path)
-            .map_err(|e| anyhow!("--log-out {}: {e}", path.display()))?;
+            .map_err(|source| TwinError::Log {
+                path: path.to_owned(),
+                source,
+            })?;
         let empty = file.metadata().map(|m| m.len() == 0).unwrap_or(true);
         let mut out = std::io::BufWriter::new(file);
         if empty {
-            writeln!(out, "{LOG_HEADER}").map_err(|e| anyhow!("{}: {e}", path.display()))?;
+            writeln!(out, "{LOG_HEADER}").map_err(|source| TwinError::Log {
+                path: path.to_owned(),
+                source,
+            })?;
         }
         Ok(LogFile {
             path: path.to_owned(),
@@ -194,7 +245,7 @@ impl LogFile {
     }
 
     /// Appends a vehicle's rows.
-    pub fn write(&mut self, vehicle: &str, rows: &[TwinRow]) -> Result<()> {
+    pub fn write(&mut self, vehicle: &str, rows: &[TwinRow]) -> Result<(), TwinError> {
         use std::io::Write;
         for r in rows {
             writeln!(
@@ -202,21 +253,26 @@ impl LogFile {
                 "{vehicle}/{},{vehicle},{},{},{},{},{},{}",
                 self.run_id, r.k, r.t, r.v, r.v_true, r.s, r.failsafe
             )
-            .map_err(|e| anyhow!("{}: {e}", self.path.display()))?;
+            .map_err(|source| self.failed(source))?;
         }
         Ok(())
     }
 
     /// Writes every slot's new rows and flushes.
-    fn drain(&mut self, slots: &[Arc<Slot>]) -> Result<()> {
+    fn failed(&self, source: std::io::Error) -> TwinError {
+        TwinError::Log {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    fn drain(&mut self, slots: &[Arc<Slot>]) -> Result<(), TwinError> {
         use std::io::Write;
         for slot in slots {
             let rows = slot.lock().drain_log();
             self.write(&slot.vehicle, &rows)?;
         }
-        self.out
-            .flush()
-            .map_err(|e| anyhow!("{}: {e}", self.path.display()))
+        self.out.flush().map_err(|source| self.failed(source))
     }
 }
 
@@ -251,7 +307,7 @@ impl Slot {
         self.core.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    fn put(&self, bytes: Result<Vec<u8>, auvtwin_protocol::DecodeError>) {
+    fn put(&self, bytes: Result<Vec<u8>, auvtwin_wire::DecodeError>) {
         match bytes {
             Ok(bytes) => {
                 if let Err(e) = self.state_pub.put(bytes).wait() {
@@ -322,39 +378,30 @@ impl fleet::Served for Slot {
     fn serving(&self) -> bool {
         true
     }
-    fn status(&self, state: &str, uptime_s: f64) -> auvtwin_protocol::StatusMsg {
+    fn status(&self, state: &str, uptime_s: f64) -> auvtwin_wire::StatusMsg {
         self.lock().status(state, uptime_s)
     }
 }
 
-fn zerr(e: zenoh::Error) -> anyhow::Error {
-    anyhow!("{e}")
-}
-
 /// Validates the settings before anything opens.
-fn validate(cfg: &TwinService) -> Result<()> {
-    cfg.plant
-        .validate("twin config")
-        .map_err(|e| anyhow!("{e}"))?;
-    PlantConfig::check_spread(cfg.spread).map_err(|e| anyhow!("{e}"))?;
+fn validate(cfg: &TwinService) -> Result<(), TwinError> {
+    cfg.plant.validate("twin config")?;
+    PlantConfig::check_spread(cfg.spread)?;
     if cfg.vehicles.is_empty() {
-        return Err(anyhow!("twin: no vehicle to host"));
+        return Err(TwinError::NoVehicle);
     }
     let mut seen = std::collections::HashSet::new();
     for v in &cfg.vehicles {
-        keys::check_vehicle(v).map_err(|e| anyhow!("twin: {e}"))?;
+        keys::check_vehicle(v)?;
         if !seen.insert(v) {
-            return Err(anyhow!("twin: vehicle {v:?} listed twice"));
+            return Err(TwinError::Duplicate(v.clone()));
         }
     }
     if !(cfg.speedup.is_finite() && cfg.speedup > 0.0 && cfg.speedup <= 1e4) {
-        return Err(anyhow!(
-            "twin: speedup = {} must be finite, > 0 and <= 10000",
-            cfg.speedup
-        ));
+        return Err(TwinError::Speedup(cfg.speedup));
     }
     if cfg.command_timeout.is_zero() {
-        return Err(anyhow!("twin: the command timeout must be > 0"));
+        return Err(TwinError::CommandTimeout);
     }
     Ok(())
 }
@@ -364,7 +411,7 @@ pub async fn run(
     cfg: TwinService,
     session: &zenoh::Session,
     shutdown: impl Future<Output = ()>,
-) -> Result<TwinReport> {
+) -> Result<TwinReport, TwinError> {
     validate(&cfg)?;
     let run_id = cfg.run_id.clone().unwrap_or_else(|| {
         let nanos = std::time::SystemTime::now()
@@ -435,7 +482,7 @@ pub async fn run(
             }
         })
         .await
-        .map_err(zerr)?;
+        .map_err(NodeError::zenoh("subscribing", keys::every("rpm")))?;
     // A shutdown during the wait for the other services ends the run at once.
     tokio::pin!(shutdown);
     let mut stopped = false;
@@ -472,7 +519,8 @@ pub async fn run(
                     Histogram::default()
                 }
                 Clock::Realtime => realtime_clock(&slots, &shared, &cfg),
-            })?
+            })
+            .map_err(TwinError::ClockThread)?
     };
     let mut status_clock = fleet::StatusClock::new(cfg.status_period);
     let mut statuses = fleet::Statuses::new("twin");
@@ -498,7 +546,7 @@ pub async fn run(
             _ = log_clock.tick(), if log.is_some() => {
                 if let Some(l) = log.as_mut() {
                     if let Err(e) = l.drain(&slots) {
-                        error!(error = %e, "twin log: writing stopped");
+                        error!(error = %auvtwin_node::chain(&e), "twin log: writing stopped");
                         log = None;
                     }
                 }
@@ -508,8 +556,8 @@ pub async fn run(
     shared.stop.store(true, Ordering::SeqCst);
     let tick_lag = tokio::task::spawn_blocking(move || clock.join())
         .await
-        .map_err(|e| anyhow!("twin clock: {e}"))?
-        .map_err(|_| anyhow!("twin clock thread panicked"))?;
+        .map_err(|_| TwinError::ClockPanicked)?
+        .map_err(|_| TwinError::ClockPanicked)?;
     drop(rpm_sub);
     if let Some(l) = log.as_mut() {
         l.drain(&slots)?;

@@ -4,8 +4,9 @@
 
 use std::time::{Duration, Instant};
 
-use auvtwin_protocol::{CommandMode, Limits, RpmMsg, SCHEMA};
+use auvtwin_domain::Limits;
 use auvtwin_twin::{Command, Event, EventParameter, PlantConfig, Preset, TwinCore};
+use auvtwin_wire::{CommandMode, RpmMsg, SCHEMA};
 
 fn cmd(run: &str, k: u64, s: f64, source: &str) -> RpmMsg {
     RpmMsg {

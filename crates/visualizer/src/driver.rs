@@ -6,15 +6,16 @@ use std::sync::mpsc;
 use std::sync::Arc;
 use std::time::Duration;
 
-use anyhow::{anyhow, Result};
-use auvtwin_protocol::dispatch::{set_thread_priority, Mailbox, Priority};
-use auvtwin_protocol::fleet::{self, Presence, Tokens};
-use auvtwin_protocol::{decode, keys, status_msg, Counters, ModelMsg, RpmMsg, StateMsg, Vehicles};
+use auvtwin_node::dispatch::{set_thread_priority, Mailbox, Priority};
+use auvtwin_node::fleet;
+use auvtwin_node::membership::{Change, Membership};
+use auvtwin_node::NodeError;
+use auvtwin_wire::{decode, keys, status_msg, Counters, ModelMsg, RpmMsg, StateMsg};
 use tracing::{info, warn};
 
 use crate::blueprint::TimeWindow;
 use crate::logger::Logger;
-use crate::service::{LogCounts, VisualizerReport, VisualizerService};
+use crate::service::{LogCounts, VisualizerError, VisualizerReport, VisualizerService};
 
 /// What the worker shares with the status timer.
 #[derive(Debug, Clone, Default)]
@@ -34,22 +35,19 @@ pub async fn run(
     cfg: VisualizerService,
     session: &zenoh::Session,
     shutdown: impl Future<Output = ()>,
-) -> Result<VisualizerReport> {
+) -> Result<VisualizerReport, VisualizerError> {
     if cfg.sinks.is_empty() {
-        return Err(anyhow!(
-            "visualizer: no sink (use --spawn-viewer, --connect-viewer URL or --rrd-out FILE.rrd)"
-        ));
+        return Err(VisualizerError::NoSink);
     }
     if let Some(f) = &cfg.focus {
-        keys::check_vehicle(f).map_err(|e| anyhow!("visualizer --focus: {e}"))?;
+        keys::check_vehicle(f).map_err(VisualizerError::Focus)?;
         if !cfg.vehicles.contains(f) {
-            return Err(anyhow!(
-                "visualizer --focus: {f:?} is not among the vehicles served ({})",
-                cfg.vehicles
-            ));
+            return Err(VisualizerError::FocusNotServed {
+                focus: f.clone(),
+                vehicles: cfg.vehicles.to_string(),
+            });
         }
     }
-    let zerr = |e: zenoh::Error| anyhow!("{e}");
     let fleet_layout = cfg.vehicles.list().is_none_or(|l| l.len() > 1);
     let focus = cfg
         .focus
@@ -74,16 +72,10 @@ pub async fn run(
             }
         })
         .await
-        .map_err(zerr)?;
-    let mut tokens = Tokens::new("visualizer");
-    let mut presence = None;
-    match &cfg.vehicles {
-        Vehicles::List(l) => {
-            for v in l {
-                tokens.declare(session, v).await?;
-            }
-        }
-        Vehicles::Alive => presence = Some(fleet::watch_presence(session, "twin").await?),
+        .map_err(NodeError::zenoh("subscribing", "auv/**"))?;
+    let mut members = Membership::start(session, "visualizer", &cfg.vehicles, false).await?;
+    for v in cfg.vehicles.list().unwrap_or_default() {
+        members.serve(session, v).await?;
     }
     let started = std::time::Instant::now();
     info!(vehicles = %cfg.vehicles, "visualizer started");
@@ -91,101 +83,104 @@ pub async fn run(
     // The logger runs on its own thread at the lowest scheduling priority:
     // rerun's calls are synchronous, and plotting is background work that
     // must not take CPU from the loop (it catches up whenever the loop waits).
-    let (opened_tx, opened_rx) = mpsc::channel::<Result<()>>();
+    let (opened_tx, opened_rx) = mpsc::channel::<Result<(), VisualizerError>>();
     let progress = Arc::new(std::sync::Mutex::new(Progress::default()));
     let sinks = cfg.sinks.clone();
     let worker = {
         let (mailbox, progress, focus) = (mailbox.clone(), progress.clone(), focus.clone());
         std::thread::Builder::new()
             .name("auvtwin-visualizer".into())
-            .spawn(move || -> Result<(Logger, Counters, Option<String>)> {
-                set_thread_priority(Priority::Idle);
-                // Opened here so that rerun's own threads (batcher, sinks)
-                // inherit the low priority. With a focus known the layout is
-                // the recording's default; with '*' it is sent when the first
-                // vehicle appears.
-                let window = match sinks.is_live() {
-                    true => TimeWindow::LIVE,
-                    false => TimeWindow::WholeRun,
-                };
-                let layout = focus
-                    .as_deref()
-                    .map(|f| crate::blueprint::blueprint(f, fleet_layout, window));
-                let rec = match sinks.open("auvtwin", layout) {
-                    Ok(r) => {
-                        let _ = opened_tx.send(Ok(()));
-                        r
-                    }
-                    Err(e) => {
-                        let msg = format!("{e:#}");
-                        let _ = opened_tx.send(Err(e));
-                        return Err(anyhow!(msg));
-                    }
-                };
-                let mut logger = Logger::new(rec);
-                let mut counters = Counters::default();
-                let mut focus = focus;
-                let mut batch = Vec::new();
-                loop {
-                    let more = mailbox.take_into(&mut batch, Duration::from_millis(2));
-                    for (key, bytes) in Mailbox::entries(&batch) {
-                        handle(&mut logger, &mut counters, key, bytes);
-                    }
-                    if focus.is_none() {
-                        if let Some(v) = logger.vehicles().next().map(str::to_string) {
-                            if let Err(e) = crate::blueprint::blueprint(&v, fleet_layout, window)
-                                .send(logger.stream(), true)
-                            {
-                                warn!(error = %e, "sending the layout");
+            .spawn(
+                move || -> Result<(Logger, Counters, Option<String>), VisualizerError> {
+                    set_thread_priority(Priority::Idle);
+                    // Opened here so that rerun's own threads (batcher, sinks)
+                    // inherit the low priority. With a focus known the layout is
+                    // the recording's default; with '*' it is sent when the first
+                    // vehicle appears.
+                    let window = match sinks.is_live() {
+                        true => TimeWindow::LIVE,
+                        false => TimeWindow::WholeRun,
+                    };
+                    let layout = focus
+                        .as_deref()
+                        .map(|f| crate::blueprint::blueprint(f, fleet_layout, window));
+                    let rec = match sinks.open("auvtwin", layout) {
+                        Ok(r) => {
+                            let _ = opened_tx.send(Ok(()));
+                            r
+                        }
+                        Err(e) => {
+                            let _ = opened_tx.send(Err(e));
+                            return Err(VisualizerError::WorkerStopped);
+                        }
+                    };
+                    let mut logger = Logger::new(rec);
+                    let mut counters = Counters::default();
+                    let mut focus = focus;
+                    let mut batch = Vec::new();
+                    loop {
+                        let more = mailbox.take_into(&mut batch, Duration::from_millis(2));
+                        for (key, bytes) in Mailbox::entries(&batch) {
+                            handle(&mut logger, &mut counters, key, bytes);
+                        }
+                        if focus.is_none() {
+                            if let Some(v) = logger.vehicles().next().map(str::to_string) {
+                                if let Err(e) =
+                                    crate::blueprint::blueprint(&v, fleet_layout, window)
+                                        .send(logger.stream(), true)
+                                {
+                                    warn!(error = %e, "sending the layout");
+                                }
+                                focus = Some(v);
                             }
-                            focus = Some(v);
+                        }
+                        if let Ok(mut p) = progress.lock() {
+                            p.counters = counters.clone();
+                            p.counts = logger.counts().clone();
+                            if p.vehicles.len() != logger.counts().vehicles {
+                                p.vehicles = logger.vehicles().map(str::to_string).collect();
+                            }
+                        }
+                        if !more {
+                            break;
                         }
                     }
-                    if let Ok(mut p) = progress.lock() {
-                        p.counters = counters.clone();
-                        p.counts = logger.counts().clone();
-                        if p.vehicles.len() != logger.counts().vehicles {
-                            p.vehicles = logger.vehicles().map(str::to_string).collect();
-                        }
-                    }
-                    if !more {
-                        break;
-                    }
-                }
-                logger.flush()?;
-                Ok((logger, counters, focus))
+                    logger
+                        .flush()
+                        .map_err(|e| VisualizerError::Log(Box::new(e)))?;
+                    Ok((logger, counters, focus))
+                },
+            )
+            .map_err(|source| NodeError::Thread {
+                name: "auvtwin-visualizer".into(),
+                source,
             })?
     };
     let opened = tokio::task::spawn_blocking(move || opened_rx.recv())
         .await
-        .map_err(|e| anyhow!("visualizer worker: {e}"))?;
+        .map_err(|_| VisualizerError::WorkerPanicked)?;
     match opened {
         Ok(Ok(())) => {}
         Ok(Err(e)) => return Err(e),
-        Err(_) => {
-            return Err(anyhow!(
-                "visualizer worker stopped before opening the recording"
-            ))
-        }
+        Err(_) => return Err(VisualizerError::WorkerStopped),
     }
 
     tokio::pin!(shutdown);
     let mut tick = tokio::time::interval(cfg.status_period);
     let mut statuses = fleet::Statuses::new("visualizer");
     loop {
-        let ev = async {
-            match presence.as_mut() {
-                Some((_, rx)) => rx.recv().await,
-                None => std::future::pending().await,
-            }
-        };
         tokio::select! {
             _ = &mut shutdown => break,
-            ev = ev => match ev {
-                Some(Presence::Joined(v)) => tokens.declare(session, &v).await?,
-                Some(Presence::Left(v)) => tokens.remove(&v),
-                None => {}
-            },
+            change = members.next() => {
+                if let Change::Twins { joined, left } = change {
+                    for v in left {
+                        members.leave(&v);
+                    }
+                    for v in joined {
+                        members.serve(session, &v).await?;
+                    }
+                }
+            }
             _ = tick.tick() => {
                 let p = progress.lock().map(|p| p.clone()).unwrap_or_default();
                 let mut c = p.counters;
@@ -203,14 +198,15 @@ pub async fn run(
         }
     }
     // No more samples: undeclare, then let the worker drain the mailbox.
-    sub.undeclare().await.map_err(zerr)?;
-    drop(presence);
+    sub.undeclare()
+        .await
+        .map_err(NodeError::zenoh("undeclaring the subscriber", "auv/**"))?;
     mailbox.close();
     let (logger, counters, focus) = tokio::task::spawn_blocking(move || worker.join())
         .await
-        .map_err(|e| anyhow!("visualizer worker: {e}"))?
-        .map_err(|_| anyhow!("visualizer worker panicked"))??;
-    drop(tokens);
+        .map_err(|_| VisualizerError::WorkerPanicked)?
+        .map_err(|_| VisualizerError::WorkerPanicked)??;
+    drop(members);
     info!(states = logger.counts().states, "visualizer stopped");
     Ok(VisualizerReport {
         counts: logger.counts().clone(),
@@ -272,7 +268,7 @@ fn handle(logger: &mut Logger, counters: &mut Counters, key: &str, bytes: &[u8])
 #[cfg(test)]
 mod tests {
     use super::*;
-    use auvtwin_protocol::encode;
+    use auvtwin_wire::encode;
 
     fn state(k: u64) -> Vec<u8> {
         encode(&crate::logger::tests::state("r", k)).unwrap()

@@ -24,6 +24,8 @@ mod sinks;
 #[cfg(feature = "rerun")]
 pub use blueprint::{blueprint, Layout, TimeWindow};
 #[cfg(feature = "rerun")]
-pub use logger::{fleet_path, path, Logger};
-pub use service::{run, LogCounts, VisualizerReport, VisualizerService};
+pub use logger::{fleet_path, path, LogError, Logger};
+pub use service::{
+    run, LogCounts, RerunError, VisualizerError, VisualizerReport, VisualizerService,
+};
 pub use sinks::Sinks;

@@ -6,8 +6,8 @@
 
 use std::collections::BTreeMap;
 
-use anyhow::Result;
-use auvtwin_protocol::{CommandMode, Limits, ModelMsg, RpmMsg, StateMsg};
+use auvtwin_domain::Limits;
+use auvtwin_wire::{CommandMode, ModelMsg, RpmMsg, StateMsg};
 
 use crate::service::LogCounts;
 
@@ -27,6 +27,19 @@ impl Series {
         self.y.push(y);
     }
 }
+
+/// A rerun call that failed.
+#[derive(Debug, thiserror::Error)]
+pub enum LogError {
+    #[error("logging to the recording")]
+    Stream(#[from] rerun::RecordingStreamError),
+    #[error("serialising a column for the recording")]
+    Serialize(#[from] rerun::SerializationError),
+    #[error("flushing the recording")]
+    Flush(#[from] rerun::sink::SinkFlushError),
+}
+
+type Result<T, E = LogError> = std::result::Result<T, E>;
 
 /// The timeline that keeps increasing across twin restarts.
 pub const MISSION_TIME: &str = "mission_time";
@@ -451,7 +464,7 @@ impl Logger {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use auvtwin_protocol::SCHEMA;
+    use auvtwin_wire::SCHEMA;
 
     /// A state of run `run` at step `k` (100 Hz).
     pub(crate) fn state(run: &str, k: u64) -> StateMsg {

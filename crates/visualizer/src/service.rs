@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use auvtwin_protocol::Vehicles;
+use auvtwin_wire::Vehicles;
 
 use crate::sinks::Sinks;
 
@@ -58,6 +58,40 @@ pub struct VisualizerReport {
     pub dropped_vehicles: u64,
 }
 
+/// A rerun error, kept as the cause of a [`VisualizerError`] (boxed: the
+/// type exists only in builds with rerun).
+pub type RerunError = Box<dyn std::error::Error + Send + Sync>;
+
+/// What stops the visualizer, naming the option, the sink or the call.
+#[derive(Debug, thiserror::Error)]
+pub enum VisualizerError {
+    #[error(transparent)]
+    Node(#[from] auvtwin_node::NodeError),
+    #[error(
+        "visualizer: no sink (use --spawn-viewer, --connect-viewer URL or --rrd-out FILE.rrd)"
+    )]
+    NoSink,
+    #[error("visualizer --focus")]
+    Focus(#[source] auvtwin_wire::VehicleError),
+    #[error("visualizer --focus: {focus:?} is not among the vehicles served ({vehicles})")]
+    FocusNotServed { focus: String, vehicles: String },
+    #[error("{sinks}: this build has no rerun; rebuild with the default `viewer` feature (cargo build --release) to plot or record")]
+    NoRerun { sinks: String },
+    /// Opening a sink or the recording: `what` names it.
+    #[error("{what}")]
+    Sink {
+        what: String,
+        #[source]
+        source: RerunError,
+    },
+    #[error("logging to rerun")]
+    Log(#[source] RerunError),
+    #[error("the visualizer's worker stopped before opening the recording")]
+    WorkerStopped,
+    #[error("the visualizer's worker panicked")]
+    WorkerPanicked,
+}
+
 /// A build without rerun (the `rerun` feature, on by default; the `auvtwin`
 /// binary's `viewer` feature) cannot plot or record: it says so.
 #[cfg(not(feature = "rerun"))]
@@ -65,9 +99,8 @@ pub async fn run(
     cfg: VisualizerService,
     _session: &zenoh::Session,
     _shutdown: impl std::future::Future<Output = ()>,
-) -> anyhow::Result<VisualizerReport> {
-    Err(anyhow::anyhow!(
-        "{}: this build has no rerun; rebuild with the default `viewer` feature (cargo build --release) to plot or record",
-        cfg.sinks
-    ))
+) -> Result<VisualizerReport, VisualizerError> {
+    Err(VisualizerError::NoRerun {
+        sinks: cfg.sinks.to_string(),
+    })
 }

@@ -3,7 +3,18 @@
 use std::path::PathBuf;
 
 #[cfg(feature = "rerun")]
-use anyhow::{Context, Result};
+use crate::service::VisualizerError;
+
+#[cfg(feature = "rerun")]
+fn sink_error<E: std::error::Error + Send + Sync + 'static>(
+    what: impl Into<String>,
+) -> impl FnOnce(E) -> VisualizerError {
+    let what = what.into();
+    move |e| VisualizerError::Sink {
+        what,
+        source: Box::new(e),
+    }
+}
 
 /// The sinks of a recording; any combination.
 #[derive(Debug, Clone, Default)]
@@ -28,33 +39,36 @@ impl Sinks {
         &self,
         application: &'static str,
         layout: Option<crate::blueprint::Layout>,
-    ) -> Result<rerun::RecordingStream> {
+    ) -> Result<rerun::RecordingStream, VisualizerError> {
         use rerun::sink::LogSink;
         let mut sinks: Vec<Box<dyn LogSink>> = Vec::new();
         if let Some(path) = &self.save {
-            let f = rerun::sink::FileSink::new(path.clone())
-                .with_context(|| format!("creating the recording {}", path.display()))?;
+            let f = rerun::sink::FileSink::new(path.clone()).map_err(sink_error(format!(
+                "creating the recording {}",
+                path.display()
+            )))?;
             sinks.push(Box::new(f));
         }
         let mut url = self.connect.clone();
         if self.spawn {
             let opts = rerun::SpawnOptions::default();
-            rerun::spawn(&opts).context(
+            rerun::spawn(&opts).map_err(sink_error(
                 "spawning the rerun viewer (is `rerun` on the PATH? pip install rerun-sdk==0.36.3)",
-            )?;
+            ))?;
             url.get_or_insert_with(|| format!("rerun+http://127.0.0.1:{}/proxy", opts.port));
         }
         if let Some(u) = &url {
-            let uri: rerun::external::re_uri::ProxyUri = u.parse().with_context(|| {
-                format!("viewer URL {u:?} (expected rerun+http://HOST:PORT/proxy)")
-            })?;
+            let uri: rerun::external::re_uri::ProxyUri = u.parse().map_err(sink_error(format!(
+                "viewer URL {u:?} (expected rerun+http://HOST:PORT/proxy)"
+            )))?;
             sinks.push(Box::new(rerun::sink::GrpcSink::new(uri)));
         }
         let rec = rerun::RecordingStreamBuilder::new(application)
             .set_sinks(sinks)
-            .context("opening the rerun recording")?;
+            .map_err(sink_error("opening the rerun recording"))?;
         if let Some(l) = layout {
-            l.send(&rec, true).context("sending the layout")?;
+            l.send(&rec, true)
+                .map_err(sink_error("sending the layout"))?;
         }
         Ok(rec)
     }

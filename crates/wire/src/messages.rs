@@ -185,7 +185,7 @@ pub struct StateMsg {
     pub failsafe: bool,
     /// The actuator limits, sent at k = 0 and every 100 steps.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub limits: Option<crate::Limits>,
+    pub limits: Option<auvtwin_domain::Limits>,
 }
 
 impl Message for StateMsg {
@@ -308,33 +308,17 @@ pub struct ReferenceMsg {
 impl Message for ReferenceMsg {
     const WHAT: &'static str = "reference";
     fn check(&self) -> Result<(), CheckError> {
-        if self.points.is_empty() || self.points.len() > 100_000 {
-            return Err(bad(
-                "points",
-                format!("{} setpoints (1 to 100000)", self.points.len()),
-            ));
+        auvtwin_domain::Reference::check(&self.points, self.period)
+            .map_err(|e| bad("points", e.to_string()))
+    }
+}
+
+impl From<ReferenceMsg> for auvtwin_domain::Reference {
+    fn from(m: ReferenceMsg) -> Self {
+        auvtwin_domain::Reference {
+            points: m.points,
+            period: m.period,
         }
-        let mut prev = f64::NEG_INFINITY;
-        for &(t, v) in &self.points {
-            finite("points.t", t)?;
-            finite("points.v", v)?;
-            if t <= prev {
-                return Err(bad(
-                    "points",
-                    format!("setpoint time {t} is not after {prev}"),
-                ));
-            }
-            prev = t;
-        }
-        if let Some(p) = self.period {
-            if !(p.is_finite() && p > prev) {
-                return Err(bad(
-                    "period",
-                    format!("`period` = {p} must be finite and after the last setpoint"),
-                ));
-            }
-        }
-        Ok(())
     }
 }
 

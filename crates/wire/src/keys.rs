@@ -70,6 +70,8 @@ pub enum VehicleError {
     Id(String),
     #[error("vehicle set {spec:?}: {why}")]
     Spec { spec: String, why: String },
+    #[error("no vehicle to serve")]
+    Empty,
 }
 
 /// Checks a vehicle id: non-empty, at most 64 characters of `[A-Za-z0-9_-]`
@@ -220,6 +222,16 @@ impl Vehicles {
     /// The first listed vehicle.
     pub fn first(&self) -> Option<&str> {
         self.list().and_then(|l| l.first()).map(String::as_str)
+    }
+
+    /// A set a service can serve: `'*'`, or a non-empty list of valid ids
+    /// (a list built in code, not parsed, is checked here).
+    pub fn check(&self) -> Result<(), VehicleError> {
+        match self {
+            Vehicles::List(l) if l.is_empty() => Err(VehicleError::Empty),
+            Vehicles::List(l) => l.iter().try_for_each(|v| check_vehicle(v)),
+            Vehicles::Alive => Ok(()),
+        }
     }
 }
 

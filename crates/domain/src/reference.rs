@@ -55,17 +55,23 @@ impl Reference {
 
     /// Non-empty, finite, strictly increasing times starting at or after 0.
     pub fn validate(&self) -> Result<(), ReferenceError> {
-        if self.points.is_empty() {
+        Self::check(&self.points, self.period)
+    }
+
+    /// [`Reference::validate`] of the parts, for a schedule not yet built
+    /// (a wire payload checks its points with this before it becomes one).
+    pub fn check(points: &[(f64, f64)], period: Option<f64>) -> Result<(), ReferenceError> {
+        if points.is_empty() {
             return Err(ReferenceError::Invalid("no setpoints".into()));
         }
-        if self.points.len() > 100_000 {
+        if points.len() > 100_000 {
             return Err(ReferenceError::Invalid(format!(
                 "{} setpoints (at most 100000)",
-                self.points.len()
+                points.len()
             )));
         }
         let mut prev = f64::NEG_INFINITY;
-        for (i, &(t, v)) in self.points.iter().enumerate() {
+        for (i, &(t, v)) in points.iter().enumerate() {
             if !t.is_finite() || !v.is_finite() {
                 return Err(ReferenceError::Invalid(format!(
                     "setpoint {i} ({t}, {v}) is not finite"
@@ -78,7 +84,7 @@ impl Reference {
             }
             prev = t;
         }
-        if let Some(p) = self.period {
+        if let Some(p) = period {
             if !(p.is_finite() && p > prev) {
                 return Err(ReferenceError::Invalid(format!(
                     "period {p} must be finite and after the last setpoint ({prev})"

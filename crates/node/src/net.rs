@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use crate::NodeError;
 
 /// Zenoh session mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -55,35 +55,28 @@ impl ZenohArgs {
     }
 
     /// The Zenoh configuration these options describe.
-    pub fn to_config(&self) -> Result<zenoh::Config> {
+    pub fn to_config(&self) -> Result<zenoh::Config, NodeError> {
         let mut config = match &self.config {
-            Some(p) => zenoh::Config::from_file(p)
-                .map_err(|e| anyhow::anyhow!("{e}"))
-                .with_context(|| format!("reading Zenoh config {}", p.display()))?,
+            Some(p) => zenoh::Config::from_file(p).map_err(|source| NodeError::Config {
+                path: p.clone(),
+                source,
+            })?,
             None => zenoh::Config::default(),
         };
-        let set = |config: &mut zenoh::Config, key: &str, value: String| -> Result<()> {
+        let set = |config: &mut zenoh::Config, key: &'static str, value: String| {
             config
                 .insert_json5(key, &value)
-                .map_err(|e| anyhow::anyhow!("{e}"))
-                .with_context(|| format!("setting Zenoh {key} = {value}"))
+                .map_err(|source| NodeError::ConfigKey { key, value, source })
         };
+        let list = |endpoints: &[String]| serde_json::Value::from(endpoints.to_vec()).to_string();
         if let Some(m) = self.mode {
             set(&mut config, "mode", format!("\"{}\"", m.name()))?;
         }
         if !self.connect.is_empty() {
-            set(
-                &mut config,
-                "connect/endpoints",
-                serde_json::to_string(&self.connect)?,
-            )?;
+            set(&mut config, "connect/endpoints", list(&self.connect))?;
         }
         if !self.listen.is_empty() {
-            set(
-                &mut config,
-                "listen/endpoints",
-                serde_json::to_string(&self.listen)?,
-            )?;
+            set(&mut config, "listen/endpoints", list(&self.listen))?;
         }
         if self.no_multicast_scouting {
             set(&mut config, "scouting/multicast/enabled", "false".into())?;
@@ -107,23 +100,28 @@ impl ZenohArgs {
     }
 
     /// Opens a session with these options.
-    pub async fn open(&self) -> Result<zenoh::Session> {
+    pub async fn open(&self) -> Result<zenoh::Session, NodeError> {
         let config = self.to_config()?;
         let endpoints = format!("connect {:?}, listen {:?}", self.connect, self.listen);
         zenoh::open(config)
             .await
-            .map_err(|e| anyhow::anyhow!("{e}"))
-            .with_context(|| format!("opening the Zenoh session ({endpoints})"))
+            .map_err(|source| NodeError::Open { endpoints, source })
     }
 }
 
 /// Puts a message on a key with encoding `application/json`.
-pub async fn put<T: crate::Message>(session: &zenoh::Session, key: &str, msg: &T) -> Result<()> {
-    let bytes = crate::encode(msg).with_context(|| format!("encoding for {key}"))?;
+pub async fn put<T: auvtwin_wire::Message>(
+    session: &zenoh::Session,
+    key: &str,
+    msg: &T,
+) -> Result<(), NodeError> {
+    let bytes = auvtwin_wire::encode(msg).map_err(|source| NodeError::Encode {
+        key: key.to_string(),
+        source,
+    })?;
     session
         .put(key, bytes)
         .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
         .await
-        .map_err(|e| anyhow::anyhow!("{e}"))
-        .with_context(|| format!("put on {key}"))
+        .map_err(NodeError::zenoh("put on", key))
 }

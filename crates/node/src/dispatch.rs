@@ -362,7 +362,7 @@ pub fn spawn_worker(
     every: Duration,
     handle: impl FnMut(&str, &[u8]) + Send + 'static,
     mut idle: impl FnMut() + Send + 'static,
-) -> std::io::Result<std::thread::JoinHandle<()>> {
+) -> Result<std::thread::JoinHandle<()>, crate::NodeError> {
     let worker = std::sync::Arc::new(Worker {
         mailbox,
         handler: Mutex::new((Box::new(handle), Vec::new())),
@@ -391,6 +391,10 @@ pub fn spawn_worker(
                     break;
                 }
             }
+        })
+        .map_err(|source| crate::NodeError::Thread {
+            name: name.to_string(),
+            source,
         })
 }
 

@@ -12,9 +12,7 @@
 use std::panic::AssertUnwindSafe;
 use std::path::{Path, PathBuf};
 
-use auvtwin_protocol::{
-    decode, encode, Message, ModelMsg, ReferenceMsg, RpmMsg, StateMsg, StatusMsg,
-};
+use auvtwin_wire::{decode, encode, Message, ModelMsg, ReferenceMsg, RpmMsg, StateMsg, StatusMsg};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

@@ -5,10 +5,13 @@
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
-use anyhow::{anyhow, Result};
 use tokio::sync::mpsc;
 
-use crate::keys::{self, Vehicles};
+use auvtwin_domain::vehicle_hash;
+use auvtwin_wire::keys::{self, Vehicles};
+use auvtwin_wire::StatusMsg;
+
+use crate::NodeError;
 
 /// The vehicles a service serves, as every service takes them.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -33,10 +36,11 @@ impl VehicleArgs {
     }
 
     /// The set these options name (default: `auv1`).
-    pub fn resolve(&self) -> Result<Vehicles> {
+    pub fn resolve(&self) -> Result<Vehicles, NodeError> {
+        let bad = |flag: &'static str| move |source| NodeError::Vehicles { flag, source };
         match (&self.vehicle, &self.vehicles) {
-            (_, Some(spec)) => Ok(Vehicles::parse(spec).map_err(|e| anyhow!("--vehicles: {e}"))?),
-            (Some(v), None) => Ok(Vehicles::one(v).map_err(|e| anyhow!("--vehicle: {e}"))?),
+            (_, Some(spec)) => Vehicles::parse(spec).map_err(bad("--vehicles")),
+            (Some(v), None) => Vehicles::one(v).map_err(bad("--vehicle")),
             (None, None) => Ok(Vehicles::List(vec!["auv1".into()])),
         }
     }
@@ -51,13 +55,7 @@ pub enum Presence {
 
 /// Watches liveliness `auv/*/alive/{service}` (tokens already there first):
 /// every appearance and disappearance, in order, on the returned channel.
-pub async fn watch_presence(
-    session: &zenoh::Session,
-    service: &str,
-) -> Result<(
-    zenoh::pubsub::Subscriber<()>,
-    mpsc::UnboundedReceiver<Presence>,
-)> {
+pub async fn watch_presence(session: &zenoh::Session, service: &str) -> Result<Watch, NodeError> {
     let (tx, rx) = mpsc::unbounded_channel();
     let sub = session
         .liveliness()
@@ -74,7 +72,10 @@ pub async fn watch_presence(
             let _ = tx.send(ev);
         })
         .await
-        .map_err(|e| anyhow!("watching liveliness of {service}: {e}"))?;
+        .map_err(NodeError::zenoh(
+            "watching liveliness",
+            keys::every_alive(service),
+        ))?;
     Ok((sub, rx))
 }
 
@@ -126,7 +127,7 @@ impl Tokens {
     }
 
     /// Declares the token of `v` (once).
-    pub async fn declare(&mut self, session: &zenoh::Session, v: &str) -> Result<()> {
+    pub async fn declare(&mut self, session: &zenoh::Session, v: &str) -> Result<(), NodeError> {
         if self.tokens.contains_key(v) {
             return Ok(());
         }
@@ -134,7 +135,10 @@ impl Tokens {
             .liveliness()
             .declare_token(keys::alive(v, &self.service))
             .await
-            .map_err(|e| anyhow!("declaring {}: {e}", keys::alive(v, &self.service)))?;
+            .map_err(NodeError::zenoh(
+                "declaring the token",
+                keys::alive(v, &self.service),
+            ))?;
         self.tokens.insert(v.to_string(), t);
         Ok(())
     }
@@ -164,11 +168,11 @@ impl Tokens {
 pub async fn declare_key(
     session: &zenoh::Session,
     key: String,
-) -> Result<zenoh::key_expr::KeyExpr<'static>> {
+) -> Result<zenoh::key_expr::KeyExpr<'static>, NodeError> {
     session
         .declare_keyexpr(key.clone())
         .await
-        .map_err(|e| anyhow!("declaring the key {key}: {e}"))
+        .map_err(NodeError::zenoh("declaring the key", key))
 }
 
 /// What a publisher carries, which sets its Zenoh priority: the loop's
@@ -201,7 +205,7 @@ pub async fn publisher(
     key: String,
     traffic: Traffic,
     congestion: zenoh::qos::CongestionControl,
-) -> Result<zenoh::pubsub::Publisher<'static>> {
+) -> Result<zenoh::pubsub::Publisher<'static>, NodeError> {
     let ke = declare_key(session, key.clone()).await?;
     session
         .declare_publisher(ke)
@@ -209,28 +213,7 @@ pub async fn publisher(
         .priority(traffic.priority())
         .congestion_control(congestion)
         .await
-        .map_err(|e| anyhow!("declaring the publisher of {key}: {e}"))
-}
-
-/// A stable 64-bit hash of a vehicle id (FNV-1a), to derive per-vehicle seeds.
-pub fn vehicle_hash(v: &str) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in v.bytes() {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    h
-}
-
-/// `seed` mixed with a vehicle id: each vehicle's draws differ, and the same
-/// seed and id give the same draws.
-pub fn vehicle_seed(seed: u64, v: &str) -> u64 {
-    // splitmix64 of the combination, so nearby seeds and ids spread out.
-    let mut z = seed ^ vehicle_hash(v).rotate_left(17);
-    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
+        .map_err(NodeError::zenoh("declaring the publisher", key))
 }
 
 /// Ticks of the status timer per status period.
@@ -294,7 +277,7 @@ impl Statuses {
     }
 
     /// Puts `st` on `auv/{vehicle}/status/{service}`; a failure is logged.
-    pub async fn put(&mut self, session: &zenoh::Session, vehicle: &str, st: &crate::StatusMsg) {
+    pub async fn put(&mut self, session: &zenoh::Session, vehicle: &str, st: &StatusMsg) {
         if !self.publishers.contains_key(vehicle) {
             match publisher(
                 session,
@@ -308,13 +291,13 @@ impl Statuses {
                     self.publishers.insert(vehicle.to_string(), p);
                 }
                 Err(e) => {
-                    tracing::warn!(error = %format!("{e:#}"), "status publisher");
+                    tracing::warn!(error = %crate::error::chain(&e), "status publisher");
                     return;
                 }
             }
         }
         if let Some(p) = self.publishers.get(vehicle) {
-            match crate::encode(st) {
+            match auvtwin_wire::encode(st) {
                 Ok(bytes) => {
                     if let Err(e) = p.put(bytes).await {
                         tracing::warn!(key = %p.key_expr(), error = %e, "status put failed");
@@ -356,7 +339,7 @@ pub trait Served {
     fn vehicle(&self) -> &str;
     /// Whether this service serves the vehicle now (a standby does not).
     fn serving(&self) -> bool;
-    fn status(&self, state: &str, uptime_s: f64) -> crate::StatusMsg;
+    fn status(&self, state: &str, uptime_s: f64) -> StatusMsg;
 }
 
 /// A presence watch: its subscriber and the events it sends.
@@ -452,7 +435,7 @@ pub fn asked_vehicle<'a>(asked: &'a zenoh::key_expr::KeyExpr<'_>) -> Option<&'a 
 pub async fn model_queryable(
     session: &zenoh::Session,
     holder: std::sync::Arc<dyn HeldModels>,
-) -> Result<zenoh::query::Queryable<()>> {
+) -> Result<zenoh::query::Queryable<()>, NodeError> {
     use zenoh::Wait;
     session
         .declare_queryable(keys::every("model"))
@@ -477,7 +460,10 @@ pub async fn model_queryable(
             }
         })
         .await
-        .map_err(|e| anyhow!("declaring the model queryable: {e}"))
+        .map_err(NodeError::zenoh(
+            "declaring the queryable",
+            keys::every("model"),
+        ))
 }
 
 /// Subscribes to `auv/*/{kind}`, copying every sample into `mailbox` (for
@@ -486,7 +472,7 @@ pub async fn into_mailbox(
     session: &zenoh::Session,
     kind: &str,
     mailbox: &std::sync::Arc<crate::dispatch::Mailbox>,
-) -> Result<zenoh::pubsub::Subscriber<()>> {
+) -> Result<zenoh::pubsub::Subscriber<()>, NodeError> {
     let mailbox = mailbox.clone();
     session
         .declare_subscriber(keys::every(kind))
@@ -494,7 +480,7 @@ pub async fn into_mailbox(
             mailbox.push(sample.key_expr().as_str(), &sample.payload().to_bytes())
         })
         .await
-        .map_err(|e| anyhow!("subscribing to {}: {e}", keys::every(kind)))
+        .map_err(NodeError::zenoh("subscribing", keys::every(kind)))
 }
 
 /// Presence events folded in order: the vehicles that joined (and have not
@@ -555,12 +541,5 @@ mod tests {
         ]);
         assert_eq!(joined, ["a", "c", "e"]);
         assert_eq!(left, ["d"]);
-    }
-
-    #[test]
-    fn vehicle_seeds_differ_by_id_and_repeat() {
-        assert_eq!(vehicle_seed(1, "auv1"), vehicle_seed(1, "auv1"));
-        assert_ne!(vehicle_seed(1, "auv1"), vehicle_seed(1, "auv2"));
-        assert_ne!(vehicle_seed(1, "auv1"), vehicle_seed(2, "auv1"));
     }
 }

@@ -1,6 +1,6 @@
 //! Every decoder against bad input: typed errors, never a panic.
 
-use auvtwin_protocol::{
+use auvtwin_wire::{
     decode, encode, CommandMode, DecodeError, ModelMsg, ReferenceMsg, RpmMsg, StateMsg, StatusMsg,
     MAX_PAYLOAD, SCHEMA,
 };
@@ -154,7 +154,7 @@ fn wire_integers_and_implausible_values_are_bounded_and_nan_is_never_encoded() {
     st.k = u64::MAX;
     let e = decode::<StateMsg>(&raw(&st)).unwrap_err().to_string();
     assert!(e.contains("`k`") && e.contains("2^53"), "{e}");
-    st.k = auvtwin_protocol::MAX_WIRE_INT;
+    st.k = auvtwin_wire::MAX_WIRE_INT;
     assert!(decode::<StateMsg>(&raw(&st)).is_ok(), "2^53 itself is fine");
     let mut c = rpm();
     c.model_version = u64::MAX - 1;
@@ -195,7 +195,7 @@ fn wire_integers_and_implausible_values_are_bounded_and_nan_is_never_encoded() {
 
 #[test]
 fn a_model_file_is_read_enveloped_or_bare_and_written_in_one_form() {
-    use auvtwin_protocol::{model_file_bytes, parse_model, read_model_file, write_model_file};
+    use auvtwin_wire::{model_file_bytes, parse_model, read_model_file, write_model_file};
     let model: auvtwin_koopman::KoopmanModel = serde_json::from_str(MODEL).unwrap();
     // Bare, and in the envelope the writer, the history and the wire use.
     assert_eq!(parse_model(MODEL.as_bytes()).unwrap(), model);
@@ -276,7 +276,7 @@ proptest! {
 
 #[test]
 fn a_check_names_the_field_it_refuses() {
-    use auvtwin_protocol::Message;
+    use auvtwin_wire::Message;
     let mut m = state();
     m.dt = 0.0;
     let e = m.check().unwrap_err();

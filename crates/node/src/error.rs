@@ -1,0 +1,111 @@
+//! The one error of the node layer: what was being done, on which key or
+//! file, and Zenoh's own error as the cause (`source()`), never flattened
+//! into a string.
+
+use std::path::PathBuf;
+
+use auvtwin_wire::{DecodeError, VehicleError};
+
+/// A Zenoh operation or a service option that failed.
+#[derive(Debug, thiserror::Error)]
+pub enum NodeError {
+    #[error("reading Zenoh config {}", path.display())]
+    Config {
+        path: PathBuf,
+        #[source]
+        source: zenoh::Error,
+    },
+    #[error("setting Zenoh {key} = {value}")]
+    ConfigKey {
+        key: &'static str,
+        value: String,
+        #[source]
+        source: zenoh::Error,
+    },
+    #[error("opening the Zenoh session ({endpoints})")]
+    Open {
+        endpoints: String,
+        #[source]
+        source: zenoh::Error,
+    },
+    /// Declaring a key, publisher, subscriber, queryable or token, or a put.
+    #[error("{what} {key}")]
+    Zenoh {
+        what: &'static str,
+        key: String,
+        #[source]
+        source: zenoh::Error,
+    },
+    #[error("encoding for {key}")]
+    Encode {
+        key: String,
+        #[source]
+        source: DecodeError,
+    },
+    #[error("starting the thread {name}")]
+    Thread {
+        name: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{flag}")]
+    Vehicles {
+        flag: &'static str,
+        #[source]
+        source: VehicleError,
+    },
+}
+
+impl NodeError {
+    /// The mapper of a failed Zenoh call: `what` was done on `key`.
+    pub fn zenoh(what: &'static str, key: impl Into<String>) -> impl FnOnce(zenoh::Error) -> Self {
+        let key = key.into();
+        move |source| NodeError::Zenoh { what, key, source }
+    }
+}
+
+/// An error and its causes on one line, `outer: cause: cause`, for logs.
+pub fn chain(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut text = e.to_string();
+    let mut next = e.source();
+    while let Some(cause) = next {
+        text.push_str(": ");
+        text.push_str(&cause.to_string());
+        next = cause.source();
+    }
+    text
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_zenoh_failure_keeps_its_cause() {
+        let cause: zenoh::Error = "link refused".into();
+        let e = NodeError::zenoh("declaring the publisher", "auv/auv1/rpm")(cause);
+        assert_eq!(e.to_string(), "declaring the publisher auv/auv1/rpm");
+        let source = std::error::Error::source(&e).expect("a cause");
+        assert_eq!(source.to_string(), "link refused");
+        assert_eq!(
+            chain(&e),
+            "declaring the publisher auv/auv1/rpm: link refused"
+        );
+    }
+
+    #[test]
+    fn a_bad_vehicle_flag_names_the_flag_and_the_value() {
+        let e = crate::VehicleArgs {
+            vehicle: None,
+            vehicles: Some("auv{3..1}".into()),
+        }
+        .resolve()
+        .unwrap_err();
+        let text = chain(&e);
+        assert!(text.starts_with("--vehicles: "), "{text}");
+        assert!(
+            text.contains("auv{3..1}") || text.contains("3..1"),
+            "{text}"
+        );
+    }
+}
