@@ -191,8 +191,9 @@ fn the_twins_streamed_log_survives_a_kill_and_fits_a_model() {
     let ctl = spawn(&[&["controller", "-e", &ep][..], &peer[..]].concat());
     let ident = spawn(&[&["identifier", "-e", &ep][..], &peer[..]].concat());
     let mut procs = Loop(vec![twin, ctl, ident]);
-    // About 4 s of wall clock at 1 kHz, then SIGKILL: no exit path runs.
-    std::thread::sleep(std::time::Duration::from_secs(4));
+    // About 4 s of wall clock at 1 kHz (step 4000), then SIGKILL: no exit
+    // path runs.
+    super::support::wait_state(port, "auv1", 4000);
     procs.0[0].kill().unwrap();
     procs.0[0].wait().unwrap();
     let rows = super::support::twin_csv(&log);

@@ -361,53 +361,25 @@ impl Start<'_> {
     }
 }
 
+/// How long a model query waits for its replies.
+const MODEL_QUERY: Duration = Duration::from_millis(500);
+
 /// Asks for the latest model on `key` (a vehicle's, or `auv/*/model`); the
 /// replies go to the worker's mailbox.
 async fn query_models(session: &zenoh::Session, key: &str, mailbox: &Arc<Mailbox>) {
-    let mailbox = mailbox.clone();
-    let asked = session
-        .get(key)
-        .target(zenoh::query::QueryTarget::All)
-        .timeout(Duration::from_millis(500))
-        .callback(move |reply| {
-            if let Ok(sample) = reply.result() {
-                mailbox.push(sample.key_expr().as_str(), &sample.payload().to_bytes());
-            }
-        })
-        .await;
-    if let Err(e) = asked {
-        warn!(key, error = %e, "model query failed");
-    }
+    fleet::ask_models_into(session, key, MODEL_QUERY, mailbox).await;
 }
 
 /// Asks for `key`'s models and handles the replies at once (before serving).
 async fn query_models_now(session: &zenoh::Session, key: &str, fleet: &Arc<Fleet>) {
-    match session
-        .get(key)
-        .target(zenoh::query::QueryTarget::All)
-        .timeout(Duration::from_millis(500))
-        .await
-    {
-        Ok(replies) => {
-            let mut got = Vec::new();
-            while let Ok(reply) = replies.recv_async().await {
-                if let Ok(sample) = reply.result() {
-                    got.push((
-                        sample.key_expr().as_str().to_string(),
-                        sample.payload().to_bytes().to_vec(),
-                    ));
-                }
-            }
-            let fleet = fleet.clone();
-            let _ = tokio::task::spawn_blocking(move || {
-                for (k, p) in got {
-                    fleet.slow_path(&k, &p);
-                }
-            })
-            .await;
+    let got = fleet::ask_models(session, key, MODEL_QUERY).await;
+    let fleet = fleet.clone();
+    let _ = tokio::task::spawn_blocking(move || {
+        for (k, p) in got {
+            fleet.slow_path(&k, &p);
         }
-        Err(e) => warn!(key, error = %e, "model query failed"),
-    }
+    })
+    .await;
 }
 
 /// Runs the controller until `shutdown` resolves.

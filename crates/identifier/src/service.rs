@@ -253,20 +253,10 @@ impl Fleet {
 async fn resume_by_query(session: &zenoh::Session, key: &str, fresh: &[Arc<Slot>]) {
     // The controller answers with the model it uses, a running identifier
     // with its newest: versions continue after the highest.
-    let Ok(replies) = session
-        .get(key)
-        .target(zenoh::query::QueryTarget::All)
-        .timeout(Duration::from_millis(300))
-        .await
-    else {
-        return;
-    };
-    while let Ok(reply) = replies.recv_async().await {
-        if let Ok(sample) = reply.result() {
-            if let Some(k) = keys::parse(sample.key_expr().as_str()) {
-                if let Some(slot) = fresh.iter().find(|s| s.vehicle == k.vehicle) {
-                    slot.on_model(&sample.payload().to_bytes(), true);
-                }
+    for (key, payload) in fleet::ask_models(session, key, Duration::from_millis(300)).await {
+        if let Some(k) = keys::parse(&key) {
+            if let Some(slot) = fresh.iter().find(|s| s.vehicle == k.vehicle) {
+                slot.on_model(&payload, true);
             }
         }
     }

@@ -466,6 +466,60 @@ pub async fn model_queryable(
         ))
 }
 
+/// Asks every model queryable on `key` (a vehicle's model key, or
+/// `auv/*/model`) and collects the replies as (key, payload); a query that
+/// fails is logged and gives none.
+pub async fn ask_models(
+    session: &zenoh::Session,
+    key: &str,
+    timeout: Duration,
+) -> Vec<(String, Vec<u8>)> {
+    let mut got = Vec::new();
+    match session
+        .get(key)
+        .target(zenoh::query::QueryTarget::All)
+        .timeout(timeout)
+        .await
+    {
+        Ok(replies) => {
+            while let Ok(reply) = replies.recv_async().await {
+                if let Ok(sample) = reply.result() {
+                    got.push((
+                        sample.key_expr().as_str().to_string(),
+                        sample.payload().to_bytes().to_vec(),
+                    ));
+                }
+            }
+        }
+        Err(e) => tracing::warn!(key, error = %e, "model query failed"),
+    }
+    got
+}
+
+/// As [`ask_models`], each reply pushed to `mailbox` as it arrives (the
+/// call returns once the query is out).
+pub async fn ask_models_into(
+    session: &zenoh::Session,
+    key: &str,
+    timeout: Duration,
+    mailbox: &std::sync::Arc<crate::dispatch::Mailbox>,
+) {
+    let mailbox = mailbox.clone();
+    let asked = session
+        .get(key)
+        .target(zenoh::query::QueryTarget::All)
+        .timeout(timeout)
+        .callback(move |reply| {
+            if let Ok(sample) = reply.result() {
+                mailbox.push(sample.key_expr().as_str(), &sample.payload().to_bytes());
+            }
+        })
+        .await;
+    if let Err(e) = asked {
+        tracing::warn!(key, error = %e, "model query failed");
+    }
+}
+
 /// Subscribes to `auv/*/{kind}`, copying every sample into `mailbox` (for
 /// work that must stay off the loop's path).
 pub async fn into_mailbox(
