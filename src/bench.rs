@@ -535,6 +535,8 @@ pub struct FleetBench {
     /// Simulated seconds per vehicle.
     pub duration_s: f64,
     pub spread: f64,
+    /// Also run `auvtwin record` on the fleet (a fourth client process).
+    pub record: bool,
 }
 
 /// Figures of a fleet run.
@@ -566,6 +568,17 @@ pub struct FleetFigures {
     pub cpu_s: std::collections::BTreeMap<String, f64>,
     /// Twin, controller and identifier together.
     pub cpu_s_services: f64,
+    /// With `--record`: states the twin published (k = 0..=steps of every
+    /// vehicle), and what the recorder wrote.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub published_states: Option<u64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub recorded_states: Option<u64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub recorded_messages: Option<u64>,
+    /// The recorder's CPU over the services' CPU.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub recorder_cpu_vs_services: Option<f64>,
 }
 
 impl std::fmt::Display for FleetFigures {
@@ -602,7 +615,21 @@ impl std::fmt::Display for FleetFigures {
             cpu.join(", "),
             self.cpu_s_services,
             self.wall_s
-        )
+        )?;
+        if let (Some(p), Some(r), Some(m), Some(c)) = (
+            self.published_states,
+            self.recorded_states,
+            self.recorded_messages,
+            self.recorder_cpu_vs_services,
+        ) {
+            write!(
+                f,
+                "\n  recorder: {r} of {p} states on disk ({} dropped), {m} messages in all; its CPU {:.1} % of the services'",
+                p.saturating_sub(r),
+                100.0 * c
+            )?;
+        }
+        Ok(())
     }
 }
 
@@ -715,6 +742,19 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
     if opts.preset == Preset::Lrauv && opts.clock == Clock::Lockstep {
         twin_args.extend(["--timeout-ms".into(), "2000".into()]);
     }
+    let mcap =
+        std::env::temp_dir().join(format!("auvtwin-bench-fleet-{}.mcap", std::process::id()));
+    let mut recorder = match opts.record {
+        true => {
+            let p = spawn_proc(
+                "recorder",
+                &with(&["record", "--mcap", &mcap.display().to_string(), "--json"]),
+            )?;
+            std::thread::sleep(Duration::from_millis(300));
+            Some(p)
+        }
+        false => None,
+    };
     let twin = spawn_proc("twin", &twin_args)?;
     std::thread::sleep(Duration::from_millis(300));
     let mut ident = spawn_proc(
@@ -734,6 +774,18 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
     interrupt(&mut ident);
     let ctl_r = json_report(ctl);
     let ident_r = json_report(ident);
+    let recorded = match recorder.take() {
+        Some(mut p) => {
+            // Let the last samples arrive, then stop it.
+            std::thread::sleep(Duration::from_millis(500));
+            let cpu = cpu_seconds(p.child.id());
+            interrupt(&mut p);
+            let r = json_report(p);
+            let _ = std::fs::remove_file(&mcap);
+            Some((cpu, r?))
+        }
+        None => None,
+    };
     interrupt(&mut router);
     let _ = router.child.wait();
     let r = report?;
@@ -746,6 +798,19 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
     cpu_s.insert("controller".to_string(), cpu_ctl);
     cpu_s.insert("identifier".to_string(), cpu_ident);
     cpu_s.insert("router".to_string(), cpu_router);
+    let services = cpu_twin + cpu_ctl + cpu_ident;
+    let (mut recorded_states, mut recorded_messages, mut recorder_cpu) = (None, None, None);
+    if let Some((cpu, rec)) = &recorded {
+        cpu_s.insert("recorder".to_string(), *cpu);
+        recorder_cpu = Some(cpu / services);
+        recorded_messages = rec["messages"].as_u64();
+        recorded_states = rec["per_key"].as_object().map(|keys| {
+            keys.iter()
+                .filter(|(k, _)| k.ends_with("/state"))
+                .filter_map(|(_, n)| n.as_u64())
+                .sum()
+        });
+    }
     let on_mpc = ctl_r["per_vehicle"].as_array().map_or(0, |l| {
         l.iter().filter(|v| v["first_mpc_step"].is_u64()).count() as u64
     });
@@ -773,8 +838,14 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         tick_lag_us_p99: f("tick_lag_us_p99"),
         models: ident_r["models"].as_u64().unwrap_or(0),
         vehicles_on_mpc: on_mpc,
-        cpu_s_services: cpu_twin + cpu_ctl + cpu_ident,
+        cpu_s_services: services,
         cpu_s,
+        published_states: recorded
+            .as_ref()
+            .map(|_| u("total_steps") + opts.vehicles as u64),
+        recorded_states,
+        recorded_messages,
+        recorder_cpu_vs_services: recorder_cpu,
     })
 }
 
@@ -865,6 +936,10 @@ pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
         vehicles_on_mpc: on_mpc,
         cpu_s_services: 0.0,
         cpu_s,
+        published_states: None,
+        recorded_states: None,
+        recorded_messages: None,
+        recorder_cpu_vs_services: None,
     };
     let mut cpu_twins = 0.0;
     for r in reports {
@@ -951,4 +1026,107 @@ impl std::fmt::Display for MpcBench {
         }
         Ok(())
     }
+}
+
+/// Figures of `bench bag`: `fit --mcap` on a synthetic bag.
+#[derive(Debug, Clone, Serialize)]
+pub struct BagFigures {
+    pub hours: f64,
+    pub messages: u64,
+    pub bytes: u64,
+    /// Reading and decoding the two topics (CDR, field paths, stamps).
+    pub read_ms: f64,
+    /// Resampling onto the grid and splitting into episodes.
+    pub resample_ms: f64,
+    /// The whole of `fit --mcap`: read, resample, fit, validate on the
+    /// held-out episodes and on the built-in tests.
+    pub fit_total_ms: f64,
+    pub samples: u64,
+    pub holdout_rel_rmse: Option<f64>,
+}
+
+impl std::fmt::Display for BagFigures {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "bag: {:.1} h of lrauv at 10 Hz, {} messages, {:.1} MB (zstd)",
+            self.hours,
+            self.messages,
+            self.bytes as f64 / 1e6
+        )?;
+        writeln!(
+            f,
+            "  read {:.0} ms, resample {:.0} ms; fit --mcap in all {:.0} ms ({} samples, held-out rel. RMSE {})",
+            self.read_ms,
+            self.resample_ms,
+            self.fit_total_ms,
+            self.samples,
+            self.holdout_rel_rmse
+                .map_or("-".to_string(), |e| format!("{e:.4}"))
+        )
+    }
+}
+
+/// Writes `hours` of the lrauv plant (random inputs, runs of 10 s, 0.4 s
+/// apart so that each is its own episode) as a ROS 2 bag and times
+/// `fit --mcap` on it.
+pub fn bag(hours: f64) -> Result<BagFigures> {
+    use auvtwin_bag::{read_series, resample, TimeSource, TopicField};
+    if !(hours.is_finite() && hours > 0.0 && hours <= 100.0) {
+        bail!("bench bag --hours must be in (0, 100], got {hours}");
+    }
+    let plant = PlantConfig::preset(Preset::Lrauv);
+    let runs = ((hours * 360.0).round() as usize).max(1);
+    let mut episodes = Vec::with_capacity(runs);
+    auvtwin_twin::random_episodes(
+        &plant,
+        &auvtwin_twin::RandomDesign {
+            trajectories: runs,
+            steps: 100,
+            s_amp: 10.0,
+            v0_amp: 0.5,
+            seed: 5,
+        },
+        |mut e| {
+            let t0 = episodes.len() as f64 * 10.4;
+            e.t.iter_mut().for_each(|t| *t += t0);
+            episodes.push(e);
+        },
+    );
+    let path = std::env::temp_dir().join(format!("auvtwin-bench-bag-{}.mcap", std::process::id()));
+    let messages = auvtwin_bag::synthetic::write_bag(&path, &episodes, 1_700_000_000.0)?;
+    let bytes = std::fs::metadata(&path)?.len();
+    let speed: TopicField = "/odom:twist.twist.linear.x".parse()?;
+    let input: TopicField = "/cmd:data".parse()?;
+    let t0 = std::time::Instant::now();
+    let series = read_series(&path, &[speed.clone(), input.clone()], TimeSource::Header)?;
+    let read_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let t0 = std::time::Instant::now();
+    let r = resample(&series[0], &series[1], plant.dt, 1.0, "bench");
+    let resample_ms = t0.elapsed().as_secs_f64() * 1e3;
+    std::hint::black_box(&r);
+    let mut opts = FitOptions::paper(plant);
+    opts.mcap = Some(identify::McapSource {
+        path: path.clone(),
+        speed,
+        input,
+        dt: None,
+        input_scale: 1.0,
+        time: TimeSource::Header,
+    });
+    let t0 = std::time::Instant::now();
+    let fitted = identify::fit(&opts);
+    let fit_total_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let _ = std::fs::remove_file(&path);
+    let fitted = fitted?;
+    Ok(BagFigures {
+        hours,
+        messages,
+        bytes,
+        read_ms,
+        resample_ms,
+        fit_total_ms,
+        samples: fitted.report.samples,
+        holdout_rel_rmse: fitted.report.holdout_rel_rmse,
+    })
 }

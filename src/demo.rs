@@ -187,6 +187,11 @@ pub struct DemoReport {
     pub solve_us_p99: f64,
     /// The saved recording, if any.
     pub recording: Option<String>,
+    /// With `--mcap`: the MCAP recording and its message count.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mcap: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mcap_messages: Option<u64>,
     /// Speed samples the visualizer logged (states 0..=steps).
     pub visualized_speed_samples: Option<u64>,
     pub scenario: Option<String>,
@@ -479,6 +484,8 @@ pub async fn run_on(opts: &DemoOptions, sessions: [&zenoh::Session; 3]) -> Resul
         solve_us_p50: ctl_r.solve_us.percentile(50.0),
         solve_us_p99: ctl_r.solve_us.percentile(99.0),
         recording: opts.sinks.save.as_ref().map(|p| p.display().to_string()),
+        mcap: None,
+        mcap_messages: None,
         visualized_speed_samples: viz_r.as_ref().map(|v| v.speed_samples),
         scenario: opts.scenario.clone(),
         event_t: event_t.filter(|_| any_drift),
@@ -553,6 +560,12 @@ impl std::fmt::Display for DemoReport {
             writeln!(
                 f,
                 "recording     {p} (view it: pip install rerun-sdk==0.36.3, then rerun {p})"
+            )?;
+        }
+        if let (Some(p), Some(n)) = (&r.mcap, r.mcap_messages) {
+            writeln!(
+                f,
+                "mcap          {p}: {n} messages (Foxglove, `auvtwin replay {p}`)"
             )?;
         }
         if r.vehicles > 1 {

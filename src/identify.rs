@@ -4,6 +4,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
+use auvtwin_bag::{median_period, read_series, resample, TimeSource, TopicField};
 use auvtwin_koopman::{
     check_usable, predict, read_csv, rel_rmse, write_csv, Episode, GramAccumulator, InputMap,
     KoopmanModel, Lifting,
@@ -30,7 +31,9 @@ pub struct FitOptions {
     /// Amplitude of the random s in the identification data (None: preset default).
     pub s_amp: Option<f64>,
     pub csv: Option<PathBuf>,
-    /// With `csv`: the fraction of episodes, the last ones, held out to
+    /// A ROS 2 bag (`.mcap` or a rosbag2 folder) and the two fields to fit.
+    pub mcap: Option<McapSource>,
+    /// With `csv` or `mcap`: the fraction of episodes, the last ones, held out to
     /// validate the model on the user's own data (0: none).
     pub holdout: f64,
     pub progress: bool,
@@ -50,6 +53,7 @@ impl FitOptions {
             steps: 100,
             s_amp: None,
             csv: None,
+            mcap: None,
             holdout: DEFAULT_HOLDOUT,
             progress: false,
         }
@@ -73,6 +77,20 @@ impl FitOptions {
             seed,
         }
     }
+}
+
+/// Where `fit --mcap` takes its data.
+#[derive(Debug, Clone)]
+pub struct McapSource {
+    pub path: PathBuf,
+    /// The vehicle's surge speed (m/s).
+    pub speed: TopicField,
+    /// The propeller command (times `input_scale`, in the model's s).
+    pub input: TopicField,
+    /// The grid step; None: the median period of the speed topic.
+    pub dt: Option<f64>,
+    pub input_scale: f64,
+    pub time: TimeSource,
 }
 
 /// The figures `fit` prints.
@@ -99,6 +117,11 @@ pub struct FitReport {
     /// Time gaps larger than 1.5 dt inside an episode: samples are never
     /// paired across one (the episode is split there).
     pub gaps: usize,
+    /// The sample period of the data (the grid step of a bag).
+    pub dt: f64,
+    /// With `--mcap`: the speed and input `TOPIC:FIELD`s.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub topics: Vec<String>,
 }
 
 /// Default fraction of a CSV's episodes held out for validation.
@@ -131,28 +154,57 @@ pub fn fit(opts: &FitOptions) -> Result<Fitted> {
     if !(opts.holdout.is_finite() && (0.0..1.0).contains(&opts.holdout)) {
         bail!("--holdout must be in [0, 1), got {}", opts.holdout);
     }
-    let (mut gaps, mut held) = (0, Vec::new());
-    let (episodes, source, dt) = match &opts.csv {
-        Some(path) => {
+    let (mut gaps, mut held, mut topics) = (0, Vec::new(), Vec::new());
+    let (episodes, source, dt) = match (&opts.csv, &opts.mcap) {
+        (Some(_), Some(_)) => bail!("--csv and --mcap are two sources of data: give one"),
+        (Some(path), None) => {
             let name = path.display().to_string();
             let file = std::fs::File::open(path).with_context(|| format!("opening {name}"))?;
             let eps = read_csv(std::io::BufReader::new(file), &name)?;
             let dt = median_dt(&eps).with_context(|| format!("{name}: no time steps"))?;
-            // The last episodes validate; the others fit.
-            let n_hold = if eps.len() >= 2 {
-                ((eps.len() as f64 * opts.holdout).floor() as usize)
-                    .max(usize::from(opts.holdout > 0.0))
-            } else {
-                0
-            };
-            let mut eps = eps;
-            held = eps.split_off(eps.len() - n_hold);
+            let (eps, h) = hold_out(eps, opts.holdout, false);
+            held = h;
             let (eps, g) = split_at_gaps(eps, dt);
             gaps = g;
             check_usable(&eps, lifting.dim(), &name)?;
             (eps, name, dt)
         }
-        None => {
+        (None, Some(bag)) => {
+            let name = bag.path.display().to_string();
+            let series = read_series(&bag.path, &[bag.speed.clone(), bag.input.clone()], bag.time)?;
+            let dt = match bag.dt {
+                Some(dt) if dt.is_finite() && dt > 0.0 => dt,
+                Some(dt) => bail!("--dt must be finite and > 0, got {dt}"),
+                None => median_period(&series[0].t).with_context(|| {
+                    format!(
+                        "{name}: topic {} has {} samples: too few to find its period (give --dt)",
+                        bag.speed.topic,
+                        series[0].t.len()
+                    )
+                })?,
+            };
+            if !(bag.input_scale.is_finite() && bag.input_scale != 0.0) {
+                bail!(
+                    "--input-scale must be finite and non-zero, got {}",
+                    bag.input_scale
+                );
+            }
+            let r = resample(&series[0], &series[1], dt, bag.input_scale, &name);
+            gaps = r.gaps;
+            let (eps, h) = hold_out(r.episodes, opts.holdout, true);
+            held = h;
+            topics = vec![bag.speed.to_string(), bag.input.to_string()];
+            let what = format!(
+                "{name}: {} ({} samples) and {} ({} samples) on a {dt:.6} s grid",
+                bag.speed,
+                series[0].t.len(),
+                bag.input,
+                series[1].t.len()
+            );
+            check_usable(&eps, lifting.dim(), &what)?;
+            (eps, what, dt)
+        }
+        (None, None) => {
             if opts.trajectories == 0 || opts.steps == 0 {
                 bail!(
                     "--trajectories ({}) and --steps ({}) must be >= 1",
@@ -222,12 +274,46 @@ pub fn fit(opts: &FitOptions) -> Result<Fitted> {
         holdout_episodes: held.len(),
         holdout_rel_rmse,
         gaps,
+        dt,
+        topics,
     };
     Ok(Fitted {
         model,
         episodes,
         report,
     })
+}
+
+/// Holds the last `fraction` of the episodes out for validation (at least
+/// one when the fraction is > 0 and there are two or more). With
+/// `split_one`, a single episode (one long recording) is cut instead: its
+/// last `fraction` of samples validates.
+fn hold_out(mut eps: Vec<Episode>, fraction: f64, split_one: bool) -> (Vec<Episode>, Vec<Episode>) {
+    if fraction <= 0.0 {
+        return (eps, Vec::new());
+    }
+    if eps.len() >= 2 {
+        let n = ((eps.len() as f64 * fraction).floor() as usize).max(1);
+        let held = eps.split_off(eps.len() - n);
+        return (eps, held);
+    }
+    match eps.pop() {
+        Some(e) if split_one && e.t.len() >= 4 => {
+            let cut =
+                ((e.t.len() as f64 * (1.0 - fraction)).round() as usize).clamp(2, e.t.len() - 2);
+            let piece = |r: std::ops::Range<usize>, id: String| Episode {
+                id,
+                t: e.t[r.clone()].to_vec(),
+                v: e.v[r.clone()].to_vec(),
+                s: e.s[r].to_vec(),
+            };
+            let tail = piece(cut..e.t.len(), format!("{}@{}", e.id, e.t[cut]));
+            let head = piece(0..cut, e.id.clone());
+            (vec![head], vec![tail])
+        }
+        Some(e) => (vec![e], Vec::new()),
+        None => (Vec::new(), Vec::new()),
+    }
 }
 
 /// Splits each episode where consecutive samples are more than 1.5 dt
@@ -361,6 +447,13 @@ impl std::fmt::Display for FitReport {
                 f,
                 "held out      rel. RMSE {e:.4} (median over 1 s windows of the last {} episodes)",
                 r.holdout_episodes
+            )?;
+        }
+        if !r.topics.is_empty() {
+            writeln!(
+                f,
+                "topics        {} (speed), {} (input), grid {:.6} s",
+                r.topics[0], r.topics[1], r.dt
             )?;
         }
         if r.gaps > 0 {

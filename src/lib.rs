@@ -12,6 +12,7 @@ pub mod bench;
 pub mod closed_loop;
 pub mod demo;
 pub mod identify;
+pub mod mission;
 pub mod progress;
 pub mod scenario;
 pub mod wire_tools;

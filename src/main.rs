@@ -5,7 +5,7 @@ mod cli;
 
 use auvtwin::wire_tools;
 use clap::{Parser, Subcommand};
-use cli::{bench, controller, demo, fit, identifier, router, sim, twin, visualizer};
+use cli::{bench, controller, demo, fit, identifier, mission, router, sim, twin, visualizer};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -52,6 +52,10 @@ enum Command {
     Status(wire_tools::StatusArgs),
     /// Give a running vehicle a new reference.
     SetReference(wire_tools::SetReferenceArgs),
+    /// Record every sample on the wire to an MCAP file (Foxglove, rerun, replay).
+    Record(mission::RecordArgs),
+    /// Put a recorded mission's samples back on the wire, paced by their log times.
+    Replay(mission::ReplayArgs),
     /// Benchmarks that need a running loop.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -69,6 +73,8 @@ impl Cli {
                     | Command::Controller(_)
                     | Command::Visualizer(_)
                     | Command::Router(_)
+                    | Command::Record(_)
+                    | Command::Replay(_)
             )
         );
         let (ours, others) = match (self.quiet, self.verbose, service) {
@@ -121,6 +127,8 @@ fn main() -> std::process::ExitCode {
         }
         Some(Command::Status(a)) => cli::block_on(wire_tools::run_status(a)),
         Some(Command::SetReference(a)) => cli::block_on(wire_tools::run_set_reference(a)),
+        Some(Command::Record(a)) => cli::block_on(mission::record(a)),
+        Some(Command::Replay(a)) => cli::block_on(mission::replay(a)),
         Some(Command::Bench(b)) => bench::run(b),
     };
     match result {

@@ -53,6 +53,19 @@ pub enum BenchCommand {
         /// deployment), for comparison.
         #[arg(long)]
         baseline: bool,
+        /// Also record the fleet with `auvtwin record` (a fourth client):
+        /// states on disk against states published, and the recorder's CPU.
+        #[arg(long)]
+        record: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// `fit --mcap` on a synthetic ROS 2 bag of the lrauv plant at 10 Hz
+    /// (nav_msgs/Odometry and std_msgs/Float64), and its parts.
+    Bag {
+        /// Hours of data in the bag.
+        #[arg(long, default_value_t = 1.0)]
+        hours: f64,
         #[arg(long)]
         json: bool,
     },
@@ -86,6 +99,7 @@ pub fn run(b: BenchCommand) -> Result<()> {
         BenchCommand::Visualizer { .. } => "bench visualizer",
         BenchCommand::Fleet { .. } => "bench fleet",
         BenchCommand::Mpc { .. } => "bench mpc",
+        BenchCommand::Bag { .. } => "bench bag",
     };
     let spinner = auvtwin::progress::spinner(true, what);
     let text = figures(b);
@@ -126,6 +140,7 @@ fn figures(b: BenchCommand) -> Result<String> {
             duration,
             spread,
             baseline,
+            record,
             json,
         } => {
             let opts = bench::FleetBench {
@@ -134,6 +149,7 @@ fn figures(b: BenchCommand) -> Result<String> {
                 clock: clock.clock(),
                 duration_s: duration,
                 spread,
+                record,
             };
             let mut figures = vec![bench::fleet(&opts)?];
             if baseline {
@@ -144,6 +160,7 @@ fn figures(b: BenchCommand) -> Result<String> {
                 false => Ok(figures.iter().map(|f| format!("{f}\n")).collect()),
             }
         }
+        BenchCommand::Bag { hours, json } => super::render(&bench::bag(hours)?, json),
         BenchCommand::Mpc {
             repeats,
             horizons,

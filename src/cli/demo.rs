@@ -61,6 +61,9 @@ pub struct DemoArgs {
     /// Do not save a recording.
     #[arg(long, conflicts_with = "rrd_out")]
     pub no_rrd: bool,
+    /// Record every sample on the wire to this MCAP file, as `record` does.
+    #[arg(long, value_name = "FILE.mcap")]
+    pub mcap: Option<PathBuf>,
     /// Start a rerun viewer and watch live (`pip install rerun-sdk==0.36.3`).
     #[arg(long)]
     pub spawn_viewer: bool,
@@ -137,13 +140,32 @@ impl DemoArgs {
 pub async fn run(a: DemoArgs) -> Result<()> {
     let opts = a.options()?;
     let session = demo::loopback_session().await?;
+    let recording = match &a.mcap {
+        Some(p) => Some(
+            auvtwin::mission::start_recording(
+                &session,
+                p,
+                &auvtwin_wire::Vehicles::List(opts.vehicles.clone()),
+            )
+            .await?,
+        ),
+        None => None,
+    };
     let mut run = tokio::select! {
         r = demo::run(&opts, &session) => r?,
         _ = auvtwin_node::shutdown::signal() => {
+            if let Some(rec) = recording {
+                rec.finish().await?;
+            }
             auvtwin_node::shutdown::close(session).await?;
             return Err(super::Interrupted.into());
         }
     };
+    if let Some(rec) = recording {
+        let summary = rec.finish().await?;
+        run.report.mcap = Some(summary.file);
+        run.report.mcap_messages = Some(summary.messages);
+    }
     if a.compare {
         let mut frozen = opts.clone();
         frozen.freeze_after_first = true;

@@ -7,6 +7,7 @@ pub mod controller;
 pub mod demo;
 pub mod fit;
 pub mod identifier;
+pub mod mission;
 pub mod router;
 pub mod sim;
 pub mod twin;

@@ -2,11 +2,13 @@
 //! sessions, and as separate OS processes of the built binary. Helpers are
 //! in `support`.
 
+mod bags;
 mod drift;
 mod faults;
 mod fleet;
 mod headline;
 mod loops;
+mod mission;
 mod model_file;
 mod netns;
 mod processes;

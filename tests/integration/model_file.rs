@@ -8,15 +8,7 @@ use auvtwin::identify::{self, FitOptions};
 use auvtwin_koopman::{predict, InputMap, KoopmanModel};
 use auvtwin_twin::{PlantConfig, Preset};
 
-use super::support::binary;
-
-fn scratch(name: &str) -> std::path::PathBuf {
-    let dir =
-        std::env::temp_dir().join(format!("auvtwin-model-file-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
+use super::support::{binary, scratch};
 
 /// `sim --model FILE --json` (the paper's run), as JSON; Err(stderr) on failure.
 fn sim_with(path: &std::path::Path) -> Result<serde_json::Value, String> {
@@ -35,7 +27,7 @@ fn sim_with(path: &std::path::Path) -> Result<serde_json::Value, String> {
 #[test]
 fn every_model_flag_takes_each_form_of_model_file() {
     let _serial = super::support::SERIAL.blocking_lock();
-    let dir = scratch("forms");
+    let dir = scratch("model-file-forms");
     let fitted = dir.join("fitted.json");
     super::support::cli_json(&["fit", "--json", "--model-out", fitted.to_str().unwrap()]);
     // fit --model-out writes the wire's envelope.

@@ -61,6 +61,14 @@ pub fn start_controller(
     (stop, task)
 }
 
+/// An empty scratch folder `auvtwin-{name}-{pid}` under the temp dir.
+pub fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("auvtwin-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
 pub fn binary() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_auvtwin"))
 }

@@ -15,6 +15,7 @@ mod histogram;
 pub mod keys;
 mod messages;
 pub mod model_file;
+mod schemas;
 
 pub use counters::{status_msg, Counters};
 pub use histogram::Histogram;
@@ -27,3 +28,4 @@ pub use messages::{
 pub use model_file::{
     model_file_bytes, parse_model, read_model_file, write_model_file, ModelFileError,
 };
+pub use schemas::{json_schema, KINDS};

@@ -1,0 +1,216 @@
+//! Two series at their own rates and instants onto one uniform grid.
+//!
+//! The grid starts at the speed topic's first sample and steps by `dt`. At
+//! each grid time `t_k` the speed is interpolated linearly between the
+//! samples around it; the input is the zero-order hold of its messages
+//! (each command in force until the next), averaged over the step
+//! `[t_k, t_k + dt)` — the input that step really had, whatever the phase
+//! between the two topics. A grid time is usable only where neither topic
+//! has a gap longer than 3·dt around it; runs of usable grid times are the
+//! episodes.
+
+use auvtwin_koopman::Episode;
+
+use crate::bag::Series;
+
+/// The episodes of two series on a uniform grid.
+#[derive(Debug, Clone)]
+pub struct Resampled {
+    pub episodes: Vec<Episode>,
+    pub dt: f64,
+    /// Splits: places where a gap of either topic ended an episode.
+    pub gaps: usize,
+}
+
+/// The period of a series of times: the median of the positive periods,
+/// refined as the mean of those within ±50 % of it (stamp jitter averages
+/// out; gaps and duplicates do not count).
+pub fn median_period(t: &[f64]) -> Option<f64> {
+    let mut d: Vec<f64> = t
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .filter(|d| *d > 0.0)
+        .collect();
+    if d.is_empty() {
+        return None;
+    }
+    d.sort_by(f64::total_cmp);
+    let median = d[d.len() / 2];
+    let near: Vec<f64> = d
+        .into_iter()
+        .filter(|p| (0.5 * median..=1.5 * median).contains(p))
+        .collect();
+    Some(near.iter().sum::<f64>() / near.len() as f64)
+}
+
+/// Resamples `speed` and `input` (times sorted, as [`crate::read_series`]
+/// returns them) onto a grid of step `dt`; the input is multiplied by
+/// `input_scale`. Episodes are named `{name}#{n}`.
+pub fn resample(
+    speed: &Series,
+    input: &Series,
+    dt: f64,
+    input_scale: f64,
+    name: &str,
+) -> Resampled {
+    let gap = 3.0 * dt;
+    let (st, sx) = (&speed.t, &speed.x);
+    let (ut, ux) = (&input.t, &input.x);
+    let mut episodes = Vec::new();
+    let mut cur = Episode::default();
+    let mut close = |cur: &mut Episode| {
+        if cur.t.len() >= 2 {
+            cur.id = format!("{name}#{}", episodes.len() + 1);
+            episodes.push(std::mem::take(cur));
+        } else {
+            *cur = Episode::default();
+        }
+    };
+    if st.is_empty() || ut.is_empty() || !(dt.is_finite() && dt > 0.0) {
+        return Resampled {
+            episodes,
+            dt,
+            gaps: 0,
+        };
+    }
+    let t0 = st[0];
+    let end = st[st.len() - 1];
+    let (mut i, mut j) = (0usize, 0usize);
+    let mut k = 0u64;
+    loop {
+        let tg = t0 + k as f64 * dt;
+        k += 1;
+        if tg > end + 1e-9 * dt {
+            break;
+        }
+        while i + 1 < st.len() && st[i + 1] <= tg {
+            i += 1;
+        }
+        while j + 1 < ut.len() && ut[j + 1] <= tg {
+            j += 1;
+        }
+        let v = if st[i] == tg {
+            Some(sx[i])
+        } else if i + 1 < st.len() && st[i] < tg && st[i + 1] - st[i] <= gap {
+            let w = (tg - st[i]) / (st[i + 1] - st[i]);
+            Some(sx[i] + w * (sx[i + 1] - sx[i]))
+        } else {
+            None
+        };
+        let input_ok = ut[j] <= tg
+            && if j + 1 < ut.len() {
+                ut[j + 1] - ut[j] <= gap
+            } else {
+                tg - ut[j] <= gap
+            };
+        match v {
+            Some(v) if input_ok => {
+                cur.t.push(tg);
+                cur.v.push(v);
+                cur.s.push(input_scale * step_mean(ut, ux, j, tg, tg + dt));
+            }
+            _ => close(&mut cur),
+        }
+    }
+    close(&mut cur);
+    let gaps = episodes.len().saturating_sub(1);
+    Resampled { episodes, dt, gaps }
+}
+
+/// The mean over `[a, b)` of the zero-order hold of `(t, x)`, where `t[j]`
+/// is the last time at or before `a`.
+fn step_mean(t: &[f64], x: &[f64], j: usize, a: f64, b: f64) -> f64 {
+    let mut acc = 0.0;
+    let mut from = a;
+    let mut value = x[j];
+    let mut n = j + 1;
+    while n < t.len() && t[n] < b {
+        acc += value * (t[n] - from);
+        from = t[n];
+        value = x[n];
+        n += 1;
+    }
+    acc += value * (b - from);
+    acc / (b - a)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn series(t: Vec<f64>, x: Vec<f64>) -> Series {
+        Series {
+            t,
+            x,
+            ..Series::default()
+        }
+    }
+
+    #[test]
+    fn interpolates_the_speed_and_holds_the_input() {
+        // Speed at 10 Hz, 5 ms late; input at 20 Hz, changing at 0.3 s.
+        let st: Vec<f64> = (0..10).map(|k| 0.005 + 0.1 * k as f64).collect();
+        let sx: Vec<f64> = st.iter().map(|t| 2.0 * t).collect();
+        let ut: Vec<f64> = (0..20).map(|k| 0.05 * k as f64).collect();
+        let ux: Vec<f64> = ut
+            .iter()
+            .map(|&t| if t < 0.3 { 1.0 } else { 3.0 })
+            .collect();
+        let r = resample(&series(st, sx), &series(ut, ux), 0.1, 10.0, "b");
+        assert_eq!(r.episodes.len(), 1);
+        let e = &r.episodes[0];
+        assert_eq!(e.t.len(), 10);
+        for (t, v) in e.t.iter().zip(&e.v) {
+            assert!((v - 2.0 * t).abs() < 1e-12);
+        }
+        assert_eq!(e.s[0], 10.0);
+        // [0.205, 0.305): 0.095 s of 1 and 0.005 s of 3, times 10.
+        assert!((e.s[2] - 11.0).abs() < 1e-9, "{}", e.s[2]);
+        assert_eq!(e.s[4], 30.0);
+        assert_eq!(e.id, "b#1");
+    }
+
+    #[test]
+    fn gaps_of_either_topic_split_episodes() {
+        let mut st: Vec<f64> = (0..50).map(|k| 0.1 * k as f64).collect();
+        st.retain(|t| !(2.0..2.45).contains(t)); // a 0.5 s gap in the speed
+        let sx = vec![1.0; st.len()];
+        let mut ut: Vec<f64> = (0..100).map(|k| 0.05 * k as f64).collect();
+        ut.retain(|t| !(3.5..3.9).contains(t)); // a 0.45 s gap in the input
+        let ux = vec![0.5; ut.len()];
+        let r = resample(&series(st, sx), &series(ut, ux), 0.1, 1.0, "b");
+        assert_eq!(
+            r.episodes.len(),
+            3,
+            "{:?}",
+            r.episodes.iter().map(|e| e.t.len()).collect::<Vec<_>>()
+        );
+        assert_eq!(r.gaps, 2);
+        for e in &r.episodes {
+            assert!(e.t.windows(2).all(|w| (w[1] - w[0] - 0.1).abs() < 1e-9));
+        }
+        // No grid time inside a gap.
+        assert!(r
+            .episodes
+            .iter()
+            .flat_map(|e| &e.t)
+            .all(|t| !(1.95..2.45).contains(t) && !(3.45..3.9).contains(t)));
+    }
+
+    #[test]
+    fn the_grid_starts_where_both_topics_have_begun() {
+        let st: Vec<f64> = (0..30).map(|k| 0.1 * k as f64).collect();
+        let ut: Vec<f64> = (10..60).map(|k| 0.05 * k as f64).collect();
+        let r = resample(
+            &series(st.clone(), vec![0.0; 30]),
+            &series(ut, vec![1.0; 50]),
+            0.1,
+            1.0,
+            "b",
+        );
+        assert_eq!(r.episodes.len(), 1);
+        assert!((r.episodes[0].t[0] - 0.5).abs() < 1e-9);
+        assert!((median_period(&st).unwrap() - 0.1).abs() < 1e-12);
+        assert_eq!(median_period(&[1.0]), None);
+    }
+}

@@ -1,0 +1,265 @@
+//! A JSON Schema (draft 2020-12) for each payload kind, for tools that read
+//! the wire's JSON outside this code: the MCAP recorder stores them with
+//! its channels, Foxglove shows them. Tests check that every message the
+//! codec writes is valid against its schema.
+
+/// The payload kinds with a schema, by the key's kind
+/// (`auv/{v}/{kind}[/…]`).
+pub const KINDS: [&str; 5] = ["state", "rpm", "reference", "model", "status"];
+
+const NUM: &str = r#"{"type": "number"}"#;
+
+/// The schema name (`auvtwin/{kind}`) and text for a key kind; None for a
+/// kind that has none.
+pub fn json_schema(kind: &str) -> Option<(String, String)> {
+    let body = match kind {
+        "state" => format!(
+            r#"{{
+  "type": "object",
+  "required": ["run_id", "k", "t", "dt", "v", "s"],
+  "properties": {{
+    "schema": {{"type": "integer"}},
+    "run_id": {{"type": "string"}},
+    "k": {{"type": "integer", "minimum": 0}},
+    "t": {NUM},
+    "dt": {NUM},
+    "v": {NUM},
+    "s": {NUM},
+    "events": {{"type": "array", "items": {{"type": "object", "required": ["parameter", "scale"],
+      "properties": {{"parameter": {{"type": "string"}}, "scale": {NUM}}}}}}},
+    "failsafe": {{"type": "boolean"}},
+    "limits": {{"type": "object", "required": ["s_min", "s_max", "ds_min", "ds_max"],
+      "properties": {{"s_min": {NUM}, "s_max": {NUM}, "ds_min": {NUM}, "ds_max": {NUM}}}}}
+  }}
+}}"#
+        ),
+        "rpm" => format!(
+            r#"{{
+  "type": "object",
+  "required": ["run_id", "k", "s", "ds", "solve_us", "model_version", "mode"],
+  "properties": {{
+    "schema": {{"type": "integer"}},
+    "run_id": {{"type": "string"}},
+    "k": {{"type": "integer", "minimum": 0}},
+    "s": {NUM},
+    "ds": {NUM},
+    "solve_us": {NUM},
+    "model_version": {{"type": "integer", "minimum": 0}},
+    "mode": {{"enum": ["excite", "mpc", "fallback"]}},
+    "r": {NUM},
+    "predicted": {{"type": "array", "items": {NUM}}},
+    "source": {{"type": "string"}}
+  }}
+}}"#
+        ),
+        "reference" => format!(
+            r#"{{
+  "type": "object",
+  "required": ["points"],
+  "properties": {{
+    "schema": {{"type": "integer"}},
+    "points": {{"type": "array", "items": {{"type": "array", "prefixItems": [{NUM}, {NUM}], "minItems": 2, "maxItems": 2}}}},
+    "period": {{"type": ["number", "null"]}}
+  }}
+}}"#
+        ),
+        "model" => format!(
+            r#"{{
+  "type": "object",
+  "required": ["model"],
+  "properties": {{
+    "schema": {{"type": "integer"}},
+    "model": {{
+      "type": "object",
+      "required": ["version", "dt", "lifting", "input_map", "a", "b", "c", "provenance"],
+      "properties": {{
+        "version": {{"type": "integer", "minimum": 0}},
+        "dt": {NUM},
+        "lifting": {{"type": "object", "required": ["state_dim", "centers", "sigma"],
+          "properties": {{"state_dim": {{"type": "integer"}},
+            "centers": {{"type": "array", "items": {{"type": "array", "items": {NUM}}}}},
+            "sigma": {NUM}}}}},
+        "input_map": {{"enum": ["identity", "signed-square"]}},
+        "a": {{"type": "array", "items": {{"type": "array", "items": {NUM}}}}},
+        "b": {{"type": "array", "items": {{"type": "array", "items": {NUM}}}}},
+        "c": {{"type": "array", "items": {{"type": "array", "items": {NUM}}}}},
+        "provenance": {{"type": "object", "required": ["samples", "alpha"],
+          "properties": {{"samples": {{"type": "integer"}}, "alpha": {NUM},
+            "source": {{"type": "string"}}, "fit_ms": {NUM},
+            "validation_rel_rmse": {{"type": ["number", "null"]}},
+            "last_step": {{"type": ["integer", "null"]}}}}}}
+      }}
+    }}
+  }}
+}}"#
+        ),
+        "status" => format!(
+            r#"{{
+  "type": "object",
+  "required": ["service", "state", "uptime_s", "counters"],
+  "properties": {{
+    "schema": {{"type": "integer"}},
+    "service": {{"type": "string"}},
+    "state": {{"type": "string"}},
+    "uptime_s": {NUM},
+    "counters": {{"type": "object", "additionalProperties": {NUM}}}
+  }}
+}}"#
+        ),
+        _ => return None,
+    };
+    let name = format!("auvtwin/{kind}");
+    let text = format!(
+        "{{\n\"$schema\": \"https://json-schema.org/draft/2020-12/schema\",\n\"title\": \"{name}\",\n{}",
+        body.trim_start().trim_start_matches('{').trim_start()
+    );
+    Some((name, text))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::Value;
+
+    /// The part of JSON Schema these schemas use: type, required,
+    /// properties, items, prefixItems, enum, additionalProperties.
+    fn valid(schema: &Value, v: &Value) -> Result<(), String> {
+        if let Some(types) = schema.get("type") {
+            let types: Vec<&str> = match types {
+                Value::String(t) => vec![t.as_str()],
+                Value::Array(ts) => ts.iter().filter_map(Value::as_str).collect(),
+                _ => return Err("bad type".into()),
+            };
+            let ok = types.iter().any(|t| match *t {
+                "object" => v.is_object(),
+                "array" => v.is_array(),
+                "string" => v.is_string(),
+                "number" => v.is_number(),
+                "integer" => v.is_u64() || v.is_i64(),
+                "boolean" => v.is_boolean(),
+                "null" => v.is_null(),
+                _ => false,
+            });
+            if !ok {
+                return Err(format!("{v} is not {types:?}"));
+            }
+        }
+        if let Some(Value::Array(e)) = schema.get("enum") {
+            if !e.contains(v) {
+                return Err(format!("{v} not in {e:?}"));
+            }
+        }
+        if let Some(Value::Array(req)) = schema.get("required") {
+            for r in req {
+                if v.get(r.as_str().unwrap()).is_none() {
+                    return Err(format!("missing {r}"));
+                }
+            }
+        }
+        if let (Some(Value::Object(props)), Value::Object(o)) = (schema.get("properties"), v) {
+            for (k, x) in o {
+                match props.get(k) {
+                    Some(s) => valid(s, x).map_err(|e| format!("{k}: {e}"))?,
+                    None => {
+                        if let Some(extra) = schema.get("additionalProperties") {
+                            valid(extra, x)?;
+                        } else {
+                            return Err(format!("property {k} is not in the schema"));
+                        }
+                    }
+                }
+            }
+        }
+        if let (Some(extra), None, Value::Object(o)) = (
+            schema.get("additionalProperties"),
+            schema.get("properties"),
+            v,
+        ) {
+            for x in o.values() {
+                valid(extra, x)?;
+            }
+        }
+        if let (Some(Value::Array(pre)), Value::Array(a)) = (schema.get("prefixItems"), v) {
+            for (s, x) in pre.iter().zip(a) {
+                valid(s, x)?;
+            }
+        }
+        if let (Some(items), Value::Array(a)) = (schema.get("items"), v) {
+            for x in a {
+                valid(items, x)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn check(kind: &str, payload: Vec<u8>) {
+        let (name, text) = json_schema(kind).unwrap();
+        assert_eq!(name, format!("auvtwin/{kind}"));
+        let schema: Value = serde_json::from_str(&text).expect("the schema is JSON");
+        let v: Value = serde_json::from_slice(&payload).unwrap();
+        valid(&schema, &v).unwrap_or_else(|e| panic!("{kind}: {e}\n{v}"));
+    }
+
+    #[test]
+    fn every_payload_the_codec_writes_is_valid_against_its_schema() {
+        use crate::*;
+        let state = StateMsg {
+            schema: SCHEMA,
+            run_id: "r1".into(),
+            k: 3,
+            t: 0.03,
+            dt: 0.01,
+            v: 0.5,
+            s: 10.0,
+            events: vec![EventMsg {
+                parameter: "drag".into(),
+                scale: 1.5,
+            }],
+            failsafe: true,
+            limits: Some(auvtwin_domain::Limits::PAPER),
+        };
+        check("state", encode(&state).unwrap());
+        let rpm = RpmMsg {
+            schema: SCHEMA,
+            run_id: "r1".into(),
+            k: 3,
+            s: 1.0,
+            ds: 0.5,
+            solve_us: 2.0,
+            model_version: 2,
+            mode: CommandMode::Mpc,
+            r: Some(1.0),
+            predicted: vec![0.5, 0.6],
+            source: "c1".into(),
+        };
+        check("rpm", encode(&rpm).unwrap());
+        let reference = ReferenceMsg {
+            schema: SCHEMA,
+            points: vec![(0.0, 0.5), (2.0, 1.0)],
+            period: Some(4.0),
+        };
+        check("reference", encode(&reference).unwrap());
+        use auvtwin_koopman::{GramAccumulator, InputMap, KoopmanModel, Lifting};
+        let mut acc = GramAccumulator::new(Lifting::random(1, 4, 1.0, 1), InputMap::Identity);
+        let v: Vec<f64> = (0..60).map(|k| (k as f64 * 0.1).sin()).collect();
+        let u: Vec<f64> = (0..59).map(|k| (k as f64 * 0.3).cos()).collect();
+        acc.push_episode(&v, &u).unwrap();
+        let mut model = KoopmanModel::fit(&mut acc, 1e-6, 0.01).unwrap();
+        model.provenance.last_step = Some(59);
+        model.provenance.validation_rel_rmse = Some(0.1);
+        check(
+            "model",
+            encode(&ModelMsg {
+                schema: SCHEMA,
+                model,
+            })
+            .unwrap(),
+        );
+        let status = status_msg("twin", "running", 1.5, &Counters::default());
+        check("status", encode(&status).unwrap());
+        assert!(json_schema("alive").is_none());
+        for k in KINDS {
+            assert!(json_schema(k).is_some());
+        }
+    }
+}

@@ -1,0 +1,278 @@
+//! A mission to MCAP and back: `record` writes every sample on the wire as
+//! it arrives (the Zenoh driver of [`auvtwin_bag::Recorder`]), `replay`
+//! puts a recording's samples back on their keys, paced by their log times.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use anyhow::{bail, Context, Result};
+use auvtwin_bag::{read_recording, RecordSummary, Recorder};
+use auvtwin_node::fleet::{self, Traffic};
+use auvtwin_wire::{keys, Vehicles};
+use serde::Serialize;
+use tracing::{info, warn};
+use zenoh::qos::CongestionControl;
+
+struct Sample {
+    key: String,
+    payload: Vec<u8>,
+    log_time: u64,
+}
+
+fn now_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+/// A recording running on a session: its subscribers copy each sample to a
+/// writer thread, which compresses and writes (nothing of it is on the
+/// loop's path; the queue is unbounded, so no sample is dropped).
+#[derive(Debug)]
+pub struct Recording {
+    subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+    tx: Option<mpsc::Sender<Sample>>,
+    writer: Option<std::thread::JoinHandle<Result<RecordSummary, auvtwin_bag::RecordError>>>,
+}
+
+/// Starts recording `vehicles` (every vehicle: `auv/**`) to `path`.
+pub async fn start_recording(
+    session: &zenoh::Session,
+    path: &Path,
+    vehicles: &Vehicles,
+) -> Result<Recording> {
+    let mut recorder = Recorder::create(path, auvtwin_wire::json_schema)?;
+    let (tx, rx) = mpsc::channel::<Sample>();
+    let writer = std::thread::Builder::new()
+        .name("auvtwin-record".into())
+        .spawn(move || {
+            loop {
+                match rx.recv_timeout(Duration::from_millis(250)) {
+                    Ok(s) => recorder.write(&s.key, &s.payload, s.log_time)?,
+                    Err(mpsc::RecvTimeoutError::Timeout) => recorder.flush_due()?,
+                    Err(mpsc::RecvTimeoutError::Disconnected) => break,
+                }
+            }
+            recorder.finish()
+        })
+        .context("starting the recording's writer thread")?;
+    let exprs: Vec<String> = match vehicles {
+        Vehicles::Alive => vec!["auv/**".to_string()],
+        Vehicles::List(vs) => vs.iter().map(|v| format!("auv/{v}/**")).collect(),
+    };
+    let mut subscribers = Vec::with_capacity(exprs.len());
+    for ke in exprs {
+        let tx = tx.clone();
+        let sub = session
+            .declare_subscriber(ke.clone())
+            .callback(move |s: zenoh::sample::Sample| {
+                let _ = tx.send(Sample {
+                    key: s.key_expr().as_str().to_string(),
+                    payload: s.payload().to_bytes().into_owned(),
+                    log_time: now_ns(),
+                });
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("subscribing to {ke}: {e}"))?;
+        subscribers.push(sub);
+    }
+    info!(file = %path.display(), "recording");
+    Ok(Recording {
+        subscribers,
+        tx: Some(tx),
+        writer: Some(writer),
+    })
+}
+
+impl Recording {
+    /// Stops the subscribers, writes what is queued, and completes the file.
+    pub async fn finish(mut self) -> Result<RecordSummary> {
+        for s in self.subscribers.drain(..) {
+            let _ = s.undeclare().await;
+        }
+        drop(self.tx.take());
+        let writer = self.writer.take().expect("finished once");
+        let summary = tokio::task::spawn_blocking(move || writer.join())
+            .await
+            .context("joining the recording's writer")?
+            .map_err(|_| anyhow::anyhow!("the recording's writer thread panicked"))??;
+        info!(file = %summary.file, messages = summary.messages, "recording finished");
+        Ok(summary)
+    }
+}
+
+/// How fast a replay goes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Pace {
+    /// Log times scaled by 1 / X (1: as recorded).
+    Speed(f64),
+    /// As fast as the subscribers take them (puts block when they fall behind).
+    AsFastAsPossible,
+}
+
+/// What `replay` puts back.
+#[derive(Debug, Clone)]
+pub struct ReplayOptions {
+    pub file: PathBuf,
+    pub pace: Pace,
+    /// The vehicles replayed (`Alive`: every vehicle in the recording).
+    pub vehicles: Vehicles,
+    /// Key kinds replayed (`state`, `rpm`, `model`, …); empty: every kind.
+    pub only: Vec<String>,
+    /// Services whose liveliness token (`auv/{v}/alive/{service}`) every
+    /// replayed vehicle must have before the first sample.
+    pub wait_for: Vec<String>,
+    pub wait: Duration,
+}
+
+/// What a replay put back.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReplaySummary {
+    pub file: String,
+    pub messages: u64,
+    pub per_key: BTreeMap<String, u64>,
+    /// The recording ended before its footer (a recorder that was killed).
+    pub cut_short: bool,
+    /// Recorded seconds (first to last log time) and wall seconds taken.
+    pub recorded_s: f64,
+    pub wall_s: f64,
+}
+
+/// Replays a recording on `session` until its end or `stop`.
+pub async fn replay(
+    session: &zenoh::Session,
+    opts: &ReplayOptions,
+    stop: impl std::future::Future<Output = ()>,
+) -> Result<ReplaySummary> {
+    if let Pace::Speed(x) = opts.pace {
+        if !(x.is_finite() && x > 0.0) {
+            bail!("--speed must be finite and > 0, got {x}");
+        }
+    }
+    let file = opts.file.clone();
+    let (recorded, cut_short) = tokio::task::spawn_blocking(move || read_recording(&file))
+        .await
+        .context("reading the recording")??;
+    if cut_short {
+        warn!(file = %opts.file.display(), "the recording ends before its footer: replaying up to its last complete chunk");
+    }
+    let picked: Vec<_> = recorded
+        .into_iter()
+        .filter(|m| match keys::parse(&m.key) {
+            Some(k) => {
+                opts.vehicles.contains(k.vehicle)
+                    && (opts.only.is_empty() || opts.only.iter().any(|o| o == k.kind))
+            }
+            None => false,
+        })
+        .collect();
+    let mut vehicles: Vec<String> = picked
+        .iter()
+        .filter_map(|m| keys::parse(&m.key).map(|k| k.vehicle.to_string()))
+        .collect();
+    vehicles.sort();
+    vehicles.dedup();
+    for service in &opts.wait_for {
+        let found = fleet::wait_alive(session, service, &vehicles, opts.wait).await;
+        let missing: Vec<&String> = vehicles.iter().filter(|v| !found.contains(*v)).collect();
+        if !missing.is_empty() {
+            bail!(
+                "--wait-for {service}: no {service} alive within {:.1} s for {missing:?}",
+                opts.wait.as_secs_f64()
+            );
+        }
+    }
+    let mut publishers: BTreeMap<String, zenoh::pubsub::Publisher<'static>> = BTreeMap::new();
+    let mut per_key: BTreeMap<String, u64> = BTreeMap::new();
+    let first = picked.first().map_or(0, |m| m.log_time);
+    let last = picked.last().map_or(0, |m| m.log_time);
+    let started = Instant::now();
+    let mut messages = 0u64;
+    tokio::pin!(stop);
+    for m in &picked {
+        if let Pace::Speed(x) = opts.pace {
+            let at = Duration::from_secs_f64(m.log_time.saturating_sub(first) as f64 * 1e-9 / x);
+            let until = tokio::time::Instant::from_std(started + at);
+            if until > tokio::time::Instant::now() {
+                tokio::select! {
+                    _ = tokio::time::sleep_until(until) => {}
+                    _ = &mut stop => break,
+                }
+            }
+        } else if messages.is_multiple_of(256) {
+            let stopped = tokio::select! {
+                biased;
+                _ = &mut stop => true,
+                _ = std::future::ready(()) => false,
+            };
+            if stopped {
+                break;
+            }
+        }
+        if !publishers.contains_key(&m.key) {
+            let traffic = match keys::parse(&m.key).map(|k| k.kind) {
+                Some("model") => Traffic::Model,
+                Some("status") => Traffic::Status,
+                _ => Traffic::Loop,
+            };
+            let p =
+                fleet::publisher(session, m.key.clone(), traffic, CongestionControl::Block).await?;
+            publishers.insert(m.key.clone(), p);
+        }
+        publishers[&m.key]
+            .put(m.data.clone())
+            .await
+            .map_err(|e| anyhow::anyhow!("putting {}: {e}", m.key))?;
+        messages += 1;
+        *per_key.entry(m.key.clone()).or_insert(0) += 1;
+    }
+    Ok(ReplaySummary {
+        file: opts.file.display().to_string(),
+        messages,
+        per_key,
+        cut_short,
+        recorded_s: last.saturating_sub(first) as f64 * 1e-9,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+impl std::fmt::Display for ReplaySummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "replayed      {} messages on {} keys from {} ({:.1} s recorded, {:.2} s wall){}",
+            self.messages,
+            self.per_key.len(),
+            self.file,
+            self.recorded_s,
+            self.wall_s,
+            if self.cut_short { ", cut short" } else { "" }
+        )
+    }
+}
+
+/// The printed summary of a recording.
+#[derive(Debug, Clone, Serialize)]
+pub struct RecordReport {
+    #[serde(flatten)]
+    pub summary: RecordSummary,
+}
+
+impl std::fmt::Display for RecordReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let s = &self.summary;
+        writeln!(
+            f,
+            "recorded      {} messages on {} keys to {}",
+            s.messages,
+            s.per_key.len(),
+            s.file
+        )?;
+        if s.not_json > 0 {
+            writeln!(f, "not JSON      {} payloads (not written)", s.not_json)?;
+        }
+        Ok(())
+    }
+}
