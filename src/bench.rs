@@ -579,6 +579,10 @@ pub struct FleetFigures {
     /// The recorder's CPU over the services' CPU.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub recorder_cpu_vs_services: Option<f64>,
+    /// The services' CPU in this run over theirs in the same fleet's run
+    /// without the recorder, measured just before.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub services_cpu_vs_unrecorded: Option<f64>,
 }
 
 impl std::fmt::Display for FleetFigures {
@@ -627,6 +631,12 @@ impl std::fmt::Display for FleetFigures {
                 "\n  recorder: {r} of {p} states on disk ({} dropped), {m} messages in all; its CPU {:.1} % of the services'",
                 p.saturating_sub(r),
                 100.0 * c
+            )?;
+        }
+        if let Some(x) = self.services_cpu_vs_unrecorded {
+            write!(
+                f,
+                "\n  the services' CPU with the recorder: {x:.3}x the run without it"
             )?;
         }
         Ok(())
@@ -846,6 +856,7 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         recorded_states,
         recorded_messages,
         recorder_cpu_vs_services: recorder_cpu,
+        services_cpu_vs_unrecorded: None,
     })
 }
 
@@ -940,6 +951,7 @@ pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
         recorded_states: None,
         recorded_messages: None,
         recorder_cpu_vs_services: None,
+        services_cpu_vs_unrecorded: None,
     };
     let mut cpu_twins = 0.0;
     for r in reports {

@@ -4,22 +4,17 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Context, Result};
-use auvtwin_bag::{read_recording, RecordSummary, Recorder};
+use auvtwin_bag::{read_recording, RecordError, RecordSummary, Recorder};
+use auvtwin_node::dispatch::{spawn_worker, Mailbox, Priority};
 use auvtwin_node::fleet::{self, Traffic};
 use auvtwin_wire::{keys, Vehicles};
 use serde::Serialize;
 use tracing::{info, warn};
 use zenoh::qos::CongestionControl;
-
-struct Sample {
-    key: String,
-    payload: Vec<u8>,
-    log_time: u64,
-}
 
 fn now_ns() -> u64 {
     SystemTime::now()
@@ -27,14 +22,25 @@ fn now_ns() -> u64 {
         .map_or(0, |d| d.as_nanos() as u64)
 }
 
-/// A recording running on a session: its subscribers copy each sample to a
-/// writer thread, which compresses and writes (nothing of it is on the
-/// loop's path; the queue is unbounded, so no sample is dropped).
+/// The recorder and the first error it met, shared by the worker that
+/// writes and [`Recording::finish`].
+type Shared = Arc<Mutex<(Option<Recorder>, Option<RecordError>)>>;
+
+/// A recording running on a session: its subscribers copy each sample,
+/// with its receive time, into a polled mailbox (no allocation, no thread
+/// woken); a worker thread takes them every 20 ms, compresses and writes.
+/// Nothing of it is on the loop's path, and the mailbox is unbounded: no
+/// sample is dropped.
 #[derive(Debug)]
 pub struct Recording {
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
-    tx: Option<mpsc::Sender<Sample>>,
-    writer: Option<std::thread::JoinHandle<Result<RecordSummary, auvtwin_bag::RecordError>>>,
+    mailbox: Arc<Mailbox>,
+    shared: Shared,
+    worker: Option<std::thread::JoinHandle<()>>,
+}
+
+fn lock(shared: &Shared) -> std::sync::MutexGuard<'_, (Option<Recorder>, Option<RecordError>)> {
+    shared.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 /// Starts recording `vehicles` (every vehicle: `auv/**`) to `path`.
@@ -43,36 +49,54 @@ pub async fn start_recording(
     path: &Path,
     vehicles: &Vehicles,
 ) -> Result<Recording> {
-    let mut recorder = Recorder::create(path, auvtwin_wire::json_schema)?;
-    let (tx, rx) = mpsc::channel::<Sample>();
-    let writer = std::thread::Builder::new()
-        .name("auvtwin-record".into())
-        .spawn(move || {
-            loop {
-                match rx.recv_timeout(Duration::from_millis(250)) {
-                    Ok(s) => recorder.write(&s.key, &s.payload, s.log_time)?,
-                    Err(mpsc::RecvTimeoutError::Timeout) => recorder.flush_due()?,
-                    Err(mpsc::RecvTimeoutError::Disconnected) => break,
-                }
+    let recorder = Recorder::create(path, auvtwin_wire::json_schema)?;
+    let shared: Shared = Arc::new(Mutex::new((Some(recorder), None)));
+    let mailbox = Arc::new(Mailbox::polled());
+    let write = |shared: &Shared, f: &mut dyn FnMut(&mut Recorder) -> Result<(), RecordError>| {
+        let mut g = lock(shared);
+        let (rec, err) = &mut *g;
+        if err.is_some() {
+            return;
+        }
+        if let Some(r) = rec.as_mut() {
+            if let Err(e) = f(r) {
+                warn!(error = %format!("{e:#}"), "recording stopped");
+                *err = Some(e);
             }
-            recorder.finish()
-        })
-        .context("starting the recording's writer thread")?;
+        }
+    };
+    let worker = spawn_worker(
+        "auvtwin-record",
+        Priority::Normal,
+        mailbox.clone(),
+        Duration::from_millis(20),
+        {
+            let shared = shared.clone();
+            move |key, bytes| {
+                let Some((stamp, payload)) = bytes.split_first_chunk::<8>() else {
+                    return;
+                };
+                let t = u64::from_le_bytes(*stamp);
+                write(&shared, &mut |r| r.write(key, payload, t));
+            }
+        },
+        {
+            let shared = shared.clone();
+            move || write(&shared, &mut |r| r.flush_due())
+        },
+    )?;
     let exprs: Vec<String> = match vehicles {
         Vehicles::Alive => vec!["auv/**".to_string()],
         Vehicles::List(vs) => vs.iter().map(|v| format!("auv/{v}/**")).collect(),
     };
     let mut subscribers = Vec::with_capacity(exprs.len());
     for ke in exprs {
-        let tx = tx.clone();
+        let mailbox = mailbox.clone();
         let sub = session
             .declare_subscriber(ke.clone())
             .callback(move |s: zenoh::sample::Sample| {
-                let _ = tx.send(Sample {
-                    key: s.key_expr().as_str().to_string(),
-                    payload: s.payload().to_bytes().into_owned(),
-                    log_time: now_ns(),
-                });
+                let stamp = now_ns().to_le_bytes();
+                mailbox.push_parts(s.key_expr().as_str(), &[&stamp, &s.payload().to_bytes()]);
             })
             .await
             .map_err(|e| anyhow::anyhow!("subscribing to {ke}: {e}"))?;
@@ -81,8 +105,9 @@ pub async fn start_recording(
     info!(file = %path.display(), "recording");
     Ok(Recording {
         subscribers,
-        tx: Some(tx),
-        writer: Some(writer),
+        mailbox,
+        shared,
+        worker: Some(worker),
     })
 }
 
@@ -92,12 +117,22 @@ impl Recording {
         for s in self.subscribers.drain(..) {
             let _ = s.undeclare().await;
         }
-        drop(self.tx.take());
-        let writer = self.writer.take().expect("finished once");
-        let summary = tokio::task::spawn_blocking(move || writer.join())
+        self.mailbox.close();
+        let worker = self.worker.take().expect("finished once");
+        tokio::task::spawn_blocking(move || worker.join())
             .await
             .context("joining the recording's writer")?
-            .map_err(|_| anyhow::anyhow!("the recording's writer thread panicked"))??;
+            .map_err(|_| anyhow::anyhow!("the recording's writer thread panicked"))?;
+        let (rec, err) = {
+            let mut g = lock(&self.shared);
+            (g.0.take(), g.1.take())
+        };
+        if let Some(e) = err {
+            return Err(e.into());
+        }
+        let summary = rec
+            .context("the recording was finished already")?
+            .finish()?;
         info!(file = %summary.file, messages = summary.messages, "recording finished");
         Ok(summary)
     }

@@ -53,8 +53,9 @@ pub enum BenchCommand {
         /// deployment), for comparison.
         #[arg(long)]
         baseline: bool,
-        /// Also record the fleet with `auvtwin record` (a fourth client):
-        /// states on disk against states published, and the recorder's CPU.
+        /// Run the fleet twice, without and then with `auvtwin record` (a
+        /// fourth client): states on disk against states published, the
+        /// recorder's CPU, and the services' CPU against the first run.
         #[arg(long)]
         record: bool,
         #[arg(long)]
@@ -151,7 +152,21 @@ fn figures(b: BenchCommand) -> Result<String> {
                 spread,
                 record,
             };
-            let mut figures = vec![bench::fleet(&opts)?];
+            let mut figures = Vec::new();
+            if record {
+                // The same fleet without the recorder first: what it adds
+                // to the services, measured in this run.
+                let plain = bench::fleet(&bench::FleetBench {
+                    record: false,
+                    ..opts.clone()
+                })?;
+                let mut recorded = bench::fleet(&opts)?;
+                recorded.services_cpu_vs_unrecorded =
+                    Some(recorded.cpu_s_services / plain.cpu_s_services);
+                figures.extend([plain, recorded]);
+            } else {
+                figures.push(bench::fleet(&opts)?);
+            }
             if baseline {
                 figures.push(bench::fleet_baseline(&opts)?);
             }

@@ -89,6 +89,8 @@ impl Recorder {
         })?;
         let writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
+            // zstd's fastest level: the wire's JSON still compresses ~10x.
+            .compression_level(1)
             .compression_threads(0)
             .profile("")
             .library(concat!("auvtwin ", env!("CARGO_PKG_VERSION")))

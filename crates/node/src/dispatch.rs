@@ -174,11 +174,18 @@ impl Mailbox {
     /// Appends one sample; wakes the worker if the mailbox was empty. Once
     /// the mailbox is closed, samples are dropped (nothing will handle them).
     pub fn push(&self, key: &str, payload: &[u8]) {
+        self.push_parts(key, &[payload]);
+    }
+
+    /// As [`Mailbox::push`], the payload being `parts` one after the other
+    /// (e.g. a receive time before the sample's bytes), copied once.
+    pub fn push_parts(&self, key: &str, parts: &[&[u8]]) {
+        let len: usize = parts.iter().map(|p| p.len()).sum();
         let mut g = self.lock();
         if g.closed {
             return;
         }
-        if self.max_bytes > 0 && g.buf.len() + 8 + key.len() + payload.len() > self.max_bytes {
+        if self.max_bytes > 0 && g.buf.len() + 8 + key.len() + len > self.max_bytes {
             self.dropped.fetch_add(1, Ordering::Relaxed);
             return;
         }
@@ -188,9 +195,10 @@ impl Mailbox {
         let was_empty = g.buf.is_empty();
         g.buf.extend_from_slice(&(key.len() as u32).to_le_bytes());
         g.buf.extend_from_slice(key.as_bytes());
-        g.buf
-            .extend_from_slice(&(payload.len() as u32).to_le_bytes());
-        g.buf.extend_from_slice(payload);
+        g.buf.extend_from_slice(&(len as u32).to_le_bytes());
+        for p in parts {
+            g.buf.extend_from_slice(p);
+        }
         drop(g);
         let settled_here = self.tracked && SETTLERS.load(Ordering::Acquire) > 0;
         if was_empty && !self.polled && !settled_here {
