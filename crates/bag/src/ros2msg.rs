@@ -14,6 +14,17 @@
 //! primitive aligned to its size from the end of the header; a string is a
 //! `u32` length (with its NUL) and the bytes; a sequence a `u32` count and
 //! the elements; a fixed array only the elements.
+//!
+//! Why our own: the crates that decode ROS 2 messages dynamically were
+//! checked first. `ros2_message` (0.0.5) reads little-endian CDR only and
+//! calls itself untested; `re_ros_msg` and `re_cdr` are the rerun viewer's
+//! internal MCAP importers (anyhow errors, whole messages decoded into
+//! values, versioned with rerun, and absent from a build without the
+//! viewer); `mcap2arrow-ros2msg` decodes to Arrow. What `fit --mcap` needs
+//! is one numeric field per message, resolved once against the definition
+//! (so a wrong path is an error naming the fields there are) and read
+//! without building the message: this module, tested here and against
+//! bags written by Python's `rosbags` (tests/integration/bags.rs).
 
 use std::collections::HashMap;
 
