@@ -2,12 +2,15 @@
 //! every wire decoder, the model's validation and prediction, and the CSV
 //! reader of user logs. Each input is a corpus entry mutated a few times
 //! (bit flips, byte edits, splices, truncation, numbers swapped for NaN,
-//! overflow, negative and huge values, types swapped); the seed is fixed, so
-//! a run is reproducible. A failing input is written to
-//! `target/fuzz-failures/` and named in the panic.
+//! overflow, negative and huge values, types swapped). Each run takes its
+//! seed from the clock and prints it; `AUVTWIN_FUZZ_SEED=N` runs that seed
+//! again (the same seed gives the same inputs). A failing input — a panic,
+//! or a check that takes longer than the per-input limit (a hang fails
+//! instead of stalling CI) — is written to `target/fuzz-failures/` and
+//! named, with the seed, in the panic.
 //!
 //! `AUVTWIN_FUZZ_ITERS` sets the inputs per target (default 50 000, the short
-//! CI run); `AUVTWIN_FUZZ_SEED` changes the seed for a longer local campaign.
+//! CI run); `AUVTWIN_FUZZ_INPUT_MS` the per-input limit (default 2 000 ms).
 
 use std::panic::AssertUnwindSafe;
 use std::path::{Path, PathBuf};
@@ -176,34 +179,83 @@ fn iters() -> usize {
         .unwrap_or(50_000)
 }
 
+fn input_limit() -> std::time::Duration {
+    let ms = std::env::var("AUVTWIN_FUZZ_INPUT_MS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2_000u64);
+    std::time::Duration::from_millis(ms)
+}
+
+/// `AUVTWIN_FUZZ_SEED`, else one from the clock.
+fn seed() -> u64 {
+    std::env::var("AUVTWIN_FUZZ_SEED")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| {
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(1, |d| d.as_nanos() as u64)
+        })
+}
+
+fn save_failure(target: &str, seed: u64, i: usize, x: &[u8]) -> PathBuf {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/fuzz-failures");
+    let _ = std::fs::create_dir_all(&dir);
+    let path = dir.join(format!("{target}-{seed}-{i}"));
+    let _ = std::fs::write(&path, x);
+    path
+}
+
 fn fuzz(target: &str, check: fn(&[u8]) -> bool) {
+    fuzz_with(target, check, input_limit(), iters());
+}
+
+fn fuzz_with(target: &str, check: fn(&[u8]) -> bool, limit: std::time::Duration, n: usize) {
     let entries = corpus(target);
     // Every corpus entry itself must be handled (most decode).
     let valid = entries.iter().filter(|e| check(e)).count();
     assert!(valid > 0, "no corpus entry of {target} decodes");
-    let seed = std::env::var("AUVTWIN_FUZZ_SEED")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(1u64);
+    let seed = seed();
+    eprintln!("fuzz {target}: seed {seed} (AUVTWIN_FUZZ_SEED={seed} runs it again)");
     let tag = target
         .bytes()
         .fold(0u64, |h, b| h.wrapping_mul(31) ^ b as u64);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ tag);
-    let (mut accepted, n) = (0usize, iters());
+    // The checks run on a worker thread, so that one that hangs is seen.
+    let (to_worker, inputs) = std::sync::mpsc::channel::<Vec<u8>>();
+    let (to_main, results) = std::sync::mpsc::channel::<Option<bool>>();
+    std::thread::spawn(move || {
+        for x in inputs {
+            let r = std::panic::catch_unwind(AssertUnwindSafe(|| check(&x))).ok();
+            if to_main.send(r).is_err() {
+                break;
+            }
+        }
+    });
+    let mut accepted = 0usize;
     for i in 0..n {
         let mut x = entries[rng.gen_range(0..entries.len())].clone();
         for _ in 0..rng.gen_range(1..=4) {
             mutate(&mut rng, &mut x, &entries);
         }
-        match std::panic::catch_unwind(AssertUnwindSafe(|| check(&x))) {
-            Ok(ok) => accepted += ok as usize,
-            Err(_) => {
-                let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/fuzz-failures");
-                let _ = std::fs::create_dir_all(&dir);
-                let path = dir.join(format!("{target}-{seed}-{i}"));
-                let _ = std::fs::write(&path, &x);
+        to_worker
+            .send(x.clone())
+            .expect("the fuzz worker is running");
+        match results.recv_timeout(limit) {
+            Ok(Some(ok)) => accepted += ok as usize,
+            Ok(None) => {
+                let path = save_failure(target, seed, i, &x);
                 panic!(
-                    "{target}: input {i} (seed {seed}) failed; saved to {}",
+                    "{target}: input {i} (seed {seed}) panicked; saved to {}",
+                    path.display()
+                );
+            }
+            Err(_) => {
+                let path = save_failure(target, seed, i, &x);
+                panic!(
+                    "{target}: input {i} (seed {seed}) took longer than {} ms; saved to {}",
+                    limit.as_millis(),
                     path.display()
                 );
             }
@@ -212,6 +264,27 @@ fn fuzz(target: &str, check: fn(&[u8]) -> bool) {
     eprintln!(
         "fuzz {target}: {n} inputs, {accepted} decoded, {} rejected",
         n - accepted
+    );
+}
+
+/// A check that returns at once for its first 200 calls (the corpus), then
+/// hangs.
+fn hangs_after_the_corpus(_: &[u8]) -> bool {
+    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    if CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed) >= 200 {
+        std::thread::sleep(std::time::Duration::from_secs(3600));
+    }
+    true
+}
+
+#[test]
+#[should_panic(expected = "took longer than 50 ms")]
+fn a_check_that_hangs_fails_within_the_limit() {
+    fuzz_with(
+        "state",
+        hangs_after_the_corpus,
+        std::time::Duration::from_millis(50),
+        1_000,
     );
 }
 
