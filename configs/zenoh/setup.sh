@@ -84,4 +84,10 @@ for role in $roles; do
     printf '%s:%s\n' "$role" "$pw" >>"$out/credentials.txt"
     fill -e "s|@ROLE@|$role|g" -e "s|@PASSWORD@|$pw|g" "$here/client.json5" >"$out/$role.json5"
 done
-echo "$out: CA, certificates, credentials and configs for router $host:$port"
+# The identifier's model-signing key (Ed25519): the identifier signs every
+# model with it (--sign-model-key), controllers take only models it signed
+# (--trust-model-key model-signing.pub).
+openssl genpkey -algorithm ed25519 -out "$out/model-signing.key" 2>/dev/null
+openssl pkey -in "$out/model-signing.key" -pubout -out "$out/model-signing.pub" 2>/dev/null
+chmod 600 "$out/model-signing.key"
+echo "$out: CA, certificates, credentials, configs for router $host:$port and the model-signing key"

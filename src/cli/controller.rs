@@ -20,6 +20,12 @@ pub struct ControllerArgs {
     /// take it over (from the model by query) when that token disappears.
     #[arg(long)]
     pub standby: bool,
+    /// Take only models signed for the vehicle by this Ed25519 public key
+    /// (PEM, `openssl pkey -pubout`; the identifier's --sign-model-key):
+    /// unsigned, foreign, re-addressed or altered models are refused and
+    /// counted (`signatures_rejected`).
+    #[arg(long, value_name = "FILE.pem")]
+    pub trust_model_key: Option<std::path::PathBuf>,
     /// Take the plant's limits, the reference, the dither and the correction
     /// gain from a scenario (name or file).
     #[arg(long)]
@@ -60,6 +66,9 @@ impl ControllerArgs {
         cfg.dither = self.mpc.dither(sc.as_ref())?;
         if let Some(p) = &self.model {
             cfg.model = Some(super::load_model(p)?);
+        }
+        if let Some(p) = &self.trust_model_key {
+            cfg.trust_model_key = Some(auvtwin_node::signing::load_verifying_key(p)?);
         }
         Ok(cfg)
     }

@@ -34,6 +34,11 @@ pub struct IdentifierArgs {
     /// and start from the newest.
     #[arg(long, value_name = "DIR")]
     pub history: Option<PathBuf>,
+    /// Sign every model payload for its vehicle with this Ed25519 private
+    /// key (PKCS#8 PEM, `openssl genpkey -algorithm ed25519`; controllers
+    /// check it with --trust-model-key).
+    #[arg(long, value_name = "FILE.pem")]
+    pub sign_model_key: Option<PathBuf>,
     /// Print the run's report as JSON on exit.
     #[arg(long)]
     pub json: bool,
@@ -58,6 +63,11 @@ pub async fn run(a: IdentifierArgs) -> Result<()> {
     svc.freeze_after_first = a.freeze_after_first;
     svc.standby = a.standby;
     svc.history = a.history.clone();
+    if let Some(p) = &a.sign_model_key {
+        svc.sign_key = Some(std::sync::Arc::new(
+            auvtwin_node::signing::load_signing_key(p)?,
+        ));
+    }
     let report = auvtwin_node::serve(&a.zenoh, async |session, stop| {
         auvtwin_identifier::run(svc, session, stop).await
     })

@@ -14,5 +14,6 @@ mod netns;
 mod processes;
 mod recording;
 mod security;
+mod signing;
 mod support;
 mod wire_tools;

@@ -210,8 +210,33 @@ async fn secured_loop_runs_over_tls_and_only_the_controller_commands_the_twin() 
         &["twin", "-c", &twin_c, "--steps", "2500", "--json"],
     );
     // The twin waits for its controller's token: the order of starts is free.
-    let mut ident = spawn_in(&sec.dir, &["identifier", "-c", &ident_c]);
-    let mut ctl = spawn_in(&sec.dir, &["controller", "-c", &ctl_c, "--json"]);
+    // The identifier signs its models with setup.sh's key; the controller
+    // takes only models that key signed.
+    let (sign, trust) = (
+        sec.dir.join("model-signing.key"),
+        sec.dir.join("model-signing.pub"),
+    );
+    let mut ident = spawn_in(
+        &sec.dir,
+        &[
+            "identifier",
+            "-c",
+            &ident_c,
+            "--sign-model-key",
+            sign.to_str().unwrap(),
+        ],
+    );
+    let mut ctl = spawn_in(
+        &sec.dir,
+        &[
+            "controller",
+            "-c",
+            &ctl_c,
+            "--json",
+            "--trust-model-key",
+            trust.to_str().unwrap(),
+        ],
+    );
     assert_eq!(wait_exit(&mut twin, 120.0), Some(0), "twin exit status");
     let twin_report = json_of(twin);
     assert_eq!(interrupt(&mut ctl).0, Some(0));
@@ -228,6 +253,7 @@ async fn secured_loop_runs_over_tls_and_only_the_controller_commands_the_twin() 
         .as_array()
         .unwrap();
     assert!(!swaps.is_empty(), "no model reached the controller");
+    assert_eq!(ctl_report["signatures_rejected"], 0, "{ctl_report}");
     assert_eq!(
         (
             ctl_report["qp_clamped"].as_u64(),

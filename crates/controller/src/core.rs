@@ -60,6 +60,9 @@ pub struct ControllerReport {
     /// Step of the first MPC command.
     pub first_mpc_step: Option<u64>,
     pub models_rejected: u64,
+    /// Models refused for their signature (unsigned, another key, another
+    /// vehicle's, altered) with `--trust-model-key`.
+    pub signatures_rejected: u64,
     pub rejected: u64,
     pub restarts_seen: u64,
     /// States older than one already answered (duplicates, reordering).
@@ -171,6 +174,11 @@ impl ControllerCore {
     /// A model that could not be built or checked.
     pub fn model_rejected(&mut self) {
         self.report.models_rejected += 1;
+    }
+
+    /// A model refused for its signature.
+    pub fn signature_rejected(&mut self) {
+        self.report.signatures_rejected += 1;
     }
 
     /// A payload that did not decode.
@@ -370,6 +378,10 @@ impl ControllerCore {
         let (n, ver) = (self.report.commands, self.newest_version());
         self.counters.set("commands", n as f64);
         self.counters.set("model_version", ver as f64);
+        self.counters.set(
+            "signatures_rejected",
+            self.report.signatures_rejected as f64,
+        );
         let r = &self.report;
         let (qc, fb) = (r.qp_clamped, r.fallbacks);
         self.counters.set("qp_clamped", qc as f64);

@@ -69,6 +69,9 @@ pub struct ControllerService {
     /// Serve no vehicle while another controller's token for it is alive;
     /// take a vehicle over when that token disappears.
     pub standby: bool,
+    /// Take only models signed by this key for the vehicle (see
+    /// [`auvtwin_node::signing`]).
+    pub trust_model_key: Option<auvtwin_node::signing::VerifyingKey>,
 }
 
 impl ControllerService {
@@ -93,6 +96,7 @@ impl ControllerService {
             status_period: Duration::from_secs(1),
             dither: 0.0,
             standby: false,
+            trust_model_key: None,
         }
     }
 }
@@ -118,6 +122,7 @@ pub struct ControllerFleetReport {
     pub qp_clamped: u64,
     pub limits_narrowed: u64,
     pub models_rejected: u64,
+    pub signatures_rejected: u64,
     pub rejected: u64,
     pub restarts_seen: u64,
     /// Vehicles that joined / left while it ran ('*').
@@ -196,14 +201,33 @@ impl Slot {
 
     /// Decodes, checks and builds a model payload (no lock held meanwhile),
     /// then offers it to the core.
-    fn adopt_model(&self, payload: &[u8], settings: &MpcSettings) {
-        let m = match decode::<ModelMsg>(payload) {
-            Ok(m) => m.model,
+    fn adopt_model(
+        &self,
+        payload: &[u8],
+        settings: &MpcSettings,
+        trusted: Option<&auvtwin_node::signing::VerifyingKey>,
+    ) {
+        let msg = match decode::<ModelMsg>(payload) {
+            Ok(m) => m,
             Err(e) => {
                 self.lock().reject(&keys::model(&self.vehicle), &e);
                 return;
             }
         };
+        if let Some(key) = trusted {
+            let checked = auvtwin_node::signing::verify(
+                key,
+                &self.vehicle,
+                &msg.model,
+                msg.signature.as_ref(),
+            );
+            if let Err(e) = checked {
+                warn!(vehicle = %self.vehicle, version = msg.model.version, error = %e, "model refused");
+                self.lock().signature_rejected();
+                return;
+            }
+        }
+        let m = msg.model;
         let version = m.version;
         if !self.lock().wants(version) {
             return;
@@ -247,6 +271,7 @@ impl fleet::Served for Slot {
 struct Fleet {
     slots: fleet::Slots<Slot>,
     settings: MpcSettings,
+    trust_model_key: Option<auvtwin_node::signing::VerifyingKey>,
     queries_answered: AtomicU64,
 }
 
@@ -290,7 +315,7 @@ impl Fleet {
             return;
         };
         match k.kind {
-            "model" => slot.adopt_model(payload, &self.settings),
+            "model" => slot.adopt_model(payload, &self.settings, self.trust_model_key.as_ref()),
             "reference" => match decode::<ReferenceMsg>(payload) {
                 // decode checked the schedule (Reference::check).
                 Ok(m) => {
@@ -409,6 +434,7 @@ pub async fn run(
     let fleet = Arc::new(Fleet {
         slots: fleet::Slots::default(),
         settings: cfg.settings.clone(),
+        trust_model_key: cfg.trust_model_key,
         queries_answered: AtomicU64::new(0),
     });
     let started = Instant::now();
@@ -443,6 +469,7 @@ pub async fn run(
                 encode(&ModelMsg {
                     schema: SCHEMA,
                     model: m.clone(),
+                    signature: None,
                 })
                 .map_err(ControllerError::EncodeStartModel)?
                 .into(),
@@ -619,6 +646,7 @@ pub async fn run(
         report.qp_clamped += r.qp_clamped;
         report.limits_narrowed += r.limits_narrowed;
         report.models_rejected += r.models_rejected;
+        report.signatures_rejected += r.signatures_rejected;
         report.rejected += r.rejected;
         report.restarts_seen += r.restarts_seen;
         report.solve_us.merge(&r.solve_us);

@@ -34,6 +34,8 @@ pub enum IdentifierError {
     History(#[from] HistoryError),
     #[error("identifier: {0}")]
     Vehicle(#[from] auvtwin_wire::VehicleError),
+    #[error(transparent)]
+    Signing(#[from] auvtwin_node::signing::SigningError),
     #[error("encoding {vehicle}'s model from its history")]
     Encode {
         vehicle: String,
@@ -58,6 +60,9 @@ pub struct IdentifierService {
     /// Publish for no vehicle while another identifier's token for it is
     /// alive (keep its data warm); take over when that token disappears.
     pub standby: bool,
+    /// Sign every model payload with this Ed25519 key (see
+    /// [`auvtwin_node::signing`]).
+    pub sign_key: Option<Arc<auvtwin_node::signing::SigningKey>>,
 }
 
 impl IdentifierService {
@@ -73,6 +78,7 @@ impl IdentifierService {
             freeze_after_first: false,
             status_period: Duration::from_secs(1),
             history: None,
+            sign_key: None,
             standby: false,
         }
     }
@@ -113,6 +119,7 @@ struct Slot {
     active: AtomicBool,
     /// The newest model as a wire payload, for query replies.
     latest: Mutex<Option<zenoh::bytes::ZBytes>>,
+    sign_key: Option<Arc<auvtwin_node::signing::SigningKey>>,
 }
 
 impl Slot {
@@ -147,9 +154,20 @@ impl Slot {
             }
         }
         drop(c);
+        let signature = match &self.sign_key {
+            Some(k) => match auvtwin_node::signing::sign(k, &self.vehicle, &m) {
+                Ok(sig) => Some(sig),
+                Err(e) => {
+                    warn!(vehicle = %self.vehicle, error = %e, "model not signed, not published");
+                    return;
+                }
+            },
+            None => None,
+        };
         let bytes = match encode(&ModelMsg {
             schema: SCHEMA,
             model: m,
+            signature,
         }) {
             Ok(b) => b,
             Err(e) => {
@@ -279,9 +297,14 @@ impl Start<'_> {
                 let scan = h.scan()?;
                 core.history_found(scan.models, scan.unreadable.len());
                 if let Some(m) = scan.newest {
+                    let signature = match &self.cfg.sign_key {
+                        Some(k) => Some(auvtwin_node::signing::sign(k, v, &m)?),
+                        None => None,
+                    };
                     let bytes = encode(&ModelMsg {
                         schema: SCHEMA,
                         model: m.clone(),
+                        signature,
                     })
                     .map_err(|source| IdentifierError::Encode {
                         vehicle: v.to_string(),
@@ -312,6 +335,7 @@ impl Start<'_> {
             history,
             active: AtomicBool::new(!held_elsewhere),
             latest: Mutex::new(latest),
+            sign_key: self.cfg.sign_key.clone(),
         });
         self.fleet.slots.insert(v, slot.clone());
         Ok(slot)

@@ -11,6 +11,8 @@
 //!   session or not) and the mailbox of its worker thread.
 //! - [`shutdown`]: signals, closing the session, [`serve`] (one service in
 //!   its own session).
+//! - [`signing`]: Ed25519 model signatures (the identifier signs, a
+//!   controller verifies).
 //! - [`fault`]: the fault-injection points of the fault tests.
 //! - [`NodeError`]: the one error of all of them, the Zenoh cause kept.
 
@@ -21,6 +23,7 @@ pub mod fleet;
 pub mod membership;
 pub mod net;
 pub mod shutdown;
+pub mod signing;
 
 pub use error::{chain, NodeError};
 pub use fleet::{Presence, VehicleArgs};

@@ -328,6 +328,38 @@ pub struct ModelMsg {
     #[serde(default = "schema")]
     pub schema: u32,
     pub model: KoopmanModel,
+    /// The identifier's signature over [`signed_bytes`] (with
+    /// `--sign-model-key`); a controller given `--trust-model-key` takes no
+    /// model without a valid one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub signature: Option<ModelSignature>,
+}
+
+/// An Ed25519 signature of a model for one vehicle, hex-encoded.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ModelSignature {
+    /// `ed25519`.
+    pub alg: String,
+    /// The signer's public key (32 bytes, hex).
+    pub key: String,
+    /// The signature (64 bytes, hex).
+    pub sig: String,
+}
+
+/// What a model signature covers: a domain tag, the vehicle id, the
+/// version and the model's JSON (as the codec writes it, which is
+/// canonical: a decoded model writes the same bytes again). So a signed
+/// model cannot be put on another vehicle's key or given another version.
+pub fn signed_bytes(vehicle: &str, model: &KoopmanModel) -> Result<Vec<u8>, DecodeError> {
+    let mut out = b"auvtwin model signature v1\0".to_vec();
+    out.extend_from_slice(vehicle.as_bytes());
+    out.push(0);
+    out.extend_from_slice(&model.version.to_le_bytes());
+    serde_json::to_writer(&mut out, model).map_err(|e| DecodeError::Invalid {
+        what: "model",
+        why: e.to_string(),
+    })?;
+    Ok(out)
 }
 
 impl Message for ModelMsg {

@@ -34,6 +34,7 @@ pub fn model_file_bytes(model: &KoopmanModel) -> Result<Vec<u8>, DecodeError> {
     encode(&ModelMsg {
         schema: SCHEMA,
         model: model.clone(),
+        signature: None,
     })
 }
 

@@ -89,7 +89,9 @@ pub fn json_schema(kind: &str) -> Option<(String, String)> {
             "validation_rel_rmse": {{"type": ["number", "null"]}},
             "last_step": {{"type": ["integer", "null"]}}}}}}
       }}
-    }}
+    }},
+    "signature": {{"type": "object", "required": ["alg", "key", "sig"],
+      "properties": {{"alg": {{"const": "ed25519"}}, "key": {{"type": "string"}}, "sig": {{"type": "string"}}}}}}
   }}
 }}"#
         ),
@@ -251,7 +253,21 @@ mod tests {
             "model",
             encode(&ModelMsg {
                 schema: SCHEMA,
+                model: model.clone(),
+                signature: None,
+            })
+            .unwrap(),
+        );
+        check(
+            "model",
+            encode(&ModelMsg {
+                schema: SCHEMA,
                 model,
+                signature: Some(ModelSignature {
+                    alg: "ed25519".into(),
+                    key: "ab".repeat(32),
+                    sig: "cd".repeat(64),
+                }),
             })
             .unwrap(),
         );

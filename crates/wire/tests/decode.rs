@@ -163,6 +163,7 @@ fn wire_integers_and_implausible_values_are_bounded_and_nan_is_never_encoded() {
     let mut m = ModelMsg {
         schema: SCHEMA,
         model: serde_json::from_str(MODEL).unwrap(),
+        signature: None,
     };
     m.model.version = u64::MAX;
     let e = decode::<ModelMsg>(&raw(&m)).unwrap_err().to_string();
@@ -204,7 +205,8 @@ fn a_model_file_is_read_enveloped_or_bare_and_written_in_one_form() {
         bytes,
         encode(&ModelMsg {
             schema: SCHEMA,
-            model: model.clone()
+            model: model.clone(),
+            signature: None,
         })
         .unwrap()
     );

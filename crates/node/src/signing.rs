@@ -1,0 +1,122 @@
+//! End-to-end model signatures. TLS protects one hop; a router, or anyone
+//! with put rights on a model key, could alter a payload on the way. The
+//! identifier signs each model payload with its Ed25519 key
+//! (`--sign-model-key`); a controller given the public key
+//! (`--trust-model-key`) takes no model that is unsigned, signed by another
+//! key, or signed for another vehicle ([`auvtwin_wire::signed_bytes`]
+//! covers the vehicle id and the version; a version not newer than the one
+//! in use is never taken, so a replayed old model cannot roll it back).
+
+use std::path::Path;
+
+use auvtwin_koopman::KoopmanModel;
+use auvtwin_wire::{signed_bytes, ModelSignature};
+use ed25519_dalek::pkcs8::{DecodePrivateKey, DecodePublicKey};
+use ed25519_dalek::{Signer, Verifier};
+pub use ed25519_dalek::{SigningKey, VerifyingKey};
+
+/// A key file that cannot be used, or a model that does not verify.
+#[derive(Debug, thiserror::Error)]
+pub enum SigningError {
+    #[error("reading the key file {file}")]
+    Read {
+        file: String,
+        source: std::io::Error,
+    },
+    #[error("{file}: not an Ed25519 {what} in PEM (make one with: {how})")]
+    Key {
+        file: String,
+        what: &'static str,
+        how: &'static str,
+    },
+    #[error("the model is not signed")]
+    Unsigned,
+    #[error("the model is signed with algorithm {0:?}, not ed25519")]
+    Algorithm(String),
+    #[error("the model is signed by key {0}, not the trusted one")]
+    OtherKey(String),
+    #[error("the signature does not verify for vehicle {vehicle}, version {version}")]
+    Invalid { vehicle: String, version: u64 },
+    #[error("the model cannot be encoded to check its signature: {0}")]
+    Encode(String),
+}
+
+fn read(path: &Path) -> Result<String, SigningError> {
+    std::fs::read_to_string(path).map_err(|source| SigningError::Read {
+        file: path.display().to_string(),
+        source,
+    })
+}
+
+/// The identifier's private key: PKCS#8 PEM (`openssl genpkey -algorithm ed25519`).
+pub fn load_signing_key(path: &Path) -> Result<SigningKey, SigningError> {
+    SigningKey::from_pkcs8_pem(&read(path)?).map_err(|_| SigningError::Key {
+        file: path.display().to_string(),
+        what: "private key",
+        how: "openssl genpkey -algorithm ed25519 -out model-signing.key",
+    })
+}
+
+/// The public key a controller trusts: SPKI PEM (`openssl pkey -pubout`).
+pub fn load_verifying_key(path: &Path) -> Result<VerifyingKey, SigningError> {
+    VerifyingKey::from_public_key_pem(&read(path)?).map_err(|_| SigningError::Key {
+        file: path.display().to_string(),
+        what: "public key",
+        how: "openssl pkey -in model-signing.key -pubout -out model-signing.pub",
+    })
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn unhex(s: &str) -> Option<Vec<u8>> {
+    if !s.len().is_multiple_of(2) {
+        return None;
+    }
+    (0..s.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(s.get(i..i + 2)?, 16).ok())
+        .collect()
+}
+
+/// Signs `model` for `vehicle`.
+pub fn sign(
+    key: &SigningKey,
+    vehicle: &str,
+    model: &KoopmanModel,
+) -> Result<ModelSignature, SigningError> {
+    let bytes = signed_bytes(vehicle, model).map_err(|e| SigningError::Encode(e.to_string()))?;
+    Ok(ModelSignature {
+        alg: "ed25519".into(),
+        key: hex(key.verifying_key().as_bytes()),
+        sig: hex(&key.sign(&bytes).to_bytes()),
+    })
+}
+
+/// Checks that `signature` is `trusted`'s, over `model` for `vehicle`.
+pub fn verify(
+    trusted: &VerifyingKey,
+    vehicle: &str,
+    model: &KoopmanModel,
+    signature: Option<&ModelSignature>,
+) -> Result<(), SigningError> {
+    let s = signature.ok_or(SigningError::Unsigned)?;
+    if s.alg != "ed25519" {
+        return Err(SigningError::Algorithm(s.alg.clone()));
+    }
+    if unhex(&s.key).as_deref() != Some(trusted.as_bytes().as_slice()) {
+        return Err(SigningError::OtherKey(s.key.chars().take(16).collect()));
+    }
+    let invalid = || SigningError::Invalid {
+        vehicle: vehicle.to_string(),
+        version: model.version,
+    };
+    let sig: [u8; 64] = unhex(&s.sig)
+        .and_then(|b| b.try_into().ok())
+        .ok_or_else(invalid)?;
+    let bytes = signed_bytes(vehicle, model).map_err(|e| SigningError::Encode(e.to_string()))?;
+    trusted
+        .verify(&bytes, &ed25519_dalek::Signature::from_bytes(&sig))
+        .map_err(|_| invalid())
+}

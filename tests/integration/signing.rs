@@ -1,0 +1,148 @@
+//! End-to-end model signatures: a controller that trusts the identifier's
+//! key refuses a model signed by another key, an unsigned one, one signed
+//! for another vehicle, an altered one and an older version replayed, and
+//! keeps commanding on the model it has.
+
+use auvtwin_koopman::KoopmanModel;
+use auvtwin_node::signing::{sign, SigningKey};
+use auvtwin_wire::{decode, encode, ModelMsg, ModelSignature, RpmMsg, StateMsg, SCHEMA};
+
+use super::support::*;
+
+fn fitted(version: u64) -> KoopmanModel {
+    let mut o = auvtwin::identify::FitOptions::paper(PlantConfig::preset(Preset::Paper));
+    o.trajectories = 50;
+    let mut m = auvtwin::identify::fit(&o).unwrap().model;
+    m.version = version;
+    m
+}
+
+fn payload(model: KoopmanModel, signature: Option<ModelSignature>) -> Vec<u8> {
+    encode(&ModelMsg {
+        schema: SCHEMA,
+        model,
+        signature,
+    })
+    .unwrap()
+}
+
+#[test]
+fn a_controller_that_trusts_the_identifiers_key_refuses_every_other_model() {
+    let _serial = SERIAL.blocking_lock();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let ours = SigningKey::from_bytes(&[7; 32]);
+        let theirs = SigningKey::from_bytes(&[9; 32]);
+        let port = free_port();
+        let ctl_s = listener(port).await;
+        let test_s = connector(port).await;
+        let (stop, sd) = demo::shutdown_pair();
+        let ctl = tokio::spawn({
+            let s = ctl_s.clone();
+            let mut cfg = ControllerService::new("auv1", MpcSettings::default(), paper_reference());
+            cfg.query_model = false;
+            cfg.trust_model_key = Some(ours.verifying_key());
+            async move { auvtwin_controller::run(cfg, &s, sd.wait()).await }
+        });
+        let found = auvtwin_node::fleet::wait_alive(
+            &test_s,
+            "controller",
+            &["auv1".to_string()],
+            Duration::from_secs(10),
+        )
+        .await;
+        assert!(found.contains("auv1"));
+        let rpm = test_s.declare_subscriber("auv/auv1/rpm").await.unwrap();
+        let mut k = 0u64;
+        let mut versions = Vec::new();
+        // One state, its command's model version.
+        let mut step = async || {
+            let st = StateMsg {
+                schema: SCHEMA,
+                run_id: "signing".into(),
+                k,
+                t: k as f64 * 0.01,
+                dt: 0.01,
+                v: 0.2,
+                s: 0.0,
+                events: vec![],
+                failsafe: false,
+                limits: None,
+            };
+            test_s
+                .put("auv/auv1/state", encode(&st).unwrap())
+                .await
+                .unwrap();
+            let v = within(5.0, "a command", async {
+                loop {
+                    let s = rpm.recv_async().await.unwrap();
+                    let m: RpmMsg = decode(&s.payload().to_bytes()).unwrap();
+                    if m.k == k {
+                        return m.model_version;
+                    }
+                }
+            })
+            .await;
+            k += 1;
+            versions.push(v);
+            v
+        };
+        let put = |bytes: Vec<u8>| {
+            let s = test_s.clone();
+            async move { s.put("auv/auv1/model", bytes).await.unwrap() }
+        };
+        assert_eq!(step().await, 0, "no model yet");
+        let base = fitted(2);
+        let good = |version: u64| {
+            let mut m = base.clone();
+            m.version = version;
+            let sig = sign(&ours, "auv1", &m).unwrap();
+            payload(m, Some(sig))
+        };
+        put(good(2)).await;
+        within(10.0, "model v2 in use", async {
+            while step().await != 2 {}
+        })
+        .await;
+        // Signed by another key; unsigned; signed for auv2; altered after
+        // signing; an older version, validly signed (a replay).
+        let mut m = base.clone();
+        m.version = 3;
+        let sig = sign(&theirs, "auv1", &m).unwrap();
+        put(payload(m.clone(), Some(sig))).await;
+        m.version = 4;
+        put(payload(m.clone(), None)).await;
+        m.version = 5;
+        let sig = sign(&ours, "auv2", &m).unwrap();
+        put(payload(m.clone(), Some(sig))).await;
+        m.version = 6;
+        let sig = sign(&ours, "auv1", &m).unwrap();
+        m.a[(0, 0)] += 1e-3;
+        put(payload(m.clone(), Some(sig))).await;
+        put(good(1)).await;
+        // Then a good one: the worker takes models in order, so once v7 is
+        // in use every refusal above has been decided.
+        put(good(7)).await;
+        within(10.0, "model v7 in use", async {
+            while step().await != 7 {}
+        })
+        .await;
+        for _ in 0..20 {
+            assert_eq!(step().await, 7);
+        }
+        stop.fire();
+        let report = ctl.await.unwrap().unwrap();
+        assert_eq!(report.signatures_rejected, 4, "{report:?}");
+        let swaps: Vec<u64> = report.per_vehicle[0]
+            .model_swaps
+            .iter()
+            .map(|(_, v)| *v)
+            .collect();
+        assert_eq!(swaps, vec![2, 7]);
+        assert!(
+            versions.iter().all(|v| [0, 2, 7].contains(v)),
+            "{versions:?}"
+        );
+        assert!(versions.contains(&2));
+    });
+}
