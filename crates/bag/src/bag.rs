@@ -133,7 +133,6 @@ impl FromStr for TimeSource {
 /// One field's samples, sorted by time (seconds).
 #[derive(Debug, Clone, Default)]
 pub struct Series {
-    pub spec: Option<TopicField>,
     pub ty: String,
     pub t: Vec<f64>,
     pub x: Vec<f64>,
@@ -189,13 +188,7 @@ pub fn read_series(
     time: TimeSource,
 ) -> Result<Vec<Series>, BagError> {
     let files = bag_files(path)?;
-    let mut series: Vec<Series> = wanted
-        .iter()
-        .map(|w| Series {
-            spec: Some(w.clone()),
-            ..Series::default()
-        })
-        .collect();
+    let mut series: Vec<Series> = vec![Series::default(); wanted.len()];
     let mut seen: BTreeMap<String, String> = BTreeMap::new();
     for file in &files {
         let name = file.display().to_string();
@@ -230,7 +223,10 @@ pub fn read_series(
                     let mut rs = Vec::new();
                     for (out, w) in wanted.iter().enumerate() {
                         if w.topic == ch.topic {
-                            rs.push(channel_reader(&name, ch, w, time, out)?);
+                            let r = channel_reader(&name, ch, w, time, out)?;
+                            series[out].ty = r.defs.root().to_string();
+                            series[out].header_time = r.stamp.is_some();
+                            rs.push(r);
                         }
                     }
                     slot.insert(rs)
@@ -261,19 +257,16 @@ pub fn read_series(
                         value: x,
                     });
                 }
-                s.ty = r.defs.root().to_string();
-                s.header_time = r.stamp.is_some();
                 s.t.push(t);
                 s.x.push(x);
             }
         }
     }
-    for s in &mut series {
-        let spec = s.spec.clone().expect("set above");
-        if !seen.contains_key(&spec.topic) {
+    for (s, w) in series.iter_mut().zip(wanted) {
+        if !seen.contains_key(&w.topic) {
             return Err(BagError::NoTopic {
                 file: path.display().to_string(),
-                topic: spec.topic,
+                topic: w.topic.clone(),
                 available: seen.iter().map(|(t, ty)| format!("{t} ({ty})")).collect(),
             });
         }

@@ -492,22 +492,15 @@ impl<'a> Cdr<'a> {
                 data.len()
             )));
         }
-        let little = match data[1] {
-            0 | 2 => false,
-            1 | 3 => true,
-            k => {
+        let little = match (data[0], data[1]) {
+            (0, 0 | 2) => false,
+            (0, 1 | 3) => true,
+            (a, b) => {
                 return Err(MsgError::Cdr(format!(
-                    "encapsulation kind {:#04x} {k:#04x} is not CDR",
-                    data[0]
+                    "encapsulation kind {a:#04x} {b:#04x} is not CDR"
                 )))
             }
         };
-        if data[0] != 0 {
-            return Err(MsgError::Cdr(format!(
-                "encapsulation kind {:#04x} {:#04x} is not CDR",
-                data[0], data[1]
-            )));
-        }
         Ok(Cdr {
             body: &data[4..],
             pos: 0,

@@ -36,7 +36,7 @@ pub enum IdentifierError {
     Vehicle(#[from] auvtwin_wire::VehicleError),
     #[error(transparent)]
     Signing(#[from] auvtwin_node::signing::SigningError),
-    #[error("encoding {vehicle}'s model from its history")]
+    #[error("encoding {vehicle}'s model")]
     Encode {
         vehicle: String,
         #[source]
@@ -154,24 +154,10 @@ impl Slot {
             }
         }
         drop(c);
-        let signature = match &self.sign_key {
-            Some(k) => match auvtwin_node::signing::sign(k, &self.vehicle, &m) {
-                Ok(sig) => Some(sig),
-                Err(e) => {
-                    warn!(vehicle = %self.vehicle, error = %e, "model not signed, not published");
-                    return;
-                }
-            },
-            None => None,
-        };
-        let bytes = match encode(&ModelMsg {
-            schema: SCHEMA,
-            model: m,
-            signature,
-        }) {
+        let bytes = match model_payload(self.sign_key.as_deref(), &self.vehicle, m) {
             Ok(b) => b,
             Err(e) => {
-                warn!(vehicle = %self.vehicle, error = %e, "model not published");
+                warn!(vehicle = %self.vehicle, error = %format!("{e:#}"), "model not published");
                 return;
             }
         };
@@ -280,6 +266,27 @@ async fn resume_by_query(session: &zenoh::Session, key: &str, fresh: &[Arc<Slot>
     }
 }
 
+/// A model's wire payload for `vehicle`, signed when the identifier has a key.
+fn model_payload(
+    key: Option<&auvtwin_node::signing::SigningKey>,
+    vehicle: &str,
+    model: auvtwin_koopman::KoopmanModel,
+) -> Result<Vec<u8>, IdentifierError> {
+    let signature = match key {
+        Some(k) => Some(auvtwin_node::signing::sign(k, vehicle, &model)?),
+        None => None,
+    };
+    encode(&ModelMsg {
+        schema: SCHEMA,
+        model,
+        signature,
+    })
+    .map_err(|source| IdentifierError::Encode {
+        vehicle: vehicle.to_string(),
+        source,
+    })
+}
+
 struct Start<'a> {
     session: &'a zenoh::Session,
     fleet: &'a Fleet,
@@ -297,19 +304,7 @@ impl Start<'_> {
                 let scan = h.scan()?;
                 core.history_found(scan.models, scan.unreadable.len());
                 if let Some(m) = scan.newest {
-                    let signature = match &self.cfg.sign_key {
-                        Some(k) => Some(auvtwin_node::signing::sign(k, v, &m)?),
-                        None => None,
-                    };
-                    let bytes = encode(&ModelMsg {
-                        schema: SCHEMA,
-                        model: m.clone(),
-                        signature,
-                    })
-                    .map_err(|source| IdentifierError::Encode {
-                        vehicle: v.to_string(),
-                        source,
-                    })?;
+                    let bytes = model_payload(self.cfg.sign_key.as_deref(), v, m.clone())?;
                     let version = m.version;
                     if core.resume(m) {
                         info!(vehicle = %v, version, dir = %h.dir().display(), "starting from the model history");
