@@ -148,7 +148,13 @@ fn three_hosts_over_a_router_ride_out_a_cut_link() {
     let listen: Vec<String> = (0..3).map(|i| format!("tcp/10.213.{i}.1:{port}")).collect();
     // The router also listens on loopback, for this test's own session.
     let local = endpoint(port);
-    let mut router_args = vec!["router", "--no-multicast-scouting", "-l", local.as_str()];
+    let mut router_args = vec![
+        "router",
+        "--no-multicast-scouting",
+        "--insecure",
+        "-l",
+        local.as_str(),
+    ];
     for l in &listen {
         router_args.extend(["-l", l.as_str()]);
     }

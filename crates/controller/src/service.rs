@@ -481,7 +481,8 @@ pub async fn run(
     // The controller answers model queries with the model it holds, so a
     // restarted identifier continues the version numbers even when the
     // identifier that published it is gone.
-    let queryable = fleet::model_queryable(session, fleet.clone()).await?;
+    let queryable =
+        fleet::model_queryable(session, fleet::ModelSource::Held, fleet.clone()).await?;
 
     // The vehicles served from the start.
     for v in cfg.vehicles.list().unwrap_or_default() {
@@ -499,7 +500,7 @@ pub async fn run(
             if attempt > 0 {
                 tokio::time::sleep(Duration::from_millis(250)).await;
             }
-            query_models_now(session, &keys::every("model"), &fleet).await;
+            query_models_now(session, keys::EVERY_MODEL_QUERY, &fleet).await;
             if fleet.all().iter().all(|s| s.has_model()) {
                 break;
             }
@@ -564,7 +565,7 @@ pub async fn run(
                     report.takeovers.push(Takeover { vehicle: v.clone(), at_s: started.elapsed().as_secs_f64() });
                     members.serve(session, &v).await?;
                     if !slot.has_model() && cfg.query_model {
-                        query_models(session, &keys::model(&v), &mailbox).await;
+                        query_models(session, &keys::model_query(&v), &mailbox).await;
                     }
                 }
                 Change::Twins { joined, left } => {
@@ -587,8 +588,8 @@ pub async fn run(
                 }
                 if cfg.query_model && cfg.model.is_none() && !fresh.is_empty() {
                     let key = match fresh.as_slice() {
-                        [one] => keys::model(&one.vehicle),
-                        _ => keys::every("model"),
+                        [one] => keys::model_query(&one.vehicle),
+                        _ => keys::EVERY_MODEL_QUERY.to_string(),
                     };
                     query_models_now(session, &key, &fleet).await;
                 }
@@ -609,10 +610,10 @@ pub async fn run(
                     .filter(|s| s.active.load(Ordering::Acquire) && !s.has_model())
                     .collect();
                 if missing.len() > 8 {
-                    query_models(session, &keys::every("model"), &mailbox).await;
+                    query_models(session, keys::EVERY_MODEL_QUERY, &mailbox).await;
                 } else {
                     for slot in missing {
-                        query_models(session, &keys::model(&slot.vehicle), &mailbox).await;
+                        query_models(session, &keys::model_query(&slot.vehicle), &mailbox).await;
                     }
                 }
             }

@@ -370,7 +370,7 @@ pub async fn run(
             start.add(v, members.held_elsewhere(v)).await?;
         }
         if cfg.query_model {
-            resume_by_query(session, &keys::every("model"), &fleet.all()).await;
+            resume_by_query(session, keys::EVERY_MODEL_QUERY, &fleet.all()).await;
         }
     }
 
@@ -391,7 +391,8 @@ pub async fn run(
     };
     let state_sub = fleet::into_mailbox(session, "state", &mailbox).await?;
     let model_sub = fleet::into_mailbox(session, "model", &mailbox).await?;
-    let queryable = fleet::model_queryable(session, fleet.clone()).await?;
+    let queryable =
+        fleet::model_queryable(session, fleet::ModelSource::Identifier, fleet.clone()).await?;
     for slot in fleet.all() {
         if slot.active.load(Ordering::Acquire) {
             members.serve(session, &slot.vehicle).await?;
@@ -437,8 +438,8 @@ pub async fn run(
                 }
                 if cfg.query_model && !fresh.is_empty() {
                     let key = match fresh.as_slice() {
-                        [one] => keys::model(&one.vehicle),
-                        _ => keys::every("model"),
+                        [one] => keys::model_query(&one.vehicle),
+                        _ => keys::EVERY_MODEL_QUERY.to_string(),
                     };
                     resume_by_query(session, &key, &fresh).await;
                 }

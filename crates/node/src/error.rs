@@ -48,6 +48,18 @@ pub enum NodeError {
         #[source]
         source: std::io::Error,
     },
+    #[error(
+        "refusing to listen on {endpoint} without TLS: any host that reaches it could \
+         command the vehicles. Use the secured recipe (configs/zenoh/setup.sh, \
+         docs/SECURITY.md), listen on loopback, or give --insecure on a network you trust"
+    )]
+    Insecure { endpoint: String },
+    #[error("Zenoh config {}: {key} = {value:?} is not a file path", path.display())]
+    ConfigPath {
+        path: PathBuf,
+        key: &'static str,
+        value: String,
+    },
     #[error("{flag}")]
     Vehicles {
         flag: &'static str,

@@ -421,29 +421,55 @@ pub trait HeldModels: Send + Sync + 'static {
     fn answered(&self, vehicle: &str);
 }
 
-/// The vehicles a query on `asked` names: one vehicle's model key names
-/// that vehicle; anything else may cover every vehicle.
+/// The vehicles a query on `asked` names: a query on one vehicle's model
+/// keys (`auv/{v}/model`, `auv/{v}/model/**`, …) names that vehicle;
+/// anything else may cover every vehicle.
 pub fn asked_vehicle<'a>(asked: &'a zenoh::key_expr::KeyExpr<'_>) -> Option<&'a str> {
     keys::parse(asked.as_str())
-        .filter(|k| k.kind == "model" && k.rest.is_empty())
+        .filter(|k| k.kind == "model")
         .map(|k| k.vehicle)
 }
 
-/// Declares the queryable `auv/*/model`: each query is answered, for every
-/// vehicle it covers, with the model `holder` holds (same payload as the
-/// model key's).
+/// Who answers model queries, and so on which key the replies go.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModelSource {
+    /// The identifier that made the model: replies on `auv/{v}/model`.
+    Identifier,
+    /// A service holding a model it was given (a controller): replies on
+    /// `auv/{v}/model/held`, which access control keeps apart from the
+    /// identifier's key.
+    Held,
+}
+
+impl ModelSource {
+    fn reply_key(self, v: &str) -> String {
+        match self {
+            ModelSource::Identifier => keys::model(v),
+            ModelSource::Held => keys::model_held(v),
+        }
+    }
+
+    fn declared(self) -> String {
+        self.reply_key("*")
+    }
+}
+
+/// Declares the model queryable of `source` (`auv/*/model` or
+/// `auv/*/model/held`): each query is answered, for every vehicle it
+/// covers, with the model `holder` holds (the payload as published).
 pub async fn model_queryable(
     session: &zenoh::Session,
+    source: ModelSource,
     holder: std::sync::Arc<dyn HeldModels>,
 ) -> Result<zenoh::query::Queryable<()>, NodeError> {
     use zenoh::Wait;
     session
-        .declare_queryable(keys::every("model"))
+        .declare_queryable(source.declared())
         .callback(move |query| {
             let asked = query.key_expr().clone();
             for (v, payload) in holder.held(&asked) {
                 let Some(p) = payload else { continue };
-                let Ok(ke) = zenoh::key_expr::KeyExpr::new(keys::model(&v)) else {
+                let Ok(ke) = zenoh::key_expr::KeyExpr::new(source.reply_key(&v)) else {
                     continue;
                 };
                 if !asked.intersects(&ke) {
@@ -462,12 +488,12 @@ pub async fn model_queryable(
         .await
         .map_err(NodeError::zenoh(
             "declaring the queryable",
-            keys::every("model"),
+            source.declared(),
         ))
 }
 
-/// Asks every model queryable on `key` (a vehicle's model key, or
-/// `auv/*/model`) and collects the replies as (key, payload); a query that
+/// Asks every model queryable on `key` ([`keys::model_query`] of a vehicle,
+/// or [`keys::EVERY_MODEL_QUERY`]) and collects the replies as (key, payload); a query that
 /// fails is logged and gives none.
 pub async fn ask_models(
     session: &zenoh::Session,

@@ -40,6 +40,63 @@ pub struct ZenohArgs {
     /// Disable multicast scouting (find peers only through --connect/--listen).
     #[arg(long)]
     pub no_multicast_scouting: bool,
+    /// Allow listening on a non-loopback address without TLS (warned at
+    /// start): only on a network where every host may command the vehicles.
+    #[arg(long)]
+    pub insecure: bool,
+}
+
+/// Config keys that hold file paths; a relative one is taken relative to the
+/// config file's own folder, so a host's folder can be moved as a whole.
+const PATH_KEYS: [&str; 9] = [
+    "transport/link/tls/root_ca_certificate",
+    "transport/link/tls/listen_private_key",
+    "transport/link/tls/listen_certificate",
+    "transport/link/tls/connect_private_key",
+    "transport/link/tls/connect_certificate",
+    "transport/auth/usrpwd/dictionary_file",
+    "transport/auth/pubkey/public_key_file",
+    "transport/auth/pubkey/private_key_file",
+    "transport/auth/pubkey/known_keys_file",
+];
+
+/// Zenoh's default for the largest message it reassembles (1 GiB), and
+/// ours: the largest payload of the protocol (a model, 8 MiB) and room for
+/// its key and headers.
+const ZENOH_DEFAULT_MAX_MESSAGE: u64 = 1 << 30;
+pub const MAX_MESSAGE: u64 = (auvtwin_wire::MAX_PAYLOAD as u64) + (1 << 20);
+
+/// Where a session listens by default: loopback only (Zenoh's own default
+/// is every interface, tcp/[::]:0 for a peer and tcp/[::]:7447 for a
+/// router). Listening elsewhere is asked for with -l or the config.
+fn loopback_listen(mode: &str) -> &'static str {
+    match mode {
+        "router" => r#"["tcp/127.0.0.1:7447"]"#,
+        "peer" => r#"["tcp/127.0.0.1:0"]"#,
+        _ => "[]",
+    }
+}
+
+/// Whether a listen endpoint is reachable only from this host, or protected
+/// by TLS (tls/, quic/), or a local socket.
+pub fn listen_is_safe(endpoint: &str) -> bool {
+    let (proto, rest) = endpoint.split_once('/').unwrap_or(("", endpoint));
+    match proto {
+        "tls" | "quic" | "unixsock-stream" | "unixpipe" | "vsock" => return true,
+        _ => {}
+    }
+    // Any interface binding (`#iface=…`) or other config: judged by its address.
+    let address = rest.split(['#', '?']).next().unwrap_or("");
+    let host = match address.rsplit_once(':') {
+        Some((h, port)) if port.chars().all(|c| c.is_ascii_digit()) => h,
+        _ => address,
+    };
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    if host.eq_ignore_ascii_case("localhost") {
+        return true;
+    }
+    host.parse::<std::net::IpAddr>()
+        .is_ok_and(|ip| ip.is_loopback())
 }
 
 impl ZenohArgs {
@@ -68,6 +125,32 @@ impl ZenohArgs {
                 .insert_json5(key, &value)
                 .map_err(|source| NodeError::ConfigKey { key, value, source })
         };
+        if let Some(path) = &self.config {
+            let folder = path.parent().unwrap_or(std::path::Path::new(""));
+            for key in PATH_KEYS {
+                let Ok(text) = config.get_json(key) else {
+                    continue;
+                };
+                let Ok(serde_json::Value::String(file)) = serde_json::from_str(&text) else {
+                    continue;
+                };
+                if std::path::Path::new(&file).is_relative() {
+                    let full = folder.join(&file);
+                    let Some(full) = full.to_str() else {
+                        return Err(NodeError::ConfigPath {
+                            path: path.clone(),
+                            key,
+                            value: file,
+                        });
+                    };
+                    set(&mut config, key, serde_json::Value::from(full).to_string())?;
+                }
+            }
+        }
+        let listen_given = !self.listen.is_empty()
+            || self.config.is_some()
+                && config.get_json("listen/endpoints").ok()
+                    != zenoh::Config::default().get_json("listen/endpoints").ok();
         let list = |endpoints: &[String]| serde_json::Value::from(endpoints.to_vec()).to_string();
         if let Some(m) = self.mode {
             set(&mut config, "mode", format!("\"{}\"", m.name()))?;
@@ -80,6 +163,30 @@ impl ZenohArgs {
         }
         if self.no_multicast_scouting {
             set(&mut config, "scouting/multicast/enabled", "false".into())?;
+        }
+        if !listen_given {
+            let mode = config
+                .get_json("mode")
+                .ok()
+                .and_then(|m| serde_json::from_str::<String>(&m).ok())
+                .unwrap_or_else(|| "peer".into());
+            set(
+                &mut config,
+                "listen/endpoints",
+                loopback_listen(&mode).into(),
+            )?;
+        }
+        if config
+            .get_json("transport/link/rx/max_message_size")
+            .ok()
+            .and_then(|v| v.parse::<u64>().ok())
+            == Some(ZENOH_DEFAULT_MAX_MESSAGE)
+        {
+            set(
+                &mut config,
+                "transport/link/rx/max_message_size",
+                MAX_MESSAGE.to_string(),
+            )?;
         }
         // Zenoh holds a batch back for up to this many ms while messages keep
         // arriving (its timer has 1 ms resolution, so up to ~2 ms per hop):
@@ -99,9 +206,56 @@ impl ZenohArgs {
         Ok(config)
     }
 
+    /// The endpoints a config listens on (for its mode).
+    fn listening(config: &zenoh::Config) -> Vec<String> {
+        let Ok(text) = config.get_json("listen/endpoints") else {
+            return Vec::new();
+        };
+        let mode = config
+            .get_json("mode")
+            .ok()
+            .and_then(|m| serde_json::from_str::<String>(&m).ok())
+            .unwrap_or_else(|| "peer".into());
+        match serde_json::from_str::<serde_json::Value>(&text) {
+            Ok(serde_json::Value::Array(list)) => list
+                .iter()
+                .filter_map(|e| e.as_str().map(str::to_string))
+                .collect(),
+            Ok(serde_json::Value::Object(by_mode)) => by_mode
+                .get(&mode)
+                .and_then(|l| l.as_array())
+                .map(|l| {
+                    l.iter()
+                        .filter_map(|e| e.as_str().map(str::to_string))
+                        .collect()
+                })
+                .unwrap_or_default(),
+            _ => Vec::new(),
+        }
+    }
+
+    /// Refuses a listen endpoint outside loopback without TLS, unless
+    /// `--insecure` (then warns).
+    pub fn check_exposure(&self, config: &zenoh::Config) -> Result<(), NodeError> {
+        for endpoint in Self::listening(config) {
+            if listen_is_safe(&endpoint) {
+                continue;
+            }
+            if !self.insecure {
+                return Err(NodeError::Insecure { endpoint });
+            }
+            tracing::warn!(
+                %endpoint,
+                "--insecure: listening without TLS; every host that reaches this endpoint may command the vehicles"
+            );
+        }
+        Ok(())
+    }
+
     /// Opens a session with these options.
     pub async fn open(&self) -> Result<zenoh::Session, NodeError> {
         let config = self.to_config()?;
+        self.check_exposure(&config)?;
         let endpoints = format!("connect {:?}, listen {:?}", self.connect, self.listen);
         zenoh::open(config)
             .await
@@ -124,4 +278,102 @@ pub async fn put<T: auvtwin_wire::Message>(
         .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
         .await
         .map_err(NodeError::zenoh("put on", key))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn loopback_tls_and_local_sockets_are_safe_to_listen_on_and_the_rest_is_not() {
+        for safe in [
+            "tcp/127.0.0.1:7447",
+            "tcp/127.0.0.2:0",
+            "tcp/[::1]:7447",
+            "tcp/localhost:7447",
+            "udp/127.0.0.1:7447",
+            "tls/0.0.0.0:7447",
+            "quic/[::]:7447",
+            "unixsock-stream//tmp/auvtwin.sock",
+        ] {
+            assert!(listen_is_safe(safe), "{safe}");
+        }
+        for open in [
+            "tcp/0.0.0.0:7447",
+            "tcp/[::]:0",
+            "tcp/10.0.0.2:7447",
+            "tcp/host-a:7447",
+            "udp/0.0.0.0:7447",
+            "ws/0.0.0.0:8000",
+            "tcp/0.0.0.0:7447#iface=lo",
+        ] {
+            assert!(!listen_is_safe(open), "{open}");
+        }
+    }
+
+    #[test]
+    fn a_session_listens_on_loopback_unless_asked_and_refuses_an_open_address() {
+        // Nothing asked: loopback, for a peer and for a router (Zenoh's own
+        // default is every interface).
+        let peer = ZenohArgs::default();
+        let config = peer.to_config().unwrap();
+        assert_eq!(ZenohArgs::listening(&config), ["tcp/127.0.0.1:0"]);
+        assert!(peer.check_exposure(&config).is_ok());
+        let router = ZenohArgs {
+            mode: Some(Mode::Router),
+            ..ZenohArgs::default()
+        };
+        let config = router.to_config().unwrap();
+        assert_eq!(ZenohArgs::listening(&config), ["tcp/127.0.0.1:7447"]);
+        // Asked for every interface without TLS: refused, naming the
+        // endpoint and the recipe; allowed with --insecure.
+        let mut open = ZenohArgs {
+            mode: Some(Mode::Router),
+            listen: vec!["tcp/0.0.0.0:7447".into()],
+            ..ZenohArgs::default()
+        };
+        let config = open.to_config().unwrap();
+        let e = open.check_exposure(&config).unwrap_err().to_string();
+        assert!(
+            e.contains("tcp/0.0.0.0:7447") && e.contains("setup.sh") && e.contains("--insecure"),
+            "{e}"
+        );
+        open.insecure = true;
+        assert!(open.check_exposure(&config).is_ok());
+        // The largest message Zenoh reassembles is the protocol's.
+        assert_eq!(
+            config
+                .get_json("transport/link/rx/max_message_size")
+                .unwrap(),
+            MAX_MESSAGE.to_string()
+        );
+    }
+
+    #[test]
+    fn relative_paths_in_a_config_are_taken_from_its_folder() {
+        let dir = std::env::temp_dir().join(format!("auvtwin-net-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("twin.json5");
+        std::fs::write(
+            &file,
+            r#"{ mode: "client", transport: { link: { tls: { root_ca_certificate: "ca.pem",
+                 connect_certificate: "/etc/auvtwin/twin.pem" } } } }"#,
+        )
+        .unwrap();
+        let args = ZenohArgs {
+            config: Some(file),
+            ..ZenohArgs::default()
+        };
+        let config = args.to_config().unwrap();
+        let got = |key| serde_json::from_str::<String>(&config.get_json(key).unwrap()).unwrap();
+        assert_eq!(
+            got("transport/link/tls/root_ca_certificate"),
+            dir.join("ca.pem").to_str().unwrap()
+        );
+        assert_eq!(
+            got("transport/link/tls/connect_certificate"),
+            "/etc/auvtwin/twin.pem"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

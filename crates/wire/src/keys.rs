@@ -17,6 +17,19 @@ pub fn reference(v: &str) -> String {
 pub fn model(v: &str) -> String {
     format!("auv/{v}/model")
 }
+/// `auv/{v}/model/held`: a controller's replies to model queries with the
+/// model it holds (the identifier's own are on `auv/{v}/model`), a key of
+/// its own so that access control can tell them apart.
+pub fn model_held(v: &str) -> String {
+    format!("auv/{v}/model/held")
+}
+/// `auv/{v}/model/**`: what a model query asks, answered on `auv/{v}/model`
+/// (the identifier) and `auv/{v}/model/held` (controllers).
+pub fn model_query(v: &str) -> String {
+    format!("auv/{v}/model/**")
+}
+/// `auv/*/model/**`: a model query for every vehicle.
+pub const EVERY_MODEL_QUERY: &str = "auv/*/model/**";
 /// `auv/{v}/status/{service}`
 pub fn status(v: &str, service: &str) -> String {
     format!("auv/{v}/status/{service}")

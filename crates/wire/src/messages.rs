@@ -10,8 +10,11 @@ use serde::{Deserialize, Serialize};
 
 /// Version of every payload's layout.
 pub const SCHEMA: u32 = 1;
-/// Largest payload accepted on any key (a model of N = 512 is about 6 MB).
+/// Largest model payload (a model of N = 512 is about 6 MB).
 pub const MAX_PAYLOAD: usize = 8 * 1024 * 1024;
+/// Largest payload of every other kind (state, command, reference, status):
+/// a command with the longest prediction is about 20 kB.
+pub const MAX_SMALL_PAYLOAD: usize = 64 * 1024;
 /// Largest horizon of predictions carried in a command.
 pub const MAX_PREDICTED: usize = 1000;
 /// Largest step index or model version on the wire: 2^53, where JSON
@@ -27,8 +30,12 @@ pub const MAX_ABS_PROPELLER: f64 = 15_000.0;
 /// A payload that is rejected, saying why.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DecodeError {
-    #[error("payload of {len} bytes exceeds the limit of {max}")]
-    TooLarge { len: usize, max: usize },
+    #[error("{what} payload of {len} bytes exceeds the limit of {max}")]
+    TooLarge {
+        what: &'static str,
+        len: usize,
+        max: usize,
+    },
     #[error("malformed JSON: {0}")]
     Json(String),
     #[error("unknown schema version {got} (this build reads {expected})")]
@@ -41,6 +48,9 @@ pub enum DecodeError {
 pub trait Message: Serialize + DeserializeOwned {
     /// Name used in errors and logs.
     const WHAT: &'static str;
+    /// Largest payload of this kind, in bytes (the routers' and services'
+    /// Zenoh configs drop larger messages before they are reassembled).
+    const MAX_BYTES: usize = MAX_SMALL_PAYLOAD;
     /// Semantic checks after parsing (finite numbers, sizes).
     fn check(&self) -> Result<(), CheckError>;
 }
@@ -74,15 +84,24 @@ pub fn encode<T: Message>(msg: &T) -> Result<Vec<u8>, DecodeError> {
         what: T::WHAT,
         why: e.to_string(),
     })?;
-    serde_json::to_vec(msg).map_err(|e| DecodeError::Json(e.to_string()))
+    let bytes = serde_json::to_vec(msg).map_err(|e| DecodeError::Json(e.to_string()))?;
+    if bytes.len() > T::MAX_BYTES {
+        return Err(DecodeError::TooLarge {
+            what: T::WHAT,
+            len: bytes.len(),
+            max: T::MAX_BYTES,
+        });
+    }
+    Ok(bytes)
 }
 
 /// Decodes and validates a message.
 pub fn decode<T: Message>(bytes: &[u8]) -> Result<T, DecodeError> {
-    if bytes.len() > MAX_PAYLOAD {
+    if bytes.len() > T::MAX_BYTES {
         return Err(DecodeError::TooLarge {
+            what: T::WHAT,
             len: bytes.len(),
-            max: MAX_PAYLOAD,
+            max: T::MAX_BYTES,
         });
     }
     let env: Envelope =
@@ -364,6 +383,7 @@ pub fn signed_bytes(vehicle: &str, model: &KoopmanModel) -> Result<Vec<u8>, Deco
 
 impl Message for ModelMsg {
     const WHAT: &'static str = "model";
+    const MAX_BYTES: usize = MAX_PAYLOAD;
     fn check(&self) -> Result<(), CheckError> {
         wire_int("model.version", self.model.version)?;
         if let Some(k) = self.model.provenance.last_step {

@@ -43,6 +43,7 @@ pub fn model_file_bytes(model: &KoopmanModel) -> Result<Vec<u8>, DecodeError> {
 pub fn parse_model(bytes: &[u8]) -> Result<KoopmanModel, DecodeError> {
     if bytes.len() > MAX_PAYLOAD {
         return Err(DecodeError::TooLarge {
+            what: "model",
             len: bytes.len(),
             max: MAX_PAYLOAD,
         });

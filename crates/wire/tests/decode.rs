@@ -2,7 +2,7 @@
 
 use auvtwin_wire::{
     decode, encode, CommandMode, DecodeError, ModelMsg, ReferenceMsg, RpmMsg, StateMsg, StatusMsg,
-    MAX_PAYLOAD, SCHEMA,
+    MAX_PAYLOAD, MAX_SMALL_PAYLOAD, SCHEMA,
 };
 use proptest::prelude::*;
 
@@ -117,9 +117,19 @@ fn each_kind_of_bad_input_gets_its_error() {
     // Absurd sizes: a 10 MB payload, and a model of dimension 10^6.
     let big = vec![b' '; 10 * 1024 * 1024];
     assert!(matches!(
-        decode::<StateMsg>(&big),
-        Err(DecodeError::TooLarge { .. })
+        decode::<ModelMsg>(&big),
+        Err(DecodeError::TooLarge { what: "model", .. })
     ));
+    // Every kind but the model stops at 64 KiB: a 100 kB state (valid
+    // JSON padded with spaces) is refused by its size, naming the kind.
+    let mut padded = raw(&state());
+    padded.resize(100_000, b' ');
+    assert_eq!(
+        decode::<StateMsg>(&padded).unwrap_err().to_string(),
+        "state payload of 100000 bytes exceeds the limit of 65536"
+    );
+    padded.truncate(MAX_SMALL_PAYLOAD);
+    assert!(decode::<StateMsg>(&padded).is_ok());
     let centers = vec!["[0.5]"; 1_000_000].join(",");
     let model = format!(
         r#"{{"schema":1,"model":{{"version":1,"dt":0.01,"lifting":{{"state_dim":1,"centers":[{centers}],"sigma":1.0}},"input_map":"identity","a":[[1.0]],"b":[[0.1]],"c":[[1.0]],"provenance":{{"samples":1,"alpha":0.0}}}}}}"#
