@@ -2,39 +2,157 @@
 # Makes the secrets of a secured auvtwin deployment and fills the config
 # templates next to this script.
 #
-#   configs/zenoh/setup.sh OUT_DIR ROUTER_HOST[:PORT] [MORE_ROUTER_NAMES…]
+#   configs/zenoh/setup.sh OUT_DIR ROUTER_HOST[:PORT] [--vehicles SPEC]
+#       [--identity NAME --vehicles SPEC]... [MORE_ROUTER_NAMES...]
 #
-# OUT_DIR gets: a CA (ca.pem; its key ca-key.pem stays with whoever makes
-# certificates), a certificate and key per role (router, twin, controller,
-# identifier, visualizer, operator; the common name is the role), random
-# passwords, the router's password dictionary (credentials.txt) and one
-# Zenoh config per role (router.json5, twin.json5, …). ROUTER_HOST (and any
-# further names or IP addresses) go into the router certificate's subject
-# alternative names; clients check the router against them.
+# --vehicles SPEC (as the services' --vehicles: ids separated by commas, an
+# id may carry one brace range, e.g. 'auv{1..100}'; default auv1) makes one
+# identity per vehicle for each vehicle-bound role: twin-{v}, controller-{v},
+# identifier-{v}. --identity NAME --vehicles SPEC adds one identity for a
+# service that serves several vehicles; NAME starts with its role
+# (twin-, controller- or identifier-), e.g. --identity controller-west
+# --vehicles 'auv{1..50}'. Fleet-wide identities: visualizer (reads
+# everything, writes only its status), operator (puts references) and the
+# router.
 #
-# Copy to each host only what its role needs: the CA certificate, its own
-# certificate, key and config. Needs openssl.
+# OUT_DIR gets, at its top: the CA (ca.pem, and its key ca-key.pem, which
+# stays with whoever makes certificates), per identity a certificate
+# (common name = the identity), a key and a Zenoh config NAME.json5 (its
+# password inside), the router's password dictionary router-users.txt, the
+# model-signing key pair, and hosts/NAME/: what to copy to the host that
+# runs NAME — its certificate, key, config and ca.pem (the router's also
+# router-users.txt, an identifier's the model-signing key, a controller's
+# the public key), never the CA key. Paths in each config are relative to
+# the config's own folder, so a hosts/NAME/ folder works wherever it is
+# copied. Every secret is 0600. ROUTER_HOST (and any further names or IP
+# addresses) go into the router certificate; clients check the router
+# against them. Needs openssl. See docs/SECURITY.md.
 set -eu
+umask 077
 
-if [ $# -lt 2 ]; then
-    echo "usage: $0 OUT_DIR ROUTER_HOST[:PORT] [MORE_ROUTER_NAMES...]" >&2
+usage() {
+    echo "usage: $0 OUT_DIR ROUTER_HOST[:PORT] [--vehicles SPEC] [--identity NAME --vehicles SPEC]... [MORE_ROUTER_NAMES...]" >&2
     exit 2
-fi
+}
+die() {
+    echo "$0: $*" >&2
+    exit 1
+}
+[ $# -ge 2 ] || usage
 here=$(cd "$(dirname "$0")" && pwd)
 out=$1
 router=$2
 shift 2
+
+# A host name or address: letters, digits, '.', '-', or an IPv6 address in
+# brackets (nothing a shell, sed or JSON would read differently).
+check_host() {
+    printf '%s' "$1" | grep -Eq '^([A-Za-z0-9.-]+|\[[0-9A-Fa-f:.]+\])$' ||
+        die "router name $(printf '%s' "$1" | od -An -c | tr -s ' ') is not a host name or an IP address"
+}
 case $router in
+    \[*\]:*) host=${router%:*}; port=${router##*:} ;;
+    \[*\]) host=$router; port=7447 ;;
     *:*) host=${router%:*}; port=${router##*:} ;;
     *) host=$router; port=7447 ;;
 esac
-command -v openssl >/dev/null || { echo "$0: openssl not found" >&2; exit 1; }
+check_host "$host"
+printf '%s' "$port" | grep -Eq '^[0-9]{1,5}$' || die "router port '$port' is not a number"
+
+# expand SPEC: one vehicle id per line, or an error naming SPEC; the same
+# rules as the services' --vehicles (no '*': an identity lists its vehicles).
+expand() {
+    printf '%s\n' "$1" | awk '
+        function fail(why) { printf "vehicle set \"%s\": %s\n", spec, why > "/dev/stderr"; bad = 1; exit 1 }
+        function check(id) {
+            if (id !~ /^[A-Za-z0-9_-]+$/ || length(id) > 64)
+                fail("vehicle id \"" id "\" must be 1 to 64 characters of letters, digits, _ or -")
+            if (id in seen) fail("\"" id "\" is listed twice")
+            seen[id] = 1; ids[++n] = id
+        }
+        {
+            spec = $0
+            if (spec ~ /^[ \t]*$/) fail("no vehicle listed")
+            count = split(spec, items, ",")
+            for (i = 1; i <= count; i++) {
+                item = items[i]; gsub(/^[ \t]+|[ \t]+$/, "", item)
+                if (item == "") fail("item " i " is empty")
+                if (item == "*") fail("an identity lists its vehicles; * is for the services")
+                ob = index(item, "{")
+                if (ob == 0) { check(item); continue }
+                cb = index(item, "}")
+                if (cb < ob) fail("\"" item "\": { is not closed")
+                prefix = substr(item, 1, ob - 1); range = substr(item, ob + 1, cb - ob - 1)
+                suffix = substr(item, cb + 1)
+                if (suffix ~ /[{}]/) fail("\"" item "\": at most one brace range per id")
+                dots = index(range, "..")
+                if (dots == 0) fail("\"" item "\": the range {" range "} must be {FIRST..LAST}")
+                lo = substr(range, 1, dots - 1); hi = substr(range, dots + 2)
+                if (lo !~ /^[0-9]+$/ || hi !~ /^[0-9]+$/) fail("\"" item "\": range bounds must be non-negative integers")
+                if (lo + 0 > hi + 0) fail("\"" item "\": the range runs backwards")
+                if (hi - lo >= 10000) fail("\"" item "\": more than 10000 vehicles")
+                width = (length(lo) > 1 && substr(lo, 1, 1) == "0") ? length(lo) : 0
+                for (v = lo + 0; v <= hi + 0; v++) check(prefix sprintf("%0" width "d", v) suffix)
+            }
+        }
+        END { if (!bad) for (i = 1; i <= n; i++) print ids[i] }'
+}
+
+vehicles=""
+extra=""      # lines "NAME SPEC-expanded-comma-list"
+pending=""
+names=""
+while [ $# -gt 0 ]; do
+    case $1 in
+        --vehicles)
+            [ $# -ge 2 ] || usage
+            list=$(expand "$2") || exit 1
+            if [ -n "$pending" ]; then
+                extra="$extra$pending $(printf '%s\n' "$list" | paste -sd, -)
+"
+                pending=""
+            else
+                vehicles=$list
+            fi
+            shift 2 ;;
+        --identity)
+            [ $# -ge 2 ] || usage
+            [ -z "$pending" ] || die "--identity $pending needs --vehicles SPEC"
+            printf '%s' "$2" | grep -Eq '^(twin|controller|identifier)-[A-Za-z0-9_-]{1,64}$' ||
+                die "identity '$2' must be twin-NAME, controller-NAME or identifier-NAME (letters, digits, _ or -)"
+            pending=$2
+            shift 2 ;;
+        -*) die "unknown option $1" ;;
+        *) check_host "$1"; names="$names $1"; shift ;;
+    esac
+done
+[ -z "$pending" ] || die "--identity $pending needs --vehicles SPEC"
+[ -n "$vehicles" ] || vehicles=auv1
+command -v openssl >/dev/null || die "openssl not found"
+
 mkdir -p "$out"
-out=$(cd "$out" && pwd)
-umask 077
+chmod 700 "$out"
+cd "$out"
+
+# Every identity, one per line: NAME ROLE VEHICLES (comma-separated, or *).
+identities=$(
+    for v in $vehicles; do
+        for role in twin controller identifier; do echo "$role-$v $role $v"; done
+    done
+    printf '%s' "$extra" | while read -r name list; do
+        [ -n "$name" ] && echo "$name ${name%%-*} $list"
+    done
+    every=$( (printf '%s\n' "$vehicles"; printf '%s' "$extra" | awk '{print $2}' | tr ',' '\n') |
+        awk 'NF && !seen[$0]++' | paste -sd, -)
+    echo "visualizer visualizer $every"
+    echo "operator operator $every"
+)
+dup=$(printf '%s\n' "$identities" | awk '{print $1}' | sort | uniq -d | head -1)
+[ -z "$dup" ] || die "identity $dup is made twice (an --identity name clashes with a per-vehicle one)"
 
 san=""
-for name in "$host" "$@"; do
+for name in "$host" $names; do
+    name=$(printf '%s' "$name" | tr -d '[]')
     if printf '%s' "$name" | grep -Eq '^[0-9.]+$|:'; then
         san="${san:+$san,}IP:$name"
     else
@@ -44,50 +162,193 @@ done
 
 key() { openssl genpkey -algorithm EC -pkeyopt ec_paramgen_curve:P-256 -out "$1" 2>/dev/null; }
 
-key "$out/ca-key.pem"
-openssl req -x509 -new -key "$out/ca-key.pem" -sha256 -days 3650 \
+key ca-key.pem
+openssl req -x509 -new -key ca-key.pem -sha256 -days 3650 \
     -subj "/CN=auvtwin deployment CA" \
     -addext "basicConstraints=critical,CA:TRUE" \
     -addext "keyUsage=critical,keyCertSign,cRLSign" \
-    -out "$out/ca.pem" 2>/dev/null
+    -out ca.pem 2>/dev/null
 
-# cert ROLE EXTENSIONS
+# cert NAME EXTENSIONS
 cert() {
-    role=$1
-    ext=$2
-    key "$out/$role-key.pem"
-    openssl req -new -key "$out/$role-key.pem" -subj "/CN=$role" -out "$out/$role.csr" 2>/dev/null
+    key "$1-key.pem"
+    openssl req -new -key "$1-key.pem" -subj "/CN=$1" -out "$1.csr" 2>/dev/null
     printf '%s\n' "basicConstraints=critical,CA:FALSE" \
-        "keyUsage=critical,digitalSignature,keyEncipherment" "$ext" >"$out/$role.ext"
-    openssl x509 -req -in "$out/$role.csr" -CA "$out/ca.pem" -CAkey "$out/ca-key.pem" \
-        -CAcreateserial -sha256 -days 825 -extfile "$out/$role.ext" -out "$out/$role.pem" 2>/dev/null
-    rm -f "$out/$role.csr" "$out/$role.ext"
+        "keyUsage=critical,digitalSignature,keyEncipherment" "$2" >"$1.ext"
+    openssl x509 -req -in "$1.csr" -CA ca.pem -CAkey ca-key.pem \
+        -CAcreateserial -sha256 -days 825 -extfile "$1.ext" -out "$1.pem" 2>/dev/null
+    rm -f "$1.csr" "$1.ext"
 }
+
+# The resource limits of every config (router and clients): the largest
+# message Zenoh reassembles, and per key the largest payload — a model 8 MiB,
+# every other kind 64 KiB (the protocol's own limits, docs/PROTOCOL.md).
+limits() {
+    cat <<'EOF'
+  low_pass_filter: [
+    {
+      id: "model-payloads",
+      messages: ["put", "reply"],
+      flows: ["ingress", "egress"],
+      key_exprs: ["auv/*/model", "auv/*/model/held"],
+      size_limit: 8388608,
+    },
+    {
+      id: "small-payloads",
+      messages: ["put", "delete", "reply"],
+      flows: ["ingress", "egress"],
+      key_exprs: ["auv/*/state", "auv/*/rpm", "auv/*/reference", "auv/*/status/*"],
+      size_limit: 65536,
+    },
+    {
+      id: "queries",
+      messages: ["query"],
+      flows: ["ingress", "egress"],
+      key_exprs: ["auv/**"],
+      size_limit: 65536,
+    },
+  ],
+EOF
+}
+
+# keys PATTERN VEHICLES: PATTERN with {v} replaced by each vehicle, as a
+# JSON5 list.
+keys() {
+    printf '%s\n' "$2" | tr ',' '\n' | awk -v p="$1" '
+        { k = p; gsub(/\{v\}/, $0, k); printf "%s\"%s\"", (NR > 1 ? ", " : ""), k }
+        END { printf "\n" }'
+}
+
+# The router's access control (default deny) and query rate limits.
+acl() {
+    cat <<'EOF'
+  access_control: {
+    enabled: true,
+    default_permission: "deny",
+    rules: [
+      {
+        // Everyone subscribes, queries and watches liveliness on auv/**.
+        id: "read",
+        messages: ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"],
+        flows: ["ingress", "egress"],
+        permission: "allow",
+        key_exprs: ["auv/**"],
+      },
+      {
+        // Everyone receives what was allowed in.
+        id: "receive",
+        messages: ["put", "reply", "liveliness_token", "declare_queryable"],
+        flows: ["egress"],
+        permission: "allow",
+        key_exprs: ["auv/**"],
+      },
+EOF
+    printf '%s\n' "$identities" | while read -r name role list; do
+        case $role in
+            twin) put="auv/{v}/state auv/{v}/status/twin"; reply=""; queryable="" ;;
+            controller) put="auv/{v}/rpm auv/{v}/status/controller"; reply="auv/{v}/model/held"; queryable="auv/*/model/held" ;;
+            identifier) put="auv/{v}/model auv/{v}/status/identifier"; reply="auv/{v}/model"; queryable="auv/*/model" ;;
+            visualizer) put="auv/{v}/status/visualizer"; reply=""; queryable="" ;;
+            operator) put="auv/{v}/reference"; reply=""; queryable="" ;;
+        esac
+        all=""
+        for p in $put; do all="$all${all:+, }$(keys "$p" "$list")"; done
+        printf '      { id: "%s-put", messages: ["put"], flows: ["ingress"], permission: "allow", key_exprs: [%s] },\n' "$name" "$all"
+        if [ "$role" != operator ]; then
+            printf '      { id: "%s-token", messages: ["liveliness_token"], flows: ["ingress"], permission: "allow", key_exprs: [%s] },\n' \
+                "$name" "$(keys "auv/{v}/alive/$role" "$list")"
+        fi
+        if [ -n "$reply" ]; then
+            printf '      { id: "%s-reply", messages: ["reply"], flows: ["ingress"], permission: "allow", key_exprs: [%s] },\n' \
+                "$name" "$(keys "$reply" "$list")"
+            printf '      { id: "%s-queryable", messages: ["declare_queryable"], flows: ["ingress"], permission: "allow", key_exprs: ["%s", %s] },\n' \
+                "$name" "$queryable" "$(keys "$reply" "$list")"
+        fi
+    done
+    echo "    ],"
+    echo "    subjects: ["
+    printf '%s\n' "$identities" | while read -r name role list; do
+        printf '      { id: "%s", cert_common_names: ["%s"], usernames: ["%s"] },\n' "$name" "$name" "$name"
+    done
+    echo "    ],"
+    echo "    policies: ["
+    all=$(printf '%s\n' "$identities" | awk '{printf "%s\"%s\"", (NR > 1 ? ", " : ""), $1}')
+    printf '      { id: "everyone", rules: ["read", "receive"], subjects: [%s] },\n' "$all"
+    printf '%s\n' "$identities" | while read -r name role list; do
+        rules="\"$name-put\""
+        [ "$role" = operator ] || rules="$rules, \"$name-token\""
+        case $role in controller | identifier) rules="$rules, \"$name-reply\", \"$name-queryable\"" ;; esac
+        printf '      { id: "%s", rules: [%s], subjects: ["%s"] },\n' "$name" "$rules" "$name"
+    done
+    echo "    ],"
+    echo "  },"
+    # At most 20 queries a second per vehicle from one client link
+    # (Zenoh's downsampling keeps the first query of each 50 ms per rule).
+    echo "  downsampling: ["
+    echo "    {"
+    echo '      id: "query-rate",'
+    echo '      messages: ["query"],'
+    echo '      flows: ["ingress"],'
+    printf '      rules: [%s],\n' "$(
+        printf '%s\n' "$identities" | awk '$3 != "*" {print $3}' | tr ',' '\n' | sort -u |
+            awk '{printf "%s{ key_expr: \"auv/%s/**\", freq: 20.0 }", (NR > 1 ? ", " : ""), $0}')"
+    echo "    },"
+    echo "  ],"
+}
+
+# fill TEMPLATE NAME PASSWORD: the template with the comment lines for
+# setup.sh dropped, placeholders filled, and the lines @LIMITS@ and @ACL@
+# replaced by the blocks made once below.
+fill() {
+    sed -e '/^ *\/\/!/d' -e "s|@ROLE@|$2|g" -e "s|@PASSWORD@|$3|g" \
+        -e "s|@ROUTER@|$host:$port|g" -e "s|@LISTEN@|0.0.0.0:$port|g" "$1" |
+        awk '/@LIMITS@/ { while ((getline l < ".limits.tmp") > 0) print l; close(".limits.tmp"); next }
+             /@ACL@/ { while ((getline l < ".acl.tmp") > 0) print l; close(".acl.tmp"); next }
+             { print }'
+}
+limits >.limits.tmp
+acl >.acl.tmp
+trap 'rm -f .limits.tmp .acl.tmp' EXIT
 
 cert router "extendedKeyUsage=serverAuth,clientAuth
 subjectAltName=$san"
-roles="twin controller identifier visualizer operator"
-for role in $roles; do
-    cert "$role" "extendedKeyUsage=clientAuth"
-done
-rm -f "$out/ca.srl"
-
-fill() {
-    sed -e '/^ *\/\/!/d' -e "s|@SECRETS@|$out|g" -e "s|@ROUTER@|$host:$port|g" \
-        -e "s|@LISTEN@|0.0.0.0:$port|g" "$@"
-}
-: >"$out/credentials.txt"
-router_pw=$(openssl rand -hex 16)
-fill -e "s|@PASSWORD_router@|$router_pw|g" "$here/router.json5" >"$out/router.json5"
-for role in $roles; do
+: >router-users.txt
+fill "$here/router.json5" router "$(openssl rand -hex 16)" >router.json5
+printf '%s\n' "$identities" | while read -r name role list; do
+    cert "$name" "extendedKeyUsage=clientAuth"
     pw=$(openssl rand -hex 16)
-    printf '%s:%s\n' "$role" "$pw" >>"$out/credentials.txt"
-    fill -e "s|@ROLE@|$role|g" -e "s|@PASSWORD@|$pw|g" "$here/client.json5" >"$out/$role.json5"
+    printf '%s:%s\n' "$name" "$pw" >>router-users.txt
+    fill "$here/client.json5" "$name" "$pw" >"$name.json5"
 done
-# The identifier's model-signing key (Ed25519): the identifier signs every
+rm -f ca.srl
+
+# The identifiers' model-signing key (Ed25519): an identifier signs every
 # model with it (--sign-model-key), controllers take only models it signed
 # (--trust-model-key model-signing.pub).
-openssl genpkey -algorithm ed25519 -out "$out/model-signing.key" 2>/dev/null
-openssl pkey -in "$out/model-signing.key" -pubout -out "$out/model-signing.pub" 2>/dev/null
-chmod 600 "$out/model-signing.key"
-echo "$out: CA, certificates, credentials, configs for router $host:$port and the model-signing key"
+openssl genpkey -algorithm ed25519 -out model-signing.key 2>/dev/null
+openssl pkey -in model-signing.key -pubout -out model-signing.pub 2>/dev/null
+
+# One folder per host: only what that identity needs.
+rm -rf hosts
+bundle() {
+    name=$1
+    shift
+    mkdir -p "hosts/$name"
+    cp ca.pem "$name.pem" "$name-key.pem" "$name.json5" "$@" "hosts/$name/"
+}
+bundle router router-users.txt
+printf '%s\n' "$identities" | while read -r name role list; do
+    case $role in
+        identifier) bundle "$name" model-signing.key ;;
+        controller) bundle "$name" model-signing.pub ;;
+        *) bundle "$name" ;;
+    esac
+done
+
+# Secrets 0600 even where a file was there before; certificates readable.
+find . -type d -exec chmod 700 {} +
+find . -type f \( -name '*-key.pem' -o -name '*.json5' -o -name 'router-users.txt' \
+    -o -name 'model-signing.key' \) -exec chmod 600 {} +
+find . -type f \( -name '*.pem' ! -name '*-key.pem' -o -name '*.pub' \) -exec chmod 644 {} +
+count=$(printf '%s\n' "$identities" | wc -l | tr -d ' ')
+echo "$out: CA, $count client identities and the router (configs for router $host:$port), hosts/ bundles, the model-signing key"

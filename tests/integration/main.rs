@@ -2,6 +2,7 @@
 //! sessions, and as separate OS processes of the built binary. Helpers are
 //! in `support`.
 
+mod acl;
 mod bags;
 mod drift;
 mod faults;

@@ -1,7 +1,8 @@
 //! The secured deployment of `configs/zenoh/`: TLS with mutual
-//! authentication, user/password, access control at the router. The
-//! certificates and passwords are made by `configs/zenoh/setup.sh` into a
-//! temporary directory for each test; nothing secret is committed.
+//! authentication, user/password, per-vehicle access control and resource
+//! limits at the router. The certificates and passwords are made by
+//! `configs/zenoh/setup.sh` into a temporary directory for each test;
+//! nothing secret is committed.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -15,13 +16,15 @@ use super::support::{
 };
 
 /// A deployment's secrets and configs, made by the shipped script.
-struct Secrets {
-    dir: PathBuf,
+pub(super) struct Secrets {
+    pub(super) dir: PathBuf,
     port: u16,
 }
 
 impl Secrets {
-    fn make(tag: &str, port: u16) -> Secrets {
+    /// The deployment of vehicles auv1 and auv2 (one identity per role and
+    /// vehicle) and `controller-fleet` for auv2 and auv3.
+    pub(super) fn make(tag: &str, port: u16) -> Secrets {
         let dir = std::env::temp_dir().join(format!("auvtwin-sec-{tag}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/zenoh/setup.sh");
@@ -29,6 +32,8 @@ impl Secrets {
             .arg(&script)
             .arg(&dir)
             .arg(format!("localhost:{port}"))
+            .args(["--vehicles", "auv{1..2}"])
+            .args(["--identity", "controller-fleet", "--vehicles", "auv2,auv3"])
             .arg("127.0.0.1")
             .output()
             .expect("run configs/zenoh/setup.sh (needs sh and openssl)");
@@ -40,26 +45,29 @@ impl Secrets {
         Secrets { dir, port }
     }
 
-    fn config(&self, role: &str) -> PathBuf {
-        self.dir.join(format!("{role}.json5"))
+    pub(super) fn config(&self, identity: &str) -> PathBuf {
+        self.dir.join(format!("{identity}.json5"))
     }
 
-    fn args(&self, role: &str) -> ZenohArgs {
+    pub(super) fn args(&self, identity: &str) -> ZenohArgs {
         ZenohArgs {
-            config: Some(self.config(role)),
+            config: Some(self.config(identity)),
             ..ZenohArgs::default()
         }
     }
 
-    /// Starts the router and waits until it accepts TLS clients.
-    fn router(&self) -> std::process::Child {
+    /// Starts the router and waits until it accepts TLS clients. Its log
+    /// level is `AUVTWIN_ROUTER_LOG` if set (which also keeps the folder,
+    /// with router.log, after the test).
+    pub(super) fn router(&self) -> std::process::Child {
         let log = std::fs::File::create(self.dir.join("router.log")).unwrap();
         let router = Command::new(binary())
             .current_dir(&self.dir)
             .args(["router", "-c", self.config("router").to_str().unwrap()])
             .env(
                 "RUST_LOG",
-                "warn,zenoh_transport=debug,zenoh_link_tls=debug",
+                std::env::var("AUVTWIN_ROUTER_LOG")
+                    .unwrap_or("warn,zenoh_transport=debug,zenoh_link_tls=debug".into()),
             )
             .stdout(Stdio::piped())
             .stderr(log)
@@ -78,7 +86,7 @@ impl Secrets {
 
     /// Waits up to 5 s for the router's log (written by [`Secrets::router`])
     /// to say `reason` after byte `*from`; moves `*from` past it.
-    fn router_said(&self, from: &mut usize, reason: &str) {
+    pub(super) fn router_said(&self, from: &mut usize, reason: &str) {
         let t0 = std::time::Instant::now();
         loop {
             let log = std::fs::read_to_string(self.dir.join("router.log")).unwrap_or_default();
@@ -95,17 +103,22 @@ impl Secrets {
         }
     }
 
-    /// The password `setup.sh` gave `role`.
-    fn password(&self, role: &str) -> String {
-        let dict = std::fs::read_to_string(self.dir.join("credentials.txt")).unwrap();
+    /// The password `setup.sh` gave `identity`.
+    pub(super) fn password(&self, identity: &str) -> String {
+        let dict = std::fs::read_to_string(self.dir.join("router-users.txt")).unwrap();
         dict.lines()
-            .find_map(|l| l.strip_prefix(&format!("{role}:")))
-            .expect("the role in credentials.txt")
+            .find_map(|l| l.strip_prefix(&format!("{identity}:")))
+            .expect("the identity in router-users.txt")
             .to_string()
     }
 
     /// A copy of `role`'s config with text replaced.
-    fn variant(&self, role: &str, name: &str, replace: &[(String, String)]) -> ZenohArgs {
+    pub(super) fn variant(
+        &self,
+        role: &str,
+        name: &str,
+        replace: &[(String, String)],
+    ) -> ZenohArgs {
         let mut text = std::fs::read_to_string(self.config(role)).unwrap();
         for (from, to) in replace {
             assert!(text.contains(from.as_str()), "{from} not in {role}.json5");
@@ -122,7 +135,9 @@ impl Secrets {
 
 impl Drop for Secrets {
     fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.dir);
+        if std::env::var_os("AUVTWIN_ROUTER_LOG").is_none() {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        }
     }
 }
 
@@ -136,7 +151,7 @@ async fn twin_under_commands_from(sec: &Secrets, role: &str, tag: &str) -> f64 {
         &[
             "twin",
             "-c",
-            sec.config("twin").to_str().unwrap(),
+            sec.config("twin-auv1").to_str().unwrap(),
             // 200 Hz: a command must arrive within a step of its state
             // (over TLS and the router) to be taken.
             "--clock",
@@ -196,28 +211,63 @@ async fn twin_under_commands_from(sec: &Secrets, role: &str, tag: &str) -> f64 {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn secured_loop_runs_over_tls_and_only_the_controller_commands_the_twin() {
+async fn secured_loop_runs_over_tls_from_host_bundles_and_only_its_own_controller_commands_the_twin(
+) {
     let _serial = SERIAL.lock().await;
     let port = free_port();
     let sec = Secrets::make("loop", port);
     let mut router = sec.router();
 
-    // The loop, every service a TLS client of the router with its own role.
-    let cfg = |role: &str| sec.config(role).to_str().unwrap().to_string();
-    let (twin_c, ident_c, ctl_c) = (cfg("twin"), cfg("identifier"), cfg("controller"));
+    // The loop, every service a TLS client of the router with its own
+    // identity, each started from a copy of its hosts/ bundle elsewhere (the
+    // paths in a config are relative to its folder, so the bundle moves).
+    let moved = sec.dir.join("moved");
+    let bundle = |identity: &str| -> String {
+        let to = moved.join(identity);
+        std::fs::create_dir_all(&to).unwrap();
+        for f in std::fs::read_dir(sec.dir.join("hosts").join(identity)).unwrap() {
+            let f = f.unwrap();
+            std::fs::copy(f.path(), to.join(f.file_name())).unwrap();
+        }
+        to.join(format!("{identity}.json5"))
+            .to_str()
+            .unwrap()
+            .to_string()
+    };
+    let (twin_c, ident_c, ctl_c) = (
+        bundle("twin-auv1"),
+        bundle("identifier-auv1"),
+        bundle("controller-auv1"),
+    );
+    // A bundle holds only its identity's files and the CA certificate.
+    let mut in_bundle: Vec<String> = std::fs::read_dir(sec.dir.join("hosts/controller-auv1"))
+        .unwrap()
+        .map(|f| f.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    in_bundle.sort();
+    assert_eq!(
+        in_bundle,
+        [
+            "ca.pem",
+            "controller-auv1-key.pem",
+            "controller-auv1.json5",
+            "controller-auv1.pem",
+            "model-signing.pub"
+        ]
+    );
     let mut twin = spawn_in(
-        &sec.dir,
+        &std::env::temp_dir(),
         &["twin", "-c", &twin_c, "--steps", "2500", "--json"],
     );
     // The twin waits for its controller's token: the order of starts is free.
-    // The identifier signs its models with setup.sh's key; the controller
-    // takes only models that key signed.
+    // The identifier signs its models with setup.sh's key (in its bundle);
+    // the controller takes only models that key signed.
     let (sign, trust) = (
-        sec.dir.join("model-signing.key"),
-        sec.dir.join("model-signing.pub"),
+        moved.join("identifier-auv1/model-signing.key"),
+        moved.join("controller-auv1/model-signing.pub"),
     );
     let mut ident = spawn_in(
-        &sec.dir,
+        &std::env::temp_dir(),
         &[
             "identifier",
             "-c",
@@ -227,7 +277,7 @@ async fn secured_loop_runs_over_tls_and_only_the_controller_commands_the_twin() 
         ],
     );
     let mut ctl = spawn_in(
-        &sec.dir,
+        &std::env::temp_dir(),
         &[
             "controller",
             "-c",
@@ -262,29 +312,97 @@ async fn secured_loop_runs_over_tls_and_only_the_controller_commands_the_twin() 
         (Some(0), Some(0))
     );
 
-    // An intruder with valid credentials of a role that may not command
-    // (the visualizer): its puts on auv/auv1/rpm never reach the twin.
-    let intruder_max = twin_under_commands_from(&sec, "visualizer", "intruder").await;
+    // Another vehicle's controller, with valid credentials: its puts on
+    // auv/auv1/rpm never reach auv1's twin.
+    let intruder_max = twin_under_commands_from(&sec, "controller-auv2", "intruder").await;
     assert_eq!(
         intruder_max, 0.0,
-        "an intruder's command reached the twin (|s| up to {intruder_max})"
+        "another vehicle's controller commanded auv1 (|s| up to {intruder_max})"
     );
-    // The same commands with the controller's credentials do reach it: the
-    // test above can fail.
-    let controller_max = twin_under_commands_from(&sec, "controller", "controller").await;
+    // The same commands with auv1's controller identity do reach it: the
+    // check above can fail.
+    let controller_max = twin_under_commands_from(&sec, "controller-auv1", "controller").await;
     assert!(
         controller_max >= 39.0,
-        "the controller's commands did not reach the twin (|s| up to {controller_max})"
+        "auv1's controller's commands did not reach the twin (|s| up to {controller_max})"
     );
     assert_eq!(interrupt(&mut router).0, Some(0));
     eprintln!(
-        "secured loop: {} steps, failsafe {}, models {}; intruder max |s| {intruder_max}, controller max |s| {controller_max}",
+        "secured loop: {} steps, failsafe {}, models {}; controller-auv2 max |s| {intruder_max}, controller-auv1 max |s| {controller_max}",
         twin_report["steps"], twin_report["failsafe_steps"], swaps.len()
     );
 }
 
+/// A certificate for `identity` signed by the deployment's CA with its
+/// own key, valid only in 2020: `{identity}-expired.pem`.
+fn expired_certificate(sec: &Secrets, identity: &str) {
+    let d = &sec.dir;
+    std::fs::write(d.join("index.txt"), "").unwrap();
+    std::fs::write(d.join("serial"), "01\n").unwrap();
+    std::fs::write(
+        d.join("ca.cnf"),
+        "[ca]\ndefault_ca = d\n[d]\ndatabase = index.txt\nnew_certs_dir = .\nserial = serial\n\
+         default_md = sha256\npolicy = p\nunique_subject = no\n[p]\ncommonName = supplied\n",
+    )
+    .unwrap();
+    // The extensions of setup.sh's client certificates (a version 3 one).
+    std::fs::write(
+        d.join("client.ext"),
+        "basicConstraints = critical,CA:FALSE\n\
+         keyUsage = critical,digitalSignature,keyEncipherment\n\
+         extendedKeyUsage = clientAuth\n",
+    )
+    .unwrap();
+    let run = |args: &[&str]| {
+        let out = Command::new("openssl")
+            .current_dir(d)
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "openssl {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    let key = format!("{identity}-key.pem");
+    let csr = format!("{identity}.csr");
+    run(&[
+        "req",
+        "-new",
+        "-key",
+        &key,
+        "-subj",
+        &format!("/CN={identity}"),
+        "-out",
+        &csr,
+    ]);
+    run(&[
+        "ca",
+        "-batch",
+        "-config",
+        "ca.cnf",
+        "-cert",
+        "ca.pem",
+        "-keyfile",
+        "ca-key.pem",
+        "-in",
+        &csr,
+        "-out",
+        &format!("{identity}-expired.pem"),
+        "-startdate",
+        "20200101000000Z",
+        "-enddate",
+        "20200102000000Z",
+        "-extfile",
+        "client.ext",
+        "-notext",
+    ]);
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn clients_with_a_wrong_certificate_password_or_transport_cannot_join() {
+async fn clients_with_a_wrong_certificate_password_or_transport_cannot_join_and_the_router_says_why(
+) {
     let _serial = SERIAL.lock().await;
     let port = free_port();
     let sec = Secrets::make("join", port);
@@ -292,45 +410,114 @@ async fn clients_with_a_wrong_certificate_password_or_transport_cannot_join() {
     let mut router = sec.router();
 
     // Control: the right credentials join.
-    let ok = within(10.0, "valid client", sec.args("controller").open()).await;
+    let ok = within(10.0, "valid client", sec.args("controller-auv1").open()).await;
     assert!(ok.is_ok(), "a valid client could not join: {:?}", ok.err());
     ok.unwrap().close().await.unwrap();
+
+    let ca = |s: &Secrets| s.dir.join("ca.pem").to_str().unwrap().to_string();
+    let ca_line = "root_ca_certificate: \"ca.pem\"".to_string();
+    let pw = sec.password("controller-auv1");
+    let mut seen = 0;
+    let refused = |res: Result<zenoh::Session, auvtwin_node::NodeError>, what: &str| match res {
+        Ok(_) => panic!("a client with {what} joined"),
+        Err(e) => eprintln!("{what}: {}", auvtwin_node::chain(&e)),
+    };
 
     // A certificate and key from another deployment's CA, with the right
     // CA to check the router and the right password: only the certificate
     // is wrong.
-    let ca = |s: &Secrets| format!("{}/ca.pem", s.dir.display());
-    let wrong_cert = other.variant(
-        "controller",
+    let foreign = other.variant(
+        "controller-auv1",
         "foreign-cert",
         &[
-            (ca(&other), ca(&sec)),
-            (other.password("controller"), sec.password("controller")),
+            (
+                ca_line.clone(),
+                format!("root_ca_certificate: {:?}", ca(&sec)),
+            ),
+            (other.password("controller-auv1"), pw.clone()),
         ],
     );
-    let mut seen = 0;
-    let res = within(10.0, "wrong certificate", wrong_cert.open()).await;
-    assert!(res.is_err(), "a client with a foreign certificate joined");
+    refused(
+        within(10.0, "foreign certificate", foreign.open()).await,
+        "a foreign certificate",
+    );
     sec.router_said(&mut seen, "invalid peer certificate: BadSignature");
+
+    // Our own certificate, expired.
+    expired_certificate(&sec, "controller-auv1");
+    let expired = sec.variant(
+        "controller-auv1",
+        "expired",
+        &[(
+            "connect_certificate: \"controller-auv1.pem\"".into(),
+            "connect_certificate: \"controller-auv1-expired.pem\"".into(),
+        )],
+    );
+    refused(
+        within(10.0, "expired certificate", expired.open()).await,
+        "an expired certificate",
+    );
+    sec.router_said(&mut seen, "invalid peer certificate: certificate expired");
+
+    // No certificate at all (a client that does not offer one).
+    let none = sec.variant(
+        "controller-auv1",
+        "no-cert",
+        &[
+            ("enable_mtls: true".into(), "enable_mtls: false".into()),
+            (
+                "connect_private_key: \"controller-auv1-key.pem\",".into(),
+                String::new(),
+            ),
+            (
+                "connect_certificate: \"controller-auv1.pem\",".into(),
+                String::new(),
+            ),
+        ],
+    );
+    refused(
+        within(10.0, "no certificate", none.open()).await,
+        "no certificate",
+    );
+    sec.router_said(&mut seen, "peer sent no certificates");
+
+    // The client checks the router against another CA: the client refuses
+    // the router's certificate and tells it so.
+    let wrong_ca = sec.variant(
+        "controller-auv1",
+        "wrong-ca",
+        &[(ca_line, format!("root_ca_certificate: {:?}", ca(&other)))],
+    );
+    refused(
+        within(10.0, "wrong CA", wrong_ca.open()).await,
+        "a CA that did not sign the router",
+    );
+    sec.router_said(&mut seen, "received fatal alert: DecryptError");
 
     // The right certificate with a wrong password, and a user the router
     // does not know.
-    let pw = sec.password("controller");
     let wrong_pw = sec.variant(
-        "controller",
+        "controller-auv1",
         "wrong-password",
-        &[(pw.clone(), "not-the-password".into())],
+        &[(pw, "not-the-password".into())],
     );
-    let res = within(10.0, "wrong password", wrong_pw.open()).await;
-    assert!(res.is_err(), "a client with a wrong password joined");
+    refused(
+        within(10.0, "wrong password", wrong_pw.open()).await,
+        "a wrong password",
+    );
     sec.router_said(&mut seen, "Invalid password");
     let unknown = sec.variant(
-        "controller",
+        "controller-auv1",
         "unknown-user",
-        &[("user: \"controller\"".into(), "user: \"mallory\"".into())],
+        &[(
+            "user: \"controller-auv1\"".into(),
+            "user: \"mallory\"".into(),
+        )],
     );
-    let res = within(10.0, "unknown user", unknown.open()).await;
-    assert!(res.is_err(), "a client with an unknown user joined");
+    refused(
+        within(10.0, "unknown user", unknown.open()).await,
+        "an unknown user",
+    );
     sec.router_said(&mut seen, "Invalid user");
 
     // Plain TCP to the TLS port.
@@ -340,11 +527,127 @@ async fn clients_with_a_wrong_certificate_password_or_transport_cannot_join() {
         no_multicast_scouting: true,
         ..ZenohArgs::default()
     };
-    let res = within(10.0, "plain tcp", plain.open()).await;
-    assert!(
-        res.is_err(),
-        "a plain TCP client joined the TLS-only router"
+    refused(
+        within(10.0, "plain tcp", plain.open()).await,
+        "plain TCP to the TLS-only router",
     );
     sec.router_said(&mut seen, "corrupt message");
     assert_eq!(interrupt(&mut router).0, Some(0));
+}
+
+/// Runs setup.sh with `args`; (exit code, stderr).
+fn setup(args: &[&str]) -> (Option<i32>, String) {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/zenoh/setup.sh");
+    let out = Command::new("sh").arg(&script).args(args).output().unwrap();
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn setup_sh_refuses_unsafe_names_keeps_every_secret_private_and_bundles_only_what_a_host_needs() {
+    // A folder whose name a shell would split or expand, and a key file
+    // that was there before, readable by everyone.
+    let base = std::env::temp_dir().join(format!("auvtwin setup $HOME {}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    std::fs::create_dir_all(&base).unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    let stale = base.join("controller-b2-key.pem");
+    std::fs::write(&stale, "old").unwrap();
+    std::fs::set_permissions(&stale, std::fs::Permissions::from_mode(0o644)).unwrap();
+    let out = base.to_str().unwrap();
+
+    // Refused, each naming what is wrong, before anything is written.
+    for (args, says) in [
+        (vec!["--vehicles", "auv1;rm -rf ~"], "auv1;rm -rf ~"),
+        (vec!["--vehicles", "a{1..3"], "is not closed"),
+        (vec!["--vehicles", "a{3..1}"], "runs backwards"),
+        (vec!["--vehicles", "a1,a1"], "listed twice"),
+        (
+            vec!["--identity", "boss", "--vehicles", "a1"],
+            "identity 'boss'",
+        ),
+        (vec!["--identity", "controller-x"], "needs --vehicles"),
+        (vec!["host;reboot"], "is not a host name"),
+    ] {
+        let mut all = vec![out, "localhost:7447"];
+        all.extend(&args);
+        let (code, err) = setup(&all);
+        assert_eq!(code, Some(1), "{args:?} was not refused: {err}");
+        assert!(err.contains(says), "{args:?}: {err}");
+    }
+    assert!(!base.join("ca.pem").exists(), "a refused run wrote files");
+
+    let (code, err) = setup(&[
+        out,
+        "localhost:7447",
+        "--vehicles",
+        "a1,b{1..2}",
+        "--identity",
+        "controller-west",
+        "--vehicles",
+        "b{1..2}",
+    ]);
+    assert_eq!(code, Some(0), "{err}");
+    // One identity per role and vehicle, the fleet-wide ones, the extra one.
+    for v in ["a1", "b1", "b2"] {
+        for role in ["twin", "controller", "identifier"] {
+            assert!(
+                base.join(format!("{role}-{v}.json5")).exists(),
+                "{role}-{v}"
+            );
+        }
+    }
+    for name in ["controller-west", "visualizer", "operator", "router"] {
+        assert!(base.join(format!("{name}.json5")).exists(), "{name}");
+    }
+    // Every secret 0600 (the stale key too), the folders 0700, and no
+    // config names the folder it was made in.
+    let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+    let mut secrets = 0;
+    let mut walk = vec![base.clone()];
+    while let Some(dir) = walk.pop() {
+        assert_eq!(mode(&dir), 0o700, "{}", dir.display());
+        for f in std::fs::read_dir(&dir).unwrap() {
+            let p = f.unwrap().path();
+            if p.is_dir() {
+                walk.push(p);
+                continue;
+            }
+            let name = p.file_name().unwrap().to_str().unwrap().to_string();
+            if name.ends_with("-key.pem")
+                || name.ends_with(".json5")
+                || name == "router-users.txt"
+                || name == "model-signing.key"
+            {
+                assert_eq!(mode(&p), 0o600, "{}", p.display());
+                secrets += 1;
+            }
+            if name.ends_with(".json5") {
+                let text = std::fs::read_to_string(&p).unwrap();
+                assert!(!text.contains(out), "{} names its folder", p.display());
+            }
+        }
+    }
+    assert!(secrets > 30, "{secrets} secrets");
+    assert_eq!(mode(&stale), 0o600);
+    assert_ne!(std::fs::read_to_string(&stale).unwrap(), "old");
+    // A host bundle has its identity's files and the CA certificate only:
+    // never the CA key, nobody else's key, and the password dictionary only
+    // on the router.
+    for bundle in std::fs::read_dir(base.join("hosts")).unwrap() {
+        let bundle = bundle.unwrap();
+        let name = bundle.file_name().to_str().unwrap().to_string();
+        for f in std::fs::read_dir(bundle.path()).unwrap() {
+            let f = f.unwrap().file_name().to_str().unwrap().to_string();
+            let own = f.starts_with(&format!("{name}.")) || f == format!("{name}-key.pem");
+            let shared = f == "ca.pem"
+                || (f == "router-users.txt" && name == "router")
+                || (f == "model-signing.key" && name.starts_with("identifier-"))
+                || (f == "model-signing.pub" && name.starts_with("controller-"));
+            assert!(own || shared, "hosts/{name}/ holds {f}");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&base);
 }
