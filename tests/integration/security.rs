@@ -651,3 +651,33 @@ fn setup_sh_refuses_unsafe_names_keeps_every_secret_private_and_bundles_only_wha
     }
     let _ = std::fs::remove_dir_all(&base);
 }
+
+#[test]
+fn a_listener_beyond_loopback_without_tls_is_refused_unless_insecure() {
+    let port = free_port();
+    let open = format!("tcp/0.0.0.0:{port}");
+    // The router and a service, asked to listen on every interface.
+    for args in [
+        vec!["router", "-l", open.as_str()],
+        vec!["twin", "-l", open.as_str(), "--steps", "10"],
+    ] {
+        let out = Command::new(binary()).args(&args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {err}");
+        assert!(
+            err.contains(&format!("refusing to listen on {open} without TLS"))
+                && err.contains("configs/zenoh/setup.sh")
+                && err.contains("--insecure"),
+            "{args:?}: {err}"
+        );
+    }
+    // With --insecure the router starts, and says so.
+    let mut router = Command::new(binary())
+        .args(["router", "-l", open.as_str(), "--insecure"])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    super::support::wait_stderr(&mut router, "--insecure: listening without TLS", 10.0);
+    super::support::wait_for_port(port);
+    assert_eq!(interrupt(&mut router).0, Some(0));
+}
