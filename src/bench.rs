@@ -747,6 +747,13 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         &steps.to_string(),
         "--spread",
         &opts.spread.to_string(),
+        // The mission starts once every service serves every vehicle: a
+        // fleet's start-up (declarations, first fits' buffers) is not the
+        // loop's steady state.
+        "--wait-for",
+        "controller",
+        "--wait-for",
+        "identifier",
         "--json",
     ]);
     if opts.preset == Preset::Lrauv && opts.clock == Clock::Lockstep {

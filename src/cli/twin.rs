@@ -45,6 +45,11 @@ pub struct TwinArgs {
     /// Seconds to wait for the controller before the first step.
     #[arg(long, default_value_t = 10.0)]
     pub wait_for_controller: f64,
+    /// The services that must be alive for every vehicle (their liveliness
+    /// tokens) before the first step, within --wait-for-controller; may
+    /// repeat (default: controller).
+    #[arg(long, value_name = "SERVICE")]
+    pub wait_for: Vec<String>,
     /// Append the per-step log to this CSV as the run goes, flushed every
     /// second (episode,vehicle,k,t,v,v_true,s,failsafe; `fit --csv` takes it).
     #[arg(long, value_name = "FILE")]
@@ -72,6 +77,9 @@ pub async fn run(a: TwinArgs) -> Result<()> {
     cfg.speedup = a.speedup;
     cfg.wait_for_controller =
         (a.wait_for_controller > 0.0).then(|| Duration::from_secs_f64(a.wait_for_controller));
+    if !a.wait_for.is_empty() {
+        cfg.wait_for = a.wait_for.clone();
+    }
     cfg.keep_log = false;
     cfg.log_out = a.log_out.clone();
     let report = auvtwin_node::serve(&a.zenoh, async |session, stop| {

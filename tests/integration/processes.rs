@@ -78,3 +78,35 @@ fn a_running_twin_and_controller_exit_within_two_seconds_of_sigint() {
     assert_eq!(code, Some(0));
     assert!(secs <= 2.0, "controller took {secs} s");
 }
+
+#[test]
+fn twin_wait_for_names_the_services_it_waits_for() {
+    // Only an identifier is waited for, and none comes: the twin says so
+    // after --wait-for-controller and runs (no word of a controller, which
+    // it would wait for by default).
+    let port = free_port();
+    let out = Command::new(binary())
+        .args([
+            "twin",
+            "--wait-for",
+            "identifier",
+            "--wait-for-controller",
+            "0.5",
+            "--steps",
+            "5",
+            "--timeout-ms",
+            "20",
+            "-l",
+            &endpoint(port),
+            "--no-multicast-scouting",
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{err}");
+    assert!(
+        err.contains("starting before every vehicle has its identifier"),
+        "{err}"
+    );
+    assert!(!err.contains("has its controller"), "{err}");
+}

@@ -388,6 +388,21 @@ impl Start<'_> {
 
 /// How long a model query waits for its replies.
 const MODEL_QUERY: Duration = Duration::from_millis(500);
+/// The first wait before asking again for a model not yet received, and
+/// the longest (the wait doubles while a vehicle still has none).
+const MODEL_RETRY_FIRST: Duration = Duration::from_secs(1);
+const MODEL_RETRY_MAX: Duration = Duration::from_secs(30);
+
+/// The wait before the next model query: doubled while some vehicle is
+/// still `missing` a model (up to [`MODEL_RETRY_MAX`]), back to the first
+/// once none is (a vehicle that joins later starts from 1 s again).
+fn next_model_retry(now: Duration, missing: bool) -> Duration {
+    if missing {
+        (now * 2).min(MODEL_RETRY_MAX)
+    } else {
+        MODEL_RETRY_FIRST
+    }
+}
 
 /// Asks for the latest model on `key` (a vehicle's, or `auv/*/model`); the
 /// replies go to the worker's mailbox.
@@ -530,19 +545,27 @@ pub async fn run(
         .await
         .map_err(NodeError::zenoh("subscribing", keys::every("state")))?;
 
-    // Declared last: a token tells the twin this vehicle's controller is ready.
+    let mut status_clock = fleet::StatusClock::new(cfg.status_period);
+    let mut statuses = fleet::Statuses::new("controller");
+    for slot in fleet.all() {
+        statuses.declare(session, &slot.vehicle).await;
+    }
+    // Declared last: a token tells the twin this vehicle's service is ready.
     for slot in fleet.all() {
         if slot.active.load(Ordering::Acquire) {
             members.serve(session, &slot.vehicle).await?;
         }
     }
-    let mut status_clock = fleet::StatusClock::new(cfg.status_period);
-    let mut statuses = fleet::Statuses::new("controller");
-    // Without a model, ask again every second: the query at start can go out
-    // before the identifier's queryable is known on this session (a joining
-    // process), and a late answer beats exciting the plant again.
-    let mut model_retry = tokio::time::interval(Duration::from_secs(1));
-    model_retry.tick().await;
+    // Without a model, ask again after 1 s, then 2, 4, … up to 30 s: the
+    // query at start can go out before the identifier's queryable is known
+    // on this session (a joining process), and a late answer beats exciting
+    // the plant again. Not every second for long: a query for every
+    // vehicle's model makes the router match it against the whole fleet's
+    // keys, and once a second that was most of a 1000-vehicle fleet's
+    // state→command tail (p99 10 ms; 2.3 ms without).
+    let mut retry_in = MODEL_RETRY_FIRST;
+    let model_retry = tokio::time::sleep(retry_in);
+    tokio::pin!(model_retry);
     tokio::pin!(shutdown);
     let mut report = ControllerFleetReport::default();
     let mut departed: Vec<ControllerReport> = Vec::new();
@@ -594,13 +617,14 @@ pub async fn run(
                     query_models_now(session, &key, &fleet).await;
                 }
                 for slot in &fresh {
+                    statuses.declare(session, &slot.vehicle).await;
                     if slot.active.load(Ordering::Acquire) {
                         members.serve(session, &slot.vehicle).await?;
                     }
                 }
                 }
             },
-            _ = model_retry.tick(), if cfg.query_model => {
+            _ = &mut model_retry, if cfg.query_model => {
                 // A few vehicles without a model: ask for each; many: one
                 // query for every vehicle's (the replies of those that have
                 // one are dropped as stale).
@@ -612,10 +636,12 @@ pub async fn run(
                 if missing.len() > 8 {
                     query_models(session, keys::EVERY_MODEL_QUERY, &mailbox).await;
                 } else {
-                    for slot in missing {
+                    for slot in &missing {
                         query_models(session, &keys::model_query(&slot.vehicle), &mailbox).await;
                     }
                 }
+                retry_in = next_model_retry(retry_in, !missing.is_empty());
+                model_retry.as_mut().reset(tokio::time::Instant::now() + retry_in);
             }
             due = status_clock.tick() => {
                 let uptime = started.elapsed().as_secs_f64();
@@ -656,4 +682,21 @@ pub async fn run(
     report.per_vehicle = per_vehicle;
     info!(commands = report.commands, "controller stopped");
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn model_queries_back_off_to_30_s_and_start_over_at_1_s() {
+        let mut wait = MODEL_RETRY_FIRST;
+        let mut waits = Vec::new();
+        for _ in 0..7 {
+            wait = next_model_retry(wait, true);
+            waits.push(wait.as_secs());
+        }
+        assert_eq!(waits, [2, 4, 8, 16, 30, 30, 30]);
+        assert_eq!(next_model_retry(wait, false), MODEL_RETRY_FIRST);
+    }
 }

@@ -393,6 +393,12 @@ pub async fn run(
     let model_sub = fleet::into_mailbox(session, "model", &mailbox).await?;
     let queryable =
         fleet::model_queryable(session, fleet::ModelSource::Identifier, fleet.clone()).await?;
+    let mut status_clock = fleet::StatusClock::new(cfg.status_period);
+    let mut statuses = fleet::Statuses::new("identifier");
+    for slot in fleet.all() {
+        statuses.declare(session, &slot.vehicle).await;
+    }
+    // Declared last: a token tells the twin this vehicle's service is ready.
     for slot in fleet.all() {
         if slot.active.load(Ordering::Acquire) {
             members.serve(session, &slot.vehicle).await?;
@@ -400,8 +406,6 @@ pub async fn run(
     }
     let mut report = IdentifierFleetReport::default();
     let mut departed = Vec::new();
-    let mut status_clock = fleet::StatusClock::new(cfg.status_period);
-    let mut statuses = fleet::Statuses::new("identifier");
     tokio::pin!(shutdown);
     info!(vehicles = %cfg.vehicles, standby = cfg.standby, "identifier started");
 
@@ -444,6 +448,7 @@ pub async fn run(
                     resume_by_query(session, &key, &fresh).await;
                 }
                 for slot in &fresh {
+                    statuses.declare(session, &slot.vehicle).await;
                     if slot.active.load(Ordering::Acquire) {
                         members.serve(session, &slot.vehicle).await?;
                     }

@@ -276,26 +276,33 @@ impl Statuses {
         }
     }
 
+    /// Declares the status publisher of `vehicle` (once). A service
+    /// declares those of the vehicles it starts with before it declares its
+    /// tokens: a fleet's publishers declared on the first status instead
+    /// would load the router for the loop's first second (1000 vehicles: up
+    /// to 75 ms state→command then). A failure is logged; `put` retries.
+    pub async fn declare(&mut self, session: &zenoh::Session, vehicle: &str) {
+        if self.publishers.contains_key(vehicle) {
+            return;
+        }
+        match publisher(
+            session,
+            keys::status(vehicle, &self.service),
+            Traffic::Status,
+            zenoh::qos::CongestionControl::Drop,
+        )
+        .await
+        {
+            Ok(p) => {
+                self.publishers.insert(vehicle.to_string(), p);
+            }
+            Err(e) => tracing::warn!(error = %crate::error::chain(&e), "status publisher"),
+        }
+    }
+
     /// Puts `st` on `auv/{vehicle}/status/{service}`; a failure is logged.
     pub async fn put(&mut self, session: &zenoh::Session, vehicle: &str, st: &StatusMsg) {
-        if !self.publishers.contains_key(vehicle) {
-            match publisher(
-                session,
-                keys::status(vehicle, &self.service),
-                Traffic::Status,
-                zenoh::qos::CongestionControl::Drop,
-            )
-            .await
-            {
-                Ok(p) => {
-                    self.publishers.insert(vehicle.to_string(), p);
-                }
-                Err(e) => {
-                    tracing::warn!(error = %crate::error::chain(&e), "status publisher");
-                    return;
-                }
-            }
-        }
+        self.declare(session, vehicle).await;
         if let Some(p) = self.publishers.get(vehicle) {
             match auvtwin_wire::encode(st) {
                 Ok(bytes) => {

@@ -451,8 +451,10 @@ pub async fn run(
             .zip(slots.iter().cloned())
             .collect(),
     );
+    let mut statuses = fleet::Statuses::new("twin");
     let mut tokens = fleet::Tokens::new("twin");
     for v in &cfg.vehicles {
+        statuses.declare(session, v).await;
         tokens.declare(session, v).await?;
     }
     let shared = Arc::new(Shared {
@@ -500,7 +502,7 @@ pub async fn run(
                 warn!(
                     service = %service,
                     missing,
-                    "starting without a {service} for every vehicle"
+                    "starting before every vehicle has its {service}"
                 );
             }
         }
@@ -523,7 +525,6 @@ pub async fn run(
             .map_err(TwinError::ClockThread)?
     };
     let mut status_clock = fleet::StatusClock::new(cfg.status_period);
-    let mut statuses = fleet::Statuses::new("twin");
     let mut log = cfg
         .log_out
         .as_deref()
