@@ -53,27 +53,26 @@ fn serves(name: &str, v: &str) -> bool {
     identity(name).1.is_none_or(|l| l.contains(&v))
 }
 
+/// The keys (after `auv/{v}/`) a role may put on, or reply on.
+fn own_keys(role: &str, reply: bool) -> &'static [&'static str] {
+    match (role, reply) {
+        ("twin", false) => &["state", "status/twin"],
+        ("controller", false) => &["rpm", "status/controller"],
+        ("controller", true) => &["model/held"],
+        ("identifier", false) => &["model", "status/identifier"],
+        ("identifier", true) => &["model"],
+        ("visualizer", false) => &["status/visualizer"],
+        ("operator", false) => &["reference"],
+        _ => &[],
+    }
+}
+
 fn may_put(name: &str, v: &str, key: &str) -> bool {
-    let (role, _) = identity(name);
-    let own = match role {
-        "twin" => ["state", "status/twin"].contains(&key),
-        "controller" => ["rpm", "status/controller"].contains(&key),
-        "identifier" => ["model", "status/identifier"].contains(&key),
-        "visualizer" => key == "status/visualizer",
-        "operator" => key == "reference",
-        _ => false,
-    };
-    own && serves(name, v)
+    own_keys(identity(name).0, false).contains(&key) && serves(name, v)
 }
 
 fn may_reply(name: &str, v: &str, key: &str) -> bool {
-    let (role, _) = identity(name);
-    let own = match role {
-        "controller" => key == "model/held",
-        "identifier" => key == "model",
-        _ => false,
-    };
-    own && serves(name, v)
+    own_keys(identity(name).0, true).contains(&key) && serves(name, v)
 }
 
 fn may_token(name: &str, v: &str, token_role: &str) -> bool {

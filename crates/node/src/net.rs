@@ -165,16 +165,8 @@ impl ZenohArgs {
             set(&mut config, "scouting/multicast/enabled", "false".into())?;
         }
         if !listen_given {
-            let mode = config
-                .get_json("mode")
-                .ok()
-                .and_then(|m| serde_json::from_str::<String>(&m).ok())
-                .unwrap_or_else(|| "peer".into());
-            set(
-                &mut config,
-                "listen/endpoints",
-                loopback_listen(&mode).into(),
-            )?;
+            let listen = loopback_listen(&Self::mode_of(&config));
+            set(&mut config, "listen/endpoints", listen.into())?;
         }
         if config
             .get_json("transport/link/rx/max_message_size")
@@ -206,32 +198,33 @@ impl ZenohArgs {
         Ok(config)
     }
 
-    /// The endpoints a config listens on (for its mode).
+    /// A config's session mode (Zenoh's default: peer).
+    fn mode_of(config: &zenoh::Config) -> String {
+        config
+            .get_json("mode")
+            .ok()
+            .and_then(|m| serde_json::from_str::<String>(&m).ok())
+            .unwrap_or_else(|| "peer".into())
+    }
+
+    /// The endpoints a config listens on (for its mode: `listen/endpoints`
+    /// is a list, or a list per mode).
     fn listening(config: &zenoh::Config) -> Vec<String> {
         let Ok(text) = config.get_json("listen/endpoints") else {
             return Vec::new();
         };
-        let mode = config
-            .get_json("mode")
-            .ok()
-            .and_then(|m| serde_json::from_str::<String>(&m).ok())
-            .unwrap_or_else(|| "peer".into());
-        match serde_json::from_str::<serde_json::Value>(&text) {
-            Ok(serde_json::Value::Array(list)) => list
-                .iter()
-                .filter_map(|e| e.as_str().map(str::to_string))
-                .collect(),
-            Ok(serde_json::Value::Object(by_mode)) => by_mode
-                .get(&mode)
-                .and_then(|l| l.as_array())
-                .map(|l| {
-                    l.iter()
-                        .filter_map(|e| e.as_str().map(str::to_string))
-                        .collect()
-                })
-                .unwrap_or_default(),
-            _ => Vec::new(),
-        }
+        let value = serde_json::from_str::<serde_json::Value>(&text).unwrap_or_default();
+        let list = match &value {
+            serde_json::Value::Object(by_mode) => by_mode.get(&Self::mode_of(config)),
+            other => Some(other),
+        };
+        list.and_then(|l| l.as_array())
+            .map(|l| {
+                l.iter()
+                    .filter_map(|e| e.as_str().map(str::to_string))
+                    .collect()
+            })
+            .unwrap_or_default()
     }
 
     /// Refuses a listen endpoint outside loopback without TLS, unless

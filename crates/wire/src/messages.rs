@@ -85,25 +85,25 @@ pub fn encode<T: Message>(msg: &T) -> Result<Vec<u8>, DecodeError> {
         why: e.to_string(),
     })?;
     let bytes = serde_json::to_vec(msg).map_err(|e| DecodeError::Json(e.to_string()))?;
-    if bytes.len() > T::MAX_BYTES {
+    check_size::<T>(bytes.len())?;
+    Ok(bytes)
+}
+
+/// A payload of `len` bytes within the limit of its kind ([`Message::MAX_BYTES`]).
+pub(crate) fn check_size<T: Message>(len: usize) -> Result<(), DecodeError> {
+    if len > T::MAX_BYTES {
         return Err(DecodeError::TooLarge {
             what: T::WHAT,
-            len: bytes.len(),
+            len,
             max: T::MAX_BYTES,
         });
     }
-    Ok(bytes)
+    Ok(())
 }
 
 /// Decodes and validates a message.
 pub fn decode<T: Message>(bytes: &[u8]) -> Result<T, DecodeError> {
-    if bytes.len() > T::MAX_BYTES {
-        return Err(DecodeError::TooLarge {
-            what: T::WHAT,
-            len: bytes.len(),
-            max: T::MAX_BYTES,
-        });
-    }
+    check_size::<T>(bytes.len())?;
     let env: Envelope =
         serde_json::from_slice(bytes).map_err(|e| DecodeError::Json(e.to_string()))?;
     match env.schema {

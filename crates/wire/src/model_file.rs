@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 use auvtwin_koopman::KoopmanModel;
 
-use crate::messages::{decode, encode, DecodeError, ModelMsg, MAX_PAYLOAD, SCHEMA};
+use crate::messages::{check_size, decode, encode, DecodeError, ModelMsg, SCHEMA};
 
 /// Why a model file could not be read or written, naming the file.
 #[derive(Debug, thiserror::Error)]
@@ -41,13 +41,7 @@ pub fn model_file_bytes(model: &KoopmanModel) -> Result<Vec<u8>, DecodeError> {
 /// A model from a file's bytes: a `ModelMsg` envelope (schema checked), or a
 /// bare model; validated either way.
 pub fn parse_model(bytes: &[u8]) -> Result<KoopmanModel, DecodeError> {
-    if bytes.len() > MAX_PAYLOAD {
-        return Err(DecodeError::TooLarge {
-            what: "model",
-            len: bytes.len(),
-            max: MAX_PAYLOAD,
-        });
-    }
+    check_size::<ModelMsg>(bytes.len())?;
     let value: serde_json::Value =
         serde_json::from_slice(bytes).map_err(|e| DecodeError::Json(e.to_string()))?;
     let enveloped = value
