@@ -598,11 +598,16 @@ impl std::fmt::Display for FleetFigures {
             "  late commands {}, failsafe steps {} ({} after the first model), conflicts {}, clamped {}",
             self.late_commands, self.failsafe_steps, self.failsafe_after_model, self.conflicts, self.clamped
         )?;
-        writeln!(
+        write!(
             f,
-            "  state -> command p50 {:.0} us, p99 {:.0} us, max {:.0} us; twin tick lag p99 {:.0} us",
-            self.latency_us_p50, self.latency_us_p99, self.latency_us_max, self.tick_lag_us_p99
+            "  state -> command p50 {:.0} us, p99 {:.0} us, max {:.0} us",
+            self.latency_us_p50, self.latency_us_p99, self.latency_us_max
         )?;
+        // Lockstep has no ticks to be late.
+        if self.tick_lag_us_p99.is_finite() {
+            write!(f, "; twin tick lag p99 {:.0} us", self.tick_lag_us_p99)?;
+        }
+        writeln!(f)?;
         writeln!(
             f,
             "  models {}, vehicles on the MPC {}/{}",
