@@ -547,14 +547,10 @@ pub async fn run(
 
     let mut status_clock = fleet::StatusClock::new(cfg.status_period);
     let mut statuses = fleet::Statuses::new("controller");
+    // Each vehicle's token last: it tells the twin the service is ready.
     for slot in fleet.all() {
-        statuses.declare(session, &slot.vehicle).await;
-    }
-    // Declared last: a token tells the twin this vehicle's service is ready.
-    for slot in fleet.all() {
-        if slot.active.load(Ordering::Acquire) {
-            members.serve(session, &slot.vehicle).await?;
-        }
+        let active = slot.active.load(Ordering::Acquire);
+        fleet::announce(session, &mut statuses, &mut members, &slot.vehicle, active).await?;
     }
     // Without a model, ask again after 1 s, then 2, 4, … up to 30 s: the
     // query at start can go out before the identifier's queryable is known
@@ -617,10 +613,8 @@ pub async fn run(
                     query_models_now(session, &key, &fleet).await;
                 }
                 for slot in &fresh {
-                    statuses.declare(session, &slot.vehicle).await;
-                    if slot.active.load(Ordering::Acquire) {
-                        members.serve(session, &slot.vehicle).await?;
-                    }
+                    let active = slot.active.load(Ordering::Acquire);
+                    fleet::announce(session, &mut statuses, &mut members, &slot.vehicle, active).await?;
                 }
                 }
             },

@@ -395,14 +395,10 @@ pub async fn run(
         fleet::model_queryable(session, fleet::ModelSource::Identifier, fleet.clone()).await?;
     let mut status_clock = fleet::StatusClock::new(cfg.status_period);
     let mut statuses = fleet::Statuses::new("identifier");
+    // Each vehicle's token last: it tells the twin the service is ready.
     for slot in fleet.all() {
-        statuses.declare(session, &slot.vehicle).await;
-    }
-    // Declared last: a token tells the twin this vehicle's service is ready.
-    for slot in fleet.all() {
-        if slot.active.load(Ordering::Acquire) {
-            members.serve(session, &slot.vehicle).await?;
-        }
+        let active = slot.active.load(Ordering::Acquire);
+        fleet::announce(session, &mut statuses, &mut members, &slot.vehicle, active).await?;
     }
     let mut report = IdentifierFleetReport::default();
     let mut departed = Vec::new();
@@ -448,10 +444,8 @@ pub async fn run(
                     resume_by_query(session, &key, &fresh).await;
                 }
                 for slot in &fresh {
-                    statuses.declare(session, &slot.vehicle).await;
-                    if slot.active.load(Ordering::Acquire) {
-                        members.serve(session, &slot.vehicle).await?;
-                    }
+                    let active = slot.active.load(Ordering::Acquire);
+                    fleet::announce(session, &mut statuses, &mut members, &slot.vehicle, active).await?;
                 }
                 }
             },

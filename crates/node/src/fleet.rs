@@ -607,6 +607,23 @@ pub fn drain_presence(first: Presence, watch: &mut Option<Watch>) -> (Vec<String
     fold_presence(events)
 }
 
+/// Makes `vehicle`'s service known: its status publisher first, then, when
+/// the service is `active` for it, its liveliness token. The token tells
+/// the twin the service is ready for the vehicle, so it comes last.
+pub async fn announce(
+    session: &zenoh::Session,
+    statuses: &mut Statuses,
+    members: &mut crate::membership::Membership,
+    vehicle: &str,
+    active: bool,
+) -> Result<(), NodeError> {
+    statuses.declare(session, vehicle).await;
+    if active {
+        members.serve(session, vehicle).await?;
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
