@@ -7,8 +7,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use auvtwin_wire::{
-    decode, keys, DecodeError, ModelMsg, ReferenceMsg, RpmMsg, StateMsg, StatusMsg, Vehicles,
-    SCHEMA,
+    decode, decode_for, keys, DecodeError, ModelMsg, ReferenceMsg, RpmMsg, StateMsg, StatusMsg,
+    Vehicles, SCHEMA,
 };
 
 /// One sample as a line: the key, then the message's fields decoded by the
@@ -17,9 +17,9 @@ pub fn describe(key: &str, bytes: &[u8], json: bool) -> String {
     if json {
         return format!("{key} {}", String::from_utf8_lossy(bytes));
     }
-    let kind = keys::parse(key).map_or("", |k| k.kind);
+    let (vehicle, kind) = keys::parse(key).map_or(("", ""), |k| (k.vehicle, k.kind));
     let body = match kind {
-        "state" => decode::<StateMsg>(bytes).map(|m| {
+        "state" => decode_for::<StateMsg>(bytes, vehicle).map(|m| {
             let mut line = format!(
                 "run {} k {} t {:.3} v {:.4} s {:.3}",
                 m.run_id, m.k, m.t, m.v, m.s
@@ -32,14 +32,14 @@ pub fn describe(key: &str, bytes: &[u8], json: bool) -> String {
             }
             line
         }),
-        "rpm" => decode::<RpmMsg>(bytes).map(|m| {
+        "rpm" => decode_for::<RpmMsg>(bytes, vehicle).map(|m| {
             let r = m.r.map_or(String::new(), |r| format!(" r {r:.3}"));
             format!(
                 "run {} k {} s {:.3} ds {:.3} model v{} {:?}{r} solve {:.1} us",
                 m.run_id, m.k, m.s, m.ds, m.model_version, m.mode, m.solve_us
             )
         }),
-        "model" => decode::<ModelMsg>(bytes).map(|m| {
+        "model" => decode_for::<ModelMsg>(bytes, vehicle).map(|m| {
             format!(
                 "model v{} N = {} input map {} dt {} samples {}",
                 m.model.version,
@@ -201,7 +201,7 @@ pub async fn set_reference(
                 .await
                 .map_err(|_| anyhow::anyhow!("--from-now: no state of {vehicle} within {wait} s"))?
                 .map_err(|e| anyhow::anyhow!("{e}"))?;
-            match decode::<StateMsg>(&s.payload().to_bytes()) {
+            match decode_for::<StateMsg>(&s.payload().to_bytes(), vehicle) {
                 Ok(m) => break m.t,
                 Err(DecodeError::Schema { .. }) => bail!("{vehicle}'s state has another schema"),
                 Err(_) => continue,

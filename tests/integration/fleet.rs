@@ -6,7 +6,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::{Arc, Mutex};
 
-use auvtwin_wire::{decode, keys, ModelMsg, Vehicles};
+use auvtwin_wire::{decode, keys, ModelMsg, StateMsg, Vehicles};
 
 use super::support::*;
 
@@ -653,4 +653,59 @@ async fn the_same_seed_gives_the_same_run_in_one_process() {
         a.report.rmse_settled.to_bits(),
         b.report.rmse_settled.to_bits()
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_command_on_another_vehicles_key_is_refused_and_counted_as_misrouted() {
+    let _serial = SERIAL.lock().await;
+    let port = free_port();
+    let twin_s = listener(port).await;
+    let sender = connector(port).await;
+    let mut t = TwinService::fleet(
+        PlantConfig::preset(Preset::Paper),
+        vec!["w1".into(), "w2".into()],
+    );
+    t.steps = Some(40);
+    t.command_timeout = Duration::from_millis(40);
+    t.wait_for_controller = Some(Duration::from_secs(10));
+    let states = sender
+        .declare_subscriber(keys::every("state"))
+        .await
+        .unwrap();
+    // The twin starts when both vehicles have a controller: the sender.
+    let mut tokens = Vec::new();
+    for v in ["w1", "w2"] {
+        let token = sender
+            .liveliness()
+            .declare_token(keys::alive(v, "controller"));
+        tokens.push(token.await.unwrap());
+    }
+    // Every state gets an answer with its run and step. w1's are its own;
+    // w2's name w1: what another vehicle's command delivered on w2's key
+    // looks like (one twin process, so the same run; the same step).
+    let pump = async {
+        while let Ok(sample) = states.recv_async().await {
+            let key = sample.key_expr().as_str().to_string();
+            let on = keys::parse(&key).unwrap().vehicle.to_string();
+            let Ok(st) = decode::<StateMsg>(&sample.payload().to_bytes()) else {
+                continue;
+            };
+            let cmd = answer(&st, "w1", 40.0, "test");
+            let _ = auvtwin_node::put(&sender, &keys::rpm(&on), &cmd).await;
+        }
+    };
+    let report = tokio::select! {
+        r = within(30.0, "twin", auvtwin_twin::run(t, &twin_s, std::future::pending())) => r.unwrap(),
+        _ = pump => panic!("the state subscriber ended"),
+    };
+    drop(tokens);
+    let (w1, w2) = (report.vehicle("w1").unwrap(), report.vehicle("w2").unwrap());
+    let figures = |r: &auvtwin_twin::VehicleReport| (r.steps, r.failsafe_steps, r.misrouted);
+    assert_eq!(figures(w1), (40, 0, 0));
+    // w2 took none of them: each of its steps fell to the failsafe.
+    let (steps, failsafe, misrouted) = figures(w2);
+    assert_eq!((steps, failsafe), (40, 40));
+    assert!(misrouted >= 40, "{misrouted} misrouted");
+    assert_eq!(report.misrouted, w2.misrouted);
+    assert_eq!(report.conflicts, 0);
 }

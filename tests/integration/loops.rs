@@ -145,9 +145,9 @@ async fn bad_payloads_on_every_key_are_rejected_counted_and_change_nothing() {
         let payloads: Vec<Vec<u8>> = vec![
             b"{not json".to_vec(),
             b"{\"schema\":2,\"k\":1}".to_vec(),
-            b"{\"schema\":1,\"run_id\":\"x\",\"k\":1,\"t\":0.0,\"dt\":0.01,\"v\":null,\"s\":0.0}"
+            b"{\"schema\":1,\"vehicle\":\"auv1\",\"run_id\":\"x\",\"k\":1,\"t\":0.0,\"dt\":0.01,\"v\":null,\"s\":0.0}"
                 .to_vec(),
-            b"{\"schema\":1,\"run_id\":\"x\",\"k\":1,\"t\":0.0,\"dt\":0.01,\"v\":1e999,\"s\":0.0}"
+            b"{\"schema\":1,\"vehicle\":\"auv1\",\"run_id\":\"x\",\"k\":1,\"t\":0.0,\"dt\":0.01,\"v\":1e999,\"s\":0.0}"
                 .to_vec(),
             wrong_dims.as_bytes().to_vec(),
             huge_model.into_bytes(),

@@ -9,10 +9,10 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use auvtwin_node::ZenohArgs;
-use auvtwin_wire::{CommandMode, RpmMsg, StateMsg, SCHEMA};
+use auvtwin_wire::StateMsg;
 
 use super::support::{
-    binary, free_port, interrupt, json_of, spawn_in, twin_csv, wait_exit, within, SERIAL,
+    answer, binary, free_port, interrupt, json_of, spawn_in, twin_csv, wait_exit, within, SERIAL,
 };
 
 /// A deployment's secrets and configs, made by the shipped script.
@@ -177,19 +177,7 @@ async fn twin_under_commands_from(sec: &Secrets, role: &str, tag: &str) -> f64 {
             let Ok(st) = auvtwin_wire::decode::<StateMsg>(&sample.payload().to_bytes()) else {
                 continue;
             };
-            let cmd = RpmMsg {
-                schema: SCHEMA,
-                run_id: st.run_id.clone(),
-                k: st.k,
-                s: 40.0,
-                ds: 40.0 - st.s,
-                solve_us: 0.0,
-                model_version: 0,
-                mode: CommandMode::Mpc,
-                r: None,
-                predicted: Vec::new(),
-                source: "intruder".into(),
-            };
+            let cmd = answer(&st, "auv1", 40.0, "intruder");
             let _ = auvtwin_node::put(&sender, "auv/auv1/rpm", &cmd).await;
         }
     };

@@ -20,6 +20,7 @@ fn fitted(version: u64) -> KoopmanModel {
 fn payload(model: KoopmanModel, signature: Option<ModelSignature>) -> Vec<u8> {
     encode(&ModelMsg {
         schema: SCHEMA,
+        vehicle: "auv1".into(),
         model,
         signature,
     })
@@ -59,6 +60,7 @@ fn a_controller_that_trusts_the_identifiers_key_refuses_every_other_model() {
         let mut step = async || {
             let st = StateMsg {
                 schema: SCHEMA,
+                vehicle: "auv1".into(),
                 run_id: "signing".into(),
                 k,
                 t: k as f64 * 0.01,

@@ -21,6 +21,30 @@ pub type Task<T, E> = tokio::task::JoinHandle<Result<T, E>>;
 /// `bench` included) starves a realtime one into failsafe steps.
 pub static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
+/// A command of `vehicle` answering `st` with propeller speed `s`, as a
+/// controller other than ours would send it.
+pub fn answer(
+    st: &auvtwin_wire::StateMsg,
+    vehicle: &str,
+    s: f64,
+    source: &str,
+) -> auvtwin_wire::RpmMsg {
+    auvtwin_wire::RpmMsg {
+        schema: auvtwin_wire::SCHEMA,
+        vehicle: vehicle.into(),
+        run_id: st.run_id.clone(),
+        k: st.k,
+        s,
+        ds: s - st.s,
+        solve_us: 0.0,
+        model_version: 0,
+        mode: auvtwin_wire::CommandMode::Mpc,
+        r: None,
+        predicted: Vec::new(),
+        source: source.into(),
+    }
+}
+
 pub fn paper_reference() -> Reference {
     Reference {
         period: Some(8.0),

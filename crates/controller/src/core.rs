@@ -322,6 +322,7 @@ impl ControllerCore {
         };
         Some(RpmMsg {
             schema: SCHEMA,
+            vehicle: self.vehicle.clone(),
             run_id: st.run_id.clone(),
             k: st.k,
             s,

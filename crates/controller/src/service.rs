@@ -15,7 +15,9 @@ use auvtwin_node::dispatch::{deliver, spawn_worker, Mailbox, Priority};
 use auvtwin_node::fleet;
 use auvtwin_node::membership::{Change, Membership};
 use auvtwin_node::NodeError;
-use auvtwin_wire::{decode, encode, keys, ModelMsg, ReferenceMsg, StateMsg, Vehicles, SCHEMA};
+use auvtwin_wire::{
+    decode, decode_for, encode, keys, ModelMsg, ReferenceMsg, StateMsg, Vehicles, SCHEMA,
+};
 use serde::Serialize;
 use tracing::{error, info, warn};
 use zenoh::bytes::ZBytes;
@@ -172,7 +174,7 @@ impl Slot {
 
     /// Answers one state.
     fn on_state(&self, payload: &[u8]) {
-        let st = decode::<StateMsg>(payload);
+        let st = decode_for::<StateMsg>(payload, &self.vehicle);
         let t0 = Instant::now();
         let mut c = self.lock();
         let st = match st {
@@ -207,7 +209,7 @@ impl Slot {
         settings: &MpcSettings,
         trusted: Option<&auvtwin_node::signing::VerifyingKey>,
     ) {
-        let msg = match decode::<ModelMsg>(payload) {
+        let msg = match decode_for::<ModelMsg>(payload, &self.vehicle) {
             Ok(m) => m,
             Err(e) => {
                 self.lock().reject(&keys::model(&self.vehicle), &e);
@@ -483,6 +485,7 @@ pub async fn run(
             Some(m) => Some(
                 encode(&ModelMsg {
                     schema: SCHEMA,
+                    vehicle: String::new(),
                     model: m.clone(),
                     signature: None,
                 })

@@ -24,6 +24,7 @@ fn config() -> CoreConfig {
 fn state(run: &str, k: u64, v: f64, s: f64) -> StateMsg {
     StateMsg {
         schema: SCHEMA,
+        vehicle: "auv1".into(),
         run_id: run.into(),
         k,
         t: k as f64 * 0.01,

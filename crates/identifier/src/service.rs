@@ -13,7 +13,7 @@ use auvtwin_node::dispatch::{spawn_worker, Mailbox, Priority};
 use auvtwin_node::fleet;
 use auvtwin_node::membership::{Change, Membership};
 use auvtwin_node::NodeError;
-use auvtwin_wire::{decode, encode, keys, ModelMsg, StateMsg, Vehicles, SCHEMA};
+use auvtwin_wire::{decode_for, encode, keys, ModelMsg, StateMsg, Vehicles, SCHEMA};
 use serde::Serialize;
 use tracing::{info, warn};
 use zenoh::bytes::ZBytes;
@@ -133,7 +133,7 @@ impl Slot {
 
     /// One state: pair, maybe fit; a new model goes to disk, then on the wire.
     fn on_state(&self, payload: &[u8]) {
-        let st = decode::<StateMsg>(payload);
+        let st = decode_for::<StateMsg>(payload, &self.vehicle);
         let t0 = Instant::now();
         let mut c = self.lock();
         let st = match st {
@@ -169,7 +169,7 @@ impl Slot {
 
     /// A model on the wire or in a reply: numbering continues after it.
     fn on_model(&self, payload: &[u8], at_start: bool) {
-        match decode::<ModelMsg>(payload) {
+        match decode_for::<ModelMsg>(payload, &self.vehicle) {
             Ok(m) => {
                 let mut c = self.lock();
                 let version = m.model.version;
@@ -278,6 +278,7 @@ fn model_payload(
     };
     encode(&ModelMsg {
         schema: SCHEMA,
+        vehicle: vehicle.to_string(),
         model,
         signature,
     })

@@ -40,6 +40,7 @@ fn models(
         v = plant_step(v, s);
         let st = StateMsg {
             schema: SCHEMA,
+            vehicle: "auv1".into(),
             run_id: "r".into(),
             k,
             t: k as f64 * 0.01,

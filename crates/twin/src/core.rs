@@ -61,6 +61,9 @@ pub struct VehicleReport {
     /// Commands older than the previous step, or of another run: never applied.
     pub stale_commands: u64,
     pub rejected: u64,
+    /// Of `rejected`: commands that name another vehicle than their key's
+    /// (misrouted on the wire, or forged); never applied.
+    pub misrouted: u64,
     pub latency_us_p50: f64,
     pub latency_us_p99: f64,
     pub latency_us_max: f64,
@@ -163,6 +166,7 @@ impl TwinCore {
         let plant = &self.plant;
         let msg = StateMsg {
             schema: SCHEMA,
+            vehicle: self.vehicle.clone(),
             run_id: self.run_id.clone(),
             k: plant.k(),
             t: plant.t(),
@@ -350,6 +354,7 @@ impl TwinCore {
             conflicts: self.conflicts,
             stale_commands: self.stale,
             rejected: self.counters.get("rejected") as u64,
+            misrouted: self.counters.get("misrouted") as u64,
             latency_us_p50: latency.percentile(50.0),
             latency_us_p99: latency.percentile(99.0),
             latency_us_max: latency.max(),

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use auvtwin_node::dispatch::{self, deliver, frame};
 use auvtwin_node::{fleet, NodeError};
-use auvtwin_wire::{decode, encode, keys, Histogram, RpmMsg};
+use auvtwin_wire::{decode_for, encode, keys, Histogram, RpmMsg};
 use serde::Serialize;
 use tracing::{error, info, warn};
 use zenoh::Wait;
@@ -166,6 +166,8 @@ pub struct TwinReport {
     pub conflicts: u64,
     pub stale_commands: u64,
     pub rejected: u64,
+    /// Of `rejected`: commands naming another vehicle than their key's.
+    pub misrouted: u64,
     /// Lockstep with `settle`: steps taken although this process's workers
     /// had not settled within a second.
     pub unsettled: u64,
@@ -335,7 +337,7 @@ impl Slot {
     /// state steps the plant and publishes the next state, here.
     fn on_command(&self, payload: &[u8], shared: &Shared) {
         let now = Instant::now();
-        let msg = decode::<RpmMsg>(payload);
+        let msg = decode_for::<RpmMsg>(payload, &self.vehicle);
         if shared.settle && !dispatch::settle(Duration::from_secs(1)) {
             shared.unsettled.fetch_add(1, Ordering::Relaxed);
         }
@@ -587,6 +589,7 @@ pub async fn run(
         conflicts: sum(|r| r.conflicts),
         stale_commands: sum(|r| r.stale_commands),
         rejected: sum(|r| r.rejected),
+        misrouted: sum(|r| r.misrouted),
         unsettled: shared.unsettled.load(Ordering::Relaxed),
         latency_us_p50: latency.percentile(50.0),
         latency_us_p90: latency.percentile(90.0),

@@ -11,6 +11,7 @@ use auvtwin_wire::{CommandMode, RpmMsg, SCHEMA};
 fn cmd(run: &str, k: u64, s: f64, source: &str) -> RpmMsg {
     RpmMsg {
         schema: SCHEMA,
+        vehicle: "auv1".into(),
         run_id: run.into(),
         k,
         s,

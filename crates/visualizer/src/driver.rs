@@ -10,7 +10,7 @@ use auvtwin_node::dispatch::{set_thread_priority, Mailbox, Priority};
 use auvtwin_node::fleet;
 use auvtwin_node::membership::{Change, Membership};
 use auvtwin_node::NodeError;
-use auvtwin_wire::{decode, keys, status_msg, Counters, ModelMsg, RpmMsg, StateMsg};
+use auvtwin_wire::{decode_for, keys, status_msg, Counters, ModelMsg, RpmMsg, StateMsg};
 use tracing::{info, warn};
 
 use crate::blueprint::TimeWindow;
@@ -237,21 +237,21 @@ fn handle(logger: &mut Logger, counters: &mut Counters, key: &str, bytes: &[u8])
         return;
     }
     let result = match k.kind {
-        "state" => match decode::<StateMsg>(bytes) {
+        "state" => match decode_for::<StateMsg>(bytes, v) {
             Ok(m) => logger.state(v, &m),
             Err(e) => {
                 counters.reject(key, &e);
                 Ok(())
             }
         },
-        "rpm" => match decode::<RpmMsg>(bytes) {
+        "rpm" => match decode_for::<RpmMsg>(bytes, v) {
             Ok(m) => logger.command(v, &m),
             Err(e) => {
                 counters.reject(key, &e);
                 Ok(())
             }
         },
-        "model" => match decode::<ModelMsg>(bytes) {
+        "model" => match decode_for::<ModelMsg>(bytes, v) {
             Ok(m) => logger.model(v, &m),
             Err(e) => {
                 counters.reject(key, &e);
@@ -270,8 +270,10 @@ mod tests {
     use super::*;
     use auvtwin_wire::encode;
 
-    fn state(k: u64) -> Vec<u8> {
-        encode(&crate::logger::tests::state("r", k)).unwrap()
+    fn state(vehicle: &str, k: u64) -> Vec<u8> {
+        let mut m = crate::logger::tests::state("r", k);
+        m.vehicle = vehicle.into();
+        encode(&m).unwrap()
     }
 
     #[test]
@@ -286,13 +288,17 @@ mod tests {
                 &mut logger,
                 &mut counters,
                 &format!("auv/v{i}/state"),
-                &state(0),
+                &state(&format!("v{i}"), 0),
             );
         }
         assert_eq!(logger.counts().vehicles, MAX_VEHICLES);
         assert_eq!(counters.get("dropped_vehicles"), 3.0);
         // A vehicle already logged is still served.
-        handle(&mut logger, &mut counters, "auv/v0/state", &state(1));
+        handle(&mut logger, &mut counters, "auv/v0/state", &state("v0", 1));
         assert_eq!(logger.counts().states, MAX_VEHICLES as u64 + 1);
+        // Another vehicle's state on v0's key is refused, not logged as v0's.
+        handle(&mut logger, &mut counters, "auv/v0/state", &state("v1", 2));
+        assert_eq!(logger.counts().states, MAX_VEHICLES as u64 + 1);
+        assert_eq!(counters.get("misrouted"), 1.0);
     }
 }

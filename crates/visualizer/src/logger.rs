@@ -470,6 +470,7 @@ pub(crate) mod tests {
     pub(crate) fn state(run: &str, k: u64) -> StateMsg {
         StateMsg {
             schema: SCHEMA,
+            vehicle: "auv1".into(),
             run_id: run.into(),
             k,
             t: k as f64 * 0.01,

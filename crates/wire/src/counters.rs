@@ -32,6 +32,9 @@ impl Counters {
         let name = format!("rejected.{}", key.rsplit('/').next().unwrap_or(key));
         self.inc(&name);
         self.inc("rejected");
+        if matches!(err, crate::DecodeError::WrongVehicle { .. }) {
+            self.inc("misrouted");
+        }
         let n = self.get(&name) as u64;
         if n == 1 || n.is_multiple_of(1000) {
             tracing::warn!(key = %key, count = n, error = %err, "rejected payload");

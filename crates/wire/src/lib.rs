@@ -21,9 +21,9 @@ pub use counters::{status_msg, Counters};
 pub use histogram::Histogram;
 pub use keys::{Key, VehicleError, Vehicles};
 pub use messages::{
-    decode, encode, signed_bytes, CheckError, CommandMode, DecodeError, EventMsg, Message,
-    ModelMsg, ModelSignature, ReferenceMsg, RpmMsg, StateMsg, StatusMsg, MAX_ABS_PROPELLER,
-    MAX_ABS_SPEED, MAX_PAYLOAD, MAX_SMALL_PAYLOAD, MAX_WIRE_INT, SCHEMA,
+    decode, decode_for, encode, signed_bytes, CheckError, CommandMode, DecodeError, EventMsg,
+    Message, ModelMsg, ModelSignature, ReferenceMsg, RpmMsg, StateMsg, StatusMsg,
+    MAX_ABS_PROPELLER, MAX_ABS_SPEED, MAX_PAYLOAD, MAX_SMALL_PAYLOAD, MAX_WIRE_INT, SCHEMA,
 };
 pub use model_file::{
     model_file_bytes, parse_model, read_model_file, write_model_file, ModelFileError,

@@ -42,6 +42,14 @@ pub enum DecodeError {
     Schema { got: u64, expected: u32 },
     #[error("invalid {what}: {why}")]
     Invalid { what: &'static str, why: String },
+    /// A payload that names another vehicle than the key it came on: a
+    /// misrouted or forged sample, never applied to the key's vehicle.
+    #[error("{what} payload for vehicle `{got}` on the key of vehicle `{key}`")]
+    WrongVehicle {
+        what: &'static str,
+        got: String,
+        key: String,
+    },
 }
 
 /// A message type with its validation.
@@ -53,6 +61,11 @@ pub trait Message: Serialize + DeserializeOwned {
     const MAX_BYTES: usize = MAX_SMALL_PAYLOAD;
     /// Semantic checks after parsing (finite numbers, sizes).
     fn check(&self) -> Result<(), CheckError>;
+    /// The vehicle the payload says it is for, if it says ([`decode_for`]
+    /// holds it against the key).
+    fn vehicle(&self) -> Option<&str> {
+        None
+    }
 }
 
 /// A message that parses but does not make sense: the field, and what is
@@ -62,6 +75,11 @@ pub trait Message: Serialize + DeserializeOwned {
 pub struct CheckError {
     pub field: &'static str,
     pub why: String,
+}
+
+/// A payload's `vehicle`: a valid vehicle id.
+fn vehicle_field(v: &str) -> Result<(), CheckError> {
+    crate::keys::check_vehicle(v).map_err(|e| bad("vehicle", e.to_string()))
 }
 
 fn bad(field: &'static str, why: impl Into<String>) -> CheckError {
@@ -99,6 +117,22 @@ pub(crate) fn check_size<T: Message>(len: usize) -> Result<(), DecodeError> {
         });
     }
     Ok(())
+}
+
+/// Decodes and validates a message that arrived on a key of `vehicle`: one
+/// that names another vehicle is rejected ([`DecodeError::WrongVehicle`]),
+/// so a sample delivered on the wrong key never reaches another vehicle's
+/// plant, MPC or fit.
+pub fn decode_for<T: Message>(bytes: &[u8], vehicle: &str) -> Result<T, DecodeError> {
+    let msg = decode::<T>(bytes)?;
+    match msg.vehicle() {
+        Some(got) if got != vehicle => Err(DecodeError::WrongVehicle {
+            what: T::WHAT,
+            got: got.chars().take(128).collect(),
+            key: vehicle.to_string(),
+        }),
+        _ => Ok(msg),
+    }
 }
 
 /// Decodes and validates a message.
@@ -184,6 +218,9 @@ pub struct EventMsg {
 pub struct StateMsg {
     #[serde(default = "schema")]
     pub schema: u32,
+    /// The vehicle, as in the key (a sample on another vehicle's key is
+    /// rejected).
+    pub vehicle: String,
     /// Identifies one run of the twin; a restart gets a new one.
     pub run_id: String,
     /// Step index (0 at the start of the run).
@@ -209,7 +246,11 @@ pub struct StateMsg {
 
 impl Message for StateMsg {
     const WHAT: &'static str = "state";
+    fn vehicle(&self) -> Option<&str> {
+        Some(&self.vehicle)
+    }
     fn check(&self) -> Result<(), CheckError> {
+        vehicle_field(&self.vehicle)?;
         wire_int("k", self.k)?;
         finite("t", self.t)?;
         plausible("v", self.v, MAX_ABS_SPEED)?;
@@ -254,6 +295,9 @@ pub enum CommandMode {
 pub struct RpmMsg {
     #[serde(default = "schema")]
     pub schema: u32,
+    /// The vehicle, as in the key (a command on another vehicle's key is
+    /// rejected).
+    pub vehicle: String,
     /// Run of the twin whose state this answers.
     pub run_id: String,
     /// Step it answers (apply over [k, k+1]).
@@ -281,7 +325,11 @@ pub struct RpmMsg {
 
 impl Message for RpmMsg {
     const WHAT: &'static str = "rpm";
+    fn vehicle(&self) -> Option<&str> {
+        Some(&self.vehicle)
+    }
     fn check(&self) -> Result<(), CheckError> {
+        vehicle_field(&self.vehicle)?;
         wire_int("k", self.k)?;
         wire_int("model_version", self.model_version)?;
         plausible("s", self.s, MAX_ABS_PROPELLER)?;
@@ -346,6 +394,10 @@ impl From<ReferenceMsg> for auvtwin_domain::Reference {
 pub struct ModelMsg {
     #[serde(default = "schema")]
     pub schema: u32,
+    /// The vehicle, as in the key; empty in a model file, which is for
+    /// whichever vehicle it is given to.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub vehicle: String,
     pub model: KoopmanModel,
     /// The identifier's signature over [`signed_bytes`] (with
     /// `--sign-model-key`); a controller given `--trust-model-key` takes no
@@ -384,7 +436,13 @@ pub fn signed_bytes(vehicle: &str, model: &KoopmanModel) -> Result<Vec<u8>, Deco
 impl Message for ModelMsg {
     const WHAT: &'static str = "model";
     const MAX_BYTES: usize = MAX_PAYLOAD;
+    fn vehicle(&self) -> Option<&str> {
+        (!self.vehicle.is_empty()).then_some(self.vehicle.as_str())
+    }
     fn check(&self) -> Result<(), CheckError> {
+        if !self.vehicle.is_empty() {
+            vehicle_field(&self.vehicle)?;
+        }
         wire_int("model.version", self.model.version)?;
         if let Some(k) = self.model.provenance.last_step {
             wire_int("model.provenance.last_step", k)?;

@@ -33,6 +33,7 @@ pub enum ModelFileError {
 pub fn model_file_bytes(model: &KoopmanModel) -> Result<Vec<u8>, DecodeError> {
     encode(&ModelMsg {
         schema: SCHEMA,
+        vehicle: String::new(),
         model: model.clone(),
         signature: None,
     })

@@ -16,9 +16,10 @@ pub fn json_schema(kind: &str) -> Option<(String, String)> {
         "state" => format!(
             r#"{{
   "type": "object",
-  "required": ["run_id", "k", "t", "dt", "v", "s"],
+  "required": ["vehicle", "run_id", "k", "t", "dt", "v", "s"],
   "properties": {{
     "schema": {{"type": "integer"}},
+    "vehicle": {{"type": "string"}},
     "run_id": {{"type": "string"}},
     "k": {{"type": "integer", "minimum": 0}},
     "t": {NUM},
@@ -36,9 +37,10 @@ pub fn json_schema(kind: &str) -> Option<(String, String)> {
         "rpm" => format!(
             r#"{{
   "type": "object",
-  "required": ["run_id", "k", "s", "ds", "solve_us", "model_version", "mode"],
+  "required": ["vehicle", "run_id", "k", "s", "ds", "solve_us", "model_version", "mode"],
   "properties": {{
     "schema": {{"type": "integer"}},
+    "vehicle": {{"type": "string"}},
     "run_id": {{"type": "string"}},
     "k": {{"type": "integer", "minimum": 0}},
     "s": {NUM},
@@ -69,6 +71,7 @@ pub fn json_schema(kind: &str) -> Option<(String, String)> {
   "required": ["model"],
   "properties": {{
     "schema": {{"type": "integer"}},
+    "vehicle": {{"type": "string"}},
     "model": {{
       "type": "object",
       "required": ["version", "dt", "lifting", "input_map", "a", "b", "c", "provenance"],
@@ -207,6 +210,7 @@ mod tests {
         use crate::*;
         let state = StateMsg {
             schema: SCHEMA,
+            vehicle: "auv1".into(),
             run_id: "r1".into(),
             k: 3,
             t: 0.03,
@@ -223,6 +227,7 @@ mod tests {
         check("state", encode(&state).unwrap());
         let rpm = RpmMsg {
             schema: SCHEMA,
+            vehicle: "auv1".into(),
             run_id: "r1".into(),
             k: 3,
             s: 1.0,
@@ -253,6 +258,7 @@ mod tests {
             "model",
             encode(&ModelMsg {
                 schema: SCHEMA,
+                vehicle: "auv1".into(),
                 model: model.clone(),
                 signature: None,
             })
@@ -262,6 +268,7 @@ mod tests {
             "model",
             encode(&ModelMsg {
                 schema: SCHEMA,
+                vehicle: "auv1".into(),
                 model,
                 signature: Some(ModelSignature {
                     alg: "ed25519".into(),

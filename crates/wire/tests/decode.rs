@@ -1,14 +1,15 @@
 //! Every decoder against bad input: typed errors, never a panic.
 
 use auvtwin_wire::{
-    decode, encode, CommandMode, DecodeError, ModelMsg, ReferenceMsg, RpmMsg, StateMsg, StatusMsg,
-    MAX_PAYLOAD, MAX_SMALL_PAYLOAD, SCHEMA,
+    decode, decode_for, encode, CommandMode, DecodeError, ModelMsg, ReferenceMsg, RpmMsg, StateMsg,
+    StatusMsg, MAX_PAYLOAD, MAX_SMALL_PAYLOAD, SCHEMA,
 };
 use proptest::prelude::*;
 
 fn state() -> StateMsg {
     StateMsg {
         schema: SCHEMA,
+        vehicle: "auv1".into(),
         run_id: "r1".into(),
         k: 7,
         t: 0.07,
@@ -24,6 +25,7 @@ fn state() -> StateMsg {
 fn rpm() -> RpmMsg {
     RpmMsg {
         schema: SCHEMA,
+        vehicle: "auv1".into(),
         run_id: "r1".into(),
         k: 7,
         s: 2.5,
@@ -50,6 +52,54 @@ fn round_trips() {
         period: Some(4.0),
     };
     assert_eq!(decode::<ReferenceMsg>(&encode(&r).unwrap()).unwrap(), r);
+}
+
+/// A sample delivered on another vehicle's key (a misrouted or forged one)
+/// is refused by the key's vehicle, naming both; one without a vehicle is
+/// refused as invalid; a model file's model (no vehicle) is for any key.
+#[test]
+fn a_payload_for_another_vehicle_is_refused_on_this_vehicles_key() {
+    let bytes = encode(&rpm()).unwrap();
+    assert_eq!(decode_for::<RpmMsg>(&bytes, "auv1").unwrap(), rpm());
+    let e = decode_for::<RpmMsg>(&bytes, "auv2").unwrap_err();
+    assert!(matches!(e, DecodeError::WrongVehicle { .. }), "{e:?}");
+    assert_eq!(
+        e.to_string(),
+        "rpm payload for vehicle `auv1` on the key of vehicle `auv2`"
+    );
+    let e = decode_for::<StateMsg>(&encode(&state()).unwrap(), "auv7").unwrap_err();
+    assert!(e.to_string().contains("`auv7`"), "{e}");
+    // A status on a command key (what a stale key mapping delivers) and a
+    // command with no vehicle or a malformed one.
+    let status =
+        br#"{"schema":1,"service":"controller","state":"running","uptime_s":8.0,"counters":{}}"#;
+    let e = decode_for::<RpmMsg>(status, "auv1").unwrap_err();
+    assert!(e.to_string().contains("vehicle"), "{e}");
+    let mut no_vehicle = rpm();
+    no_vehicle.vehicle = String::new();
+    assert!(encode(&no_vehicle).is_err());
+    let e = decode_for::<RpmMsg>(&raw(&no_vehicle), "auv1").unwrap_err();
+    assert!(e.to_string().contains("vehicle"), "{e}");
+    let mut bad = rpm();
+    bad.vehicle = "a/b".into();
+    let e = decode::<RpmMsg>(&raw(&bad)).unwrap_err();
+    assert!(e.to_string().contains("a/b"), "{e}");
+    // Models: the identifier's name their vehicle, a model file's none.
+    let model: auvtwin_koopman::KoopmanModel = serde_json::from_str(MODEL).unwrap();
+    let mut m = ModelMsg {
+        schema: SCHEMA,
+        vehicle: String::new(),
+        model,
+        signature: None,
+    };
+    assert!(decode_for::<ModelMsg>(&encode(&m).unwrap(), "auv9").is_ok());
+    m.vehicle = "auv1".into();
+    let bytes = encode(&m).unwrap();
+    assert!(decode_for::<ModelMsg>(&bytes, "auv1").is_ok());
+    assert!(matches!(
+        decode_for::<ModelMsg>(&bytes, "auv9"),
+        Err(DecodeError::WrongVehicle { .. })
+    ));
 }
 
 #[test]
@@ -172,6 +222,7 @@ fn wire_integers_and_implausible_values_are_bounded_and_nan_is_never_encoded() {
     assert!(e.contains("model_version"), "{e}");
     let mut m = ModelMsg {
         schema: SCHEMA,
+        vehicle: "auv1".into(),
         model: serde_json::from_str(MODEL).unwrap(),
         signature: None,
     };
@@ -215,6 +266,7 @@ fn a_model_file_is_read_enveloped_or_bare_and_written_in_one_form() {
         bytes,
         encode(&ModelMsg {
             schema: SCHEMA,
+            vehicle: String::new(),
             model: model.clone(),
             signature: None,
         })
