@@ -128,7 +128,8 @@ pub fn decode_for<T: Message>(bytes: &[u8], vehicle: &str) -> Result<T, DecodeEr
     match msg.vehicle() {
         Some(got) if got != vehicle => Err(DecodeError::WrongVehicle {
             what: T::WHAT,
-            got: got.chars().take(128).collect(),
+            // `check` has bounded it: a vehicle id, at most 64 characters.
+            got: got.to_string(),
             key: vehicle.to_string(),
         }),
         _ => Ok(msg),
@@ -440,8 +441,8 @@ impl Message for ModelMsg {
         (!self.vehicle.is_empty()).then_some(self.vehicle.as_str())
     }
     fn check(&self) -> Result<(), CheckError> {
-        if !self.vehicle.is_empty() {
-            vehicle_field(&self.vehicle)?;
+        if let Some(v) = self.vehicle() {
+            vehicle_field(v)?;
         }
         wire_int("model.version", self.model.version)?;
         if let Some(k) = self.model.provenance.last_step {
