@@ -537,6 +537,8 @@ pub struct FleetBench {
     pub spread: f64,
     /// Also run `auvtwin record` on the fleet (a fourth client process).
     pub record: bool,
+    /// Run the twin and the controller with `--handover` (realtime only).
+    pub handover: bool,
 }
 
 /// Figures of a fleet run.
@@ -544,6 +546,8 @@ pub struct FleetBench {
 pub struct FleetFigures {
     pub setup: String,
     pub vehicles: usize,
+    /// The twin and the controller ran with `--handover`.
+    pub handover: bool,
     pub processes: usize,
     /// Steps per vehicle.
     pub steps: u64,
@@ -727,6 +731,9 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
     if opts.vehicles == 0 {
         bail!("bench fleet: --vehicles must be >= 1");
     }
+    if opts.handover && opts.clock != Clock::Realtime {
+        bail!("bench fleet: the runtime handover is for the realtime clock only");
+    }
     let port = std::net::TcpListener::bind("127.0.0.1:0")?
         .local_addr()?
         .port();
@@ -764,6 +771,11 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
     if opts.preset == Preset::Lrauv && opts.clock == Clock::Lockstep {
         twin_args.extend(["--timeout-ms".into(), "2000".into()]);
     }
+    let mut ctl_args = with(&["controller", "--vehicles", &spec, "--json"]);
+    if opts.handover {
+        twin_args.push("--handover".into());
+        ctl_args.push("--handover".into());
+    }
     let mcap =
         std::env::temp_dir().join(format!("auvtwin-bench-fleet-{}.mcap", std::process::id()));
     let mut recorder = match opts.record {
@@ -783,10 +795,7 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         "identifier",
         &with(&["identifier", "--vehicles", &spec, "--json"]),
     )?;
-    let mut ctl = spawn_proc(
-        "controller",
-        &with(&["controller", "--vehicles", &spec, "--json"]),
-    )?;
+    let mut ctl = spawn_proc("controller", &ctl_args)?;
     let report = json_report(twin);
     // CPU of the services still running, at the end of the run.
     let cpu_ctl = cpu_seconds(ctl.child.id());
@@ -838,12 +847,14 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
     });
     Ok(FleetFigures {
         setup: format!(
-            "fleet, {}, {:?} preset: one twin, one controller, one identifier process, clients of a router on tcp/127.0.0.1",
+            "fleet, {}, {:?} preset: one twin, one controller, one identifier process, clients of a router on tcp/127.0.0.1{}",
             clock_name(opts.clock),
-            opts.preset
+            opts.preset,
+            if opts.handover { "; twin and controller with --handover" } else { "" }
         )
         .to_lowercase(),
         vehicles: opts.vehicles,
+        handover: opts.handover,
         processes: 3,
         steps: u("steps"),
         total_steps: u("total_steps"),
@@ -941,6 +952,7 @@ pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
             clock_name(opts.clock)
         ),
         vehicles: opts.vehicles,
+        handover: false,
         processes: 3 * opts.vehicles,
         steps: 0,
         total_steps: 0,

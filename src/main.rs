@@ -105,6 +105,12 @@ impl Cli {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
+    // Before tracing, the runtime or Zenoh start a thread.
+    match &cli.command {
+        Some(Command::Twin(a)) => a.handover.apply(),
+        Some(Command::Controller(a)) => a.handover.apply(),
+        _ => {}
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

@@ -214,6 +214,37 @@ impl MpcArgs {
     }
 }
 
+/// Zenoh's runtimes in this process: `twin` (realtime) and `controller`.
+#[derive(Args, Debug, Clone, Default)]
+pub struct HandoverArgs {
+    /// Run Zenoh's tx, acc and app runtimes on its rx threads
+    /// (ZENOH_RUNTIME handover), so what a received sample makes leaves on
+    /// the thread that received it, without waking Zenoh's tx thread.
+    /// Realtime loops only: the loop's puts are then `Drop` (a put that
+    /// waited for queue room there would hold the thread that drains the
+    /// queue), so a command a full queue refuses is lost and the twin's
+    /// failsafe counts the step. A ZENOH_RUNTIME already set is kept.
+    #[arg(long)]
+    pub handover: bool,
+}
+
+/// `ZENOH_RUNTIME` for `--handover`: every runtime that would wake another
+/// thread for a send runs on rx.
+pub const HANDOVER_RUNTIME: &str = "(tx: (handover: rx), acc: (handover: rx), app: (handover: rx))";
+
+impl HandoverArgs {
+    /// Sets `ZENOH_RUNTIME` for `--handover`, unless the user set it. Must
+    /// run before the first Zenoh call and before any thread is started.
+    pub fn apply(&self) {
+        if self.handover && std::env::var_os(ZENOH_RUNTIME_ENV).is_none() {
+            std::env::set_var(ZENOH_RUNTIME_ENV, HANDOVER_RUNTIME);
+        }
+    }
+}
+
+/// Zenoh's runtime variable (read once, at its first use).
+const ZENOH_RUNTIME_ENV: &str = "ZENOH_RUNTIME";
+
 /// How the twin keeps time: shared by `twin`, `demo` and the loop benches.
 #[derive(Args, Debug, Clone, Default)]
 pub struct ClockArgs {

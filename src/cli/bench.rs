@@ -58,6 +58,10 @@ pub enum BenchCommand {
         /// recorder's CPU, and the services' CPU against the first run.
         #[arg(long)]
         record: bool,
+        /// Realtime: run the twin and the controller without `--handover`
+        /// (by default they run with it; lockstep never does).
+        #[arg(long)]
+        no_handover: bool,
         #[arg(long)]
         json: bool,
     },
@@ -142,15 +146,18 @@ fn figures(b: BenchCommand) -> Result<String> {
             spread,
             baseline,
             record,
+            no_handover,
             json,
         } => {
+            let clock = clock.clock();
             let opts = bench::FleetBench {
                 vehicles,
                 preset,
-                clock: clock.clock(),
+                clock,
                 duration_s: duration,
                 spread,
                 record,
+                handover: clock == auvtwin_twin::Clock::Realtime && !no_handover,
             };
             let mut figures = Vec::new();
             if record {

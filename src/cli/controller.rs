@@ -7,7 +7,7 @@ use auvtwin_controller::ControllerService;
 use auvtwin_node::{VehicleArgs, ZenohArgs};
 use clap::Args;
 
-use super::args::{load_scenario, MpcArgs, PlantArgs, PRECEDENCE};
+use super::args::{load_scenario, HandoverArgs, MpcArgs, PlantArgs, PRECEDENCE};
 
 #[derive(Args, Debug)]
 #[command(after_help = PRECEDENCE)]
@@ -20,6 +20,8 @@ pub struct ControllerArgs {
     /// take it over (from the model by query) when that token disappears.
     #[arg(long)]
     pub standby: bool,
+    #[command(flatten)]
+    pub handover: HandoverArgs,
     /// Take only models signed for the vehicle by this Ed25519 public key
     /// (PEM, `openssl pkey -pubout`; the identifier's --sign-model-key):
     /// unsigned, foreign, re-addressed or altered models are refused and
@@ -61,6 +63,9 @@ impl ControllerArgs {
         let settings = self.mpc.resolve(plant.limits, sc.as_ref())?;
         let mut cfg = ControllerService::fleet(self.vehicles.resolve()?, settings, reference);
         cfg.standby = self.standby;
+        if self.handover.handover {
+            cfg.command_congestion = zenoh::qos::CongestionControl::Drop;
+        }
         cfg.preview = self.mpc.preview;
         cfg.excitation.seed = self.seed;
         cfg.dither = self.mpc.dither(sc.as_ref())?;

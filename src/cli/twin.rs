@@ -9,7 +9,7 @@ use auvtwin_twin::TwinService;
 use auvtwin_wire::Vehicles;
 use clap::Args;
 
-use super::args::{load_scenario, ClockArgs, PlantArgs, PRECEDENCE};
+use super::args::{load_scenario, ClockArgs, HandoverArgs, PlantArgs, PRECEDENCE};
 
 #[derive(Args, Debug)]
 #[command(after_help = PRECEDENCE)]
@@ -29,6 +29,8 @@ pub struct TwinArgs {
     pub spread: f64,
     #[command(flatten)]
     pub clock: ClockArgs,
+    #[command(flatten)]
+    pub handover: HandoverArgs,
     /// Steps to run (default: until Ctrl-C).
     #[arg(long)]
     pub steps: Option<u64>,
@@ -68,6 +70,12 @@ pub async fn run(a: TwinArgs) -> Result<()> {
             "twin --vehicles '*': the twin defines its vehicles; give a list such as 'auv{{1..10}}'"
         ),
     };
+    if a.handover.handover && a.clock.clock() != auvtwin_twin::Clock::Realtime {
+        anyhow::bail!(
+            "twin --handover needs --clock realtime: a lockstep state is never dropped, \
+             and a put that blocks on Zenoh's rx thread can hold the thread that drains its queue"
+        );
+    }
     let mut cfg = TwinService::fleet(plant, vehicles);
     cfg.spread = a.spread;
     cfg.clock = a.clock.clock();

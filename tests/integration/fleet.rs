@@ -709,3 +709,112 @@ async fn a_command_on_another_vehicles_key_is_refused_and_counted_as_misrouted()
     assert_eq!(report.misrouted, w2.misrouted);
     assert_eq!(report.conflicts, 0);
 }
+
+/// `--handover` runs Zenoh's tx runtime on its rx threads: a put that waited
+/// for queue room on such a thread would hold the thread that drains the
+/// queue. One query for every vehicle's held model is half a megabyte of
+/// replies; the controller, handed over, answers it off Zenoh's threads
+/// while it commands a realtime twin that is handed over too, and the loop
+/// keeps its commands.
+#[test]
+fn with_the_runtimes_handed_over_a_fleet_query_is_answered_and_the_loop_holds() {
+    let _serial = SERIAL.blocking_lock();
+    let dir = std::env::temp_dir().join(format!("auvtwin-handover-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let model = dir.join("model.json");
+    let mut fit = spawn(&["fit", "--model-out", model.to_str().unwrap(), "--json"]);
+    assert_eq!(wait_exit(&mut fit, 60.0), Some(0), "fit");
+    let model_bytes = std::fs::metadata(&model).unwrap().len() as usize;
+    const FLEET: usize = 500;
+    assert!(
+        FLEET * model_bytes > 4 * 65_535,
+        "the replies ({FLEET} × {model_bytes} B) must overflow a link's queue"
+    );
+    let port = free_port();
+    let ep = endpoint(port);
+    let mut router = spawn(&["router", "-l", &ep, "--no-multicast-scouting"]);
+    wait_for_port(port);
+    let client = ["--mode", "client", "--no-multicast-scouting", "-e", &ep];
+    let run = |head: &[&str]| {
+        let a: Vec<&str> = head.iter().chain(client.iter()).copied().collect();
+        spawn(&a)
+    };
+    let fleet = format!("auv{{1..{FLEET}}}");
+    let m = model.to_str().unwrap();
+    let mut ctl = run(&[
+        "controller",
+        "--vehicles",
+        &fleet,
+        "--model",
+        m,
+        "--handover",
+    ]);
+    wait_alive(port, "auv/*/alive/controller", FLEET);
+    // 100 Hz for 4 s; the failsafe after 200 ms without a command.
+    let mut twin = run(&[
+        "twin",
+        "--vehicles",
+        "auv{1..10}",
+        "--clock",
+        "realtime",
+        "--steps",
+        "400",
+        "--timeout-ms",
+        "200",
+        "--handover",
+        "--json",
+    ]);
+    wait_state(port, "auv1", 100);
+    let replies = runtime().block_on(async {
+        let session = connector(port).await;
+        let mut held = BTreeSet::new();
+        for _ in 0..3 {
+            let got = session
+                .get("auv/*/model/held")
+                .target(zenoh::query::QueryTarget::All)
+                .timeout(Duration::from_secs(10))
+                .await
+                .expect("a model query");
+            while let Ok(r) = got.recv_async().await {
+                if let Ok(s) = r.result() {
+                    decode::<ModelMsg>(&s.payload().to_bytes()).expect("a model payload");
+                    let key = keys::parse(s.key_expr().as_str()).expect("a vehicle's key");
+                    held.insert(key.vehicle.to_string());
+                }
+            }
+        }
+        session.close().await.unwrap();
+        held
+    });
+    assert_eq!(wait_exit(&mut twin, 60.0), Some(0), "twin exit status");
+    let twin_report = json_of(twin);
+    assert_eq!(interrupt(&mut ctl).0, Some(0));
+    assert_eq!(interrupt(&mut router).0, Some(0));
+    eprintln!("twin {twin_report}");
+    assert_eq!(replies.len(), FLEET, "held models answered");
+    assert_eq!(twin_report["failsafe_steps"], 0, "commands lost");
+    assert_eq!(twin_report["conflicts"], 0);
+    assert_eq!(twin_report["steps"], 400);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn handover_is_refused_for_a_lockstep_twin() {
+    let out = Command::new(binary())
+        .args([
+            "twin",
+            "--vehicle",
+            "auv1",
+            "--handover",
+            "--no-multicast-scouting",
+        ])
+        .output()
+        .expect("run auvtwin");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("twin --handover needs --clock realtime"),
+        "{err}"
+    );
+}

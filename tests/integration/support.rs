@@ -301,7 +301,7 @@ pub fn poll_until(secs: f64, what: &str, mut cond: impl FnMut() -> bool) {
 
 /// A runtime for the waits of tests that are not async (Zenoh needs the
 /// multi-threaded scheduler).
-fn runtime() -> tokio::runtime::Runtime {
+pub fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()

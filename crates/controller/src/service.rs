@@ -74,6 +74,13 @@ pub struct ControllerService {
     /// Take only models signed by this key for the vehicle (see
     /// [`auvtwin_node::signing`]).
     pub trust_model_key: Option<auvtwin_node::signing::VerifyingKey>,
+    /// How a command is put when the link's queue is full: `Block` (never
+    /// lost; the default), or `Drop` (a command late by a full queue is
+    /// worth nothing to a realtime twin, whose failsafe counts the step).
+    /// `Drop` is what a process whose Zenoh runtimes are handed over to rx
+    /// needs: there a blocked put holds the very thread that would drain
+    /// the queue (see `auvtwin controller --handover`).
+    pub command_congestion: zenoh::qos::CongestionControl,
 }
 
 impl ControllerService {
@@ -96,6 +103,7 @@ impl ControllerService {
             query_model: true,
             freeze_after_first: false,
             status_period: Duration::from_secs(1),
+            command_congestion: zenoh::qos::CongestionControl::Block,
             dither: 0.0,
             standby: false,
             trust_model_key: None,
@@ -348,6 +356,7 @@ struct Start<'a> {
     model: Option<&'a KoopmanModel>,
     /// The start model as a wire payload, for query replies.
     model_payload: Option<zenoh::bytes::ZBytes>,
+    command_congestion: zenoh::qos::CongestionControl,
 }
 
 impl Start<'_> {
@@ -362,12 +371,11 @@ impl Start<'_> {
             core.start_with(Box::new(mpc));
             model_payload = self.model_payload.clone();
         }
-        // A command is never dropped on the way out.
         let rpm_pub = fleet::publisher(
             self.session,
             keys::rpm(v),
             fleet::Traffic::Loop,
-            zenoh::qos::CongestionControl::Block,
+            self.command_congestion,
         )
         .await?;
         let declared = [
@@ -494,6 +502,7 @@ pub async fn run(
             ),
             None => None,
         },
+        command_congestion: cfg.command_congestion,
     };
 
     // The controller answers model queries with the model it holds, so a

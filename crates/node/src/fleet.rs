@@ -461,18 +461,58 @@ impl ModelSource {
     }
 }
 
+/// A declared model queryable: its queries are answered on a task of this
+/// process's runtime; dropping it stops the task and undeclares it.
+#[derive(Debug)]
+pub struct ModelQueryable {
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl Drop for ModelQueryable {
+    fn drop(&mut self) {
+        self.task.abort();
+    }
+}
+
+/// Queries waiting for their replies; beyond this many a query is refused
+/// (its querier gets no reply and times out) and logged.
+const QUERIES_PENDING: usize = 1024;
+
 /// Declares the model queryable of `source` (`auv/*/model` or
 /// `auv/*/model/held`): each query is answered, for every vehicle it
 /// covers, with the model `holder` holds (the payload as published).
+///
+/// The replies are put from a task of this process's runtime, never from
+/// Zenoh's receiving thread: one query for `auv/*/model` of a large fleet
+/// is megabytes of replies, and a put that waits for queue room on that
+/// thread could hold the very thread that drains the queue (with the
+/// runtimes handed over to rx, `--handover`).
 pub async fn model_queryable(
     session: &zenoh::Session,
     source: ModelSource,
     holder: std::sync::Arc<dyn HeldModels>,
-) -> Result<zenoh::query::Queryable<()>, NodeError> {
-    use zenoh::Wait;
-    session
+) -> Result<ModelQueryable, NodeError> {
+    let (tx, mut rx) = tokio::sync::mpsc::channel::<zenoh::query::Query>(QUERIES_PENDING);
+    let queryable = session
         .declare_queryable(source.declared())
         .callback(move |query| {
+            if let Err(e) = tx.try_send(query) {
+                tracing::warn!(
+                    key = %source.declared(),
+                    pending = QUERIES_PENDING,
+                    error = %e,
+                    "model query refused: too many pending"
+                );
+            }
+        })
+        .await
+        .map_err(NodeError::zenoh(
+            "declaring the queryable",
+            source.declared(),
+        ))?;
+    let task = tokio::spawn(async move {
+        let _queryable = queryable;
+        while let Some(query) = rx.recv().await {
             let asked = query.key_expr().clone();
             for (v, payload) in holder.held(&asked) {
                 let Some(p) = payload else { continue };
@@ -485,18 +525,15 @@ pub async fn model_queryable(
                 match query
                     .reply(ke, p)
                     .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
-                    .wait()
+                    .await
                 {
                     Ok(()) => holder.answered(&v),
                     Err(e) => tracing::warn!(vehicle = %v, error = %e, "model query reply failed"),
                 }
             }
-        })
-        .await
-        .map_err(NodeError::zenoh(
-            "declaring the queryable",
-            source.declared(),
-        ))
+        }
+    });
+    Ok(ModelQueryable { task })
 }
 
 /// Asks every model queryable on `key` ([`keys::model_query`] of a vehicle,

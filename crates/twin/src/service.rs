@@ -638,19 +638,15 @@ fn lockstep_clock(slots: &[Arc<Slot>], shared: &Shared, cfg: &TwinService) {
 
 /// Realtime: every vehicle ticks at Ts (of wall clock, divided by the
 /// speedup). The fleet is spread over phase groups about 1 ms apart, so a
-/// tick publishes a few states rather than all of them at once. Returns how
-/// late the ticks fired.
+/// tick publishes a few states rather than all of them at once — the first
+/// states too (tick 0 publishes without stepping). Returns how late the
+/// ticks fired.
 fn realtime_clock(slots: &[Arc<Slot>], shared: &Shared, cfg: &TwinService) -> Histogram {
     let mut lag = Histogram::default();
     let period = Duration::from_secs_f64(cfg.plant.dt / cfg.speedup);
     let groups = ((period.as_secs_f64() * 1e3).floor() as usize).clamp(1, slots.len().max(1));
     let start = Instant::now();
-    frame(|| {
-        for slot in slots {
-            slot.publish();
-        }
-    });
-    let mut tick: u64 = 1;
+    let mut tick: u64 = 0;
     'ticks: loop {
         for g in 0..groups {
             if shared.stop.load(Ordering::SeqCst) {
@@ -662,6 +658,14 @@ fn realtime_clock(slots: &[Arc<Slot>], shared: &Shared, cfg: &TwinService) -> Hi
                 std::thread::sleep(due - now);
             }
             let now = Instant::now();
+            if tick == 0 {
+                frame(|| {
+                    for slot in slots.iter().skip(g).step_by(groups) {
+                        slot.publish();
+                    }
+                });
+                continue;
+            }
             lag.record(now.saturating_duration_since(due).as_secs_f64() * 1e6);
             frame(|| {
                 for slot in slots.iter().skip(g).step_by(groups) {
