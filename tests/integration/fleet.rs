@@ -212,12 +212,8 @@ async fn vehicles_join_and_leave_while_a_controller_serves_every_live_twin() {
 #[test]
 fn two_controllers_split_a_fleet_and_a_standby_takes_over_a_killed_one() {
     let _serial = SERIAL.blocking_lock();
-    let dir = std::env::temp_dir().join(format!("auvtwin-failover-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let (model, log) = (dir.join("model.json"), dir.join("twin.csv"));
-    let mut fit = spawn(&["fit", "--model-out", model.to_str().unwrap(), "--json"]);
-    assert_eq!(wait_exit(&mut fit, 60.0), Some(0), "fit");
+    let dir = scratch("failover");
+    let (model, log) = (fitted_model(&dir), dir.join("twin.csv"));
     let port = free_port();
     let ep = endpoint(port);
     let mut router = spawn(&["router", "-l", &ep, "--no-multicast-scouting"]);
@@ -719,12 +715,8 @@ async fn a_command_on_another_vehicles_key_is_refused_and_counted_as_misrouted()
 #[test]
 fn with_the_runtimes_handed_over_a_fleet_query_is_answered_and_the_loop_holds() {
     let _serial = SERIAL.blocking_lock();
-    let dir = std::env::temp_dir().join(format!("auvtwin-handover-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let model = dir.join("model.json");
-    let mut fit = spawn(&["fit", "--model-out", model.to_str().unwrap(), "--json"]);
-    assert_eq!(wait_exit(&mut fit, 60.0), Some(0), "fit");
+    let dir = scratch("handover");
+    let model = fitted_model(&dir);
     let model_bytes = std::fs::metadata(&model).unwrap().len() as usize;
     const FLEET: usize = 500;
     assert!(

@@ -93,6 +93,14 @@ pub fn scratch(name: &str) -> PathBuf {
     dir
 }
 
+/// `DIR/model.json`, written by `fit --model-out` (the paper's experiment).
+pub fn fitted_model(dir: &std::path::Path) -> PathBuf {
+    let model = dir.join("model.json");
+    let mut fit = spawn(&["fit", "--model-out", model.to_str().unwrap(), "--json"]);
+    assert_eq!(wait_exit(&mut fit, 60.0), Some(0), "fit");
+    model
+}
+
 pub fn binary() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_auvtwin"))
 }

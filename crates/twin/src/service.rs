@@ -658,17 +658,15 @@ fn realtime_clock(slots: &[Arc<Slot>], shared: &Shared, cfg: &TwinService) -> Hi
                 std::thread::sleep(due - now);
             }
             let now = Instant::now();
-            if tick == 0 {
-                frame(|| {
-                    for slot in slots.iter().skip(g).step_by(groups) {
-                        slot.publish();
-                    }
-                });
-                continue;
+            if tick > 0 {
+                lag.record(now.saturating_duration_since(due).as_secs_f64() * 1e6);
             }
-            lag.record(now.saturating_duration_since(due).as_secs_f64() * 1e6);
             frame(|| {
                 for slot in slots.iter().skip(g).step_by(groups) {
+                    if tick == 0 {
+                        slot.publish();
+                        continue;
+                    }
                     let mut c = slot.lock();
                     if shared.steps.is_some_and(|n| c.k() >= n) {
                         continue;
