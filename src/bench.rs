@@ -539,6 +539,8 @@ pub struct FleetBench {
     pub record: bool,
     /// Run the twin and the controller with `--handover` (realtime only).
     pub handover: bool,
+    /// Realtime: the twin's phase-group spacing (µs).
+    pub group_spacing_us: u64,
 }
 
 /// Figures of a fleet run.
@@ -548,6 +550,8 @@ pub struct FleetFigures {
     pub vehicles: usize,
     /// The twin and the controller ran with `--handover`.
     pub handover: bool,
+    /// Realtime: the twin's phase groups were this many µs apart.
+    pub group_spacing_us: Option<u64>,
     pub processes: usize,
     /// Steps per vehicle.
     pub steps: u64,
@@ -561,7 +565,9 @@ pub struct FleetFigures {
     pub conflicts: u64,
     pub clamped: u64,
     pub latency_us_p50: f64,
+    pub latency_us_p90: f64,
     pub latency_us_p99: f64,
+    pub latency_us_p999: f64,
     pub latency_us_max: f64,
     pub tick_lag_us_p99: f64,
     /// Models the identifier(s) published.
@@ -604,8 +610,12 @@ impl std::fmt::Display for FleetFigures {
         )?;
         write!(
             f,
-            "  state -> command p50 {:.0} us, p99 {:.0} us, max {:.0} us",
-            self.latency_us_p50, self.latency_us_p99, self.latency_us_max
+            "  state -> command p50 {:.0} us, p90 {:.0} us, p99 {:.0} us, p99.9 {:.0} us, max {:.0} us",
+            self.latency_us_p50,
+            self.latency_us_p90,
+            self.latency_us_p99,
+            self.latency_us_p999,
+            self.latency_us_max
         )?;
         // Lockstep has no ticks to be late.
         if self.tick_lag_us_p99.is_finite() {
@@ -772,6 +782,12 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         twin_args.extend(["--timeout-ms".into(), "2000".into()]);
     }
     let mut ctl_args = with(&["controller", "--vehicles", &spec, "--json"]);
+    if opts.clock == Clock::Realtime {
+        twin_args.extend([
+            "--group-spacing-us".into(),
+            opts.group_spacing_us.to_string(),
+        ]);
+    }
     if opts.handover {
         twin_args.push("--handover".into());
         ctl_args.push("--handover".into());
@@ -855,6 +871,7 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         .to_lowercase(),
         vehicles: opts.vehicles,
         handover: opts.handover,
+        group_spacing_us: (opts.clock == Clock::Realtime).then_some(opts.group_spacing_us),
         processes: 3,
         steps: u("steps"),
         total_steps: u("total_steps"),
@@ -866,7 +883,9 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         conflicts: u("conflicts"),
         clamped: u("clamped"),
         latency_us_p50: f("latency_us_p50"),
+        latency_us_p90: f("latency_us_p90"),
         latency_us_p99: f("latency_us_p99"),
+        latency_us_p999: f("latency_us_p999"),
         latency_us_max: f("latency_us_max"),
         tick_lag_us_p99: f("tick_lag_us_p99"),
         models: ident_r["models"].as_u64().unwrap_or(0),
@@ -953,6 +972,7 @@ pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
         ),
         vehicles: opts.vehicles,
         handover: false,
+        group_spacing_us: None,
         processes: 3 * opts.vehicles,
         steps: 0,
         total_steps: 0,
@@ -964,7 +984,9 @@ pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
         conflicts: 0,
         clamped: 0,
         latency_us_p50: 0.0,
+        latency_us_p90: 0.0,
         latency_us_p99: 0.0,
+        latency_us_p999: 0.0,
         latency_us_max: 0.0,
         tick_lag_us_p99: 0.0,
         models,
@@ -992,7 +1014,9 @@ pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
         fig.clamped += u("clamped");
         // Per-twin percentiles: the worst twin's (no merged histogram across processes).
         fig.latency_us_p50 = fig.latency_us_p50.max(f("latency_us_p50"));
+        fig.latency_us_p90 = fig.latency_us_p90.max(f("latency_us_p90"));
         fig.latency_us_p99 = fig.latency_us_p99.max(f("latency_us_p99"));
+        fig.latency_us_p999 = fig.latency_us_p999.max(f("latency_us_p999"));
         fig.latency_us_max = fig.latency_us_max.max(f("latency_us_max"));
         fig.tick_lag_us_p99 = fig.tick_lag_us_p99.max(f("tick_lag_us_p99"));
         cpu_twins += f("cpu_s");

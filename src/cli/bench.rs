@@ -62,6 +62,10 @@ pub enum BenchCommand {
         /// (by default they run with it; lockstep never does).
         #[arg(long)]
         no_handover: bool,
+        /// Realtime: the twin's phase-group spacing in µs (`twin
+        /// --group-spacing-us`; default: the twin's).
+        #[arg(long, value_name = "US", value_parser = clap::value_parser!(u64).range(50..=1_000_000))]
+        group_spacing_us: Option<u64>,
         #[arg(long)]
         json: bool,
     },
@@ -147,6 +151,7 @@ fn figures(b: BenchCommand) -> Result<String> {
             baseline,
             record,
             no_handover,
+            group_spacing_us,
             json,
         } => {
             let clock = clock.clock();
@@ -158,6 +163,8 @@ fn figures(b: BenchCommand) -> Result<String> {
                 spread,
                 record,
                 handover: clock == auvtwin_twin::Clock::Realtime && !no_handover,
+                group_spacing_us: group_spacing_us
+                    .unwrap_or(auvtwin_twin::DEFAULT_GROUP_SPACING.as_micros() as u64),
             };
             let mut figures = Vec::new();
             if record {

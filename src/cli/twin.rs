@@ -44,6 +44,12 @@ pub struct TwinArgs {
     /// Realtime clock only: simulated seconds per wall second (10: 1 kHz ticks).
     #[arg(long, default_value_t = 1.0)]
     pub speedup: f64,
+    /// Realtime clock only: the fleet's ticks are spread over phase groups
+    /// this many µs of wall clock apart (finer: more wake-ups; coarser: more
+    /// states per group, a longer tail).
+    #[arg(long, value_name = "US", default_value_t = auvtwin_twin::DEFAULT_GROUP_SPACING.as_micros() as u64,
+          value_parser = clap::value_parser!(u64).range(50..=1_000_000))]
+    pub group_spacing_us: u64,
     /// Seconds to wait for the controller before the first step.
     #[arg(long, default_value_t = 10.0)]
     pub wait_for_controller: f64,
@@ -83,6 +89,7 @@ pub async fn run(a: TwinArgs) -> Result<()> {
     cfg.first_step = a.first_step;
     cfg.command_timeout = Duration::from_millis(a.timeout_ms);
     cfg.speedup = a.speedup;
+    cfg.group_spacing = Duration::from_micros(a.group_spacing_us);
     cfg.wait_for_controller =
         (a.wait_for_controller > 0.0).then(|| Duration::from_secs_f64(a.wait_for_controller));
     if !a.wait_for.is_empty() {

@@ -810,3 +810,28 @@ fn handover_is_refused_for_a_lockstep_twin() {
         "{err}"
     );
 }
+
+#[test]
+fn a_group_spacing_out_of_range_is_refused_naming_it() {
+    for bad in ["10", "0", "2000000", "half"] {
+        let out = Command::new(binary())
+            .args([
+                "twin",
+                "--vehicles",
+                "auv{1..3}",
+                "--clock",
+                "realtime",
+                "--group-spacing-us",
+                bad,
+                "--no-multicast-scouting",
+            ])
+            .output()
+            .expect("run auvtwin");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "--group-spacing-us {bad} was taken");
+        assert!(
+            err.contains("--group-spacing-us") && err.contains(bad),
+            "{bad}: {err}"
+        );
+    }
+}

@@ -21,4 +21,6 @@ pub use config::{
 };
 pub use dataset::{random_episodes, simulate, RandomDesign};
 pub use plant::{event_step, rk4, steady_speed, vdot, FiredEvent, Plant, Scales, StepReport};
-pub use service::{run, Clock, LogFile, TwinReport, TwinService, UnknownClock, LOG_HEADER};
+pub use service::{
+    run, Clock, LogFile, TwinReport, TwinService, UnknownClock, DEFAULT_GROUP_SPACING, LOG_HEADER,
+};

@@ -111,6 +111,11 @@ pub struct TwinService {
     /// Realtime: simulated seconds per wall second (1 = real time; 10 runs
     /// the 100 Hz loop at 1 kHz of wall clock). Ignored in lockstep.
     pub speedup: f64,
+    /// Realtime: the wall-clock spacing of the phase groups a fleet's ticks
+    /// are spread over (a period of 100 ms at 0.5 ms: 200 groups). Finer
+    /// costs wake-ups; coarser leaves more states per group and a batch a
+    /// router holds waits longer for the next group to push it out.
+    pub group_spacing: Duration,
     /// Lockstep: before each step, wait until the identifier and controller
     /// workers of this process have handled what the states so far caused
     /// (models fitted, built and offered), so that a run of every service in
@@ -119,6 +124,13 @@ pub struct TwinService {
     /// Counts every vehicle's steps as they run (a progress bar reads it).
     pub progress: Option<Arc<std::sync::atomic::AtomicU64>>,
 }
+
+/// The default [`TwinService::group_spacing`]. Measured against 1 ms with
+/// twin and controller handed over (`--handover`), 1000 vehicles at 10 Hz,
+/// one day: p50 0.28–0.30 against 0.39–0.41 ms, p99 1.26–1.70 against
+/// 1.46–2.26 ms, a fifth to a third more CPU; 0.25 ms cost more again and
+/// gained nothing (README, "A fleet").
+pub const DEFAULT_GROUP_SPACING: Duration = Duration::from_micros(500);
 
 impl TwinService {
     /// Defaults: lockstep, 500 ms command timeout, status every second.
@@ -143,6 +155,7 @@ impl TwinService {
             wait_for_controller: Some(Duration::from_secs(10)),
             wait_for: vec!["controller".into()],
             speedup: 1.0,
+            group_spacing: DEFAULT_GROUP_SPACING,
             settle: false,
             progress: None,
         }
@@ -636,15 +649,22 @@ fn lockstep_clock(slots: &[Arc<Slot>], shared: &Shared, cfg: &TwinService) {
     }
 }
 
+/// How many phase groups `vehicles` are spread over: whole spacings in a
+/// period, at least one, at most one group per vehicle.
+fn phase_groups(period: Duration, spacing: Duration, vehicles: usize) -> usize {
+    let spacing = spacing.max(Duration::from_micros(1));
+    ((period.as_secs_f64() / spacing.as_secs_f64()).floor() as usize).clamp(1, vehicles.max(1))
+}
+
 /// Realtime: every vehicle ticks at Ts (of wall clock, divided by the
-/// speedup). The fleet is spread over phase groups about 1 ms apart, so a
+/// speedup). The fleet is spread over phase groups `group_spacing` apart, so a
 /// tick publishes a few states rather than all of them at once — the first
 /// states too (tick 0 publishes without stepping). Returns how late the
 /// ticks fired.
 fn realtime_clock(slots: &[Arc<Slot>], shared: &Shared, cfg: &TwinService) -> Histogram {
     let mut lag = Histogram::default();
     let period = Duration::from_secs_f64(cfg.plant.dt / cfg.speedup);
-    let groups = ((period.as_secs_f64() * 1e3).floor() as usize).clamp(1, slots.len().max(1));
+    let groups = phase_groups(period, cfg.group_spacing, slots.len());
     let start = Instant::now();
     let mut tick: u64 = 0;
     'ticks: loop {
@@ -685,4 +705,28 @@ fn realtime_clock(slots: &[Arc<Slot>], shared: &Shared, cfg: &TwinService) -> Hi
         tick += 1;
     }
     lag
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_fleet_is_spread_over_whole_spacings_of_a_period_and_never_more_groups_than_vehicles() {
+        let ms = Duration::from_millis;
+        // 1000 vehicles at 10 Hz, 0.5 ms apart: 200 groups of five.
+        assert_eq!(phase_groups(ms(100), DEFAULT_GROUP_SPACING, 1000), 200);
+        // 100 vehicles at 100 Hz: 20 groups of five; at 1 ms, ten of ten.
+        assert_eq!(phase_groups(ms(10), DEFAULT_GROUP_SPACING, 100), 20);
+        assert_eq!(phase_groups(ms(10), ms(1), 100), 10);
+        // A part of a spacing left over makes no group of its own.
+        assert_eq!(phase_groups(ms(10), Duration::from_micros(3000), 100), 3);
+        // Fewer vehicles than spacings: one group each.
+        assert_eq!(phase_groups(ms(10), DEFAULT_GROUP_SPACING, 3), 3);
+        // A spacing beyond the period (or a fast speedup): all in one group.
+        assert_eq!(phase_groups(ms(1), ms(2), 100), 1);
+        assert_eq!(phase_groups(ms(10), DEFAULT_GROUP_SPACING, 0), 1);
+        // A zero spacing cannot divide by zero: at most one group per vehicle.
+        assert_eq!(phase_groups(ms(10), Duration::ZERO, 100), 100);
+    }
 }
