@@ -560,6 +560,9 @@ pub struct FleetFigures {
     /// Fleet steps per wall second.
     pub steps_per_s: f64,
     pub late_commands: u64,
+    /// Of `late_commands`: those whose command came during the next step
+    /// (the rest were lost, or later still).
+    pub late_arrived: u64,
     pub failsafe_steps: u64,
     pub failsafe_after_model: u64,
     pub conflicts: u64,
@@ -570,6 +573,9 @@ pub struct FleetFigures {
     pub latency_us_p999: f64,
     pub latency_us_max: f64,
     pub tick_lag_us_p99: f64,
+    /// The twin's latest tick: a burst of late commands during a late tick
+    /// is this host stalling the twin too.
+    pub tick_lag_us_max: f64,
     /// Models the identifier(s) published.
     pub models: u64,
     /// Vehicles that reached the MPC.
@@ -605,8 +611,8 @@ impl std::fmt::Display for FleetFigures {
         )?;
         writeln!(
             f,
-            "  late commands {}, failsafe steps {} ({} after the first model), conflicts {}, clamped {}",
-            self.late_commands, self.failsafe_steps, self.failsafe_after_model, self.conflicts, self.clamped
+            "  late commands {} ({} came during the next step), failsafe steps {} ({} after the first model), conflicts {}, clamped {}",
+            self.late_commands, self.late_arrived, self.failsafe_steps, self.failsafe_after_model, self.conflicts, self.clamped
         )?;
         write!(
             f,
@@ -619,7 +625,11 @@ impl std::fmt::Display for FleetFigures {
         )?;
         // Lockstep has no ticks to be late.
         if self.tick_lag_us_p99.is_finite() {
-            write!(f, "; twin tick lag p99 {:.0} us", self.tick_lag_us_p99)?;
+            write!(
+                f,
+                "; twin tick lag p99 {:.0} us, max {:.0} us",
+                self.tick_lag_us_p99, self.tick_lag_us_max
+            )?;
         }
         writeln!(f)?;
         writeln!(
@@ -878,6 +888,7 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         wall_s: f("wall_s"),
         steps_per_s: f("total_steps") / f("wall_s"),
         late_commands: u("late_commands"),
+        late_arrived: u("late_arrived"),
         failsafe_steps: u("failsafe_steps"),
         failsafe_after_model: u("failsafe_after_model"),
         conflicts: u("conflicts"),
@@ -888,6 +899,7 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         latency_us_p999: f("latency_us_p999"),
         latency_us_max: f("latency_us_max"),
         tick_lag_us_p99: f("tick_lag_us_p99"),
+        tick_lag_us_max: f("tick_lag_us_max"),
         models: ident_r["models"].as_u64().unwrap_or(0),
         vehicles_on_mpc: on_mpc,
         cpu_s_services: services,
@@ -979,6 +991,7 @@ pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
         wall_s: 0.0,
         steps_per_s: 0.0,
         late_commands: 0,
+        late_arrived: 0,
         failsafe_steps: 0,
         failsafe_after_model: 0,
         conflicts: 0,
@@ -989,6 +1002,7 @@ pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
         latency_us_p999: 0.0,
         latency_us_max: 0.0,
         tick_lag_us_p99: 0.0,
+        tick_lag_us_max: 0.0,
         models,
         vehicles_on_mpc: on_mpc,
         cpu_s_services: 0.0,
@@ -1008,6 +1022,7 @@ pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
         fig.total_steps += u("total_steps");
         fig.wall_s = fig.wall_s.max(f("wall_s"));
         fig.late_commands += u("late_commands");
+        fig.late_arrived += u("late_arrived");
         fig.failsafe_steps += u("failsafe_steps");
         fig.failsafe_after_model += u("failsafe_after_model");
         fig.conflicts += u("conflicts");
@@ -1019,6 +1034,7 @@ pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
         fig.latency_us_p999 = fig.latency_us_p999.max(f("latency_us_p999"));
         fig.latency_us_max = fig.latency_us_max.max(f("latency_us_max"));
         fig.tick_lag_us_p99 = fig.tick_lag_us_p99.max(f("tick_lag_us_p99"));
+        fig.tick_lag_us_max = fig.tick_lag_us_max.max(f("tick_lag_us_max"));
         cpu_twins += f("cpu_s");
     }
     fig.cpu_s.insert("twin".into(), cpu_twins);

@@ -56,6 +56,10 @@ pub struct VehicleReport {
     /// Realtime: ticks at which the command for the previous state had not
     /// arrived. Lockstep: steps whose command timed out.
     pub late_commands: u64,
+    /// Of `late_commands`: those whose command still came, during the next
+    /// step (too late for its tick). The rest never came, or came later
+    /// still (`stale_commands`): lost on the way, not only slow.
+    pub late_arrived: u64,
     /// Steps answered by more than one command source (two controllers).
     pub conflicts: u64,
     /// Commands older than the previous step, or of another run: never applied.
@@ -89,6 +93,9 @@ pub struct TwinCore {
     failsafe_steps: u64,
     failsafe_after_model: u64,
     late: u64,
+    late_arrived: u64,
+    /// The previous step was late and its command has not come yet.
+    late_open: bool,
     conflicts: u64,
     stale: u64,
     model_seen: bool,
@@ -135,6 +142,8 @@ impl TwinCore {
             failsafe_steps: 0,
             failsafe_after_model: 0,
             late: 0,
+            late_arrived: 0,
+            late_open: false,
             conflicts: 0,
             stale: 0,
             model_seen: false,
@@ -214,6 +223,9 @@ impl TwinCore {
                 self.latest = Some((m.k, m.s, now));
             }
             self.counters.inc("previous_step_commands");
+            if std::mem::take(&mut self.late_open) {
+                self.late_arrived += 1;
+            }
             Command::Previous
         } else {
             self.counters.inc("stale_commands");
@@ -254,6 +266,7 @@ impl TwinCore {
     pub fn time_out(&mut self) {
         self.late += 1;
         self.step(None);
+        self.late_open = true;
     }
 
     /// Realtime tick at `now`: counts a late command, applies the newest
@@ -261,7 +274,8 @@ impl TwinCore {
     /// when it arrived) if it came within `timeout`, else the failsafe;
     /// steps.
     pub fn tick(&mut self, now: Instant, timeout: Duration) {
-        if self.plant.k() > 0 && !self.answered {
+        let late = self.plant.k() > 0 && !self.answered;
+        if late {
             self.late += 1;
         }
         self.answered = false;
@@ -270,11 +284,13 @@ impl TwinCore {
             .filter(|(_, _, at)| now.saturating_duration_since(*at) <= timeout)
             .map(|(_, s, _)| s);
         self.step(command);
+        self.late_open = late;
     }
 
     /// Applies `command` (clamped into the limits) or, with none, the
     /// failsafe ramp towards 0 within the rate limit; advances one step.
     pub fn step(&mut self, command: Option<f64>) {
+        self.late_open = false;
         let limits = self.plant.config().limits;
         let s_prev = self.plant.s_applied();
         let (k, t, v) = (self.plant.k(), self.plant.t(), self.plant.v_measured());
@@ -351,6 +367,7 @@ impl TwinCore {
             failsafe_steps: self.failsafe_steps,
             failsafe_after_model: self.failsafe_after_model,
             late_commands: self.late,
+            late_arrived: self.late_arrived,
             conflicts: self.conflicts,
             stale_commands: self.stale,
             rejected: self.counters.get("rejected") as u64,

@@ -176,6 +176,8 @@ pub struct TwinReport {
     pub failsafe_steps: u64,
     pub failsafe_after_model: u64,
     pub late_commands: u64,
+    /// Of `late_commands`: those whose command came during the next step.
+    pub late_arrived: u64,
     pub conflicts: u64,
     pub stale_commands: u64,
     pub rejected: u64,
@@ -599,6 +601,7 @@ pub async fn run(
         failsafe_steps: sum(|r| r.failsafe_steps),
         failsafe_after_model: sum(|r| r.failsafe_after_model),
         late_commands: sum(|r| r.late_commands),
+        late_arrived: sum(|r| r.late_arrived),
         conflicts: sum(|r| r.conflicts),
         stale_commands: sum(|r| r.stale_commands),
         rejected: sum(|r| r.rejected),

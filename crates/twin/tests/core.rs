@@ -291,3 +291,60 @@ fn a_twin_restarted_mid_mission_continues_the_step_numbering() {
     let r = c.report();
     assert_eq!((r.steps, r.log[0].k), (1, 2501));
 }
+
+#[test]
+fn a_late_command_is_told_from_a_lost_one() {
+    let mut c = core();
+    let t0 = Instant::now();
+    let ms = |n: u64| t0 + Duration::from_millis(n);
+    let timeout = Duration::from_millis(500);
+    // Step 0 answered in time.
+    c.state(ms(0));
+    c.on_command(&cmd("run", 0, 1.0, "a"), ms(1));
+    c.tick(ms(10), timeout);
+    // Step 1: its command comes after the tick, during step 2 (twice: one
+    // arrival counts once).
+    c.state(ms(10));
+    c.tick(ms(20), timeout);
+    c.state(ms(20));
+    assert_eq!(
+        c.on_command(&cmd("run", 1, 2.0, "a"), ms(21)),
+        Command::Previous
+    );
+    c.on_command(&cmd("run", 1, 2.0, "a"), ms(22));
+    c.on_command(&cmd("run", 2, 2.0, "a"), ms(23));
+    c.tick(ms(30), timeout);
+    // Steps 3, 4 and 5: none answered; 3's command comes during step 5.
+    c.state(ms(30));
+    c.tick(ms(40), timeout);
+    c.state(ms(40));
+    c.tick(ms(50), timeout);
+    c.state(ms(50));
+    assert_eq!(
+        c.on_command(&cmd("run", 3, 2.0, "a"), ms(51)),
+        Command::Stale
+    );
+    c.tick(ms(60), timeout);
+    let r = c.report();
+    assert_eq!(
+        r.late_commands, 4,
+        "steps 1, 3, 4 and 5 unanswered at their tick"
+    );
+    assert_eq!(
+        r.late_arrived, 1,
+        "only step 1's command came during the next step"
+    );
+    assert_eq!(r.stale_commands, 1);
+
+    // Lockstep: a command after its timeout, during the failsafe step.
+    let mut c = core();
+    c.state(ms(0));
+    c.time_out();
+    c.state(ms(500));
+    assert_eq!(
+        c.on_command(&cmd("run", 0, 1.0, "a"), ms(501)),
+        Command::Previous
+    );
+    let r = c.report();
+    assert_eq!((r.late_commands, r.late_arrived), (1, 1));
+}
