@@ -573,8 +573,8 @@ pub struct FleetFigures {
     pub latency_us_p999: f64,
     pub latency_us_max: f64,
     pub tick_lag_us_p99: f64,
-    /// The twin's latest tick: a burst of late commands during a late tick
-    /// is this host stalling the twin too.
+    /// How late the twin's latest tick fired (µs): a burst of late commands
+    /// while the twin's own tick was late is this host stalling the twin too.
     pub tick_lag_us_max: f64,
     /// Models the identifier(s) published.
     pub models: u64,
