@@ -28,6 +28,14 @@ pub fn preset_parser() -> impl TypedValueParser<Value = Preset> {
         .map(|s| s.parse::<Preset>().expect("a listed preset"))
 }
 
+/// The twin's phase-group spacing in µs (`--group-spacing-us`), its default
+/// and its range, for `twin` and `bench fleet`.
+pub const DEFAULT_GROUP_SPACING_US: u64 = auvtwin_twin::DEFAULT_GROUP_SPACING.as_micros() as u64;
+
+pub fn group_spacing_parser() -> impl TypedValueParser<Value = u64> {
+    clap::value_parser!(u64).range(50..=1_000_000)
+}
+
 pub fn clock_parser() -> impl TypedValueParser<Value = Clock> {
     PossibleValuesParser::new(["lockstep", "realtime"])
         .map(|s| s.parse::<Clock>().expect("a listed clock"))

@@ -5,7 +5,7 @@ use auvtwin::bench;
 use auvtwin_twin::Preset;
 use clap::Subcommand;
 
-use super::args::{preset_parser, ClockArgs};
+use super::args::{group_spacing_parser, preset_parser, ClockArgs, DEFAULT_GROUP_SPACING_US};
 
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
@@ -63,9 +63,9 @@ pub enum BenchCommand {
         #[arg(long)]
         no_handover: bool,
         /// Realtime: the twin's phase-group spacing in µs (`twin
-        /// --group-spacing-us`; default: the twin's).
-        #[arg(long, value_name = "US", value_parser = clap::value_parser!(u64).range(50..=1_000_000))]
-        group_spacing_us: Option<u64>,
+        /// --group-spacing-us`).
+        #[arg(long, value_name = "US", default_value_t = DEFAULT_GROUP_SPACING_US, value_parser = group_spacing_parser())]
+        group_spacing_us: u64,
         #[arg(long)]
         json: bool,
     },
@@ -163,8 +163,7 @@ fn figures(b: BenchCommand) -> Result<String> {
                 spread,
                 record,
                 handover: clock == auvtwin_twin::Clock::Realtime && !no_handover,
-                group_spacing_us: group_spacing_us
-                    .unwrap_or(auvtwin_twin::DEFAULT_GROUP_SPACING.as_micros() as u64),
+                group_spacing_us,
             };
             let mut figures = Vec::new();
             if record {

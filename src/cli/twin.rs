@@ -9,7 +9,10 @@ use auvtwin_twin::TwinService;
 use auvtwin_wire::Vehicles;
 use clap::Args;
 
-use super::args::{load_scenario, ClockArgs, HandoverArgs, PlantArgs, PRECEDENCE};
+use super::args::{
+    group_spacing_parser, load_scenario, ClockArgs, HandoverArgs, PlantArgs,
+    DEFAULT_GROUP_SPACING_US, PRECEDENCE,
+};
 
 #[derive(Args, Debug)]
 #[command(after_help = PRECEDENCE)]
@@ -47,8 +50,7 @@ pub struct TwinArgs {
     /// Realtime clock only: the fleet's ticks are spread over phase groups
     /// this many µs of wall clock apart (finer: more wake-ups; coarser: more
     /// states per group, a longer tail).
-    #[arg(long, value_name = "US", default_value_t = auvtwin_twin::DEFAULT_GROUP_SPACING.as_micros() as u64,
-          value_parser = clap::value_parser!(u64).range(50..=1_000_000))]
+    #[arg(long, value_name = "US", default_value_t = DEFAULT_GROUP_SPACING_US, value_parser = group_spacing_parser())]
     pub group_spacing_us: u64,
     /// Seconds to wait for the controller before the first step.
     #[arg(long, default_value_t = 10.0)]

@@ -315,10 +315,10 @@ fn a_late_command_is_told_from_a_lost_one() {
     c.on_command(&cmd("run", 2, 2.0, "a"), ms(23));
     c.tick(ms(30), timeout);
     // Steps 3, 4 and 5: none answered; 3's command comes during step 5.
-    c.state(ms(30));
-    c.tick(ms(40), timeout);
-    c.state(ms(40));
-    c.tick(ms(50), timeout);
+    for t in [30, 40] {
+        c.state(ms(t));
+        c.tick(ms(t + 10), timeout);
+    }
     c.state(ms(50));
     assert_eq!(
         c.on_command(&cmd("run", 3, 2.0, "a"), ms(51)),
