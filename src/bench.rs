@@ -8,6 +8,7 @@ use serde::Serialize;
 
 use crate::closed_loop::{self, SimReport};
 use crate::demo::{self, DemoOptions};
+use crate::host;
 use crate::identify::{self, FitOptions};
 use auvtwin_controller::MpcSettings;
 use auvtwin_domain::Reference;
@@ -502,7 +503,6 @@ pub async fn visualizer_cost(runs: usize, duration_s: f64) -> Result<VisualizerC
 
 /// User + system CPU seconds a process has used so far (from /proc; NaN
 /// where it cannot be read).
-#[allow(unsafe_code)]
 pub fn cpu_seconds(pid: u32) -> f64 {
     let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
         return f64::NAN;
@@ -518,12 +518,7 @@ pub fn cpu_seconds(pid: u32) -> f64 {
     let (Ok(ut), Ok(st)) = (ut.parse::<f64>(), st.parse::<f64>()) else {
         return f64::NAN;
     };
-    // SAFETY: sysconf only reads its integer argument.
-    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
-    if hz <= 0 {
-        return f64::NAN;
-    }
-    (ut + st) / hz as f64
+    host::clock_ticks_per_s().map_or(f64::NAN, |hz| (ut + st) / hz)
 }
 
 /// What `bench fleet` runs.
@@ -563,6 +558,8 @@ pub struct FleetFigures {
     /// Of `late_commands`: those whose command came during the next step
     /// (the rest were lost, or later still).
     pub late_arrived: u64,
+    /// Commands that came two or more steps late (never applied).
+    pub stale_commands: u64,
     pub failsafe_steps: u64,
     pub failsafe_after_model: u64,
     pub conflicts: u64,
@@ -576,6 +573,18 @@ pub struct FleetFigures {
     /// How late the twin's latest tick fired (µs): a burst of late commands
     /// while the twin's own tick was late is this host stalling the twin too.
     pub tick_lag_us_max: f64,
+    /// The host over the mission (realtime): CPU time the hypervisor took
+    /// from this machine (ms, every CPU together), its worst second, and
+    /// the worst wake-up lag of a bench thread sleeping 10 ms at a time.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub host_steal_ms: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub host_steal_ms_max_s: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub host_probe_lag_us_max: Option<f64>,
+    /// The seconds of the mission with late commands: how many, the twin's
+    /// worst tick lag, and (realtime) what the host did in that second.
+    pub late_by_second: Vec<LateSecondFigures>,
     /// Models the identifier(s) published.
     pub models: u64,
     /// Vehicles that reached the MPC.
@@ -611,8 +620,8 @@ impl std::fmt::Display for FleetFigures {
         )?;
         writeln!(
             f,
-            "  late commands {} ({} came during the next step), failsafe steps {} ({} after the first model), conflicts {}, clamped {}",
-            self.late_commands, self.late_arrived, self.failsafe_steps, self.failsafe_after_model, self.conflicts, self.clamped
+            "  late commands {} ({} came during the next step, {} stale commands later still), failsafe steps {} ({} after the first model), conflicts {}, clamped {}",
+            self.late_commands, self.late_arrived, self.stale_commands, self.failsafe_steps, self.failsafe_after_model, self.conflicts, self.clamped
         )?;
         write!(
             f,
@@ -632,6 +641,34 @@ impl std::fmt::Display for FleetFigures {
             )?;
         }
         writeln!(f)?;
+        if let (Some(steal), Some(lag)) = (self.host_steal_ms, self.host_probe_lag_us_max) {
+            writeln!(
+                f,
+                "  host: {steal:.0} ms stolen by the hypervisor ({:.0} ms in the worst second); a 10 ms sleep woke up to {:.1} ms late",
+                self.host_steal_ms_max_s.unwrap_or(0.0),
+                lag / 1e3
+            )?;
+        }
+        for s in self.late_by_second.iter().take(LATE_SECONDS_SHOWN) {
+            write!(f, "  late at {} s: {}", s.t_s, s.late)?;
+            if let Some(l) = s.tick_lag_us_max {
+                write!(f, "; twin tick lag {:.1} ms", l / 1e3)?;
+            }
+            if let Some(h) = s.host {
+                if let Some(st) = h.steal_ms {
+                    write!(f, ", steal {st:.0} ms")?;
+                }
+                write!(f, ", probe lag {:.1} ms", h.probe_lag_us_max / 1e3)?;
+            }
+            writeln!(f)?;
+        }
+        if self.late_by_second.len() > LATE_SECONDS_SHOWN {
+            writeln!(
+                f,
+                "  … late commands in {} seconds in all (--json lists each)",
+                self.late_by_second.len()
+            )?;
+        }
         writeln!(
             f,
             "  models {}, vehicles on the MPC {}/{}",
@@ -670,6 +707,54 @@ impl std::fmt::Display for FleetFigures {
         }
         Ok(())
     }
+}
+
+/// Late seconds the printed report lists.
+const LATE_SECONDS_SHOWN: usize = 10;
+
+/// The late commands of one second of a fleet's mission, beside the host.
+#[derive(Debug, Clone, Serialize)]
+pub struct LateSecondFigures {
+    pub t_s: u64,
+    pub late: u64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tick_lag_us_max: Option<f64>,
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    pub host: Option<host::HostSecond>,
+}
+
+/// The host figures of a realtime mission of `seconds` from `start_ms`:
+/// steal over it, its worst second, the probe's worst lag; and each late
+/// second beside the host in it.
+fn host_figures(
+    samples: &[host::Sample],
+    start_ms: u64,
+    seconds: u64,
+    late: &serde_json::Value,
+) -> (
+    Option<host::HostSecond>,
+    Option<f64>,
+    Vec<LateSecondFigures>,
+) {
+    let second = |t: u64| host::over(samples, start_ms + 1000 * t, start_ms + 1000 * (t + 1));
+    let whole = host::over(samples, start_ms, start_ms + 1000 * seconds);
+    let worst = (0..seconds)
+        .filter_map(|t| second(t).and_then(|h| h.steal_ms))
+        .reduce(f64::max);
+    let late = late.as_array().map_or(Vec::new(), |l| {
+        l.iter()
+            .map(|s| {
+                let t_s = s["t_s"].as_u64().unwrap_or(0);
+                LateSecondFigures {
+                    t_s,
+                    late: s["late"].as_u64().unwrap_or(0),
+                    tick_lag_us_max: s["tick_lag_us_max"].as_f64(),
+                    host: second(t_s),
+                }
+            })
+            .collect()
+    });
+    (whole, worst, late)
 }
 
 /// A child process of this binary, its role and its output.
@@ -815,6 +900,7 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         }
         false => None,
     };
+    let probe = host::HostProbe::start().context("starting the host probe thread")?;
     let twin = spawn_proc("twin", &twin_args)?;
     std::thread::sleep(Duration::from_millis(300));
     let mut ident = spawn_proc(
@@ -823,6 +909,7 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
     )?;
     let mut ctl = spawn_proc("controller", &ctl_args)?;
     let report = json_report(twin);
+    let samples = probe.stop();
     // CPU of the services still running, at the end of the run.
     let cpu_ctl = cpu_seconds(ctl.child.id());
     let cpu_ident = cpu_seconds(ident.child.id());
@@ -871,6 +958,17 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
     let on_mpc = ctl_r["per_vehicle"].as_array().map_or(0, |l| {
         l.iter().filter(|v| v["first_mpc_step"].is_u64()).count() as u64
     });
+    let (mut whole, mut worst, mut late_by_second) = host_figures(
+        &samples,
+        u("started_unix_ms"),
+        opts.duration_s.ceil() as u64,
+        &r["late_by_second"],
+    );
+    if opts.clock != Clock::Realtime {
+        // Simulated seconds are not the host's in lockstep.
+        (whole, worst) = (None, None);
+        late_by_second.iter_mut().for_each(|s| s.host = None);
+    }
     Ok(FleetFigures {
         setup: format!(
             "fleet, {}, {:?} preset: one twin, one controller, one identifier process, clients of a router on tcp/127.0.0.1{}",
@@ -889,6 +987,7 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         steps_per_s: f("total_steps") / f("wall_s"),
         late_commands: u("late_commands"),
         late_arrived: u("late_arrived"),
+        stale_commands: u("stale_commands"),
         failsafe_steps: u("failsafe_steps"),
         failsafe_after_model: u("failsafe_after_model"),
         conflicts: u("conflicts"),
@@ -900,6 +999,10 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         latency_us_max: f("latency_us_max"),
         tick_lag_us_p99: f("tick_lag_us_p99"),
         tick_lag_us_max: f("tick_lag_us_max"),
+        host_steal_ms: whole.and_then(|h| h.steal_ms),
+        host_steal_ms_max_s: worst,
+        host_probe_lag_us_max: whole.map(|h| h.probe_lag_us_max),
+        late_by_second,
         models: ident_r["models"].as_u64().unwrap_or(0),
         vehicles_on_mpc: on_mpc,
         cpu_s_services: services,
@@ -992,6 +1095,7 @@ pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
         steps_per_s: 0.0,
         late_commands: 0,
         late_arrived: 0,
+        stale_commands: 0,
         failsafe_steps: 0,
         failsafe_after_model: 0,
         conflicts: 0,
@@ -1003,6 +1107,10 @@ pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
         latency_us_max: 0.0,
         tick_lag_us_p99: 0.0,
         tick_lag_us_max: 0.0,
+        host_steal_ms: None,
+        host_steal_ms_max_s: None,
+        host_probe_lag_us_max: None,
+        late_by_second: Vec::new(),
         models,
         vehicles_on_mpc: on_mpc,
         cpu_s_services: 0.0,
@@ -1023,6 +1131,7 @@ pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
         fig.wall_s = fig.wall_s.max(f("wall_s"));
         fig.late_commands += u("late_commands");
         fig.late_arrived += u("late_arrived");
+        fig.stale_commands += u("stale_commands");
         fig.failsafe_steps += u("failsafe_steps");
         fig.failsafe_after_model += u("failsafe_after_model");
         fig.conflicts += u("conflicts");

@@ -11,6 +11,7 @@
 pub mod bench;
 pub mod closed_loop;
 pub mod demo;
+pub mod host;
 pub mod identify;
 pub mod mission;
 pub mod progress;

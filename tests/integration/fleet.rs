@@ -835,3 +835,86 @@ fn a_group_spacing_out_of_range_is_refused_naming_it() {
         );
     }
 }
+
+#[test]
+fn a_twin_alone_counts_its_late_commands_by_the_second_their_state_went_out() {
+    let _serial = SERIAL.blocking_lock();
+    let ep = endpoint(free_port());
+    // No controller: every tick after the first finds its state unanswered.
+    let r = cli_json(&[
+        "twin",
+        "--vehicles",
+        "a{1..3}",
+        "--clock",
+        "realtime",
+        "--steps",
+        "150",
+        "-l",
+        &ep,
+        "--no-multicast-scouting",
+        "--json",
+    ]);
+    let late = r["late_commands"].as_u64().unwrap();
+    assert!(late >= 3 * 148, "{late} late of 3 × 150 steps");
+    let by = r["late_by_second"].as_array().expect("late_by_second");
+    let seconds: Vec<u64> = by.iter().map(|s| s["t_s"].as_u64().unwrap()).collect();
+    assert_eq!(seconds, [0, 1], "{by:?}");
+    let sum: u64 = by.iter().map(|s| s["late"].as_u64().unwrap()).sum();
+    assert_eq!(sum, late, "every late command in its second: {by:?}");
+    // 100 Hz: the first second's states are steps 0..=99 (step 0's
+    // command is not counted: no tick came before it).
+    assert_eq!(by[0]["late"].as_u64(), Some(3 * 99), "{by:?}");
+    for s in by {
+        assert!(
+            s["tick_lag_us_max"].as_f64().is_some_and(|l| l >= 0.0),
+            "{s}"
+        );
+    }
+    let started = r["started_unix_ms"].as_u64().unwrap();
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_millis() as u64;
+    assert!(
+        started <= now && now - started < 60_000,
+        "{started} vs {now}"
+    );
+}
+
+#[test]
+fn bench_fleet_reports_the_fleet_with_the_host_over_its_mission() {
+    let _serial = SERIAL.blocking_lock();
+    let all = cli_json(&[
+        "bench",
+        "fleet",
+        "--vehicles",
+        "10",
+        "--clock",
+        "realtime",
+        "--duration",
+        "3",
+        "--json",
+    ]);
+    let f = &all[0];
+    assert_eq!(f["vehicles"].as_u64(), Some(10), "{f}");
+    assert_eq!(f["total_steps"].as_u64(), Some(10 * 300), "{f}");
+    assert_eq!(f["conflicts"].as_u64(), Some(0), "{f}");
+    for p in ["twin", "controller", "identifier", "router"] {
+        let cpu = f["cpu_s"][p].as_f64().unwrap_or(f64::NAN);
+        assert!(cpu > 0.0, "cpu_s of the {p}: {cpu} in {f}");
+    }
+    // The host probe sampled the mission: steal is counted (zero on a
+    // machine without a hypervisor), and a sleeping thread always wakes a
+    // little late.
+    let steal = f["host_steal_ms"].as_f64().expect("host_steal_ms");
+    assert!(steal.is_finite() && steal >= 0.0, "{f}");
+    let lag = f["host_probe_lag_us_max"].as_f64().expect("probe lag");
+    assert!(lag > 0.0 && lag < 3e6, "{f}");
+    let by = f["late_by_second"].as_array().expect("late_by_second");
+    let sum: u64 = by.iter().map(|s| s["late"].as_u64().unwrap()).sum();
+    assert_eq!(Some(sum), f["late_commands"].as_u64(), "{f}");
+    for s in by {
+        assert!(s["t_s"].as_u64().unwrap() < 3, "{s}");
+        assert!(s["probe_lag_us_max"].as_f64().is_some(), "{s}");
+    }
+}

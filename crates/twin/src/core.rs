@@ -42,6 +42,9 @@ pub enum Command {
 /// Commands remembered per step to tell sources apart.
 const ANSWERS: usize = 8;
 
+/// Late steps remembered per vehicle (the count goes on past it).
+pub const LATE_STEPS_KEPT: usize = 1000;
+
 /// What one vehicle's twin did.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct VehicleReport {
@@ -60,6 +63,10 @@ pub struct VehicleReport {
     /// step (too late for its tick). The rest never came, or came later
     /// still (`stale_commands`): lost on the way, not only slow.
     pub late_arrived: u64,
+    /// The first [`LATE_STEPS_KEPT`] steps (counted from the run's first)
+    /// whose command was late: when in the run the late commands came.
+    #[serde(skip)]
+    pub late_steps: Vec<u64>,
     /// Steps answered by more than one command source (two controllers).
     pub conflicts: u64,
     /// Commands older than the previous step, or of another run: never applied.
@@ -94,6 +101,7 @@ pub struct TwinCore {
     failsafe_after_model: u64,
     late: u64,
     late_arrived: u64,
+    late_steps: Vec<u64>,
     /// The previous step was late and its command has not come yet.
     late_open: bool,
     conflicts: u64,
@@ -143,6 +151,7 @@ impl TwinCore {
             failsafe_after_model: 0,
             late: 0,
             late_arrived: 0,
+            late_steps: Vec::new(),
             late_open: false,
             conflicts: 0,
             stale: 0,
@@ -264,7 +273,7 @@ impl TwinCore {
 
     /// Lockstep: the command timed out; the failsafe steps.
     pub fn time_out(&mut self) {
-        self.late += 1;
+        self.count_late();
         self.step(None);
         self.late_open = true;
     }
@@ -276,7 +285,7 @@ impl TwinCore {
     pub fn tick(&mut self, now: Instant, timeout: Duration) {
         let late = self.plant.k() > 0 && !self.answered;
         if late {
-            self.late += 1;
+            self.count_late();
         }
         self.answered = false;
         let command = self
@@ -285,6 +294,15 @@ impl TwinCore {
             .map(|(_, s, _)| s);
         self.step(command);
         self.late_open = late;
+    }
+
+    /// Counts the current step's command as late.
+    fn count_late(&mut self) {
+        self.late += 1;
+        if self.late_steps.len() < LATE_STEPS_KEPT {
+            self.late_steps.push(self.plant.k() - self.first_step);
+        }
+        debug!(vehicle = %self.vehicle, k = self.plant.k(), "late command");
     }
 
     /// Applies `command` (clamped into the limits) or, with none, the
@@ -368,6 +386,7 @@ impl TwinCore {
             failsafe_after_model: self.failsafe_after_model,
             late_commands: self.late,
             late_arrived: self.late_arrived,
+            late_steps: self.late_steps.clone(),
             conflicts: self.conflicts,
             stale_commands: self.stale,
             rejected: self.counters.get("rejected") as u64,

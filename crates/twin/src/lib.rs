@@ -14,7 +14,7 @@ mod dataset;
 mod plant;
 mod service;
 
-pub use crate::core::{Command, TwinCore, TwinRow, VehicleReport};
+pub use crate::core::{Command, TwinCore, TwinRow, VehicleReport, LATE_STEPS_KEPT};
 pub use config::{
     ConfigError, Disturbance, Event, EventParameter, Noise, PlantConfig, Preset, UnknownPreset,
     Vehicle, MAX_SPREAD,
@@ -22,5 +22,6 @@ pub use config::{
 pub use dataset::{random_episodes, simulate, RandomDesign};
 pub use plant::{event_step, rk4, steady_speed, vdot, FiredEvent, Plant, Scales, StepReport};
 pub use service::{
-    run, Clock, LogFile, TwinReport, TwinService, UnknownClock, DEFAULT_GROUP_SPACING, LOG_HEADER,
+    run, Clock, LateSecond, LogFile, TwinReport, TwinService, UnknownClock, DEFAULT_GROUP_SPACING,
+    LOG_HEADER,
 };

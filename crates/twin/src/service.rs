@@ -198,7 +198,60 @@ pub struct TwinReport {
     /// late command during a late tick comes from this host's scheduling.
     pub tick_lag_us_p99: f64,
     pub tick_lag_us_max: f64,
+    /// Wall clock (ms since the Unix epoch) when the mission's first step
+    /// went out: aligns `late_by_second` with other clocks of the host.
+    pub started_unix_ms: u64,
+    /// The seconds of the mission (simulated time from its start) in which
+    /// states whose command was late went out, with how many; from each
+    /// vehicle's first [`LATE_STEPS_KEPT`](crate::core::LATE_STEPS_KEPT).
+    pub late_by_second: Vec<LateSecond>,
     pub per_vehicle: Vec<VehicleReport>,
+}
+
+/// The late commands of one second of a mission.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LateSecond {
+    /// Whole seconds of simulated time from the mission's start.
+    pub t_s: u64,
+    pub late: u64,
+    /// Realtime: how late the twin's latest tick of that second fired (µs).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tick_lag_us_max: Option<f64>,
+}
+
+/// Late commands by second of the mission, from the steps each vehicle
+/// counted late, with the twin's worst tick lag of each second (realtime).
+fn late_by_second(per_vehicle: &[VehicleReport], dt: f64, lag: &[f64]) -> Vec<LateSecond> {
+    let mut by = std::collections::BTreeMap::<u64, u64>::new();
+    for k in per_vehicle.iter().flat_map(|r| &r.late_steps) {
+        *by.entry((*k as f64 * dt).floor() as u64).or_default() += 1;
+    }
+    by.into_iter()
+        .map(|(t_s, late)| LateSecond {
+            t_s,
+            late,
+            tick_lag_us_max: lag.get(t_s as usize).copied(),
+        })
+        .collect()
+}
+
+/// How late a realtime twin's ticks fired: over the run, and the worst of
+/// each second of the mission.
+#[derive(Debug, Default)]
+struct TickLag {
+    all: Histogram,
+    max_by_second: Vec<f64>,
+}
+
+impl TickLag {
+    fn record(&mut self, t_s: f64, lag_us: f64) {
+        self.all.record(lag_us);
+        let s = t_s.max(0.0) as usize;
+        if self.max_by_second.len() <= s {
+            self.max_by_second.resize(s + 1, 0.0);
+        }
+        self.max_by_second[s] = self.max_by_second[s].max(lag_us);
+    }
 }
 
 impl TwinReport {
@@ -527,6 +580,9 @@ pub async fn run(
     info!(run_id = %run_id, clock = ?cfg.clock, vehicles = cfg.vehicles.len(), "twin started");
 
     let started = Instant::now();
+    let started_unix_ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64);
     let _settling = shared.settle.then(dispatch::settling);
     let clock = {
         let (slots, shared, cfg) = (slots.clone(), shared.clone(), cfg.clone());
@@ -535,7 +591,7 @@ pub async fn run(
             .spawn(move || match cfg.clock {
                 Clock::Lockstep => {
                     lockstep_clock(&slots, &shared, &cfg);
-                    Histogram::default()
+                    TickLag::default()
                 }
                 Clock::Realtime => realtime_clock(&slots, &shared, &cfg),
             })
@@ -613,8 +669,10 @@ pub async fn run(
         latency_us_p999: latency.percentile(99.9),
         latency_us_max: latency.max(),
         latency,
-        tick_lag_us_p99: tick_lag.percentile(99.0),
-        tick_lag_us_max: tick_lag.max(),
+        tick_lag_us_p99: tick_lag.all.percentile(99.0),
+        tick_lag_us_max: tick_lag.all.max(),
+        started_unix_ms,
+        late_by_second: late_by_second(&per_vehicle, cfg.plant.dt, &tick_lag.max_by_second),
         per_vehicle,
     };
     info!(steps = report.total_steps, "twin stopped");
@@ -664,8 +722,8 @@ fn phase_groups(period: Duration, spacing: Duration, vehicles: usize) -> usize {
 /// tick publishes a few states rather than all of them at once — the first
 /// states too (tick 0 publishes without stepping). Returns how late the
 /// ticks fired.
-fn realtime_clock(slots: &[Arc<Slot>], shared: &Shared, cfg: &TwinService) -> Histogram {
-    let mut lag = Histogram::default();
+fn realtime_clock(slots: &[Arc<Slot>], shared: &Shared, cfg: &TwinService) -> TickLag {
+    let mut lag = TickLag::default();
     let period = Duration::from_secs_f64(cfg.plant.dt / cfg.speedup);
     let groups = phase_groups(period, cfg.group_spacing, slots.len());
     let start = Instant::now();
@@ -682,7 +740,10 @@ fn realtime_clock(slots: &[Arc<Slot>], shared: &Shared, cfg: &TwinService) -> Hi
             }
             let now = Instant::now();
             if tick > 0 {
-                lag.record(now.saturating_duration_since(due).as_secs_f64() * 1e6);
+                lag.record(
+                    tick as f64 * cfg.plant.dt,
+                    now.saturating_duration_since(due).as_secs_f64() * 1e6,
+                );
             }
             frame(|| {
                 for slot in slots.iter().skip(g).step_by(groups) {
@@ -713,6 +774,37 @@ fn realtime_clock(slots: &[Arc<Slot>], shared: &Shared, cfg: &TwinService) -> Hi
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn late_commands_are_grouped_by_the_second_their_state_went_out() {
+        let vehicle = |late_steps: Vec<u64>| VehicleReport {
+            late_steps,
+            ..VehicleReport::default()
+        };
+        // 100 Hz: steps 0..=99 are the first second.
+        let fleet = [vehicle(vec![5, 99, 250]), vehicle(vec![100, 251])];
+        let lag = [10.0, 4100.0];
+        let by = late_by_second(&fleet, 0.01, &lag);
+        let got: Vec<(u64, u64, Option<f64>)> = by
+            .iter()
+            .map(|s| (s.t_s, s.late, s.tick_lag_us_max))
+            .collect();
+        assert_eq!(
+            got,
+            [(0, 2, Some(10.0)), (1, 1, Some(4100.0)), (2, 2, None)]
+        );
+        assert!(late_by_second(&[vehicle(vec![])], 0.01, &lag).is_empty());
+    }
+
+    #[test]
+    fn the_tick_lag_keeps_the_worst_of_each_second() {
+        let mut lag = TickLag::default();
+        lag.record(0.5, 20.0);
+        lag.record(0.9, 80.0);
+        lag.record(2.0, 30.0);
+        assert_eq!(lag.max_by_second, [80.0, 0.0, 30.0]);
+        assert_eq!(lag.all.max(), 80.0);
+    }
 
     #[test]
     fn a_fleet_is_spread_over_whole_spacings_of_a_period_and_never_more_groups_than_vehicles() {

@@ -334,6 +334,7 @@ fn a_late_command_is_told_from_a_lost_one() {
         r.late_arrived, 1,
         "only step 1's command came during the next step"
     );
+    assert_eq!(r.late_steps, [1, 3, 4, 5], "when the late commands came");
     assert_eq!(r.stale_commands, 1);
 
     // Lockstep: a command after its timeout, during the failsafe step.
@@ -347,4 +348,21 @@ fn a_late_command_is_told_from_a_lost_one() {
     );
     let r = c.report();
     assert_eq!((r.late_commands, r.late_arrived), (1, 1));
+    assert_eq!(r.late_steps, [0]);
+}
+
+#[test]
+fn late_steps_are_kept_up_to_a_bound_and_counted_past_it() {
+    let mut c = core();
+    let t0 = Instant::now();
+    let n = auvtwin_twin::LATE_STEPS_KEPT as u64 + 5;
+    for k in 0..n {
+        c.state(t0);
+        c.time_out();
+        assert_eq!(c.k(), k + 1);
+    }
+    let r = c.report();
+    assert_eq!(r.late_commands, n);
+    assert_eq!(r.late_steps.len(), auvtwin_twin::LATE_STEPS_KEPT);
+    assert_eq!(r.late_steps[..3], [0, 1, 2]);
 }
