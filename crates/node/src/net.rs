@@ -64,6 +64,8 @@ const PATH_KEYS: [&str; 9] = [
 /// ours: the largest payload of the protocol (a model, 8 MiB) and room for
 /// its key and headers.
 const ZENOH_DEFAULT_MAX_MESSAGE: u64 = 1 << 30;
+/// Batches of the `InteractiveHigh` queue per link (Zenoh's limit: 16).
+pub const LOOP_QUEUE_BATCHES: usize = 16;
 pub const MAX_MESSAGE: u64 = (auvtwin_wire::MAX_PAYLOAD as u64) + (1 << 20);
 
 /// Where a session listens by default: loopback only (Zenoh's own default
@@ -168,32 +170,40 @@ impl ZenohArgs {
             let listen = loopback_listen(&Self::mode_of(&config));
             set(&mut config, "listen/endpoints", listen.into())?;
         }
-        if config
-            .get_json("transport/link/rx/max_message_size")
-            .ok()
-            .and_then(|v| v.parse::<u64>().ok())
-            == Some(ZENOH_DEFAULT_MAX_MESSAGE)
-        {
-            set(
-                &mut config,
+        // Zenoh's defaults this project replaces; a value a config file sets
+        // otherwise is kept.
+        let ours = [
+            // The largest message Zenoh reassembles: the protocol's.
+            (
                 "transport/link/rx/max_message_size",
+                ZENOH_DEFAULT_MAX_MESSAGE.to_string(),
                 MAX_MESSAGE.to_string(),
-            )?;
-        }
-        // Zenoh holds a batch back for up to this many ms while messages keep
-        // arriving (its timer has 1 ms resolution, so up to ~2 ms per hop):
-        // across a router that is several ms on every state and command of
-        // a fleet whose ticks come in bursts. At 0 a batch goes as soon as
-        // the link is free, carrying whatever queued while it was busy.
-        if config
-            .get_json("transport/link/tx/queue/batching/time_limit")
-            .is_ok_and(|v| v == "1")
-        {
-            set(
-                &mut config,
+            ),
+            // Zenoh holds a batch back for up to this many ms while messages
+            // keep arriving (its timer has 1 ms resolution, so up to ~2 ms
+            // per hop): across a router that is several ms on every state and
+            // command of a fleet whose ticks come in bursts. At 0 a batch goes
+            // as soon as the link is free, carrying whatever queued while it
+            // was busy.
+            (
                 "transport/link/tx/queue/batching/time_limit",
+                "1".into(),
                 "0".into(),
-            )?;
+            ),
+            // The loop's states and commands go at `InteractiveHigh`, `Drop`.
+            // Zenoh's queue of two batches per link drops the burst of a fleet
+            // catching up after the host stalled (1 ms wait for a batch): 16,
+            // allocated only as a burst needs them, carry it.
+            (
+                "transport/link/tx/queue/size/interactive_high",
+                "2".into(),
+                LOOP_QUEUE_BATCHES.to_string(),
+            ),
+        ];
+        for (key, zenoh_default, value) in ours {
+            if config.get_json(key).is_ok_and(|v| v == zenoh_default) {
+                set(&mut config, key, value)?;
+            }
         }
         Ok(config)
     }
@@ -340,6 +350,39 @@ mod tests {
                 .unwrap(),
             MAX_MESSAGE.to_string()
         );
+    }
+
+    #[test]
+    fn the_loop_gets_unheld_batches_and_a_deep_queue_unless_a_config_file_sets_them() {
+        let get = |c: &zenoh::Config, key: &str| c.get_json(key).unwrap();
+        let (limit, queue) = (
+            "transport/link/tx/queue/batching/time_limit",
+            "transport/link/tx/queue/size/interactive_high",
+        );
+        let config = ZenohArgs::default().to_config().unwrap();
+        assert_eq!(get(&config, limit), "0");
+        assert_eq!(get(&config, queue), LOOP_QUEUE_BATCHES.to_string());
+        // Other priorities keep Zenoh's default.
+        assert_eq!(get(&config, "transport/link/tx/queue/size/data_low"), "2");
+        // A config file's own values are kept.
+        let dir = std::env::temp_dir().join(format!("auvtwin-queue-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("z.json5");
+        std::fs::write(
+            &file,
+            r#"{ transport: { link: { tx: { queue: { size: { interactive_high: 4 },
+                 batching: { time_limit: 3 } } } } } }"#,
+        )
+        .unwrap();
+        let config = ZenohArgs {
+            config: Some(file),
+            ..ZenohArgs::default()
+        }
+        .to_config()
+        .unwrap();
+        assert_eq!(get(&config, queue), "4");
+        assert_eq!(get(&config, limit), "3");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
