@@ -570,8 +570,8 @@ pub struct FleetFigures {
     pub latency_us_p999: f64,
     pub latency_us_max: f64,
     pub tick_lag_us_p99: f64,
-    /// How late the twin's latest tick fired (µs): a burst of late commands
-    /// while the twin's own tick was late is this host stalling the twin too.
+    /// The twin's worst tick lag (µs): a burst of late commands while the
+    /// twin's own tick was as late is the whole host stalling.
     pub tick_lag_us_max: f64,
     /// The host over the mission (realtime): CPU time the hypervisor took
     /// from this machine (ms, every CPU together), its worst second, and

@@ -214,7 +214,7 @@ pub struct LateSecond {
     /// Whole seconds of simulated time from the mission's start.
     pub t_s: u64,
     pub late: u64,
-    /// Realtime: how late the twin's latest tick of that second fired (µs).
+    /// Realtime: the twin's worst tick lag in that second (µs).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub tick_lag_us_max: Option<f64>,
 }
