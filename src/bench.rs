@@ -725,9 +725,10 @@ pub struct LateSecondFigures {
 
 /// The host figures of a realtime mission of `seconds` from `start_ms`:
 /// steal over it, its worst second, the probe's worst lag; and each late
-/// second beside the host in it.
+/// second beside the host in it. Without samples (lockstep: simulated
+/// seconds are not the host's), the late seconds alone.
 fn host_figures(
-    samples: &[host::Sample],
+    samples: Option<&[host::Sample]>,
     start_ms: u64,
     seconds: u64,
     late: &serde_json::Value,
@@ -736,8 +737,11 @@ fn host_figures(
     Option<f64>,
     Vec<LateSecondFigures>,
 ) {
-    let second = |t: u64| host::over(samples, start_ms + 1000 * t, start_ms + 1000 * (t + 1));
-    let whole = host::over(samples, start_ms, start_ms + 1000 * seconds);
+    let over = |from_s: u64, to_s: u64| {
+        samples.and_then(|s| host::over(s, start_ms + 1000 * from_s, start_ms + 1000 * to_s))
+    };
+    let second = |t: u64| over(t, t + 1);
+    let whole = over(0, seconds);
     let worst = (0..seconds)
         .filter_map(|t| second(t).and_then(|h| h.steal_ms))
         .reduce(f64::max);
@@ -900,7 +904,10 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         }
         false => None,
     };
-    let probe = host::HostProbe::start().context("starting the host probe thread")?;
+    let probe = (opts.clock == Clock::Realtime)
+        .then(host::HostProbe::start)
+        .transpose()
+        .context("starting the host probe thread")?;
     let twin = spawn_proc("twin", &twin_args)?;
     std::thread::sleep(Duration::from_millis(300));
     let mut ident = spawn_proc(
@@ -909,7 +916,7 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
     )?;
     let mut ctl = spawn_proc("controller", &ctl_args)?;
     let report = json_report(twin);
-    let samples = probe.stop();
+    let samples = probe.map(host::HostProbe::stop);
     // CPU of the services still running, at the end of the run.
     let cpu_ctl = cpu_seconds(ctl.child.id());
     let cpu_ident = cpu_seconds(ident.child.id());
@@ -958,17 +965,12 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
     let on_mpc = ctl_r["per_vehicle"].as_array().map_or(0, |l| {
         l.iter().filter(|v| v["first_mpc_step"].is_u64()).count() as u64
     });
-    let (mut whole, mut worst, mut late_by_second) = host_figures(
-        &samples,
+    let (whole, worst, late_by_second) = host_figures(
+        samples.as_deref(),
         u("started_unix_ms"),
         opts.duration_s.ceil() as u64,
         &r["late_by_second"],
     );
-    if opts.clock != Clock::Realtime {
-        // Simulated seconds are not the host's in lockstep.
-        (whole, worst) = (None, None);
-        late_by_second.iter_mut().for_each(|s| s.host = None);
-    }
     Ok(FleetFigures {
         setup: format!(
             "fleet, {}, {:?} preset: one twin, one controller, one identifier process, clients of a router on tcp/127.0.0.1{}",

@@ -10,7 +10,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
@@ -69,7 +69,7 @@ impl HostProbe {
                         .zip(hz)
                         .map(|(j, hz)| j as f64 * 1e3 / hz);
                     samples.push(Sample {
-                        unix_ms: unix_ms(),
+                        unix_ms: auvtwin_domain::unix_ns() / 1_000_000,
                         steal_ms,
                         wake_lag_us: woke.saturating_duration_since(due).as_secs_f64() * 1e6,
                     });
@@ -95,13 +95,6 @@ pub fn clock_ticks_per_s() -> Option<f64> {
     // SAFETY: sysconf only reads its integer argument.
     let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
     (hz > 0).then_some(hz as f64)
-}
-
-/// Milliseconds since the Unix epoch.
-pub fn unix_ms() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_millis() as u64)
 }
 
 /// The `steal` field of the `cpu` line (every CPU together) of a

@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use auvtwin_bag::{read_recording, RecordError, RecordSummary, Recorder};
@@ -15,12 +15,6 @@ use auvtwin_wire::{keys, Vehicles};
 use serde::Serialize;
 use tracing::{info, warn};
 use zenoh::qos::CongestionControl;
-
-fn now_ns() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos() as u64)
-}
 
 /// The recorder and the first error it met, shared by the worker that
 /// writes and [`Recording::finish`].
@@ -95,7 +89,7 @@ pub async fn start_recording(
         let sub = session
             .declare_subscriber(ke.clone())
             .callback(move |s: zenoh::sample::Sample| {
-                let stamp = now_ns().to_le_bytes();
+                let stamp = auvtwin_domain::unix_ns().to_le_bytes();
                 mailbox.push_parts(s.key_expr().as_str(), &[&stamp, &s.payload().to_bytes()]);
             })
             .await

@@ -386,7 +386,7 @@ impl TwinCore {
             failsafe_after_model: self.failsafe_after_model,
             late_commands: self.late,
             late_arrived: self.late_arrived,
-            late_steps: self.late_steps.clone(),
+            late_steps: std::mem::take(&mut self.late_steps),
             conflicts: self.conflicts,
             stale_commands: self.stale,
             rejected: self.counters.get("rejected") as u64,

@@ -483,12 +483,10 @@ pub async fn run(
     shutdown: impl Future<Output = ()>,
 ) -> Result<TwinReport, TwinError> {
     validate(&cfg)?;
-    let run_id = cfg.run_id.clone().unwrap_or_else(|| {
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos());
-        format!("{:x}-{:x}", cfg.plant.seed, nanos)
-    });
+    let run_id = cfg
+        .run_id
+        .clone()
+        .unwrap_or_else(|| format!("{:x}-{:x}", cfg.plant.seed, auvtwin_domain::unix_ns()));
     // Lockstep never drops a state (a lost one would stall that vehicle's
     // loop until the failsafe); realtime prefers the freshest.
     let congestion = match cfg.clock {
@@ -580,9 +578,7 @@ pub async fn run(
     info!(run_id = %run_id, clock = ?cfg.clock, vehicles = cfg.vehicles.len(), "twin started");
 
     let started = Instant::now();
-    let started_unix_ms = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_millis() as u64);
+    let started_unix_ms = auvtwin_domain::unix_ns() / 1_000_000;
     let _settling = shared.settle.then(dispatch::settling);
     let clock = {
         let (slots, shared, cfg) = (slots.clone(), shared.clone(), cfg.clone());
