@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use auvtwin_bag::{median_period, read_series, resample, TimeSource, TopicField};
 use auvtwin_koopman::{
-    check_usable, predict, read_csv, rel_rmse, write_csv, Episode, GramAccumulator, InputMap,
+    check_usable, predict, read_csv_log, rel_rmse, write_csv, Episode, GramAccumulator, InputMap,
     KoopmanModel, Lifting,
 };
 use auvtwin_twin::{random_episodes, simulate, PlantConfig, RandomDesign};
@@ -117,6 +117,10 @@ pub struct FitReport {
     /// Time gaps larger than 1.5 dt inside an episode: samples are never
     /// paired across one (the episode is split there).
     pub gaps: usize,
+    /// With `--csv`: the line of a part of a last line that was dropped (a
+    /// twin killed while it wrote its `--log-out`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub partial_last_line: Option<u64>,
     /// The sample period of the data (the grid step of a bag).
     pub dt: f64,
     /// With `--mcap`: the speed and input `TOPIC:FIELD`s.
@@ -155,12 +159,15 @@ pub fn fit(opts: &FitOptions) -> Result<Fitted> {
         bail!("--holdout must be in [0, 1), got {}", opts.holdout);
     }
     let (mut gaps, mut held, mut topics) = (0, Vec::new(), Vec::new());
+    let mut partial_last_line = None;
     let (episodes, source, dt) = match (&opts.csv, &opts.mcap) {
         (Some(_), Some(_)) => bail!("--csv and --mcap are two sources of data: give one"),
         (Some(path), None) => {
             let name = path.display().to_string();
             let file = std::fs::File::open(path).with_context(|| format!("opening {name}"))?;
-            let eps = read_csv(std::io::BufReader::new(file), &name)?;
+            let log = read_csv_log(std::io::BufReader::new(file), &name)?;
+            partial_last_line = log.partial_last_line;
+            let eps = log.episodes;
             let dt = median_dt(&eps).with_context(|| format!("{name}: no time steps"))?;
             let (eps, h) = hold_out(eps, opts.holdout, false);
             held = h;
@@ -274,6 +281,7 @@ pub fn fit(opts: &FitOptions) -> Result<Fitted> {
         holdout_episodes: held.len(),
         holdout_rel_rmse,
         gaps,
+        partial_last_line,
         dt,
         topics,
     };
@@ -458,6 +466,12 @@ impl std::fmt::Display for FitReport {
         }
         if r.gaps > 0 {
             writeln!(f, "gaps          {} (no sample paired across one)", r.gaps)?;
+        }
+        if let Some(line) = r.partial_last_line {
+            writeln!(
+                f,
+                "dropped       line {line}: a part of a line at the end (its writer stopped in it)"
+            )?;
         }
         writeln!(
             f,

@@ -163,7 +163,11 @@ pub fn interrupt(child: &mut Child) -> (Option<i32>, f64) {
 pub fn twin_csv_of(path: &std::path::Path, vehicle: &str) -> Vec<auvtwin_twin::TwinRow> {
     let text = std::fs::read_to_string(path)
         .unwrap_or_else(|e| panic!("twin log {}: {e}", path.display()));
-    let mut lines = text.lines();
+    // Whole lines only: a twin killed while writing may leave a part of one
+    // at the end (as `fit --csv` does, it is dropped).
+    let mut lines = text
+        .split_inclusive('\n')
+        .filter_map(|l| l.strip_suffix('\n'));
     assert_eq!(lines.next(), Some(auvtwin_twin::LOG_HEADER));
     lines
         .map(|l| l.split(',').collect::<Vec<&str>>())

@@ -203,7 +203,15 @@ fn the_twins_streamed_log_survives_a_kill_and_fits_a_model() {
         rows.windows(2).all(|w| w[1].k == w[0].k + 1),
         "rows out of order"
     );
+    // The kill may land in the middle of the twin's write of a second's
+    // rows and leave a part of a line; whether it did or not, the log here
+    // ends as such a kill leaves it: its whole lines, then a part of one.
+    let text = std::fs::read_to_string(&log).unwrap();
+    let whole = &text[..text.rfind('\n').unwrap() + 1];
+    std::fs::write(&log, format!("{whole}auv1/cut,auv1,99")).unwrap();
+    let lines = whole.lines().count() as u64 + 1;
     let r = super::support::cli_json(&["fit", "--json", "--csv", log.to_str().unwrap()]);
+    assert_eq!(r["partial_last_line"].as_u64(), Some(lines), "{r}");
     assert_eq!(r["episodes"].as_u64(), Some(1), "{r}");
     assert_eq!(r["samples"].as_u64(), Some(rows.len() as u64 - 1), "{r}");
     // README: 0.17. The loop's own data (excitation, then the MPC) gives a model that

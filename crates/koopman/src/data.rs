@@ -80,13 +80,50 @@ pub enum CsvError {
     },
 }
 
+/// Episodes read from a CSV, and what was dropped from its end.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct CsvLog {
+    pub episodes: Vec<Episode>,
+    /// The line of a last record with too few fields and no newline after
+    /// it, dropped: the part of a line that a writer killed in the middle
+    /// of it leaves (`twin --log-out`).
+    pub partial_last_line: Option<u64>,
+}
+
 /// Reads episodes from CSV. `source_name` labels error messages (a path).
 pub fn read_csv<R: Read>(reader: R, source_name: &str) -> Result<Vec<Episode>, CsvError> {
+    read_csv_log(reader, source_name).map(|log| log.episodes)
+}
+
+/// The last byte a reader has given.
+struct Tail<R> {
+    inner: R,
+    last: std::rc::Rc<std::cell::Cell<Option<u8>>>,
+}
+
+impl<R: Read> Read for Tail<R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.inner.read(buf)?;
+        if n > 0 {
+            self.last.set(Some(buf[n - 1]));
+        }
+        Ok(n)
+    }
+}
+
+/// Reads episodes from CSV, as [`read_csv`], and says which partial last
+/// line it dropped. Any other record with the wrong number of fields is an
+/// error naming its line.
+pub fn read_csv_log<R: Read>(reader: R, source_name: &str) -> Result<CsvLog, CsvError> {
     let name = source_name.to_string();
+    let last = std::rc::Rc::new(std::cell::Cell::new(None));
     let mut rdr = csv::ReaderBuilder::new()
         .trim(csv::Trim::All)
         .flexible(false)
-        .from_reader(reader);
+        .from_reader(Tail {
+            inner: reader,
+            last: last.clone(),
+        });
     let headers = rdr
         .headers()
         .map_err(|e| CsvError::Io {
@@ -108,11 +145,33 @@ pub fn read_csv<R: Read>(reader: R, source_name: &str) -> Result<Vec<Episode>, C
     let mut episodes: Vec<Episode> = Vec::new();
     let mut index: std::collections::HashMap<String, usize> = std::collections::HashMap::new();
     let mut record = csv::StringRecord::new();
+    let mut partial_last_line = None;
     loop {
-        let more = rdr.read_record(&mut record).map_err(|e| CsvError::Io {
+        let io = |e: csv::Error| CsvError::Io {
             source_name: name.clone(),
             message: e.to_string(),
-        })?;
+        };
+        let more = match rdr.read_record(&mut record) {
+            Ok(more) => more,
+            Err(e) => match e.kind() {
+                csv::ErrorKind::UnequalLengths {
+                    pos,
+                    expected_len,
+                    len,
+                } if len < expected_len => {
+                    let line = pos.as_ref().map_or(0, |p| p.line());
+                    // A short record is a cut line only if nothing follows
+                    // it, not even its newline.
+                    let end = matches!(rdr.read_record(&mut record), Ok(false));
+                    if end && last.get() != Some(b'\n') {
+                        partial_last_line = Some(line);
+                        break;
+                    }
+                    return Err(io(e));
+                }
+                _ => return Err(io(e)),
+            },
+        };
         if !more {
             break;
         }
@@ -169,7 +228,10 @@ pub fn read_csv<R: Read>(reader: R, source_name: &str) -> Result<Vec<Episode>, C
         ep.v.push(v);
         ep.s.push(s);
     }
-    Ok(episodes)
+    Ok(CsvLog {
+        episodes,
+        partial_last_line,
+    })
 }
 
 /// Checks that `episodes` hold enough samples for a lifted dimension.

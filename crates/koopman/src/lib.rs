@@ -16,7 +16,7 @@ mod lifting;
 mod model;
 mod predict;
 
-pub use data::{check_usable, read_csv, write_csv, CsvError, Episode};
+pub use data::{check_usable, read_csv, read_csv_log, write_csv, CsvError, CsvLog, Episode};
 pub use fit::{FitError, GramAccumulator};
 pub use lifting::{InputMap, Lifting, UnknownInputMap};
 pub use model::{KoopmanModel, ModelError, Provenance, MAX_LIFTED_DIM};

@@ -105,3 +105,30 @@ fn ragged_rows_are_rejected() {
     let e = read("episode,t,v,s\n0,0,1\n").unwrap_err();
     assert!(e.contains("log.csv"), "{e}");
 }
+
+#[test]
+fn a_cut_last_line_is_dropped_and_named_and_any_other_short_line_is_an_error() {
+    use auvtwin_koopman::read_csv_log;
+    let whole = "episode,vehicle,t,v,s,failsafe\na,w,0,0.5,1,false\na,w,0.01,0.6,2,false\n";
+    // A writer killed in the middle of the third row: no newline after it.
+    let cut = format!("{whole}a,w,0.02,0.");
+    let log = read_csv_log(cut.as_bytes(), "twin.csv").unwrap();
+    assert_eq!(log.partial_last_line, Some(4));
+    assert_eq!(log.episodes[0].v, vec![0.5, 0.6]);
+    assert_eq!(
+        read_csv_log(whole.as_bytes(), "twin.csv")
+            .unwrap()
+            .partial_last_line,
+        None
+    );
+    // The same short row ended by its newline is not a cut: an error naming it.
+    let e = read(&format!("{whole}a,w,0.02,0.\n")).unwrap_err();
+    assert!(e.contains("log.csv") && e.contains("line: 4"), "{e}");
+    // Nor is a short row with rows after it, even when the file's last
+    // line has no newline.
+    let e = read("episode,vehicle,t,v,s,failsafe\na,w,0,0.5\na,w,0.01,0.6,2,false").unwrap_err();
+    assert!(e.contains("line: 2"), "{e}");
+    // A record with too many fields at the end is an error too.
+    let e = read(&format!("{whole}a,w,0.02,0.7,2,false,x")).unwrap_err();
+    assert!(e.contains("line: 4"), "{e}");
+}

@@ -270,11 +270,16 @@ impl TwinReport {
 /// `episode,vehicle,k,t,v,v_true,s,failsafe`, with `episode` =
 /// `{vehicle}/{run_id}` (a restarted twin appends a new episode; samples are
 /// never paired across runs) and `s` the speed applied from the row to the
-/// next. Rows are written and flushed every second, so a killed twin loses
-/// at most the last second.
+/// next. Every second the new rows of every vehicle go out in one write of
+/// whole lines, so a killed twin loses at most the last second. A kill in
+/// the middle of that write can still leave a part of a line at the end:
+/// the next twin that opens the log cuts it off before it appends, and
+/// `fit --csv` drops it (and says so).
 pub struct LogFile {
     path: std::path::PathBuf,
-    out: std::io::BufWriter<std::fs::File>,
+    file: std::fs::File,
+    /// The lines of one write, kept to reuse its allocation.
+    text: String,
     run_id: String,
 }
 
@@ -288,62 +293,96 @@ impl std::fmt::Debug for LogFile {
 pub const LOG_HEADER: &str = "episode,vehicle,k,t,v,v_true,s,failsafe";
 
 impl LogFile {
-    /// Opens `path` for appending (the header first if it is new or empty).
+    /// Opens `path` for appending: the header first if it is new or empty,
+    /// and a part of a line left at its end by a killed twin cut off.
     pub fn open(path: &std::path::Path, run_id: &str) -> Result<Self, TwinError> {
         use std::io::Write;
-        let file = std::fs::OpenOptions::new()
+        let failed = |source| TwinError::Log {
+            path: path.to_owned(),
+            source,
+        };
+        let mut file = std::fs::OpenOptions::new()
             .create(true)
+            .read(true)
             .append(true)
             .open(path)
-            .map_err(|source| TwinError::Log {
-                path: path.to_owned(),
-                source,
-            })?;
-        let empty = file.metadata().map(|m| m.len() == 0).unwrap_or(true);
-        let mut out = std::io::BufWriter::new(file);
-        if empty {
-            writeln!(out, "{LOG_HEADER}").map_err(|source| TwinError::Log {
-                path: path.to_owned(),
-                source,
-            })?;
+            .map_err(failed)?;
+        let dropped = cut_partial_line(&mut file).map_err(failed)?;
+        if dropped > 0 {
+            warn!(
+                path = %path.display(),
+                bytes = dropped,
+                "twin log: cut off a part of a line at its end (a twin stopped while writing it)"
+            );
+        }
+        if file.metadata().map_err(failed)?.len() == 0 {
+            file.write_all(format!("{LOG_HEADER}\n").as_bytes())
+                .map_err(failed)?;
         }
         Ok(LogFile {
             path: path.to_owned(),
-            out,
+            file,
+            text: String::new(),
             run_id: run_id.to_string(),
         })
     }
 
-    /// Appends a vehicle's rows.
-    pub fn write(&mut self, vehicle: &str, rows: &[TwinRow]) -> Result<(), TwinError> {
-        use std::io::Write;
+    /// Adds a vehicle's rows to the next write.
+    fn push(&mut self, vehicle: &str, rows: &[TwinRow]) {
+        use std::fmt::Write;
         for r in rows {
-            writeln!(
-                self.out,
+            // Writing to a String cannot fail.
+            let _ = writeln!(
+                self.text,
                 "{vehicle}/{},{vehicle},{},{},{},{},{},{}",
                 self.run_id, r.k, r.t, r.v, r.v_true, r.s, r.failsafe
-            )
-            .map_err(|source| self.failed(source))?;
-        }
-        Ok(())
-    }
-
-    /// Writes every slot's new rows and flushes.
-    fn failed(&self, source: std::io::Error) -> TwinError {
-        TwinError::Log {
-            path: self.path.clone(),
-            source,
+            );
         }
     }
 
+    /// Writes every slot's new rows, whole lines in one write.
     fn drain(&mut self, slots: &[Arc<Slot>]) -> Result<(), TwinError> {
         use std::io::Write;
+        self.text.clear();
         for slot in slots {
             let rows = slot.lock().drain_log();
-            self.write(&slot.vehicle, &rows)?;
+            self.push(&slot.vehicle, &rows);
         }
-        self.out.flush().map_err(|source| self.failed(source))
+        let result = self.file.write_all(self.text.as_bytes());
+        self.text.clear();
+        result.map_err(|source| TwinError::Log {
+            path: self.path.clone(),
+            source,
+        })
     }
+}
+
+/// Cuts `file` back to the end of its last whole line; returns the bytes
+/// cut (0 when it is empty or ends with a newline).
+fn cut_partial_line(file: &mut std::fs::File) -> std::io::Result<u64> {
+    use std::io::{Read, Seek, SeekFrom};
+    let len = file.metadata()?.len();
+    // The tail is read back in blocks until a newline: a line of the log is
+    // about 100 bytes.
+    const BLOCK: u64 = 4096;
+    let mut end = len;
+    let mut block = Vec::new();
+    while end > 0 {
+        let start = end.saturating_sub(BLOCK);
+        block.resize((end - start) as usize, 0);
+        file.seek(SeekFrom::Start(start))?;
+        file.read_exact(&mut block)?;
+        if let Some(i) = block.iter().rposition(|&b| b == b'\n') {
+            let keep = start + i as u64 + 1;
+            if keep < len {
+                file.set_len(keep)?;
+            }
+            return Ok(len - keep);
+        }
+        end = start;
+    }
+    file.set_len(0)?;
+    Ok(len)
 }
 
 /// One hosted vehicle: its core and its publishers.
@@ -770,6 +809,53 @@ fn realtime_clock(slots: &[Arc<Slot>], shared: &Shared, cfg: &TwinService) -> Ti
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_log_left_with_a_part_of_a_line_is_cut_back_to_its_last_whole_line() {
+        let dir = std::env::temp_dir().join(format!("auvtwin-log-cut-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("twin.csv");
+        let row = |k: u64| TwinRow {
+            k,
+            t: k as f64 * 0.01,
+            v: 0.5,
+            v_true: 0.5,
+            s: 3.0,
+            failsafe: false,
+        };
+        let mut log = LogFile::open(&path, "r1").unwrap();
+        log.push("auv1", &[row(0), row(1)]);
+        std::io::Write::write_all(&mut log.file, log.text.as_bytes()).unwrap();
+        drop(log);
+        let whole = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(whole.lines().count(), 3, "{whole}");
+        // A kill in the middle of a write: a part of the third row.
+        let mut cut = whole.clone();
+        cut.push_str("auv1/r1,auv1,2,0.0");
+        std::fs::write(&path, &cut).unwrap();
+        let mut log = LogFile::open(&path, "r2").unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), whole);
+        log.push("auv1", &[row(0)]);
+        std::io::Write::write_all(&mut log.file, log.text.as_bytes()).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(
+            text.ends_with("auv1/r2,auv1,0,0,0.5,0.5,3,false\n"),
+            "{text}"
+        );
+        assert_eq!(text.lines().count(), 4, "{text}");
+        // A file with no whole line at all starts again with the header.
+        std::fs::write(&path, "episode,veh").unwrap();
+        drop(LogFile::open(&path, "r3").unwrap());
+        assert_eq!(
+            std::fs::read_to_string(&path).unwrap(),
+            format!("{LOG_HEADER}\n")
+        );
+        // A whole log is left as it is.
+        std::fs::write(&path, &whole).unwrap();
+        drop(LogFile::open(&path, "r4").unwrap());
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), whole);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn late_commands_are_grouped_by_the_second_their_state_went_out() {
