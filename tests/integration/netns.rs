@@ -58,6 +58,41 @@ impl Hosts {
         .expect("ip link set");
     }
 
+    /// Waits until host i opens a TCP connection to the router's `port` on
+    /// its side of the link (10.213.i.1), for at most `secs` seconds: a
+    /// service started before its link carries traffic gives up after
+    /// Zenoh's 10 s open timeout, which would fail the test for the network
+    /// set-up, not for the loop.
+    fn wait_reachable(&self, i: usize, port: u16, secs: f64) {
+        let probe = format!("exec 3<>/dev/tcp/10.213.{i}.1/{port}");
+        let t0 = std::time::Instant::now();
+        loop {
+            let ok = Command::new("ip")
+                .args([
+                    "netns",
+                    "exec",
+                    &self.names[i],
+                    "timeout",
+                    "1",
+                    "bash",
+                    "-c",
+                ])
+                .arg(&probe)
+                .stderr(Stdio::null())
+                .status()
+                .is_ok_and(|s| s.success());
+            if ok {
+                return;
+            }
+            assert!(
+                t0.elapsed().as_secs_f64() < secs,
+                "host {i} ({}) cannot reach the router at 10.213.{i}.1:{port} after {secs} s",
+                self.names[i]
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
     /// Runs the binary inside host i's namespace.
     fn spawn(&self, i: usize, args: &[&str]) -> Child {
         Command::new("ip")
@@ -160,6 +195,9 @@ fn three_hosts_over_a_router_ride_out_a_cut_link() {
     }
     let mut router = spawn(&router_args);
     wait_for_port(port);
+    for i in 0..3 {
+        hosts.wait_reachable(i, port, 20.0);
+    }
     let dir = std::env::temp_dir().join(format!("auvtwin-netns-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();

@@ -348,12 +348,12 @@ impl LogFile {
             let rows = slot.lock().drain_log();
             self.push(&slot.vehicle, &rows);
         }
-        let result = self.file.write_all(self.text.as_bytes());
-        self.text.clear();
-        result.map_err(|source| TwinError::Log {
-            path: self.path.clone(),
-            source,
-        })
+        self.file
+            .write_all(self.text.as_bytes())
+            .map_err(|source| TwinError::Log {
+                path: self.path.clone(),
+                source,
+            })
     }
 }
 
