@@ -650,8 +650,8 @@ impl std::fmt::Display for FleetFigures {
             )?;
         }
         for s in self.late_by_second.iter().take(LATE_SECONDS_SHOWN) {
-            write!(f, "  late at {} s: {}", s.t_s, s.late)?;
-            if let Some(l) = s.tick_lag_us_max {
+            write!(f, "  late at {} s: {}", s.twin.t_s, s.twin.late)?;
+            if let Some(l) = s.twin.tick_lag_us_max {
                 write!(f, "; twin tick lag {:.1} ms", l / 1e3)?;
             }
             if let Some(h) = s.host {
@@ -715,23 +715,22 @@ const LATE_SECONDS_SHOWN: usize = 10;
 /// The late commands of one second of a fleet's mission, beside the host.
 #[derive(Debug, Clone, Serialize)]
 pub struct LateSecondFigures {
-    pub t_s: u64,
-    pub late: u64,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub tick_lag_us_max: Option<f64>,
+    /// The twin's figures of the second.
+    #[serde(flatten)]
+    pub twin: auvtwin_twin::LateSecond,
     #[serde(flatten, skip_serializing_if = "Option::is_none")]
     pub host: Option<host::HostSecond>,
 }
 
 /// The host figures of a realtime mission of `seconds` from `start_ms`:
-/// steal over it, its worst second, the probe's worst lag; and each late
-/// second beside the host in it. Without samples (lockstep: simulated
-/// seconds are not the host's), the late seconds alone.
+/// steal over it, its worst second, the probe's worst lag; and each of the
+/// twin's late seconds beside the host in it. Without samples (lockstep:
+/// simulated seconds are not the host's), the late seconds alone.
 fn host_figures(
     samples: Option<&[host::Sample]>,
     start_ms: u64,
     seconds: u64,
-    late: &serde_json::Value,
+    late: Vec<auvtwin_twin::LateSecond>,
 ) -> (
     Option<host::HostSecond>,
     Option<f64>,
@@ -740,25 +739,22 @@ fn host_figures(
     let over = |from_s: u64, to_s: u64| {
         samples.and_then(|s| host::over(s, start_ms + 1000 * from_s, start_ms + 1000 * to_s))
     };
-    let second = |t: u64| over(t, t + 1);
-    let whole = over(0, seconds);
-    let worst = (0..seconds)
-        .filter_map(|t| second(t).and_then(|h| h.steal_ms))
+    let by_second: Vec<Option<host::HostSecond>> = (0..seconds).map(|t| over(t, t + 1)).collect();
+    let worst = by_second
+        .iter()
+        .filter_map(|h| h.and_then(|h| h.steal_ms))
         .reduce(f64::max);
-    let late = late.as_array().map_or(Vec::new(), |l| {
-        l.iter()
-            .map(|s| {
-                let t_s = s["t_s"].as_u64().unwrap_or(0);
-                LateSecondFigures {
-                    t_s,
-                    late: s["late"].as_u64().unwrap_or(0),
-                    tick_lag_us_max: s["tick_lag_us_max"].as_f64(),
-                    host: second(t_s),
-                }
-            })
-            .collect()
-    });
-    (whole, worst, late)
+    let late = late
+        .into_iter()
+        .map(|twin| LateSecondFigures {
+            host: match by_second.get(twin.t_s as usize) {
+                Some(h) => *h,
+                None => over(twin.t_s, twin.t_s + 1),
+            },
+            twin,
+        })
+        .collect();
+    (over(0, seconds), worst, late)
 }
 
 /// A child process of this binary, its role and its output.
@@ -969,7 +965,7 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         samples.as_deref(),
         u("started_unix_ms"),
         opts.duration_s.ceil() as u64,
-        &r["late_by_second"],
+        serde_json::from_value(r["late_by_second"].clone()).context("the twin's late_by_second")?,
     );
     Ok(FleetFigures {
         setup: format!(
@@ -1316,4 +1312,42 @@ pub fn bag(hours: f64) -> Result<BagFigures> {
         samples: fitted.report.samples,
         holdout_rel_rmse: fitted.report.holdout_rel_rmse,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_late_second_is_the_twins_figures_and_the_hosts_side_by_side() {
+        let twin = auvtwin_twin::LateSecond {
+            t_s: 3,
+            late: 7,
+            tick_lag_us_max: Some(120.0),
+        };
+        let samples = [0u64, 2_500, 3_200, 3_990].map(|ms| host::Sample {
+            unix_ms: 1_000_000 + ms,
+            steal_ms: Some(ms as f64 / 100.0),
+            wake_lag_us: ms as f64,
+        });
+        let (whole, worst, late) = host_figures(Some(&samples), 1_000_000, 4, vec![twin.clone()]);
+        assert_eq!(late[0].twin, twin);
+        // Second 3: steal from the last sample before it (2 500 ms) to its last.
+        let json = serde_json::to_value(&late[0]).unwrap();
+        assert_eq!(json["t_s"], 3);
+        assert_eq!(json["late"], 7);
+        assert_eq!(json["tick_lag_us_max"], 120.0);
+        assert_eq!(json["steal_ms"].as_f64(), Some(39.9 - 25.0));
+        assert_eq!(json["probe_lag_us_max"], 3_990.0);
+        assert_eq!(whole.and_then(|h| h.steal_ms), Some(39.9));
+        // The worst second is second 2: 0 → 25 ms.
+        assert_eq!(worst, Some(25.0));
+        // Lockstep: the twin's figures alone.
+        let (whole, worst, late) = host_figures(None, 0, 4, vec![twin]);
+        assert_eq!((whole, worst, late[0].host), (None, None, None));
+        assert!(serde_json::to_value(&late[0])
+            .unwrap()
+            .get("steal_ms")
+            .is_none());
+    }
 }

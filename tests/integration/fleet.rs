@@ -871,10 +871,7 @@ fn a_twin_alone_counts_its_late_commands_by_the_second_their_state_went_out() {
         );
     }
     let started = r["started_unix_ms"].as_u64().unwrap();
-    let now = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap()
-        .as_millis() as u64;
+    let now = auvtwin_domain::unix_ns() / 1_000_000;
     assert!(
         started <= now && now - started < 60_000,
         "{started} vs {now}"

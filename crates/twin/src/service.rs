@@ -209,13 +209,13 @@ pub struct TwinReport {
 }
 
 /// The late commands of one second of a mission.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct LateSecond {
     /// Whole seconds of simulated time from the mission's start.
     pub t_s: u64,
     pub late: u64,
     /// Realtime: the twin's worst tick lag in that second (µs).
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tick_lag_us_max: Option<f64>,
 }
 
@@ -307,7 +307,7 @@ impl LogFile {
             .append(true)
             .open(path)
             .map_err(failed)?;
-        let dropped = cut_partial_line(&mut file).map_err(failed)?;
+        let (kept, dropped) = cut_partial_line(&mut file).map_err(failed)?;
         if dropped > 0 {
             warn!(
                 path = %path.display(),
@@ -315,7 +315,7 @@ impl LogFile {
                 "twin log: cut off a part of a line at its end (a twin stopped while writing it)"
             );
         }
-        if file.metadata().map_err(failed)?.len() == 0 {
+        if kept == 0 {
             file.write_all(format!("{LOG_HEADER}\n").as_bytes())
                 .map_err(failed)?;
         }
@@ -358,8 +358,8 @@ impl LogFile {
 }
 
 /// Cuts `file` back to the end of its last whole line; returns the bytes
-/// cut (0 when it is empty or ends with a newline).
-fn cut_partial_line(file: &mut std::fs::File) -> std::io::Result<u64> {
+/// kept and the bytes cut (0 when it is empty or ends with a newline).
+fn cut_partial_line(file: &mut std::fs::File) -> std::io::Result<(u64, u64)> {
     use std::io::{Read, Seek, SeekFrom};
     let len = file.metadata()?.len();
     // The tail is read back in blocks until a newline: a line of the log is
@@ -377,12 +377,12 @@ fn cut_partial_line(file: &mut std::fs::File) -> std::io::Result<u64> {
             if keep < len {
                 file.set_len(keep)?;
             }
-            return Ok(len - keep);
+            return Ok((keep, len - keep));
         }
         end = start;
     }
     file.set_len(0)?;
-    Ok(len)
+    Ok((0, len))
 }
 
 /// One hosted vehicle: its core and its publishers.
