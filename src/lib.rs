@@ -1,19 +1,11 @@
-//! The `auvtwin` command line: experiments and launchers over the service crates.
+//! The `auvtwin` command line as a library: each command's arguments and
+//! its `run` (in [`cli`]), and what they share; the binary only
+//! dispatches, and the tests read the same arguments.
 //!
-//! - [`identify`]: the identification experiment of `auvtwin fit`.
-//! - [`closed_loop`]: the offline closed loop of `auvtwin sim`.
-//! - [`demo`]: every service in one process over one loopback Zenoh peer.
-//! - [`bench`]: loop and per-step MPC figures for `auvtwin bench`.
-//! - [`scenario`]: scenario files for `auvtwin demo --scenario`.
+//! - [`cli`]: one module per command, the shared argument groups.
+//! - [`scenario`]: scenario files for `--scenario`.
 //! - [`progress`]: progress bars and spinners on stderr.
-//! - [`wire_tools`]: `echo`, `status` and `set-reference` on a running system.
 
-pub mod bench;
-pub mod closed_loop;
-pub mod demo;
-pub mod host;
-pub mod identify;
-pub mod mission;
+pub mod cli;
 pub mod progress;
 pub mod scenario;
-pub mod wire_tools;

@@ -1,11 +1,10 @@
 //! `auvtwin`: identification, offline closed loop, and the services. This
 //! file only dispatches; each command lives in its module under `src/cli/`.
 
-mod cli;
-
-use auvtwin::wire_tools;
+use auvtwin::cli::{
+    self, bench, controller, demo, fit, identifier, mission, router, sim, tools, twin, visualizer,
+};
 use clap::{Parser, Subcommand};
-use cli::{bench, controller, demo, fit, identifier, mission, router, sim, twin, visualizer};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -47,11 +46,11 @@ enum Command {
     /// deployment, and where access control is enforced (see configs/zenoh/).
     Router(router::RouterArgs),
     /// Print the samples on a key expression, decoded (like `ros2 topic echo`).
-    Echo(wire_tools::EchoArgs),
+    Echo(tools::EchoArgs),
     /// Print every live service's status per vehicle, and exit.
-    Status(wire_tools::StatusArgs),
+    Status(tools::StatusArgs),
     /// Give a running vehicle a new reference.
-    SetReference(wire_tools::SetReferenceArgs),
+    SetReference(tools::SetReferenceArgs),
     /// Record every sample on the wire to an MCAP file (Foxglove, rerun, replay).
     Record(mission::RecordArgs),
     /// Put a recorded mission's samples back on the wire, paced by their log times.
@@ -94,6 +93,10 @@ impl Cli {
             "auvtwin_identifier",
             "auvtwin_controller",
             "auvtwin_visualizer",
+            "auvtwin_services",
+            "auvtwin_sim",
+            "auvtwin_bag",
+            "auvtwin_bench",
         ];
         let mut filter = others.to_string();
         for c in crates {
@@ -129,10 +132,10 @@ fn main() -> std::process::ExitCode {
         Some(Command::Visualizer(a)) => cli::block_on(visualizer::run(a)),
         Some(Command::Router(a)) => cli::block_on(router::run(a)),
         Some(Command::Echo(a)) => {
-            cli::block_on(async { wire_tools::run_echo(a, auvtwin_node::shutdown::signal()).await })
+            cli::block_on(async { tools::run_echo(a, auvtwin_node::shutdown::signal()).await })
         }
-        Some(Command::Status(a)) => cli::block_on(wire_tools::run_status(a)),
-        Some(Command::SetReference(a)) => cli::block_on(wire_tools::run_set_reference(a)),
+        Some(Command::Status(a)) => cli::block_on(tools::run_status(a)),
+        Some(Command::SetReference(a)) => cli::block_on(tools::run_set_reference(a)),
         Some(Command::Record(a)) => cli::block_on(mission::record(a)),
         Some(Command::Replay(a)) => cli::block_on(mission::replay(a)),
         Some(Command::Bench(b)) => bench::run(b),

@@ -75,3 +75,32 @@ impl Drop for Follow {
         self.bar.finish_and_clear();
     }
 }
+
+/// One bar per stage of a fit (`generate`, `fit`), as the fit reports them.
+#[derive(Debug)]
+pub struct Bars {
+    on: bool,
+    bar: Option<ProgressBar>,
+}
+
+impl Bars {
+    pub fn new(on: bool) -> Self {
+        Bars { on, bar: None }
+    }
+}
+
+impl auvtwin_sim::identify::Progress for Bars {
+    fn start(&mut self, stage: &str, total: u64) {
+        self.bar = Some(bar(total, self.on, stage));
+    }
+    fn inc(&mut self) {
+        if let Some(b) = &self.bar {
+            b.inc(1);
+        }
+    }
+    fn finish(&mut self) {
+        if let Some(b) = self.bar.take() {
+            b.finish_and_clear();
+        }
+    }
+}

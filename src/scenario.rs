@@ -5,7 +5,7 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use auvtwin_domain::Reference;
-use auvtwin_identifier::IdentConfig;
+use auvtwin_identifier::IdentSettings;
 use auvtwin_twin::PlantConfig;
 
 /// The scenarios shipped in `scenarios/`, usable by name.
@@ -36,15 +36,15 @@ pub fn default_reference(plant: &PlantConfig) -> Reference {
 /// identifier's defaults for the paper's vehicle (first fit after 10 s at
 /// 100 Hz); for the LRAUV's 10 Hz one, the first fit after 30 s, a refit every
 /// 20 s, validated on the newest 10 s in windows of 5 s.
-pub fn default_ident(plant: &PlantConfig) -> IdentConfig {
+pub fn default_ident(plant: &PlantConfig) -> IdentSettings {
     match plant.preset {
-        auvtwin_twin::Preset::Paper => IdentConfig::default(),
-        auvtwin_twin::Preset::Lrauv => IdentConfig {
+        auvtwin_twin::Preset::Paper => IdentSettings::default(),
+        auvtwin_twin::Preset::Lrauv => IdentSettings {
             first_fit: 300,
             refit_every: 200,
             holdout: 100,
             val_horizon: 50,
-            ..IdentConfig::default()
+            ..IdentSettings::default()
         },
     }
 }
@@ -62,7 +62,7 @@ pub struct Scenario {
     pub reference: Option<Reference>,
     /// The identifier's defaults for the scenario's plant, with the file's
     /// `[identifier]` keys over them.
-    pub ident: IdentConfig,
+    pub ident: IdentSettings,
     /// The scenario's plant (the paper's preset without a `[plant]` table).
     pub plant: PlantConfig,
 }
@@ -149,7 +149,7 @@ impl Scenario {
             None => {}
             Some(v) => bail!("{origin}: [identifier] must be a table, got {v}"),
         }
-        let ident: IdentConfig = toml::Value::Table(ident_table)
+        let ident: IdentSettings = toml::Value::Table(ident_table)
             .try_into()
             .with_context(|| format!("{origin}: [identifier]"))?;
         ident

@@ -6,13 +6,13 @@
 
 use std::path::{Path, PathBuf};
 
+use crate::scenario::{default_reference, Scenario};
 use anyhow::{Context, Result};
-use auvtwin::identify::FitOptions;
-use auvtwin::scenario::{default_reference, Scenario};
 use auvtwin_controller::MpcSettings;
 use auvtwin_domain::Reference;
-use auvtwin_identifier::IdentConfig;
+use auvtwin_identifier::IdentSettings;
 use auvtwin_koopman::InputMap;
+use auvtwin_sim::identify::FitOptions;
 use auvtwin_twin::{Clock, PlantConfig, Preset};
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::Args;
@@ -30,10 +30,20 @@ pub fn preset_parser() -> impl TypedValueParser<Value = Preset> {
 
 /// The twin's phase-group spacing in µs (`--group-spacing-us`), its default
 /// and its range, for `twin` and `bench fleet`.
-pub const DEFAULT_GROUP_SPACING_US: u64 = auvtwin_twin::DEFAULT_GROUP_SPACING.as_micros() as u64;
+pub const DEFAULT_GROUP_SPACING_US: u64 =
+    auvtwin_services::twin::DEFAULT_GROUP_SPACING.as_micros() as u64;
 
 pub fn group_spacing_parser() -> impl TypedValueParser<Value = u64> {
     clap::value_parser!(u64).range(50..=1_000_000)
+}
+
+/// A fraction in [0, 1) (`fit --holdout`).
+pub fn fraction_parser(arg: &str) -> Result<f64, String> {
+    let x: f64 = arg.parse().map_err(|e| format!("`{arg}`: {e}"))?;
+    match x.is_finite() && (0.0..1.0).contains(&x) {
+        true => Ok(x),
+        false => Err(format!("{x} is not in [0, 1)")),
+    }
 }
 
 pub fn clock_parser() -> impl TypedValueParser<Value = Clock> {
@@ -109,7 +119,7 @@ impl EdmdArgs {
         o.seed = self.seed.unwrap_or(o.seed);
     }
 
-    pub fn apply_ident(&self, c: &mut IdentConfig) {
+    pub fn apply_ident(&self, c: &mut IdentSettings) {
         c.input_map = self.input_map.unwrap_or(c.input_map);
         c.rbf = self.rbf.unwrap_or(c.rbf);
         c.sigma = self.sigma.unwrap_or(c.sigma);
@@ -136,7 +146,7 @@ pub struct PolicyArgs {
 }
 
 impl PolicyArgs {
-    pub fn apply(&self, c: &mut IdentConfig) {
+    pub fn apply(&self, c: &mut IdentSettings) {
         c.first_fit = self.first_fit.unwrap_or(c.first_fit);
         c.refit_every = self.refit_every.unwrap_or(c.refit_every);
         c.forgetting = self.forgetting.unwrap_or(c.forgetting);
@@ -348,7 +358,8 @@ mod tests {
     fn without_typed_flags_the_scenario_sets_the_demo() {
         let o = DemoArgs::parse_from(["demo", "--scenario", "drift"])
             .options()
-            .unwrap();
+            .unwrap()
+            .mission;
         // scenarios/drift.toml: dither 0.5, gain 0, window 1000, refit 200.
         assert_eq!(o.dither, 0.5);
         assert_eq!(o.mpc.disturbance_gain, 0.0);
@@ -377,7 +388,8 @@ mod tests {
             "20",
         ])
         .options()
-        .unwrap();
+        .unwrap()
+        .mission;
         assert_eq!(o.dither, 0.0);
         assert_eq!(o.mpc.disturbance_gain, 0.3);
         assert_eq!(o.mpc.horizon, 20);
@@ -401,7 +413,7 @@ mod tests {
             .a
             .service()
             .unwrap();
-        assert_eq!((c.dither, c.settings.disturbance_gain), (0.5, 0.0));
+        assert_eq!((c.core.dither, c.core.mpc.disturbance_gain), (0.5, 0.0));
         let c = Controller::parse_from([
             "c",
             "--scenario",
@@ -418,9 +430,9 @@ mod tests {
         .a
         .service()
         .unwrap();
-        assert_eq!((c.dither, c.settings.disturbance_gain), (0.1, 0.7));
-        assert_eq!((c.settings.q, c.settings.q_terminal), (100.0, 100.0));
-        assert_eq!(c.reference.points, vec![(0.0, 0.3)]);
+        assert_eq!((c.core.dither, c.core.mpc.disturbance_gain), (0.1, 0.7));
+        assert_eq!((c.core.mpc.q, c.core.mpc.q_terminal), (100.0, 100.0));
+        assert_eq!(c.core.reference.points, vec![(0.0, 0.3)]);
 
         let i = Identifier::parse_from(["i", "--scenario", "drift"])
             .a

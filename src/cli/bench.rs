@@ -1,7 +1,7 @@
 //! `auvtwin bench`: figures that need a running loop or many MPC steps.
 
 use anyhow::Result;
-use auvtwin::bench;
+use auvtwin_bench as bench;
 use auvtwin_twin::Preset;
 use clap::Subcommand;
 
@@ -110,7 +110,7 @@ pub fn run(b: BenchCommand) -> Result<()> {
         BenchCommand::Mpc { .. } => "bench mpc",
         BenchCommand::Bag { .. } => "bench bag",
     };
-    let spinner = auvtwin::progress::spinner(true, what);
+    let spinner = crate::progress::spinner(true, what);
     let text = figures(b);
     spinner.finish_and_clear();
     print!("{}", text?);
@@ -139,7 +139,7 @@ fn figures(b: BenchCommand) -> Result<String> {
             duration,
             json,
         } => {
-            let c = super::runtime()?.block_on(bench::visualizer_cost(runs.max(1), duration))?;
+            let c = bench::visualizer_cost(runs.max(1), duration)?;
             super::render(&c, json)
         }
         BenchCommand::Fleet {

@@ -3,8 +3,9 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
-use auvtwin_controller::ControllerService;
+use auvtwin_controller::ControllerSettings;
 use auvtwin_node::{VehicleArgs, ZenohArgs};
+use auvtwin_services::controller::{ControllerServiceSettings, DEFAULT_STANDBY_SETTLE};
 use clap::Args;
 
 use super::args::{load_scenario, HandoverArgs, MpcArgs, PlantArgs, PRECEDENCE};
@@ -16,18 +17,24 @@ pub struct ControllerArgs {
     pub zenoh: ZenohArgs,
     #[command(flatten)]
     pub vehicles: VehicleArgs,
-    /// Serve no vehicle while another controller's token for it is alive;
-    /// take it over (from the model by query) when that token disappears.
+    /// Serve a vehicle only while no active controller does: after seeing
+    /// none for --standby-settle at start, at once when the one serving it
+    /// leaves; yield the moment an active one appears.
     #[arg(long)]
     pub standby: bool,
+    /// Standby: how long no active controller must be seen for a vehicle
+    /// before a standby started with the fleet serves it (seconds).
+    #[arg(long, value_name = "S", default_value_t = DEFAULT_STANDBY_SETTLE.as_secs_f64(), requires = "standby")]
+    pub standby_settle: f64,
     #[command(flatten)]
     pub handover: HandoverArgs,
     /// Take only models signed for the vehicle by this Ed25519 public key
     /// (PEM, `openssl pkey -pubout`; the identifier's --sign-model-key):
     /// unsigned, foreign, re-addressed or altered models are refused and
-    /// counted (`signatures_rejected`).
+    /// counted (`signatures_rejected`). May repeat: a set of trusted keys
+    /// (a new key rotated in beside the old one).
     #[arg(long, value_name = "FILE.pem")]
-    pub trust_model_key: Option<std::path::PathBuf>,
+    pub trust_model_key: Vec<std::path::PathBuf>,
     /// Take the plant's limits, the reference, the dither and the correction
     /// gain from a scenario (name or file).
     #[arg(long)]
@@ -56,24 +63,33 @@ pub struct ControllerArgs {
 
 impl ControllerArgs {
     /// Defaults, then the scenario, then the typed flags.
-    pub fn service(&self) -> Result<ControllerService> {
+    pub fn service(&self) -> Result<ControllerServiceSettings> {
         let sc = load_scenario(self.scenario.as_deref())?;
         let plant = self.plant.resolve(sc.as_ref().map(|s| &s.plant))?;
         let reference = super::args::reference(self.reference.as_deref(), sc.as_ref(), &plant)?;
-        let settings = self.mpc.resolve(plant.limits, sc.as_ref())?;
-        let mut cfg = ControllerService::fleet(self.vehicles.resolve()?, settings, reference);
-        cfg.standby = self.standby;
+        let mut core =
+            ControllerSettings::new(self.mpc.resolve(plant.limits, sc.as_ref())?, reference);
+        core.preview = self.mpc.preview;
+        core.excitation.seed = self.seed;
+        core.dither = self.mpc.dither(sc.as_ref())?;
+        let mut cfg = ControllerServiceSettings::fleet(self.vehicles.resolve()?, core);
+        if self.standby {
+            anyhow::ensure!(
+                self.standby_settle.is_finite() && self.standby_settle >= 0.0,
+                "--standby-settle must be >= 0 s, got {}",
+                self.standby_settle
+            );
+            cfg.standby = Some(std::time::Duration::from_secs_f64(self.standby_settle));
+        }
         if self.handover.handover {
             cfg.command_congestion = zenoh::qos::CongestionControl::Drop;
         }
-        cfg.preview = self.mpc.preview;
-        cfg.excitation.seed = self.seed;
-        cfg.dither = self.mpc.dither(sc.as_ref())?;
         if let Some(p) = &self.model {
             cfg.model = Some(super::load_model(p)?);
         }
-        if let Some(p) = &self.trust_model_key {
-            cfg.trust_model_key = Some(auvtwin_node::signing::load_verifying_key(p)?);
+        for p in &self.trust_model_key {
+            cfg.trust_model_keys
+                .push(auvtwin_node::signing::load_verifying_key(p)?);
         }
         Ok(cfg)
     }
@@ -82,7 +98,7 @@ impl ControllerArgs {
 pub async fn run(a: ControllerArgs) -> Result<()> {
     let cfg = a.service()?;
     let report = auvtwin_node::serve(&a.zenoh, async |session, stop| {
-        auvtwin_controller::run(cfg, session, stop).await
+        auvtwin_services::controller::run(cfg, session, stop).await
     })
     .await?;
     if a.json {

@@ -1,12 +1,16 @@
-//! `auvtwin demo` (the default command): every service in one process.
+//! `auvtwin demo` (the default command): every service of one mission in
+//! one process.
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
 
+use crate::scenario::{default_ident, Scenario};
 use anyhow::Result;
-use auvtwin::demo::{self, DemoOptions};
-use auvtwin::scenario::{default_ident, Scenario};
 use auvtwin_koopman::InputMap;
-use auvtwin_twin::PlantConfig;
+use auvtwin_services::demo::{self, DemoRun, DemoSettings};
+use auvtwin_sim::MissionSettings;
+use auvtwin_twin::{Clock, PlantConfig};
 use auvtwin_visualizer::Sinks;
 use clap::Parser;
 
@@ -24,13 +28,10 @@ pub struct DemoArgs {
     /// Simulated duration (s) [default: the scenario's, 60 without one].
     #[arg(long)]
     pub duration: Option<f64>,
+    /// lockstep: the cores in one loop, the same run for the same seed;
+    /// realtime: the services on one Zenoh session at the plant's rate.
     #[command(flatten)]
     pub clock: ClockArgs,
-    /// Lockstep: do not wait for the identifier's and controller's workers
-    /// before each step (faster; the step at which a model reaches the
-    /// controller then depends on how the host schedules them).
-    #[arg(long)]
-    pub no_settle: bool,
     /// Vehicles in the fleet (auv1 … auvN), each with its own plant,
     /// controller and identifier core; the scenario applies to all.
     #[arg(long, default_value_t = 1)]
@@ -61,7 +62,7 @@ pub struct DemoArgs {
     /// Do not save a recording.
     #[arg(long, conflicts_with = "rrd_out")]
     pub no_rrd: bool,
-    /// Record every sample on the wire to this MCAP file, as `record` does.
+    /// Record every message to this MCAP file, as `record` does.
     #[arg(long, value_name = "FILE.mcap")]
     pub mcap: Option<PathBuf>,
     /// Start a rerun viewer and watch live (`pip install rerun-sdk==0.36.3`).
@@ -72,41 +73,36 @@ pub struct DemoArgs {
     pub json: bool,
 }
 
+/// Fleet ids `auv1` … `auv{n}`.
+pub fn fleet_ids(n: usize) -> Vec<String> {
+    (1..=n).map(|i| format!("auv{i}")).collect()
+}
+
 impl DemoArgs {
     /// Defaults, then the scenario, then the typed flags.
-    pub fn options(&self) -> Result<DemoOptions> {
+    pub fn options(&self) -> Result<DemoSettings> {
         let sc = match self.scenario.as_str() {
             "none" => None,
             name => Some(Scenario::load(name)?),
         };
-        let plant = self.plant.resolve(sc.as_ref().map(|s| &s.plant))?;
-        let mut opts = match &sc {
-            Some(sc) => DemoOptions::from_scenario(sc),
-            None => DemoOptions::paper(),
-        };
-        opts.reference = super::args::reference(None, sc.as_ref(), &plant)?;
-        if sc.is_none() {
-            opts.ident = default_ident(&plant);
-        }
-        opts.plant = plant;
+        let mut plant = self.plant.resolve(sc.as_ref().map(|s| &s.plant))?;
         if let Some(seed) = self.seed {
-            opts.plant.seed = seed;
+            plant.seed = seed;
         }
-        if let Some(d) = self.duration {
-            if !(d.is_finite() && d > 0.0) {
-                anyhow::bail!("--duration must be > 0, got {d}");
+        let duration_s = match self.duration {
+            Some(d) if !(d.is_finite() && d > 0.0) => {
+                anyhow::bail!("--duration must be > 0, got {d}")
             }
-            opts.duration_s = d;
-        }
-        opts.clock = self.clock.clock();
-        opts.ident.input_map = self.input_map.unwrap_or(opts.ident.input_map);
-        self.policy.apply(&mut opts.ident);
-        opts.ident.validate()?;
-        opts.mpc = self.mpc.resolve(opts.plant.limits, sc.as_ref())?;
-        opts.dither = self.mpc.dither(sc.as_ref())?;
-        opts.preview = self.mpc.preview;
-        opts.settle = !self.no_settle;
-        opts.progress = !self.json;
+            Some(d) => d,
+            None => sc.as_ref().and_then(|s| s.duration_s).unwrap_or(60.0),
+        };
+        let mut ident = match &sc {
+            Some(sc) => sc.ident.clone(),
+            None => default_ident(&plant),
+        };
+        ident.input_map = self.input_map.unwrap_or(ident.input_map);
+        self.policy.apply(&mut ident);
+        ident.validate()?;
         if self.vehicles == 0 || self.vehicles > auvtwin_wire::keys::MAX_VEHICLES {
             anyhow::bail!(
                 "--vehicles {}: must be 1 to {}",
@@ -114,10 +110,21 @@ impl DemoArgs {
                 auvtwin_wire::keys::MAX_VEHICLES
             );
         }
-        opts.vehicles = demo::fleet_ids(self.vehicles);
         PlantConfig::check_spread(self.spread)?;
-        opts.spread = self.spread;
-        opts.sinks = Sinks {
+        let mission = MissionSettings {
+            reference: super::args::reference(None, sc.as_ref(), &plant)?,
+            mpc: self.mpc.resolve(plant.limits, sc.as_ref())?,
+            dither: self.mpc.dither(sc.as_ref())?,
+            preview: self.mpc.preview,
+            vehicles: fleet_ids(self.vehicles),
+            spread: self.spread,
+            ident,
+            duration_s,
+            excitation_seed: plant.seed.wrapping_add(7),
+            run_id: format!("demo-{}", plant.seed),
+            plant,
+        };
+        let sinks = Sinks {
             spawn: self.spawn_viewer,
             connect: None,
             save: match (&self.rrd_out, self.no_rrd) {
@@ -127,58 +134,74 @@ impl DemoArgs {
             },
         };
         #[cfg(not(feature = "viewer"))]
-        if !opts.sinks.is_empty() {
+        if !sinks.is_empty() {
             anyhow::bail!(
-                "demo {}: this build has no rerun; rebuild with the default `viewer` feature",
-                opts.sinks
+                "demo {sinks}: this build has no rerun; rebuild with the default `viewer` feature"
             );
         }
-        Ok(opts)
+        Ok(DemoSettings {
+            mission,
+            clock: self.clock.clock(),
+            sinks,
+            mcap: self.mcap.clone(),
+            scenario: sc.map(|s| s.name),
+            progress: None,
+            stop: None,
+        })
+    }
+}
+
+/// One run of the demo, stopped by Ctrl-C (then: interrupted).
+async fn once(mut settings: DemoSettings) -> Result<DemoRun> {
+    if settings.clock == Clock::Lockstep {
+        // The loop runs in a thread of its own: Ctrl-C stops it at its next
+        // step and its recordings are finished with what ran.
+        let stop = Arc::new(AtomicBool::new(false));
+        settings.stop = Some(stop.clone());
+        let mut task = tokio::task::spawn_blocking(move || demo::offline(&settings));
+        let run = tokio::select! {
+            r = &mut task => r,
+            _ = auvtwin_node::shutdown::signal() => {
+                stop.store(true, Ordering::Relaxed);
+                task.await
+            }
+        };
+        let run = run??;
+        return match run.stopped_at {
+            Some(_) => Err(super::Interrupted.into()),
+            None => Ok(run),
+        };
+    }
+    let run = async {
+        let session = demo::loopback_session().await?;
+        let run = demo::on_sessions(&settings, [&session, &session, &session]).await;
+        auvtwin_node::shutdown::close(session).await?;
+        Ok::<_, anyhow::Error>(run?)
+    };
+    tokio::select! {
+        r = run => r,
+        _ = auvtwin_node::shutdown::signal() => Err(super::Interrupted.into()),
     }
 }
 
 pub async fn run(a: DemoArgs) -> Result<()> {
-    let opts = a.options()?;
-    let session = demo::loopback_session().await?;
-    let recording = match &a.mcap {
-        Some(p) => Some(
-            auvtwin::mission::start_recording(
-                &session,
-                p,
-                &auvtwin_wire::Vehicles::List(opts.vehicles.clone()),
-            )
-            .await?,
-        ),
-        None => None,
-    };
-    let mut run = tokio::select! {
-        r = demo::run(&opts, &session) => r?,
-        _ = auvtwin_node::shutdown::signal() => {
-            if let Some(rec) = recording {
-                rec.finish().await?;
-            }
-            auvtwin_node::shutdown::close(session).await?;
-            return Err(super::Interrupted.into());
-        }
-    };
-    if let Some(rec) = recording {
-        let summary = rec.finish().await?;
-        run.report.mcap = Some(summary.file);
-        run.report.mcap_messages = Some(summary.messages);
-    }
+    let mut settings = a.options()?;
+    let steps = settings.mission.steps() * settings.mission.vehicles.len() as u64;
+    let stepped = Arc::new(AtomicU64::new(0));
+    settings.progress = Some(stepped.clone());
+    let bar = crate::progress::Follow::new(stepped, steps, !a.json, "demo");
+    let mut run = once(settings.clone()).await?;
+    drop(bar);
     if a.compare {
-        let mut frozen = opts.clone();
-        frozen.freeze_after_first = true;
+        let mut frozen = settings;
+        frozen.mission.ident.freeze_after_first = true;
         frozen.sinks = Sinks::default();
-        let f = tokio::select! {
-            r = demo::run(&frozen, &session) => r?,
-            _ = auvtwin_node::shutdown::signal() => {
-                auvtwin_node::shutdown::close(session).await?;
-                return Err(super::Interrupted.into());
-            }
-        };
+        frozen.mcap = None;
+        let stepped = Arc::new(AtomicU64::new(0));
+        frozen.progress = Some(stepped.clone());
+        let _bar = crate::progress::Follow::new(stepped, steps, !a.json, "frozen");
+        let f = once(frozen).await?;
         run.report.compare_with(&f.report);
     }
-    auvtwin_node::shutdown::close(session).await?;
     super::print_report(&run.report, a.json)
 }

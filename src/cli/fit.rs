@@ -3,8 +3,8 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
-use auvtwin::identify::{self, FitOptions, McapSource};
 use auvtwin_bag::TopicField;
+use auvtwin_sim::identify::{self, FitOptions, McapSource};
 use clap::Args;
 
 use super::args::{EdmdArgs, PlantArgs};
@@ -54,7 +54,7 @@ pub struct FitArgs {
     /// With --csv or --mcap: the fraction of episodes (the last ones) held
     /// out to validate the model on that data (`holdout_rel_rmse`); a bag of
     /// one episode holds out the last fraction of it.
-    #[arg(long, default_value_t = identify::DEFAULT_HOLDOUT)]
+    #[arg(long, default_value_t = identify::DEFAULT_HOLDOUT, value_parser = super::args::fraction_parser)]
     pub holdout: f64,
     /// Write the model file (what every --model reads).
     #[arg(long, value_name = "FILE")]
@@ -69,7 +69,7 @@ pub struct FitArgs {
 
 impl FitArgs {
     /// The fit these flags describe, over the paper's experiment.
-    pub fn options(&self, progress: bool) -> Result<FitOptions> {
+    pub fn options(&self) -> Result<FitOptions> {
         let mut o = FitOptions::paper(self.plant.resolve(None)?);
         self.edmd.apply_fit(&mut o);
         o.trajectories = self.trajectories;
@@ -88,13 +88,13 @@ impl FitArgs {
             _ => None,
         };
         o.holdout = self.holdout;
-        o.progress = progress;
         Ok(o)
     }
 }
 
 pub fn run(a: FitArgs) -> Result<()> {
-    let fitted = identify::fit(&a.options(!a.json)?)?;
+    let mut bars = crate::progress::Bars::new(!a.json);
+    let fitted = identify::fit(&a.options()?, &mut bars)?;
     if let Some(p) = &a.model_out {
         auvtwin_wire::write_model_file(p, &fitted.model)?;
     }

@@ -3,8 +3,10 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
-use auvtwin_identifier::{IdentConfig, IdentifierService};
+use auvtwin_identifier::IdentSettings;
 use auvtwin_node::{VehicleArgs, ZenohArgs};
+use auvtwin_services::controller::DEFAULT_STANDBY_SETTLE;
+use auvtwin_services::identifier::IdentifierServiceSettings;
 use clap::Args;
 
 use super::args::{load_scenario, EdmdArgs, PolicyArgs, PRECEDENCE};
@@ -16,10 +18,15 @@ pub struct IdentifierArgs {
     pub zenoh: ZenohArgs,
     #[command(flatten)]
     pub vehicles: VehicleArgs,
-    /// Publish for no vehicle while another identifier's token for it is
-    /// alive; take it over when that token disappears.
+    /// Publish for a vehicle only while no active identifier does (the
+    /// data is kept warm): after seeing none for --standby-settle at start,
+    /// at once when the one serving it leaves.
     #[arg(long)]
     pub standby: bool,
+    /// Standby: how long no active identifier must be seen for a vehicle
+    /// before a standby started with the fleet serves it (seconds).
+    #[arg(long, value_name = "S", default_value_t = DEFAULT_STANDBY_SETTLE.as_secs_f64(), requires = "standby")]
+    pub standby_settle: f64,
     /// Take the identification policy from a scenario (name or file).
     #[arg(long)]
     pub scenario: Option<String>,
@@ -46,22 +53,29 @@ pub struct IdentifierArgs {
 
 impl IdentifierArgs {
     /// Defaults, then the scenario's `[identifier]`, then the typed flags.
-    pub fn config(&self) -> Result<IdentConfig> {
+    pub fn config(&self) -> Result<IdentSettings> {
         let mut c = match load_scenario(self.scenario.as_deref())? {
             Some(sc) => sc.ident,
-            None => IdentConfig::default(),
+            None => IdentSettings::default(),
         };
         self.edmd.apply_ident(&mut c);
         self.policy.apply(&mut c);
+        c.freeze_after_first |= self.freeze_after_first;
         c.validate()?;
         Ok(c)
     }
 }
 
 pub async fn run(a: IdentifierArgs) -> Result<()> {
-    let mut svc = IdentifierService::fleet(a.vehicles.resolve()?, a.config()?);
-    svc.freeze_after_first = a.freeze_after_first;
-    svc.standby = a.standby;
+    let mut svc = IdentifierServiceSettings::fleet(a.vehicles.resolve()?, a.config()?);
+    if a.standby {
+        anyhow::ensure!(
+            a.standby_settle.is_finite() && a.standby_settle >= 0.0,
+            "--standby-settle must be >= 0 s, got {}",
+            a.standby_settle
+        );
+        svc.standby = Some(std::time::Duration::from_secs_f64(a.standby_settle));
+    }
     svc.history = a.history.clone();
     if let Some(p) = &a.sign_model_key {
         svc.sign_key = Some(std::sync::Arc::new(
@@ -69,7 +83,7 @@ pub async fn run(a: IdentifierArgs) -> Result<()> {
         ));
     }
     let report = auvtwin_node::serve(&a.zenoh, async |session, stop| {
-        auvtwin_identifier::run(svc, session, stop).await
+        auvtwin_services::identifier::run(svc, session, stop).await
     })
     .await?;
     if a.json {

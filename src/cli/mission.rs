@@ -4,9 +4,9 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{bail, Result};
-use auvtwin::mission::{self, Pace, RecordReport, ReplayOptions};
 use auvtwin_node::ZenohArgs;
-use auvtwin_wire::Vehicles;
+use auvtwin_services::mission::{self, Pace, RecordReport, ReplayOptions};
+use auvtwin_wire::{Kind, Role, Vehicles};
 use clap::Args;
 
 #[derive(Args, Debug)]
@@ -32,7 +32,7 @@ pub struct RecordArgs {
 fn vehicles(spec: &Option<String>) -> Result<Vehicles> {
     Ok(match spec {
         Some(s) => Vehicles::parse(s)?,
-        None => Vehicles::Alive,
+        None => Vehicles::Alive(String::new()),
     })
 }
 
@@ -85,11 +85,11 @@ pub struct ReplayArgs {
     /// Replay only these kinds of key (e.g. `state` to feed an identifier,
     /// `state,rpm,model` for a visualizer); default: every key.
     #[arg(long, value_name = "KIND,…", value_delimiter = ',')]
-    pub only: Vec<String>,
+    pub only: Vec<Kind>,
     /// Wait until every replayed vehicle has this service alive (its
     /// liveliness token), e.g. `identifier`; may repeat.
     #[arg(long, value_name = "SERVICE")]
-    pub wait_for: Vec<String>,
+    pub wait_for: Vec<Role>,
     /// Seconds to wait for --wait-for.
     #[arg(long, default_value_t = 10.0)]
     pub wait: f64,
@@ -101,11 +101,6 @@ pub struct ReplayArgs {
 pub async fn replay(a: ReplayArgs) -> Result<()> {
     if !(a.wait.is_finite() && a.wait >= 0.0) {
         bail!("--wait must be >= 0, got {}", a.wait);
-    }
-    for k in &a.only {
-        auvtwin_wire::keys::check_vehicle(k).map_err(|_| {
-            anyhow::anyhow!("--only {k:?}: not a key kind (e.g. state, rpm, model)")
-        })?;
     }
     let opts = ReplayOptions {
         file: a.file.clone(),

@@ -10,6 +10,7 @@ pub mod identifier;
 pub mod mission;
 pub mod router;
 pub mod sim;
+pub mod tools;
 pub mod twin;
 pub mod visualizer;
 

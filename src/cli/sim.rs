@@ -3,9 +3,9 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use auvtwin::closed_loop::{self, LoopOptions};
-use auvtwin::identify::FitOptions;
 use auvtwin_domain::Reference;
+use auvtwin_sim::closed_loop::{self, LoopOptions};
+use auvtwin_sim::identify::{self, FitOptions, NoProgress};
 use clap::Args;
 
 use super::args::{EdmdArgs, MpcArgs, PlantArgs};
@@ -63,7 +63,7 @@ pub fn run(a: SimArgs) -> Result<()> {
     a.edmd.apply_fit(&mut fit);
     let model = match &a.model {
         Some(p) => super::load_model(p)?,
-        None => auvtwin::identify::fit(&fit)?.model,
+        None => identify::fit(&fit, &mut NoProgress)?.model,
     };
     let settings = a.mpc.resolve(plant.limits, None)?;
     let duration = a.duration.unwrap_or_else(|| once_through(&reference));
@@ -76,15 +76,7 @@ pub fn run(a: SimArgs) -> Result<()> {
         dither: a.mpc.dither(None)?,
         seed: fit.seed,
     };
-    let (report, rows) = closed_loop::run(
-        &plant,
-        model,
-        settings,
-        &reference,
-        steps,
-        options,
-        |_, _| {},
-    )?;
+    let (report, rows) = closed_loop::run(&plant, model, settings, &reference, steps, options)?;
     if let Some(p) = &a.log_out {
         let mut w =
             csv::Writer::from_path(p).with_context(|| format!("creating {}", p.display()))?;

@@ -5,8 +5,8 @@ use std::time::Duration;
 
 use anyhow::Result;
 use auvtwin_node::{VehicleArgs, ZenohArgs};
-use auvtwin_twin::TwinService;
-use auvtwin_wire::Vehicles;
+use auvtwin_services::twin::TwinSettings;
+use auvtwin_wire::{Role, Vehicles};
 use clap::Args;
 
 use super::args::{
@@ -59,7 +59,7 @@ pub struct TwinArgs {
     /// tokens) before the first step, within --wait-for-controller; may
     /// repeat (default: controller).
     #[arg(long, value_name = "SERVICE")]
-    pub wait_for: Vec<String>,
+    pub wait_for: Vec<Role>,
     /// Append the per-step log to this CSV as the run goes, flushed every
     /// second (episode,vehicle,k,t,v,v_true,s,failsafe; `fit --csv` takes it).
     #[arg(long, value_name = "FILE")]
@@ -74,7 +74,7 @@ pub async fn run(a: TwinArgs) -> Result<()> {
     let plant = a.plant.resolve(sc.as_ref().map(|s| &s.plant))?;
     let vehicles = match a.vehicles.resolve()? {
         Vehicles::List(l) => l,
-        Vehicles::Alive => anyhow::bail!(
+        Vehicles::Alive(_) => anyhow::bail!(
             "twin --vehicles '*': the twin defines its vehicles; give a list such as 'auv{{1..10}}'"
         ),
     };
@@ -84,7 +84,7 @@ pub async fn run(a: TwinArgs) -> Result<()> {
              and a put that blocks on Zenoh's rx thread can hold the thread that drains its queue"
         );
     }
-    let mut cfg = TwinService::fleet(plant, vehicles);
+    let mut cfg = TwinSettings::fleet(plant, vehicles);
     cfg.spread = a.spread;
     cfg.clock = a.clock.clock();
     cfg.steps = a.steps;
@@ -92,7 +92,7 @@ pub async fn run(a: TwinArgs) -> Result<()> {
     cfg.command_timeout = Duration::from_millis(a.timeout_ms);
     cfg.speedup = a.speedup;
     cfg.group_spacing = Duration::from_micros(a.group_spacing_us);
-    cfg.wait_for_controller =
+    cfg.wait =
         (a.wait_for_controller > 0.0).then(|| Duration::from_secs_f64(a.wait_for_controller));
     if !a.wait_for.is_empty() {
         cfg.wait_for = a.wait_for.clone();
@@ -100,12 +100,12 @@ pub async fn run(a: TwinArgs) -> Result<()> {
     cfg.keep_log = false;
     cfg.log_out = a.log_out.clone();
     let report = auvtwin_node::serve(&a.zenoh, async |session, stop| {
-        auvtwin_twin::run(cfg, session, stop).await
+        auvtwin_services::twin::run(cfg, session, stop).await
     })
     .await?;
     if a.json {
         let mut v = serde_json::to_value(&report)?;
-        v["cpu_s"] = serde_json::json!(auvtwin::bench::cpu_seconds(std::process::id()));
+        v["cpu_s"] = serde_json::json!(auvtwin_bench::fleet::cpu_seconds(std::process::id()));
         println!("{v}");
     }
     Ok(())

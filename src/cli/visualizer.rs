@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use auvtwin_node::{VehicleArgs, ZenohArgs};
-use auvtwin_visualizer::{Sinks, VisualizerService};
+use auvtwin_visualizer::{Sinks, VisualizerSettings};
 use auvtwin_wire::Vehicles;
 use clap::Args;
 
@@ -31,11 +31,11 @@ pub struct VisualizerArgs {
 
 pub async fn run(a: VisualizerArgs) -> Result<()> {
     let vehicles = if a.vehicles.vehicle.is_none() && a.vehicles.vehicles.is_none() {
-        Vehicles::Alive
+        Vehicles::Alive(String::new())
     } else {
         a.vehicles.resolve()?
     };
-    let mut cfg = VisualizerService::new(
+    let mut cfg = VisualizerSettings::new(
         vehicles,
         Sinks {
             spawn: a.spawn_viewer,

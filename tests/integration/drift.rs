@@ -6,16 +6,12 @@ use super::support::*;
 async fn drift_scenario_reidentifies_and_recovers_in_process() {
     let _serial = SERIAL.lock().await;
     let session = demo::loopback_session().await.unwrap();
-    let live = within(60.0, "drift", demo::run(&drift_options(false), &session))
+    let live = within(60.0, "drift", offline(drift_options(false).clone()))
         .await
         .unwrap();
-    let frozen = within(
-        60.0,
-        "drift frozen",
-        demo::run(&drift_options(true), &session),
-    )
-    .await
-    .unwrap();
+    let frozen = within(60.0, "drift frozen", offline(drift_options(true).clone()))
+        .await
+        .unwrap();
     within(5.0, "close", async { session.close().await })
         .await
         .unwrap();
@@ -52,7 +48,7 @@ async fn drift_scenario_reidentifies_and_recovers_in_process() {
 }
 
 /// Runs the drift scenario as three processes; returns (metrics, controller report).
-fn drift_processes(frozen: bool) -> (demo::DriftMetrics, serde_json::Value) {
+fn drift_processes(frozen: bool) -> (auvtwin_sim::DriftMetrics, serde_json::Value) {
     let port = free_port();
     let ep = endpoint(port);
     let dir = std::env::temp_dir().join(format!("auvtwin-drift-{}-{frozen}", std::process::id()));
@@ -101,7 +97,7 @@ fn drift_processes(frozen: bool) -> (demo::DriftMetrics, serde_json::Value) {
         * 0.01;
     let sc = auvtwin::scenario::Scenario::load("drift").unwrap();
     (
-        demo::drift_metrics(sc.reference.as_ref().unwrap(), &rows, first, 30.0, 20.0),
+        auvtwin_sim::drift_metrics(sc.reference.as_ref().unwrap(), &rows, first, 30.0, 20.0),
         report,
     )
 }

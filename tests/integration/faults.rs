@@ -449,12 +449,12 @@ async fn a_stalling_and_cut_link_fires_the_failsafe_and_the_loop_recovers() {
     let ctl_s = connector(relay_port).await;
     let (stop_ident, ident) = start_identifier(&ident_s);
     let (stop_ctl, ctl) = start_controller(&ctl_s);
-    let mut twin = TwinService::new(PlantConfig::preset(Preset::Paper), "auv1");
+    let mut twin = TwinSettings::new(PlantConfig::preset(Preset::Paper), "auv1");
     twin.steps = Some(9000);
     twin.command_timeout = Duration::from_millis(20);
     let twin_task = tokio::spawn({
         let s = twin_s.clone();
-        async move { auvtwin_twin::run(twin, &s, std::future::pending()).await }
+        async move { auvtwin_services::twin::run(twin, &s, std::future::pending()).await }
     });
     let k = Arc::new(AtomicU64::new(0));
     let watch = watch_k(&ident_s, k.clone()).await;
@@ -493,7 +493,7 @@ async fn a_stalling_and_cut_link_fires_the_failsafe_and_the_loop_recovers() {
 
     // No stall: every step ran; the fault windows fired the failsafe, each
     // failsafe step within the limits and never speeding the propeller up.
-    assert_eq!(tr.steps, 9000);
+    assert_eq!(tr.steps_per_vehicle, 9000);
     let limits = auvtwin_domain::Limits::PAPER;
     for &(what, k0, k1) in &windows {
         let span = &tr.log()[k0 as usize..(k1 as usize).min(tr.log().len())];
@@ -526,27 +526,27 @@ async fn a_stalling_and_cut_link_fires_the_failsafe_and_the_loop_recovers() {
         rmse <= 0.02,
         "tracking after the faults: rmse_settled {rmse}"
     );
-    assert_eq!((rc.qp_clamped, rc.fallbacks), (0, 0));
+    assert_eq!((rc.totals.qp_clamped, rc.totals.fallbacks), (0, 0));
     // The stall held the controller's answers for ~20 failsafe steps; once
     // released they arrived for old steps: counted stale, and none of them
     // was applied — every step that did not run on the failsafe took a
     // command answering its own step, so applied + stale fit in what the
     // controller sent.
     assert!(
-        tr.stale_commands >= 5,
+        tr.totals.stale_commands >= 5,
         "the stall released only {} stale commands",
-        tr.stale_commands
+        tr.totals.stale_commands
     );
-    let applied = tr.steps - tr.failsafe_steps;
+    let applied = tr.steps_per_vehicle - tr.totals.failsafe_steps;
     assert!(
-        applied + tr.stale_commands <= rc.commands,
+        applied + tr.totals.stale_commands <= rc.totals.commands,
         "applied {applied} + stale {} > sent {}",
-        tr.stale_commands,
-        rc.commands
+        tr.totals.stale_commands,
+        rc.totals.commands
     );
     eprintln!(
         "faults {windows:?}: failsafe steps {}, late {}, stale {}, tail {:?}",
-        tr.failsafe_steps, tr.late_commands, tr.stale_commands, tail_wall
+        tr.totals.failsafe_steps, tr.totals.late_commands, tr.totals.stale_commands, tail_wall
     );
 }
 
@@ -669,7 +669,7 @@ fn peer_args(head: &[&str]) -> Vec<String> {
 
 /// Spawns the binary with `args` and, if given, one environment variable
 /// (a fault-injection point).
-fn spawn_env(args: &[String], var: Option<(&str, &str)>) -> Child {
+fn spawn_env(args: &[String], var: Option<(&str, &str)>) -> super::support::Proc {
     let mut c = Command::new(binary());
     c.args(args)
         .env("RUST_LOG", "warn")
@@ -678,7 +678,9 @@ fn spawn_env(args: &[String], var: Option<(&str, &str)>) -> Child {
     if let Some((k, v)) = var {
         c.env(k, v);
     }
-    c.spawn().expect("spawn auvtwin")
+    c.spawn()
+        .map(super::support::Proc::new)
+        .expect("spawn auvtwin")
 }
 
 /// Polls `cond` every 20 ms for up to `secs` (a blocking wait for process tests).
@@ -780,7 +782,7 @@ fn a_slow_model_build_never_holds_up_the_commands() {
     let ctl_args = peer_args(&["controller", "-e", &ep, "--json"]);
     let mut ctl = spawn_env(
         &ctl_args,
-        Some((auvtwin_controller::MODEL_BUILD_PAUSE, "3000")),
+        Some((auvtwin_services::controller::MODEL_BUILD_PAUSE, "3000")),
     );
     assert_eq!(wait_exit(&mut twin, 120.0), Some(0), "twin exit status");
     let twin_report = json_of(twin);

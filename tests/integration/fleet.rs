@@ -4,7 +4,6 @@
 //! model histories, and bad vehicle sets.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::sync::{Arc, Mutex};
 
 use auvtwin_wire::{decode, keys, ModelMsg, StateMsg, Vehicles};
 
@@ -17,40 +16,18 @@ async fn ten_vehicles_that_differ_each_get_a_model_track_and_recover_after_the_d
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("fleet.rrd");
-    let session = demo::loopback_session().await.unwrap();
-    // The newest model of every vehicle, as it went out on the wire.
-    let models: Arc<Mutex<BTreeMap<String, auvtwin_koopman::KoopmanModel>>> = Arc::default();
-    let _watch = session
-        .declare_subscriber(keys::every("model"))
-        .callback({
-            let models = models.clone();
-            move |s| {
-                let v = keys::parse(s.key_expr().as_str())
-                    .unwrap()
-                    .vehicle
-                    .to_string();
-                let m = decode::<ModelMsg>(&s.payload().to_bytes()).unwrap();
-                models.lock().unwrap().insert(v, m.model);
-            }
-        })
-        .await
-        .unwrap();
     let mut opts = drift_options(false);
-    opts.vehicles = demo::fleet_ids(10);
-    opts.spread = 0.2;
+    opts.mission.vehicles = auvtwin::cli::demo::fleet_ids(10);
+    opts.mission.spread = 0.2;
     opts.sinks.save = Some(file.clone());
-    let run = within(120.0, "fleet of ten", demo::run(&opts, &session))
-        .await
-        .unwrap();
-    drop(_watch);
-    within(5.0, "close", async { session.close().await })
+    let run = within(120.0, "fleet of ten", offline(opts.clone()))
         .await
         .unwrap();
     let r = &run.report;
     assert_eq!(r.vehicles, 10);
-    assert_eq!(run.twin.total_steps, 10 * 9000);
+    assert_eq!(run.twin.totals.steps, 10 * 9000);
     assert_eq!((r.qp_clamped, r.fallbacks, r.violations), (0, 0, 0));
-    assert_eq!(run.twin.conflicts, 0);
+    assert_eq!(run.twin.totals.conflicts, 0);
     for v in &r.per_vehicle {
         let (before, after) = (
             v.rmse_settled_before
@@ -89,9 +66,10 @@ async fn ten_vehicles_that_differ_each_get_a_model_track_and_recover_after_the_d
         );
     }
     // Each vehicle has its own model: the plants differ, so do the fits.
-    let models = models.lock().unwrap();
-    assert_eq!(models.len(), 10, "{:?}", models.keys());
-    let list: Vec<_> = models.values().collect();
+    let list: Vec<_> = (run.identifier.per_vehicle.iter())
+        .filter_map(|v| v.model.as_ref())
+        .collect();
+    assert_eq!(list.len(), 10);
     for (i, a) in list.iter().enumerate() {
         for b in &list[i + 1..] {
             let diff = (&a.a - &b.a).abs().max() + (&a.b - &b.b).abs().max();
@@ -101,7 +79,7 @@ async fn ten_vehicles_that_differ_each_get_a_model_track_and_recover_after_the_d
     // The recording holds every vehicle in the fleet overview and its own tree.
     if let Some(rerun) = rerun_cli() {
         let rows = rrd_rows(&rerun, &file);
-        for v in &opts.vehicles {
+        for v in &opts.mission.vehicles {
             for entity in [
                 format!("/fleet/tracking_error/{v}"),
                 format!("/vehicles/{v}/speed/actual"),
@@ -124,21 +102,20 @@ async fn vehicles_join_and_leave_while_a_controller_serves_every_live_twin() {
     let ctl_s = listener(port).await;
     let twin_s = connector(port).await;
     let watch_s = connector(port).await;
-    let (stop, sd) = demo::shutdown_pair();
+    let (stop, sd) = shutdown_pair();
     let ctl = tokio::spawn({
         let s = ctl_s.clone();
         async move {
-            let cfg = ControllerService::fleet(
-                Vehicles::Alive,
-                MpcSettings::default(),
-                paper_reference(),
+            let cfg = ControllerServiceSettings::fleet(
+                Vehicles::Alive(String::new()),
+                paper_controller(),
             );
-            auvtwin_controller::run(cfg, &s, sd.wait()).await
+            auvtwin_services::controller::run(cfg, &s, sd.wait()).await
         }
     });
     tokio::time::sleep(Duration::from_millis(300)).await;
     let twin = |vehicles: &[&str], run: &str, steps: u64| {
-        let mut t = TwinService::fleet(
+        let mut t = TwinSettings::fleet(
             PlantConfig::preset(Preset::Paper),
             vehicles.iter().map(|v| v.to_string()).collect(),
         );
@@ -150,10 +127,10 @@ async fn vehicles_join_and_leave_while_a_controller_serves_every_live_twin() {
     // Twin A hosts a1 and a2; while it runs, twin B brings b1; A ends first.
     let a = tokio::spawn({
         let (s, t) = (twin_s.clone(), twin(&["a1", "a2"], "A", 3000));
-        async move { auvtwin_twin::run(t, &s, std::future::pending()).await }
+        async move { auvtwin_services::twin::run(t, &s, std::future::pending()).await }
     });
     tokio::time::sleep(Duration::from_millis(30)).await;
-    let b = auvtwin_twin::run(twin(&["b1"], "B", 6000), &twin_s, std::future::pending());
+    let b = auvtwin_services::twin::run(twin(&["b1"], "B", 6000), &twin_s, std::future::pending());
     let (ra, rb) = within(60.0, "twins A and B", async { tokio::join!(a, b) }).await;
     let (ra, rb) = (ra.unwrap().unwrap(), rb.unwrap());
     let alive = |v: &'static str| {
@@ -161,7 +138,7 @@ async fn vehicles_join_and_leave_while_a_controller_serves_every_live_twin() {
         async move {
             let replies = s
                 .liveliness()
-                .get(keys::alive(v, "controller"))
+                .get(keys::alive(v, Role::Controller))
                 .timeout(Duration::from_millis(300))
                 .await
                 .unwrap();
@@ -176,16 +153,17 @@ async fn vehicles_join_and_leave_while_a_controller_serves_every_live_twin() {
     for (r, vs) in [(&ra, ["a1", "a2"].as_slice()), (&rb, ["b1"].as_slice())] {
         for v in vs {
             let f = r.vehicle(v).unwrap();
-            assert_eq!(f.failsafe_steps, 0, "{v} fell to the failsafe");
+            assert_eq!(f.stats.failsafe_steps, 0, "{v} fell to the failsafe");
             assert!(
-                f.latency.count() >= f.steps,
+                f.latency.count() >= f.stats.steps,
                 "{v}: {} answers",
                 f.latency.count()
             );
         }
     }
-    // With both twins gone, the controller has let go of their vehicles.
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    // With both twins gone, the controller has let go of their vehicles
+    // (once they have lingered, in case their twins come back).
+    tokio::time::sleep(auvtwin_node::host::DEFAULT_LINGER + Duration::from_millis(500)).await;
     for v in ["a1", "a2", "b1"] {
         assert!(!alive(v).await, "the controller still holds {v}");
     }
@@ -198,9 +176,14 @@ async fn vehicles_join_and_leave_while_a_controller_serves_every_live_twin() {
         .map(|r| r.vehicle.as_str())
         .collect();
     assert_eq!(served, BTreeSet::from(["a1", "a2", "b1"]));
-    assert_eq!((report.qp_clamped, report.fallbacks), (0, 0));
+    assert_eq!((report.totals.qp_clamped, report.totals.fallbacks), (0, 0));
     for r in &report.per_vehicle {
-        assert!(r.commands >= 3000, "{}: {} commands", r.vehicle, r.commands);
+        assert!(
+            r.stats.commands >= 3000,
+            "{}: {} commands",
+            r.vehicle,
+            r.stats.commands
+        );
     }
     for s in [ctl_s, twin_s, watch_s] {
         within(5.0, "close", async { s.close().await })
@@ -356,14 +339,14 @@ async fn each_vehicles_model_history_survives_an_identifier_restart() {
     let _ = std::fs::remove_dir_all(&dir);
     let history = dir.join("models");
     let ident_cfg = || {
-        let mut c = IdentifierService::fleet(
+        let mut c = IdentifierServiceSettings::fleet(
             Vehicles::parse("auv{1..2}").unwrap(),
-            IdentConfig {
+            IdentSettings {
                 first_fit: 300,
                 refit_every: 200,
                 holdout: 200,
                 val_horizon: 50,
-                ..IdentConfig::default()
+                ..IdentSettings::default()
             },
         );
         c.history = Some(history.clone());
@@ -373,31 +356,33 @@ async fn each_vehicles_model_history_survives_an_identifier_restart() {
     let twin_s = listener(port).await;
     let ident_s = connector(port).await;
     let ctl_s = connector(port).await;
-    let (stop, sd) = demo::shutdown_pair();
+    let (stop, sd) = shutdown_pair();
     let ident = tokio::spawn({
         let (s, c) = (ident_s.clone(), ident_cfg());
-        async move { auvtwin_identifier::run(c, &s, sd.wait()).await }
+        async move { auvtwin_services::identifier::run(c, &s, sd.wait()).await }
     });
     tokio::time::sleep(Duration::from_millis(200)).await;
-    let mut twin = TwinService::fleet(PlantConfig::preset(Preset::Paper), demo::fleet_ids(2));
+    let mut twin = TwinSettings::fleet(
+        PlantConfig::preset(Preset::Paper),
+        auvtwin::cli::demo::fleet_ids(2),
+    );
     twin.steps = Some(2500);
     twin.spread = 0.1;
-    let (stop_c, sdc) = demo::shutdown_pair();
+    let (stop_c, sdc) = shutdown_pair();
     let ctl = tokio::spawn({
         let s = ctl_s.clone();
         async move {
-            let cfg = ControllerService::fleet(
+            let cfg = ControllerServiceSettings::fleet(
                 Vehicles::parse("auv1,auv2").unwrap(),
-                MpcSettings::default(),
-                paper_reference(),
+                paper_controller(),
             );
-            auvtwin_controller::run(cfg, &s, sdc.wait()).await
+            auvtwin_services::controller::run(cfg, &s, sdc.wait()).await
         }
     });
     within(
         60.0,
         "twin",
-        auvtwin_twin::run(twin, &twin_s, std::future::pending()),
+        auvtwin_services::twin::run(twin, &twin_s, std::future::pending()),
     )
     .await
     .unwrap();
@@ -441,10 +426,10 @@ async fn each_vehicles_model_history_survives_an_identifier_restart() {
     // A new identifier, alone on a new session (nobody to answer a query):
     // it starts from each vehicle's own history.
     let alone = demo::loopback_session().await.unwrap();
-    let (stop, sd) = demo::shutdown_pair();
+    let (stop, sd) = shutdown_pair();
     let second = tokio::spawn({
         let (s, c) = (alone.clone(), ident_cfg());
-        async move { auvtwin_identifier::run(c, &s, sd.wait()).await }
+        async move { auvtwin_services::identifier::run(c, &s, sd.wait()).await }
     });
     tokio::time::sleep(Duration::from_millis(500)).await;
     stop.fire();
@@ -458,7 +443,7 @@ async fn each_vehicles_model_history_survives_an_identifier_restart() {
     for v in ["auv1", "auv2"] {
         let r = second.vehicle(v).unwrap();
         assert_eq!(r.resumed_from, Some(newest[v]), "{v}");
-        assert_eq!(r.history_models, on_disk(v).len(), "{v}");
+        assert_eq!(r.stats.history_models, on_disk(v).len() as u64, "{v}");
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -510,46 +495,48 @@ async fn a_standby_identifier_takes_over_and_the_versions_continue() {
     let ident_s = connector(port).await;
     let standby_s = connector(port).await;
     let ctl_s = connector(port).await;
-    let quick = IdentConfig {
+    let quick = IdentSettings {
         first_fit: 300,
         refit_every: 100,
         holdout: 100,
         val_horizon: 50,
         margin: 0.0,
-        ..IdentConfig::default()
+        ..IdentSettings::default()
     };
     let vehicles = Vehicles::parse("auv{1..2}").unwrap();
-    let (stop_a, sda) = demo::shutdown_pair();
+    let (stop_a, sda) = shutdown_pair();
     let ident_a = tokio::spawn({
         let (s, c) = (
             ident_s.clone(),
-            IdentifierService::fleet(vehicles.clone(), quick.clone()),
+            IdentifierServiceSettings::fleet(vehicles.clone(), quick.clone()),
         );
-        async move { auvtwin_identifier::run(c, &s, sda.wait()).await }
+        async move { auvtwin_services::identifier::run(c, &s, sda.wait()).await }
     });
     tokio::time::sleep(Duration::from_millis(200)).await;
-    let (stop_s, sds) = demo::shutdown_pair();
+    let (stop_s, sds) = shutdown_pair();
     let standby = tokio::spawn({
-        let mut c = IdentifierService::fleet(Vehicles::Alive, quick.clone());
-        c.standby = true;
+        let mut c = IdentifierServiceSettings::fleet(Vehicles::Alive(String::new()), quick.clone());
+        c.standby = Some(Duration::from_secs(3));
         let s = standby_s.clone();
-        async move { auvtwin_identifier::run(c, &s, sds.wait()).await }
+        async move { auvtwin_services::identifier::run(c, &s, sds.wait()).await }
     });
-    let (stop_c, sdc) = demo::shutdown_pair();
+    let (stop_c, sdc) = shutdown_pair();
     let ctl = tokio::spawn({
         let s = ctl_s.clone();
-        let cfg =
-            ControllerService::fleet(vehicles.clone(), MpcSettings::default(), paper_reference());
-        async move { auvtwin_controller::run(cfg, &s, sdc.wait()).await }
+        let cfg = ControllerServiceSettings::fleet(vehicles.clone(), paper_controller());
+        async move { auvtwin_services::controller::run(cfg, &s, sdc.wait()).await }
     });
     // The twin paced at 10x real time: 600 steps (first models) in 0.6 s.
-    let mut twin = TwinService::fleet(PlantConfig::preset(Preset::Paper), demo::fleet_ids(2));
+    let mut twin = TwinSettings::fleet(
+        PlantConfig::preset(Preset::Paper),
+        auvtwin::cli::demo::fleet_ids(2),
+    );
     twin.clock = auvtwin_twin::Clock::Realtime;
     twin.speedup = 10.0;
     twin.steps = Some(3000);
     let twin_task = tokio::spawn({
         let s = twin_s.clone();
-        async move { auvtwin_twin::run(twin, &s, std::future::pending()).await }
+        async move { auvtwin_services::twin::run(twin, &s, std::future::pending()).await }
     });
     tokio::time::sleep(Duration::from_millis(1200)).await;
     // The active identifier stops (its tokens go); the standby takes over.
@@ -568,7 +555,7 @@ async fn a_standby_identifier_takes_over_and_the_versions_continue() {
             .await
             .unwrap();
     }
-    let taken: BTreeSet<&str> = s.takeovers.iter().map(String::as_str).collect();
+    let taken: BTreeSet<&str> = s.taken_over().collect();
     assert_eq!(taken, BTreeSet::from(["auv1", "auv2"]));
     for v in ["auv1", "auv2"] {
         let before: Vec<u64> = a
@@ -604,30 +591,21 @@ async fn a_standby_identifier_takes_over_and_the_versions_continue() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_same_seed_gives_the_same_run_in_one_process() {
+async fn the_same_seed_gives_the_same_run_in_the_offline_loop() {
     let _serial = SERIAL.lock().await;
-    // Three vehicles that differ, every service in one process, lockstep:
-    // the twin settles the workers before each step, so models are taken
-    // at the same steps and every speed is the same, bit for bit.
-    let mut opts = DemoOptions::paper();
-    opts.vehicles = demo::fleet_ids(3);
-    opts.spread = 0.2;
-    opts.duration_s = 25.0;
-    let session = demo::loopback_session().await.unwrap();
+    // Three vehicles that differ, the cores in the offline loop: models are
+    // taken at the same steps and every speed is the same, bit for bit,
+    // with nothing global between the runs.
+    let mut opts = paper_demo();
+    opts.mission.vehicles = auvtwin::cli::demo::fleet_ids(3);
+    opts.mission.spread = 0.2;
+    opts.mission.duration_s = 25.0;
     let mut runs = Vec::new();
     for _ in 0..2 {
-        runs.push(
-            within(60.0, "demo", demo::run(&opts, &session))
-                .await
-                .unwrap(),
-        );
+        runs.push(within(60.0, "demo", offline(opts.clone())).await.unwrap());
     }
-    within(5.0, "close", async { session.close().await })
-        .await
-        .unwrap();
     let (a, b) = (&runs[0], &runs[1]);
-    assert_eq!(a.twin.unsettled + b.twin.unsettled, 0);
-    for v in &opts.vehicles {
+    for v in &opts.mission.vehicles {
         let (la, lb) = (
             &a.twin.vehicle(v).unwrap().log,
             &b.twin.vehicle(v).unwrap().log,
@@ -657,15 +635,15 @@ async fn a_command_on_another_vehicles_key_is_refused_and_counted_as_misrouted()
     let port = free_port();
     let twin_s = listener(port).await;
     let sender = connector(port).await;
-    let mut t = TwinService::fleet(
+    let mut t = TwinSettings::fleet(
         PlantConfig::preset(Preset::Paper),
         vec!["w1".into(), "w2".into()],
     );
     t.steps = Some(40);
     t.command_timeout = Duration::from_millis(40);
-    t.wait_for_controller = Some(Duration::from_secs(10));
+    t.wait = Some(Duration::from_secs(10));
     let states = sender
-        .declare_subscriber(keys::every("state"))
+        .declare_subscriber(keys::every("", Kind::State))
         .await
         .unwrap();
     // The twin starts when both vehicles have a controller: the sender.
@@ -673,7 +651,7 @@ async fn a_command_on_another_vehicles_key_is_refused_and_counted_as_misrouted()
     for v in ["w1", "w2"] {
         let token = sender
             .liveliness()
-            .declare_token(keys::alive(v, "controller"));
+            .declare_token(keys::alive(v, Role::Controller));
         tokens.push(token.await.unwrap());
     }
     // Every state gets an answer with its run and step. w1's are its own;
@@ -691,19 +669,20 @@ async fn a_command_on_another_vehicles_key_is_refused_and_counted_as_misrouted()
         }
     };
     let report = tokio::select! {
-        r = within(30.0, "twin", auvtwin_twin::run(t, &twin_s, std::future::pending())) => r.unwrap(),
+        r = within(30.0, "twin", auvtwin_services::twin::run(t, &twin_s, std::future::pending())) => r.unwrap(),
         _ = pump => panic!("the state subscriber ended"),
     };
     drop(tokens);
     let (w1, w2) = (report.vehicle("w1").unwrap(), report.vehicle("w2").unwrap());
-    let figures = |r: &auvtwin_twin::VehicleReport| (r.steps, r.failsafe_steps, r.misrouted);
+    let figures =
+        |r: &auvtwin_twin::TwinVehicleReport| (r.stats.steps, r.stats.failsafe_steps, r.misrouted);
     assert_eq!(figures(w1), (40, 0, 0));
     // w2 took none of them: each of its steps fell to the failsafe.
     let (steps, failsafe, misrouted) = figures(w2);
     assert_eq!((steps, failsafe), (40, 40));
     assert!(misrouted >= 40, "{misrouted} misrouted");
     assert_eq!(report.misrouted, w2.misrouted);
-    assert_eq!(report.conflicts, 0);
+    assert_eq!(report.totals.conflicts, 0);
 }
 
 /// `--handover` runs Zenoh's tx runtime on its rx threads: a put that waited
@@ -787,7 +766,7 @@ fn with_the_runtimes_handed_over_a_fleet_query_is_answered_and_the_loop_holds() 
     assert_eq!(replies.len(), FLEET, "held models answered");
     assert_eq!(twin_report["failsafe_steps"], 0, "commands lost");
     assert_eq!(twin_report["conflicts"], 0);
-    assert_eq!(twin_report["steps"], 400);
+    assert_eq!(twin_report["steps_per_vehicle"], 400);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

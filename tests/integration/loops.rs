@@ -9,25 +9,25 @@ async fn in_process_loop_from_excitation_to_tracking() {
     let twin_s = listener(port).await;
     let ident_s = connector(port).await;
     let ctl_s = connector(port).await;
-    let mut opts = DemoOptions::paper();
-    opts.duration_s = 40.0;
+    let mut opts = paper_demo();
+    opts.mission.duration_s = 40.0;
     let run = within(
         60.0,
         "in-process loop",
-        demo::run_on(&opts, [&twin_s, &ident_s, &ctl_s]),
+        demo::on_sessions(&opts, [&twin_s, &ident_s, &ctl_s]),
     )
     .await
     .expect("demo run");
     let r = &run.report;
     assert_eq!(r.steps, 4000);
     assert!(
-        run.controller.excite_steps > 0,
+        run.controller.totals.excite_steps > 0,
         "the loop must start by exciting"
     );
     assert!(r.model_versions >= 1, "no model was published");
     let first = r.first_mpc_step.expect("the MPC never ran");
     assert!(
-        first >= opts.ident.first_fit,
+        first >= opts.mission.ident.first_fit,
         "MPC before the first fit could exist"
     );
     assert!(r.rmse_settled <= 0.02, "rmse_settled {}", r.rmse_settled);
@@ -57,13 +57,13 @@ async fn late_controller_gets_the_current_model_by_query_and_tracks() {
 
     // Phase 1: a controller excites until the identifier has published.
     let (stop1, ctl1) = start_controller(&ctl_s);
-    let mut twin = TwinService::new(PlantConfig::preset(Preset::Paper), "auv1");
+    let mut twin = TwinSettings::new(PlantConfig::preset(Preset::Paper), "auv1");
     twin.steps = Some(1600);
     twin.run_id = Some("phase1".into());
     within(
         60.0,
         "phase 1",
-        auvtwin_twin::run(twin, &twin_s, std::future::pending()),
+        auvtwin_services::twin::run(twin, &twin_s, std::future::pending()),
     )
     .await
     .unwrap();
@@ -72,7 +72,7 @@ async fn late_controller_gets_the_current_model_by_query_and_tracks() {
         .await
         .unwrap()
         .unwrap();
-    assert!(r1.mpc_steps > 0, "phase 1 never reached the MPC");
+    assert!(r1.totals.mpc_steps > 0, "phase 1 never reached the MPC");
 
     // Let the first controller's liveliness token disappear everywhere, so the
     // twin waits for the second one.
@@ -80,13 +80,13 @@ async fn late_controller_gets_the_current_model_by_query_and_tracks() {
 
     // Phase 2: a new controller joins after the model was published.
     let (stop2, ctl2) = start_controller(&ctl_s);
-    let mut twin = TwinService::new(PlantConfig::preset(Preset::Paper), "auv1");
+    let mut twin = TwinSettings::new(PlantConfig::preset(Preset::Paper), "auv1");
     twin.steps = Some(1600);
     twin.run_id = Some("phase2".into());
     let tr = within(
         60.0,
         "phase 2",
-        auvtwin_twin::run(twin, &twin_s, std::future::pending()),
+        auvtwin_services::twin::run(twin, &twin_s, std::future::pending()),
     )
     .await
     .unwrap();
@@ -100,7 +100,7 @@ async fn late_controller_gets_the_current_model_by_query_and_tracks() {
         Some(0),
         "the late controller should have the model before its first step"
     );
-    assert_eq!(r2.excite_steps, 0);
+    assert_eq!(r2.totals.excite_steps, 0);
     assert_eq!(r2.per_vehicle[0].model_swaps.first().map(|m| m.0), Some(0));
     let rows: Vec<(f64, f64)> = tr.log().iter().map(|r| (r.t, r.v)).collect();
     let rmse = settled_after(&paper_reference(), &rows, 0.0);
@@ -111,14 +111,14 @@ async fn late_controller_gets_the_current_model_by_query_and_tracks() {
         .await
         .unwrap()
         .unwrap();
-    assert!(ir.queries_answered >= 1);
+    assert!(ir.totals.queries_answered >= 1);
     // At most 2 × 1600 samples: never a pair across the run change. (A state
     // in flight when a run ends may be lost at teardown; the exact pairing
     // rule is tested on the pure policy in crates/identifier/tests.)
     assert!(
-        (3190..=3200).contains(&ir.samples),
+        (3190..=3200).contains(&ir.totals.samples),
         "samples {}",
-        ir.samples
+        ir.totals.samples
     );
 }
 
@@ -130,10 +130,10 @@ async fn bad_payloads_on_every_key_are_rejected_counted_and_change_nothing() {
     let ident_s = connector(port).await;
     let ctl_s = connector(port).await;
     let intruder = connector(port).await;
-    let mut opts = DemoOptions::paper();
+    let mut opts = paper_demo();
     // Long enough in wall time that models arrive after the controller has
     // worked through the garbage (decoding a 6 MB model takes a while).
-    opts.duration_s = 300.0;
+    opts.mission.duration_s = 300.0;
     let garbage = async {
         tokio::time::sleep(Duration::from_millis(100)).await;
         let centers = vec!["[0.5]"; 1_000_000].join(",");
@@ -173,7 +173,10 @@ async fn bad_payloads_on_every_key_are_rejected_counted_and_change_nothing() {
         sent
     };
     let (run, sent) = within(120.0, "loop under garbage", async {
-        tokio::join!(demo::run_on(&opts, [&twin_s, &ident_s, &ctl_s]), garbage)
+        tokio::join!(
+            demo::on_sessions(&opts, [&twin_s, &ident_s, &ctl_s]),
+            garbage
+        )
     })
     .await;
     let run = run.expect("the loop survives");
@@ -234,12 +237,12 @@ async fn controller_loss_fires_the_failsafe_ramp_and_a_restarted_controller_resu
     let ctl_s = connector(port).await;
     let (stop_ident, ident) = start_identifier(&ident_s);
     let (stop_a, ctl_a) = start_controller(&ctl_s);
-    let mut twin = TwinService::new(PlantConfig::preset(Preset::Paper), "auv1");
+    let mut twin = TwinSettings::new(PlantConfig::preset(Preset::Paper), "auv1");
     twin.steps = Some(8000);
     twin.command_timeout = Duration::from_millis(10);
     let twin_task = tokio::spawn({
         let s = twin_s.clone();
-        async move { auvtwin_twin::run(twin, &s, std::future::pending()).await }
+        async move { auvtwin_services::twin::run(twin, &s, std::future::pending()).await }
     });
     // Let the loop reach tracking (step 3000), then lose the controller.
     let watch = ident_s.declare_subscriber("auv/auv1/state").await.unwrap();
@@ -258,7 +261,10 @@ async fn controller_loss_fires_the_failsafe_ramp_and_a_restarted_controller_resu
         .await
         .unwrap()
         .unwrap();
-    assert!(ra.mpc_steps > 0, "controller A never reached the MPC");
+    assert!(
+        ra.totals.mpc_steps > 0,
+        "controller A never reached the MPC"
+    );
     tokio::time::sleep(Duration::from_millis(500)).await;
     // A new controller: it asks for the current model and takes over.
     let (stop_b, ctl_b) = start_controller(&ctl_s);
@@ -312,13 +318,13 @@ async fn controller_loss_fires_the_failsafe_ramp_and_a_restarted_controller_resu
         rows[outage.clone()].iter().any(|r| r.s == 0.0),
         "the failsafe ramp did not reach s = 0 in steps {outage:?}"
     );
-    assert!(tr.failsafe_steps >= 10);
+    assert!(tr.totals.failsafe_steps >= 10);
     // Controller B started from the published model and tracked to the end.
     assert!(rb.per_vehicle[0]
         .model_swaps
         .first()
         .is_some_and(|m| m.1 >= 1));
-    assert_eq!(rb.excite_steps, 0);
+    assert_eq!(rb.totals.excite_steps, 0);
     let tail: Vec<(f64, f64)> = rows
         .iter()
         .filter(|r| r.t >= 64.0)
@@ -330,7 +336,7 @@ async fn controller_loss_fires_the_failsafe_ramp_and_a_restarted_controller_resu
         "tracking after the restart: rmse_settled {rmse}"
     );
     assert_eq!(
-        ra.qp_clamped + rb.qp_clamped + ra.fallbacks + rb.fallbacks,
+        ra.totals.qp_clamped + rb.totals.qp_clamped + ra.totals.fallbacks + rb.totals.fallbacks,
         0
     );
 }

@@ -4,8 +4,8 @@
 
 use std::process::Command;
 
-use auvtwin::identify::{self, FitOptions};
 use auvtwin_koopman::{predict, InputMap, KoopmanModel};
+use auvtwin_sim::identify::{self, FitOptions, NoProgress};
 use auvtwin_twin::{PlantConfig, Preset};
 
 use super::support::{binary, scratch};
@@ -74,7 +74,7 @@ fn vectors() -> serde_json::Value {
         for (map, v0) in [(InputMap::Identity, 0.3), (InputMap::SignedSquare, -0.2)] {
             let mut opts = FitOptions::paper(PlantConfig::preset(Preset::Paper));
             opts.input_map = map;
-            let model = identify::fit(&opts).unwrap().model;
+            let model = identify::fit(&opts, &mut NoProgress).unwrap().model;
             let inputs: Vec<f64> = (0..200).map(|k| 50.0 * (0.07 * k as f64).sin()).collect();
             let prediction = predict(&model, &[v0], &inputs);
             let file: serde_json::Value =

@@ -94,7 +94,7 @@ impl Hosts {
     }
 
     /// Runs the binary inside host i's namespace.
-    fn spawn(&self, i: usize, args: &[&str]) -> Child {
+    fn spawn(&self, i: usize, args: &[&str]) -> super::support::Proc {
         Command::new("ip")
             .args(["netns", "exec", &self.names[i]])
             .arg(binary())
@@ -103,6 +103,7 @@ impl Hosts {
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
             .spawn()
+            .map(super::support::Proc::new)
             .expect("spawn in a namespace")
     }
 }

@@ -8,11 +8,11 @@ async fn demo_recording_verifies_and_holds_every_speed_sample() {
     let dir = std::env::temp_dir().join(format!("auvtwin-rrd-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("demo.rrd");
-    let mut opts = DemoOptions::paper();
-    opts.duration_s = 20.0;
+    let mut opts = paper_demo();
+    opts.mission.duration_s = 20.0;
     opts.sinks.save = Some(file.clone());
     let session = demo::loopback_session().await.unwrap();
-    let run = within(60.0, "demo with visualizer", demo::run(&opts, &session))
+    let run = within(60.0, "demo with visualizer", offline(opts.clone()))
         .await
         .unwrap();
     within(5.0, "close", async { session.close().await })
@@ -53,16 +53,16 @@ async fn demo_recording_verifies_and_holds_every_speed_sample() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn visualizer_survives_a_twin_restart_and_a_new_vehicle() {
     let _serial = SERIAL.lock().await;
-    use auvtwin_visualizer::{Sinks, VisualizerService};
+    use auvtwin_visualizer::{Sinks, VisualizerSettings};
     let dir = std::env::temp_dir().join(format!("auvtwin-viz-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("viz.rrd");
     let session = demo::loopback_session().await.unwrap();
-    let (stop, sd) = demo::shutdown_pair();
+    let (stop, sd) = shutdown_pair();
     let viz = tokio::spawn({
         let s = session.clone();
-        let mut cfg = VisualizerService::new(
-            auvtwin_wire::Vehicles::Alive,
+        let mut cfg = VisualizerSettings::new(
+            auvtwin_wire::Vehicles::Alive(String::new()),
             Sinks {
                 save: Some(file.clone()),
                 ..Sinks::default()
@@ -95,22 +95,24 @@ async fn visualizer_survives_a_twin_restart_and_a_new_vehicle() {
     tokio::time::sleep(Duration::from_millis(200)).await;
     // Twins with no controller run on the failsafe; 1 ms timeout per step.
     let twin = |vehicle: &str, run: &str, steps: u64| {
-        let mut t = TwinService::new(PlantConfig::preset(Preset::Paper), vehicle);
+        let mut t = TwinSettings::new(PlantConfig::preset(Preset::Paper), vehicle);
         t.steps = Some(steps);
         t.run_id = Some(run.into());
-        t.wait_for_controller = None;
+        t.wait = None;
         t.command_timeout = Duration::from_millis(1);
         t
     };
-    let r1 = auvtwin_twin::run(twin("auv1", "first", 300), &session, std::future::pending());
+    let r1 =
+        auvtwin_services::twin::run(twin("auv1", "first", 300), &session, std::future::pending());
     within(30.0, "first run", r1).await.unwrap();
     // The twin restarts, and a second vehicle appears while it runs.
-    let r2 = auvtwin_twin::run(
+    let r2 = auvtwin_services::twin::run(
         twin("auv1", "second", 300),
         &session,
         std::future::pending(),
     );
-    let r3 = auvtwin_twin::run(twin("auv2", "other", 200), &session, std::future::pending());
+    let r3 =
+        auvtwin_services::twin::run(twin("auv2", "other", 200), &session, std::future::pending());
     let (a, b) = within(30.0, "second run and new vehicle", async {
         tokio::join!(r2, r3)
     })

@@ -59,7 +59,7 @@ impl Secrets {
     /// Starts the router and waits until it accepts TLS clients. Its log
     /// level is `AUVTWIN_ROUTER_LOG` if set (which also keeps the folder,
     /// with router.log, after the test).
-    pub(super) fn router(&self) -> std::process::Child {
+    pub(super) fn router(&self) -> super::support::Proc {
         let log = std::fs::File::create(self.dir.join("router.log")).unwrap();
         let router = Command::new(binary())
             .current_dir(&self.dir)
@@ -72,6 +72,7 @@ impl Secrets {
             .stdout(Stdio::piped())
             .stderr(log)
             .spawn()
+            .map(super::support::Proc::new)
             .expect("spawn the router");
         let t0 = std::time::Instant::now();
         while std::net::TcpStream::connect(("127.0.0.1", self.port)).is_err() {
@@ -664,6 +665,7 @@ fn a_listener_beyond_loopback_without_tls_is_refused_unless_insecure() {
         .args(["router", "-l", open.as_str(), "--insecure"])
         .stderr(Stdio::piped())
         .spawn()
+        .map(super::support::Proc::new)
         .unwrap();
     super::support::wait_stderr(&mut router, "--insecure: listening without TLS", 10.0);
     super::support::wait_for_port(port);

@@ -10,9 +10,11 @@ use auvtwin_wire::{decode, encode, ModelMsg, ModelSignature, RpmMsg, StateMsg, S
 use super::support::*;
 
 fn fitted(version: u64) -> KoopmanModel {
-    let mut o = auvtwin::identify::FitOptions::paper(PlantConfig::preset(Preset::Paper));
+    let mut o = auvtwin_sim::identify::FitOptions::paper(PlantConfig::preset(Preset::Paper));
     o.trajectories = 50;
-    let mut m = auvtwin::identify::fit(&o).unwrap().model;
+    let mut m = auvtwin_sim::identify::fit(&o, &mut auvtwin_sim::identify::NoProgress)
+        .unwrap()
+        .model;
     m.version = version;
     m
 }
@@ -37,17 +39,18 @@ fn a_controller_that_trusts_the_identifiers_key_refuses_every_other_model() {
         let port = free_port();
         let ctl_s = listener(port).await;
         let test_s = connector(port).await;
-        let (stop, sd) = demo::shutdown_pair();
+        let (stop, sd) = shutdown_pair();
         let ctl = tokio::spawn({
             let s = ctl_s.clone();
-            let mut cfg = ControllerService::new("auv1", MpcSettings::default(), paper_reference());
-            cfg.query_model = false;
-            cfg.trust_model_key = Some(ours.verifying_key());
-            async move { auvtwin_controller::run(cfg, &s, sd.wait()).await }
+            let mut core = paper_controller();
+            core.model_queries = None;
+            let mut cfg = ControllerServiceSettings::new("auv1", core);
+            cfg.trust_model_keys = vec![ours.verifying_key()];
+            async move { auvtwin_services::controller::run(cfg, &s, sd.wait()).await }
         });
         let found = auvtwin_node::fleet::wait_alive(
             &test_s,
-            "controller",
+            Role::Controller,
             &["auv1".to_string()],
             Duration::from_secs(10),
         )
@@ -134,7 +137,7 @@ fn a_controller_that_trusts_the_identifiers_key_refuses_every_other_model() {
         }
         stop.fire();
         let report = ctl.await.unwrap().unwrap();
-        assert_eq!(report.signatures_rejected, 4, "{report:?}");
+        assert_eq!(report.totals.signatures_rejected, 4, "{report:?}");
         let swaps: Vec<u64> = report.per_vehicle[0]
             .model_swaps
             .iter()

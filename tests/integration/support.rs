@@ -1,17 +1,26 @@
 //! What the integration tests share: the serial lock, starting services in
-//! this process, running the built binary, reading what it wrote, and
-//! waiting for something to be ready instead of sleeping.
+//! this process, running the built binary (every process a test starts is
+//! ended when the test ends, passing or failing: [`Proc`]), reading what
+//! it wrote, and waiting for something to be ready instead of sleeping.
 
 pub use std::path::PathBuf;
-pub use std::process::{Child, Command, Stdio};
+pub use std::process::{Command, Stdio};
 pub use std::time::{Duration, Instant};
 
-pub use auvtwin::demo::{self, settled_after, DemoOptions};
-pub use auvtwin_controller::{ControllerService, MpcSettings};
+pub use auvtwin_controller::{ControllerSettings, MpcSettings};
 pub use auvtwin_domain::Reference;
-pub use auvtwin_identifier::{IdentConfig, IdentifierService};
-pub use auvtwin_tests::{connector, endpoint, free_port, listener, within};
-pub use auvtwin_twin::{PlantConfig, Preset, TwinService};
+pub use auvtwin_identifier::IdentSettings;
+pub use auvtwin_node::{shutdown_pair, Trigger, ZenohArgs};
+pub use auvtwin_services::controller::ControllerServiceSettings;
+pub use auvtwin_services::demo::{self, DemoSettings};
+pub use auvtwin_services::identifier::IdentifierServiceSettings;
+pub use auvtwin_services::twin::TwinSettings;
+pub use auvtwin_sim::{settled_after, MissionSettings};
+pub use auvtwin_twin::{PlantConfig, Preset};
+pub use auvtwin_wire::{Kind, Role};
+
+use std::future::Future;
+use std::net::TcpListener;
 
 /// A service started in this process, with the service's own error.
 pub type Task<T, E> = tokio::task::JoinHandle<Result<T, E>>;
@@ -20,6 +29,125 @@ pub type Task<T, E> = tokio::task::JoinHandle<Result<T, E>>;
 /// this binary takes this lock first, so that none (a CPU-bound `fit` or
 /// `bench` included) starves a realtime one into failsafe steps.
 pub static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+/// A TCP port on 127.0.0.1 that was free a moment ago.
+pub fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free loopback port")
+}
+
+/// `tcp/127.0.0.1:{port}`.
+pub fn endpoint(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
+/// A peer listening on `port` (loopback only, multicast off).
+pub async fn listener(port: u16) -> zenoh::Session {
+    ZenohArgs::loopback(vec![endpoint(port)], vec![])
+        .open()
+        .await
+        .expect("listening session")
+}
+
+/// A peer connecting to `port` (loopback only, multicast off).
+pub async fn connector(port: u16) -> zenoh::Session {
+    ZenohArgs::loopback(vec![], vec![endpoint(port)])
+        .open()
+        .await
+        .expect("connecting session")
+}
+
+/// Awaits `f` for at most `secs` seconds, panicking with `what` on timeout.
+pub async fn within<T>(secs: f64, what: &str, f: impl Future<Output = T>) -> T {
+    match tokio::time::timeout(Duration::from_secs_f64(secs), f).await {
+        Ok(v) => v,
+        Err(_) => panic!("timed out after {secs} s: {what}"),
+    }
+}
+
+/// A process a test started: killed (and waited for) when dropped if it
+/// still runs, so that a failing test leaves nothing behind. Derefs to the
+/// child.
+#[derive(Debug)]
+pub struct Proc(Option<std::process::Child>);
+
+impl Proc {
+    pub fn new(child: std::process::Child) -> Self {
+        Proc(Some(child))
+    }
+
+    /// Waits for the exit and takes its output.
+    pub fn wait_with_output(mut self) -> std::io::Result<std::process::Output> {
+        self.0.take().expect("a child").wait_with_output()
+    }
+}
+
+impl std::ops::Deref for Proc {
+    type Target = std::process::Child;
+    fn deref(&self) -> &std::process::Child {
+        self.0.as_ref().expect("a child")
+    }
+}
+
+impl std::ops::DerefMut for Proc {
+    fn deref_mut(&mut self) -> &mut std::process::Child {
+        self.0.as_mut().expect("a child")
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.0.take() {
+            if let Ok(None) = c.try_wait() {
+                let _ = c.kill();
+            }
+            let _ = c.wait();
+        }
+    }
+}
+
+/// A `Child` spawned from `cmd`, under a [`Proc`] guard.
+pub fn start(cmd: &mut Command) -> Proc {
+    Proc::new(cmd.spawn().expect("spawn a process"))
+}
+
+/// Runs a lockstep demo in the offline loop, off the test's runtime threads.
+pub async fn offline(
+    opts: DemoSettings,
+) -> Result<auvtwin_services::demo::DemoRun, auvtwin_services::demo::DemoError> {
+    tokio::task::spawn_blocking(move || demo::offline(&opts))
+        .await
+        .expect("the demo's thread")
+}
+
+/// The paper's lockstep demo of one vehicle (60 s, its reference repeated
+/// every 8 s), no recording.
+pub fn paper_demo() -> DemoSettings {
+    let plant = PlantConfig::preset(Preset::Paper);
+    DemoSettings {
+        mission: MissionSettings {
+            reference: paper_reference(),
+            duration_s: 60.0,
+            preview: false,
+            vehicles: vec!["auv1".into()],
+            spread: 0.0,
+            ident: IdentSettings::default(),
+            dither: 0.0,
+            mpc: MpcSettings::default(),
+            excitation_seed: plant.seed.wrapping_add(7),
+            run_id: format!("demo-{}", plant.seed),
+            plant,
+        },
+        clock: auvtwin_twin::Clock::Lockstep,
+        sinks: Default::default(),
+        mcap: None,
+        scenario: None,
+        progress: None,
+        stop: None,
+    }
+}
 
 /// A command of `vehicle` answering `st` with propeller speed `s`, as a
 /// controller other than ours would send it.
@@ -56,31 +184,41 @@ pub fn paper_reference() -> Reference {
 pub fn start_identifier(
     session: &zenoh::Session,
 ) -> (
-    demo::Trigger,
-    Task<auvtwin_identifier::IdentifierFleetReport, auvtwin_identifier::IdentifierError>,
+    Trigger,
+    Task<
+        auvtwin_services::identifier::IdentifierReport,
+        auvtwin_services::identifier::IdentifierError,
+    >,
 ) {
-    let (stop, sd) = demo::shutdown_pair();
+    let (stop, sd) = shutdown_pair();
     let s = session.clone();
     let task = tokio::spawn(async move {
-        let cfg = IdentifierService::new("auv1", IdentConfig::default());
-        auvtwin_identifier::run(cfg, &s, sd.wait()).await
+        let cfg = IdentifierServiceSettings::new("auv1", IdentSettings::default());
+        auvtwin_services::identifier::run(cfg, &s, sd.wait()).await
     });
     (stop, task)
 }
 
-/// The paper's controller (default settings, the paper's reference) on
-/// `session`, and what stops it.
+/// The paper's controller core settings (default MPC, the paper's reference).
+pub fn paper_controller() -> ControllerSettings {
+    ControllerSettings::new(MpcSettings::default(), paper_reference())
+}
+
+/// The paper's controller on `session`, and what stops it.
 pub fn start_controller(
     session: &zenoh::Session,
 ) -> (
-    demo::Trigger,
-    Task<auvtwin_controller::ControllerFleetReport, auvtwin_controller::ControllerError>,
+    Trigger,
+    Task<
+        auvtwin_services::controller::ControllerReport,
+        auvtwin_services::controller::ControllerError,
+    >,
 ) {
-    let (stop, sd) = demo::shutdown_pair();
+    let (stop, sd) = shutdown_pair();
     let s = session.clone();
     let task = tokio::spawn(async move {
-        let cfg = ControllerService::new("auv1", MpcSettings::default(), paper_reference());
-        auvtwin_controller::run(cfg, &s, sd.wait()).await
+        let cfg = ControllerServiceSettings::new("auv1", paper_controller());
+        auvtwin_services::controller::run(cfg, &s, sd.wait()).await
     });
     (stop, task)
 }
@@ -121,24 +259,24 @@ pub fn cli_json(args: &[&str]) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).expect("a JSON report")
 }
 
-pub fn spawn(args: &[&str]) -> Child {
+pub fn spawn(args: &[&str]) -> Proc {
     spawn_in(&std::env::current_dir().expect("current dir"), args)
 }
 
 /// Runs the binary in `dir` (stdout piped, stderr inherited).
-pub fn spawn_in(dir: &std::path::Path, args: &[&str]) -> Child {
-    Command::new(binary())
-        .current_dir(dir)
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("spawn auvtwin")
+pub fn spawn_in(dir: &std::path::Path, args: &[&str]) -> Proc {
+    start(
+        Command::new(binary())
+            .current_dir(dir)
+            .args(args)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit()),
+    )
 }
 
 /// Sends SIGINT and waits for the exit; returns (status code, seconds taken).
-pub fn interrupt(child: &mut Child) -> (Option<i32>, f64) {
+pub fn interrupt(child: &mut Proc) -> (Option<i32>, f64) {
     let t0 = Instant::now();
     let ok = Command::new("kill")
         .args(["-INT", &child.id().to_string()])
@@ -168,7 +306,7 @@ pub fn twin_csv_of(path: &std::path::Path, vehicle: &str) -> Vec<auvtwin_twin::T
     let mut lines = text
         .split_inclusive('\n')
         .filter_map(|l| l.strip_suffix('\n'));
-    assert_eq!(lines.next(), Some(auvtwin_twin::LOG_HEADER));
+    assert_eq!(lines.next(), Some(auvtwin_services::twin::LOG_HEADER));
     lines
         .map(|l| l.split(',').collect::<Vec<&str>>())
         .filter(|f| f[1] == vehicle)
@@ -194,7 +332,7 @@ pub fn speeds(rows: &[auvtwin_twin::TwinRow]) -> Vec<(f64, f64)> {
 }
 
 /// The JSON report a finished child printed on stdout.
-pub fn json_of(child: Child) -> serde_json::Value {
+pub fn json_of(child: Proc) -> serde_json::Value {
     let out = child.wait_with_output().unwrap();
     serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
         panic!(
@@ -204,7 +342,7 @@ pub fn json_of(child: Child) -> serde_json::Value {
     })
 }
 
-pub fn wait_exit(child: &mut Child, secs: f64) -> Option<i32> {
+pub fn wait_exit(child: &mut Proc, secs: f64) -> Option<i32> {
     let t0 = Instant::now();
     loop {
         if let Some(st) = child.try_wait().expect("wait") {
@@ -292,11 +430,20 @@ pub fn rrd_rows(
     rows
 }
 
-pub fn drift_options(frozen: bool) -> DemoOptions {
-    let sc = auvtwin::scenario::Scenario::load("drift").unwrap();
-    let mut opts = DemoOptions::from_scenario(&sc);
-    opts.freeze_after_first = frozen;
+/// The drift scenario's demo (the `demo` command's defaults), with the
+/// identifier frozen after its first model or not.
+pub fn drift_options(frozen: bool) -> DemoSettings {
+    let mut opts = demo_args(&["demo", "--no-rrd"]);
+    opts.mission.ident.freeze_after_first = frozen;
     opts
+}
+
+/// The demo these command-line arguments describe.
+pub fn demo_args(args: &[&str]) -> DemoSettings {
+    use clap::Parser;
+    auvtwin::cli::demo::DemoArgs::parse_from(args)
+        .options()
+        .expect("demo options")
 }
 
 /// Polls `cond` every 20 ms until it holds; fails after `secs`, naming `what`.
@@ -372,7 +519,7 @@ async fn wait_tokens(port: u16, key: &str, what: &str, done: impl Fn(usize) -> b
 /// Reads the child's piped stderr until a line contains `text` (fails after
 /// `secs` or at the end of the stream), then keeps draining it on a thread
 /// so that the child never blocks on a full pipe.
-pub fn wait_stderr(child: &mut Child, text: &str, secs: f64) {
+pub fn wait_stderr(child: &mut Proc, text: &str, secs: f64) {
     use std::io::BufRead;
     let stderr = child.stderr.take().expect("a piped stderr");
     let (tx, rx) = std::sync::mpsc::channel();

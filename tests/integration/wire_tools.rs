@@ -3,8 +3,7 @@
 
 use std::process::Command;
 
-use auvtwin_tests::free_port;
-
+use super::support::free_port;
 use super::support::{binary, interrupt, spawn, SERIAL};
 
 /// Runs a wire tool against `ep`; (success, stdout, stderr).
@@ -23,16 +22,8 @@ fn tool(ep: &str, args: &[&str]) -> (bool, String, String) {
 }
 
 /// The loop's processes, stopped however the test ends.
-struct Loop(Vec<std::process::Child>);
-
-impl Drop for Loop {
-    fn drop(&mut self) {
-        for c in &mut self.0 {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
+/// The processes of one loop (each killed when dropped, see `Proc`).
+struct Loop(Vec<super::support::Proc>);
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn echo_status_and_set_reference_work_on_a_running_loop() {
@@ -144,6 +135,7 @@ fn a_service_logs_its_lifecycle_by_default_and_quiet_silences_it() {
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::piped())
             .spawn()
+            .map(super::support::Proc::new)
             .unwrap();
         // SIGINT while the twin waits for a controller (its token is out)
         // ends it at once (it used to sit out the whole 10 s wait).
@@ -244,8 +236,9 @@ fn an_interrupted_demo_exits_with_130() {
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::piped())
         .spawn()
+        .map(super::support::Proc::new)
         .unwrap();
-    // Interrupted once its loop runs (the twin logs its start).
-    super::support::wait_stderr(&mut demo, "twin started", 30.0);
+    // Interrupted once its loop runs (the mission logs its start).
+    super::support::wait_stderr(&mut demo, "mission started", 30.0);
     assert_eq!(interrupt(&mut demo).0, Some(130));
 }

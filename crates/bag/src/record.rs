@@ -7,7 +7,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::BufWriter;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -36,8 +36,8 @@ pub enum RecordError {
     },
 }
 
-/// The schema of a key's payload: `auvtwin/{kind}` for the wire's kinds,
-/// `auvtwin/json` (any JSON) for another key.
+/// The schema (name, text) of a key's payload, by the whole key (None: the
+/// `auvtwin/json` schema of any JSON).
 pub type SchemaFor = fn(&str) -> Option<(String, String)>;
 
 /// Counts of one recording.
@@ -80,13 +80,18 @@ struct Stamp {
 }
 
 impl Recorder {
-    /// Creates `path`; `schema_for(kind)` gives each key kind's schema.
+    /// Creates `path` (an existing file is refused, never truncated);
+    /// `schema_for(key)` gives each key's schema.
     pub fn create(path: &Path, schema_for: SchemaFor) -> Result<Recorder, RecordError> {
         let file = path.display().to_string();
-        let f = File::create(path).map_err(|source| RecordError::Create {
-            file: file.clone(),
-            source,
-        })?;
+        let f = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(path)
+            .map_err(|source| RecordError::Create {
+                file: file.clone(),
+                source,
+            })?;
         let writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             // zstd's fastest level: the wire's JSON still compresses ~10x.
@@ -126,8 +131,7 @@ impl Recorder {
         if let Some(&id) = self.channels.get(key) {
             return Ok(id);
         }
-        let kind = key.split('/').nth(2).unwrap_or("");
-        let (name, text) = (self.schema_for)(kind).unwrap_or_else(|| {
+        let (name, text) = (self.schema_for)(key).unwrap_or_else(|| {
             (
                 "auvtwin/json".to_string(),
                 r#"{"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "auvtwin/json"}"#
@@ -205,14 +209,17 @@ impl Recorder {
         Ok(())
     }
 
-    /// Writes the summary and the footer: the file is complete.
+    /// Writes the summary and the footer and flushes the file to the disk:
+    /// the file is complete.
     pub fn finish(mut self) -> Result<RecordSummary, RecordError> {
         self.writer.finish().map_err(self.err())?;
-        let mut inner = self.writer.into_inner();
-        inner.flush().map_err(|e| RecordError::Write {
+        let io = |e| RecordError::Write {
             file: self.file.clone(),
             source: mcap::McapError::Io(e),
-        })?;
+        };
+        let inner = self.writer.into_inner();
+        let f = inner.into_inner().map_err(|e| io(e.into_error()))?;
+        f.sync_all().map_err(io)?;
         Ok(self.summary)
     }
 }

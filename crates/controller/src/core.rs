@@ -1,21 +1,52 @@
-//! The controller of one vehicle as a pure state machine: a state in, a
-//! command out; models (already built into an [`Mpc`]) and references offered
-//! between steps. No Zenoh, no tokio.
+//! The controller of one vehicle as a sans-IO state machine
+//! ([`auvtwin_wire::VehicleCore`]): a state in, a command out; models
+//! (already built into an [`Mpc`] off the state path) and references
+//! offered between steps; the model-query back-off as its own deadline.
 
+use std::collections::VecDeque;
+use std::time::{Duration, Instant};
+
+use auvtwin_domain::Reference;
 use auvtwin_koopman::KoopmanModel;
-use auvtwin_wire::{status_msg, CommandMode, Counters, RpmMsg, StateMsg, SCHEMA};
+use auvtwin_wire::{
+    CommandMode, DecodeError, Histogram, Kind, Rejections, RpmMsg, StateMsg, VehicleCore, SCHEMA,
+};
 use serde::Serialize;
 use tracing::{info, warn};
 
 use crate::excite::{Dither, Excitation, ExcitationConfig};
 use crate::mpc::{Mpc, Outcome};
-use crate::settings::MpcSettings;
-use auvtwin_domain::Reference;
+use crate::settings::{MpcSettings, SettingsError};
 
-/// How one vehicle's controller behaves (shared by the vehicles of a service).
+/// A model's sample time may differ from the loop's by at most this,
+/// relatively: a model fitted from a bag whose stamps jitter has a grid
+/// step of, say, 0.1000063 s for a 0.1 s loop (6.3e-5 off).
+pub const DT_TOLERANCE: f64 = 1e-3;
+
+/// When a controller without a model asks for one again: after `first`,
+/// then after twice as long each time, up to `max`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct QueryBackoff {
+    pub first: Duration,
+    pub max: Duration,
+}
+
+impl Default for QueryBackoff {
+    /// 1 s, 2 s, 4 s … up to 30 s: a query for every vehicle's model makes
+    /// a router match it against the whole fleet's keys, and once a second
+    /// that was most of a 1000-vehicle fleet's state→command tail.
+    fn default() -> Self {
+        QueryBackoff {
+            first: Duration::from_secs(1),
+            max: Duration::from_secs(30),
+        }
+    }
+}
+
+/// How one vehicle's controller behaves (one set for the vehicles of a service).
 #[derive(Debug, Clone)]
-pub struct CoreConfig {
-    pub settings: MpcSettings,
+pub struct ControllerSettings {
+    pub mpc: MpcSettings,
     pub excitation: ExcitationConfig,
     pub reference: Reference,
     /// Let the MPC see the schedule over its horizon (else hold the current setpoint).
@@ -27,56 +58,159 @@ pub struct CoreConfig {
     pub dither: f64,
     /// Who sends the commands (the `source` of every command).
     pub source: String,
+    /// Ask for a model while there is none (None: never).
+    pub model_queries: Option<QueryBackoff>,
+}
+
+/// Settings a controller cannot run with, naming the field and its value.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ControllerSettingsError {
+    #[error(transparent)]
+    Mpc(#[from] SettingsError),
+    #[error("controller setting `dither` = {0}: must be finite and >= 0")]
+    Dither(f64),
+    #[error("controller setting `reference`: {0}")]
+    Reference(#[from] auvtwin_domain::ReferenceError),
+    #[error("controller setting `model_queries`: the first wait ({first:?}) must be > 0 and at most the longest ({max:?})")]
+    Backoff { first: Duration, max: Duration },
+}
+
+impl ControllerSettings {
+    /// The paper's MPC on `reference`, no dither, asking for models.
+    pub fn new(mpc: MpcSettings, reference: Reference) -> Self {
+        ControllerSettings {
+            mpc,
+            excitation: ExcitationConfig::default(),
+            reference,
+            preview: false,
+            freeze_after_first: false,
+            dither: 0.0,
+            source: String::new(),
+            model_queries: Some(QueryBackoff::default()),
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), ControllerSettingsError> {
+        self.mpc.validate()?;
+        self.reference.validate()?;
+        if !(self.dither.is_finite() && self.dither >= 0.0) {
+            return Err(ControllerSettingsError::Dither(self.dither));
+        }
+        if let Some(b) = self.model_queries {
+            if b.first.is_zero() || b.first > b.max {
+                return Err(ControllerSettingsError::Backoff {
+                    first: b.first,
+                    max: b.max,
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Why a model offered to the controller was not built or not trusted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Refusal {
+    /// Its signature did not verify (unsigned, another key, another
+    /// vehicle's, altered) with a trusted key set.
+    Signature,
+    /// It could not be built into an MPC (bad dimensions, conditioning).
+    Unusable,
+}
+
+/// What a controller core is told.
+#[derive(Debug)]
+pub enum ControllerInput {
+    /// The vehicle's state: answered with a command (when serving).
+    State(StateMsg),
+    /// An MPC built for a new model, taken at the next state.
+    Model(Box<Mpc>),
+    /// A new setpoint schedule, used from the next state on.
+    Reference(Reference),
+    /// A payload of `kind` that did not decode.
+    Rejected(Kind, DecodeError),
+    /// A model refused before it reached the core.
+    Refused(Refusal),
+    /// The controller now serves the vehicle (at start, or taking it over
+    /// from another): the next state starts a run afresh.
+    Activate,
+}
+
+/// What a controller core asks its driver to do.
+#[derive(Debug, Clone)]
+pub enum ControllerOutput {
+    /// Send this command.
+    Command(RpmMsg),
+    /// Ask for the vehicle's latest model.
+    AskModel,
+}
+
+auvtwin_wire::stats! {
+    /// What one vehicle's controller counted.
+    pub struct ControllerStats {
+        commands,
+        mpc_steps,
+        /// MPC steps answered without a QP (the unconstrained shortcut, or
+        /// the bounds pinning every move so that holding is the only plan),
+        /// by the certified active-set path, and by clarabel.
+        unconstrained_steps,
+        active_set_steps,
+        clarabel_steps,
+        /// Constrained steps whose active-set answer failed its KKT
+        /// certificate (clarabel solved them).
+        certificate_failures,
+        excite_steps,
+        /// Steps that sent the shifted previous plan (the optimiser failed).
+        fallbacks,
+        /// Commands where the optimiser's answer (shortcut, active set or
+        /// clarabel), before the final clamp, broke a bound on s or Δs by
+        /// more than 1e-6. The clamp makes every command admissible; this
+        /// counts whether the MPC needed it.
+        qp_clamped,
+        /// Times the limits the twin advertises differed from the
+        /// controller's own (the intersection is used).
+        limits_narrowed,
+        /// Models taken into use.
+        models_taken,
+        /// Models that could not be built, or whose sample time differs.
+        models_rejected,
+        /// Models refused for their signature.
+        signatures_rejected,
+        /// Models not newer than the one held.
+        models_stale,
+        /// Models ignored after the first one (frozen).
+        models_ignored_frozen,
+        references,
+        restarts_seen,
+        /// States older than one already answered (duplicates, reordering).
+        stale_states,
+        /// Model queries asked while there was no model.
+        model_queries,
+    }
 }
 
 /// What one vehicle's controller did.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct ControllerReport {
+#[derive(Debug, Clone, Default, Serialize, serde::Deserialize)]
+pub struct ControllerVehicleReport {
     pub vehicle: String,
-    pub commands: u64,
-    pub mpc_steps: u64,
-    /// MPC steps answered without a QP (the unconstrained shortcut, or the
-    /// bounds pinning every move so that holding is the only plan), by the
-    /// certified active-set path, and by clarabel.
-    pub unconstrained_steps: u64,
-    pub active_set_steps: u64,
-    pub clarabel_steps: u64,
-    /// Constrained steps whose active-set answer failed its KKT certificate
-    /// (clarabel solved them).
-    pub certificate_failures: u64,
-    pub excite_steps: u64,
-    /// Steps that sent the shifted previous plan (the optimiser failed).
-    pub fallbacks: u64,
-    /// Commands where the optimiser's answer (shortcut, active set or
-    /// clarabel), before the final clamp, broke a bound on s or Δs by more
-    /// than 1e-6. The clamp makes every command admissible; this counts
-    /// whether the MPC needed it.
-    pub qp_clamped: u64,
-    /// Times the limits the twin advertises differed from the controller's
-    /// own (the intersection is used).
-    pub limits_narrowed: u64,
+    #[serde(flatten)]
+    pub stats: ControllerStats,
+    pub rejected: u64,
+    pub misrouted: u64,
     /// (step, version) at each model swap.
     pub model_swaps: Vec<(u64, u64)>,
     /// Step of the first MPC command.
     pub first_mpc_step: Option<u64>,
-    pub models_rejected: u64,
-    /// Models refused for their signature (unsigned, another key, another
-    /// vehicle's, altered) with `--trust-model-key`.
-    pub signatures_rejected: u64,
-    pub rejected: u64,
-    pub restarts_seen: u64,
-    /// States older than one already answered (duplicates, reordering).
-    pub stale_states: u64,
     /// Time to compute each command (µs).
     #[serde(skip)]
-    pub solve_us: auvtwin_wire::Histogram,
+    pub solve_us: Histogram,
 }
 
 /// The controller of one vehicle between steps.
 #[derive(Debug)]
 pub struct ControllerCore {
     vehicle: String,
-    cfg: CoreConfig,
+    cfg: ControllerSettings,
     mpc: Option<Mpc>,
     /// A model built off the state path, taken at the next state.
     pending: Option<Box<Mpc>>,
@@ -89,15 +223,24 @@ pub struct ControllerCore {
     /// controller's own intersected with the twin's).
     twin_limits: Option<auvtwin_domain::Limits>,
     limits: auvtwin_domain::Limits,
-    report: ControllerReport,
-    counters: Counters,
+    stats: ControllerStats,
+    rejected: Rejections,
+    model_swaps: Vec<(u64, u64)>,
+    first_mpc_step: Option<u64>,
+    solve_us: Histogram,
     dither: Dither,
+    /// The outcome of the newest MPC step (for the offline loop's hooks).
+    last_outcome: Option<Outcome>,
+    /// The next model query, and the wait after it.
+    next_query: Option<Instant>,
+    query_wait: Duration,
+    out: VecDeque<ControllerOutput>,
 }
 
 impl ControllerCore {
     /// A vehicle's controller with no model yet (it will excite). Its
     /// excitation and dither draw from seeds mixed with the vehicle id.
-    pub fn new(vehicle: &str, cfg: CoreConfig) -> Self {
+    pub fn new(vehicle: &str, cfg: ControllerSettings) -> Self {
         use auvtwin_domain::vehicle_seed;
         let excitation = ExcitationConfig {
             seed: vehicle_seed(cfg.excitation.seed, vehicle),
@@ -109,26 +252,46 @@ impl ControllerCore {
             pending: None,
             excite: Excitation::new(excitation),
             reference: cfg.reference.clone(),
-            preview: vec![0.0; cfg.settings.horizon],
+            preview: vec![0.0; cfg.mpc.horizon],
             run_id: String::new(),
             last_k: None,
             twin_limits: None,
-            limits: cfg.settings.limits,
-            report: ControllerReport {
-                vehicle: vehicle.to_string(),
-                ..ControllerReport::default()
-            },
-            counters: Counters::default(),
+            limits: cfg.mpc.limits,
+            stats: ControllerStats::default(),
+            rejected: Rejections::default(),
+            model_swaps: Vec::new(),
+            first_mpc_step: None,
+            solve_us: Histogram::default(),
             dither: Dither::new(
                 cfg.dither,
                 vehicle_seed(cfg.excitation.seed ^ 0xd17e, vehicle),
             ),
+            last_outcome: None,
+            next_query: None,
+            query_wait: cfg.model_queries.map_or(Duration::ZERO, |b| b.first),
+            out: VecDeque::new(),
             cfg,
         }
     }
 
+    /// A controller starting from `mpc` (a model given at start, whatever
+    /// its version).
+    pub fn with_model(vehicle: &str, cfg: ControllerSettings, mpc: Box<Mpc>) -> Self {
+        let mut c = ControllerCore::new(vehicle, cfg);
+        c.pending = Some(mpc);
+        c
+    }
+
     pub fn vehicle(&self) -> &str {
         &self.vehicle
+    }
+
+    pub fn stats(&self) -> &ControllerStats {
+        &self.stats
+    }
+
+    pub fn rejections(&self) -> &Rejections {
+        &self.rejected
     }
 
     /// Version of the newest model held (pending or in use; 0 if none).
@@ -144,56 +307,70 @@ impl ControllerCore {
             .or(self.mpc.as_ref().map(Mpc::model))
     }
 
-    /// Whether a model offered now with `version` would be taken.
+    /// Whether a model offered now with `version` would be taken: the
+    /// driver asks before it builds one.
     pub fn wants(&self, version: u64) -> bool {
         !(self.cfg.freeze_after_first && (self.mpc.is_some() || self.pending.is_some()))
             && version > self.newest_version()
     }
 
-    /// Offers an MPC built for a new model; it is taken at the next state
-    /// (between two steps), unless it is not newer than what is held.
-    pub fn offer(&mut self, mpc: Box<Mpc>) -> bool {
-        let version = mpc.model().version;
-        if self.cfg.freeze_after_first && (self.mpc.is_some() || self.pending.is_some()) {
-            self.counters.inc("models_ignored_frozen");
-            false
-        } else if version <= self.newest_version() {
-            self.counters.inc("models_stale");
-            false
-        } else {
-            self.pending = Some(mpc);
-            true
+    /// The MPC in use, if any.
+    pub fn mpc(&self) -> Option<&Mpc> {
+        self.mpc.as_ref()
+    }
+
+    /// The MPC in use, for the offline loop's benchmark hooks (it records
+    /// the QP of a constrained step).
+    pub fn mpc_mut(&mut self) -> Option<&mut Mpc> {
+        self.mpc.as_mut()
+    }
+
+    /// The outcome of the newest MPC step (None: it excited).
+    pub fn last_outcome(&self) -> Option<Outcome> {
+        self.last_outcome
+    }
+
+    /// The limits in force (the controller's own, narrowed by the twin's).
+    pub fn limits(&self) -> auvtwin_domain::Limits {
+        self.limits
+    }
+
+    /// Records how long the newest command took (µs), measured by the
+    /// driver around the state's input and its output.
+    pub fn record_solve(&mut self, us: f64) {
+        self.solve_us.record(us);
+    }
+
+    /// The figures so far.
+    pub fn report(&self) -> ControllerVehicleReport {
+        ControllerVehicleReport {
+            vehicle: self.vehicle.clone(),
+            stats: self.stats,
+            rejected: self.rejected.total(),
+            misrouted: self.rejected.misrouted(),
+            model_swaps: self.model_swaps.clone(),
+            first_mpc_step: self.first_mpc_step,
+            solve_us: self.solve_us.clone(),
         }
     }
 
-    /// Starts from this model (given at start, whatever its version).
-    pub fn start_with(&mut self, mpc: Box<Mpc>) {
-        self.pending = Some(mpc);
+    /// Offers an MPC built for a new model; it is taken at the next state
+    /// (between two steps), unless it is not newer than what is held.
+    fn offer(&mut self, mpc: Box<Mpc>) {
+        let version = mpc.model().version;
+        if self.cfg.freeze_after_first && (self.mpc.is_some() || self.pending.is_some()) {
+            self.stats.models_ignored_frozen += 1;
+        } else if version <= self.newest_version() {
+            self.stats.models_stale += 1;
+        } else {
+            info!(vehicle = %self.vehicle, version, "model received");
+            self.pending = Some(mpc);
+            self.next_query = None;
+        }
     }
 
-    /// A model that could not be built or checked.
-    pub fn model_rejected(&mut self) {
-        self.report.models_rejected += 1;
-    }
-
-    /// A model refused for its signature.
-    pub fn signature_rejected(&mut self) {
-        self.report.signatures_rejected += 1;
-    }
-
-    /// A payload that did not decode.
-    pub fn reject(&mut self, key: &str, err: &auvtwin_wire::DecodeError) {
-        self.counters.reject(key, err);
-    }
-
-    /// A new setpoint schedule, used from the next state on.
-    pub fn set_reference(&mut self, r: Reference) {
-        self.reference = r;
-        self.counters.inc("references");
-    }
-
-    /// Forgets the twin's run: the next state starts afresh (a takeover).
-    pub fn forget_run(&mut self) {
+    /// Forgets the twin's run: the next state starts afresh.
+    fn forget_run(&mut self) {
         self.run_id.clear();
         self.last_k = None;
         if let Some(m) = self.mpc.as_mut() {
@@ -201,19 +378,55 @@ impl ControllerCore {
         }
     }
 
-    /// Records how long a command took (µs), measured by the driver.
-    pub fn record_solve(&mut self, us: f64, msg: &mut RpmMsg) {
-        msg.solve_us = us;
-        self.report.solve_us.record(us);
+    /// Swaps in a pending model, between two steps: a model fitted on the
+    /// data up to this very state is used from the next one (whether it is
+    /// here already depends only on how fast the identifier was).
+    fn swap_model(&mut self, st: &StateMsg) {
+        let fitted_here = self
+            .pending
+            .as_deref()
+            .is_some_and(|m| m.model().provenance.last_step == Some(st.k));
+        let Some(mpc) = self.pending.take_if(|_| !fitted_here) else {
+            return;
+        };
+        let model = mpc.model();
+        let off = (model.dt - st.dt).abs() / st.dt;
+        if off > DT_TOLERANCE {
+            warn!(
+                vehicle = %self.vehicle,
+                model_dt = model.dt,
+                plant_dt = st.dt,
+                relative = off,
+                tolerance = DT_TOLERANCE,
+                "model rejected: its sample time differs from the loop's"
+            );
+            self.stats.models_rejected += 1;
+            return;
+        }
+        if off > 1e-9 {
+            info!(
+                vehicle = %self.vehicle,
+                model_dt = model.dt,
+                plant_dt = st.dt,
+                relative = off,
+                "model's sample time within the tolerance of the loop's"
+            );
+        }
+        info!(vehicle = %self.vehicle, version = model.version, k = st.k, "model in use");
+        self.model_swaps.push((st.k, model.version));
+        self.stats.models_taken += 1;
+        let mut mpc = *mpc;
+        mpc.set_limits(self.limits);
+        self.mpc = Some(mpc);
     }
 
-    /// One step: swaps in a pending model, then commands. None for a state
-    /// older than one already answered.
-    pub fn on_state(&mut self, st: &StateMsg) -> Option<RpmMsg> {
+    /// One step: a command for `st` (none for a state older than one
+    /// already answered).
+    fn on_state(&mut self, st: &StateMsg) -> Option<RpmMsg> {
         if st.run_id != self.run_id {
             if !self.run_id.is_empty() {
                 info!(vehicle = %self.vehicle, old = %self.run_id, new = %st.run_id, "twin restarted");
-                self.report.restarts_seen += 1;
+                self.stats.restarts_seen += 1;
             }
             self.run_id = st.run_id.clone();
             self.last_k = None;
@@ -222,8 +435,7 @@ impl ControllerCore {
             }
         }
         if self.last_k.is_some_and(|k| st.k <= k) {
-            self.report.stale_states += 1;
-            self.counters.inc("stale_states");
+            self.stats.stale_states += 1;
             return None;
         }
         // A state missing before this one: no disturbance update across it.
@@ -232,88 +444,22 @@ impl ControllerCore {
         if let Some(tl) = st.limits {
             self.take_twin_limits(tl);
         }
-        // Swap models only here, between two steps; a model fitted on the
-        // data up to this very state is used from the next one (whether it
-        // is here already depends only on how fast the identifier was).
-        let fitted_here = self
-            .pending
-            .as_deref()
-            .is_some_and(|m| m.model().provenance.last_step == Some(st.k));
-        if let Some(mpc) = self.pending.take_if(|_| !fitted_here) {
-            let model = mpc.model();
-            if (model.dt - st.dt).abs() > 1e-9 * st.dt {
-                warn!(
-                    vehicle = %self.vehicle,
-                    model_dt = model.dt,
-                    plant_dt = st.dt,
-                    "model rejected: sample time differs"
-                );
-                self.report.models_rejected += 1;
-            } else {
-                info!(vehicle = %self.vehicle, version = model.version, k = st.k, "model in use");
-                self.report.model_swaps.push((st.k, model.version));
-                let mut mpc = *mpc;
-                mpc.set_limits(self.limits);
-                self.mpc = Some(mpc);
-            }
-        }
+        self.swap_model(st);
         if gap {
             if let Some(m) = self.mpc.as_mut() {
                 m.skip_estimate();
             }
         }
-        let limits = self.limits;
         let setpoint = self.reference.at(st.t);
-        let (s, mode, version) = match self.mpc.as_mut() {
-            Some(m) => {
-                if self.cfg.preview {
-                    self.reference.preview(st.t, st.dt, &mut self.preview);
-                } else {
-                    self.preview.fill(setpoint);
-                }
-                let c = m.step(st.v, st.s, &self.preview);
-                let r = &mut self.report;
-                if c.clamped && c.outcome != Outcome::Fallback {
-                    r.qp_clamped += 1;
-                }
-                match c.outcome {
-                    Outcome::Unconstrained | Outcome::Pinned => r.unconstrained_steps += 1,
-                    Outcome::ActiveSet => r.active_set_steps += 1,
-                    Outcome::Solved => {
-                        r.clarabel_steps += 1;
-                        if m.has_active_set() {
-                            r.certificate_failures += 1;
-                        }
-                    }
-                    Outcome::Fallback => {}
-                }
-                let mode = if c.outcome == Outcome::Fallback {
-                    CommandMode::Fallback
-                } else {
-                    CommandMode::Mpc
-                };
-                let s = if mode == CommandMode::Mpc {
-                    self.dither.apply(c.s, st.s, &limits)
-                } else {
-                    c.s
-                };
-                (s, mode, m.model().version)
+        let (s, mode, version) = match self.mpc.is_some() {
+            true => self.mpc_command(st, setpoint),
+            false => {
+                self.last_outcome = None;
+                let s = self.excite.next(&self.limits, st.s);
+                (s, CommandMode::Excite, 0)
             }
-            None => (self.excite.next(&limits, st.s), CommandMode::Excite, 0),
         };
-        let r = &mut self.report;
-        match mode {
-            CommandMode::Mpc => {
-                if r.first_mpc_step.is_none() {
-                    info!(vehicle = %self.vehicle, k = st.k, "MPC in control");
-                }
-                r.mpc_steps += 1;
-                r.first_mpc_step.get_or_insert(st.k);
-            }
-            CommandMode::Fallback => r.fallbacks += 1,
-            CommandMode::Excite => r.excite_steps += 1,
-        }
-        r.commands += 1;
+        self.count(mode, st.k);
         let predicted = match (&self.mpc, mode) {
             (Some(m), CommandMode::Mpc) if m.predicted().iter().all(|p| p.is_finite()) => {
                 m.predicted().to_vec()
@@ -336,6 +482,59 @@ impl ControllerCore {
         })
     }
 
+    /// The MPC's command for `st` (with the dither), counted by outcome.
+    fn mpc_command(&mut self, st: &StateMsg, setpoint: f64) -> (f64, CommandMode, u64) {
+        let limits = self.limits;
+        let m = self.mpc.as_mut().expect("an MPC");
+        if self.cfg.preview {
+            self.reference.preview(st.t, st.dt, &mut self.preview);
+        } else {
+            self.preview.fill(setpoint);
+        }
+        let c = m.step(st.v, st.s, &self.preview);
+        let r = &mut self.stats;
+        if c.clamped && c.outcome != Outcome::Fallback {
+            r.qp_clamped += 1;
+        }
+        match c.outcome {
+            Outcome::Unconstrained | Outcome::Pinned => r.unconstrained_steps += 1,
+            Outcome::ActiveSet => r.active_set_steps += 1,
+            Outcome::Solved => {
+                r.clarabel_steps += 1;
+                if m.has_active_set() {
+                    r.certificate_failures += 1;
+                }
+            }
+            Outcome::Fallback => {}
+        }
+        self.last_outcome = Some(c.outcome);
+        let version = m.model().version;
+        if c.outcome == Outcome::Fallback {
+            (c.s, CommandMode::Fallback, version)
+        } else {
+            (
+                self.dither.apply(c.s, st.s, &limits),
+                CommandMode::Mpc,
+                version,
+            )
+        }
+    }
+
+    fn count(&mut self, mode: CommandMode, k: u64) {
+        match mode {
+            CommandMode::Mpc => {
+                if self.first_mpc_step.is_none() {
+                    info!(vehicle = %self.vehicle, k, "MPC in control");
+                    self.first_mpc_step = Some(k);
+                }
+                self.stats.mpc_steps += 1;
+            }
+            CommandMode::Fallback => self.stats.fallbacks += 1,
+            CommandMode::Excite => self.stats.excite_steps += 1,
+        }
+        self.stats.commands += 1;
+    }
+
     /// The limits the twin advertises: the controller's own intersected with
     /// them are used from this step on (logged when they differ).
     fn take_twin_limits(&mut self, tl: auvtwin_domain::Limits) {
@@ -343,7 +542,7 @@ impl ControllerCore {
             return;
         }
         self.twin_limits = Some(tl);
-        let own = self.cfg.settings.limits;
+        let own = self.cfg.mpc.limits;
         let limits = own.intersect(&tl);
         if limits != own {
             warn!(
@@ -353,8 +552,7 @@ impl ControllerCore {
                 used = ?limits,
                 "the twin's limits differ from the controller's: using their intersection"
             );
-            self.report.limits_narrowed += 1;
-            self.counters.inc("limits_narrowed");
+            self.stats.limits_narrowed += 1;
         }
         if limits != self.limits {
             self.limits = limits;
@@ -363,40 +561,62 @@ impl ControllerCore {
             }
         }
     }
+}
 
-    /// The MPC in use, if any.
-    pub fn mpc(&self) -> Option<&Mpc> {
-        self.mpc.as_ref()
+impl VehicleCore for ControllerCore {
+    type Input = ControllerInput;
+    type Output = ControllerOutput;
+
+    fn handle_input(&mut self, input: ControllerInput, now: Instant) {
+        match input {
+            ControllerInput::State(st) => {
+                if let Some(cmd) = self.on_state(&st) {
+                    self.out.push_back(ControllerOutput::Command(cmd));
+                }
+            }
+            ControllerInput::Model(mpc) => self.offer(mpc),
+            ControllerInput::Reference(r) => {
+                info!(vehicle = %self.vehicle, "new reference");
+                self.reference = r;
+                self.stats.references += 1;
+            }
+            ControllerInput::Rejected(kind, e) => self.rejected.count(&self.vehicle, kind, &e),
+            ControllerInput::Refused(Refusal::Signature) => self.stats.signatures_rejected += 1,
+            ControllerInput::Refused(Refusal::Unusable) => self.stats.models_rejected += 1,
+            ControllerInput::Activate => {
+                self.forget_run();
+                if let Some(b) = self.cfg.model_queries {
+                    if self.newest_version() == 0 {
+                        self.query_wait = b.first;
+                        self.next_query = Some(now + b.first);
+                    }
+                }
+            }
+        }
     }
 
-    /// The limits in force (the controller's own, narrowed by the twin's).
-    pub fn limits(&self) -> auvtwin_domain::Limits {
-        self.limits
+    fn handle_timeout(&mut self, now: Instant) {
+        let (Some(due), Some(b)) = (self.next_query, self.cfg.model_queries) else {
+            return;
+        };
+        if now < due {
+            return;
+        }
+        if self.newest_version() > 0 {
+            self.next_query = None;
+            return;
+        }
+        self.stats.model_queries += 1;
+        self.out.push_back(ControllerOutput::AskModel);
+        self.query_wait = (self.query_wait * 2).min(b.max);
+        self.next_query = Some(now + self.query_wait);
     }
 
-    /// The status message of this vehicle's controller.
-    pub fn status(&mut self, state: &str, uptime_s: f64) -> auvtwin_wire::StatusMsg {
-        let (n, ver) = (self.report.commands, self.newest_version());
-        self.counters.set("commands", n as f64);
-        self.counters.set("model_version", ver as f64);
-        self.counters.set(
-            "signatures_rejected",
-            self.report.signatures_rejected as f64,
-        );
-        let r = &self.report;
-        let (qc, fb) = (r.qp_clamped, r.fallbacks);
-        self.counters.set("qp_clamped", qc as f64);
-        self.counters.set("fallbacks", fb as f64);
-        let (a, c, f) = (r.active_set_steps, r.clarabel_steps, r.certificate_failures);
-        self.counters.set("active_set_steps", a as f64);
-        self.counters.set("clarabel_steps", c as f64);
-        self.counters.set("certificate_failures", f as f64);
-        status_msg("controller", state, uptime_s, &self.counters)
+    fn poll_output(&mut self) -> Option<ControllerOutput> {
+        self.out.pop_front()
     }
 
-    /// The figures so far.
-    pub fn report(&mut self) -> ControllerReport {
-        self.report.rejected = self.counters.get("rejected") as u64;
-        self.report.clone()
+    fn poll_timeout(&self) -> Option<Instant> {
+        self.next_query
     }
 }

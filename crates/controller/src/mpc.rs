@@ -56,7 +56,7 @@ pub enum Outcome {
 
 /// The result of one MPC step.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Command {
+pub struct MpcCommand {
     /// Propeller speed to apply (always admissible).
     pub s: f64,
     /// `s − s_prev`.
@@ -396,31 +396,50 @@ impl Mpc {
     /// the reference preview `r` (`r[j]` is the setpoint at step `j + 1`;
     /// shorter previews repeat their last value, an empty one holds `v`).
     /// Never allocates; the returned command always satisfies the bounds.
-    pub fn step(&mut self, v: f64, s_prev: f64, r: &[f64]) -> Command {
-        let limits = self.settings.limits;
-        let map = self.model.input_map;
-        let nh = self.nh;
+    ///
+    /// The phases, in order: lift the state; update the disturbance
+    /// estimate; the free response `f`; the QP's linear cost `q`; its
+    /// bounds `b`; solve (pinned, unconstrained shortcut, active set,
+    /// clarabel); the new plan (or the shifted old one); its predicted
+    /// speeds; the command, snapped and clamped onto the limits.
+    pub fn step(&mut self, v: f64, s_prev: f64, r: &[f64]) -> MpcCommand {
         if !v.is_finite() || !s_prev.is_finite() {
-            // Nothing sensible to optimise: hold (or move toward) s_prev within bounds.
-            let hold = if s_prev.is_finite() { s_prev } else { 0.0 };
-            let (s, _) = limits.clamp(hold, hold);
-            self.failures += 1;
-            self.plan_valid = false;
-            self.have_last = false;
-            return Command {
-                s,
-                ds: s - hold,
-                outcome: Outcome::Fallback,
-                iterations: 0,
-                clamped: true,
-            };
+            return self.refuse(s_prev);
         }
-        let u_prev = map.apply(s_prev);
+        let u_prev = self.model.input_map.apply(s_prev);
         self.model.lifting.lift_into(&[v], &mut self.z0);
+        self.estimate_disturbance(u_prev);
+        self.free_response(u_prev);
+        self.linear_cost(v, u_prev, r);
+        let first = self.settings.limits.interval(s_prev);
+        self.bounds(s_prev, u_prev, first);
+        let (solved, iterations) = self.solve();
+        let outcome = self.replan(solved, u_prev);
+        self.predict();
+        self.command(outcome, iterations, s_prev, first)
+    }
 
-        // Offset-free correction: the lifted one-step prediction error
-        // d = φ(v_k) − (A φ(v_{k−1}) + B u_{k−1}), low-pass filtered, is
-        // assumed constant over the horizon.
+    /// Nothing sensible to optimise (a non-finite speed or command): hold
+    /// (or move toward) `s_prev` within bounds.
+    fn refuse(&mut self, s_prev: f64) -> MpcCommand {
+        let hold = if s_prev.is_finite() { s_prev } else { 0.0 };
+        let (s, _) = self.settings.limits.clamp(hold, hold);
+        self.failures += 1;
+        self.plan_valid = false;
+        self.have_last = false;
+        MpcCommand {
+            s,
+            ds: s - hold,
+            outcome: Outcome::Fallback,
+            iterations: 0,
+            clamped: true,
+        }
+    }
+
+    /// Offset-free correction: the lifted one-step prediction error
+    /// d = φ(v_k) − (A φ(v_{k−1}) + B u_{k−1}), low-pass filtered, is
+    /// assumed constant over the horizon.
+    fn estimate_disturbance(&mut self, u_prev: f64) {
         let gain = self.settings.disturbance_gain;
         if gain > 0.0 && self.have_last {
             let bn = self.z0.len();
@@ -435,9 +454,11 @@ impl Mpc {
         }
         self.z_last.copy_from_slice(&self.z0);
         self.have_last = true;
+    }
 
-        // f = Φ z0 + g u_prev.
-        for j in 0..nh {
+    /// f = Φ z0 + g u_prev (+ Ψ d).
+    fn free_response(&mut self, u_prev: f64) {
+        for j in 0..self.nh {
             let mut acc = self.g[j] * u_prev;
             for (i, z) in self.z0.iter().enumerate() {
                 acc += self.phi[(j, i)] * z;
@@ -447,14 +468,18 @@ impl Mpc {
             }
             self.f[j] = acc;
         }
-        // q = 2SᵀW(Φ z0 + g u_prev) − 2SᵀW r.
+    }
+
+    /// q = 2SᵀW(Φ z0 + g u_prev) − 2SᵀW r, the slack's exact penalty, and
+    /// the cost of moving nothing.
+    fn linear_cost(&mut self, v: f64, u_prev: f64, r: &[f64]) {
+        let nh = self.nh;
         for j in 0..nh {
             self.r_buf[j] = match r.len() {
                 0 => v,
                 n => r[j.min(n - 1)],
             };
         }
-        let r_at = |j: usize| self.r_buf[j];
         for l in 0..nh {
             let mut acc = self.q_u[l] * u_prev;
             for (i, z) in self.z0.iter().enumerate() {
@@ -474,7 +499,7 @@ impl Mpc {
             let mut sum = 0.0;
             for j in 0..nh {
                 let w = stage_weight(&self.settings, j);
-                let rj = r_at(j);
+                let rj = self.r_buf[j];
                 sum += 2.0 * w * (rj - vlo).abs().max((rj - vhi).abs());
             }
             self.q[nh] = self.settings.slack_linear.max(EXACT_PENALTY_FACTOR * sum);
@@ -486,9 +511,13 @@ impl Mpc {
             c0 += stage_weight(&self.settings, j) * (self.f[j] - self.r_buf[j]).powi(2);
         }
         self.c0 = c0;
+    }
 
-        // Bounds.
-        let (lo0, hi0) = limits.interval(s_prev);
+    /// The QP's bounds: on each move (the first one's from `first`, the
+    /// interval the limits allow from `s_prev`), on the input, and on the
+    /// predicted speeds.
+    fn bounds(&mut self, s_prev: f64, u_prev: f64, (lo0, hi0): (f64, f64)) {
+        let (limits, map, nh) = (self.settings.limits, self.model.input_map, self.nh);
         for j in 0..nh {
             let (dlo, dhi) = if j == 0 {
                 (map.apply(lo0) - u_prev, map.apply(hi0) - u_prev)
@@ -522,8 +551,13 @@ impl Mpc {
             }
             self.b[6 * nh] = 0.0;
         }
+    }
 
-        // Shortcut: the unconstrained optimum, if it is feasible, is the solution.
+    /// Solves for the moves in `delta`: pinned by its bounds, else the
+    /// unconstrained optimum if it is feasible, else the active set, else
+    /// clarabel. None: every way failed (or gave a non-finite answer).
+    fn solve(&mut self) -> (Option<Outcome>, u32) {
+        let nh = self.nh;
         let mut outcome = None;
         let mut iterations = 0;
         if self.pinned() {
@@ -554,46 +588,59 @@ impl Mpc {
                 outcome = Some(Outcome::Solved);
             }
         }
-
         if outcome.is_some() && !self.delta.iter().all(|d| d.is_finite()) {
             outcome = None;
         }
-        let outcome = match outcome {
-            Some(o) => {
-                // New plan: u_j = u_prev + Σ_{l≤j} Δ_l.
-                let mut u = u_prev;
-                for j in 0..nh {
-                    u += self.delta[j];
-                    self.plan_u[j] = u;
-                }
-                self.plan_valid = true;
-                o
-            }
-            None => {
-                self.failures += 1;
-                // Shifted previous plan, or hold.
-                let next = if self.plan_valid {
-                    self.plan_u[1.min(nh - 1)]
-                } else {
-                    u_prev
-                };
-                self.plan_u.copy_within(1.., 0);
-                self.plan_u[0] = next;
-                let mut prev = u_prev;
-                for j in 0..nh {
-                    self.delta[j] = self.plan_u[j] - prev;
-                    prev = self.plan_u[j];
-                }
-                Outcome::Fallback
-            }
-        };
+        (outcome, iterations)
+    }
 
-        // Predicted speeds of the plan.
+    /// The new plan u_j = u_prev + Σ_{l≤j} Δ_l, or, with no solution, the
+    /// previous plan shifted by a step (or a hold), counted as a failure.
+    fn replan(&mut self, solved: Option<Outcome>, u_prev: f64) -> Outcome {
+        let nh = self.nh;
+        if let Some(o) = solved {
+            let mut u = u_prev;
+            for j in 0..nh {
+                u += self.delta[j];
+                self.plan_u[j] = u;
+            }
+            self.plan_valid = true;
+            return o;
+        }
+        self.failures += 1;
+        let next = if self.plan_valid {
+            self.plan_u[1.min(nh - 1)]
+        } else {
+            u_prev
+        };
+        self.plan_u.copy_within(1.., 0);
+        self.plan_u[0] = next;
+        let mut prev = u_prev;
+        for j in 0..nh {
+            self.delta[j] = self.plan_u[j] - prev;
+            prev = self.plan_u[j];
+        }
+        Outcome::Fallback
+    }
+
+    /// Predicted speeds of the plan.
+    fn predict(&mut self) {
+        let nh = self.nh;
         for j in 0..nh {
             self.predicted[j] =
                 self.f[j] + crate::qp::dot(&self.s_rm[j * nh..j * nh + j + 1], &self.delta);
         }
+    }
 
+    /// The plan's first move as a command within the limits.
+    fn command(
+        &mut self,
+        outcome: Outcome,
+        iterations: u32,
+        s_prev: f64,
+        (lo0, hi0): (f64, f64),
+    ) -> MpcCommand {
+        let (limits, map) = (self.settings.limits, self.model.input_map);
         if outcome != Outcome::Fallback {
             // The optimiser meets the first move's bounds (exact, in model
             // input units) within its feasibility tolerance; snap an answer
@@ -617,12 +664,11 @@ impl Mpc {
             (limits.clamp(s_prev, s_prev).0, true)
         };
         let clamped = changed && ((s - s_raw).abs() > 1e-6 || s_raw.is_nan());
-
         if clamped || outcome == Outcome::Fallback {
             // Keep the plan consistent with what is actually sent.
             self.plan_u[0] = map.apply(s);
         }
-        Command {
+        MpcCommand {
             s,
             ds: s - s_prev,
             outcome,

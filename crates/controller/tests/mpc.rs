@@ -7,7 +7,6 @@ use auvtwin_controller::{Mpc, MpcSettings, Outcome};
 use auvtwin_domain::Limits;
 use auvtwin_koopman::InputMap;
 use nalgebra::{DMatrix, DVector};
-use proptest::prelude::*;
 
 use common::{active_set_reference, prediction, random_model};
 
@@ -295,57 +294,192 @@ fn nan_measurement_is_answered_by_a_safe_hold() {
     assert_eq!(mpc.failures(), 1);
 }
 
-fn limits_strategy() -> impl Strategy<Value = Limits> {
-    (1.0f64..200.0, 0.0f64..1.0, 0.5f64..80.0, 0.0f64..1.0).prop_map(
-        |(smax, lo_frac, dmax, dlo_frac)| Limits {
-            s_min: -smax * lo_frac,
-            s_max: smax,
-            ds_min: -dmax * dlo_frac,
-            ds_max: dmax,
-        },
-    )
+/// One random MPC problem of the bounds property.
+#[derive(Debug, Clone)]
+struct Case {
+    seed: u64,
+    kind: u8,
+    signed: bool,
+    dim: usize,
+    limits: Limits,
+    nh: usize,
+    v: f64,
+    s_prev_frac: f64,
+    refs: Vec<f64>,
+    bounds: Option<(f64, f64)>,
+    shortcut: bool,
 }
 
-proptest! {
-    #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
+impl Case {
+    fn draw(rng: &mut impl rand::Rng) -> Self {
+        let (smax, lo_frac) = (rng.gen_range(1.0..200.0), rng.gen_range(0.0..1.0));
+        let (dmax, dlo_frac) = (rng.gen_range(0.5..80.0), rng.gen_range(0.0..1.0));
+        let n_refs = rng.gen_range(1..25);
+        Case {
+            seed: rng.gen_range(0..10_000),
+            kind: rng.gen_range(0..3),
+            signed: rng.gen(),
+            dim: rng.gen_range(1..8),
+            limits: Limits {
+                s_min: -smax * lo_frac,
+                s_max: smax,
+                ds_min: -dmax * dlo_frac,
+                ds_max: dmax,
+            },
+            nh: rng.gen_range(1..20),
+            v: rng.gen_range(-20.0..20.0),
+            s_prev_frac: rng.gen_range(-1.5..1.5),
+            refs: (0..n_refs).map(|_| rng.gen_range(-10.0..10.0)).collect(),
+            bounds: rng
+                .gen_bool(0.5)
+                .then(|| (rng.gen_range(-5.0..0.0), rng.gen_range(0.0..5.0))),
+            shortcut: rng.gen(),
+        }
+    }
 
-    #[test]
-    fn every_command_is_inside_the_bounds(
-        seed in 0u64..10_000,
-        kind in 0u8..3,
-        signed in any::<bool>(),
-        dim in 1usize..8,
-        limits in limits_strategy(),
-        nh in 1usize..20,
-        v in -20.0f64..20.0,
-        s_prev_frac in -1.5f64..1.5,
-        refs in proptest::collection::vec(-10.0f64..10.0, 1..25),
-        bounds in proptest::option::of((-5.0f64..0.0, 0.0f64..5.0)),
-        shortcut in any::<bool>(),
-    ) {
-        let map = if signed { InputMap::SignedSquare } else { InputMap::Identity };
-        let m = random_model(dim, kind, map, seed);
+    /// Five closed-loop steps; the first broken rule, if any.
+    fn check(&self) -> Result<(), String> {
+        let map = match self.signed {
+            true => InputMap::SignedSquare,
+            false => InputMap::Identity,
+        };
+        let m = random_model(self.dim, self.kind, map, self.seed);
+        let limits = self.limits;
         let settings = MpcSettings {
-            horizon: nh,
+            horizon: self.nh,
             limits,
-            output_bounds: bounds,
-            unconstrained_shortcut: shortcut,
+            output_bounds: self.bounds,
+            unconstrained_shortcut: self.shortcut,
             ..MpcSettings::default()
         };
-        let mut mpc = Mpc::new(m, settings).unwrap();
+        let mut mpc = Mpc::new(m, settings).map_err(|e| e.to_string())?;
         // s_prev inside the range (as the twin guarantees), or wherever the frac puts it.
-        let mut s_prev = (s_prev_frac * limits.s_max).clamp(limits.s_min, limits.s_max);
-        let mut v = v;
+        let mut s_prev = (self.s_prev_frac * limits.s_max).clamp(limits.s_min, limits.s_max);
+        let mut v = self.v;
         for k in 0..5 {
-            let cmd = mpc.step(v, s_prev, &refs);
+            let cmd = mpc.step(v, s_prev, &self.refs);
             // Every problem here is feasible (the output bounds are soft):
             // the optimiser itself must respect the bounds and never fail.
-            prop_assert!(!cmd.clamped, "step {}: the optimiser's answer needed the clamp ({:?})", k, cmd.outcome);
-            prop_assert_ne!(cmd.outcome, Outcome::Fallback, "step {}", k);
-            prop_assert!(limits.admits(cmd.s, s_prev), "step {}: s {} after {} under {:?}", k, cmd.s, s_prev, limits);
-            prop_assert!((cmd.ds - (cmd.s - s_prev)).abs() < 1e-12);
+            if cmd.clamped {
+                return Err(format!(
+                    "step {k}: the optimiser's answer needed the clamp ({:?})",
+                    cmd.outcome
+                ));
+            }
+            if cmd.outcome == Outcome::Fallback {
+                return Err(format!("step {k}: fallback"));
+            }
+            if !limits.admits(cmd.s, s_prev) {
+                return Err(format!(
+                    "step {k}: s {} after {s_prev} under {limits:?}",
+                    cmd.s
+                ));
+            }
+            if (cmd.ds - (cmd.s - s_prev)).abs() >= 1e-12 {
+                return Err(format!(
+                    "step {k}: ds {} for a move of {}",
+                    cmd.ds,
+                    cmd.s - s_prev
+                ));
+            }
             v = 0.9 * v + 0.01 * cmd.s;
             s_prev = cmd.s;
+        }
+        Ok(())
+    }
+}
+
+/// Cases that once broke the rule (kept from earlier runs of this property).
+fn regressions() -> Vec<Case> {
+    let l = |s_max, ds_min, ds_max| Limits {
+        s_min: -0.0,
+        s_max,
+        ds_min,
+        ds_max,
+    };
+    let case = |seed, kind, signed, dim, limits, nh, v, s_prev_frac, refs: &[f64], bounds| Case {
+        seed,
+        kind,
+        signed,
+        dim,
+        limits,
+        nh,
+        v,
+        s_prev_frac,
+        refs: refs.to_vec(),
+        bounds,
+        shortcut: false,
+    };
+    vec![
+        case(0, 2, false, 1, l(1.0, -0.0, 0.5), 1, 0.0, 0.0, &[0.0], None),
+        case(
+            1973,
+            2,
+            false,
+            2,
+            l(1.0, -0.0, 0.5),
+            14,
+            -15.58494781234492,
+            1.0159536976860928,
+            &[0.0],
+            None,
+        ),
+        case(
+            5548,
+            0,
+            true,
+            5,
+            l(192.85399092320577, -0.0, 66.41104541823358),
+            8,
+            -2.671831332654795,
+            0.8896775717848017,
+            &[
+                -3.1613147301040585,
+                0.0,
+                0.0,
+                1.765338891686669,
+                9.004685820907174,
+            ],
+            Some((0.0, 0.0)),
+        ),
+        case(
+            5512,
+            1,
+            true,
+            2,
+            l(176.3710161279515, -61.40635862963367, 76.294358424464),
+            12,
+            -10.48127436825144,
+            0.8772355879950513,
+            &[
+                0.0,
+                -5.7113892660926995,
+                2.1371344330005426,
+                3.911537307618363,
+                9.74235532122871,
+                -4.760637535990087,
+                0.0,
+                -2.590176251716383,
+                0.0,
+                -7.030815816562681,
+                -1.8816491594320268,
+                -1.8140864031851511,
+            ],
+            Some((-3.84291938458293, 2.4212507790323268)),
+        ),
+    ]
+}
+
+#[test]
+fn every_command_is_inside_the_bounds() {
+    use rand::SeedableRng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let cases = regressions()
+        .into_iter()
+        .chain((0..200).map(|_| Case::draw(&mut rng)));
+    for case in cases {
+        if let Err(why) = case.check() {
+            panic!("{why}\n{case:?}");
         }
     }
 }

@@ -2,6 +2,7 @@
 //! dependency beyond serde: the actuator [`Limits`] and the setpoint
 //! [`Reference`] schedule, the per-vehicle seeds, and the wall clock.
 
+pub mod fault;
 mod limits;
 mod reference;
 mod vehicle;

@@ -1,16 +1,21 @@
-//! The identifier of one vehicle as a pure state machine: states in, a model
-//! to publish out. The policy ([`Identifier`]) pairs and fits; this adds the
-//! vehicle's report, its counters and the rule for models seen elsewhere.
+//! The identifier of one vehicle as a sans-IO state machine
+//! ([`auvtwin_wire::VehicleCore`]): states in, models to publish out. The
+//! policy ([`Identifier`]) pairs and fits; this adds the vehicle's
+//! counters, serving or standing by, and the rule for models found at
+//! start or seen elsewhere.
+
+use std::collections::VecDeque;
+use std::time::Instant;
 
 use auvtwin_koopman::KoopmanModel;
-use auvtwin_wire::{status_msg, Counters, StateMsg};
+use auvtwin_wire::{DecodeError, Kind, Rejections, StateMsg, VehicleCore};
 use serde::Serialize;
 use tracing::{debug, info, warn};
 
-use crate::policy::{FitOutcome, IdentConfig, Identifier};
+use crate::policy::{FitOutcome, IdentSettings, Identifier};
 
 /// A model the identifier published.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct Published {
     pub version: u64,
     /// Step of the newest state when it was published.
@@ -18,26 +23,68 @@ pub struct Published {
     pub holdout_rel_rmse: f64,
 }
 
+/// What an identifier core is told.
+#[derive(Debug, Clone)]
+pub enum IdentifierInput {
+    /// The vehicle's state: paired, and fitted on when a refit is due
+    /// (only while serving; a standby keeps the data).
+    State(StateMsg),
+    /// A model found at start (the history, a held model): numbering
+    /// continues after it and it is the current model.
+    Resume(KoopmanModel),
+    /// A model seen on the wire (another identifier's, or this one's own).
+    Seen(KoopmanModel),
+    /// A payload of `kind` that did not decode.
+    Rejected(Kind, DecodeError),
+    /// The identifier now serves the vehicle (at start or taking it over).
+    Activate,
+}
+
+/// What an identifier core asks its driver to do.
+#[derive(Debug, Clone)]
+pub enum IdentifierOutput {
+    /// Record and publish this model.
+    Publish(KoopmanModel),
+}
+
+auvtwin_wire::stats! {
+    /// What one vehicle's identifier counted.
+    pub struct IdentifierStats {
+        /// Samples paired from consecutive states.
+        samples,
+        /// Models published.
+        models,
+        /// Candidates the held-out gate refused.
+        rejected_candidates,
+        failed_fits,
+        /// Replies to model queries.
+        queries_answered,
+        /// Models in the history at start, and files there that did not read.
+        history_models,
+        history_unreadable,
+        /// Models that could not be written to the history.
+        history_errors,
+        /// Twin runs seen (a change of run id is a twin restart: never paired across).
+        runs_seen,
+        /// Models from the history or the wire refused for their dimensions.
+        models_refused,
+    }
+}
+
 /// What one vehicle's identifier did.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct IdentifierReport {
+#[derive(Debug, Clone, Default, Serialize, serde::Deserialize)]
+pub struct IdentifierVehicleReport {
     pub vehicle: String,
-    pub samples: u64,
-    pub published: Vec<Published>,
-    pub rejected_candidates: u64,
-    pub failed_fits: u64,
-    pub queries_answered: u64,
+    #[serde(flatten)]
+    pub stats: IdentifierStats,
     pub rejected: u64,
+    pub misrouted: u64,
+    pub published: Vec<Published>,
     /// Version of the model the run started from (history or query), if any.
     pub resumed_from: Option<u64>,
-    /// Models in the history at start.
-    pub history_models: usize,
-    /// Models that could not be written to the history.
-    pub history_errors: u64,
-    /// Twin runs seen (a change of run id is a twin restart: never paired across).
-    pub runs_seen: u64,
-    /// Models from the history or the wire refused for their dimensions.
-    pub models_refused: u64,
+    /// The newest model (published or resumed from), for callers in-process.
+    #[serde(skip)]
+    pub model: Option<KoopmanModel>,
 }
 
 /// The identifier of one vehicle.
@@ -46,26 +93,34 @@ pub struct IdentifierCore {
     vehicle: String,
     policy: Identifier,
     freeze_after_first: bool,
-    report: IdentifierReport,
-    counters: Counters,
+    /// Fitting and publishing (false: standby, another identifier serves).
+    active: bool,
+    stats: IdentifierStats,
+    rejected: Rejections,
+    published: Vec<Published>,
+    resumed_from: Option<u64>,
+    out: VecDeque<IdentifierOutput>,
 }
 
 impl IdentifierCore {
-    /// A vehicle's identifier. Its refits are shifted by a phase drawn from
-    /// its id, so a fleet's refits (and the model builds they cause
-    /// downstream) spread over the refit period instead of falling on one step.
-    pub fn new(vehicle: &str, cfg: IdentConfig, freeze_after_first: bool) -> Self {
+    /// A vehicle's identifier, standing by until [`IdentifierInput::Activate`].
+    /// Its refits are shifted by a phase drawn from its id, so a fleet's
+    /// refits (and the model builds they cause downstream) spread over the
+    /// refit period instead of falling on one step.
+    pub fn new(vehicle: &str, cfg: IdentSettings) -> Self {
+        let freeze_after_first = cfg.freeze_after_first;
         let mut policy = Identifier::new(cfg);
         policy.set_refit_phase(auvtwin_domain::vehicle_hash(vehicle));
         IdentifierCore {
             vehicle: vehicle.to_string(),
             policy,
             freeze_after_first,
-            report: IdentifierReport {
-                vehicle: vehicle.to_string(),
-                ..IdentifierReport::default()
-            },
-            counters: Counters::default(),
+            active: false,
+            stats: IdentifierStats::default(),
+            rejected: Rejections::default(),
+            published: Vec::new(),
+            resumed_from: None,
+            out: VecDeque::new(),
         }
     }
 
@@ -78,18 +133,49 @@ impl IdentifierCore {
         self.policy.current()
     }
 
-    /// Starts from a model found at start (history or query): numbering
-    /// continues after it.
-    /// A model of the wrong dimensions is refused (counted, logged): false.
-    pub fn resume(&mut self, model: KoopmanModel) -> bool {
-        let v = model.version;
-        if !self.take(model) {
-            return false;
+    pub fn is_active(&self) -> bool {
+        self.active
+    }
+
+    pub fn stats(&self) -> IdentifierStats {
+        IdentifierStats {
+            samples: self.policy.samples_seen(),
+            runs_seen: self.policy.runs_seen(),
+            ..self.stats
         }
-        if self.report.resumed_from.is_none_or(|r| v > r) {
-            self.report.resumed_from = Some(v);
+    }
+
+    pub fn rejections(&self) -> &Rejections {
+        &self.rejected
+    }
+
+    /// The history at start held `models` models and `unreadable` files
+    /// that did not read.
+    pub fn history_found(&mut self, models: usize, unreadable: usize) {
+        self.stats.history_models = models as u64;
+        self.stats.history_unreadable = unreadable as u64;
+    }
+
+    /// A published model could not be written to the history.
+    pub fn history_error(&mut self) {
+        self.stats.history_errors += 1;
+    }
+
+    /// A model query was answered with this vehicle's model.
+    pub fn query_answered(&mut self) {
+        self.stats.queries_answered += 1;
+    }
+
+    pub fn report(&self) -> IdentifierVehicleReport {
+        IdentifierVehicleReport {
+            vehicle: self.vehicle.clone(),
+            stats: self.stats(),
+            rejected: self.rejected.total(),
+            misrouted: self.rejected.misrouted(),
+            published: self.published.clone(),
+            resumed_from: self.resumed_from,
+            model: self.policy.current().cloned(),
         }
-        true
     }
 
     /// Hands a model to the policy; refuses (counts, logs) one it cannot use.
@@ -98,98 +184,86 @@ impl IdentifierCore {
             Ok(()) => true,
             Err(why) => {
                 warn!(vehicle = %self.vehicle, error = %why, "model refused");
-                self.report.models_refused += 1;
-                self.counters.inc("models_refused");
+                self.stats.models_refused += 1;
                 false
             }
         }
     }
 
-    /// A model seen on the wire (another identifier's, or this one's own):
-    /// versions here continue after the highest.
-    /// Whether it was taken (newer than the current one, and usable).
-    pub fn seen(&mut self, model: KoopmanModel) -> bool {
-        if self
-            .policy
-            .current()
-            .is_none_or(|c| model.version > c.version)
-        {
-            debug!(vehicle = %self.vehicle, version = model.version, "model seen elsewhere");
-            self.take(model)
-        } else {
-            false
-        }
-    }
-
-    /// The history at start held `n` models.
-    pub fn history_found(&mut self, n: usize, unreadable: usize) {
-        self.report.history_models = n;
-        self.counters.set("history_unreadable", unreadable as f64);
-    }
-
-    pub fn history_error(&mut self) {
-        self.report.history_errors += 1;
-        self.counters.inc("history_errors");
-    }
-
-    pub fn query_answered(&mut self) {
-        self.report.queries_answered += 1;
-    }
-
-    pub fn reject(&mut self, key: &str, err: &auvtwin_wire::DecodeError) {
-        self.counters.reject(key, err);
-    }
-
-    /// One state: pairs it; when `fit` and a refit is due, fits and gates.
-    /// Returns a model to publish. In standby (`fit` false) it only keeps
-    /// the data.
-    pub fn on_state(&mut self, st: &StateMsg, fit: bool) -> Option<KoopmanModel> {
+    fn on_state(&mut self, st: &StateMsg) {
         let runs = self.policy.runs_seen();
         self.policy.observe(&st.run_id, st.k, st.dt, st.v, st.s);
         if self.policy.runs_seen() != runs {
             info!(vehicle = %self.vehicle, run_id = %st.run_id, "twin run");
         }
-        if !fit || (self.freeze_after_first && !self.report.published.is_empty()) {
-            return None;
+        if !self.active || (self.freeze_after_first && !self.published.is_empty()) {
+            return;
         }
         let (outcome, model) = self.policy.maybe_fit();
         match outcome {
-            FitOutcome::Waiting => None,
+            FitOutcome::Waiting => {}
             FitOutcome::Accepted { candidate, current } => {
-                let mut m = model?;
+                let Some(mut m) = model else { return };
                 m.provenance.last_step = Some(st.k);
                 info!(vehicle = %self.vehicle, version = m.version, k = st.k, candidate, ?current, "publishing model");
-                self.report.published.push(Published {
+                self.published.push(Published {
                     version: m.version,
                     k: st.k,
                     holdout_rel_rmse: candidate,
                 });
-                Some(m)
+                self.stats.models += 1;
+                self.out.push_back(IdentifierOutput::Publish(m));
             }
             FitOutcome::Rejected { candidate, current } => {
-                self.report.rejected_candidates += 1;
+                self.stats.rejected_candidates += 1;
                 debug!(vehicle = %self.vehicle, candidate, current, "candidate rejected by the gate");
-                None
             }
             FitOutcome::Failed(e) => {
-                self.report.failed_fits += 1;
+                self.stats.failed_fits += 1;
                 warn!(vehicle = %self.vehicle, error = %e, "fit failed");
-                None
             }
         }
     }
+}
 
-    pub fn status(&mut self, state: &str, uptime_s: f64) -> auvtwin_wire::StatusMsg {
-        let (samples, models) = (self.policy.samples_seen(), self.report.published.len());
-        self.counters.set("samples", samples as f64);
-        self.counters.set("models", models as f64);
-        status_msg("identifier", state, uptime_s, &self.counters)
+impl VehicleCore for IdentifierCore {
+    type Input = IdentifierInput;
+    type Output = IdentifierOutput;
+
+    fn handle_input(&mut self, input: IdentifierInput, _now: Instant) {
+        match input {
+            IdentifierInput::State(st) => self.on_state(&st),
+            IdentifierInput::Resume(model) => {
+                let v = model.version;
+                if self.take(model) {
+                    info!(vehicle = %self.vehicle, version = v, "continuing after an existing model");
+                    if self.resumed_from.is_none_or(|r| v > r) {
+                        self.resumed_from = Some(v);
+                    }
+                }
+            }
+            IdentifierInput::Seen(model) => {
+                if self
+                    .policy
+                    .current()
+                    .is_none_or(|c| model.version > c.version)
+                {
+                    debug!(vehicle = %self.vehicle, version = model.version, "model seen elsewhere");
+                    self.take(model);
+                }
+            }
+            IdentifierInput::Rejected(kind, e) => self.rejected.count(&self.vehicle, kind, &e),
+            IdentifierInput::Activate => self.active = true,
+        }
     }
 
-    pub fn report(&mut self) -> IdentifierReport {
-        self.report.samples = self.policy.samples_seen();
-        self.report.runs_seen = self.policy.runs_seen();
-        self.report.rejected = self.counters.get("rejected") as u64;
-        self.report.clone()
+    fn handle_timeout(&mut self, _now: Instant) {}
+
+    fn poll_output(&mut self) -> Option<IdentifierOutput> {
+        self.out.pop_front()
+    }
+
+    fn poll_timeout(&self) -> Option<Instant> {
+        None
     }
 }

@@ -8,7 +8,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use auvtwin_koopman::KoopmanModel;
-use auvtwin_wire::{model_file_bytes, read_model_file, DecodeError};
+use auvtwin_wire::{model_file_bytes, read_model_file, EncodeError};
 use tracing::warn;
 
 /// A history that cannot be opened, read or written: the directory or the
@@ -31,7 +31,7 @@ pub enum HistoryError {
     Encode {
         version: u64,
         #[source]
-        source: DecodeError,
+        source: EncodeError,
     },
     #[error("writing model {version} to {}", path.display())]
     Write {
@@ -118,7 +118,7 @@ impl ModelHistory {
             model_file_bytes(model).map_err(|source| HistoryError::Encode { version, source })?;
         let write = || -> std::io::Result<()> {
             let mut f = fs::File::create(&tmp)?;
-            match auvtwin_node::fault::pause_of(WRITE_PAUSE) {
+            match auvtwin_domain::fault::pause_of(WRITE_PAUSE) {
                 Some(pause) => {
                     // Fault injection: half the file on disk, then a pause in
                     // which a test can kill the process inside the write.
@@ -139,15 +139,19 @@ impl ModelHistory {
         };
         match write() {
             Ok(()) => Ok(path),
-            Err(source) => Err(HistoryError::Write {
-                version,
-                path,
-                source,
-            }),
+            Err(source) => {
+                // A full or failing disk: nothing half written stays behind.
+                let _ = fs::remove_file(&tmp);
+                Err(HistoryError::Write {
+                    version,
+                    path,
+                    source,
+                })
+            }
         }
     }
 }
 
 /// Fault injection: with this variable set to N, every history write pauses
-/// N ms with half of the file written (see [`auvtwin_node::fault`]).
+/// N ms with half of the file written (see [`auvtwin_domain::fault`]).
 pub const WRITE_PAUSE: &str = "AUVTWIN_FAULT_HISTORY_WRITE_PAUSE_MS";

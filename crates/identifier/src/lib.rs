@@ -1,20 +1,21 @@
-//! The identifier: online Koopman EDMD from the twin's state stream (DESIGN §4),
-//! for every vehicle of a fleet.
+//! The identifier: online Koopman EDMD from the state stream (DESIGN §4),
+//! for one vehicle, as pure synchronous code (no Zenoh, no runtime).
 //!
 //! - [`policy`]: pairing (never across a gap or a restart), held-out
-//!   validation data, refit schedule, forgetting, the acceptance gate. Pure.
-//! - [`core`]: one vehicle's identifier (the policy, its report, models seen elsewhere). Pure.
+//!   validation data, refit schedule, forgetting, the acceptance gate.
+//! - [`core`]: one vehicle's identifier as a sans-IO state machine.
 //! - [`history`]: every published model on disk; a restart starts from the newest.
-//! - [`service`]: the Zenoh driver serving many vehicles (lists, `'*'`, standby).
 
 mod core;
 mod history;
 mod policy;
-mod service;
 
-pub use crate::core::{IdentifierCore, IdentifierReport, Published};
+pub use crate::core::{
+    IdentifierCore, IdentifierInput, IdentifierOutput, IdentifierStats, IdentifierVehicleReport,
+    Published,
+};
 pub use history::{HistoryError, ModelHistory, Scan, WRITE_PAUSE};
 pub use policy::{
-    FitOutcome, IdentConfig, IdentConfigError, Identifier, ResumeError, FIRST_MODEL_MAX_REL_RMSE,
+    FitOutcome, IdentSettings, IdentSettingsError, Identifier, ResumeError,
+    FIRST_MODEL_MAX_REL_RMSE,
 };
-pub use service::{run, IdentifierError, IdentifierFleetReport, IdentifierService};

@@ -2,13 +2,15 @@
 
 use std::collections::VecDeque;
 
-use auvtwin_koopman::{predict, GramAccumulator, InputMap, KoopmanModel, Lifting};
+use auvtwin_koopman::{
+    multistep_rel_rmse, GramAccumulator, InputMap, KoopmanModel, Lifting, Window,
+};
 use serde::{Deserialize, Serialize};
 
 /// How the identifier fits.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct IdentConfig {
+pub struct IdentSettings {
     pub input_map: InputMap,
     /// Gaussian RBFs K (N = 1 + K).
     pub rbf: usize,
@@ -37,11 +39,14 @@ pub struct IdentConfig {
     /// A candidate replaces the current model only if its held-out error is
     /// below (1 − margin) times the current model's.
     pub margin: f64,
+    /// Publish only the first model (for comparisons).
+    #[serde(default)]
+    pub freeze_after_first: bool,
 }
 
-impl Default for IdentConfig {
+impl Default for IdentSettings {
     fn default() -> Self {
-        IdentConfig {
+        IdentSettings {
             input_map: InputMap::Identity,
             rbf: 4,
             sigma: 1.0,
@@ -54,16 +59,17 @@ impl Default for IdentConfig {
             forgetting: 1.0,
             window: None,
             margin: 0.05,
+            freeze_after_first: false,
         }
     }
 }
 
-impl IdentConfig {
+impl IdentSettings {
     /// Rejects settings the policy cannot run with, naming the field and
     /// its value.
-    pub fn validate(&self) -> Result<(), IdentConfigError> {
+    pub fn validate(&self) -> Result<(), IdentSettingsError> {
         let bad = |field: &'static str, value: String, why: String| {
-            Err(IdentConfigError::Invalid { field, value, why })
+            Err(IdentSettingsError::Invalid { field, value, why })
         };
         if self.rbf + 1 > auvtwin_koopman::MAX_LIFTED_DIM {
             return bad(
@@ -133,7 +139,7 @@ impl IdentConfig {
 
 /// Settings the identification policy cannot run with.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum IdentConfigError {
+pub enum IdentSettingsError {
     #[error("identifier setting `{field}` = {value}: {why}")]
     Invalid {
         field: &'static str,
@@ -186,7 +192,7 @@ pub enum FitOutcome {
 /// The identifier's state: pairs samples from the state stream and refits.
 #[derive(Debug)]
 pub struct Identifier {
-    cfg: IdentConfig,
+    cfg: IdentSettings,
     dt: Option<f64>,
     /// The sums being filled (the newest block when windowed).
     acc: GramAccumulator,
@@ -207,7 +213,7 @@ pub struct Identifier {
 }
 
 impl Identifier {
-    pub fn new(cfg: IdentConfig) -> Self {
+    pub fn new(cfg: IdentSettings) -> Self {
         let lifting = Lifting::random(1, cfg.rbf, cfg.sigma, cfg.seed);
         Identifier {
             acc: GramAccumulator::new(lifting, cfg.input_map),
@@ -428,30 +434,28 @@ impl Identifier {
         (FitOutcome::Accepted { candidate, current }, Some(model))
     }
 
-    /// Pooled multi-step relative RMSE of `model` over the held-out windows.
+    /// The validation metric ([`auvtwin_koopman::multistep_rel_rmse`]) of
+    /// `model` over the held-out windows of `val_horizon` contiguous
+    /// samples (∞ without one).
     pub fn holdout_error(&self, model: &KoopmanModel) -> f64 {
         let h = self.cfg.val_horizon;
         let samples: Vec<Sample> = self.holdout.iter().copied().collect();
-        let (mut se, mut ss) = (0.0, 0.0);
-        let mut start = 0;
+        let (mut starts, mut start) = (Vec::new(), 0);
         while start + h <= samples.len() {
-            let win = &samples[start..start + h];
-            if win.iter().skip(1).all(|s| s.continues) {
-                let inputs: Vec<f64> = win.iter().map(|s| s.s).collect();
-                let pred = predict(model, &[win[0].v], &inputs);
-                for (p, s) in pred.iter().zip(win) {
-                    se += (p - s.v_next).powi(2);
-                    ss += s.v_next * s.v_next;
-                }
+            if samples[start + 1..start + h].iter().all(|s| s.continues) {
+                starts.push(start);
                 start += h;
             } else {
                 start += 1;
             }
         }
-        if ss > 0.0 {
-            (se / ss).sqrt()
-        } else {
-            f64::INFINITY
-        }
+        let inputs: Vec<f64> = samples.iter().map(|s| s.s).collect();
+        let truth: Vec<f64> = samples.iter().map(|s| s.v_next).collect();
+        let windows = starts.iter().map(|&i| Window {
+            v0: samples[i].v,
+            inputs: &inputs[i..i + h],
+            truth: &truth[i..i + h],
+        });
+        multistep_rel_rmse(model, windows).unwrap_or(f64::INFINITY)
     }
 }

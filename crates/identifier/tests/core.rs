@@ -2,36 +2,40 @@
 //! but publishes nothing, a takeover fits at once, versions continue after
 //! models seen elsewhere.
 
-use auvtwin_identifier::{IdentConfig, IdentifierCore};
-use auvtwin_wire::{StateMsg, SCHEMA};
+use std::time::Instant;
+
+use auvtwin_identifier::{IdentSettings, IdentifierCore, IdentifierInput, IdentifierOutput};
+use auvtwin_wire::{StateMsg, VehicleCore, SCHEMA};
 
 fn plant_step(v: f64, s: f64) -> f64 {
     v + 0.01 * (0.0019 * s.abs() * s - 0.04 * v.abs() * v)
 }
 
-fn quick() -> IdentConfig {
-    IdentConfig {
+fn quick() -> IdentSettings {
+    IdentSettings {
         first_fit: 300,
         refit_every: 100,
         holdout: 200,
         val_horizon: 50,
         margin: -1.0,
-        ..IdentConfig::default()
+        ..IdentSettings::default()
     }
 }
 
 /// Feeds states k0..k0+n, each with the input that led to it; returns the
 /// versions published.
-fn feed(c: &mut IdentifierCore, k0: u64, n: u64, fit: bool) -> Vec<u64> {
-    models(c, k0, n, fit).iter().map(|m| m.version).collect()
+fn feed(c: &mut IdentifierCore, k0: u64, n: u64) -> Vec<u64> {
+    models(c, k0, n).iter().map(|m| m.version).collect()
 }
 
-fn models(
-    c: &mut IdentifierCore,
-    k0: u64,
-    n: u64,
-    fit: bool,
-) -> Vec<auvtwin_koopman::KoopmanModel> {
+/// A serving core.
+fn serving(cfg: IdentSettings) -> IdentifierCore {
+    let mut c = IdentifierCore::new("auv1", cfg);
+    c.handle_input(IdentifierInput::Activate, Instant::now());
+    c
+}
+
+fn models(c: &mut IdentifierCore, k0: u64, n: u64) -> Vec<auvtwin_koopman::KoopmanModel> {
     let mut v = 0.0;
     let mut out = Vec::new();
     for k in k0..k0 + n {
@@ -51,7 +55,8 @@ fn models(
             failsafe: false,
             limits: None,
         };
-        if let Some(m) = c.on_state(&st, fit) {
+        c.handle_input(IdentifierInput::State(st), Instant::now());
+        while let Some(IdentifierOutput::Publish(m)) = c.poll_output() {
             out.push(m);
         }
     }
@@ -60,30 +65,36 @@ fn models(
 
 #[test]
 fn a_standby_keeps_the_data_and_fits_at_once_when_it_takes_over() {
-    let mut c = IdentifierCore::new("auv1", quick(), false);
+    let mut c = IdentifierCore::new("auv1", quick());
     assert!(
-        feed(&mut c, 0, 1000, false).is_empty(),
+        feed(&mut c, 0, 1000).is_empty(),
         "standby publishes nothing"
     );
     // Another identifier published v4 meanwhile.
-    let mut other = IdentifierCore::new("auv1", quick(), false);
-    let mut m = models(&mut other, 0, 600, true).pop().expect("a model");
+    let mut other = serving(quick());
+    let mut m = models(&mut other, 0, 600).pop().expect("a model");
+    let now = Instant::now();
     m.version = 4;
-    c.seen(m.clone());
+    c.handle_input(IdentifierInput::Seen(m.clone()), now);
     m.version = 2;
-    c.seen(m);
+    c.handle_input(IdentifierInput::Seen(m), now);
     assert_eq!(c.current().map(|m| m.version), Some(4));
     // Taking over: the data is there, a refit comes within one refit period.
-    let published = feed(&mut c, 1000, 101, true);
+    c.handle_input(IdentifierInput::Activate, now);
+    let published = feed(&mut c, 1000, 101);
     assert_eq!(published.first(), Some(&5), "{published:?}");
     let r = c.report();
-    assert_eq!(r.samples, 1100);
+    assert_eq!(r.stats.samples, 1100);
+    assert_eq!(r.stats.models, published.len() as u64);
     assert_eq!(r.resumed_from, None);
 }
 
 #[test]
 fn a_frozen_core_publishes_once() {
-    let mut c = IdentifierCore::new("auv1", quick(), true);
-    let published = feed(&mut c, 0, 2000, true);
+    let mut c = serving(IdentSettings {
+        freeze_after_first: true,
+        ..quick()
+    });
+    let published = feed(&mut c, 0, 2000);
     assert_eq!(published, vec![1]);
 }

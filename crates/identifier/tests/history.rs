@@ -1,6 +1,6 @@
 //! The model history on disk, and an identifier starting from it.
 
-use auvtwin_identifier::{IdentConfig, Identifier, ModelHistory};
+use auvtwin_identifier::{IdentSettings, Identifier, ModelHistory};
 
 mod common;
 
@@ -13,8 +13,8 @@ fn feed(id: &mut Identifier, run: &str, k0: u64, n: u64) -> Vec<auvtwin_koopman:
 
 /// Small windows, and every candidate accepted (margin −1), so a short run
 /// publishes several models.
-fn quick() -> IdentConfig {
-    IdentConfig {
+fn quick() -> IdentSettings {
+    IdentSettings {
         margin: -1.0,
         ..common::quick()
     }

@@ -3,13 +3,13 @@
 
 mod common;
 
-use auvtwin_identifier::{FitOutcome, IdentConfig, Identifier, FIRST_MODEL_MAX_REL_RMSE};
+use auvtwin_identifier::{FitOutcome, IdentSettings, Identifier, FIRST_MODEL_MAX_REL_RMSE};
 use auvtwin_koopman::KoopmanModel;
 use common::{feed, input, plant_step, quick, rollout_rel_rmse, DRAG};
 
 #[test]
 fn samples_pair_only_consecutive_steps_of_one_run() {
-    let mut id = Identifier::new(IdentConfig::default());
+    let mut id = Identifier::new(IdentSettings::default());
     let (mut v, mut s_prev) = (0.1, 0.0);
     // Run "a": states k = 0..=100 give 100 samples.
     for k in 0..=100u64 {
@@ -120,12 +120,12 @@ fn a_model_of_other_dimensions_is_refused_where_it_enters() {
 
 #[test]
 fn sums_that_overflow_are_reset_and_fits_resume() {
-    let mut id = Identifier::new(IdentConfig {
+    let mut id = Identifier::new(IdentSettings {
         first_fit: 300,
         refit_every: 100,
         holdout: 100,
         val_horizon: 50,
-        ..IdentConfig::default()
+        ..IdentSettings::default()
     });
     // One absurd speed (the decoder rejects these; the policy must survive
     // one anyway) overflows the Gram sums.
@@ -198,7 +198,7 @@ fn a_change_of_sample_time_clears_the_sums_and_the_pairing() {
 #[test]
 fn the_window_holds_its_whole_blocks_plus_the_block_being_filled() {
     let w = 400;
-    let mut id = Identifier::new(IdentConfig {
+    let mut id = Identifier::new(IdentSettings {
         window: Some(w),
         ..quick()
     });
@@ -216,6 +216,6 @@ fn the_window_holds_its_whole_blocks_plus_the_block_being_filled() {
     assert_eq!(
         (lo, hi),
         (w, w + 100 - 1),
-        "as documented on IdentConfig::window"
+        "as documented on IdentSettings::window"
     );
 }

@@ -9,14 +9,20 @@
 //! - [`model`]: the model value, its JSON form and its validation.
 //! - [`predict`]: multi-step prediction and relative RMSE.
 //! - [`data`]: episodes of (t, v, s) samples and the CSV log format.
+//! - [`episodes`]: held-out episodes, gaps, the sample period, and the one
+//!   validation metric (multi-step, pooled over windows).
 
 mod data;
+mod episodes;
 mod fit;
 mod lifting;
 mod model;
 mod predict;
 
 pub use data::{check_usable, read_csv, read_csv_log, write_csv, CsvError, CsvLog, Episode};
+pub use episodes::{
+    hold_out, holdout_rel_rmse, median_dt, multistep_rel_rmse, split_at_gaps, Window, GAP_PERIODS,
+};
 pub use fit::{FitError, GramAccumulator};
 pub use lifting::{InputMap, Lifting, UnknownInputMap};
 pub use model::{KoopmanModel, ModelError, Provenance, MAX_LIFTED_DIM};

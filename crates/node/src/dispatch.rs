@@ -12,7 +12,8 @@
 //!
 //! Work that must stay off that path (fits, history writes, model decoding,
 //! rerun logging) goes through a [`Mailbox`] to a worker thread: the callback
-//! only copies the bytes.
+//! only copies the bytes. Nothing here is global: the deferred deliveries
+//! are the delivering thread's own.
 
 use std::cell::RefCell;
 use std::collections::VecDeque;
@@ -89,8 +90,6 @@ pub struct Mailbox {
     ready: Condvar,
     /// Never wake the worker: it polls (a push costs no system call).
     polled: bool,
-    /// Count its samples in [`pending`] until handled (see [`settle`]).
-    tracked: bool,
     /// Largest number of bytes waiting (0: no bound); samples that would
     /// exceed it are dropped and counted.
     max_bytes: usize,
@@ -101,38 +100,6 @@ pub struct Mailbox {
 struct Inner {
     buf: Vec<u8>,
     closed: bool,
-}
-
-/// Samples pushed to tracked mailboxes of this process and not yet handled.
-static PENDING: AtomicU64 = AtomicU64::new(0);
-
-/// The workers of tracked mailboxes, for [`settle`].
-static TRACKED: Mutex<Vec<std::sync::Weak<Worker>>> = Mutex::new(Vec::new());
-
-/// Settling twins in this process. While there is one, pushes to tracked
-/// mailboxes do not wake their workers: the twin drains them itself before
-/// each step (their workers still look every `every`).
-static SETTLERS: AtomicU64 = AtomicU64::new(0);
-
-/// Marks this process as having a settling twin while the guard lives.
-pub fn settling() -> SettleGuard {
-    SETTLERS.fetch_add(1, Ordering::AcqRel);
-    SettleGuard(())
-}
-
-/// See [`settling`].
-#[derive(Debug)]
-pub struct SettleGuard(());
-
-impl Drop for SettleGuard {
-    fn drop(&mut self) {
-        SETTLERS.fetch_sub(1, Ordering::AcqRel);
-    }
-}
-
-/// Samples queued to this process's tracked mailboxes and not yet handled.
-pub fn pending() -> u64 {
-    PENDING.load(Ordering::Acquire)
 }
 
 impl Mailbox {
@@ -146,15 +113,6 @@ impl Mailbox {
     pub fn polled() -> Self {
         Mailbox {
             polled: true,
-            ..Mailbox::default()
-        }
-    }
-
-    /// A mailbox whose samples count as pending work until handled (see
-    /// [`settle`]); its worker is woken as by default.
-    pub fn tracked() -> Self {
-        Mailbox {
-            tracked: true,
             ..Mailbox::default()
         }
     }
@@ -189,9 +147,6 @@ impl Mailbox {
             self.dropped.fetch_add(1, Ordering::Relaxed);
             return;
         }
-        if self.tracked {
-            PENDING.fetch_add(1, Ordering::AcqRel);
-        }
         let was_empty = g.buf.is_empty();
         g.buf.extend_from_slice(&(key.len() as u32).to_le_bytes());
         g.buf.extend_from_slice(key.as_bytes());
@@ -200,8 +155,7 @@ impl Mailbox {
             g.buf.extend_from_slice(p);
         }
         drop(g);
-        let settled_here = self.tracked && SETTLERS.load(Ordering::Acquire) > 0;
-        if was_empty && !self.polled && !settled_here {
+        if was_empty && !self.polled {
             self.ready.notify_one();
         }
     }
@@ -262,66 +216,21 @@ impl Mailbox {
 
 type Handler = Box<dyn FnMut(&str, &[u8]) + Send>;
 
-/// A mailbox with its handler: run by the worker's thread, and by [`settle`]
-/// on the settling thread (whoever holds the handler takes and handles, so
-/// samples are handled in order, once).
+/// A mailbox with its handler, run by the worker's thread.
 struct Worker {
     mailbox: std::sync::Arc<Mailbox>,
-    handler: Mutex<(Handler, Vec<u8>)>,
+    handler: Handler,
+    batch: Vec<u8>,
 }
 
 impl Worker {
-    /// Takes what is queued and handles it, holding the handler. Returns
-    /// how many samples it handled.
-    fn drain(&self, guard: &mut (Handler, Vec<u8>)) -> u64 {
-        let (handle, batch) = guard;
-        batch.clear();
-        std::mem::swap(&mut self.mailbox.lock().buf, batch);
-        let mut n = 0;
-        for (key, bytes) in Mailbox::entries(batch) {
-            frame(|| handle(key, bytes));
-            if self.mailbox.tracked {
-                PENDING.fetch_sub(1, Ordering::AcqRel);
-            }
-            n += 1;
+    /// Takes what is queued and handles it, each sample as a [`frame`].
+    fn drain(&mut self) {
+        self.batch.clear();
+        std::mem::swap(&mut self.mailbox.lock().buf, &mut self.batch);
+        for (key, bytes) in Mailbox::entries(&self.batch) {
+            frame(|| (self.handler)(key, bytes));
         }
-        n
-    }
-}
-
-/// Until every tracked mailbox of this process is drained (or `timeout`
-/// passes; returns whether it settled), handles their samples on the
-/// calling thread — or waits for their workers where those are at it. A
-/// twin in lockstep settles before each step when its identifier and
-/// controller share its process: models fitted on the states so far are
-/// then built and offered before the next state, whatever the host's
-/// scheduling, so the same seed gives the same run (and no thread is woken
-/// per step).
-pub fn settle(timeout: Duration) -> bool {
-    if pending() == 0 {
-        return true;
-    }
-    let until = Instant::now() + timeout;
-    loop {
-        let workers: Vec<std::sync::Arc<Worker>> = TRACKED
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .iter()
-            .filter_map(std::sync::Weak::upgrade)
-            .collect();
-        for w in &workers {
-            if let Ok(mut g) = w.handler.try_lock() {
-                w.drain(&mut g);
-            }
-        }
-        if pending() == 0 {
-            return true;
-        }
-        if Instant::now() >= until {
-            return false;
-        }
-        // A worker holds its handler: it is handling; let it.
-        std::thread::yield_now();
     }
 }
 
@@ -361,8 +270,7 @@ pub fn set_thread_priority(priority: Priority) {
 /// Runs `handle` on every sample of `mailbox` on a thread of its own at
 /// `priority` until the mailbox is closed and drained; `idle` runs whenever
 /// `every` has passed without it (timers of the worker). Each sample is
-/// handled as a [`frame`]. The samples of a tracked mailbox may also be
-/// handled by [`settle`], on the settling thread.
+/// handled as a [`frame`].
 pub fn spawn_worker(
     name: &str,
     priority: Priority,
@@ -371,15 +279,11 @@ pub fn spawn_worker(
     handle: impl FnMut(&str, &[u8]) + Send + 'static,
     mut idle: impl FnMut() + Send + 'static,
 ) -> Result<std::thread::JoinHandle<()>, crate::NodeError> {
-    let worker = std::sync::Arc::new(Worker {
+    let mut worker = Worker {
         mailbox,
-        handler: Mutex::new((Box::new(handle), Vec::new())),
-    });
-    if worker.mailbox.tracked {
-        let mut t = TRACKED.lock().unwrap_or_else(|p| p.into_inner());
-        t.retain(|w| w.strong_count() > 0);
-        t.push(std::sync::Arc::downgrade(&worker));
-    }
+        handler: Box::new(handle),
+        batch: Vec::new(),
+    };
     std::thread::Builder::new()
         .name(name.to_string())
         .spawn(move || {
@@ -387,10 +291,7 @@ pub fn spawn_worker(
             let mut last_idle = Instant::now();
             loop {
                 let more = worker.mailbox.wait(every);
-                {
-                    let mut g = worker.handler.lock().unwrap_or_else(|p| p.into_inner());
-                    worker.drain(&mut g);
-                }
+                worker.drain();
                 if last_idle.elapsed() >= every {
                     last_idle = Instant::now();
                     frame(&mut idle);
@@ -472,33 +373,6 @@ mod tests {
         assert_eq!(log.len(), 100_001);
         assert!(log.windows(2).all(|w| w[1] == w[0] + 1));
         assert!(!in_frame());
-    }
-
-    #[test]
-    fn settle_waits_for_tracked_work_only() {
-        let (tracked, polled) = (Arc::new(Mailbox::tracked()), Arc::new(Mailbox::polled()));
-        let slow = spawn_worker(
-            "test-slow",
-            Priority::Normal,
-            tracked.clone(),
-            Duration::from_millis(1),
-            |_, _| std::thread::sleep(Duration::from_millis(20)),
-            || {},
-        )
-        .unwrap();
-        let before = pending();
-        polled.push("auv/a/state", b"never handled");
-        tracked.push("auv/a/state", b"x");
-        tracked.push("auv/a/state", b"y");
-        assert!(pending() >= before + 2);
-        let t0 = Instant::now();
-        assert!(settle(Duration::from_secs(5)));
-        assert!(
-            t0.elapsed() >= Duration::from_millis(30),
-            "did not wait for the work"
-        );
-        tracked.close();
-        slow.join().unwrap();
     }
 
     #[test]

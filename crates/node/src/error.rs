@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use auvtwin_wire::{DecodeError, VehicleError};
+use auvtwin_wire::{EncodeError, VehicleError};
 
 /// A Zenoh operation or a service option that failed.
 #[derive(Debug, thiserror::Error)]
@@ -40,7 +40,7 @@ pub enum NodeError {
     Encode {
         key: String,
         #[source]
-        source: DecodeError,
+        source: EncodeError,
     },
     #[error("starting the thread {name}")]
     Thread {
@@ -66,6 +66,15 @@ pub enum NodeError {
         #[source]
         source: VehicleError,
     },
+    /// A service could not make a vehicle's core (its history, its start
+    /// model): the service's own error, kept as the cause.
+    #[error("{role} for vehicle {vehicle}")]
+    Vehicle {
+        role: auvtwin_wire::Role,
+        vehicle: String,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
 }
 
 impl NodeError {
@@ -77,16 +86,7 @@ impl NodeError {
 }
 
 /// An error and its causes on one line, `outer: cause: cause`, for logs.
-pub fn chain(e: &(dyn std::error::Error + 'static)) -> String {
-    let mut text = e.to_string();
-    let mut next = e.source();
-    while let Some(cause) = next {
-        text.push_str(": ");
-        text.push_str(&cause.to_string());
-        next = cause.source();
-    }
-    text
-}
+pub use auvtwin_wire::error_chain as chain;
 
 #[cfg(test)]
 mod tests {

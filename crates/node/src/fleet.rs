@@ -1,15 +1,13 @@
-//! What every service's driver shares for a fleet: the vehicle options,
-//! presence (which vehicles have a live twin, which have a live controller),
-//! per-vehicle liveliness tokens and publishers.
+//! The Zenoh building blocks of the driver and the tools: the vehicle
+//! options, waiting for services' tokens, declared keys and publishers at
+//! the loop's priorities, spread-out statuses, model queries.
 
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
-use tokio::sync::mpsc;
-
 use auvtwin_domain::vehicle_hash;
 use auvtwin_wire::keys::{self, Vehicles};
-use auvtwin_wire::StatusMsg;
+use auvtwin_wire::{Role, StatusMsg};
 
 use crate::NodeError;
 
@@ -46,53 +44,22 @@ impl VehicleArgs {
     }
 }
 
-/// A vehicle whose token appeared or disappeared.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum Presence {
-    Joined(String),
-    Left(String),
-}
-
-/// Watches liveliness `auv/*/alive/{service}` (tokens already there first):
-/// every appearance and disappearance, in order, on the returned channel.
-pub async fn watch_presence(session: &zenoh::Session, service: &str) -> Result<Watch, NodeError> {
-    let (tx, rx) = mpsc::unbounded_channel();
-    let sub = session
-        .liveliness()
-        .declare_subscriber(keys::every_alive(service))
-        .history(true)
-        .callback(move |sample| {
-            let Some(k) = keys::parse(sample.key_expr().as_str()) else {
-                return;
-            };
-            let ev = match sample.kind() {
-                zenoh::sample::SampleKind::Put => Presence::Joined(k.vehicle.to_string()),
-                zenoh::sample::SampleKind::Delete => Presence::Left(k.vehicle.to_string()),
-            };
-            let _ = tx.send(ev);
-        })
-        .await
-        .map_err(NodeError::zenoh(
-            "watching liveliness",
-            keys::every_alive(service),
-        ))?;
-    Ok((sub, rx))
-}
-
-/// The vehicles among `wanted` that have a live `service` token, asked until
-/// all have one or `wait` has passed.
+/// The vehicles among `wanted` that have a live token of `role` (an
+/// active instance's or a standby's that serves), asked until all have
+/// one or `wait` has passed.
 pub async fn wait_alive(
     session: &zenoh::Session,
-    service: &str,
+    role: Role,
     wanted: &[String],
     wait: Duration,
 ) -> std::collections::HashSet<String> {
     let until = Instant::now() + wait;
     let mut found = std::collections::HashSet::new();
+    let asked = format!("{}/**", keys::every_alive("", role));
     loop {
         if let Ok(replies) = session
             .liveliness()
-            .get(keys::every_alive(service))
+            .get(&asked)
             .timeout(Duration::from_millis(200))
             .await
         {
@@ -108,56 +75,6 @@ pub async fn wait_alive(
             return found;
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-}
-
-/// Liveliness tokens `auv/{v}/alive/{service}`, one per vehicle served.
-#[derive(Debug)]
-pub struct Tokens {
-    service: String,
-    tokens: HashMap<String, zenoh::liveliness::LivelinessToken>,
-}
-
-impl Tokens {
-    pub fn new(service: &str) -> Self {
-        Tokens {
-            service: service.to_string(),
-            tokens: HashMap::new(),
-        }
-    }
-
-    /// Declares the token of `v` (once).
-    pub async fn declare(&mut self, session: &zenoh::Session, v: &str) -> Result<(), NodeError> {
-        if self.tokens.contains_key(v) {
-            return Ok(());
-        }
-        let t = session
-            .liveliness()
-            .declare_token(keys::alive(v, &self.service))
-            .await
-            .map_err(NodeError::zenoh(
-                "declaring the token",
-                keys::alive(v, &self.service),
-            ))?;
-        self.tokens.insert(v.to_string(), t);
-        Ok(())
-    }
-
-    /// Undeclares the token of `v`, if any.
-    pub fn remove(&mut self, v: &str) {
-        self.tokens.remove(v);
-    }
-
-    pub fn contains(&self, v: &str) -> bool {
-        self.tokens.contains_key(v)
-    }
-
-    pub fn len(&self) -> usize {
-        self.tokens.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.tokens.is_empty()
     }
 }
 
@@ -199,17 +116,18 @@ impl Traffic {
 }
 
 /// Declares the publisher of one vehicle's key (the key declared first, see
-/// [`declare_key`]), encoding `application/json`.
+/// [`declare_key`]).
 pub async fn publisher(
     session: &zenoh::Session,
     key: String,
     traffic: Traffic,
     congestion: zenoh::qos::CongestionControl,
+    encoding: zenoh::bytes::Encoding,
 ) -> Result<zenoh::pubsub::Publisher<'static>, NodeError> {
     let ke = declare_key(session, key.clone()).await?;
     session
         .declare_publisher(ke)
-        .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+        .encoding(encoding)
         .priority(traffic.priority())
         .congestion_control(congestion)
         .await
@@ -264,14 +182,14 @@ impl StatusSlice {
 /// keys on every message). Statuses go out at priority `Background`.
 #[derive(Debug)]
 pub struct Statuses {
-    service: String,
+    role: Role,
     publishers: HashMap<String, zenoh::pubsub::Publisher<'static>>,
 }
 
 impl Statuses {
-    pub fn new(service: &str) -> Self {
+    pub fn new(role: Role) -> Self {
         Statuses {
-            service: service.to_string(),
+            role,
             publishers: HashMap::new(),
         }
     }
@@ -287,9 +205,10 @@ impl Statuses {
         }
         match publisher(
             session,
-            keys::status(vehicle, &self.service),
+            keys::status(vehicle, self.role),
             Traffic::Status,
             zenoh::qos::CongestionControl::Drop,
+            zenoh::bytes::Encoding::APPLICATION_JSON,
         )
         .await
         {
@@ -319,122 +238,6 @@ impl Statuses {
     pub fn remove(&mut self, vehicle: &str) {
         self.publishers.remove(vehicle);
     }
-
-    /// Puts the status of each vehicle served that is due now (every one,
-    /// `stopping`, when `due` is None).
-    pub async fn put_due<S: Served>(
-        &mut self,
-        session: &zenoh::Session,
-        slots: &[std::sync::Arc<S>],
-        due: Option<StatusSlice>,
-        uptime_s: f64,
-    ) {
-        let state = if due.is_some() { "running" } else { "stopping" };
-        for slot in slots {
-            let v = slot.vehicle();
-            if !slot.serving() || due.is_some_and(|d| !d.includes(v)) {
-                continue;
-            }
-            let st = slot.status(state, uptime_s);
-            self.put(session, v, &st).await;
-        }
-    }
-}
-
-/// A driver's slot for one vehicle, as the status loop sees it.
-pub trait Served {
-    fn vehicle(&self) -> &str;
-    /// Whether this service serves the vehicle now (a standby does not).
-    fn serving(&self) -> bool;
-    fn status(&self, state: &str, uptime_s: f64) -> StatusMsg;
-}
-
-/// A presence watch: its subscriber and the events it sends.
-pub type Watch = (
-    zenoh::pubsub::Subscriber<()>,
-    mpsc::UnboundedReceiver<Presence>,
-);
-
-/// The next event of `watch` (never, without one): for `select!` loops.
-pub async fn next(watch: &mut Option<Watch>) -> Option<Presence> {
-    match watch {
-        Some((_, rx)) => rx.recv().await,
-        None => std::future::pending().await,
-    }
-}
-
-/// A driver's per-vehicle state, by vehicle id: read by the callbacks,
-/// changed as vehicles join and leave.
-#[derive(Debug)]
-pub struct Slots<S> {
-    map: std::sync::RwLock<HashMap<String, std::sync::Arc<S>>>,
-}
-
-impl<S> Default for Slots<S> {
-    fn default() -> Self {
-        Slots {
-            map: std::sync::RwLock::new(HashMap::new()),
-        }
-    }
-}
-
-impl<S> Slots<S> {
-    pub fn get(&self, v: &str) -> Option<std::sync::Arc<S>> {
-        self.map
-            .read()
-            .unwrap_or_else(|p| p.into_inner())
-            .get(v)
-            .cloned()
-    }
-
-    /// Every slot, in order of vehicle id.
-    pub fn all(&self) -> Vec<(String, std::sync::Arc<S>)> {
-        let mut v: Vec<(String, std::sync::Arc<S>)> = self
-            .map
-            .read()
-            .unwrap_or_else(|p| p.into_inner())
-            .iter()
-            .map(|(k, s)| (k.clone(), s.clone()))
-            .collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
-    }
-
-    pub fn insert(&self, v: &str, slot: std::sync::Arc<S>) {
-        self.map
-            .write()
-            .unwrap_or_else(|p| p.into_inner())
-            .insert(v.to_string(), slot);
-    }
-
-    pub fn remove(&self, v: &str) -> Option<std::sync::Arc<S>> {
-        self.map
-            .write()
-            .unwrap_or_else(|p| p.into_inner())
-            .remove(v)
-    }
-}
-
-/// The newest model payload a service holds for each vehicle, to answer
-/// model queries with.
-pub trait HeldModels: Send + Sync + 'static {
-    /// The vehicles a query `asked` (a key expression) may cover, with
-    /// their held payload, if any.
-    fn held(
-        &self,
-        asked: &zenoh::key_expr::KeyExpr<'_>,
-    ) -> Vec<(String, Option<zenoh::bytes::ZBytes>)>;
-    /// A reply went out for `vehicle`.
-    fn answered(&self, vehicle: &str);
-}
-
-/// The vehicles a query on `asked` names: a query on one vehicle's model
-/// keys (`auv/{v}/model`, `auv/{v}/model/**`, …) names that vehicle;
-/// anything else may cover every vehicle.
-pub fn asked_vehicle<'a>(asked: &'a zenoh::key_expr::KeyExpr<'_>) -> Option<&'a str> {
-    keys::parse(asked.as_str())
-        .filter(|k| k.kind == "model")
-        .map(|k| k.vehicle)
 }
 
 /// Who answers model queries, and so on which key the replies go.
@@ -449,91 +252,13 @@ pub enum ModelSource {
 }
 
 impl ModelSource {
-    fn reply_key(self, v: &str) -> String {
+    /// The key a reply for `v` goes on.
+    pub fn reply_key(self, v: &str) -> String {
         match self {
             ModelSource::Identifier => keys::model(v),
             ModelSource::Held => keys::model_held(v),
         }
     }
-
-    fn declared(self) -> String {
-        self.reply_key("*")
-    }
-}
-
-/// A declared model queryable: its queries are answered on a task of this
-/// process's runtime; dropping it stops the task and undeclares it.
-#[derive(Debug)]
-pub struct ModelQueryable {
-    task: tokio::task::JoinHandle<()>,
-}
-
-impl Drop for ModelQueryable {
-    fn drop(&mut self) {
-        self.task.abort();
-    }
-}
-
-/// Queries waiting for their replies; beyond this many a query is refused
-/// (its querier gets no reply and times out) and logged.
-const QUERIES_PENDING: usize = 1024;
-
-/// Declares the model queryable of `source` (`auv/*/model` or
-/// `auv/*/model/held`): each query is answered, for every vehicle it
-/// covers, with the model `holder` holds (the payload as published).
-///
-/// The replies are put from a task of this process's runtime, never from
-/// Zenoh's receiving thread: one query for `auv/*/model` of a large fleet
-/// is megabytes of replies, and a put that waits for queue room on that
-/// thread could hold the very thread that drains the queue (with the
-/// runtimes handed over to rx, `--handover`).
-pub async fn model_queryable(
-    session: &zenoh::Session,
-    source: ModelSource,
-    holder: std::sync::Arc<dyn HeldModels>,
-) -> Result<ModelQueryable, NodeError> {
-    let (tx, mut rx) = tokio::sync::mpsc::channel::<zenoh::query::Query>(QUERIES_PENDING);
-    let queryable = session
-        .declare_queryable(source.declared())
-        .callback(move |query| {
-            if let Err(e) = tx.try_send(query) {
-                tracing::warn!(
-                    key = %source.declared(),
-                    pending = QUERIES_PENDING,
-                    error = %e,
-                    "model query refused: too many pending"
-                );
-            }
-        })
-        .await
-        .map_err(NodeError::zenoh(
-            "declaring the queryable",
-            source.declared(),
-        ))?;
-    let task = tokio::spawn(async move {
-        let _queryable = queryable;
-        while let Some(query) = rx.recv().await {
-            let asked = query.key_expr().clone();
-            for (v, payload) in holder.held(&asked) {
-                let Some(p) = payload else { continue };
-                let Ok(ke) = zenoh::key_expr::KeyExpr::new(source.reply_key(&v)) else {
-                    continue;
-                };
-                if !asked.intersects(&ke) {
-                    continue;
-                }
-                match query
-                    .reply(ke, p)
-                    .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
-                    .await
-                {
-                    Ok(()) => holder.answered(&v),
-                    Err(e) => tracing::warn!(vehicle = %v, error = %e, "model query reply failed"),
-                }
-            }
-        }
-    });
-    Ok(ModelQueryable { task })
 }
 
 /// Asks every model queryable on `key` ([`keys::model_query`] of a vehicle,
@@ -566,13 +291,14 @@ pub async fn ask_models(
     got
 }
 
-/// As [`ask_models`], each reply pushed to `mailbox` as it arrives (the
-/// call returns once the query is out).
+/// As [`ask_models`], each reply pushed to `mailbox` as it arrives, as a
+/// sample of `port` (the call returns once the query is out).
 pub async fn ask_models_into(
     session: &zenoh::Session,
     key: &str,
     timeout: Duration,
     mailbox: &std::sync::Arc<crate::dispatch::Mailbox>,
+    port: u8,
 ) {
     let mailbox = mailbox.clone();
     let asked = session
@@ -581,106 +307,14 @@ pub async fn ask_models_into(
         .timeout(timeout)
         .callback(move |reply| {
             if let Ok(sample) = reply.result() {
-                mailbox.push(sample.key_expr().as_str(), &sample.payload().to_bytes());
+                mailbox.push_parts(
+                    sample.key_expr().as_str(),
+                    &[&[port], &sample.payload().to_bytes()],
+                );
             }
         })
         .await;
     if let Err(e) = asked {
         tracing::warn!(key, error = %e, "model query failed");
-    }
-}
-
-/// Subscribes to `auv/*/{kind}`, copying every sample into `mailbox` (for
-/// work that must stay off the loop's path).
-pub async fn into_mailbox(
-    session: &zenoh::Session,
-    kind: &str,
-    mailbox: &std::sync::Arc<crate::dispatch::Mailbox>,
-) -> Result<zenoh::pubsub::Subscriber<()>, NodeError> {
-    let mailbox = mailbox.clone();
-    session
-        .declare_subscriber(keys::every(kind))
-        .callback(move |sample| {
-            mailbox.push(sample.key_expr().as_str(), &sample.payload().to_bytes())
-        })
-        .await
-        .map_err(NodeError::zenoh("subscribing", keys::every(kind)))
-}
-
-/// Presence events folded in order: the vehicles that joined (and have not
-/// left again) and those that left (and have not come back).
-pub fn fold_presence(events: impl IntoIterator<Item = Presence>) -> (Vec<String>, Vec<String>) {
-    let (mut joined, mut left): (Vec<String>, Vec<String>) = (Vec::new(), Vec::new());
-    for ev in events {
-        match ev {
-            Presence::Joined(v) => {
-                left.retain(|x| x != &v);
-                if !joined.contains(&v) {
-                    joined.push(v);
-                }
-            }
-            Presence::Left(v) => {
-                if let Some(i) = joined.iter().position(|x| x == &v) {
-                    joined.remove(i);
-                } else if !left.contains(&v) {
-                    left.push(v);
-                }
-            }
-        }
-    }
-    (joined, left)
-}
-
-/// `first` and the events already queued behind it, folded
-/// ([`fold_presence`]): a driver takes joins in one batch (one model query
-/// for all).
-pub fn drain_presence(first: Presence, watch: &mut Option<Watch>) -> (Vec<String>, Vec<String>) {
-    let mut events = vec![first];
-    if let Some((_, rx)) = watch.as_mut() {
-        while let Ok(ev) = rx.try_recv() {
-            events.push(ev);
-        }
-    }
-    fold_presence(events)
-}
-
-/// Makes `vehicle`'s service known: its status publisher first, then, when
-/// the service is `active` for it, its liveliness token. The token tells
-/// the twin the service is ready for the vehicle, so it comes last.
-pub async fn announce(
-    session: &zenoh::Session,
-    statuses: &mut Statuses,
-    members: &mut crate::membership::Membership,
-    vehicle: &str,
-    active: bool,
-) -> Result<(), NodeError> {
-    statuses.declare(session, vehicle).await;
-    if active {
-        members.serve(session, vehicle).await?;
-    }
-    Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn queued_presence_folds_in_order() {
-        let j = |v: &str| Presence::Joined(v.into());
-        let l = |v: &str| Presence::Left(v.into());
-        // b comes and goes, c goes and comes back, d goes, e and a come.
-        let (joined, left) = fold_presence([
-            j("a"),
-            j("b"),
-            l("b"),
-            l("c"),
-            j("c"),
-            l("d"),
-            j("e"),
-            j("a"),
-        ]);
-        assert_eq!(joined, ["a", "c", "e"]);
-        assert_eq!(left, ["d"]);
     }
 }

@@ -1,32 +1,38 @@
-//! What the four services' Zenoh drivers share, so that a driver holds only
-//! its own routing (DESIGN §4):
+//! What every service shares to run on Zenoh (DESIGN §4): the fleet host,
+//! the one generic driver, and their building blocks.
 //!
+//! - [`host`]: the [`FleetHost`], a sans-IO state machine that decides
+//!   which vehicles a service instance serves and when it answers them
+//!   (lists, `'*'` and prefixes, standby takeover and yielding).
+//! - [`driver`]: the generic async driver that runs any [`Service`]'s cores
+//!   on a session: per-vehicle subscriptions, the cores' timers, tokens,
+//!   model queries, statuses.
 //! - [`net`]: the Zenoh command-line block of every service, opening the
 //!   session, [`put`] of one message.
-//! - [`fleet`]: vehicle options, presence, per-vehicle liveliness tokens and
-//!   publishers, the status publisher, the model query/reply helpers.
-//! - [`membership`]: the vehicles a controller or identifier serves as twins
-//!   come and go and, in standby, as other instances leave.
-//! - [`dispatch`]: how a driver hands samples to its cores (one rule, shared
-//!   session or not) and the mailbox of its worker thread.
-//! - [`shutdown`]: signals, closing the session, [`serve`] (one service in
-//!   its own session).
+//! - [`fleet`]: vehicle options, waiting for tokens, declared keys and
+//!   publishers at the loop's priorities, statuses, model queries.
+//! - [`dispatch`]: the one rule for handling a sample on the thread that
+//!   delivers it, and the mailbox of a worker thread.
+//! - [`shutdown`]: signals, the [`Shutdown`] many services wait on,
+//!   closing the session, [`serve`] (one service in its own session).
 //! - [`signing`]: Ed25519 model signatures (the identifier signs, a
 //!   controller verifies).
-//! - [`fault`]: the fault-injection points of the fault tests.
 //! - [`NodeError`]: the one error of all of them, the Zenoh cause kept.
 
 pub mod dispatch;
+pub mod driver;
 mod error;
-pub mod fault;
 pub mod fleet;
-pub mod membership;
+pub mod host;
 pub mod net;
 pub mod shutdown;
 pub mod signing;
 
+pub use driver::{
+    DriverSettings, Emit, Hear, HearKey, Lane, Made, Sample, Say, Service, Vehicle, When,
+};
 pub use error::{chain, NodeError};
-pub use fleet::{Presence, VehicleArgs};
-pub use membership::{Change, Membership};
+pub use fleet::{Traffic, VehicleArgs};
+pub use host::{FleetHost, HostAction, HostEvent, HostSettings};
 pub use net::{put, Mode, ZenohArgs};
-pub use shutdown::serve;
+pub use shutdown::{serve, shutdown_pair, Shutdown, Trigger};

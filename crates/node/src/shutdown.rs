@@ -70,3 +70,35 @@ where
     closed?;
     Ok(value)
 }
+
+/// A stop signal many tasks can wait on: services started together in one
+/// process (the demo in realtime, the tests) stop when it fires.
+#[derive(Debug, Clone)]
+pub struct Shutdown(tokio::sync::watch::Receiver<bool>);
+
+/// Fires a [`Shutdown`].
+#[derive(Debug)]
+pub struct Trigger(tokio::sync::watch::Sender<bool>);
+
+/// A trigger and the signal it fires.
+pub fn shutdown_pair() -> (Trigger, Shutdown) {
+    let (tx, rx) = tokio::sync::watch::channel(false);
+    (Trigger(tx), Shutdown(rx))
+}
+
+impl Trigger {
+    pub fn fire(&self) {
+        let _ = self.0.send(true);
+    }
+}
+
+impl Shutdown {
+    /// Resolves once the trigger fires (or is dropped).
+    pub async fn wait(mut self) {
+        while !*self.0.borrow() {
+            if self.0.changed().await.is_err() {
+                return;
+            }
+        }
+    }
+}

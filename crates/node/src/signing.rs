@@ -94,6 +94,25 @@ pub fn sign(
     })
 }
 
+/// Checks that `signature` is one of `trusted`'s, over `model` for `vehicle`
+/// (a set of keys: a key rotated in beside the old one verifies too).
+pub fn verify_any(
+    trusted: &[VerifyingKey],
+    vehicle: &str,
+    model: &KoopmanModel,
+    signature: Option<&ModelSignature>,
+) -> Result<(), SigningError> {
+    let s = signature.ok_or(SigningError::Unsigned)?;
+    let key = unhex(&s.key);
+    match trusted
+        .iter()
+        .find(|k| key.as_deref() == Some(k.as_bytes().as_slice()))
+    {
+        Some(k) => verify(k, vehicle, model, Some(s)),
+        None => Err(SigningError::OtherKey(s.key.chars().take(16).collect())),
+    }
+}
+
 /// Checks that `signature` is `trusted`'s, over `model` for `vehicle`.
 pub fn verify(
     trusted: &VerifyingKey,

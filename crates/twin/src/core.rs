@@ -1,18 +1,82 @@
-//! The twin of one vehicle as a pure state machine: the plant, the commands
-//! it takes, the failsafe, its counters. No Zenoh, no tokio, no clock: time
-//! comes in as an argument, output goes out as return values.
+//! The twin of one vehicle as a sans-IO state machine
+//! ([`auvtwin_wire::VehicleCore`]): commands in, states out, and every rule
+//! of the clock inside — the lockstep rule (a command that answers the
+//! current state steps the plant), the step limit, the failsafe deadline,
+//! the realtime ticks with their phase. Time comes in as an argument;
+//! output goes out through [`TwinCore::poll_output`].
 
+use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
-use auvtwin_wire::{status_msg, Counters, EventMsg, Histogram, RpmMsg, StateMsg, SCHEMA};
-use serde::Serialize;
+use auvtwin_wire::{
+    DecodeError, EventMsg, Histogram, Kind, Rejections, RpmMsg, StateMsg, VehicleCore, SCHEMA,
+};
+use serde::{Deserialize, Serialize};
 use tracing::{debug, info};
 
 use crate::config::PlantConfig;
 use crate::plant::Plant;
 
+/// How the twin keeps time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Clock {
+    /// Step k advances when the command for k arrives (or the timeout fires the failsafe).
+    Lockstep,
+    /// A timer at Ts; the latest command holds.
+    Realtime,
+}
+
+/// A name that is not a clock.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown clock {0:?} (expected \"lockstep\" or \"realtime\")")]
+pub struct UnknownClock(pub String);
+
+impl std::str::FromStr for Clock {
+    type Err = UnknownClock;
+    fn from_str(s: &str) -> Result<Self, UnknownClock> {
+        match s {
+            "lockstep" => Ok(Clock::Lockstep),
+            "realtime" => Ok(Clock::Realtime),
+            other => Err(UnknownClock(other.to_string())),
+        }
+    }
+}
+
+/// How every vehicle core of a twin keeps time (one set for the fleet).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClockSettings {
+    pub clock: Clock,
+    /// With no command for this long the failsafe ramps s to 0 within the
+    /// Δs limit: in lockstep per step, in realtime since the last command.
+    pub command_timeout: Duration,
+    /// Realtime: the wall time between two ticks (the plant's dt divided by
+    /// the speedup).
+    pub period: Duration,
+    /// Number the steps from this one (t = first_step·dt).
+    pub first_step: u64,
+    /// Steps to run (None: until the driver stops).
+    pub steps: Option<u64>,
+    /// Keep the per-step log (for the report or the log file).
+    pub keep_log: bool,
+}
+
+impl ClockSettings {
+    /// Lockstep, 500 ms command timeout, no step limit, a log kept.
+    pub fn lockstep(dt: f64) -> Self {
+        ClockSettings {
+            clock: Clock::Lockstep,
+            command_timeout: Duration::from_millis(500),
+            period: Duration::from_secs_f64(dt),
+            first_step: 0,
+            steps: None,
+            keep_log: true,
+        }
+    }
+}
+
 /// One step of the twin's log.
-#[derive(Debug, Clone, Copy, Serialize)]
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
 pub struct TwinRow {
     pub k: u64,
     pub t: f64,
@@ -23,20 +87,39 @@ pub struct TwinRow {
     pub failsafe: bool,
 }
 
+/// What a twin core is told.
+#[derive(Debug, Clone)]
+pub enum TwinInput {
+    /// The mission starts: lockstep publishes the first state at once,
+    /// realtime starts its ticks (the first one publishes without stepping).
+    Start,
+    /// A command on the vehicle's key.
+    Command(RpmMsg),
+    /// A payload on the command key that did not decode.
+    Rejected(DecodeError),
+}
+
+/// What a twin core asks its driver to do.
+#[derive(Debug, Clone)]
+pub enum TwinOutput {
+    /// Publish this state.
+    State(StateMsg),
+    /// The vehicle has run every step it was given.
+    Finished,
+}
+
 /// What became of a command.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Command {
+enum Answer {
     /// It answers the current state: apply `s` (lockstep: step now).
     Current(f64),
     /// It answers the step before the current one (it came after its
     /// tick): realtime holds it for the next tick if nothing newer comes;
     /// lockstep ignores it. Not counted stale.
     Previous,
-    /// It answers an older step of this run (a burst after a stall): never
-    /// applied, counted in `stale_commands`.
+    /// It answers an older step of this run (a burst after a stall), or
+    /// belongs to another run of the twin: never applied.
     Stale,
-    /// It belongs to another run of the twin.
-    OtherRun,
 }
 
 /// Commands remembered per step to tell sources apart.
@@ -45,32 +128,68 @@ const ANSWERS: usize = 8;
 /// Late steps remembered per vehicle (the count goes on past it).
 pub const LATE_STEPS_KEPT: usize = 1000;
 
+auvtwin_wire::stats! {
+    /// What one vehicle's twin counted.
+    pub struct TwinStats {
+        /// Steps run.
+        steps,
+        /// Commands outside the actuator limits (clamped before use).
+        clamped,
+        /// Steps run on the failsafe.
+        failsafe_steps,
+        /// Failsafe steps after the first command made with a model.
+        failsafe_after_model,
+        /// Realtime: ticks at which the command for the previous state had
+        /// not arrived. Lockstep: steps whose command timed out.
+        late_commands,
+        /// Of `late_commands`: those whose command still came, during the
+        /// next step (too late for its tick). The rest never came, or came
+        /// later still (`stale_commands`): lost on the way, not only slow.
+        late_arrived,
+        /// Steps answered by more than one command source (two controllers).
+        conflicts,
+        /// Commands older than the previous step, or of another run: never applied.
+        stale_commands,
+        /// Commands for the step before the current one (after their tick).
+        previous_step_commands,
+    }
+}
+
+/// How late a realtime twin's ticks fired: over the run, and the worst of
+/// each second of the mission.
+#[derive(Debug, Clone, Default)]
+pub struct TickLag {
+    pub all: Histogram,
+    pub max_by_second: Vec<f64>,
+}
+
+impl TickLag {
+    pub fn record(&mut self, t_s: f64, lag_us: f64) {
+        self.all.record(lag_us);
+        let s = t_s.max(0.0) as usize;
+        if self.max_by_second.len() <= s {
+            self.max_by_second.resize(s + 1, 0.0);
+        }
+        self.max_by_second[s] = self.max_by_second[s].max(lag_us);
+    }
+
+    pub fn merge(&mut self, other: &TickLag) {
+        self.all.merge(&other.all);
+        if self.max_by_second.len() < other.max_by_second.len() {
+            self.max_by_second.resize(other.max_by_second.len(), 0.0);
+        }
+        for (a, b) in self.max_by_second.iter_mut().zip(&other.max_by_second) {
+            *a = a.max(*b);
+        }
+    }
+}
+
 /// What one vehicle's twin did.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct VehicleReport {
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct TwinVehicleReport {
     pub vehicle: String,
-    pub steps: u64,
-    /// Commands outside the actuator limits (clamped before use).
-    pub clamped: u64,
-    /// Steps run on the failsafe.
-    pub failsafe_steps: u64,
-    /// Failsafe steps after the first command made with a model.
-    pub failsafe_after_model: u64,
-    /// Realtime: ticks at which the command for the previous state had not
-    /// arrived. Lockstep: steps whose command timed out.
-    pub late_commands: u64,
-    /// Of `late_commands`: those whose command still came, during the next
-    /// step (too late for its tick). The rest never came, or came later
-    /// still (`stale_commands`): lost on the way, not only slow.
-    pub late_arrived: u64,
-    /// The first [`LATE_STEPS_KEPT`] steps (counted from the run's first)
-    /// whose command was late: when in the run the late commands came.
-    #[serde(skip)]
-    pub late_steps: Vec<u64>,
-    /// Steps answered by more than one command source (two controllers).
-    pub conflicts: u64,
-    /// Commands older than the previous step, or of another run: never applied.
-    pub stale_commands: u64,
+    #[serde(flatten)]
+    pub stats: TwinStats,
     pub rejected: u64,
     /// Of `rejected`: commands that name another vehicle than their key's
     /// (misrouted on the wire, or forged); never applied.
@@ -81,39 +200,43 @@ pub struct VehicleReport {
     /// Latency from publishing a state to receiving its command (µs).
     #[serde(skip)]
     pub latency: Histogram,
+    /// The first [`LATE_STEPS_KEPT`] steps (counted from the run's first)
+    /// whose command was late: when in the run the late commands came.
+    #[serde(skip)]
+    pub late_steps: Vec<u64>,
+    #[serde(skip)]
+    pub tick_lag: TickLag,
     #[serde(skip)]
     pub log: Vec<TwinRow>,
 }
 
-/// The twin of one vehicle between steps.
+/// The twin of one vehicle.
 #[derive(Debug)]
 pub struct TwinCore {
     vehicle: String,
     plant: Plant,
-    /// The step the run started at (0 unless restarted mid-mission).
-    first_step: u64,
+    clock: ClockSettings,
+    /// Realtime: the offset of this vehicle's ticks within a period.
+    phase: Duration,
     run_id: String,
-    keep_log: bool,
-    counters: Counters,
+    stats: TwinStats,
+    rejected: Rejections,
     log: Vec<TwinRow>,
-    clamped: u64,
-    failsafe_steps: u64,
-    failsafe_after_model: u64,
-    late: u64,
-    late_arrived: u64,
     late_steps: Vec<u64>,
     /// The previous step was late and its command has not come yet.
     late_open: bool,
-    conflicts: u64,
-    stale: u64,
     model_seen: bool,
     latency: Histogram,
+    tick_lag: TickLag,
     /// Events of the step that led to the current state, and whether it ran
     /// on the failsafe (both go out with the next state).
     events: Vec<EventMsg>,
     failsafe: bool,
     /// When the current state was published.
     published: Option<Instant>,
+    /// Realtime: the instant of tick 0 and the ticks fired so far.
+    started: Option<Instant>,
+    ticks: u64,
     /// Realtime: the newest command of this run that answered the current
     /// or the previous step when it arrived (step, s, arrival), held until
     /// the timeout; and whether one answering the current state has arrived.
@@ -121,48 +244,44 @@ pub struct TwinCore {
     answered: bool,
     /// (step, hash of the source, conflict counted) of the newest answers.
     answers: [(u64, u64, bool); ANSWERS],
+    finished: bool,
+    out: VecDeque<TwinOutput>,
 }
 
 impl TwinCore {
-    /// A vehicle at step 0 (the config is assumed validated).
-    pub fn new(vehicle: &str, plant: PlantConfig, run_id: &str, keep_log: bool) -> Self {
-        TwinCore::starting_at(vehicle, plant, run_id, keep_log, 0)
-    }
-
-    /// A vehicle whose steps are numbered from `first_step` (see
-    /// [`Plant::starting_at`]).
-    pub fn starting_at(
+    /// A vehicle's twin (its plant already the vehicle's own, validated),
+    /// `phase` into each realtime period.
+    pub fn new(
         vehicle: &str,
         plant: PlantConfig,
         run_id: &str,
-        keep_log: bool,
-        first_step: u64,
+        clock: ClockSettings,
+        phase: Duration,
     ) -> Self {
         TwinCore {
             vehicle: vehicle.to_string(),
-            plant: Plant::starting_at(plant, first_step),
-            first_step,
+            plant: Plant::starting_at(plant, clock.first_step),
+            clock,
+            phase,
             run_id: run_id.to_string(),
-            keep_log,
-            counters: Counters::default(),
+            stats: TwinStats::default(),
+            rejected: Rejections::default(),
             log: Vec::new(),
-            clamped: 0,
-            failsafe_steps: 0,
-            failsafe_after_model: 0,
-            late: 0,
-            late_arrived: 0,
             late_steps: Vec::new(),
             late_open: false,
-            conflicts: 0,
-            stale: 0,
             model_seen: false,
             latency: Histogram::default(),
+            tick_lag: TickLag::default(),
             events: Vec::new(),
             failsafe: false,
             published: None,
+            started: None,
+            ticks: 0,
             latest: None,
             answered: false,
             answers: [(u64::MAX, 0, false); ANSWERS],
+            finished: false,
+            out: VecDeque::new(),
         }
     }
 
@@ -179,8 +298,55 @@ impl TwinCore {
         &self.plant
     }
 
-    /// The current state, to publish now (its latency is measured from `now`).
-    pub fn state(&mut self, now: Instant) -> StateMsg {
+    pub fn stats(&self) -> &TwinStats {
+        &self.stats
+    }
+
+    pub fn rejections(&self) -> &Rejections {
+        &self.rejected
+    }
+
+    /// Whether the vehicle has run every step it was given.
+    pub fn is_finished(&self) -> bool {
+        self.finished
+    }
+
+    /// The rows logged since the last call (the log moves out).
+    pub fn drain_log(&mut self) -> Vec<TwinRow> {
+        std::mem::take(&mut self.log)
+    }
+
+    /// The figures so far; the log, the latency and the late steps move out.
+    pub fn report(&mut self) -> TwinVehicleReport {
+        let latency = std::mem::take(&mut self.latency);
+        TwinVehicleReport {
+            vehicle: self.vehicle.clone(),
+            stats: self.stats,
+            rejected: self.rejected.total(),
+            misrouted: self.rejected.misrouted(),
+            latency_us_p50: latency.percentile(50.0),
+            latency_us_p99: latency.percentile(99.0),
+            latency_us_max: latency.max(),
+            latency,
+            late_steps: std::mem::take(&mut self.late_steps),
+            tick_lag: std::mem::take(&mut self.tick_lag),
+            log: std::mem::take(&mut self.log),
+        }
+    }
+
+    /// The step at which the vehicle is done.
+    fn last_step(&self) -> Option<u64> {
+        self.clock
+            .steps
+            .map(|n| self.clock.first_step.saturating_add(n))
+    }
+
+    fn done_stepping(&self) -> bool {
+        self.last_step().is_some_and(|n| self.plant.k() >= n)
+    }
+
+    /// Publishes the current state (its latency is measured from `now`).
+    fn emit_state(&mut self, now: Instant) {
         let plant = &self.plant;
         let msg = StateMsg {
             schema: SCHEMA,
@@ -199,19 +365,32 @@ impl TwinCore {
                 .then_some(plant.config().limits),
         };
         self.published = Some(now);
-        msg
+        self.out.push_back(TwinOutput::State(msg));
+    }
+
+    /// After a step: the state goes out, and the end once every step ran.
+    fn stepped(&mut self, now: Instant) {
+        self.emit_state(now);
+        self.check_done();
+    }
+
+    /// Says the vehicle is done once every step ran (once).
+    fn check_done(&mut self) {
+        if self.done_stepping() && !self.finished {
+            self.finished = true;
+            self.out.push_back(TwinOutput::Finished);
+        }
     }
 
     /// Takes a command that arrived at `now`: whether it answers the current
     /// state. Counts latency, stale commands, commands of other runs, and
-    /// steps answered by more than one source. In realtime the newest
-    /// command of this run is kept for the next tick.
-    pub fn on_command(&mut self, m: &RpmMsg, now: Instant) -> Command {
+    /// steps answered by more than one source. The newest command of this
+    /// run is kept for the next realtime tick.
+    fn take_command(&mut self, m: &RpmMsg, now: Instant) -> Answer {
         if m.run_id != self.run_id {
-            self.counters.inc("stale_commands");
-            self.stale += 1;
+            self.stats.stale_commands += 1;
             debug!(vehicle = %self.vehicle, run_id = %m.run_id, "command of another run");
-            return Command::OtherRun;
+            return Answer::Stale;
         }
         self.note_source(m.k, &m.source);
         if m.model_version > 0 {
@@ -226,21 +405,20 @@ impl TwinCore {
             }
             self.answered = true;
             self.latest = Some((m.k, m.s, now));
-            Command::Current(m.s)
+            Answer::Current(m.s)
         } else if m.k.checked_add(1) == Some(k) {
             if newer {
                 self.latest = Some((m.k, m.s, now));
             }
-            self.counters.inc("previous_step_commands");
+            self.stats.previous_step_commands += 1;
             if std::mem::take(&mut self.late_open) {
-                self.late_arrived += 1;
+                self.stats.late_arrived += 1;
             }
-            Command::Previous
+            Answer::Previous
         } else {
-            self.counters.inc("stale_commands");
-            self.stale += 1;
-            debug!(vehicle = %self.vehicle, k = m.k, expected = self.plant.k(), "stale command");
-            Command::Stale
+            self.stats.stale_commands += 1;
+            debug!(vehicle = %self.vehicle, k = m.k, expected = k, "stale command");
+            Answer::Stale
         }
     }
 
@@ -250,8 +428,7 @@ impl TwinCore {
         if let Some(a) = self.answers.iter_mut().find(|a| a.0 == k) {
             if a.1 != h && !a.2 {
                 a.2 = true;
-                self.conflicts += 1;
-                self.counters.inc("conflicts");
+                self.stats.conflicts += 1;
                 tracing::warn!(vehicle = %self.vehicle, k, "step answered by two command sources");
             }
             return;
@@ -260,34 +437,32 @@ impl TwinCore {
         self.answers[slot] = (k, h, false);
     }
 
-    /// A payload on the rpm key that did not decode.
-    pub fn reject(&mut self, key: &str, err: &auvtwin_wire::DecodeError) {
-        self.counters.reject(key, err);
-    }
-
-    /// Lockstep: whether the current state has waited `timeout` for its command.
-    pub fn due(&self, now: Instant, timeout: Duration) -> bool {
-        self.published
-            .is_some_and(|p| now.saturating_duration_since(p) >= timeout)
+    /// Counts the current step's command as late.
+    fn count_late(&mut self) {
+        self.stats.late_commands += 1;
+        if self.late_steps.len() < LATE_STEPS_KEPT {
+            self.late_steps.push(self.plant.k() - self.clock.first_step);
+        }
+        debug!(vehicle = %self.vehicle, k = self.plant.k(), "late command");
     }
 
     /// Lockstep: the command timed out; the failsafe steps.
-    pub fn time_out(&mut self) {
+    fn time_out(&mut self) {
         self.count_late();
         self.step(None);
         self.late_open = true;
     }
 
-    /// Realtime tick at `now`: counts a late command, applies the newest
+    /// A realtime tick at `now`: counts a late command, applies the newest
     /// command taken (one that answered the current or the previous step
-    /// when it arrived) if it came within `timeout`, else the failsafe;
-    /// steps.
-    pub fn tick(&mut self, now: Instant, timeout: Duration) {
+    /// when it arrived) if it came within the timeout, else the failsafe.
+    fn tick(&mut self, now: Instant) {
         let late = self.plant.k() > 0 && !self.answered;
         if late {
             self.count_late();
         }
         self.answered = false;
+        let timeout = self.clock.command_timeout;
         let command = self
             .latest
             .filter(|(_, _, at)| now.saturating_duration_since(*at) <= timeout)
@@ -296,18 +471,9 @@ impl TwinCore {
         self.late_open = late;
     }
 
-    /// Counts the current step's command as late.
-    fn count_late(&mut self) {
-        self.late += 1;
-        if self.late_steps.len() < LATE_STEPS_KEPT {
-            self.late_steps.push(self.plant.k() - self.first_step);
-        }
-        debug!(vehicle = %self.vehicle, k = self.plant.k(), "late command");
-    }
-
     /// Applies `command` (clamped into the limits) or, with none, the
     /// failsafe ramp towards 0 within the rate limit; advances one step.
-    pub fn step(&mut self, command: Option<f64>) {
+    fn step(&mut self, command: Option<f64>) {
         self.late_open = false;
         let limits = self.plant.config().limits;
         let s_prev = self.plant.s_applied();
@@ -322,22 +488,21 @@ impl TwinCore {
             Some(s) => {
                 let (c, changed) = limits.clamp(s, s_prev);
                 if changed && (c - s).abs() > 1e-9 {
-                    self.clamped += 1;
-                    self.counters.inc("clamped");
+                    self.stats.clamped += 1;
                 }
                 c
             }
             None => {
-                self.failsafe_steps += 1;
-                self.counters.inc("failsafe_steps");
+                self.stats.failsafe_steps += 1;
                 if self.model_seen {
-                    self.failsafe_after_model += 1;
+                    self.stats.failsafe_after_model += 1;
                 }
                 limits.clamp(0.0, s_prev).0
             }
         };
         let v_true = self.plant.v_true();
         let report = self.plant.step(s);
+        self.stats.steps += 1;
         self.events = report
             .events
             .iter()
@@ -349,7 +514,7 @@ impl TwinCore {
         if !self.events.is_empty() {
             info!(vehicle = %self.vehicle, k = report.k, events = ?self.events, "plant event");
         }
-        if self.keep_log {
+        if self.clock.keep_log {
             self.log.push(TwinRow {
                 k,
                 t,
@@ -361,41 +526,81 @@ impl TwinCore {
         }
     }
 
-    /// The status message of this vehicle's twin.
-    pub fn status(&mut self, state: &str, uptime_s: f64) -> auvtwin_wire::StatusMsg {
-        let (k, late, conflicts) = (self.plant.k(), self.late, self.conflicts);
-        self.counters.set("step", k as f64);
-        self.counters.set("late_commands", late as f64);
-        self.counters.set("conflicts", conflicts as f64);
-        status_msg("twin", state, uptime_s, &self.counters)
+    /// Realtime: when tick `n` is due.
+    fn tick_due(&self, started: Instant, n: u64) -> Instant {
+        started + self.clock.period.mul_f64(n as f64) + self.phase
+    }
+}
+
+impl VehicleCore for TwinCore {
+    type Input = TwinInput;
+    type Output = TwinOutput;
+
+    fn handle_input(&mut self, input: TwinInput, now: Instant) {
+        match input {
+            TwinInput::Start => match self.clock.clock {
+                Clock::Lockstep if self.published.is_none() => {
+                    self.emit_state(now);
+                    self.check_done();
+                }
+                Clock::Realtime if self.started.is_none() => self.started = Some(now),
+                _ => {}
+            },
+            TwinInput::Command(m) => {
+                let answer = self.take_command(&m, now);
+                if self.clock.clock == Clock::Lockstep && !self.done_stepping() {
+                    if let Answer::Current(s) = answer {
+                        self.step(Some(s));
+                        self.stepped(now);
+                    }
+                }
+            }
+            TwinInput::Rejected(e) => self.rejected.count(&self.vehicle, Kind::Rpm, &e),
+        }
     }
 
-    /// The rows logged since the last call (the log moves out).
-    pub fn drain_log(&mut self) -> Vec<TwinRow> {
-        std::mem::take(&mut self.log)
+    fn handle_timeout(&mut self, now: Instant) {
+        let Some(due) = self.poll_timeout() else {
+            return;
+        };
+        if now < due {
+            return;
+        }
+        match self.clock.clock {
+            Clock::Lockstep => {
+                self.time_out();
+                self.stepped(now);
+            }
+            Clock::Realtime => {
+                // One tick per call: after a stall the driver calls again at
+                // once for each tick that is overdue, as a clock catching up.
+                let tick = self.ticks;
+                self.ticks += 1;
+                if tick == 0 {
+                    self.emit_state(now);
+                    self.check_done();
+                    return;
+                }
+                let lag = now.saturating_duration_since(due).as_secs_f64() * 1e6;
+                self.tick_lag
+                    .record(tick as f64 * self.plant.config().dt, lag);
+                self.tick(now);
+                self.stepped(now);
+            }
+        }
     }
 
-    /// The figures so far; the log moves out.
-    pub fn report(&mut self) -> VehicleReport {
-        let latency = std::mem::take(&mut self.latency);
-        VehicleReport {
-            vehicle: self.vehicle.clone(),
-            steps: self.plant.k() - self.first_step,
-            clamped: self.clamped,
-            failsafe_steps: self.failsafe_steps,
-            failsafe_after_model: self.failsafe_after_model,
-            late_commands: self.late,
-            late_arrived: self.late_arrived,
-            late_steps: std::mem::take(&mut self.late_steps),
-            conflicts: self.conflicts,
-            stale_commands: self.stale,
-            rejected: self.counters.get("rejected") as u64,
-            misrouted: self.counters.get("misrouted") as u64,
-            latency_us_p50: latency.percentile(50.0),
-            latency_us_p99: latency.percentile(99.0),
-            latency_us_max: latency.max(),
-            latency,
-            log: std::mem::take(&mut self.log),
+    fn poll_output(&mut self) -> Option<TwinOutput> {
+        self.out.pop_front()
+    }
+
+    fn poll_timeout(&self) -> Option<Instant> {
+        if self.finished {
+            return None;
+        }
+        match self.clock.clock {
+            Clock::Lockstep => self.published.map(|p| p + self.clock.command_timeout),
+            Clock::Realtime => self.started.map(|s| self.tick_due(s, self.ticks)),
         }
     }
 }

@@ -1,304 +1,313 @@
-//! The visualizer's Zenoh driver with rerun: subscribes to `auv/**`, logs
-//! every vehicle it serves, each in its own entity tree.
+//! The visualizer on the generic driver: one [`VehicleLog`] per vehicle
+//! served, fed on an idle-priority worker thread (the callbacks only copy
+//! the samples), all logging to one recording.
 
-use std::future::Future;
-use std::sync::mpsc;
-use std::sync::Arc;
-use std::time::Duration;
+use std::convert::Infallible;
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::time::Instant;
 
-use auvtwin_node::dispatch::{set_thread_priority, Mailbox, Priority};
-use auvtwin_node::fleet;
-use auvtwin_node::membership::{Change, Membership};
-use auvtwin_node::NodeError;
-use auvtwin_wire::{decode_for, keys, status_msg, Counters, ModelMsg, RpmMsg, StateMsg};
-use tracing::{info, warn};
+use auvtwin_node::dispatch::{set_thread_priority, Priority};
+use auvtwin_node::{
+    DriverSettings, Emit, Hear, HostSettings, Made, NodeError, Sample, Say, Service, Vehicle,
+};
+use auvtwin_wire::{
+    decode_for, status_of, Kind, ModelMsg, Rejections, Role, RpmMsg, StateMsg, Stats, StatusMsg,
+    VehicleCore,
+};
 
 use crate::blueprint::TimeWindow;
-use crate::logger::Logger;
-use crate::service::{LogCounts, VisualizerError, VisualizerReport, VisualizerService};
-
-/// What the worker shares with the status timer.
-#[derive(Debug, Clone, Default)]
-struct Progress {
-    counters: Counters,
-    counts: LogCounts,
-    vehicles: Vec<String>,
-}
-
-/// Runs until `shutdown` resolves, then drains what was received, flushes
-/// every sink and returns.
-///
-/// Samples are taken off Zenoh in a callback that only copies the bytes into
-/// a mailbox, so the visualizer never holds up the loop, and nothing is
-/// dropped: the mailbox is drained completely before returning.
-pub async fn run(
-    cfg: VisualizerService,
-    session: &zenoh::Session,
-    shutdown: impl Future<Output = ()>,
-) -> Result<VisualizerReport, VisualizerError> {
-    if cfg.sinks.is_empty() {
-        return Err(VisualizerError::NoSink);
-    }
-    if let Some(f) = &cfg.focus {
-        keys::check_vehicle(f).map_err(VisualizerError::Focus)?;
-        if !cfg.vehicles.contains(f) {
-            return Err(VisualizerError::FocusNotServed {
-                focus: f.clone(),
-                vehicles: cfg.vehicles.to_string(),
-            });
-        }
-    }
-    let fleet_layout = cfg.vehicles.list().is_none_or(|l| l.len() > 1);
-    let focus = cfg
-        .focus
-        .clone()
-        .or_else(|| cfg.vehicles.first().map(str::to_string));
-    // The callback runs on the publisher's path when the loop shares this
-    // session: it only appends the key and the payload's bytes to a mailbox
-    // (one uncontended lock, a copy into a buffer whose capacity is kept: no
-    // allocation per sample, and the sample is freed on the thread that
-    // allocated it). The worker swaps the mailbox for an empty buffer.
-    let mailbox = Arc::new(Mailbox::polled().bounded(MAX_QUEUED_BYTES));
-    let sub = session
-        .declare_subscriber("auv/**")
-        .callback({
-            let mailbox = mailbox.clone();
-            let vehicles = cfg.vehicles.clone();
-            move |sample| {
-                let key = sample.key_expr().as_str();
-                if keys::parse(key).is_some_and(|k| vehicles.contains(k.vehicle)) {
-                    mailbox.push(key, &sample.payload().to_bytes())
-                }
-            }
-        })
-        .await
-        .map_err(NodeError::zenoh("subscribing", "auv/**"))?;
-    let mut members = Membership::start(session, "visualizer", &cfg.vehicles, false).await?;
-    for v in cfg.vehicles.list().unwrap_or_default() {
-        members.serve(session, v).await?;
-    }
-    let started = std::time::Instant::now();
-    info!(vehicles = %cfg.vehicles, "visualizer started");
-
-    // The logger runs on its own thread at the lowest scheduling priority:
-    // rerun's calls are synchronous, and plotting is background work that
-    // must not take CPU from the loop (it catches up whenever the loop waits).
-    let (opened_tx, opened_rx) = mpsc::channel::<Result<(), VisualizerError>>();
-    let progress = Arc::new(std::sync::Mutex::new(Progress::default()));
-    let sinks = cfg.sinks.clone();
-    let worker = {
-        let (mailbox, progress, focus) = (mailbox.clone(), progress.clone(), focus.clone());
-        std::thread::Builder::new()
-            .name("auvtwin-visualizer".into())
-            .spawn(
-                move || -> Result<(Logger, Counters, Option<String>), VisualizerError> {
-                    set_thread_priority(Priority::Idle);
-                    // Opened here so that rerun's own threads (batcher, sinks)
-                    // inherit the low priority. With a focus known the layout is
-                    // the recording's default; with '*' it is sent when the first
-                    // vehicle appears.
-                    let window = match sinks.is_live() {
-                        true => TimeWindow::LIVE,
-                        false => TimeWindow::WholeRun,
-                    };
-                    let layout = focus
-                        .as_deref()
-                        .map(|f| crate::blueprint::blueprint(f, fleet_layout, window));
-                    let rec = match sinks.open("auvtwin", layout) {
-                        Ok(r) => {
-                            let _ = opened_tx.send(Ok(()));
-                            r
-                        }
-                        Err(e) => {
-                            let _ = opened_tx.send(Err(e));
-                            return Err(VisualizerError::WorkerStopped);
-                        }
-                    };
-                    let mut logger = Logger::new(rec);
-                    let mut counters = Counters::default();
-                    let mut focus = focus;
-                    let mut batch = Vec::new();
-                    loop {
-                        let more = mailbox.take_into(&mut batch, Duration::from_millis(2));
-                        for (key, bytes) in Mailbox::entries(&batch) {
-                            handle(&mut logger, &mut counters, key, bytes);
-                        }
-                        if focus.is_none() {
-                            if let Some(v) = logger.vehicles().next().map(str::to_string) {
-                                if let Err(e) =
-                                    crate::blueprint::blueprint(&v, fleet_layout, window)
-                                        .send(logger.stream(), true)
-                                {
-                                    warn!(error = %e, "sending the layout");
-                                }
-                                focus = Some(v);
-                            }
-                        }
-                        if let Ok(mut p) = progress.lock() {
-                            p.counters = counters.clone();
-                            p.counts = logger.counts().clone();
-                            if p.vehicles.len() != logger.counts().vehicles {
-                                p.vehicles = logger.vehicles().map(str::to_string).collect();
-                            }
-                        }
-                        if !more {
-                            break;
-                        }
-                    }
-                    logger
-                        .flush()
-                        .map_err(|e| VisualizerError::Log(Box::new(e)))?;
-                    Ok((logger, counters, focus))
-                },
-            )
-            .map_err(|source| NodeError::Thread {
-                name: "auvtwin-visualizer".into(),
-                source,
-            })?
-    };
-    let opened = tokio::task::spawn_blocking(move || opened_rx.recv())
-        .await
-        .map_err(|_| VisualizerError::WorkerPanicked)?;
-    match opened {
-        Ok(Ok(())) => {}
-        Ok(Err(e)) => return Err(e),
-        Err(_) => return Err(VisualizerError::WorkerStopped),
-    }
-
-    tokio::pin!(shutdown);
-    let mut tick = tokio::time::interval(cfg.status_period);
-    let mut statuses = fleet::Statuses::new("visualizer");
-    loop {
-        tokio::select! {
-            _ = &mut shutdown => break,
-            change = members.next() => {
-                if let Change::Twins { joined, left } = change {
-                    for v in left {
-                        members.leave(&v);
-                    }
-                    for v in joined {
-                        members.serve(session, &v).await?;
-                    }
-                }
-            }
-            _ = tick.tick() => {
-                let p = progress.lock().map(|p| p.clone()).unwrap_or_default();
-                let mut c = p.counters;
-                c.set("states", p.counts.states as f64);
-                c.set("commands", p.counts.commands as f64);
-                c.set("models", p.counts.models as f64);
-                c.set("vehicles", p.counts.vehicles as f64);
-                c.set("queued_bytes", mailbox.pending_bytes() as f64);
-                c.set("dropped_samples", mailbox.dropped() as f64);
-                let st = status_msg("visualizer", "running", started.elapsed().as_secs_f64(), &c);
-                for v in &p.vehicles {
-                    statuses.put(session, v, &st).await;
-                }
-            }
-        }
-    }
-    // No more samples: undeclare, then let the worker drain the mailbox.
-    sub.undeclare()
-        .await
-        .map_err(NodeError::zenoh("undeclaring the subscriber", "auv/**"))?;
-    mailbox.close();
-    let (logger, counters, focus) = tokio::task::spawn_blocking(move || worker.join())
-        .await
-        .map_err(|_| VisualizerError::WorkerPanicked)?
-        .map_err(|_| VisualizerError::WorkerPanicked)??;
-    drop(members);
-    info!(states = logger.counts().states, "visualizer stopped");
-    Ok(VisualizerReport {
-        counts: logger.counts().clone(),
-        rejected: counters.get("rejected") as u64,
-        dropped_samples: mailbox.dropped(),
-        dropped_vehicles: counters.get("dropped_vehicles") as u64,
-        speed_samples: focus.as_deref().map_or(0, |f| logger.speed_samples(f)),
-        focus,
-    })
-}
-
-/// Bytes of samples waiting for the logger at most (a flood on `auv/**`
-/// past it is dropped and counted, `dropped_samples`; the loop never waits).
-pub const MAX_QUEUED_BYTES: usize = 64 * 1024 * 1024;
+use crate::logger::{VehicleLog, VisualizerInput};
+use crate::service::{LogCounts, VisualizerError, VisualizerReport, VisualizerSettings};
 
 /// Vehicles logged at most; samples of further vehicles are dropped and
 /// counted (`dropped_vehicles`).
 pub const MAX_VEHICLES: usize = 4096;
 
-/// Routes one sample by key: `auv/{v}/state`, `auv/{v}/rpm`, `auv/{v}/model`.
-fn handle(logger: &mut Logger, counters: &mut Counters, key: &str, bytes: &[u8]) {
-    let Some(k) = keys::parse(key) else {
-        return;
-    };
-    let v = k.vehicle;
-    if !logger.knows(v) && logger.counts().vehicles >= MAX_VEHICLES {
-        counters.inc("dropped_vehicles");
-        return;
+/// One vehicle's core: its plots, or nothing past [`MAX_VEHICLES`].
+#[derive(Debug)]
+pub struct VisualizerCore {
+    log: Option<VehicleLog>,
+    dropped: u64,
+}
+
+impl VehicleCore for VisualizerCore {
+    type Input = VisualizerInput;
+    type Output = Infallible;
+
+    fn handle_input(&mut self, input: VisualizerInput, _now: Instant) {
+        match self.log.as_mut() {
+            Some(l) => l.take(input),
+            None => self.dropped += 1,
+        }
     }
-    let result = match k.kind {
-        "state" => match decode_for::<StateMsg>(bytes, v) {
-            Ok(m) => logger.state(v, &m),
-            Err(e) => {
-                counters.reject(key, &e);
-                Ok(())
-            }
-        },
-        "rpm" => match decode_for::<RpmMsg>(bytes, v) {
-            Ok(m) => logger.command(v, &m),
-            Err(e) => {
-                counters.reject(key, &e);
-                Ok(())
-            }
-        },
-        "model" => match decode_for::<ModelMsg>(bytes, v) {
-            Ok(m) => logger.model(v, &m),
-            Err(e) => {
-                counters.reject(key, &e);
-                Ok(())
-            }
-        },
-        _ => Ok(()),
-    };
-    if let Err(e) = result {
-        warn!(key, error = %e, "rerun logging failed");
+
+    fn handle_timeout(&mut self, _now: Instant) {}
+
+    fn poll_output(&mut self) -> Option<Infallible> {
+        None
     }
+
+    fn poll_timeout(&self) -> Option<Instant> {
+        None
+    }
+}
+
+/// A payload of `kind` for `vehicle` as the plots take it (None: a kind
+/// they do not plot).
+pub fn decode_input(kind: Kind, vehicle: &str, payload: &[u8]) -> Option<VisualizerInput> {
+    let decoded = match kind {
+        Kind::State => decode_for::<StateMsg>(payload, vehicle).map(VisualizerInput::State),
+        Kind::Rpm => decode_for::<RpmMsg>(payload, vehicle).map(VisualizerInput::Command),
+        Kind::Model => {
+            decode_for::<ModelMsg>(payload, vehicle).map(|m| VisualizerInput::Model(Box::new(m)))
+        }
+        _ => return None,
+    };
+    Some(decoded.unwrap_or_else(|e| VisualizerInput::Rejected(kind, e)))
+}
+
+const STATE: u8 = 0;
+const RPM: u8 = 1;
+const MODEL: u8 = 2;
+
+struct Visualizer {
+    rec: rerun::RecordingStream,
+    fleet_layout: bool,
+    window: TimeWindow,
+    /// The layout is sent once the focus vehicle is known.
+    layout_sent: AtomicBool,
+    made: AtomicUsize,
+    dropped_vehicles: AtomicU64,
+}
+
+impl Service for Visualizer {
+    type Core = VisualizerCore;
+    type Extra = ();
+
+    fn role(&self) -> Role {
+        Role::Visualizer
+    }
+
+    fn hears(&self, _vehicle: &str) -> Vec<Hear> {
+        vec![
+            Hear::worker(STATE, Kind::State),
+            Hear::worker(RPM, Kind::Rpm),
+            Hear::worker(MODEL, Kind::Model),
+        ]
+    }
+
+    fn says(&self, _vehicle: &str) -> Vec<Say> {
+        Vec::new()
+    }
+
+    fn make(&self, vehicle: &str) -> Result<Made<Self>, NodeError> {
+        let index = self.made.fetch_add(1, Ordering::AcqRel);
+        if index >= MAX_VEHICLES {
+            self.dropped_vehicles.fetch_add(1, Ordering::Relaxed);
+            return Ok(Made {
+                core: VisualizerCore {
+                    log: None,
+                    dropped: 0,
+                },
+                extra: (),
+                held: None,
+            });
+        }
+        if !self.layout_sent.swap(true, Ordering::AcqRel) {
+            let layout = crate::blueprint::blueprint(vehicle, self.fleet_layout, self.window);
+            if let Err(e) = layout.send(&self.rec, true) {
+                tracing::warn!(error = %e, "sending the layout");
+            }
+        }
+        let log =
+            VehicleLog::new(self.rec.clone(), vehicle, index).map_err(|e| NodeError::Vehicle {
+                role: Role::Visualizer,
+                vehicle: vehicle.to_string(),
+                source: Box::new(e),
+            })?;
+        Ok(Made {
+            core: VisualizerCore {
+                log: Some(log),
+                dropped: 0,
+            },
+            extra: (),
+            held: None,
+        })
+    }
+
+    fn input(&self, v: &Vehicle<Self>, port: u8, s: Sample<'_>) -> Option<VisualizerInput> {
+        let kind = match port {
+            STATE => Kind::State,
+            RPM => Kind::Rpm,
+            MODEL => Kind::Model,
+            _ => return None,
+        };
+        decode_input(kind, &v.id, s.payload)
+    }
+
+    fn output(
+        &self,
+        _v: &Vehicle<Self>,
+        _core: &mut VisualizerCore,
+        out: Infallible,
+        _since: Instant,
+    ) -> Vec<Emit> {
+        match out {}
+    }
+
+    fn status(&self, core: &VisualizerCore, state: &str, uptime_s: f64) -> StatusMsg {
+        let none = Rejections::default();
+        let (counts, rejected) = match &core.log {
+            Some(l) => (*l.counts(), l.rejections()),
+            None => (LogCounts::default(), &none),
+        };
+        status_of(
+            Role::Visualizer,
+            state,
+            uptime_s,
+            &counts,
+            rejected,
+            &[
+                ("dropped_samples", core.dropped as f64),
+                // The vehicles this visualizer logs, not only this one.
+                (
+                    "vehicles",
+                    self.made.load(Ordering::Acquire).min(MAX_VEHICLES) as f64,
+                ),
+            ],
+        )
+    }
+
+    fn worker_priority(&self) -> Priority {
+        Priority::Idle
+    }
+}
+
+/// A recording opened for the settings: its layout, focus and window.
+pub(crate) struct Opened {
+    pub rec: rerun::RecordingStream,
+    pub fleet_layout: bool,
+    pub focus: Option<String>,
+    pub window: TimeWindow,
+}
+
+/// Validates the settings and opens their recording.
+pub(crate) fn open(cfg: &VisualizerSettings) -> Result<Opened, VisualizerError> {
+    cfg.validate()?;
+    let fleet_layout = cfg.vehicles.list().is_none_or(|l| l.len() > 1);
+    let focus = cfg
+        .focus
+        .clone()
+        .or_else(|| cfg.vehicles.first().map(str::to_string));
+    let window = match cfg.sinks.is_live() {
+        true => TimeWindow::LIVE,
+        false => TimeWindow::WholeRun,
+    };
+    let rec = open_recording(cfg, focus.as_deref(), fleet_layout, window)?;
+    Ok(Opened {
+        rec,
+        fleet_layout,
+        focus,
+        window,
+    })
+}
+
+/// Opens the sinks on a thread at idle priority, so that rerun's own
+/// threads (batcher, sinks), which inherit it, never take CPU from the loop.
+fn open_recording(
+    cfg: &VisualizerSettings,
+    focus: Option<&str>,
+    fleet_layout: bool,
+    window: TimeWindow,
+) -> Result<rerun::RecordingStream, VisualizerError> {
+    let sinks = cfg.sinks.clone();
+    let layout = focus.map(|f| crate::blueprint::blueprint(f, fleet_layout, window));
+    std::thread::Builder::new()
+        .name("auvtwin-visualizer-open".into())
+        .spawn(move || {
+            set_thread_priority(Priority::Idle);
+            sinks.open("auvtwin", layout)
+        })
+        .map_err(|source| NodeError::Thread {
+            name: "auvtwin-visualizer-open".into(),
+            source,
+        })?
+        .join()
+        .map_err(|_| VisualizerError::WorkerPanicked)?
+}
+
+/// Runs until `shutdown` resolves, then drains what was received, flushes
+/// every sink and returns. Nothing is dropped below the worker's queue
+/// bound ([`auvtwin_node::driver::MAX_QUEUED_BYTES`]).
+pub async fn run(
+    cfg: VisualizerSettings,
+    session: &zenoh::Session,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<VisualizerReport, VisualizerError> {
+    let Opened {
+        rec,
+        fleet_layout,
+        focus,
+        window,
+    } = open(&cfg)?;
+    let svc = Visualizer {
+        rec: rec.clone(),
+        fleet_layout,
+        window,
+        layout_sent: AtomicBool::new(focus.is_some()),
+        made: AtomicUsize::new(0),
+        dropped_vehicles: AtomicU64::new(0),
+    };
+    let settings = DriverSettings {
+        host: HostSettings::active(cfg.vehicles.clone()),
+        status_period: cfg.status_period,
+    };
+    let outcome = auvtwin_node::driver::run(svc, settings, session, shutdown).await?;
+    let mut report = VisualizerReport {
+        dropped_vehicles: outcome.service.dropped_vehicles.load(Ordering::Relaxed),
+        dropped_samples: outcome.dropped_samples,
+        ..VisualizerReport::default()
+    };
+    let mut first = None;
+    for v in &outcome.vehicles {
+        let mut core = v.core();
+        let Some(log) = core.log.as_mut() else {
+            continue;
+        };
+        log.flush_series()
+            .map_err(|e| VisualizerError::Log(Box::new(e)))?;
+        report.counts.merge(log.counts());
+        report.rejected += log.rejections().total();
+        if focus.as_deref() == Some(v.id.as_str()) || (focus.is_none() && first.is_none()) {
+            report.speed_samples = log.counts().speed_samples;
+            first = Some(v.id.clone());
+        }
+    }
+    report.focus = focus.or(first);
+    rec.flush_blocking()
+        .map_err(|e| VisualizerError::Log(Box::new(e)))?;
+    tracing::info!(states = report.counts.states, "visualizer stopped");
+    Ok(report)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use auvtwin_wire::encode;
-
-    fn state(vehicle: &str, k: u64) -> Vec<u8> {
-        let mut m = crate::logger::tests::state("r", k);
-        m.vehicle = vehicle.into();
-        encode(&m).unwrap()
-    }
+    use auvtwin_wire::{encode, keys};
 
     #[test]
-    fn vehicles_past_the_bound_are_dropped_and_counted() {
+    fn another_vehicles_state_on_a_key_is_refused_not_logged() {
         let (rec, _storage) = rerun::RecordingStreamBuilder::new("test")
             .memory()
             .expect("an in-memory recording");
-        let mut logger = Logger::new(rec);
-        let mut counters = Counters::default();
-        for i in 0..MAX_VEHICLES + 3 {
-            handle(
-                &mut logger,
-                &mut counters,
-                &format!("auv/v{i}/state"),
-                &state(&format!("v{i}"), 0),
-            );
-        }
-        assert_eq!(logger.counts().vehicles, MAX_VEHICLES);
-        assert_eq!(counters.get("dropped_vehicles"), 3.0);
-        // A vehicle already logged is still served.
-        handle(&mut logger, &mut counters, "auv/v0/state", &state("v0", 1));
-        assert_eq!(logger.counts().states, MAX_VEHICLES as u64 + 1);
-        // Another vehicle's state on v0's key is refused, not logged as v0's.
-        handle(&mut logger, &mut counters, "auv/v0/state", &state("v1", 2));
-        assert_eq!(logger.counts().states, MAX_VEHICLES as u64 + 1);
-        assert_eq!(counters.get("misrouted"), 1.0);
+        let mut log = VehicleLog::new(rec, "v0", 0).unwrap();
+        let mut m = crate::logger::tests::state("r", 1);
+        m.vehicle = "v1".into();
+        let bytes = encode(&m).unwrap();
+        let e = decode_for::<StateMsg>(&bytes, "v0").unwrap_err();
+        log.take(VisualizerInput::Rejected(Kind::State, e));
+        assert_eq!(log.counts().states, 0);
+        assert_eq!(log.rejections().misrouted(), 1);
+        assert_eq!(keys::state("v0"), "auv/v0/state");
     }
 }

@@ -4,8 +4,8 @@
 //! - [`sinks`]: spawn a viewer, connect to one, save a file, in any combination.
 //! - [`logger`]: per-vehicle series on the `sim_time` timeline, sent in columns.
 //! - [`blueprint`]: the layout the viewer opens on.
-//! - `service`: its settings and report; `driver`: the Zenoh driver
-//!   subscribing to `auv/**`.
+//! - `service`: its settings and report; `driver`: the service on the
+//!   generic driver of `auvtwin-node`, one [`VehicleLog`] per vehicle.
 
 //!
 //! rerun is behind the `rerun` feature (on by default): without it the
@@ -18,14 +18,22 @@ mod blueprint;
 mod driver;
 #[cfg(feature = "rerun")]
 mod logger;
+#[cfg(feature = "rerun")]
+mod offline;
 mod service;
 mod sinks;
 
 #[cfg(feature = "rerun")]
 pub use blueprint::{blueprint, Layout, TimeWindow};
 #[cfg(feature = "rerun")]
-pub use logger::{fleet_path, path, LogError, Logger};
+pub use driver::{VisualizerCore, MAX_VEHICLES};
+#[cfg(feature = "rerun")]
+pub use logger::{fleet_path, path, LogError, VehicleLog, VisualizerInput};
+#[cfg(feature = "rerun")]
+pub use offline::OfflineVisualizer;
+#[cfg(not(feature = "rerun"))]
+pub use service::OfflineVisualizer;
 pub use service::{
-    run, LogCounts, RerunError, VisualizerError, VisualizerReport, VisualizerService,
+    run, LogCounts, RerunError, VisualizerError, VisualizerReport, VisualizerSettings,
 };
 pub use sinks::Sinks;

@@ -108,8 +108,29 @@ fn colour(i: usize) -> rerun::Color {
 
 /// The series of one vehicle.
 #[derive(Debug, Default)]
-struct Vehicle {
+struct VehicleSeries {
     series: BTreeMap<&'static str, Series>,
+    /// The vehicle's series in the fleet overview (`fleet/{item}/{vehicle}`).
+    overview: BTreeMap<&'static str, Series>,
+}
+
+/// What a visualizer core is told: one vehicle's decoded messages.
+#[derive(Debug, Clone)]
+pub enum VisualizerInput {
+    State(StateMsg),
+    Command(RpmMsg),
+    Model(Box<ModelMsg>),
+    Rejected(auvtwin_wire::Kind, auvtwin_wire::DecodeError),
+}
+
+/// One vehicle's plots: its messages, buffered per series and sent to the
+/// recording in columns, in its own entity tree (`vehicles/{id}/…`) and
+/// the fleet overview (`fleet/{item}/{id}`). A sans-IO core whose output
+/// is the recording stream it logs to.
+pub struct VehicleLog {
+    rec: rerun::RecordingStream,
+    vehicle: String,
+    series: VehicleSeries,
     run_id: String,
     /// `mission_time − sim_time` for the current run, and the newest
     /// `mission_time` logged.
@@ -122,83 +143,80 @@ struct Vehicle {
     model_version: u64,
     failsafe: bool,
     rows: usize,
-    speed_samples: u64,
     /// (k, v) of the newest state, for the tracking error when its command comes.
     last_state: Option<(u64, f64)>,
-    /// The vehicle's series in the fleet overview (`fleet/{item}/{vehicle}`).
-    overview: BTreeMap<&'static str, Series>,
-}
-
-/// Logs decoded messages to a recording stream.
-pub struct Logger {
-    rec: rerun::RecordingStream,
-    vehicles: BTreeMap<String, Vehicle>,
     counts: LogCounts,
+    rejected: auvtwin_wire::Rejections,
+    errors: u64,
 }
 
-impl std::fmt::Debug for Logger {
+impl std::fmt::Debug for VehicleLog {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Logger")
+        f.debug_struct("VehicleLog")
+            .field("vehicle", &self.vehicle)
             .field("counts", &self.counts)
             .finish_non_exhaustive()
     }
 }
 
-impl Logger {
-    pub fn new(rec: rerun::RecordingStream) -> Self {
-        Logger {
+impl VehicleLog {
+    /// The plots of `vehicle`, the `index`-th to appear (its overview colour).
+    pub fn new(rec: rerun::RecordingStream, vehicle: &str, index: usize) -> Result<Self> {
+        let mut v = VehicleLog {
             rec,
-            vehicles: BTreeMap::new(),
-            counts: LogCounts::default(),
-        }
+            vehicle: vehicle.to_string(),
+            series: VehicleSeries::default(),
+            run_id: String::new(),
+            offset: 0.0,
+            mission_end: 0.0,
+            dt: 0.0,
+            limits: None,
+            pending_prediction: None,
+            model_version: 0,
+            failsafe: false,
+            rows: 0,
+            last_state: None,
+            counts: LogCounts {
+                vehicles: 1,
+                ..LogCounts::default()
+            },
+            rejected: auvtwin_wire::Rejections::default(),
+            errors: 0,
+        };
+        v.log_styles(index)?;
+        v.text(
+            0.0,
+            rerun::TextLogLevel::INFO,
+            &format!("vehicle {vehicle} appeared"),
+        )?;
+        Ok(v)
     }
 
-    /// `mission_time − sim_time` of a vehicle's current run.
-    pub fn mission_offset(&self, vehicle: &str) -> Option<f64> {
-        self.vehicles.get(vehicle).map(|v| v.offset)
+    pub fn vehicle(&self) -> &str {
+        &self.vehicle
+    }
+
+    /// `mission_time − sim_time` of the vehicle's current run.
+    pub fn mission_offset(&self) -> f64 {
+        self.offset
     }
 
     pub fn counts(&self) -> &LogCounts {
         &self.counts
     }
 
-    /// Speed samples logged for `vehicle`.
-    pub fn speed_samples(&self, vehicle: &str) -> u64 {
-        self.vehicles.get(vehicle).map_or(0, |v| v.speed_samples)
+    pub fn rejections(&self) -> &auvtwin_wire::Rejections {
+        &self.rejected
     }
 
-    /// The vehicles logged so far, in order of id.
-    pub fn vehicles(&self) -> impl Iterator<Item = &str> {
-        self.vehicles.keys().map(String::as_str)
-    }
-
-    /// Whether `vehicle` has been logged.
-    pub fn knows(&self, vehicle: &str) -> bool {
-        self.vehicles.contains_key(vehicle)
-    }
-
-    /// The recording stream.
-    pub fn stream(&self) -> &rerun::RecordingStream {
-        &self.rec
-    }
-
-    fn vehicle(&mut self, v: &str) -> Result<&mut Vehicle> {
-        if !self.vehicles.contains_key(v) {
-            self.log_styles(v, self.vehicles.len())?;
-            self.vehicles.insert(v.to_string(), Vehicle::default());
-            self.counts.vehicles = self.vehicles.len();
-            self.text(
-                v,
-                0.0,
-                rerun::TextLogLevel::INFO,
-                &format!("vehicle {v} appeared"),
-            )?;
-        }
-        Ok(self.vehicles.get_mut(v).expect("inserted"))
+    /// Rerun calls that failed (each logged).
+    pub fn errors(&self) -> u64 {
+        self.errors
     }
 
     /// Names and colours of every series, once, static.
-    fn log_styles(&self, v: &str, index: usize) -> Result<()> {
+    fn log_styles(&self, index: usize) -> Result<()> {
+        let v = self.vehicle.as_str();
         let styles: [(&str, &str, [u8; 3], f32); 12] = [
             ("speed/actual", "speed v (m/s)", [31, 119, 180], 2.0),
             ("speed/reference", "reference (m/s)", [255, 127, 14], 1.5),
@@ -260,38 +278,50 @@ impl Logger {
         Ok(())
     }
 
-    fn text(&mut self, v: &str, t: f64, level: &str, text: &str) -> Result<()> {
-        let offset = self.vehicles.get(v).map_or(0.0, |veh| veh.offset);
+    fn text(&mut self, t: f64, level: &str, text: &str) -> Result<()> {
         self.rec.set_duration_secs("sim_time", t);
-        self.rec.set_duration_secs(MISSION_TIME, t + offset);
-        self.rec
-            .log(path(v, "log"), &rerun::TextLog::new(text).with_level(level))?;
+        self.rec.set_duration_secs(MISSION_TIME, t + self.offset);
+        self.rec.log(
+            path(&self.vehicle, "log"),
+            &rerun::TextLog::new(text).with_level(level),
+        )?;
         self.counts.texts += 1;
         Ok(())
     }
 
-    /// A state from the twin.
-    pub fn state(&mut self, vehicle: &str, st: &StateMsg) -> Result<()> {
-        self.counts.states += 1;
-        let restarted = {
-            let veh = self.vehicle(vehicle)?;
-            let restarted = !veh.run_id.is_empty() && veh.run_id != st.run_id;
-            veh.run_id = st.run_id.clone();
-            veh.dt = st.dt;
-            restarted
+    /// Logs one input; a rerun call that fails is logged and counted.
+    pub fn take(&mut self, input: VisualizerInput) {
+        let result = match input {
+            VisualizerInput::State(st) => self.state(&st),
+            VisualizerInput::Command(c) => self.command(&c),
+            VisualizerInput::Model(m) => self.model(&m),
+            VisualizerInput::Rejected(kind, e) => {
+                self.rejected.count(&self.vehicle, kind, &e);
+                Ok(())
+            }
         };
+        if let Err(e) = result {
+            self.errors += 1;
+            tracing::warn!(vehicle = %self.vehicle, error = %auvtwin_wire::error_chain(&e), "rerun logging failed");
+        }
+    }
+
+    /// A state from the twin.
+    pub fn state(&mut self, st: &StateMsg) -> Result<()> {
+        self.counts.states += 1;
+        let restarted = !self.run_id.is_empty() && self.run_id != st.run_id;
+        self.run_id = st.run_id.clone();
+        self.dt = st.dt;
         if restarted {
-            self.flush_vehicle(vehicle)?;
-            let veh = self.vehicles.get_mut(vehicle).expect("exists");
-            veh.pending_prediction = None;
+            self.flush_series()?;
+            self.pending_prediction = None;
             // A clock that starts again (or goes back) continues one step
             // after the last run on the mission timeline; one that goes on
             // (`--first-step`) keeps its offset.
-            if st.t + veh.offset <= veh.mission_end {
-                veh.offset = veh.mission_end + st.dt - st.t;
+            if st.t + self.offset <= self.mission_end {
+                self.offset = self.mission_end + st.dt - st.t;
             }
             self.text(
-                vehicle,
                 st.t,
                 rerun::TextLogLevel::WARN,
                 &format!("twin restarted: run {}", st.run_id),
@@ -299,14 +329,12 @@ impl Logger {
         }
         for e in &st.events {
             self.text(
-                vehicle,
                 st.t,
                 rerun::TextLogLevel::WARN,
                 &format!("plant event: {} × {}", e.parameter, e.scale),
             )?;
         }
-        let was = self.vehicles.get(vehicle).is_some_and(|v| v.failsafe);
-        if st.failsafe != was {
+        if st.failsafe != self.failsafe {
             let (level, text) = if st.failsafe {
                 (
                     rerun::TextLogLevel::WARN,
@@ -315,27 +343,24 @@ impl Logger {
             } else {
                 (rerun::TextLogLevel::INFO, "commands resumed")
             };
-            self.text(vehicle, st.t, level, text)?;
+            self.text(st.t, level, text)?;
         }
-        let veh = self.vehicles.get_mut(vehicle).expect("exists");
-        veh.failsafe = st.failsafe;
+        self.failsafe = st.failsafe;
         if let Some(l) = st.limits {
-            if veh.limits != Some(l) {
-                veh.limits = Some(l);
-            }
+            self.limits = Some(l);
         }
-        veh.last_state = Some((st.k, st.v));
-        veh.mission_end = veh.mission_end.max(st.t + veh.offset);
-        let s = &mut veh.series;
+        self.last_state = Some((st.k, st.v));
+        self.mission_end = self.mission_end.max(st.t + self.offset);
+        let s = &mut self.series.series;
         s.entry("speed/actual").or_default().push(st.t, st.v);
-        veh.speed_samples += 1;
-        if let Some((k, p)) = veh.pending_prediction.take() {
+        self.counts.speed_samples += 1;
+        if let Some((k, p)) = self.pending_prediction.take() {
             if k == st.k {
                 s.entry("speed/predicted").or_default().push(st.t, p);
                 s.entry("model/error").or_default().push(st.t, st.v - p);
             }
         }
-        if let Some(l) = veh.limits {
+        if let Some(l) = self.limits {
             // Bounds as lines: one point per 100 steps is enough.
             if st.k.is_multiple_of(100) {
                 s.entry("command/s_min").or_default().push(st.t, l.s_min);
@@ -344,66 +369,60 @@ impl Logger {
                 s.entry("rate/ds_max").or_default().push(st.t, l.ds_max);
             }
         }
-        veh.rows += 1;
-        if veh.rows >= FLUSH_ROWS {
-            self.flush_vehicle(vehicle)?;
-        }
-        Ok(())
+        self.row()
     }
 
     /// A command from the controller.
-    pub fn command(&mut self, vehicle: &str, c: &RpmMsg) -> Result<()> {
+    pub fn command(&mut self, c: &RpmMsg) -> Result<()> {
         self.counts.commands += 1;
-        let veh = self.vehicle(vehicle)?;
-        if veh.dt <= 0.0 {
+        if self.dt <= 0.0 {
             return Ok(()); // no clock yet for this vehicle
         }
-        let t = c.k as f64 * veh.dt;
-        let s = &mut veh.series;
+        let t = c.k as f64 * self.dt;
+        let s = &mut self.series.series;
         s.entry("command/s").or_default().push(t, c.s);
         s.entry("rate/ds").or_default().push(t, c.ds);
         s.entry("mpc/solve_us").or_default().push(t, c.solve_us);
         if let Some(r) = c.r {
             s.entry("speed/reference").or_default().push(t, r);
-            if let Some((k, v)) = veh.last_state {
+            if let Some((k, v)) = self.last_state {
                 if k == c.k {
-                    veh.overview
+                    self.series
+                        .overview
                         .entry("tracking_error")
                         .or_default()
                         .push(t, v - r);
                 }
             }
         }
+        let s = &mut self.series.series;
         if c.mode == CommandMode::Mpc {
             if let Some(&p) = c.predicted.first() {
-                veh.pending_prediction = Some((c.k + 1, p));
+                self.pending_prediction = Some((c.k + 1, p));
             }
             if let Some(&p) = c.predicted.last() {
                 let nh = c.predicted.len() as f64;
                 s.entry("speed/horizon_end")
                     .or_default()
-                    .push(t + nh * veh.dt, p);
+                    .push(t + nh * self.dt, p);
             }
         }
-        if c.model_version != veh.model_version {
-            veh.model_version = c.model_version;
+        if c.model_version != self.model_version {
+            self.model_version = c.model_version;
             s.entry("model/version")
                 .or_default()
                 .push(t, c.model_version as f64);
-            veh.overview
+            self.series
+                .overview
                 .entry("model_version")
                 .or_default()
                 .push(t, c.model_version as f64);
         }
-        veh.rows += 1;
-        if veh.rows >= FLUSH_ROWS {
-            self.flush_vehicle(vehicle)?;
-        }
-        Ok(())
+        self.row()
     }
 
     /// A model from the identifier.
-    pub fn model(&mut self, vehicle: &str, m: &ModelMsg) -> Result<()> {
+    pub fn model(&mut self, m: &ModelMsg) -> Result<()> {
         self.counts.models += 1;
         let t = m
             .model
@@ -415,9 +434,7 @@ impl Logger {
             .provenance
             .validation_rel_rmse
             .map_or("-".to_string(), |e| format!("{e:.4}"));
-        self.vehicle(vehicle)?;
         self.text(
-            vehicle,
             t,
             rerun::TextLogLevel::INFO,
             &format!(
@@ -430,33 +447,30 @@ impl Logger {
         )
     }
 
-    /// Sends a vehicle's buffered rows.
-    fn flush_vehicle(&mut self, vehicle: &str) -> Result<()> {
-        let Some(veh) = self.vehicles.get_mut(vehicle) else {
-            return Ok(());
-        };
-        for (item, series) in veh.series.iter_mut() {
-            send(&self.rec, path(vehicle, item), series, veh.offset)?;
+    /// One row more; a full buffer goes out as column chunks.
+    fn row(&mut self) -> Result<()> {
+        self.rows += 1;
+        if self.rows >= FLUSH_ROWS {
+            self.flush_series()?;
         }
-        for (item, series) in veh.overview.iter_mut() {
-            send(
-                &self.rec,
-                format!("{}/{vehicle}", fleet_path(item)),
-                series,
-                veh.offset,
-            )?;
-        }
-        veh.rows = 0;
         Ok(())
     }
 
-    /// Sends everything buffered and waits until the sinks have it.
-    pub fn flush(&mut self) -> Result<()> {
-        let names: Vec<String> = self.vehicles.keys().cloned().collect();
-        for v in names {
-            self.flush_vehicle(&v)?;
+    /// Sends the vehicle's buffered rows.
+    pub fn flush_series(&mut self) -> Result<()> {
+        let v = self.vehicle.clone();
+        for (item, series) in self.series.series.iter_mut() {
+            send(&self.rec, path(&v, item), series, self.offset)?;
         }
-        self.rec.flush_blocking()?;
+        for (item, series) in self.series.overview.iter_mut() {
+            send(
+                &self.rec,
+                format!("{}/{v}", fleet_path(item)),
+                series,
+                self.offset,
+            )?;
+        }
+        self.rows = 0;
         Ok(())
     }
 }
@@ -488,26 +502,29 @@ pub(crate) mod tests {
         let (rec, _storage) = rerun::RecordingStreamBuilder::new("test")
             .memory()
             .expect("an in-memory recording");
-        let mut logger = Logger::new(rec);
+        let mut log = VehicleLog::new(rec.clone(), "a1", 0).unwrap();
         for k in 0..=100 {
-            logger.state("a1", &state("first", k)).unwrap();
+            log.state(&state("first", k)).unwrap();
         }
-        assert_eq!(logger.mission_offset("a1"), Some(0.0));
+        assert_eq!(log.mission_offset(), 0.0);
         // The twin starts again from t = 0: drawn one step after t = 1.
         for k in 0..=50 {
-            logger.state("a1", &state("second", k)).unwrap();
+            log.state(&state("second", k)).unwrap();
         }
-        let offset = logger.mission_offset("a1").unwrap();
+        let offset = log.mission_offset();
         assert!((offset - 1.01).abs() < 1e-12, "{offset}");
         // A twin restarted with --first-step goes on from its clock: the
         // offset stays.
         for k in 60..=70 {
-            logger.state("a1", &state("third", k)).unwrap();
+            log.state(&state("third", k)).unwrap();
         }
-        assert!((logger.mission_offset("a1").unwrap() - 1.01).abs() < 1e-12);
+        assert!((log.mission_offset() - 1.01).abs() < 1e-12);
+        assert_eq!(log.counts().speed_samples, 101 + 51 + 11);
         // Another vehicle keeps its own.
-        logger.state("a2", &state("first", 0)).unwrap();
-        assert_eq!(logger.mission_offset("a2"), Some(0.0));
-        logger.flush().unwrap();
+        let mut other = VehicleLog::new(rec.clone(), "a2", 1).unwrap();
+        other.state(&state("first", 0)).unwrap();
+        assert_eq!(other.mission_offset(), 0.0);
+        log.flush_series().unwrap();
+        rec.flush_blocking().unwrap();
     }
 }

@@ -10,19 +10,24 @@ use crate::sinks::Sinks;
 #[cfg(feature = "rerun")]
 pub use crate::driver::run;
 
-/// What the logger received and logged, for reports and tests.
-#[derive(Debug, Clone, Default, serde::Serialize)]
-pub struct LogCounts {
-    pub states: u64,
-    pub commands: u64,
-    pub models: u64,
-    pub texts: u64,
-    pub vehicles: usize,
+auvtwin_wire::stats! {
+    /// What the visualizer received and logged (of one vehicle, or of the
+    /// fleet), for statuses, reports and tests.
+    pub struct LogCounts {
+        states,
+        commands,
+        models,
+        texts,
+        /// Speed samples plotted.
+        speed_samples,
+        /// Vehicles logged.
+        vehicles,
+    }
 }
 
 /// Settings of the visualizer service.
 #[derive(Debug, Clone)]
-pub struct VisualizerService {
+pub struct VisualizerSettings {
     /// The vehicles logged: a list, or every vehicle on the wire (`'*'`).
     pub vehicles: Vehicles,
     /// The vehicle whose detail the layout shows (default: the first listed,
@@ -32,14 +37,32 @@ pub struct VisualizerService {
     pub status_period: Duration,
 }
 
-impl VisualizerService {
+impl VisualizerSettings {
     pub fn new(vehicles: Vehicles, sinks: Sinks) -> Self {
-        VisualizerService {
+        VisualizerSettings {
             vehicles,
             focus: None,
             sinks,
             status_period: Duration::from_secs(1),
         }
+    }
+
+    /// Rejects settings the visualizer cannot run with, naming them.
+    pub fn validate(&self) -> Result<(), VisualizerError> {
+        if self.sinks.is_empty() {
+            return Err(VisualizerError::NoSink);
+        }
+        self.vehicles.check().map_err(VisualizerError::Vehicles)?;
+        if let Some(f) = &self.focus {
+            auvtwin_wire::keys::check_vehicle(f).map_err(VisualizerError::Focus)?;
+            if !self.vehicles.contains(f) {
+                return Err(VisualizerError::FocusNotServed {
+                    focus: f.clone(),
+                    vehicles: self.vehicles.to_string(),
+                });
+            }
+        }
+        Ok(())
     }
 }
 
@@ -67,15 +90,17 @@ pub type RerunError = Box<dyn std::error::Error + Send + Sync>;
 pub enum VisualizerError {
     #[error(transparent)]
     Node(#[from] auvtwin_node::NodeError),
-    #[error(
-        "visualizer: no sink (use --spawn-viewer, --connect-viewer URL or --rrd-out FILE.rrd)"
-    )]
+    #[error("visualizer: no sink (a viewer to spawn, a viewer to connect to, or an .rrd file)")]
     NoSink,
-    #[error("visualizer --focus")]
+    #[error("visualizer: the focus vehicle")]
     Focus(#[source] auvtwin_wire::VehicleError),
-    #[error("visualizer --focus: {focus:?} is not among the vehicles served ({vehicles})")]
+    #[error("visualizer: the vehicles")]
+    Vehicles(#[source] auvtwin_wire::VehicleError),
+    #[error(
+        "visualizer: the focus vehicle {focus:?} is not among the vehicles served ({vehicles})"
+    )]
     FocusNotServed { focus: String, vehicles: String },
-    #[error("{sinks}: this build has no rerun; rebuild with the default `viewer` feature (cargo build --release) to plot or record")]
+    #[error("{sinks}: this build has no rerun; rebuild with the default `viewer` feature to plot or record")]
     NoRerun { sinks: String },
     /// Opening a sink or the recording: `what` names it.
     #[error("{what}")]
@@ -96,11 +121,31 @@ pub enum VisualizerError {
 /// binary's `viewer` feature) cannot plot or record: it says so.
 #[cfg(not(feature = "rerun"))]
 pub async fn run(
-    cfg: VisualizerService,
+    cfg: VisualizerSettings,
     _session: &zenoh::Session,
     _shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<VisualizerReport, VisualizerError> {
     Err(VisualizerError::NoRerun {
         sinks: cfg.sinks.to_string(),
     })
+}
+
+/// Without rerun the offline visualizer cannot open: it says so.
+#[cfg(not(feature = "rerun"))]
+#[derive(Debug)]
+pub struct OfflineVisualizer(());
+
+#[cfg(not(feature = "rerun"))]
+impl OfflineVisualizer {
+    pub fn open(cfg: &VisualizerSettings) -> Result<Self, VisualizerError> {
+        Err(VisualizerError::NoRerun {
+            sinks: cfg.sinks.to_string(),
+        })
+    }
+
+    pub fn push(&self, _key: &str, _payload: &[u8]) {}
+
+    pub fn finish(self) -> Result<VisualizerReport, VisualizerError> {
+        Ok(VisualizerReport::default())
+    }
 }

@@ -1,74 +1,99 @@
 //! Key expressions, all under `auv/{vehicle}/`, their typed parsing, and the
 //! vehicle sets a service serves (`--vehicle ID`, `--vehicles SPEC`).
 
+use crate::{Kind, Role};
+
 /// `auv/{v}/state`
 pub fn state(v: &str) -> String {
-    format!("auv/{v}/state")
+    Kind::State.key(v)
 }
 /// `auv/{v}/rpm`
 pub fn rpm(v: &str) -> String {
-    format!("auv/{v}/rpm")
+    Kind::Rpm.key(v)
 }
 /// `auv/{v}/reference`
 pub fn reference(v: &str) -> String {
-    format!("auv/{v}/reference")
+    Kind::Reference.key(v)
 }
 /// `auv/{v}/model`
 pub fn model(v: &str) -> String {
-    format!("auv/{v}/model")
+    Kind::Model.key(v)
 }
 /// `auv/{v}/model/held`: a controller's replies to model queries with the
 /// model it holds (the identifier's own are on `auv/{v}/model`), a key of
 /// its own so that access control can tell them apart.
 pub fn model_held(v: &str) -> String {
-    format!("auv/{v}/model/held")
+    Kind::ModelHeld.key(v)
 }
 /// `auv/{v}/model/**`: what a model query asks, answered on `auv/{v}/model`
 /// (the identifier) and `auv/{v}/model/held` (controllers).
 pub fn model_query(v: &str) -> String {
     format!("auv/{v}/model/**")
 }
-/// `auv/*/model/**`: a model query for every vehicle.
-pub const EVERY_MODEL_QUERY: &str = "auv/*/model/**";
 /// `auv/{v}/status/{service}`
-pub fn status(v: &str, service: &str) -> String {
-    format!("auv/{v}/status/{service}")
+pub fn status(v: &str, role: Role) -> String {
+    format!("auv/{v}/status/{role}")
 }
 /// Liveliness token `auv/{v}/alive/{service}`
-pub fn alive(v: &str, service: &str) -> String {
-    format!("auv/{v}/alive/{service}")
+pub fn alive(v: &str, role: Role) -> String {
+    format!("auv/{v}/alive/{role}")
 }
 
-/// Every vehicle's key of one kind: `auv/*/{kind}` (e.g. `auv/*/state`).
-pub fn every(kind: &str) -> String {
-    format!("auv/*/{kind}")
+/// The vehicle chunk of a key expression covering every vehicle whose id
+/// starts with `prefix`: `*` (every vehicle) or `{prefix}$*`.
+pub fn vehicle_chunk(prefix: &str) -> String {
+    match prefix {
+        "" => "*".to_string(),
+        p => format!("{p}$*"),
+    }
 }
 
-/// Every vehicle's liveliness token of `service`: `auv/*/alive/{service}`.
-pub fn every_alive(service: &str) -> String {
-    format!("auv/*/alive/{service}")
+/// Every vehicle's key of one kind, or those of the vehicles whose id
+/// starts with `prefix`: `auv/*/state`, `auv/a$*/state`.
+pub fn every(prefix: &str, kind: Kind) -> String {
+    format!("auv/{}/{}", vehicle_chunk(prefix), kind.as_str())
 }
 
-/// A key split into its vehicle and what follows: `auv/{vehicle}/{kind}[/{rest}]`.
+/// Liveliness tokens of `role` of every vehicle (whose id starts with
+/// `prefix`): `auv/*/alive/{service}`.
+pub fn every_alive(prefix: &str, role: Role) -> String {
+    format!("auv/{}/alive/{role}", vehicle_chunk(prefix))
+}
+
+/// A model query for every vehicle (whose id starts with `prefix`):
+/// `auv/*/model/**`.
+pub fn every_model_query(prefix: &str) -> String {
+    format!("auv/{}/model/**", vehicle_chunk(prefix))
+}
+
+/// A key split into its vehicle, its kind and what follows it (the service
+/// of a status key or a token): `auv/{vehicle}/{kind}[/{rest}]`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Key<'a> {
     pub vehicle: &'a str,
-    /// `state`, `rpm`, `reference`, `model`, `status`, `alive`, …
-    pub kind: &'a str,
+    pub kind: Kind,
     /// What follows the kind (`twin` in `auv/v/alive/twin`), empty if nothing.
     pub rest: &'a str,
 }
 
+impl Key<'_> {
+    /// The service a status key or a token names.
+    pub fn role(&self) -> Option<Role> {
+        match self.kind {
+            Kind::Status | Kind::Alive => self.rest.parse().ok(),
+            _ => None,
+        }
+    }
+}
+
 /// Parses `auv/{vehicle}/{kind}[/{rest}]`; None if the key is not of that
-/// shape or the vehicle id is not valid.
+/// shape, its kind is unknown or the vehicle id is not valid.
 pub fn parse(key: &str) -> Option<Key<'_>> {
     let after = key.strip_prefix("auv/")?;
     let (vehicle, after) = after.split_once('/')?;
     check_vehicle(vehicle).ok()?;
     let (kind, rest) = after.split_once('/').unwrap_or((after, ""));
-    if kind.is_empty() {
-        return None;
-    }
+    let (kind, rest) = Kind::split(kind, rest)?;
     Some(Key {
         vehicle,
         kind,
@@ -109,9 +134,10 @@ pub const MAX_VEHICLES: usize = 100_000;
 pub enum Vehicles {
     /// These, in this order.
     List(Vec<String>),
-    /// Every vehicle whose twin is alive (liveliness `auv/*/alive/twin`),
-    /// joining and leaving while the service runs (`'*'`).
-    Alive,
+    /// Every vehicle whose id starts with this prefix (`''`: every
+    /// vehicle) and whose twin or ROS 2 bridge is alive, joining and
+    /// leaving while the service runs (`'*'`, `'a*'`).
+    Alive(String),
 }
 
 impl Vehicles {
@@ -130,8 +156,14 @@ impl Vehicles {
             why,
         };
         let trimmed = spec.trim();
-        if trimmed == "*" {
-            return Ok(Vehicles::Alive);
+        if let Some(prefix) = trimmed.strip_suffix('*') {
+            if prefix.is_empty() {
+                return Ok(Vehicles::Alive(String::new()));
+            }
+            if !prefix.contains([',', '{', '}', '*']) {
+                check_vehicle(prefix).map_err(|e| bad(format!("the prefix before '*': {e}")))?;
+                return Ok(Vehicles::Alive(prefix.to_string()));
+            }
         }
         if trimmed.is_empty() {
             return Err(bad("no vehicle listed".into()));
@@ -144,7 +176,8 @@ impl Vehicles {
             }
             if item == "*" {
                 return Err(bad(
-                    "'*' stands alone (every vehicle whose twin is alive)".into()
+                    "'*' stands alone (every vehicle whose twin is alive), or ends one prefix ('a*')"
+                        .into(),
                 ));
             }
             match item.find('{') {
@@ -216,11 +249,12 @@ impl Vehicles {
         Ok(Vehicles::List(out))
     }
 
-    /// Whether `v` is in the set (always, for [`Vehicles::Alive`]).
+    /// Whether `v` is in the set (for [`Vehicles::Alive`], whether its id
+    /// has the prefix).
     pub fn contains(&self, v: &str) -> bool {
         match self {
             Vehicles::List(l) => l.iter().any(|x| x == v),
-            Vehicles::Alive => true,
+            Vehicles::Alive(prefix) => v.starts_with(prefix.as_str()),
         }
     }
 
@@ -228,7 +262,15 @@ impl Vehicles {
     pub fn list(&self) -> Option<&[String]> {
         match self {
             Vehicles::List(l) => Some(l),
-            Vehicles::Alive => None,
+            Vehicles::Alive(_) => None,
+        }
+    }
+
+    /// The prefix of a set of every live vehicle with it (None for a list).
+    pub fn prefix(&self) -> Option<&str> {
+        match self {
+            Vehicles::List(_) => None,
+            Vehicles::Alive(p) => Some(p),
         }
     }
 
@@ -243,7 +285,8 @@ impl Vehicles {
         match self {
             Vehicles::List(l) if l.is_empty() => Err(VehicleError::Empty),
             Vehicles::List(l) => l.iter().try_for_each(|v| check_vehicle(v)),
-            Vehicles::Alive => Ok(()),
+            Vehicles::Alive(p) if p.is_empty() => Ok(()),
+            Vehicles::Alive(p) => check_vehicle(p),
         }
     }
 }
@@ -251,7 +294,7 @@ impl Vehicles {
 impl std::fmt::Display for Vehicles {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            Vehicles::Alive => f.write_str("*"),
+            Vehicles::Alive(p) => write!(f, "{p}*"),
             Vehicles::List(l) if l.len() <= 4 => f.write_str(&l.join(",")),
             Vehicles::List(l) => write!(f, "{},… ({} vehicles)", l[..3].join(","), l.len()),
         }
@@ -265,7 +308,7 @@ mod tests {
     fn list(spec: &str) -> Vec<String> {
         match Vehicles::parse(spec).unwrap() {
             Vehicles::List(l) => l,
-            Vehicles::Alive => panic!("{spec} is not a list"),
+            Vehicles::Alive(_) => panic!("{spec} is not a list"),
         }
     }
 
@@ -277,7 +320,12 @@ mod tests {
         assert_eq!(list("auv{1..100}")[99], "auv100");
         assert_eq!(list("x{08..10}-s"), ["x08-s", "x09-s", "x10-s"]);
         assert_eq!(list(" a , b "), ["a", "b"]);
-        assert_eq!(Vehicles::parse("*").unwrap(), Vehicles::Alive);
+        assert_eq!(Vehicles::parse("*").unwrap(), Vehicles::Alive("".into()));
+        assert_eq!(Vehicles::parse("a*").unwrap(), Vehicles::Alive("a".into()));
+        assert!(Vehicles::parse("a*").unwrap().contains("a17"));
+        assert!(!Vehicles::parse("a*").unwrap().contains("b1"));
+        assert_eq!(every("a", Kind::State), "auv/a$*/state");
+        assert_eq!(every("", Kind::Rpm), "auv/*/rpm");
     }
 
     #[test]
@@ -292,7 +340,8 @@ mod tests {
             ("auv{a..3}", "not a non-negative integer"),
             ("a{1..2}{1..2}", "one brace range"),
             ("a/b", "letters, digits"),
-            ("auv*", "letters, digits"),
+            ("auv/*", "letters, digits"),
+            ("a*b", "letters, digits"),
             ("a,b,a", "listed twice"),
             ("v{0..100000}", "at most 100000"),
         ] {
@@ -305,9 +354,12 @@ mod tests {
     #[test]
     fn keys_parse_into_vehicle_and_kind() {
         let k = parse("auv/auv7/state").unwrap();
-        assert_eq!((k.vehicle, k.kind, k.rest), ("auv7", "state", ""));
+        assert_eq!((k.vehicle, k.kind, k.rest), ("auv7", Kind::State, ""));
         let k = parse("auv/a-1/alive/twin").unwrap();
-        assert_eq!((k.vehicle, k.kind, k.rest), ("a-1", "alive", "twin"));
+        assert_eq!((k.vehicle, k.kind, k.rest), ("a-1", Kind::Alive, "twin"));
+        assert_eq!(k.role(), Some(Role::Twin));
+        let k = parse("auv/a-1/model/held").unwrap();
+        assert_eq!((k.kind, k.rest), (Kind::ModelHeld, ""));
         for bad in [
             "auv",
             "auv/",
@@ -315,6 +367,8 @@ mod tests {
             "auv//state",
             "x/a/state",
             "auv/a*/state",
+            "auv/a/telemetry",
+            "auv/a/state/x",
         ] {
             assert!(parse(bad).is_none(), "{bad}");
         }

@@ -27,8 +27,9 @@ pub const MAX_ABS_SPEED: f64 = 100.0;
 /// Largest plausible |s| (rpm or rad/s): 100× the largest preset's limit.
 pub const MAX_ABS_PROPELLER: f64 = 15_000.0;
 
-/// A payload that is rejected, saying why.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+/// A payload that is rejected, saying why (the parser's own error kept as
+/// the cause).
+#[derive(Debug, Clone, thiserror::Error)]
 pub enum DecodeError {
     #[error("{what} payload of {len} bytes exceeds the limit of {max}")]
     TooLarge {
@@ -36,12 +37,20 @@ pub enum DecodeError {
         len: usize,
         max: usize,
     },
-    #[error("malformed JSON: {0}")]
-    Json(String),
+    #[error("malformed JSON")]
+    Json(#[source] std::sync::Arc<serde_json::Error>),
     #[error("unknown schema version {got} (this build reads {expected})")]
     Schema { got: u64, expected: u32 },
     #[error("invalid {what}: {why}")]
     Invalid { what: &'static str, why: String },
+    /// A payload whose fields do not parse as the message (a missing
+    /// field, a string where a number belongs).
+    #[error("invalid {what}")]
+    Fields {
+        what: &'static str,
+        #[source]
+        source: std::sync::Arc<serde_json::Error>,
+    },
     /// A payload that names another vehicle than the key it came on: a
     /// misrouted or forged sample, never applied to the key's vehicle.
     #[error("{what} payload for vehicle `{got}` on the key of vehicle `{key}`")]
@@ -50,6 +59,42 @@ pub enum DecodeError {
         got: String,
         key: String,
     },
+}
+
+/// A message this process would send that a receiver would refuse: never
+/// put on the wire.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum EncodeError {
+    #[error("{what} not sent: {why}")]
+    Invalid { what: &'static str, why: String },
+    #[error("{what} not sent: {len} bytes exceed the limit of {max}")]
+    TooLarge {
+        what: &'static str,
+        len: usize,
+        max: usize,
+    },
+    #[error("{what} not sent: it does not serialise")]
+    Json {
+        what: &'static str,
+        #[source]
+        source: std::sync::Arc<serde_json::Error>,
+    },
+}
+
+/// An error and its causes on one line, `outer: cause: cause`, for logs.
+pub fn error_chain(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut text = e.to_string();
+    let mut next = e.source();
+    while let Some(cause) = next {
+        text.push_str(": ");
+        text.push_str(&cause.to_string());
+        next = cause.source();
+    }
+    text
+}
+
+fn json_error(e: serde_json::Error) -> DecodeError {
+    DecodeError::Json(std::sync::Arc::new(e))
 }
 
 /// A message type with its validation.
@@ -97,13 +142,22 @@ struct Envelope {
 /// Encodes a message as JSON bytes, after the same checks [`decode`]
 /// applies: a payload never carries `null` where a number belongs (JSON
 /// has no NaN) or a value a receiver would reject.
-pub fn encode<T: Message>(msg: &T) -> Result<Vec<u8>, DecodeError> {
-    msg.check().map_err(|e| DecodeError::Invalid {
+pub fn encode<T: Message>(msg: &T) -> Result<Vec<u8>, EncodeError> {
+    msg.check().map_err(|e| EncodeError::Invalid {
         what: T::WHAT,
         why: e.to_string(),
     })?;
-    let bytes = serde_json::to_vec(msg).map_err(|e| DecodeError::Json(e.to_string()))?;
-    check_size::<T>(bytes.len())?;
+    let bytes = serde_json::to_vec(msg).map_err(|e| EncodeError::Json {
+        what: T::WHAT,
+        source: std::sync::Arc::new(e),
+    })?;
+    if bytes.len() > T::MAX_BYTES {
+        return Err(EncodeError::TooLarge {
+            what: T::WHAT,
+            len: bytes.len(),
+            max: T::MAX_BYTES,
+        });
+    }
     Ok(bytes)
 }
 
@@ -139,8 +193,7 @@ pub fn decode_for<T: Message>(bytes: &[u8], vehicle: &str) -> Result<T, DecodeEr
 /// Decodes and validates a message.
 pub fn decode<T: Message>(bytes: &[u8]) -> Result<T, DecodeError> {
     check_size::<T>(bytes.len())?;
-    let env: Envelope =
-        serde_json::from_slice(bytes).map_err(|e| DecodeError::Json(e.to_string()))?;
+    let env: Envelope = serde_json::from_slice(bytes).map_err(json_error)?;
     match env.schema {
         Some(serde_json::Value::Number(n)) if n.as_u64() == Some(SCHEMA as u64) => {}
         Some(serde_json::Value::Number(n)) => {
@@ -162,9 +215,9 @@ pub fn decode<T: Message>(bytes: &[u8]) -> Result<T, DecodeError> {
             })
         }
     }
-    let msg: T = serde_json::from_slice(bytes).map_err(|e| DecodeError::Invalid {
+    let msg: T = serde_json::from_slice(bytes).map_err(|e| DecodeError::Fields {
         what: T::WHAT,
-        why: e.to_string(),
+        source: std::sync::Arc::new(e),
     })?;
     msg.check().map_err(|e| DecodeError::Invalid {
         what: T::WHAT,
@@ -422,14 +475,14 @@ pub struct ModelSignature {
 /// version and the model's JSON (as the codec writes it, which is
 /// canonical: a decoded model writes the same bytes again). So a signed
 /// model cannot be put on another vehicle's key or given another version.
-pub fn signed_bytes(vehicle: &str, model: &KoopmanModel) -> Result<Vec<u8>, DecodeError> {
+pub fn signed_bytes(vehicle: &str, model: &KoopmanModel) -> Result<Vec<u8>, EncodeError> {
     let mut out = b"auvtwin model signature v1\0".to_vec();
     out.extend_from_slice(vehicle.as_bytes());
     out.push(0);
     out.extend_from_slice(&model.version.to_le_bytes());
-    serde_json::to_writer(&mut out, model).map_err(|e| DecodeError::Invalid {
+    serde_json::to_writer(&mut out, model).map_err(|e| EncodeError::Json {
         what: "model",
-        why: e.to_string(),
+        source: std::sync::Arc::new(e),
     })?;
     Ok(out)
 }

@@ -3,17 +3,29 @@
 //! its channels, Foxglove shows them. Tests check that every message the
 //! codec writes is valid against its schema.
 
-/// The payload kinds with a schema, by the key's kind
-/// (`auv/{v}/{kind}[/…]`).
-pub const KINDS: [&str; 5] = ["state", "rpm", "reference", "model", "status"];
+use crate::Kind;
+
+/// The payload kinds with a schema (a model held by a controller is a
+/// model payload).
+pub const KINDS: [Kind; 5] = [
+    Kind::State,
+    Kind::Rpm,
+    Kind::Reference,
+    Kind::Model,
+    Kind::Status,
+];
 
 const NUM: &str = r#"{"type": "number"}"#;
 
 /// The schema name (`auvtwin/{kind}`) and text for a key kind; None for a
 /// kind that has none.
-pub fn json_schema(kind: &str) -> Option<(String, String)> {
+pub fn json_schema(kind: Kind) -> Option<(String, String)> {
+    let kind = match kind {
+        Kind::ModelHeld => Kind::Model,
+        k => k,
+    };
     let body = match kind {
-        "state" => format!(
+        Kind::State => format!(
             r#"{{
   "type": "object",
   "required": ["vehicle", "run_id", "k", "t", "dt", "v", "s"],
@@ -34,7 +46,7 @@ pub fn json_schema(kind: &str) -> Option<(String, String)> {
   }}
 }}"#
         ),
-        "rpm" => format!(
+        Kind::Rpm => format!(
             r#"{{
   "type": "object",
   "required": ["vehicle", "run_id", "k", "s", "ds", "solve_us", "model_version", "mode"],
@@ -54,7 +66,7 @@ pub fn json_schema(kind: &str) -> Option<(String, String)> {
   }}
 }}"#
         ),
-        "reference" => format!(
+        Kind::Reference => format!(
             r#"{{
   "type": "object",
   "required": ["points"],
@@ -65,7 +77,7 @@ pub fn json_schema(kind: &str) -> Option<(String, String)> {
   }}
 }}"#
         ),
-        "model" => format!(
+        Kind::Model => format!(
             r#"{{
   "type": "object",
   "required": ["model"],
@@ -98,7 +110,7 @@ pub fn json_schema(kind: &str) -> Option<(String, String)> {
   }}
 }}"#
         ),
-        "status" => format!(
+        Kind::Status => format!(
             r#"{{
   "type": "object",
   "required": ["service", "state", "uptime_s", "counters"],
@@ -197,7 +209,7 @@ mod tests {
         Ok(())
     }
 
-    fn check(kind: &str, payload: Vec<u8>) {
+    fn check(kind: Kind, payload: Vec<u8>) {
         let (name, text) = json_schema(kind).unwrap();
         assert_eq!(name, format!("auvtwin/{kind}"));
         let schema: Value = serde_json::from_str(&text).expect("the schema is JSON");
@@ -224,7 +236,7 @@ mod tests {
             failsafe: true,
             limits: Some(auvtwin_domain::Limits::PAPER),
         };
-        check("state", encode(&state).unwrap());
+        check(Kind::State, encode(&state).unwrap());
         let rpm = RpmMsg {
             schema: SCHEMA,
             vehicle: "auv1".into(),
@@ -239,13 +251,13 @@ mod tests {
             predicted: vec![0.5, 0.6],
             source: "c1".into(),
         };
-        check("rpm", encode(&rpm).unwrap());
+        check(Kind::Rpm, encode(&rpm).unwrap());
         let reference = ReferenceMsg {
             schema: SCHEMA,
             points: vec![(0.0, 0.5), (2.0, 1.0)],
             period: Some(4.0),
         };
-        check("reference", encode(&reference).unwrap());
+        check(Kind::Reference, encode(&reference).unwrap());
         use auvtwin_koopman::{GramAccumulator, InputMap, KoopmanModel, Lifting};
         let mut acc = GramAccumulator::new(Lifting::random(1, 4, 1.0, 1), InputMap::Identity);
         let v: Vec<f64> = (0..60).map(|k| (k as f64 * 0.1).sin()).collect();
@@ -255,7 +267,7 @@ mod tests {
         model.provenance.last_step = Some(59);
         model.provenance.validation_rel_rmse = Some(0.1);
         check(
-            "model",
+            Kind::Model,
             encode(&ModelMsg {
                 schema: SCHEMA,
                 vehicle: "auv1".into(),
@@ -265,7 +277,7 @@ mod tests {
             .unwrap(),
         );
         check(
-            "model",
+            Kind::Model,
             encode(&ModelMsg {
                 schema: SCHEMA,
                 vehicle: "auv1".into(),
@@ -278,9 +290,16 @@ mod tests {
             })
             .unwrap(),
         );
-        let status = status_msg("twin", "running", 1.5, &Counters::default());
-        check("status", encode(&status).unwrap());
-        assert!(json_schema("alive").is_none());
+        let status = crate::StatusMsg {
+            schema: SCHEMA,
+            service: "twin".into(),
+            state: "running".into(),
+            uptime_s: 1.5,
+            counters: [("step".to_string(), 3.0)].into_iter().collect(),
+        };
+        check(Kind::Status, encode(&status).unwrap());
+        assert!(json_schema(Kind::Alive).is_none());
+        assert_eq!(json_schema(Kind::ModelHeld), json_schema(Kind::Model));
         for k in KINDS {
             assert!(json_schema(k).is_some());
         }

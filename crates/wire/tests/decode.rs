@@ -1,10 +1,9 @@
 //! Every decoder against bad input: typed errors, never a panic.
 
 use auvtwin_wire::{
-    decode, decode_for, encode, CommandMode, DecodeError, ModelMsg, ReferenceMsg, RpmMsg, StateMsg,
-    StatusMsg, MAX_PAYLOAD, MAX_SMALL_PAYLOAD, SCHEMA,
+    decode, decode_for, encode, error_chain, CommandMode, DecodeError, ModelMsg, ReferenceMsg,
+    RpmMsg, StateMsg, StatusMsg, MAX_PAYLOAD, MAX_SMALL_PAYLOAD, SCHEMA,
 };
-use proptest::prelude::*;
 
 fn state() -> StateMsg {
     StateMsg {
@@ -73,8 +72,8 @@ fn a_payload_for_another_vehicle_is_refused_on_this_vehicles_key() {
     // command with no vehicle or a malformed one.
     let status =
         br#"{"schema":1,"service":"controller","state":"running","uptime_s":8.0,"counters":{}}"#;
-    let e = decode_for::<RpmMsg>(status, "auv1").unwrap_err();
-    assert!(e.to_string().contains("vehicle"), "{e}");
+    let e = error_chain(&decode_for::<RpmMsg>(status, "auv1").unwrap_err());
+    assert!(e.contains("vehicle"), "{e}");
     let mut no_vehicle = rpm();
     no_vehicle.vehicle = String::new();
     assert!(encode(&no_vehicle).is_err());
@@ -109,15 +108,22 @@ fn each_kind_of_bad_input_gets_its_error() {
         Err(DecodeError::Json(_))
     ));
     assert!(matches!(decode::<StateMsg>(b""), Err(DecodeError::Json(_))));
+    // The parser's own error is kept as the cause, with its position.
+    let e = decode::<StateMsg>(b"{not json").unwrap_err();
+    let cause = std::error::Error::source(&e).expect("the parser's error");
+    assert!(cause.to_string().contains("line 1"), "{cause}");
     let mut v = serde_json::to_value(state()).unwrap();
     v["schema"] = 99.into();
     let e = decode::<StateMsg>(&serde_json::to_vec(&v).unwrap()).unwrap_err();
-    assert_eq!(
-        e,
-        DecodeError::Schema {
-            got: 99,
-            expected: SCHEMA
-        }
+    assert!(
+        matches!(
+            e,
+            DecodeError::Schema {
+                got: 99,
+                expected: SCHEMA
+            }
+        ),
+        "{e:?}"
     );
     assert!(e.to_string().contains("99"));
     v["schema"] = "1".into();
@@ -278,7 +284,7 @@ fn a_model_file_is_read_enveloped_or_bare_and_written_in_one_form() {
     let nan = MODEL.replace("0.9", "NaN");
     assert!(parse_model(nan.as_bytes()).is_err());
     let bad = MODEL.replace("[[0.9,0.0],[0.0,0.5]]", "[[0.9],[0.0,0.5]]");
-    let e = parse_model(bad.as_bytes()).unwrap_err().to_string();
+    let e = error_chain(&parse_model(bad.as_bytes()).unwrap_err());
     assert!(e.contains("row 0"), "{e}");
     let other = format!(r#"{{"schema":9,"model":{MODEL}}}"#);
     let e = parse_model(other.as_bytes()).unwrap_err().to_string();
@@ -304,36 +310,76 @@ fn a_model_file_is_read_enveloped_or_bare_and_written_in_one_form() {
 /// A valid one-RBF model.
 const MODEL: &str = r#"{"version":1,"dt":0.01,"lifting":{"state_dim":1,"centers":[[0.5]],"sigma":1.0},"input_map":"identity","a":[[0.9,0.0],[0.0,0.5]],"b":[[0.1],[0.0]],"c":[[1.0,0.0]],"provenance":{"samples":1,"alpha":0.0}}"#;
 
-proptest! {
-    #![proptest_config(ProptestConfig { cases: 2000, ..ProptestConfig::default() })]
+/// A seeded generator for the never-panic properties.
+fn rng(seed: u64) -> rand_chacha::ChaCha8Rng {
+    use rand::SeedableRng;
+    rand_chacha::ChaCha8Rng::seed_from_u64(seed)
+}
 
-    #[test]
-    fn arbitrary_bytes_never_panic(bytes in proptest::collection::vec(any::<u8>(), 0..512)) {
+/// Any f64: the special values first, then random bit patterns (NaNs,
+/// infinities and subnormals among them) and ordinary numbers.
+fn any_f64(rng: &mut impl rand::Rng, i: usize) -> f64 {
+    const SPECIAL: [f64; 9] = [
+        f64::NAN,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::MAX,
+        f64::MIN,
+        f64::MIN_POSITIVE,
+        f64::EPSILON,
+        0.0,
+        -0.0,
+    ];
+    match i {
+        i if i < SPECIAL.len() => SPECIAL[i],
+        i if i % 2 == 0 => f64::from_bits(rng.gen()),
+        _ => rng.gen_range(-1e6..1e6),
+    }
+}
+
+#[test]
+fn arbitrary_bytes_never_panic() {
+    use rand::Rng;
+    let mut rng = rng(1);
+    for _ in 0..2000 {
+        let len = rng.gen_range(0..512);
+        let bytes: Vec<u8> = (0..len).map(|_| rng.gen()).collect();
         let _ = decode::<StateMsg>(&bytes);
         let _ = decode::<RpmMsg>(&bytes);
         let _ = decode::<ReferenceMsg>(&bytes);
         let _ = decode::<ModelMsg>(&bytes);
         let _ = decode::<StatusMsg>(&bytes);
     }
+}
 
-    #[test]
-    fn mutated_valid_payloads_never_panic(pos in 0usize..400, byte in any::<u8>(), which in 0u8..2) {
-        let mut bytes = if which == 0 { encode(&state()).unwrap() } else { encode(&rpm()).unwrap() };
-        let i = pos % bytes.len();
-        bytes[i] = byte;
+#[test]
+fn mutated_valid_payloads_never_panic() {
+    use rand::Rng;
+    let mut rng = rng(2);
+    let valid = [encode(&state()).unwrap(), encode(&rpm()).unwrap()];
+    for _ in 0..2000 {
+        let mut bytes = valid[rng.gen_range(0..2)].clone();
+        let i = rng.gen_range(0..bytes.len());
+        bytes[i] = rng.gen();
         let _ = decode::<StateMsg>(&bytes);
         let _ = decode::<RpmMsg>(&bytes);
     }
+}
 
-    #[test]
-    fn decoded_states_are_always_finite(v in any::<f64>(), s in any::<f64>(), t in any::<f64>()) {
+#[test]
+fn decoded_states_are_always_finite() {
+    let mut rng = rng(3);
+    for i in 0..2000 {
         let mut st = state();
-        st.v = v;
-        st.s = s;
-        st.t = t;
+        st.v = any_f64(&mut rng, i);
+        st.s = any_f64(&mut rng, i / 3);
+        st.t = any_f64(&mut rng, i / 9);
         // serde_json writes non-finite numbers as null: never accepted.
         if let Ok(d) = decode::<StateMsg>(&raw(&st)) {
-            prop_assert!(d.v.is_finite() && d.s.is_finite() && d.t.is_finite());
+            assert!(
+                d.v.is_finite() && d.s.is_finite() && d.t.is_finite(),
+                "{st:?}"
+            );
         }
     }
 }

@@ -1,20 +1,20 @@
 //! A surge-speed plant for the identifier's tests, and the protocol's pairing.
 #![allow(dead_code)]
 
-use auvtwin_identifier::{FitOutcome, IdentConfig, Identifier};
+use auvtwin_identifier::{FitOutcome, IdentSettings, Identifier};
 use auvtwin_koopman::{predict, KoopmanModel};
 
 /// Small windows (a first fit after 300 samples, refits every 100, 200
 /// held out in windows of 50) and the paper's signed-square input map: the
 /// plant is quadratic in s.
-pub fn quick() -> IdentConfig {
-    IdentConfig {
+pub fn quick() -> IdentSettings {
+    IdentSettings {
         first_fit: 300,
         refit_every: 100,
         holdout: 200,
         val_horizon: 50,
         input_map: auvtwin_koopman::InputMap::SignedSquare,
-        ..IdentConfig::default()
+        ..IdentSettings::default()
     }
 }
 

@@ -7,14 +7,36 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context, Result};
 use auvtwin_bag::{read_recording, RecordError, RecordSummary, Recorder};
 use auvtwin_node::dispatch::{spawn_worker, Mailbox, Priority};
 use auvtwin_node::fleet::{self, Traffic};
-use auvtwin_wire::{keys, Vehicles};
+use auvtwin_node::NodeError;
+use auvtwin_wire::{keys, Kind, Role, Vehicles};
 use serde::Serialize;
 use tracing::{info, warn};
 use zenoh::qos::CongestionControl;
+
+/// A recording or a replay that failed, naming the file, the key or the
+/// service waited for.
+#[derive(Debug, thiserror::Error)]
+pub enum MissionError {
+    #[error(transparent)]
+    Node(#[from] NodeError),
+    #[error(transparent)]
+    Record(#[from] RecordError),
+    #[error("the recording's writer thread stopped")]
+    Writer,
+    #[error("replay speed {0}: must be finite and > 0")]
+    Speed(f64),
+    #[error("waiting for {role}: none alive within {wait_s:.1} s for {missing:?}")]
+    NotAlive {
+        role: Role,
+        wait_s: f64,
+        missing: Vec<String>,
+    },
+}
+
+type Result<T, E = MissionError> = std::result::Result<T, E>;
 
 /// The recorder and the first error it met, shared by the worker that
 /// writes and [`Recording::finish`].
@@ -37,13 +59,18 @@ fn lock(shared: &Shared) -> std::sync::MutexGuard<'_, (Option<Recorder>, Option<
     shared.lock().unwrap_or_else(|p| p.into_inner())
 }
 
+/// The JSON Schema of a key's payload, for the recording's channels.
+pub fn schema_for(key: &str) -> Option<(String, String)> {
+    keys::parse(key).and_then(|k| auvtwin_wire::json_schema(k.kind))
+}
+
 /// Starts recording `vehicles` (every vehicle: `auv/**`) to `path`.
 pub async fn start_recording(
     session: &zenoh::Session,
     path: &Path,
     vehicles: &Vehicles,
 ) -> Result<Recording> {
-    let recorder = Recorder::create(path, auvtwin_wire::json_schema)?;
+    let recorder = Recorder::create(path, schema_for)?;
     let shared: Shared = Arc::new(Mutex::new((Some(recorder), None)));
     let mailbox = Arc::new(Mailbox::polled());
     let write = |shared: &Shared, f: &mut dyn FnMut(&mut Recorder) -> Result<(), RecordError>| {
@@ -80,7 +107,7 @@ pub async fn start_recording(
         },
     )?;
     let exprs: Vec<String> = match vehicles {
-        Vehicles::Alive => vec!["auv/**".to_string()],
+        Vehicles::Alive(p) => vec![format!("auv/{}/**", keys::vehicle_chunk(p))],
         Vehicles::List(vs) => vs.iter().map(|v| format!("auv/{v}/**")).collect(),
     };
     let mut subscribers = Vec::with_capacity(exprs.len());
@@ -93,7 +120,7 @@ pub async fn start_recording(
                 mailbox.push_parts(s.key_expr().as_str(), &[&stamp, &s.payload().to_bytes()]);
             })
             .await
-            .map_err(|e| anyhow::anyhow!("subscribing to {ke}: {e}"))?;
+            .map_err(NodeError::zenoh("subscribing", ke))?;
         subscribers.push(sub);
     }
     info!(file = %path.display(), "recording");
@@ -115,8 +142,8 @@ impl Recording {
         let worker = self.worker.take().expect("finished once");
         tokio::task::spawn_blocking(move || worker.join())
             .await
-            .context("joining the recording's writer")?
-            .map_err(|_| anyhow::anyhow!("the recording's writer thread panicked"))?;
+            .map_err(|_| MissionError::Writer)?
+            .map_err(|_| MissionError::Writer)?;
         let (rec, err) = {
             let mut g = lock(&self.shared);
             (g.0.take(), g.1.take())
@@ -124,9 +151,7 @@ impl Recording {
         if let Some(e) = err {
             return Err(e.into());
         }
-        let summary = rec
-            .context("the recording was finished already")?
-            .finish()?;
+        let summary = rec.ok_or(MissionError::Writer)?.finish()?;
         info!(file = %summary.file, messages = summary.messages, "recording finished");
         Ok(summary)
     }
@@ -148,11 +173,11 @@ pub struct ReplayOptions {
     pub pace: Pace,
     /// The vehicles replayed (`Alive`: every vehicle in the recording).
     pub vehicles: Vehicles,
-    /// Key kinds replayed (`state`, `rpm`, `model`, …); empty: every kind.
-    pub only: Vec<String>,
+    /// Key kinds replayed; empty: every kind.
+    pub only: Vec<Kind>,
     /// Services whose liveliness token (`auv/{v}/alive/{service}`) every
     /// replayed vehicle must have before the first sample.
-    pub wait_for: Vec<String>,
+    pub wait_for: Vec<Role>,
     pub wait: Duration,
 }
 
@@ -177,13 +202,13 @@ pub async fn replay(
 ) -> Result<ReplaySummary> {
     if let Pace::Speed(x) = opts.pace {
         if !(x.is_finite() && x > 0.0) {
-            bail!("--speed must be finite and > 0, got {x}");
+            return Err(MissionError::Speed(x));
         }
     }
     let file = opts.file.clone();
     let (recorded, cut_short) = tokio::task::spawn_blocking(move || read_recording(&file))
         .await
-        .context("reading the recording")??;
+        .map_err(|_| MissionError::Writer)??;
     if cut_short {
         warn!(file = %opts.file.display(), "the recording ends before its footer: replaying up to its last complete chunk");
     }
@@ -192,7 +217,7 @@ pub async fn replay(
         .filter(|m| match keys::parse(&m.key) {
             Some(k) => {
                 opts.vehicles.contains(k.vehicle)
-                    && (opts.only.is_empty() || opts.only.iter().any(|o| o == k.kind))
+                    && (opts.only.is_empty() || opts.only.contains(&k.kind))
             }
             None => false,
         })
@@ -203,14 +228,19 @@ pub async fn replay(
         .collect();
     vehicles.sort();
     vehicles.dedup();
-    for service in &opts.wait_for {
-        let found = fleet::wait_alive(session, service, &vehicles, opts.wait).await;
-        let missing: Vec<&String> = vehicles.iter().filter(|v| !found.contains(*v)).collect();
+    for role in &opts.wait_for {
+        let found = fleet::wait_alive(session, *role, &vehicles, opts.wait).await;
+        let missing: Vec<String> = vehicles
+            .iter()
+            .filter(|v| !found.contains(*v))
+            .cloned()
+            .collect();
         if !missing.is_empty() {
-            bail!(
-                "--wait-for {service}: no {service} alive within {:.1} s for {missing:?}",
-                opts.wait.as_secs_f64()
-            );
+            return Err(MissionError::NotAlive {
+                role: *role,
+                wait_s: opts.wait.as_secs_f64(),
+                missing,
+            });
         }
     }
     let mut publishers: BTreeMap<String, zenoh::pubsub::Publisher<'static>> = BTreeMap::new();
@@ -242,18 +272,24 @@ pub async fn replay(
         }
         if !publishers.contains_key(&m.key) {
             let traffic = match keys::parse(&m.key).map(|k| k.kind) {
-                Some("model") => Traffic::Model,
-                Some("status") => Traffic::Status,
+                Some(Kind::Model | Kind::ModelHeld) => Traffic::Model,
+                Some(Kind::Status) => Traffic::Status,
                 _ => Traffic::Loop,
             };
-            let p =
-                fleet::publisher(session, m.key.clone(), traffic, CongestionControl::Block).await?;
+            let p = fleet::publisher(
+                session,
+                m.key.clone(),
+                traffic,
+                CongestionControl::Block,
+                zenoh::bytes::Encoding::APPLICATION_JSON,
+            )
+            .await?;
             publishers.insert(m.key.clone(), p);
         }
         publishers[&m.key]
             .put(m.data.clone())
             .await
-            .map_err(|e| anyhow::anyhow!("putting {}: {e}", m.key))?;
+            .map_err(NodeError::zenoh("putting", m.key.clone()))?;
         messages += 1;
         *per_key.entry(m.key.clone()).or_insert(0) += 1;
     }

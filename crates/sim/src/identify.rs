@@ -1,16 +1,86 @@
-//! The identification experiment of `auvtwin fit` (the paper's section 5.1).
+//! The identification experiment of `auvtwin fit` (the paper's section
+//! 5.1): generated data, a CSV log or a ROS 2 bag, fitted and validated.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
-use auvtwin_bag::{median_period, read_series, resample, TimeSource, TopicField};
+use auvtwin_bag::{median_period, read_series, resample, BagError, TimeSource, TopicField};
 use auvtwin_koopman::{
-    check_usable, predict, read_csv_log, rel_rmse, write_csv, Episode, GramAccumulator, InputMap,
-    KoopmanModel, Lifting,
+    check_usable, hold_out, holdout_rel_rmse, median_dt, predict, read_csv_log, rel_rmse,
+    split_at_gaps, write_csv, CsvError, Episode, FitError, GramAccumulator, InputMap, KoopmanModel,
+    Lifting, ModelError,
 };
 use auvtwin_twin::{random_episodes, simulate, PlantConfig, RandomDesign};
 use serde::Serialize;
+
+/// A fit that cannot run, naming the setting, the file or the data.
+#[derive(Debug, thiserror::Error)]
+pub enum IdentifyError {
+    #[error("fit setting `{field}` = {value}: {why}")]
+    Setting {
+        field: &'static str,
+        value: String,
+        why: String,
+    },
+    #[error("a CSV log and a bag are two sources of data: give one")]
+    TwoSources,
+    #[error("opening {file}")]
+    Open {
+        file: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Csv(#[from] CsvError),
+    #[error(transparent)]
+    Bag(#[from] BagError),
+    #[error("{0}: no time steps")]
+    NoSteps(String),
+    #[error("{file}: topic {topic} has {samples} samples: too few to find its period (give the grid step)")]
+    NoPeriod {
+        file: String,
+        topic: String,
+        samples: usize,
+    },
+    #[error(transparent)]
+    Fit(#[from] FitError),
+    #[error("the fitted model is not valid")]
+    Model(#[from] ModelError),
+    #[error("writing {file}")]
+    Write {
+        file: String,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+type Result<T, E = IdentifyError> = std::result::Result<T, E>;
+
+fn setting(field: &'static str, value: impl ToString, why: &str) -> IdentifyError {
+    IdentifyError::Setting {
+        field,
+        value: value.to_string(),
+        why: why.to_string(),
+    }
+}
+
+/// How a long fit shows its progress: a stage starts with its total, each
+/// unit done, the stage finished. [`NoProgress`] shows nothing.
+pub trait Progress {
+    fn start(&mut self, stage: &str, total: u64);
+    fn inc(&mut self);
+    fn finish(&mut self);
+}
+
+/// Shows no progress.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NoProgress;
+
+impl Progress for NoProgress {
+    fn start(&mut self, _stage: &str, _total: u64) {}
+    fn inc(&mut self) {}
+    fn finish(&mut self) {}
+}
 
 /// Default Tikhonov weight. The regularised normal equations are
 /// `(G + αI)`, with `G` summed (not averaged) over samples, so α = 1e-6 only
@@ -36,7 +106,6 @@ pub struct FitOptions {
     /// With `csv` or `mcap`: the fraction of episodes, the last ones, held out to
     /// validate the model on the user's own data (0: none).
     pub holdout: f64,
-    pub progress: bool,
 }
 
 impl FitOptions {
@@ -55,7 +124,6 @@ impl FitOptions {
             csv: None,
             mcap: None,
             holdout: DEFAULT_HOLDOUT,
-            progress: false,
         }
     }
 
@@ -109,9 +177,9 @@ pub struct FitReport {
     /// Median multi-step relative RMSE over 200 fresh random trajectories.
     pub random_rel_rmse_median: f64,
     pub spectral_radius: f64,
-    /// With `--csv`: episodes held out (the last ones), and the median
-    /// relative RMSE of the model's multi-step prediction over windows of
-    /// 1 s (or the episode's length) of them; None without held-out data.
+    /// With `--csv` or a bag: episodes held out (the last ones), and the
+    /// validation metric (multi-step relative RMSE pooled over windows of
+    /// 1 s or the episode's length) on them; None without held-out data.
     pub holdout_episodes: usize,
     pub holdout_rel_rmse: Option<f64>,
     /// Time gaps larger than 1.5 dt inside an episode: samples are never
@@ -139,36 +207,70 @@ pub struct Fitted {
     pub report: FitReport,
 }
 
+impl FitOptions {
+    /// Rejects settings the fit cannot run with, naming them.
+    pub fn validate(&self) -> Result<()> {
+        if self.rbf + 1 > auvtwin_koopman::MAX_LIFTED_DIM {
+            return Err(setting(
+                "rbf",
+                self.rbf,
+                &format!(
+                    "exceeds the largest lifted dimension ({})",
+                    auvtwin_koopman::MAX_LIFTED_DIM
+                ),
+            ));
+        }
+        if !(self.sigma.is_finite() && self.sigma > 0.0) {
+            return Err(setting("sigma", self.sigma, "must be finite and > 0"));
+        }
+        if !(self.alpha.is_finite() && self.alpha >= 0.0) {
+            return Err(setting("alpha", self.alpha, "must be finite and >= 0"));
+        }
+        if !(self.holdout.is_finite() && (0.0..1.0).contains(&self.holdout)) {
+            return Err(setting("holdout", self.holdout, "must be in [0, 1)"));
+        }
+        if let Some(bag) = &self.mcap {
+            if !(bag.input_scale.is_finite() && bag.input_scale != 0.0) {
+                return Err(setting(
+                    "input_scale",
+                    bag.input_scale,
+                    "must be finite and non-zero",
+                ));
+            }
+            if let Some(dt) = bag.dt.filter(|dt| !(dt.is_finite() && *dt > 0.0)) {
+                return Err(setting("dt", dt, "must be finite and > 0"));
+            }
+        }
+        if self.csv.is_none() && self.mcap.is_none() && (self.trajectories == 0 || self.steps == 0)
+        {
+            return Err(setting(
+                "trajectories",
+                format!("{} x {} steps", self.trajectories, self.steps),
+                "both must be >= 1",
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// Generates (or reads) the data, fits, and evaluates.
-pub fn fit(opts: &FitOptions) -> Result<Fitted> {
-    if opts.rbf + 1 > auvtwin_koopman::MAX_LIFTED_DIM {
-        bail!(
-            "--rbf {} exceeds the largest lifted dimension ({})",
-            opts.rbf,
-            auvtwin_koopman::MAX_LIFTED_DIM
-        );
-    }
-    if !(opts.sigma.is_finite() && opts.sigma > 0.0) {
-        bail!("--sigma must be finite and > 0, got {}", opts.sigma);
-    }
-    if !(opts.alpha.is_finite() && opts.alpha >= 0.0) {
-        bail!("--alpha must be finite and >= 0, got {}", opts.alpha);
-    }
+pub fn fit(opts: &FitOptions, progress: &mut dyn Progress) -> Result<Fitted> {
+    opts.validate()?;
     let lifting = Lifting::random(1, opts.rbf, opts.sigma, opts.seed);
-    if !(opts.holdout.is_finite() && (0.0..1.0).contains(&opts.holdout)) {
-        bail!("--holdout must be in [0, 1), got {}", opts.holdout);
-    }
     let (mut gaps, mut held, mut topics) = (0, Vec::new(), Vec::new());
     let mut partial_last_line = None;
     let (episodes, source, dt) = match (&opts.csv, &opts.mcap) {
-        (Some(_), Some(_)) => bail!("--csv and --mcap are two sources of data: give one"),
+        (Some(_), Some(_)) => return Err(IdentifyError::TwoSources),
         (Some(path), None) => {
             let name = path.display().to_string();
-            let file = std::fs::File::open(path).with_context(|| format!("opening {name}"))?;
+            let file = std::fs::File::open(path).map_err(|source| IdentifyError::Open {
+                file: name.clone(),
+                source,
+            })?;
             let log = read_csv_log(std::io::BufReader::new(file), &name)?;
             partial_last_line = log.partial_last_line;
             let eps = log.episodes;
-            let dt = median_dt(&eps).with_context(|| format!("{name}: no time steps"))?;
+            let dt = median_dt(&eps).ok_or_else(|| IdentifyError::NoSteps(name.clone()))?;
             let (eps, h) = hold_out(eps, opts.holdout, false);
             held = h;
             let (eps, g) = split_at_gaps(eps, dt);
@@ -180,22 +282,13 @@ pub fn fit(opts: &FitOptions) -> Result<Fitted> {
             let name = bag.path.display().to_string();
             let series = read_series(&bag.path, &[bag.speed.clone(), bag.input.clone()], bag.time)?;
             let dt = match bag.dt {
-                Some(dt) if dt.is_finite() && dt > 0.0 => dt,
-                Some(dt) => bail!("--dt must be finite and > 0, got {dt}"),
-                None => median_period(&series[0].t).with_context(|| {
-                    format!(
-                        "{name}: topic {} has {} samples: too few to find its period (give --dt)",
-                        bag.speed.topic,
-                        series[0].t.len()
-                    )
+                Some(dt) => dt,
+                None => median_period(&series[0].t).ok_or_else(|| IdentifyError::NoPeriod {
+                    file: name.clone(),
+                    topic: bag.speed.topic.clone(),
+                    samples: series[0].t.len(),
                 })?,
             };
-            if !(bag.input_scale.is_finite() && bag.input_scale != 0.0) {
-                bail!(
-                    "--input-scale must be finite and non-zero, got {}",
-                    bag.input_scale
-                );
-            }
             let r = resample(&series[0], &series[1], dt, bag.input_scale, &name);
             gaps = r.gaps;
             let (eps, h) = hold_out(r.episodes, opts.holdout, true);
@@ -212,24 +305,17 @@ pub fn fit(opts: &FitOptions) -> Result<Fitted> {
             (eps, what, dt)
         }
         (None, None) => {
-            if opts.trajectories == 0 || opts.steps == 0 {
-                bail!(
-                    "--trajectories ({}) and --steps ({}) must be >= 1",
-                    opts.trajectories,
-                    opts.steps
-                );
-            }
-            let pb = crate::progress::bar(opts.trajectories as u64, opts.progress, "generate");
+            progress.start("generate", opts.trajectories as u64);
             let mut eps = Vec::with_capacity(opts.trajectories);
             random_episodes(
                 &opts.plant,
                 &opts.design(opts.trajectories, opts.seed + 1),
                 |e| {
                     eps.push(e);
-                    pb.inc(1);
+                    progress.inc();
                 },
             );
-            pb.finish_and_clear();
+            progress.finish();
             check_usable(&eps, lifting.dim(), "generated data")?;
             (
                 eps,
@@ -245,24 +331,24 @@ pub fn fit(opts: &FitOptions) -> Result<Fitted> {
         }
     };
 
-    let pb = crate::progress::bar(episodes.len() as u64, opts.progress, "fit");
+    progress.start("fit", episodes.len() as u64);
     let t0 = Instant::now();
     let mut acc = GramAccumulator::new(lifting, opts.input_map);
     for e in &episodes {
         e.accumulate(&mut acc)?;
-        pb.inc(1);
+        progress.inc();
     }
     let mut model = KoopmanModel::fit(&mut acc, opts.alpha, dt)?;
     let fit_ms = t0.elapsed().as_secs_f64() * 1e3;
-    pb.finish_and_clear();
+    progress.finish();
     model.version = 1;
     model.provenance.source = source.clone();
     model.provenance.fit_ms = fit_ms;
-    model.validate().context("the fitted model is not valid")?;
+    model.validate()?;
 
     let (held, held_gaps) = split_at_gaps(held, dt);
     gaps += held_gaps;
-    let holdout_rel_rmse = holdout_rmse(&model, &held);
+    let holdout_rel_rmse = holdout_rel_rmse(&model, &held, ((1.0 / dt).round() as usize).max(1));
     let square = square_wave_rmse(&model, opts);
     let random = random_rmse_median(&model, opts);
     model.provenance.validation_rel_rmse = Some(random);
@@ -290,105 +376,6 @@ pub fn fit(opts: &FitOptions) -> Result<Fitted> {
         episodes,
         report,
     })
-}
-
-/// Holds the last `fraction` of the episodes out for validation (at least
-/// one when the fraction is > 0 and there are two or more). With
-/// `split_one`, a single episode (one long recording) is cut instead: its
-/// last `fraction` of samples validates.
-fn hold_out(mut eps: Vec<Episode>, fraction: f64, split_one: bool) -> (Vec<Episode>, Vec<Episode>) {
-    if fraction <= 0.0 {
-        return (eps, Vec::new());
-    }
-    if eps.len() >= 2 {
-        let n = ((eps.len() as f64 * fraction).floor() as usize).max(1);
-        let held = eps.split_off(eps.len() - n);
-        return (eps, held);
-    }
-    match eps.pop() {
-        Some(e) if split_one && e.t.len() >= 4 => {
-            let cut =
-                ((e.t.len() as f64 * (1.0 - fraction)).round() as usize).clamp(2, e.t.len() - 2);
-            let piece = |r: std::ops::Range<usize>, id: String| Episode {
-                id,
-                t: e.t[r.clone()].to_vec(),
-                v: e.v[r.clone()].to_vec(),
-                s: e.s[r].to_vec(),
-            };
-            let tail = piece(cut..e.t.len(), format!("{}@{}", e.id, e.t[cut]));
-            let head = piece(0..cut, e.id.clone());
-            (vec![head], vec![tail])
-        }
-        Some(e) => (vec![e], Vec::new()),
-        None => (Vec::new(), Vec::new()),
-    }
-}
-
-/// Splits each episode where consecutive samples are more than 1.5 dt
-/// apart (a logger that dropped samples, a pause): no sample pairs across
-/// such a gap. Returns the pieces and the number of gaps.
-pub fn split_at_gaps(eps: Vec<Episode>, dt: f64) -> (Vec<Episode>, usize) {
-    let mut out = Vec::with_capacity(eps.len());
-    let mut gaps = 0;
-    for e in eps {
-        let mut start = 0;
-        for i in 1..=e.t.len() {
-            let cut = i == e.t.len() || e.t[i] - e.t[i - 1] > 1.5 * dt;
-            if cut {
-                if i < e.t.len() {
-                    gaps += 1;
-                }
-                let piece = Episode {
-                    id: if start == 0 && i == e.t.len() {
-                        e.id.clone()
-                    } else {
-                        format!("{}@{}", e.id, e.t[start])
-                    },
-                    t: e.t[start..i].to_vec(),
-                    v: e.v[start..i].to_vec(),
-                    s: e.s[start..i].to_vec(),
-                };
-                out.push(piece);
-                start = i;
-            }
-        }
-    }
-    (out, gaps)
-}
-
-/// Median relative RMSE of the multi-step prediction over windows of 1 s
-/// (or an episode's whole length) of the held-out episodes: from each
-/// window's first speed, under the recorded propeller speeds.
-pub fn holdout_rmse(model: &KoopmanModel, held: &[Episode]) -> Option<f64> {
-    let h = ((1.0 / model.dt).round() as usize).max(1);
-    let mut errs = Vec::new();
-    for e in held {
-        let n = e.samples();
-        let mut i = 0;
-        while i < n {
-            let len = h.min(n - i);
-            let pred = predict(model, &[e.v[i]], &e.s[i..i + len]);
-            errs.push(rel_rmse(&e.v[i + 1..=i + len], &pred));
-            i += len;
-        }
-    }
-    if errs.is_empty() {
-        return None;
-    }
-    errs.sort_by(f64::total_cmp);
-    Some(errs[errs.len() / 2])
-}
-
-fn median_dt(eps: &[Episode]) -> Option<f64> {
-    let mut d: Vec<f64> = eps
-        .iter()
-        .flat_map(|e| e.t.windows(2).map(|w| w[1] - w[0]))
-        .collect();
-    if d.is_empty() {
-        return None;
-    }
-    d.sort_by(f64::total_cmp);
-    Some(d[d.len() / 2])
 }
 
 /// The paper's Fig. 1 test: a square wave of period 10 steps (0.1 s at
@@ -426,9 +413,12 @@ pub fn random_rmse_median(model: &KoopmanModel, opts: &FitOptions) -> f64 {
 
 /// Writes the data set as CSV (the format `--csv` reads).
 pub fn write_data(path: &std::path::Path, episodes: &[Episode]) -> Result<()> {
-    let f = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-    write_csv(episodes, std::io::BufWriter::new(f))
-        .with_context(|| format!("writing {}", path.display()))
+    let failed = |source| IdentifyError::Write {
+        file: path.display().to_string(),
+        source,
+    };
+    let f = std::fs::File::create(path).map_err(failed)?;
+    write_csv(episodes, std::io::BufWriter::new(f)).map_err(failed)
 }
 
 impl std::fmt::Display for FitReport {
@@ -453,7 +443,7 @@ impl std::fmt::Display for FitReport {
         if let Some(e) = r.holdout_rel_rmse {
             writeln!(
                 f,
-                "held out      rel. RMSE {e:.4} (median over 1 s windows of the last {} episodes)",
+                "held out      rel. RMSE {e:.4} (pooled over 1 s windows of the last {} episodes)",
                 r.holdout_episodes
             )?;
         }

@@ -5,11 +5,34 @@
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context, Result};
+use auvtwin_node::NodeError;
 use auvtwin_wire::{
-    decode, decode_for, keys, DecodeError, ModelMsg, ReferenceMsg, RpmMsg, StateMsg, StatusMsg,
-    Vehicles, SCHEMA,
+    decode, decode_for, keys, DecodeError, Kind, ModelMsg, ReferenceMsg, Role, RpmMsg, StateMsg,
+    StatusMsg, Vehicles, SCHEMA,
 };
+
+/// What a tool could not do, naming the vehicle, the key or the wait.
+#[derive(Debug, thiserror::Error)]
+pub enum ToolError {
+    #[error(transparent)]
+    Node(#[from] NodeError),
+    #[error(transparent)]
+    Vehicle(#[from] auvtwin_wire::VehicleError),
+    #[error("no state of {vehicle} within {wait_s} s")]
+    NoState { vehicle: String, wait_s: f64 },
+    #[error("{vehicle}'s state has another schema")]
+    OtherSchema { vehicle: String },
+    #[error("no controller serves {vehicle} (no {token} within {wait_s} s)")]
+    NoController {
+        vehicle: String,
+        token: String,
+        wait_s: f64,
+    },
+    #[error("the reference")]
+    Encode(#[from] auvtwin_wire::EncodeError),
+}
+
+type Result<T, E = ToolError> = std::result::Result<T, E>;
 
 /// One sample as a line: the key, then the message's fields decoded by the
 /// key's kind (`--json`: the payload as received).
@@ -17,9 +40,10 @@ pub fn describe(key: &str, bytes: &[u8], json: bool) -> String {
     if json {
         return format!("{key} {}", String::from_utf8_lossy(bytes));
     }
-    let (vehicle, kind) = keys::parse(key).map_or(("", ""), |k| (k.vehicle, k.kind));
-    let body = match kind {
-        "state" => decode_for::<StateMsg>(bytes, vehicle).map(|m| {
+    let parsed = keys::parse(key);
+    let vehicle = parsed.map_or("", |k| k.vehicle);
+    let body = match parsed.map(|k| k.kind) {
+        Some(Kind::State) => decode_for::<StateMsg>(bytes, vehicle).map(|m| {
             let mut line = format!(
                 "run {} k {} t {:.3} v {:.4} s {:.3}",
                 m.run_id, m.k, m.t, m.v, m.s
@@ -32,14 +56,14 @@ pub fn describe(key: &str, bytes: &[u8], json: bool) -> String {
             }
             line
         }),
-        "rpm" => decode_for::<RpmMsg>(bytes, vehicle).map(|m| {
+        Some(Kind::Rpm) => decode_for::<RpmMsg>(bytes, vehicle).map(|m| {
             let r = m.r.map_or(String::new(), |r| format!(" r {r:.3}"));
             format!(
                 "run {} k {} s {:.3} ds {:.3} model v{} {:?}{r} solve {:.1} us",
                 m.run_id, m.k, m.s, m.ds, m.model_version, m.mode, m.solve_us
             )
         }),
-        "model" => decode_for::<ModelMsg>(bytes, vehicle).map(|m| {
+        Some(Kind::Model | Kind::ModelHeld) => decode_for::<ModelMsg>(bytes, vehicle).map(|m| {
             format!(
                 "model v{} N = {} input map {} dt {} samples {}",
                 m.model.version,
@@ -49,12 +73,12 @@ pub fn describe(key: &str, bytes: &[u8], json: bool) -> String {
                 m.model.provenance.samples
             )
         }),
-        "reference" => decode::<ReferenceMsg>(bytes).map(|m| {
+        Some(Kind::Reference) => decode::<ReferenceMsg>(bytes).map(|m| {
             let pts: Vec<String> = m.points.iter().map(|(t, v)| format!("{t}:{v}")).collect();
             let period = m.period.map_or(String::new(), |p| format!(" period {p}"));
             format!("reference {}{period}", pts.join(","))
         }),
-        "status" => decode::<StatusMsg>(bytes).map(|m| {
+        Some(Kind::Status) => decode::<StatusMsg>(bytes).map(|m| {
             let counters: Vec<String> =
                 m.counters.iter().map(|(k, v)| format!("{k}={v}")).collect();
             format!(
@@ -65,7 +89,7 @@ pub fn describe(key: &str, bytes: &[u8], json: bool) -> String {
                 counters.join(" ")
             )
         }),
-        _ => Ok(format!(
+        Some(Kind::Alive) | None => Ok(format!(
             "{} bytes {}",
             bytes.len(),
             String::from_utf8_lossy(bytes)
@@ -73,7 +97,7 @@ pub fn describe(key: &str, bytes: &[u8], json: bool) -> String {
     };
     match body {
         Ok(b) => format!("{key} {b}"),
-        Err(e) => format!("{key} undecodable: {e}"),
+        Err(e) => format!("{key} undecodable: {}", auvtwin_wire::error_chain(&e)),
     }
 }
 
@@ -90,7 +114,7 @@ pub async fn echo(
     let sub = session
         .declare_subscriber(keyexpr.to_string())
         .await
-        .map_err(|e| anyhow::anyhow!("subscribing to {keyexpr:?}: {e}"))?;
+        .map_err(NodeError::zenoh("subscribing", keyexpr))?;
     let deadline = duration.map(|d| tokio::time::Instant::now() + Duration::from_secs_f64(d));
     let mut seen = 0u64;
     tokio::pin!(stop);
@@ -127,7 +151,7 @@ pub async fn status(session: &zenoh::Session, vehicles: &Vehicles, wait: f64) ->
     let sub = session
         .declare_subscriber("auv/*/status/*")
         .await
-        .map_err(|e| anyhow::anyhow!("subscribing to statuses: {e}"))?;
+        .map_err(NodeError::zenoh("subscribing", "auv/*/status/*"))?;
     let mut out = Statuses::new();
     let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(wait);
     loop {
@@ -194,16 +218,24 @@ pub async fn set_reference(
         let sub = session
             .declare_subscriber(keys::state(vehicle))
             .await
-            .map_err(|e| anyhow::anyhow!("subscribing to {vehicle}'s state: {e}"))?;
+            .map_err(NodeError::zenoh("subscribing", keys::state(vehicle)))?;
         let t = loop {
             let left = budget.saturating_sub(started.elapsed());
+            let no_state = || ToolError::NoState {
+                vehicle: vehicle.to_string(),
+                wait_s: wait,
+            };
             let s = tokio::time::timeout(left, sub.recv_async())
                 .await
-                .map_err(|_| anyhow::anyhow!("--from-now: no state of {vehicle} within {wait} s"))?
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
+                .map_err(|_| no_state())?
+                .map_err(|_| no_state())?;
             match decode_for::<StateMsg>(&s.payload().to_bytes(), vehicle) {
                 Ok(m) => break m.t,
-                Err(DecodeError::Schema { .. }) => bail!("{vehicle}'s state has another schema"),
+                Err(DecodeError::Schema { .. }) => {
+                    return Err(ToolError::OtherSchema {
+                        vehicle: vehicle.to_string(),
+                    })
+                }
                 Err(_) => continue,
             }
         };
@@ -216,24 +248,24 @@ pub async fn set_reference(
         points,
         period,
     };
-    let bytes = auvtwin_wire::encode(&msg).context("the reference")?;
+    let bytes = auvtwin_wire::encode(&msg)?;
     let key = keys::reference(vehicle);
     let publisher = session
         .declare_publisher(key.clone())
         .await
-        .map_err(|e| anyhow::anyhow!("declaring {key}: {e}"))?;
+        .map_err(NodeError::zenoh("declaring the publisher", key.clone()))?;
     // The vehicle's controller must be alive (its liveliness token: a
     // fleet's controller subscribes to every vehicle's reference key, so a
     // matching subscriber alone says nothing of this vehicle), and its
     // subscription known here: a put before that goes nowhere.
-    let alive = keys::alive(vehicle, "controller");
+    let alive = format!("{}/**", keys::alive(vehicle, Role::Controller));
     loop {
         let replies = session
             .liveliness()
             .get(alive.clone())
             .timeout(Duration::from_millis(500))
             .await
-            .map_err(|e| anyhow::anyhow!("{alive}: {e}"))?;
+            .map_err(NodeError::zenoh("asking for the token", alive.clone()))?;
         let mut found = false;
         while let Ok(r) = replies.recv_async().await {
             found |= r.result().is_ok();
@@ -241,149 +273,23 @@ pub async fn set_reference(
         let matching = publisher
             .matching_status()
             .await
-            .map_err(|e| anyhow::anyhow!("{key}: {e}"))?
+            .map_err(NodeError::zenoh("matching", key.clone()))?
             .matching();
         if found && matching {
             break;
         }
         if started.elapsed() >= budget {
-            bail!("no controller serves {vehicle} (no {alive} within {wait} s)");
+            return Err(ToolError::NoController {
+                vehicle: vehicle.to_string(),
+                token: alive,
+                wait_s: wait,
+            });
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     publisher
         .put(bytes)
         .await
-        .map_err(|e| anyhow::anyhow!("putting {key}: {e}"))?;
+        .map_err(NodeError::zenoh("putting", key))?;
     Ok(msg)
-}
-
-/// `auvtwin echo`.
-#[derive(clap::Args, Debug)]
-pub struct EchoArgs {
-    #[command(flatten)]
-    pub zenoh: auvtwin_node::ZenohArgs,
-    /// Key expression, e.g. `auv/auv1/state`, `auv/*/rpm`, `auv/**`.
-    pub keyexpr: String,
-    /// Print each payload as received (JSON) instead of decoded.
-    #[arg(long)]
-    pub json: bool,
-    /// Exit after this many samples.
-    #[arg(long)]
-    pub count: Option<u64>,
-    /// Exit after this many seconds.
-    #[arg(long)]
-    pub duration: Option<f64>,
-}
-
-/// `auvtwin status`.
-#[derive(clap::Args, Debug)]
-pub struct StatusArgs {
-    #[command(flatten)]
-    pub zenoh: auvtwin_node::ZenohArgs,
-    /// The vehicles to show (default: every vehicle heard from).
-    #[command(flatten)]
-    pub vehicles: auvtwin_node::VehicleArgs,
-    /// Seconds to listen (services publish their status every second).
-    #[arg(long, default_value_t = 2.5)]
-    pub wait: f64,
-    /// One JSON object: `{vehicle: {service: status}}`.
-    #[arg(long)]
-    pub json: bool,
-}
-
-/// `auvtwin set-reference`.
-#[derive(clap::Args, Debug)]
-pub struct SetReferenceArgs {
-    #[command(flatten)]
-    pub zenoh: auvtwin_node::ZenohArgs,
-    /// The vehicle.
-    #[arg(long, value_name = "ID", default_value = "auv1")]
-    pub vehicle: String,
-    /// Setpoints `t:v,t:v,…` (simulated seconds, m/s).
-    pub points: String,
-    /// Repeat the schedule with this period (s).
-    #[arg(long)]
-    pub period: Option<f64>,
-    /// Times are relative to the vehicle's current `t` (read from its next state).
-    #[arg(long)]
-    pub from_now: bool,
-    /// Seconds to wait for the vehicle's controller (and, with --from-now, its state).
-    #[arg(long, default_value_t = 5.0)]
-    pub wait: f64,
-}
-
-/// Runs `auvtwin echo`.
-pub async fn run_echo(a: EchoArgs, stop: impl std::future::Future<Output = ()>) -> Result<()> {
-    if let Some(d) = a.duration {
-        if !(d.is_finite() && d > 0.0) {
-            bail!("--duration must be > 0, got {d}");
-        }
-    }
-    let session = a.zenoh.open().await?;
-    let r = echo(&session, &a.keyexpr, a.json, a.count, a.duration, stop).await;
-    let _ = session.close().await;
-    r.map(|_| ())
-}
-
-/// Runs `auvtwin status`.
-pub async fn run_status(a: StatusArgs) -> Result<()> {
-    if !(a.wait.is_finite() && a.wait > 0.0) {
-        bail!("--wait must be > 0, got {}", a.wait);
-    }
-    let vehicles = if a.vehicles.vehicle.is_none() && a.vehicles.vehicles.is_none() {
-        Vehicles::Alive
-    } else {
-        a.vehicles.resolve()?
-    };
-    let session = a.zenoh.open().await?;
-    let statuses = status(&session, &vehicles, a.wait).await;
-    let _ = session.close().await;
-    let statuses = statuses?;
-    if a.json {
-        let mut doc: BTreeMap<&str, BTreeMap<&str, &StatusMsg>> = BTreeMap::new();
-        for ((v, s), m) in &statuses {
-            doc.entry(v).or_default().insert(s, m);
-        }
-        println!("{}", serde_json::to_string(&doc)?);
-    } else if statuses.is_empty() {
-        bail!("no service status heard within {} s", a.wait);
-    } else {
-        print!("{}", status_table(&statuses));
-    }
-    Ok(())
-}
-
-/// Runs `auvtwin set-reference`.
-pub async fn run_set_reference(a: SetReferenceArgs) -> Result<()> {
-    let parsed = auvtwin_domain::Reference::parse_inline(&a.points)
-        .with_context(|| format!("set-reference {:?}", a.points))?;
-    let checked = auvtwin_domain::Reference {
-        period: a.period,
-        ..parsed
-    };
-    checked.validate().context("set-reference")?;
-    let session = a.zenoh.open().await?;
-    let r = set_reference(
-        &session,
-        &a.vehicle,
-        checked.points,
-        a.period,
-        a.from_now,
-        a.wait,
-    )
-    .await;
-    let _ = session.close().await;
-    let msg = r?;
-    let pts: Vec<String> = msg
-        .points
-        .iter()
-        .map(|(t, v)| format!("{t:.3}:{v}"))
-        .collect();
-    eprintln!(
-        "{}: reference {}",
-        keys::reference(&a.vehicle),
-        pts.join(",")
-    );
-    Ok(())
 }

@@ -1,0 +1,20 @@
+//! The services of auvtwin on Zenoh (DESIGN §4): each is its settings,
+//! decode → core → encode on the generic driver of [`auvtwin_node`], and
+//! its report.
+//!
+//! - [`twin`]: the simulated vehicles, their clock, their log.
+//! - [`demo`]: every service of a mission in one process (the offline
+//!   loop in lockstep, the services on Zenoh in realtime).
+//! - [`controller`]: the MPC of every vehicle served.
+//! - [`identifier`]: the online Koopman fit of every vehicle served.
+//! - [`mission`]: `record` (every sample to MCAP) and `replay`.
+//! - [`report`]: the fleet report every vehicle service gives.
+//! - [`tools`]: `echo`, `status` and `set-reference` on a running system.
+
+pub mod controller;
+pub mod demo;
+pub mod identifier;
+pub mod mission;
+pub mod report;
+pub mod tools;
+pub mod twin;
