@@ -2,7 +2,8 @@
 //! file only dispatches; each command lives in its module under `src/cli/`.
 
 use auvtwin::cli::{
-    self, bench, controller, demo, fit, identifier, mission, router, sim, tools, twin, visualizer,
+    self, bench, controller, demo, fit, identifier, mission, ros2, router, sim, tools, twin,
+    visualizer,
 };
 use clap::{Parser, Subcommand};
 
@@ -42,6 +43,9 @@ enum Command {
     Controller(controller::ControllerArgs),
     /// Run the visualizer service alone (rerun: --spawn-viewer, --connect-viewer, --rrd-out).
     Visualizer(visualizer::VisualizerArgs),
+    /// Bridge a vehicle that speaks ROS 2 (rmw_zenoh, or zenoh-bridge-ros2dds)
+    /// into the loop: it stands where the twin stands.
+    Ros2(ros2::Ros2Args),
     /// A Zenoh router (no zenohd needed): the meeting point of a multi-host
     /// deployment, and where access control is enforced (see configs/zenoh/).
     Router(router::RouterArgs),
@@ -72,6 +76,7 @@ impl Cli {
                     | Command::Controller(_)
                     | Command::Visualizer(_)
                     | Command::Router(_)
+                    | Command::Ros2(_)
                     | Command::Record(_)
                     | Command::Replay(_)
             )
@@ -96,6 +101,7 @@ impl Cli {
             "auvtwin_services",
             "auvtwin_sim",
             "auvtwin_bag",
+            "auvtwin_ros2",
             "auvtwin_bench",
         ];
         let mut filter = others.to_string();
@@ -112,6 +118,7 @@ fn main() -> std::process::ExitCode {
     match &cli.command {
         Some(Command::Twin(a)) => a.handover.apply(),
         Some(Command::Controller(a)) => a.handover.apply(),
+        Some(Command::Ros2(a)) => a.handover.apply(),
         _ => {}
     }
     tracing_subscriber::fmt()
@@ -131,6 +138,7 @@ fn main() -> std::process::ExitCode {
         Some(Command::Controller(a)) => cli::block_on(controller::run(a)),
         Some(Command::Visualizer(a)) => cli::block_on(visualizer::run(a)),
         Some(Command::Router(a)) => cli::block_on(router::run(a)),
+        Some(Command::Ros2(a)) => cli::block_on(ros2::run(a)),
         Some(Command::Echo(a)) => {
             cli::block_on(async { tools::run_echo(a, auvtwin_node::shutdown::signal()).await })
         }

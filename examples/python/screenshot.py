@@ -10,11 +10,32 @@ its picture on the first frames, under the toasts.
 
 import argparse
 import os
+import signal
 import subprocess
 import sys
 import time
 
 import rerun.experimental as rx
+
+
+def stop(viewer: subprocess.Popen) -> None:
+    """Ends the viewer and everything it started: `rerun` from pip is a
+    launcher whose child is the viewer, so the whole process group goes
+    (SIGTERM, then SIGKILL to what is left after 5 s)."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(viewer.pid, sig)
+        except ProcessLookupError:
+            break
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            viewer.poll()  # reaps the launcher, which would stay a member
+            try:
+                os.killpg(viewer.pid, 0)
+            except ProcessLookupError:
+                return
+            time.sleep(0.1)
+    viewer.poll()
 
 
 def main() -> int:
@@ -32,6 +53,7 @@ def main() -> int:
         ["rerun", "--headless", "--window-size", a.size, "--port", str(a.port), a.recording],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        start_new_session=True,
     )
     try:
         time.sleep(a.wait)
@@ -48,8 +70,7 @@ def main() -> int:
             print(f"{out}: the viewer wrote no screenshot", file=sys.stderr)
             return 1
     finally:
-        viewer.terminate()
-        viewer.wait(timeout=10)
+        stop(viewer)
     print(out)
     return 0
 

@@ -37,6 +37,29 @@ pub fn group_spacing_parser() -> impl TypedValueParser<Value = u64> {
     clap::value_parser!(u64).range(50..=1_000_000)
 }
 
+/// `--msgdef TYPE=FILE`s: each file's text by the type it defines
+/// (`pkg/msg/Type`).
+pub fn msgdefs(args: &[String]) -> Result<std::collections::BTreeMap<String, String>> {
+    let mut out = std::collections::BTreeMap::new();
+    for a in args {
+        let Some((ty, file)) = a.split_once('=') else {
+            anyhow::bail!("--msgdef `{a}`: expected TYPE=FILE, e.g. my_msgs/msg/Speed=speed.msg");
+        };
+        let parts: Vec<&str> = ty.split('/').collect();
+        let full = match parts.as_slice() {
+            [pkg, "msg", name] if !pkg.is_empty() && !name.is_empty() => ty.to_string(),
+            [pkg, name] if !pkg.is_empty() && !name.is_empty() => format!("{pkg}/msg/{name}"),
+            _ => anyhow::bail!("--msgdef `{a}`: the type `{ty}` is not pkg/msg/Type"),
+        };
+        let text = std::fs::read_to_string(file)
+            .map_err(|e| anyhow::anyhow!("--msgdef `{a}`: reading {file}: {e}"))?;
+        auvtwin_bag::ros2msg::MsgDefs::parse(&full, &text)
+            .map_err(|e| anyhow::anyhow!("--msgdef `{a}`: {e}"))?;
+        out.insert(full, text);
+    }
+    Ok(out)
+}
+
 /// A fraction in [0, 1) (`fit --holdout`).
 pub fn fraction_parser(arg: &str) -> Result<f64, String> {
     let x: f64 = arg.parse().map_err(|e| format!("`{arg}`: {e}"))?;

@@ -69,6 +69,30 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// ROS 2 vehicles at 10 Hz (stand-ins in this process speaking
+    /// rmw_zenoh's wire) through one `auvtwin ros2` bridge, with a
+    /// controller and an identifier: odometry → command as the vehicles see
+    /// it, lost commands, the bridge's CPU.
+    Ros2 {
+        #[arg(long, default_value_t = 100)]
+        vehicles: usize,
+        /// Seconds measured (after --warmup).
+        #[arg(long, default_value_t = 30.0)]
+        duration: f64,
+        /// Seconds before the measurement.
+        #[arg(long, default_value_t = 5.0)]
+        warmup: f64,
+        /// The instants of the period the vehicles publish at: 1 is one
+        /// simulator stepping them all together, --vehicles one simulator
+        /// each at its own phase.
+        #[arg(long, default_value_t = 10)]
+        phases: usize,
+        /// Run the bridge and the controller without `--handover`.
+        #[arg(long)]
+        no_handover: bool,
+        #[arg(long)]
+        json: bool,
+    },
     /// `fit --mcap` on a synthetic ROS 2 bag of the lrauv plant at 10 Hz
     /// (nav_msgs/Odometry and std_msgs/Float64), and its parts.
     Bag {
@@ -109,6 +133,7 @@ pub fn run(b: BenchCommand) -> Result<()> {
         BenchCommand::Fleet { .. } => "bench fleet",
         BenchCommand::Mpc { .. } => "bench mpc",
         BenchCommand::Bag { .. } => "bench bag",
+        BenchCommand::Ros2 { .. } => "bench ros2",
     };
     let spinner = crate::progress::spinner(true, what);
     let text = figures(b);
@@ -189,6 +214,23 @@ fn figures(b: BenchCommand) -> Result<String> {
             }
         }
         BenchCommand::Bag { hours, json } => super::render(&bench::bag(hours)?, json),
+        BenchCommand::Ros2 {
+            vehicles,
+            duration,
+            warmup,
+            phases,
+            no_handover,
+            json,
+        } => {
+            let opts = bench::Ros2Bench {
+                vehicles,
+                duration_s: duration,
+                warmup_s: warmup,
+                phases,
+                handover: !no_handover,
+            };
+            super::render(&bench::ros2(&opts)?, json)
+        }
         BenchCommand::Mpc {
             repeats,
             horizons,

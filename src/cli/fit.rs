@@ -3,8 +3,8 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
-use auvtwin_bag::TopicField;
-use auvtwin_sim::identify::{self, FitOptions, McapSource};
+use auvtwin_bag::{BagOptions, TopicField};
+use auvtwin_sim::identify::{self, BagSource, FitOptions};
 use clap::Args;
 
 use super::args::{EdmdArgs, PlantArgs};
@@ -26,31 +26,37 @@ pub struct FitArgs {
     pub s_amp: Option<f64>,
     /// Fit a log instead of generated data: CSV with columns episode,t,v,s
     /// (what `twin --log-out` and `fit --data-out` write).
-    #[arg(long, value_name = "FILE", conflicts_with = "mcap")]
+    #[arg(long, value_name = "FILE", conflicts_with = "bag")]
     pub csv: Option<PathBuf>,
-    /// Fit a ROS 2 bag instead: a .mcap file or a rosbag2 folder (MCAP
-    /// storage, CDR messages with their ros2msg definitions). Needs --speed
-    /// and --input.
-    #[arg(long, value_name = "BAG", requires_all = ["speed", "input"])]
-    pub mcap: Option<PathBuf>,
-    /// With --mcap: the surge speed (m/s), as TOPIC:FIELD with a dotted
+    /// Fit a ROS 2 bag instead: a .mcap or .db3 file, or a rosbag2 folder
+    /// (MCAP or sqlite3 storage, CDR messages). Needs --speed and --input.
+    #[arg(long, visible_alias = "mcap", value_name = "BAG", requires_all = ["speed", "input"])]
+    pub bag: Option<PathBuf>,
+    /// With --bag: the surge speed (m/s), as TOPIC:FIELD with a dotted
     /// field path, e.g. /odom:twist.twist.linear.x.
-    #[arg(long, value_name = "TOPIC:FIELD", requires = "mcap")]
+    #[arg(long, value_name = "TOPIC:FIELD", requires = "bag")]
     pub speed: Option<TopicField>,
-    /// With --mcap: the propeller command, as TOPIC:FIELD, e.g. /cmd:data.
-    #[arg(long, value_name = "TOPIC:FIELD", requires = "mcap")]
+    /// With --bag: the propeller command, as TOPIC:FIELD, e.g. /cmd:data.
+    #[arg(long, value_name = "TOPIC:FIELD", requires = "bag")]
     pub input: Option<TopicField>,
-    /// With --mcap: the grid step in seconds (default: the median period of
-    /// the speed topic).
-    #[arg(long, value_name = "S", requires = "mcap")]
+    /// With --bag: the grid step in seconds (default: the median period of
+    /// the speed topic; within 0.1 % of the plant's period, the plant's).
+    #[arg(long, value_name = "S", requires = "bag")]
     pub dt: Option<f64>,
-    /// With --mcap: the input is multiplied by K (its unit to the model's s).
-    #[arg(long, value_name = "K", default_value_t = 1.0, requires = "mcap")]
+    /// With --bag: the input is multiplied by K (its unit to the model's s).
+    #[arg(long, value_name = "K", default_value_t = 1.0, requires = "bag")]
     pub input_scale: f64,
-    /// With --mcap: the time of a sample: `header` (header.stamp where the
+    /// With --bag: the time of a sample: `header` (header.stamp where the
     /// message has one, else the log time) or `log` (always the log time).
-    #[arg(long, value_name = "SOURCE", default_value = "header", value_parser = ["header", "log"], requires = "mcap")]
+    #[arg(long, value_name = "SOURCE", default_value = "header", value_parser = ["header", "log"], requires = "bag")]
     pub time: String,
+    /// With --bag: the definition of a message type the bag does not carry
+    /// (sqlite3 bags before Iron carry none), as TYPE=FILE: the .msg text,
+    /// then each type it uses after a `===` line and `MSG: pkg/Type`.
+    /// Repeatable. Odometry, TwistStamped, TwistWithCovarianceStamped,
+    /// Float64 and Float32 are built in.
+    #[arg(long, value_name = "TYPE=FILE", requires = "bag")]
+    pub msgdef: Vec<String>,
     /// With --csv or --mcap: the fraction of episodes (the last ones) held
     /// out to validate the model on that data (`holdout_rel_rmse`); a bag of
     /// one episode holds out the last fraction of it.
@@ -76,14 +82,17 @@ impl FitArgs {
         o.steps = self.steps;
         o.s_amp = self.s_amp;
         o.csv = self.csv.clone();
-        o.mcap = match (&self.mcap, &self.speed, &self.input) {
-            (Some(path), Some(speed), Some(input)) => Some(McapSource {
+        o.bag = match (&self.bag, &self.speed, &self.input) {
+            (Some(path), Some(speed), Some(input)) => Some(BagSource {
                 path: path.clone(),
                 speed: speed.clone(),
                 input: input.clone(),
                 dt: self.dt,
                 input_scale: self.input_scale,
-                time: self.time.parse().map_err(anyhow::Error::msg)?,
+                read: BagOptions {
+                    time: self.time.parse().map_err(anyhow::Error::msg)?,
+                    msgdefs: super::args::msgdefs(&self.msgdef)?,
+                },
             }),
             _ => None,
         };

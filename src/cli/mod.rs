@@ -8,6 +8,7 @@ pub mod demo;
 pub mod fit;
 pub mod identifier;
 pub mod mission;
+pub mod ros2;
 pub mod router;
 pub mod sim;
 pub mod tools;

@@ -1,7 +1,7 @@
 //! `fit --mcap`: ROS 2 bags written by rosbags and by Python's mcap writer
 //! (tests/python/bags.py), fitted by the binary, and every error it names.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use super::support::{binary, cli_json, scratch, skipped};
@@ -51,6 +51,11 @@ fn s(p: &Path) -> &str {
 /// `fit --preset lrauv --seed 3 --json --mcap BAG` of the test bag's
 /// speed and command (a tenth of the unit), plus `extra`.
 fn fit_bag(bag: &Path, extra: &[&str]) -> serde_json::Value {
+    fit_bag_speed(bag, "/odom:twist.twist.linear.x", extra)
+}
+
+/// [`fit_bag`] of another speed topic and field.
+fn fit_bag_speed(bag: &Path, speed: &str, extra: &[&str]) -> serde_json::Value {
     let mut args = vec![
         "fit",
         "--preset",
@@ -61,7 +66,7 @@ fn fit_bag(bag: &Path, extra: &[&str]) -> serde_json::Value {
         "--mcap",
         s(bag),
         "--speed",
-        "/odom:twist.twist.linear.x",
+        speed,
         "--input",
         "/cmd:data",
         "--input-scale",
@@ -71,26 +76,38 @@ fn fit_bag(bag: &Path, extra: &[&str]) -> serde_json::Value {
     cli_json(&args)
 }
 
-#[test]
-fn a_ros2_bag_fits_as_well_as_the_uniformly_sampled_data() {
-    let _serial = super::support::SERIAL.blocking_lock();
-    let dir = scratch("bags-fit");
+/// `fit --data-out`: episodes of the lrauv plant as a CSV in `dir`, and
+/// the fit's report.
+fn lrauv_csv(
+    dir: &Path,
+    trajectories: &str,
+    steps: &str,
+    seed: &str,
+) -> (PathBuf, serde_json::Value) {
     let csv = dir.join("lrauv.csv");
-    // The project's own uniformly sampled data from the lrauv plant.
-    let gen = cli_json(&[
+    let report = cli_json(&[
         "fit",
         "--preset",
         "lrauv",
         "--trajectories",
-        "60",
+        trajectories,
         "--steps",
-        "100",
+        steps,
         "--seed",
-        "3",
+        seed,
         "--data-out",
         s(&csv),
         "--json",
     ]);
+    (csv, report)
+}
+
+#[test]
+fn a_ros2_bag_fits_as_well_as_the_uniformly_sampled_data() {
+    let _serial = super::support::SERIAL.blocking_lock();
+    let dir = scratch("bags-fit");
+    // The project's own uniformly sampled data from the lrauv plant.
+    let (csv, gen) = lrauv_csv(&dir, "60", "100", "3");
     assert_eq!(gen["episodes"], 60);
     let bag = dir.join("bag");
     if !python(&["bag", s(&csv), s(&bag), "7"]) {
@@ -144,19 +161,7 @@ fn a_ros2_bag_fits_as_well_as_the_uniformly_sampled_data() {
 fn bag_errors_name_the_file_the_topic_and_the_field() {
     let _serial = super::support::SERIAL.blocking_lock();
     let dir = scratch("bags-errors");
-    let csv = dir.join("lrauv.csv");
-    cli_json(&[
-        "fit",
-        "--preset",
-        "lrauv",
-        "--trajectories",
-        "3",
-        "--steps",
-        "50",
-        "--data-out",
-        s(&csv),
-        "--json",
-    ]);
+    let (csv, _) = lrauv_csv(&dir, "3", "50", "1");
     let bag = dir.join("bag");
     let bad = dir.join("bad.mcap");
     if !python(&["bag", s(&csv), s(&bag), "1"]) || !python(&["bad", s(&bad)]) {
@@ -190,10 +195,9 @@ fn bag_errors_name_the_file_the_topic_and_the_field() {
 
     let e = fit(&bad, "/json:v", "/short:data");
     assert!(
-        e.contains("topic /json has schema encoding `jsonschema`"),
+        e.contains("topic /json has message encoding `json`; only `cdr`"),
         "{e}"
     );
-    assert!(e.contains("only `ros2msg`"), "{e}");
 
     let e = fit(&bad, "/broken:data", "/short:data");
     assert!(e.contains("bad.mcap: topic /broken, message 1"), "{e}");
@@ -226,6 +230,82 @@ fn bag_errors_name_the_file_the_topic_and_the_field() {
     let empty = dir.join("empty");
     std::fs::create_dir_all(&empty).unwrap();
     let e = fit(&empty, "/odom:twist.twist.linear.x", "/cmd:data");
-    assert!(e.contains("neither metadata.yaml nor .mcap files"), "{e}");
+    assert!(
+        e.contains("neither metadata.yaml nor .mcap or .db3 files"),
+        "{e}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The model matrices of a model file, flattened.
+fn matrices(path: &Path) -> Vec<f64> {
+    let m = auvtwin_wire::read_model_file(path).unwrap();
+    let mut out: Vec<f64> = m.a.iter().copied().collect();
+    out.extend(m.b.iter().copied());
+    out.extend(m.c.iter().copied());
+    out
+}
+
+#[test]
+fn sqlite3_and_humble_bags_fit_the_same_model_as_mcap() {
+    let _serial = super::support::SERIAL.blocking_lock();
+    let dir = scratch("bags-storage");
+    let (csv, _) = lrauv_csv(&dir, "20", "100", "5");
+    let (mcap, sqlite, humble) = (dir.join("mcap"), dir.join("sqlite3"), dir.join("humble"));
+    if !python(&["bag", s(&csv), s(&mcap), "4", "mcap"])
+        || !python(&["bag", s(&csv), s(&sqlite), "4", "sqlite3"])
+        || !python(&["bag", s(&csv), s(&humble), "4", "sqlite3", "5"])
+    {
+        return;
+    }
+    // The same messages in three storages: the same model, bit for bit up
+    // to 1e-12.
+    let fit_to = |bag: &Path, name: &str, speed: &str, extra: &[&str]| {
+        let out = dir.join(name);
+        let mut args = vec!["--model-out", s(&out)];
+        args.extend_from_slice(extra);
+        let report = fit_bag_speed(bag, speed, &args);
+        (report, matrices(&out))
+    };
+    const ODOM: &str = "/odom:twist.twist.linear.x";
+    let (rm, m) = fit_to(&mcap, "m.json", ODOM, &[]);
+    let (rs, q) = fit_to(&sqlite, "s.json", ODOM, &[]);
+    let (rh, h) = fit_to(&humble, "h.json", ODOM, &[]);
+    assert_eq!(rm["samples"], rs["samples"]);
+    assert_eq!(rm["samples"], rh["samples"]);
+    for (name, other) in [("sqlite3", &q), ("humble", &h)] {
+        assert_eq!(m.len(), other.len());
+        let worst = m
+            .iter()
+            .zip(other.iter())
+            .map(|(a, b)| (a - b).abs() / a.abs().max(1.0))
+            .fold(0.0, f64::max);
+        assert!(worst <= 1e-12, "{name}: {worst}");
+    }
+    // A type the bag carries no definition of and auvtwin does not know:
+    // named, with the option that gives it.
+    let e = fails(&[
+        "fit",
+        "--bag",
+        s(&humble),
+        "--speed",
+        "/surge:speed",
+        "--input",
+        "/cmd:data",
+    ]);
+    assert!(
+        e.contains("topic /surge has type auv_interfaces/msg/Surge"),
+        "{e}"
+    );
+    assert!(e.contains("--msgdef auv_interfaces/msg/Surge=FILE"), "{e}");
+    // Given with --msgdef, the same speed at the same stamps: the same model.
+    let def = dir.join("Surge.msg");
+    assert!(python(&["surge-msg", s(&def)]));
+    let msgdef = format!("auv_interfaces/msg/Surge={}", s(&def));
+    let (_, g) = fit_to(&humble, "g.json", "/surge:speed", &["--msgdef", &msgdef]);
+    assert_eq!(g, h);
+    // The MCAP bag carries the definition itself: no --msgdef needed.
+    let (_, gm) = fit_to(&mcap, "gm.json", "/surge:speed", &[]);
+    assert_eq!(gm, m);
     let _ = std::fs::remove_dir_all(&dir);
 }

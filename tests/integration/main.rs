@@ -14,6 +14,7 @@ mod model_file;
 mod netns;
 mod processes;
 mod recording;
+mod ros2;
 mod security;
 mod signing;
 mod support;

@@ -42,6 +42,17 @@ pub enum BagError {
         topic: String,
         encoding: String,
     },
+    #[error("{file}: topic {topic} has type {ty}, whose definition the bag does not carry and auvtwin does not know: give it with --msgdef {ty}=FILE (the type's .msg text, then each type it uses after a `===` line and `MSG: pkg/Type`)")]
+    NoDefinition {
+        file: String,
+        topic: String,
+        ty: String,
+    },
+    #[error("{file}: not a readable rosbag2 sqlite3 file")]
+    Sqlite {
+        file: String,
+        source: rusqlite::Error,
+    },
     #[error("{file}: topic {topic} ({ty})")]
     Definition {
         file: String,
@@ -140,134 +151,221 @@ pub struct Series {
     pub header_time: bool,
 }
 
-/// The `.mcap` files of a bag: the file itself, or a rosbag2 folder's
-/// `.mcap` files in name order (the order rosbag2 splits them in).
-pub fn bag_files(path: &Path) -> Result<Vec<PathBuf>, BagError> {
-    let name = path.display().to_string();
-    let meta = std::fs::metadata(path).map_err(|source| BagError::Io {
-        file: name.clone(),
-        source,
-    })?;
-    if !meta.is_dir() {
-        return Ok(vec![path.to_path_buf()]);
-    }
-    let entries = std::fs::read_dir(path).map_err(|source| BagError::Io {
-        file: name.clone(),
-        source,
-    })?;
-    let mut files: Vec<PathBuf> = entries
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
-        .collect();
-    files.sort();
-    if files.is_empty() {
-        let why = if path.join("metadata.yaml").exists() {
-            "a rosbag2 folder without .mcap files (only MCAP storage is read, not sqlite3)"
-        } else {
-            "a folder with neither metadata.yaml nor .mcap files"
-        };
-        return Err(BagError::NotABag {
-            path: name,
-            why: why.into(),
-        });
-    }
-    Ok(files)
+/// How a bag is read.
+#[derive(Debug, Clone, Default)]
+pub struct BagOptions {
+    pub time: TimeSource,
+    /// Definitions of types the bag carries none of (`--msgdef
+    /// TYPE=FILE`), by type name (`pkg/msg/Type`), used before the
+    /// built-in ones ([`crate::builtin_types`]).
+    pub msgdefs: BTreeMap<String, String>,
 }
 
-struct Reader {
+/// How a bag's files store their messages.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Storage {
+    Mcap,
+    /// rosbag2's `.db3` files (the default storage up to Humble).
+    Sqlite3,
+}
+
+/// The files of a bag and their storage: the file itself (`.mcap` or
+/// `.db3`), or a rosbag2 folder's files, as its `metadata.yaml` lists them
+/// (versions 4 to 9), else its `.mcap` or `.db3` files in name order (the
+/// order rosbag2 splits them in).
+pub fn bag_files(path: &Path) -> Result<(Storage, Vec<PathBuf>), BagError> {
+    let name = path.display().to_string();
+    let io = |source| BagError::Io {
+        file: name.clone(),
+        source,
+    };
+    let meta = std::fs::metadata(path).map_err(io)?;
+    if !meta.is_dir() {
+        let storage = match path.extension().and_then(|e| e.to_str()) {
+            Some("db3") => Storage::Sqlite3,
+            _ => Storage::Mcap,
+        };
+        return Ok((storage, vec![path.to_path_buf()]));
+    }
+    let listed = path.join("metadata.yaml");
+    if listed.exists() {
+        return metadata_files(path, &listed);
+    }
+    let entries = std::fs::read_dir(path).map_err(io)?;
+    let files: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
+    for (ext, storage) in [("mcap", Storage::Mcap), ("db3", Storage::Sqlite3)] {
+        let mut of: Vec<PathBuf> = (files.iter())
+            .filter(|p| p.extension().is_some_and(|e| e == ext))
+            .cloned()
+            .collect();
+        if !of.is_empty() {
+            of.sort();
+            return Ok((storage, of));
+        }
+    }
+    Err(BagError::NotABag {
+        path: name,
+        why: "a folder with neither metadata.yaml nor .mcap or .db3 files".into(),
+    })
+}
+
+/// The storage and files a rosbag2 `metadata.yaml` names.
+fn metadata_files(dir: &Path, file: &Path) -> Result<(Storage, Vec<PathBuf>), BagError> {
+    let name = file.display().to_string();
+    let bad = |why: String| BagError::NotABag {
+        path: name.clone(),
+        why,
+    };
+    let text = std::fs::read_to_string(file).map_err(|source| BagError::Io {
+        file: name.clone(),
+        source,
+    })?;
+    let doc: serde_yaml::Value =
+        serde_yaml::from_str(&text).map_err(|e| bad(format!("not YAML: {e}")))?;
+    let info = &doc["rosbag2_bagfile_information"];
+    let version = info["version"].as_u64().unwrap_or(0);
+    if !(4..=9).contains(&version) {
+        return Err(bad(format!(
+            "metadata version {version}; versions 4 to 9 are read"
+        )));
+    }
+    let storage = match info["storage_identifier"].as_str() {
+        Some("mcap") => Storage::Mcap,
+        Some("sqlite3") => Storage::Sqlite3,
+        other => {
+            return Err(bad(format!(
+                "storage `{}`; mcap and sqlite3 are read",
+                other.unwrap_or("(none)")
+            )))
+        }
+    };
+    let files: Vec<PathBuf> = info["relative_file_paths"]
+        .as_sequence()
+        .map(|s| {
+            s.iter()
+                .filter_map(|p| p.as_str())
+                .map(|p| dir.join(p))
+                .collect()
+        })
+        .unwrap_or_default();
+    if files.is_empty() {
+        return Err(bad("lists no files (relative_file_paths)".into()));
+    }
+    if let Some(c) = info["compression_mode"].as_str().filter(|c| !c.is_empty()) {
+        return Err(bad(format!(
+            "compressed ({c}); decompress it first (ros2 bag decompress)"
+        )));
+    }
+    Ok((storage, files))
+}
+
+/// A topic of a bag file, as its storage describes it.
+pub(crate) struct Channel {
+    pub topic: String,
+    pub ty: String,
+    pub message_encoding: String,
+    /// The definition the file carries, with its encoding.
+    pub schema: Option<(String, String)>,
+}
+
+pub(crate) struct Reader {
     defs: MsgDefs,
     field: FieldPath,
     stamp: Option<(FieldPath, FieldPath)>,
     out: usize,
 }
 
+/// What reading gathers: the series, and the topics seen (with their types).
+pub(crate) struct Gather<'a> {
+    wanted: &'a [TopicField],
+    opts: &'a BagOptions,
+    series: Vec<Series>,
+    seen: BTreeMap<String, String>,
+}
+
+impl Gather<'_> {
+    /// The readers of the wanted fields on `ch`.
+    pub(crate) fn readers(&mut self, file: &str, ch: &Channel) -> Result<Vec<Reader>, BagError> {
+        self.seen.insert(ch.topic.clone(), ch.ty.clone());
+        let mut rs = Vec::new();
+        for (out, w) in self.wanted.iter().enumerate() {
+            if w.topic == ch.topic {
+                let r = channel_reader(file, ch, w, self.opts, out)?;
+                self.series[out].ty = r.defs.root().to_string();
+                self.series[out].header_time = r.stamp.is_some();
+                rs.push(r);
+            }
+        }
+        Ok(rs)
+    }
+
+    /// One message of `ch` through its readers.
+    pub(crate) fn take(
+        &mut self,
+        file: &str,
+        topic: &str,
+        readers: &[Reader],
+        (index, log_time): (u64, u64),
+        data: &[u8],
+    ) -> Result<(), BagError> {
+        for r in readers {
+            let decode = |p: &FieldPath| {
+                r.defs.read(p, data).map_err(|source| BagError::Decode {
+                    file: file.to_string(),
+                    topic: topic.to_string(),
+                    index,
+                    log_time,
+                    source: Box::new(source),
+                })
+            };
+            let x = decode(&r.field)?;
+            let t = match &r.stamp {
+                Some((sec, nsec)) => decode(sec)? + decode(nsec)? * 1e-9,
+                None => log_time as f64 * 1e-9,
+            };
+            if !x.is_finite() {
+                return Err(BagError::NotFinite {
+                    file: file.to_string(),
+                    topic: topic.to_string(),
+                    field: r.field.as_str().to_string(),
+                    t,
+                    value: x,
+                });
+            }
+            let s = &mut self.series[r.out];
+            s.t.push(t);
+            s.x.push(x);
+        }
+        Ok(())
+    }
+}
+
 /// Reads the series of each `wanted` field from the bag at `path`.
 pub fn read_series(
     path: &Path,
     wanted: &[TopicField],
-    time: TimeSource,
+    opts: &BagOptions,
 ) -> Result<Vec<Series>, BagError> {
-    let files = bag_files(path)?;
-    let mut series: Vec<Series> = vec![Series::default(); wanted.len()];
-    let mut seen: BTreeMap<String, String> = BTreeMap::new();
+    let (storage, files) = bag_files(path)?;
+    let mut g = Gather {
+        wanted,
+        opts,
+        series: vec![Series::default(); wanted.len()],
+        seen: BTreeMap::new(),
+    };
     for file in &files {
-        let name = file.display().to_string();
-        let bytes = std::fs::read(file).map_err(|source| BagError::Io {
-            file: name.clone(),
-            source,
-        })?;
-        let stream = mcap::MessageStream::new_with_options(
-            &bytes,
-            mcap::read::Options::IgnoreEndMagic.into(),
-        )
-        .map_err(|source| BagError::Mcap {
-            file: name.clone(),
-            source,
-        })?;
-        // Per channel id: the readers of the wanted fields on it.
-        let mut readers: HashMap<u16, Vec<Reader>> = HashMap::new();
-        let mut counts: HashMap<u16, u64> = HashMap::new();
-        for m in stream {
-            let m = m.map_err(|source| BagError::Mcap {
-                file: name.clone(),
-                source,
-            })?;
-            let ch = &m.channel;
-            let index = counts.entry(ch.id).or_insert(0);
-            *index += 1;
-            let readers = match readers.entry(ch.id) {
-                std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
-                std::collections::hash_map::Entry::Vacant(slot) => {
-                    let ty = ch.schema.as_ref().map_or("", |s| s.name.as_str());
-                    seen.insert(ch.topic.clone(), ty.to_string());
-                    let mut rs = Vec::new();
-                    for (out, w) in wanted.iter().enumerate() {
-                        if w.topic == ch.topic {
-                            let r = channel_reader(&name, ch, w, time, out)?;
-                            series[out].ty = r.defs.root().to_string();
-                            series[out].header_time = r.stamp.is_some();
-                            rs.push(r);
-                        }
-                    }
-                    slot.insert(rs)
-                }
-            };
-            for r in readers.iter() {
-                let decode = |p: &FieldPath| {
-                    r.defs.read(p, &m.data).map_err(|source| BagError::Decode {
-                        file: name.clone(),
-                        topic: ch.topic.clone(),
-                        index: *index,
-                        log_time: m.log_time,
-                        source: Box::new(source),
-                    })
-                };
-                let x = decode(&r.field)?;
-                let t = match &r.stamp {
-                    Some((sec, nsec)) => decode(sec)? + decode(nsec)? * 1e-9,
-                    None => m.log_time as f64 * 1e-9,
-                };
-                let s = &mut series[r.out];
-                if !x.is_finite() {
-                    return Err(BagError::NotFinite {
-                        file: name.clone(),
-                        topic: ch.topic.clone(),
-                        field: r.field.as_str().to_string(),
-                        t,
-                        value: x,
-                    });
-                }
-                s.t.push(t);
-                s.x.push(x);
-            }
+        match storage {
+            Storage::Mcap => read_mcap(file, &mut g)?,
+            Storage::Sqlite3 => crate::sqlite::read(file, &mut g)?,
         }
     }
+    let mut series = g.series;
     for (s, w) in series.iter_mut().zip(wanted) {
-        if !seen.contains_key(&w.topic) {
+        if !g.seen.contains_key(&w.topic) {
             return Err(BagError::NoTopic {
                 file: path.display().to_string(),
                 topic: w.topic.clone(),
-                available: seen.iter().map(|(t, ty)| format!("{t} ({ty})")).collect(),
+                available: g.seen.iter().map(|(t, ty)| format!("{t} ({ty})")).collect(),
             });
         }
         sort_by_time(s);
@@ -275,29 +373,56 @@ pub fn read_series(
     Ok(series)
 }
 
+fn read_mcap(file: &Path, g: &mut Gather<'_>) -> Result<(), BagError> {
+    let name = file.display().to_string();
+    let bytes = std::fs::read(file).map_err(|source| BagError::Io {
+        file: name.clone(),
+        source,
+    })?;
+    let mcap_err = |source| BagError::Mcap {
+        file: name.clone(),
+        source,
+    };
+    let stream =
+        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
+            .map_err(mcap_err)?;
+    // Per channel id: the readers of the wanted fields on it.
+    let mut readers: HashMap<u16, Vec<Reader>> = HashMap::new();
+    let mut counts: HashMap<u16, u64> = HashMap::new();
+    for m in stream {
+        let m = m.map_err(mcap_err)?;
+        let ch = &m.channel;
+        let index = counts.entry(ch.id).or_insert(0);
+        *index += 1;
+        let readers = match readers.entry(ch.id) {
+            std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
+            std::collections::hash_map::Entry::Vacant(slot) => {
+                let c = Channel {
+                    topic: ch.topic.clone(),
+                    ty: ch.schema.as_ref().map_or(String::new(), |s| s.name.clone()),
+                    message_encoding: ch.message_encoding.clone(),
+                    schema: ch.schema.as_ref().map(|s| {
+                        (
+                            s.encoding.clone(),
+                            String::from_utf8_lossy(&s.data).into_owned(),
+                        )
+                    }),
+                };
+                slot.insert(g.readers(&name, &c)?)
+            }
+        };
+        g.take(&name, &ch.topic, readers, (*index, m.log_time), &m.data)?;
+    }
+    Ok(())
+}
+
 fn channel_reader(
     file: &str,
-    ch: &mcap::Channel,
+    ch: &Channel,
     w: &TopicField,
-    time: TimeSource,
+    opts: &BagOptions,
     out: usize,
 ) -> Result<Reader, BagError> {
-    let Some(schema) = &ch.schema else {
-        return Err(BagError::SchemaEncoding {
-            file: file.into(),
-            topic: ch.topic.clone(),
-            ty: "none".into(),
-            encoding: "(no schema)".into(),
-        });
-    };
-    if schema.encoding != "ros2msg" {
-        return Err(BagError::SchemaEncoding {
-            file: file.into(),
-            topic: ch.topic.clone(),
-            ty: schema.name.clone(),
-            encoding: schema.encoding.clone(),
-        });
-    }
     if ch.message_encoding != "cdr" {
         return Err(BagError::MessageEncoding {
             file: file.into(),
@@ -305,21 +430,15 @@ fn channel_reader(
             encoding: ch.message_encoding.clone(),
         });
     }
-    let text = String::from_utf8_lossy(&schema.data);
-    let defs = MsgDefs::parse(&schema.name, &text).map_err(|source| BagError::Definition {
-        file: file.into(),
-        topic: ch.topic.clone(),
-        ty: schema.name.clone(),
-        source: Box::new(source),
-    })?;
+    let defs = definitions(file, ch, opts)?;
     let field = defs.path(&w.field).map_err(|source| BagError::Field {
         file: file.into(),
         topic: ch.topic.clone(),
-        ty: schema.name.clone(),
+        ty: ch.ty.clone(),
         field: w.field.clone(),
         source: Box::new(source),
     })?;
-    let stamp = match time {
+    let stamp = match opts.time {
         TimeSource::Header if defs.has_header() => Some((
             defs.path("header.stamp.sec").ok(),
             defs.path("header.stamp.nanosec").ok(),
@@ -333,6 +452,43 @@ fn channel_reader(
         stamp,
         out,
     })
+}
+
+/// The definitions of a channel's type: the file's own (`ros2msg`), else
+/// `--msgdef`'s, else the built-in ones.
+fn definitions(file: &str, ch: &Channel, opts: &BagOptions) -> Result<MsgDefs, BagError> {
+    let parsed = |text: &str| {
+        MsgDefs::parse(&ch.ty, text).map_err(|source| BagError::Definition {
+            file: file.into(),
+            topic: ch.topic.clone(),
+            ty: ch.ty.clone(),
+            source: Box::new(source),
+        })
+    };
+    match &ch.schema {
+        Some((enc, text)) if enc == "ros2msg" && !text.trim().is_empty() => return parsed(text),
+        Some((enc, _)) if enc != "ros2msg" && !enc.is_empty() => {
+            return Err(BagError::SchemaEncoding {
+                file: file.into(),
+                topic: ch.topic.clone(),
+                ty: ch.ty.clone(),
+                encoding: enc.clone(),
+            })
+        }
+        _ => {}
+    }
+    let full = crate::ros2msg::interface_name(&crate::ros2msg::normalise(&ch.ty));
+    if let Some(text) = opts.msgdefs.get(&full) {
+        return parsed(text);
+    }
+    match crate::builtin_definition(&ch.ty) {
+        Some(text) => parsed(text),
+        None => Err(BagError::NoDefinition {
+            file: file.into(),
+            topic: ch.topic.clone(),
+            ty: ch.ty.clone(),
+        }),
+    }
 }
 
 /// Sorts by time (a bag's log order need not be stamp order); of samples

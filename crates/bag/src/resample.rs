@@ -23,24 +23,41 @@ pub struct Resampled {
 }
 
 /// The period of a series of times: the median of the positive periods,
-/// refined as the mean of those within ±50 % of it (stamp jitter averages
-/// out; gaps and duplicates do not count).
+/// refined by least squares. Each time gets its period index (the previous
+/// index plus its gap in whole median periods: a gap of three periods counts
+/// three, a duplicate none), and the period is the slope of the times
+/// against those indices. Stamp jitter of σ then costs σ·√(12/n³) per
+/// period, where the mean of the periods would cost σ·√2/n; a clock that
+/// runs fast shows as such.
 pub fn median_period(t: &[f64]) -> Option<f64> {
     let mut d: Vec<f64> = t
         .windows(2)
         .map(|w| w[1] - w[0])
-        .filter(|d| *d > 0.0)
+        .filter(|d| *d > 0.0 && d.is_finite())
         .collect();
     if d.is_empty() {
         return None;
     }
     d.sort_by(f64::total_cmp);
     let median = d[d.len() / 2];
-    let near: Vec<f64> = d
-        .into_iter()
-        .filter(|p| (0.5 * median..=1.5 * median).contains(p))
-        .collect();
-    Some(near.iter().sum::<f64>() / near.len() as f64)
+    let mut k = 0.0;
+    let mut idx = Vec::with_capacity(t.len());
+    idx.push(0.0);
+    for w in t.windows(2) {
+        k += ((w[1] - w[0]) / median).round().max(0.0);
+        idx.push(k);
+    }
+    let n = t.len() as f64;
+    let (mk, mt) = (idx.iter().sum::<f64>() / n, t.iter().sum::<f64>() / n);
+    let (mut sxy, mut sxx) = (0.0, 0.0);
+    for (k, t) in idx.iter().zip(t) {
+        sxy += (k - mk) * (t - mt);
+        sxx += (k - mk) * (k - mk);
+    }
+    match sxx > 0.0 {
+        true => Some(sxy / sxx),
+        false => Some(median),
+    }
 }
 
 /// Resamples `speed` and `input` (times sorted, as [`crate::read_series`]
@@ -212,5 +229,26 @@ mod tests {
         assert!((r.episodes[0].t[0] - 0.5).abs() < 1e-9);
         assert!((median_period(&st).unwrap() - 0.1).abs() < 1e-12);
         assert_eq!(median_period(&[1.0]), None);
+    }
+
+    #[test]
+    fn the_period_of_jittered_stamps_on_a_fast_clock_is_its_true_period() {
+        // A seeded xorshift: uniform jitter in ±2.6 ms (σ 1.5 ms).
+        let mut x = 0x9e37_79b9_7f4a_7c15_u64;
+        let mut jitter = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64 * 5.2e-3 - 2.6e-3
+        };
+        let period = 0.1 * (1.0 + 63e-6);
+        // 1.5 ms of jitter, a gap of three periods, a duplicate.
+        let mut t: Vec<f64> = (0..600)
+            .filter(|k| !(200..203).contains(k))
+            .map(|k| k as f64 * period + jitter())
+            .collect();
+        t.insert(100, t[100]);
+        let p = median_period(&t).unwrap();
+        assert!((p / period - 1.0).abs() < 1e-5, "{p}");
     }
 }

@@ -107,7 +107,8 @@ enum Base {
 enum Array {
     One,
     Fixed(usize),
-    Seq,
+    /// `T[]` (None) or `T[<=N]`.
+    Seq(Option<usize>),
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -117,6 +118,11 @@ struct Field {
     array: Array,
     /// The type as written, for messages.
     written: String,
+    /// The element's type id in a type description (REP 2011: `char` and
+    /// `byte` are their own, a bounded string is 21), and the bound of a
+    /// bounded string.
+    type_id: u8,
+    string_capacity: usize,
 }
 
 /// The parsed definitions of one schema: the root type and every type it uses.
@@ -127,10 +133,18 @@ pub struct MsgDefs {
 }
 
 /// `pkg/msg/Type` and `pkg/Type` name the same type.
-fn normalise(name: &str) -> String {
+pub(crate) fn normalise(name: &str) -> String {
     match name.split('/').collect::<Vec<_>>().as_slice() {
         [pkg, "msg", ty] => format!("{pkg}/{ty}"),
         _ => name.to_string(),
+    }
+}
+
+/// `pkg/Type` as ROS 2 names an interface, `pkg/msg/Type`.
+pub(crate) fn interface_name(ty: &str) -> String {
+    match ty.split_once('/') {
+        Some((pkg, name)) if !name.contains('/') => format!("{pkg}/msg/{name}"),
+        _ => ty.to_string(),
     }
 }
 
@@ -207,6 +221,93 @@ impl MsgDefs {
         &self.root
     }
 
+    /// The root type as ROS 2 names it, `pkg/msg/Type`.
+    pub fn type_name(&self) -> String {
+        interface_name(&self.root)
+    }
+
+    /// The root type's hash as ROS 2 computes it (REP 2011, `RIHS01_` and
+    /// the SHA-256 of the type description in JSON): what rmw_zenoh puts
+    /// in its key expressions and liveliness tokens, and rosbag2 in its
+    /// metadata.
+    pub fn rihs01(&self) -> String {
+        use sha2::Digest;
+        // The root's description and those of every type it reaches,
+        // the latter sorted by name; serialised as Python's json.dumps
+        // does by default (", " and ": " separators).
+        let mut reached = std::collections::BTreeSet::new();
+        self.reach(&self.root, &mut reached);
+        reached.remove(&interface_name(&self.root));
+        let mut json = String::from("{\"type_description\": ");
+        self.describe(&self.root, &mut json);
+        json.push_str(", \"referenced_type_descriptions\": [");
+        for (i, name) in reached.iter().enumerate() {
+            if i > 0 {
+                json.push_str(", ");
+            }
+            self.describe(&normalise(name), &mut json);
+        }
+        json.push_str("]}");
+        let digest = sha2::Sha256::digest(json.as_bytes());
+        let hex: String = digest.iter().map(|b| format!("{b:02x}")).collect();
+        format!("RIHS01_{hex}")
+    }
+
+    /// The `pkg/msg/Type` names of every type `ty` uses, itself included.
+    fn reach(&self, ty: &str, out: &mut std::collections::BTreeSet<String>) {
+        if !out.insert(interface_name(ty)) {
+            return;
+        }
+        for f in &self.types[ty] {
+            if let Base::Nested(n) = &f.base {
+                self.reach(n, out);
+            }
+        }
+    }
+
+    /// One type's description, as JSON.
+    fn describe(&self, ty: &str, json: &mut String) {
+        use std::fmt::Write;
+        let empty = [Field {
+            name: "structure_needs_at_least_one_member".into(),
+            base: Base::Prim(Prim::U8),
+            array: Array::One,
+            written: "uint8".into(),
+            type_id: 3,
+            string_capacity: 0,
+        }];
+        let fields = match self.types[ty].as_slice() {
+            [] => &empty[..],
+            f => f,
+        };
+        let _ = write!(
+            json,
+            "{{\"type_name\": \"{}\", \"fields\": [",
+            interface_name(ty)
+        );
+        for (i, f) in fields.iter().enumerate() {
+            let (increment, capacity) = match f.array {
+                Array::One => (0, 0),
+                Array::Fixed(n) => (48, n),
+                Array::Seq(Some(n)) => (96, n),
+                Array::Seq(None) => (144, 0),
+            };
+            let nested = match &f.base {
+                Base::Nested(n) => interface_name(n),
+                _ => String::new(),
+            };
+            let _ = write!(
+                json,
+                "{}{{\"name\": \"{}\", \"type\": {{\"type_id\": {}, \"capacity\": {capacity}, \"string_capacity\": {}, \"nested_type_name\": \"{nested}\"}}}}",
+                if i > 0 { ", " } else { "" },
+                f.name,
+                increment + f.type_id as usize,
+                f.string_capacity,
+            );
+        }
+        json.push_str("]}");
+    }
+
     /// Whether the root type has a `header` field of type `std_msgs/Header`.
     pub fn has_header(&self) -> bool {
         self.types[&self.root].iter().any(|f| {
@@ -260,7 +361,7 @@ impl MsgDefs {
                         f.written
                     )))
                 }
-                (Array::Fixed(_) | Array::Seq, None) => {
+                (Array::Fixed(_) | Array::Seq(_), None) => {
                     return Err(MsgError::NotNumeric {
                         path: so_far,
                         ty: format!("{} (an array: index it, `{name}[0]`)", f.written),
@@ -353,11 +454,62 @@ impl MsgDefs {
         unreachable!("a path has at least one step")
     }
 
+    /// A CDR message (little endian) of the root type whose field `path`
+    /// is `value` (rounded and saturated for an integer, non-zero for a
+    /// bool) and every other field its default: 0, an empty string, an
+    /// empty sequence (one that `path` indexes holds what the index needs).
+    pub fn write(&self, path: &FieldPath, value: f64) -> Vec<u8> {
+        let mut w = CdrWriter {
+            out: vec![0x00, 0x01, 0x00, 0x00],
+        };
+        self.write_type(&self.root, Some((&path.steps, path.prim, value)), &mut w, 0);
+        w.out
+    }
+
+    fn write_type(
+        &self,
+        ty: &str,
+        on: Option<(&[Step], Prim, f64)>,
+        w: &mut CdrWriter,
+        depth: usize,
+    ) {
+        if depth > 32 {
+            return;
+        }
+        for (i, f) in self.types[ty].iter().enumerate() {
+            let here = on.filter(|(steps, _, _)| steps.first().is_some_and(|s| s.field == i));
+            let n = match f.array {
+                Array::One => 1,
+                Array::Fixed(n) => n,
+                Array::Seq(_) => {
+                    let n = here.map_or(0, |(s, _, _)| s[0].index.map_or(0, |i| i + 1));
+                    w.prim(Prim::U32, n as f64);
+                    n
+                }
+            };
+            for j in 0..n {
+                let elem = here.filter(|(s, _, _)| f.array == Array::One || s[0].index == Some(j));
+                match (&f.base, elem) {
+                    (Base::Prim(p), Some((_, _, v))) => w.prim(*p, v),
+                    (Base::Prim(p), None) => w.prim(*p, 0.0),
+                    (Base::String, _) => {
+                        w.prim(Prim::U32, 1.0);
+                        w.out.push(0);
+                    }
+                    (Base::Nested(n), elem) => {
+                        let rest = elem.map(|(s, p, v)| (&s[1..], p, v));
+                        self.write_type(n, rest, w, depth + 1);
+                    }
+                }
+            }
+        }
+    }
+
     fn skip_field(&self, f: &Field, c: &mut Cdr, depth: usize) -> Result<(), MsgError> {
         let n = match f.array {
             Array::One => return self.skip_one(&f.base, c, depth),
             Array::Fixed(n) => n,
-            Array::Seq => c.u32()? as usize,
+            Array::Seq(_) => c.u32()? as usize,
         };
         if let Base::Prim(p) = f.base {
             if n > 0 {
@@ -419,8 +571,12 @@ fn parse_field(ty: &str, line: &str) -> Result<Option<Field>, MsgError> {
             let inner = rest
                 .strip_suffix(']')
                 .ok_or_else(|| err("an array type is `T[N]`, `T[]` or `T[<=N]`"))?;
-            let array = if inner.is_empty() || inner.starts_with("<=") {
-                Array::Seq
+            let array = if inner.is_empty() {
+                Array::Seq(None)
+            } else if let Some(n) = inner.strip_prefix("<=") {
+                Array::Seq(Some(n.parse().map_err(|_| {
+                    err(&format!("sequence bound `{n}` is not a number"))
+                })?))
             } else {
                 Array::Fixed(
                     inner
@@ -432,7 +588,18 @@ fn parse_field(ty: &str, line: &str) -> Result<Option<Field>, MsgError> {
         }
         None => (written, Array::One),
     };
-    let base = base.split("<=").next().unwrap_or(base);
+    let (base, string_capacity) = match base.split_once("<=") {
+        Some((b, n)) => (
+            b,
+            n.parse()
+                .map_err(|_| err(&format!("string bound `{n}` is not a number")))?,
+        ),
+        None => (base, 0),
+    };
+    let type_id = match (base, string_capacity) {
+        ("string", n) if n > 0 => 21,
+        (name, _) => type_id(name),
+    };
     let base = if let Some(p) = Prim::parse(base) {
         Base::Prim(p)
     } else if base == "string" {
@@ -453,7 +620,31 @@ fn parse_field(ty: &str, line: &str) -> Result<Option<Field>, MsgError> {
         base,
         array,
         written: written.to_string(),
+        type_id,
+        string_capacity,
     }))
+}
+
+/// A field type's id in a type description (`type_description_interfaces/
+/// FieldType`): nested types are 1.
+fn type_id(name: &str) -> u8 {
+    match name {
+        "int8" => 2,
+        "uint8" => 3,
+        "int16" => 4,
+        "uint16" => 5,
+        "int32" => 6,
+        "uint32" => 7,
+        "int64" => 8,
+        "uint64" => 9,
+        "float32" => 10,
+        "float64" => 11,
+        "char" => 13,
+        "bool" => 15,
+        "byte" => 16,
+        "string" => 17,
+        _ => 1,
+    }
 }
 
 /// A resolved field path: which field to take at each level.
@@ -476,6 +667,36 @@ struct Step {
     ty: String,
     field: usize,
     index: Option<usize>,
+}
+
+/// Writes little-endian CDR, aligning each primitive to its size from the
+/// end of the 4-byte header.
+struct CdrWriter {
+    out: Vec<u8>,
+}
+
+impl CdrWriter {
+    fn prim(&mut self, p: Prim, v: f64) {
+        let size = p.size();
+        while !(self.out.len() - 4).is_multiple_of(size) {
+            self.out.push(0);
+        }
+        // `as` from f64 rounds toward zero and saturates; round first.
+        let r = v.round();
+        match p {
+            Prim::Bool => self.out.push(u8::from(v != 0.0)),
+            Prim::I8 => self.out.extend((r as i8).to_le_bytes()),
+            Prim::U8 => self.out.extend((r as u8).to_le_bytes()),
+            Prim::I16 => self.out.extend((r as i16).to_le_bytes()),
+            Prim::U16 => self.out.extend((r as u16).to_le_bytes()),
+            Prim::I32 => self.out.extend((r as i32).to_le_bytes()),
+            Prim::U32 => self.out.extend((r as u32).to_le_bytes()),
+            Prim::I64 => self.out.extend((r as i64).to_le_bytes()),
+            Prim::U64 => self.out.extend((r as u64).to_le_bytes()),
+            Prim::F32 => self.out.extend((v as f32).to_le_bytes()),
+            Prim::F64 => self.out.extend(v.to_le_bytes()),
+        }
+    }
 }
 
 struct Cdr<'a> {
@@ -630,6 +851,37 @@ float64 z
             w.f64(100.0 + k as f64);
         }
         w.0
+    }
+
+    #[test]
+    fn writes_the_bytes_rosbags_writes() {
+        use sha2::Digest;
+        let f64 = crate::builtin("std_msgs/msg/Float64").unwrap().unwrap();
+        let data = f64.path("data").unwrap();
+        let mut want = vec![0, 1, 0, 0];
+        want.extend(1234.5f64.to_le_bytes());
+        assert_eq!(f64.write(&data, 1234.5), want);
+        // rosbags 0.11.9 serialize_cdr of an Odometry of zeros and empty
+        // strings but twist.twist.linear.x = 1.5: 708 bytes, this SHA-256.
+        let odom = crate::builtin("nav_msgs/msg/Odometry").unwrap().unwrap();
+        let vx = odom.path("twist.twist.linear.x").unwrap();
+        let bytes = odom.write(&vx, 1.5);
+        assert_eq!(bytes.len(), 708);
+        let hex: String = (sha2::Sha256::digest(&bytes).iter())
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        assert_eq!(
+            hex,
+            "1bff1e5813365a9109de56a6a706dd21da035806cbdc779df3b5d9530c891c7c"
+        );
+        assert_eq!(odom.read(&vx, &bytes).unwrap(), 1.5);
+        // Integers round and saturate; a sequence holds what its index needs.
+        let defs = MsgDefs::parse("t/msg/T", "int8 a\nfloat32[] b\nstring s\n").unwrap();
+        let a = defs.path("a").unwrap();
+        assert_eq!(defs.read(&a, &defs.write(&a, 2.6)).unwrap(), 3.0);
+        assert_eq!(defs.read(&a, &defs.write(&a, 1e9)).unwrap(), 127.0);
+        let b2 = defs.path("b[2]").unwrap();
+        assert_eq!(defs.read(&b2, &defs.write(&b2, 0.25)).unwrap(), 0.25);
     }
 
     #[test]

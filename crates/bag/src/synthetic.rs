@@ -12,54 +12,6 @@ use auvtwin_koopman::Episode;
 
 use crate::record::RecordError;
 
-/// The definition of `nav_msgs/msg/Odometry` with its dependencies, as a
-/// rosbag2 recorder stores it.
-pub const ODOMETRY_MSGDEF: &str = "std_msgs/Header header
-string child_frame_id
-geometry_msgs/PoseWithCovariance pose
-geometry_msgs/TwistWithCovariance twist
-================================================================================
-MSG: std_msgs/Header
-builtin_interfaces/Time stamp
-string frame_id
-================================================================================
-MSG: builtin_interfaces/Time
-int32 sec
-uint32 nanosec
-================================================================================
-MSG: geometry_msgs/PoseWithCovariance
-geometry_msgs/Pose pose
-float64[36] covariance
-================================================================================
-MSG: geometry_msgs/Pose
-geometry_msgs/Point position
-geometry_msgs/Quaternion orientation
-================================================================================
-MSG: geometry_msgs/Point
-float64 x
-float64 y
-float64 z
-================================================================================
-MSG: geometry_msgs/Quaternion
-float64 x
-float64 y
-float64 z
-float64 w
-================================================================================
-MSG: geometry_msgs/TwistWithCovariance
-geometry_msgs/Twist twist
-float64[36] covariance
-================================================================================
-MSG: geometry_msgs/Twist
-geometry_msgs/Vector3 linear
-geometry_msgs/Vector3 angular
-================================================================================
-MSG: geometry_msgs/Vector3
-float64 x
-float64 y
-float64 z
-";
-
 /// A little-endian CDR writer (XCDR1: each primitive aligned to its size
 /// from the end of the 4-byte header).
 pub(crate) struct Cdr(pub(crate) Vec<u8>);
@@ -145,7 +97,9 @@ pub fn write_bag(path: &Path, episodes: &[Episode], start: f64) -> Result<u64, R
         .add_schema(
             "nav_msgs/msg/Odometry",
             "ros2msg",
-            ODOMETRY_MSGDEF.as_bytes(),
+            crate::builtin_definition("nav_msgs/msg/Odometry")
+                .expect("built in")
+                .as_bytes(),
         )
         .map_err(werr)?;
     let f64_s = w

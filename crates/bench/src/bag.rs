@@ -48,7 +48,7 @@ impl std::fmt::Display for BagFigures {
 /// apart so that each is its own episode) as a ROS 2 bag and times
 /// `fit --mcap` on it.
 pub fn bag(hours: f64) -> Result<BagFigures> {
-    use auvtwin_bag::{read_series, resample, TimeSource, TopicField};
+    use auvtwin_bag::{read_series, resample, BagOptions, TopicField};
     if !(hours.is_finite() && hours > 0.0 && hours <= 100.0) {
         bail!("bench bag --hours must be in (0, 100], got {hours}");
     }
@@ -76,20 +76,24 @@ pub fn bag(hours: f64) -> Result<BagFigures> {
     let speed: TopicField = "/odom:twist.twist.linear.x".parse()?;
     let input: TopicField = "/cmd:data".parse()?;
     let t0 = std::time::Instant::now();
-    let series = read_series(&path, &[speed.clone(), input.clone()], TimeSource::Header)?;
+    let series = read_series(
+        &path,
+        &[speed.clone(), input.clone()],
+        &BagOptions::default(),
+    )?;
     let read_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t0 = std::time::Instant::now();
     let r = resample(&series[0], &series[1], plant.dt, 1.0, "bench");
     let resample_ms = t0.elapsed().as_secs_f64() * 1e3;
     std::hint::black_box(&r);
     let mut opts = FitOptions::paper(plant);
-    opts.mcap = Some(identify::McapSource {
+    opts.bag = Some(identify::BagSource {
         path: path.clone(),
         speed,
         input,
         dt: None,
         input_scale: 1.0,
-        time: TimeSource::Header,
+        read: BagOptions::default(),
     });
     let t0 = std::time::Instant::now();
     let fitted = identify::fit(&opts, &mut NoProgress);

@@ -288,12 +288,12 @@ fn host_figures(
 }
 
 /// A child process of this binary, and its role.
-struct Proc {
-    role: &'static str,
-    child: Guard,
+pub(crate) struct Proc {
+    pub(crate) role: &'static str,
+    pub(crate) child: Guard,
 }
 
-fn spawn_proc(role: &'static str, args: &[String]) -> Result<Proc> {
+pub(crate) fn spawn_proc(role: &'static str, args: &[String]) -> Result<Proc> {
     let exe = std::env::current_exe().context("locating the auvtwin binary")?;
     let child = Command::new(exe)
         .args(args)
@@ -349,7 +349,7 @@ fn router(ep: &str) -> Result<Proc> {
 }
 
 /// Waits for a process's JSON report on stdout, as its own type.
-fn json_report<T: serde::de::DeserializeOwned>(p: Proc) -> Result<T> {
+pub(crate) fn json_report<T: serde::de::DeserializeOwned>(p: Proc) -> Result<T> {
     let role = p.role;
     let out = p
         .child

@@ -83,6 +83,8 @@ pub fn mpc_loop(
         certificate_failures: mpc.certificate_failures(),
         model_input_map: map.name().to_string(),
         model_lifted_dim: dim,
+        models_rejected: 0,
+        model_dt_relative: None,
     })
 }
 

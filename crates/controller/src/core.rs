@@ -201,6 +201,10 @@ pub struct ControllerVehicleReport {
     pub model_swaps: Vec<(u64, u64)>,
     /// Step of the first MPC command.
     pub first_mpc_step: Option<u64>,
+    /// How far the sample time of the model in use is from the loop's,
+    /// relatively (at most [`DT_TOLERANCE`]; 0 for a model of the loop's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_dt_relative: Option<f64>,
     /// Time to compute each command (µs).
     #[serde(skip)]
     pub solve_us: Histogram,
@@ -214,6 +218,7 @@ pub struct ControllerCore {
     mpc: Option<Mpc>,
     /// A model built off the state path, taken at the next state.
     pending: Option<Box<Mpc>>,
+    model_dt_relative: Option<f64>,
     excite: Excitation,
     reference: Reference,
     preview: Vec<f64>,
@@ -250,6 +255,7 @@ impl ControllerCore {
             vehicle: vehicle.to_string(),
             mpc: None,
             pending: None,
+            model_dt_relative: None,
             excite: Excitation::new(excitation),
             reference: cfg.reference.clone(),
             preview: vec![0.0; cfg.mpc.horizon],
@@ -350,6 +356,7 @@ impl ControllerCore {
             misrouted: self.rejected.misrouted(),
             model_swaps: self.model_swaps.clone(),
             first_mpc_step: self.first_mpc_step,
+            model_dt_relative: self.model_dt_relative,
             solve_us: self.solve_us.clone(),
         }
     }
@@ -414,6 +421,7 @@ impl ControllerCore {
         }
         info!(vehicle = %self.vehicle, version = model.version, k = st.k, "model in use");
         self.model_swaps.push((st.k, model.version));
+        self.model_dt_relative = Some(off);
         self.stats.models_taken += 1;
         let mut mpc = *mpc;
         mpc.set_limits(self.limits);

@@ -165,6 +165,8 @@ fn a_model_whose_sample_time_is_within_a_tenth_of_a_percent_drives_the_loop() {
     let cmd = on_state(&mut c, &state("r", 0, 0.1, 0.0)).unwrap();
     assert_eq!(cmd.mode, CommandMode::Mpc);
     assert_eq!(c.report().stats.models_taken, 1);
+    let off = c.report().model_dt_relative.unwrap();
+    assert!((off - 63e-6).abs() < 1e-9, "{off}");
     assert_eq!(auvtwin_controller::DT_TOLERANCE, 1e-3);
 }
 

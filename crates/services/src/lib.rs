@@ -8,6 +8,8 @@
 //! - [`controller`]: the MPC of every vehicle served.
 //! - [`identifier`]: the online Koopman fit of every vehicle served.
 //! - [`mission`]: `record` (every sample to MCAP) and `replay`.
+//! - [`ros2`]: the bridge to a vehicle that speaks ROS 2 (rmw_zenoh or
+//!   the DDS bridge): it stands where the twin stands.
 //! - [`report`]: the fleet report every vehicle service gives.
 //! - [`tools`]: `echo`, `status` and `set-reference` on a running system.
 
@@ -16,5 +18,6 @@ pub mod demo;
 pub mod identifier;
 pub mod mission;
 pub mod report;
+pub mod ros2;
 pub mod tools;
 pub mod twin;

@@ -60,6 +60,11 @@ pub struct SimReport {
     pub certificate_failures: u64,
     pub model_input_map: String,
     pub model_lifted_dim: usize,
+    /// Models the controller refused (a sample time more than
+    /// [`auvtwin_controller::DT_TOLERANCE`] off the plant's, say).
+    pub models_rejected: u64,
+    /// How far the model's sample time is from the plant's, relatively.
+    pub model_dt_relative: Option<f64>,
 }
 
 /// How the offline loop feeds the MPC: the reference over the horizon
@@ -218,6 +223,8 @@ pub fn run(
         certificate_failures: cert,
         model_input_map: map.name().to_string(),
         model_lifted_dim: dim,
+        models_rejected: c.models_rejected,
+        model_dt_relative: ctl.report().model_dt_relative,
     };
     Ok((report, rows))
 }

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use auvtwin_bag::{median_period, read_series, resample, BagError, TimeSource, TopicField};
+use auvtwin_bag::{median_period, read_series, resample, BagError, BagOptions, TopicField};
 use auvtwin_koopman::{
     check_usable, hold_out, holdout_rel_rmse, median_dt, predict, read_csv_log, rel_rmse,
     split_at_gaps, write_csv, CsvError, Episode, FitError, GramAccumulator, InputMap, KoopmanModel,
@@ -101,8 +101,8 @@ pub struct FitOptions {
     /// Amplitude of the random s in the identification data (None: preset default).
     pub s_amp: Option<f64>,
     pub csv: Option<PathBuf>,
-    /// A ROS 2 bag (`.mcap` or a rosbag2 folder) and the two fields to fit.
-    pub mcap: Option<McapSource>,
+    /// A ROS 2 bag (`.mcap`, `.db3` or a rosbag2 folder) and the two fields to fit.
+    pub bag: Option<BagSource>,
     /// With `csv` or `mcap`: the fraction of episodes, the last ones, held out to
     /// validate the model on the user's own data (0: none).
     pub holdout: f64,
@@ -122,7 +122,7 @@ impl FitOptions {
             steps: 100,
             s_amp: None,
             csv: None,
-            mcap: None,
+            bag: None,
             holdout: DEFAULT_HOLDOUT,
         }
     }
@@ -147,19 +147,27 @@ impl FitOptions {
     }
 }
 
-/// Where `fit --mcap` takes its data.
+/// Where `fit --bag` takes its data.
 #[derive(Debug, Clone)]
-pub struct McapSource {
+pub struct BagSource {
     pub path: PathBuf,
     /// The vehicle's surge speed (m/s).
     pub speed: TopicField,
     /// The propeller command (times `input_scale`, in the model's s).
     pub input: TopicField,
-    /// The grid step; None: the median period of the speed topic.
+    /// The grid step; None: the median period of the speed topic, snapped
+    /// to the plant's period when within [`DT_SNAP`] of it.
     pub dt: Option<f64>,
     pub input_scale: f64,
-    pub time: TimeSource,
+    /// The time of a sample, and the definitions of types the bag lacks.
+    pub read: BagOptions,
 }
+
+/// A bag's measured period within this relative difference of the
+/// vehicle's nominal one is the nominal one (stamp jitter, not a different
+/// rate): the controller takes models within the same tolerance
+/// ([`auvtwin_controller::DT_TOLERANCE`]).
+pub const DT_SNAP: f64 = auvtwin_controller::DT_TOLERANCE;
 
 /// The figures `fit` prints.
 #[derive(Debug, Clone, Serialize)]
@@ -191,6 +199,10 @@ pub struct FitReport {
     pub partial_last_line: Option<u64>,
     /// The sample period of the data (the grid step of a bag).
     pub dt: f64,
+    /// With a bag: the period its stamps measured, when the grid took the
+    /// plant's nominal period instead (within [`DT_SNAP`] of it).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dt_measured: Option<f64>,
     /// With `--mcap`: the speed and input `TOPIC:FIELD`s.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub topics: Vec<String>,
@@ -229,7 +241,7 @@ impl FitOptions {
         if !(self.holdout.is_finite() && (0.0..1.0).contains(&self.holdout)) {
             return Err(setting("holdout", self.holdout, "must be in [0, 1)"));
         }
-        if let Some(bag) = &self.mcap {
+        if let Some(bag) = &self.bag {
             if !(bag.input_scale.is_finite() && bag.input_scale != 0.0) {
                 return Err(setting(
                     "input_scale",
@@ -241,8 +253,7 @@ impl FitOptions {
                 return Err(setting("dt", dt, "must be finite and > 0"));
             }
         }
-        if self.csv.is_none() && self.mcap.is_none() && (self.trajectories == 0 || self.steps == 0)
-        {
+        if self.csv.is_none() && self.bag.is_none() && (self.trajectories == 0 || self.steps == 0) {
             return Err(setting(
                 "trajectories",
                 format!("{} x {} steps", self.trajectories, self.steps),
@@ -258,8 +269,8 @@ pub fn fit(opts: &FitOptions, progress: &mut dyn Progress) -> Result<Fitted> {
     opts.validate()?;
     let lifting = Lifting::random(1, opts.rbf, opts.sigma, opts.seed);
     let (mut gaps, mut held, mut topics) = (0, Vec::new(), Vec::new());
-    let mut partial_last_line = None;
-    let (episodes, source, dt) = match (&opts.csv, &opts.mcap) {
+    let (mut partial_last_line, mut dt_measured) = (None, None);
+    let (episodes, source, dt) = match (&opts.csv, &opts.bag) {
         (Some(_), Some(_)) => return Err(IdentifyError::TwoSources),
         (Some(path), None) => {
             let name = path.display().to_string();
@@ -280,14 +291,29 @@ pub fn fit(opts: &FitOptions, progress: &mut dyn Progress) -> Result<Fitted> {
         }
         (None, Some(bag)) => {
             let name = bag.path.display().to_string();
-            let series = read_series(&bag.path, &[bag.speed.clone(), bag.input.clone()], bag.time)?;
+            let series = read_series(
+                &bag.path,
+                &[bag.speed.clone(), bag.input.clone()],
+                &bag.read,
+            )?;
             let dt = match bag.dt {
                 Some(dt) => dt,
-                None => median_period(&series[0].t).ok_or_else(|| IdentifyError::NoPeriod {
-                    file: name.clone(),
-                    topic: bag.speed.topic.clone(),
-                    samples: series[0].t.len(),
-                })?,
+                None => {
+                    let measured =
+                        median_period(&series[0].t).ok_or_else(|| IdentifyError::NoPeriod {
+                            file: name.clone(),
+                            topic: bag.speed.topic.clone(),
+                            samples: series[0].t.len(),
+                        })?;
+                    let nominal = opts.plant.dt;
+                    match ((measured - nominal) / nominal).abs() <= DT_SNAP {
+                        true => {
+                            dt_measured = Some(measured);
+                            nominal
+                        }
+                        false => measured,
+                    }
+                }
             };
             let r = resample(&series[0], &series[1], dt, bag.input_scale, &name);
             gaps = r.gaps;
@@ -369,6 +395,7 @@ pub fn fit(opts: &FitOptions, progress: &mut dyn Progress) -> Result<Fitted> {
         gaps,
         partial_last_line,
         dt,
+        dt_measured,
         topics,
     };
     Ok(Fitted {
@@ -453,6 +480,14 @@ impl std::fmt::Display for FitReport {
                 "topics        {} (speed), {} (input), grid {:.6} s",
                 r.topics[0], r.topics[1], r.dt
             )?;
+            if let Some(m) = r.dt_measured {
+                writeln!(
+                    f,
+                    "period        the stamps measured {m:.7} s, within {:.1} % of the plant's {} s: the grid takes the plant's",
+                    DT_SNAP * 100.0,
+                    r.dt
+                )?;
+            }
         }
         if r.gaps > 0 {
             writeln!(f, "gaps          {} (no sample paired across one)", r.gaps)?;

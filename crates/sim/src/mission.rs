@@ -196,7 +196,11 @@ fn step(
     }
     let now = Instant::now();
     l.ctl.handle_input(ControllerInput::State(st.clone()), now);
-    let cmd = next_command(&mut l.ctl).ok_or_else(|| stalled(l))?;
+    let mut cmd = next_command(&mut l.ctl).ok_or_else(|| stalled(l))?;
+    // What the service measures around the same calls (it goes into no
+    // figure of the loop: the run stays the same for the same seed).
+    cmd.solve_us = now.elapsed().as_secs_f64() * 1e6;
+    l.ctl.record_solve(cmd.solve_us);
     if let Some(obs) = observe.as_mut() {
         if let Ok(b) = encode(&cmd) {
             obs(&keys::rpm(&l.id), &b);

@@ -100,7 +100,10 @@ impl<'a, S: Service> Context<'a, S> {
                     self.ask(&asked).await;
                 }
                 due = status_clock.tick() => self.put_statuses(Some(due)).await,
-                _ = second.tick() => svc.every_second(&shared.all()),
+                _ = second.tick() => {
+                    svc.every_second(&shared.all());
+                    self.check_matching().await;
+                }
             }
         }
     }
@@ -252,7 +255,14 @@ impl<'a, S: Service> Context<'a, S> {
                     continue;
                 }
                 HearKey::Kind(kind) => kind.key(&v.id),
-                HearKey::Key(k) => k.clone(),
+                HearKey::Key { key, expected } => {
+                    for k in expected {
+                        declared
+                            .keys
+                            .push(fleet::declare_key(self.session, k.clone()).await?);
+                    }
+                    key.clone()
+                }
             };
             let sink = self.sink(h.port, h.lane, h.when);
             let target = v.clone();
@@ -383,6 +393,27 @@ impl<'a, S: Service> Context<'a, S> {
         })))
     }
 
+    /// Tells the service whether its watched publishers have subscribers.
+    async fn check_matching(&self) {
+        let svc = &self.shared.svc;
+        if svc.watched().is_empty() {
+            return;
+        }
+        for v in self.shared.all().iter().filter(|v| v.answering()) {
+            for &say in svc.watched() {
+                let Some(p) = v.says.get(say) else { continue };
+                let Ok(status) = p.matching_status().await else {
+                    continue;
+                };
+                if let Some(input) = svc.matching(v, say, status.matching()) {
+                    let now = Instant::now();
+                    self.shared
+                        .drive(v, now, move |c| c.handle_input(input, now));
+                }
+            }
+        }
+    }
+
     /// Declares this instance's token for the vehicle and answers it.
     pub(super) async fn activate(&mut self, id: &str, standby: bool) -> Result<(), NodeError> {
         let Some(v) = self.shared.get(id) else {
@@ -399,7 +430,24 @@ impl<'a, S: Service> Context<'a, S> {
             .declare_token(key.clone())
             .await
             .map_err(NodeError::zenoh("declaring the token", key))?;
-        v.declared.lock().unwrap_or_else(|p| p.into_inner()).token = Some(token);
+        let mut extra = Vec::new();
+        for key in self.shared.svc.tokens(id, &self.session.zid().to_string()) {
+            extra.push(
+                self.session
+                    .liveliness()
+                    .declare_token(key.clone())
+                    .await
+                    .map_err(NodeError::zenoh("declaring the token", key))?,
+            );
+        }
+        {
+            let mut d = v.declared.lock().unwrap_or_else(|p| p.into_inner());
+            d.token = Some(token);
+            d.tokens = extra;
+        }
+        self.shared
+            .svc
+            .activated(&v, &self.session.zid().to_string());
         v.answering.store(true, Ordering::Release);
         if standby {
             info!(vehicle = %id, "taking the vehicle over");
@@ -417,7 +465,9 @@ impl<'a, S: Service> Context<'a, S> {
     pub(super) fn yield_vehicle(&mut self, id: &str) {
         if let Some(v) = self.shared.get(id) {
             v.answering.store(false, Ordering::Release);
-            v.declared.lock().unwrap_or_else(|p| p.into_inner()).token = None;
+            let mut d = v.declared.lock().unwrap_or_else(|p| p.into_inner());
+            d.token = None;
+            d.tokens.clear();
             info!(vehicle = %id, "yielding the vehicle to an active instance");
         }
     }

@@ -71,8 +71,11 @@ pub enum When {
 pub enum HearKey {
     /// `auv/{v}/{kind}` (with a prefix set, one subscription for them all).
     Kind(Kind),
-    /// Another key (a ROS 2 topic), subscribed per vehicle.
-    Key(String),
+    /// Another key (a ROS 2 topic), subscribed per vehicle; `expected`
+    /// are the keys its samples will carry (a topic's key with its type),
+    /// declared so that their samples take a cached route instead of being
+    /// matched against every subscription of the process.
+    Key { key: String, expected: Vec<String> },
 }
 
 /// What a service hears for a vehicle, and how: `port` names it to the
@@ -255,6 +258,28 @@ pub trait Service: Send + Sync + Sized + 'static {
     }
     /// Once a second, with every vehicle (a twin writes its log).
     fn every_second(&self, _vehicles: &[Arc<Vehicle<Self>>]) {}
+    /// Liveliness tokens the vehicle's instance holds besides its own
+    /// while it answers the vehicle (a ROS 2 bridge's node, publisher and
+    /// subscription in the ROS 2 graph); `zid` is this session's id.
+    fn tokens(&self, _vehicle: &str, _zid: &str) -> Vec<String> {
+        Vec::new()
+    }
+    /// The vehicle is now answered by this instance, its tokens declared.
+    fn activated(&self, _v: &Vehicle<Self>, _zid: &str) {}
+    /// Once a second, for each publisher `say` of a vehicle: whether any
+    /// subscriber matches it. The input, if any, goes to the core.
+    fn matching(
+        &self,
+        _v: &Vehicle<Self>,
+        _say: usize,
+        _matching: bool,
+    ) -> Option<<Self::Core as VehicleCore>::Input> {
+        None
+    }
+    /// The publishers [`Service::matching`] is told about (none: no check).
+    fn watched(&self) -> &[usize] {
+        &[]
+    }
     /// Stop once every vehicle has said it is finished.
     fn stops_when_finished(&self) -> bool {
         false
