@@ -90,6 +90,11 @@ pub enum BenchCommand {
         /// Run the bridge and the controller without `--handover`.
         #[arg(long)]
         no_handover: bool,
+        /// Every session a peer connected directly to the others (found
+        /// through the router: rmw_zenoh's default deployment), not a
+        /// client of the router.
+        #[arg(long)]
+        peers: bool,
         #[arg(long)]
         json: bool,
     },
@@ -220,6 +225,7 @@ fn figures(b: BenchCommand) -> Result<String> {
             warmup,
             phases,
             no_handover,
+            peers,
             json,
         } => {
             let opts = bench::Ros2Bench {
@@ -228,6 +234,7 @@ fn figures(b: BenchCommand) -> Result<String> {
                 warmup_s: warmup,
                 phases,
                 handover: !no_handover,
+                peers,
             };
             super::render(&bench::ros2(&opts)?, json)
         }

@@ -9,7 +9,7 @@
 //! has a gap longer than 3·dt around it; runs of usable grid times are the
 //! episodes.
 
-use auvtwin_koopman::Episode;
+use auvtwin_koopman::{Episode, InputMap};
 
 use crate::bag::Series;
 
@@ -63,11 +63,18 @@ pub fn median_period(t: &[f64]) -> Option<f64> {
 /// Resamples `speed` and `input` (times sorted, as [`crate::read_series`]
 /// returns them) onto a grid of step `dt`; the input is multiplied by
 /// `input_scale`. Episodes are named `{name}#{n}`.
+///
+/// The input of a step is what the model will see of it: the mean of
+/// `map(s)` over the step, given back in units of s (`map⁻¹` of it), so
+/// that the fit's `map(s)` is that mean. Under `signed-square` a command
+/// that changes from 100 to 150 halfway through a step is 127.5 (|s|s
+/// averaged), not 125 (s averaged, 4 % short in thrust).
 pub fn resample(
     speed: &Series,
     input: &Series,
     dt: f64,
     input_scale: f64,
+    map: InputMap,
     name: &str,
 ) -> Resampled {
     let gap = 3.0 * dt;
@@ -124,7 +131,8 @@ pub fn resample(
             Some(v) if input_ok => {
                 cur.t.push(tg);
                 cur.v.push(v);
-                cur.s.push(input_scale * step_mean(ut, ux, j, tg, tg + dt));
+                let mean = step_mean(ut, ux, j, tg, tg + dt, |x| map.apply(input_scale * x));
+                cur.s.push(map.invert(mean));
             }
             _ => close(&mut cur),
         }
@@ -134,18 +142,24 @@ pub fn resample(
     Resampled { episodes, dt, gaps }
 }
 
-/// The mean over `[a, b)` of the zero-order hold of `(t, x)`, where `t[j]`
-/// is the last time at or before `a`.
-fn step_mean(t: &[f64], x: &[f64], j: usize, a: f64, b: f64) -> f64 {
+/// The mean over `[a, b)` of `f` of the zero-order hold of `(t, x)`, where
+/// `t[j]` is the last time at or before `a`.
+fn step_mean(t: &[f64], x: &[f64], j: usize, a: f64, b: f64, f: impl Fn(f64) -> f64) -> f64 {
     let mut acc = 0.0;
     let mut from = a;
-    let mut value = x[j];
+    let first = f(x[j]);
+    let (mut value, mut same) = (first, true);
     let mut n = j + 1;
     while n < t.len() && t[n] < b {
         acc += value * (t[n] - from);
         from = t[n];
-        value = x[n];
+        value = f(x[n]);
+        same &= value == first;
         n += 1;
+    }
+    if same {
+        // One value over the whole step: itself, not Σ value·Δt / (b − a).
+        return first;
     }
     acc += value * (b - from);
     acc / (b - a)
@@ -173,7 +187,14 @@ mod tests {
             .iter()
             .map(|&t| if t < 0.3 { 1.0 } else { 3.0 })
             .collect();
-        let r = resample(&series(st, sx), &series(ut, ux), 0.1, 10.0, "b");
+        let r = resample(
+            &series(st, sx),
+            &series(ut, ux),
+            0.1,
+            10.0,
+            InputMap::Identity,
+            "b",
+        );
         assert_eq!(r.episodes.len(), 1);
         let e = &r.episodes[0];
         assert_eq!(e.t.len(), 10);
@@ -195,7 +216,14 @@ mod tests {
         let mut ut: Vec<f64> = (0..100).map(|k| 0.05 * k as f64).collect();
         ut.retain(|t| !(3.5..3.9).contains(t)); // a 0.45 s gap in the input
         let ux = vec![0.5; ut.len()];
-        let r = resample(&series(st, sx), &series(ut, ux), 0.1, 1.0, "b");
+        let r = resample(
+            &series(st, sx),
+            &series(ut, ux),
+            0.1,
+            1.0,
+            InputMap::Identity,
+            "b",
+        );
         assert_eq!(
             r.episodes.len(),
             3,
@@ -223,12 +251,41 @@ mod tests {
             &series(ut, vec![1.0; 50]),
             0.1,
             1.0,
+            InputMap::Identity,
             "b",
         );
         assert_eq!(r.episodes.len(), 1);
         assert!((r.episodes[0].t[0] - 0.5).abs() < 1e-9);
         assert!((median_period(&st).unwrap() - 0.1).abs() < 1e-12);
         assert_eq!(median_period(&[1.0]), None);
+    }
+
+    #[test]
+    fn under_signed_square_a_step_carries_the_mean_thrust_not_the_mean_command() {
+        // Speed at 10 Hz; the command 100 until 0.15 s, then 150: the step
+        // [0.1, 0.2) has each for half of it.
+        let st: Vec<f64> = (0..5).map(|k| 0.1 * k as f64).collect();
+        let ut = vec![0.0, 0.15];
+        let ux = vec![100.0, 150.0];
+        let run = |map| {
+            let r = resample(
+                &series(st.clone(), vec![0.0; 5]),
+                &series(ut.clone(), ux.clone()),
+                0.1,
+                1.0,
+                map,
+                "b",
+            );
+            r.episodes[0].s[1]
+        };
+        let s = run(InputMap::SignedSquare);
+        let thrust = InputMap::SignedSquare.apply(s);
+        assert!(
+            (thrust - (100.0f64 * 100.0 + 150.0 * 150.0) / 2.0).abs() < 1e-9,
+            "{s}"
+        );
+        assert!((s - 127.475_487_839_8).abs() < 1e-6, "{s}");
+        assert!((run(InputMap::Identity) - 125.0).abs() < 1e-12);
     }
 
     #[test]

@@ -83,7 +83,14 @@ pub fn bag(hours: f64) -> Result<BagFigures> {
     )?;
     let read_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t0 = std::time::Instant::now();
-    let r = resample(&series[0], &series[1], plant.dt, 1.0, "bench");
+    let r = resample(
+        &series[0],
+        &series[1],
+        plant.dt,
+        1.0,
+        auvtwin_koopman::InputMap::Identity,
+        "bench",
+    );
     let resample_ms = t0.elapsed().as_secs_f64() * 1e3;
     std::hint::black_box(&r);
     let mut opts = FitOptions::paper(plant);

@@ -42,6 +42,10 @@ pub struct Ros2Bench {
     pub phases: usize,
     /// The bridge and the controller with `--handover`.
     pub handover: bool,
+    /// Every session a peer that finds the others through the router and
+    /// connects to them directly (rmw_zenoh's default deployment), instead
+    /// of a client whose every message goes through the router.
+    pub peers: bool,
 }
 
 /// What `bench ros2` measured.
@@ -50,6 +54,7 @@ pub struct Ros2Figures {
     pub vehicles: usize,
     pub duration_s: f64,
     pub phases: usize,
+    pub peers: bool,
     /// Odometry messages the stand-ins sent in the measured seconds.
     pub odometry_sent: u64,
     /// Commands the stand-ins received for them.
@@ -78,8 +83,14 @@ impl std::fmt::Display for Ros2Figures {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(
             f,
-            "bench ros2: {} vehicles at 10 Hz in {} phases through one bridge, {:.0} s measured",
-            self.vehicles, self.phases, self.duration_s
+            "bench ros2: {} vehicles at 10 Hz in {} phases through one bridge, {:.0} s measured, {}",
+            self.vehicles,
+            self.phases,
+            self.duration_s,
+            match self.peers {
+                true => "peers connected directly",
+                false => "clients of one router",
+            }
         )?;
         writeln!(
             f,
@@ -162,10 +173,10 @@ fn odometry(
     cdr
 }
 
-fn args(head: &[&str], ep: &str) -> Vec<String> {
+fn args(head: &[&str], ep: &str, mode: &str) -> Vec<String> {
     head.iter()
         .copied()
-        .chain(["--mode", "client", "--no-multicast-scouting", "-e", ep])
+        .chain(["--mode", mode, "--no-multicast-scouting", "-e", ep])
         .map(String::from)
         .collect()
 }
@@ -188,6 +199,10 @@ pub fn ros2(opts: &Ros2Bench) -> Result<Ros2Figures> {
     let ep = format!("tcp/127.0.0.1:{port}");
     let names: Vec<String> = (1..=opts.vehicles).map(|i| format!("lrauv{i}")).collect();
     let spec = format!("lrauv{{1..{}}}", opts.vehicles);
+    let mode = match opts.peers {
+        true => "peer",
+        false => "client",
+    };
     let mut procs: Vec<Proc> = vec![spawn_proc(
         "router",
         &["router", "-l", &ep, "--no-multicast-scouting"].map(String::from),
@@ -212,6 +227,7 @@ pub fn ros2(opts: &Ros2Bench) -> Result<Ros2Figures> {
             .chain(opts.handover.then_some("--handover"))
             .collect::<Vec<_>>(),
             &ep,
+            mode,
         ),
     )?;
     let controller = spawn_proc(
@@ -222,6 +238,7 @@ pub fn ros2(opts: &Ros2Bench) -> Result<Ros2Figures> {
                 .chain(opts.handover.then_some("--handover"))
                 .collect::<Vec<_>>(),
             &ep,
+            mode,
         ),
     )?;
     let identifier = spawn_proc(
@@ -235,6 +252,7 @@ pub fn ros2(opts: &Ros2Bench) -> Result<Ros2Figures> {
                 "lrauv-wear",
             ],
             &ep,
+            mode,
         ),
     )?;
 
@@ -243,7 +261,7 @@ pub fn ros2(opts: &Ros2Bench) -> Result<Ros2Figures> {
         c.insert_json5(k, &v)
             .map_err(|e| anyhow::anyhow!("zenoh config {k}: {e}"))
     };
-    set(&mut cfg, "mode", "\"client\"".into())?;
+    set(&mut cfg, "mode", format!("\"{mode}\""))?;
     set(&mut cfg, "connect/endpoints", format!("[\"{ep}\"]"))?;
     set(&mut cfg, "scouting/multicast/enabled", "false".into())?;
     let session = zenoh::open(cfg)
@@ -434,6 +452,7 @@ pub fn ros2(opts: &Ros2Bench) -> Result<Ros2Figures> {
         vehicles: n,
         duration_s: opts.duration_s,
         phases: opts.phases,
+        peers: opts.peers,
         odometry_sent: sent,
         commands_received: h.received,
         lost_commands: lost,

@@ -516,8 +516,16 @@ impl Mpc {
     /// The QP's bounds: on each move (the first one's from `first`, the
     /// interval the limits allow from `s_prev`), on the input, and on the
     /// predicted speeds.
+    ///
+    /// The input rows are the reachable box: `(LΔ)_j ≤ max(u_max − u_prev,
+    /// Σ_{l≤j} Δ⁻_l)` and its mirror `−(LΔ)_j ≤ max(u_prev − u_min,
+    /// −Σ_{l≤j} Δ⁺_l)`. Inside the range they are the plain bounds; when
+    /// `s_prev` lies further outside than the rate can close in j + 1 moves
+    /// (limits narrowed by a twin or a bridge), they ask only for the
+    /// fastest way back, so the QP stays feasible instead of falling back.
     fn bounds(&mut self, s_prev: f64, u_prev: f64, (lo0, hi0): (f64, f64)) {
         let (limits, map, nh) = (self.settings.limits, self.model.input_map, self.nh);
+        let (mut lo_sum, mut hi_sum) = (0.0, 0.0);
         for j in 0..nh {
             let (dlo, dhi) = if j == 0 {
                 (map.apply(lo0) - u_prev, map.apply(hi0) - u_prev)
@@ -541,8 +549,10 @@ impl Mpc {
             };
             self.b[j] = dhi;
             self.b[nh + j] = -dlo;
-            self.b[2 * nh + j] = self.u_max - u_prev;
-            self.b[3 * nh + j] = u_prev - self.u_min;
+            lo_sum += dlo;
+            hi_sum += dhi;
+            self.b[2 * nh + j] = (self.u_max - u_prev).max(lo_sum);
+            self.b[3 * nh + j] = (u_prev - self.u_min).max(-hi_sum);
         }
         if let Some((vlo, vhi)) = self.settings.output_bounds {
             for j in 0..nh {

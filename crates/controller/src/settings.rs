@@ -129,6 +129,16 @@ impl MpcSettings {
                 return bad(field, v.to_string(), "must be finite and >= 0");
             }
         }
+        // The slack's quadratic weight is the Hessian's only entry on it: 0
+        // makes the soft-bound QP singular (the dense path's factor is
+        // infinite and every soft step would fall to clarabel).
+        if self.slack_quadratic <= 0.0 {
+            return bad(
+                "slack_quadratic",
+                self.slack_quadratic.to_string(),
+                "must be > 0 (the slack's Hessian entry)",
+            );
+        }
         if !(self.disturbance_gain.is_finite() && (0.0..=1.0).contains(&self.disturbance_gain)) {
             return bad(
                 "disturbance_gain",

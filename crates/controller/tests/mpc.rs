@@ -276,6 +276,7 @@ fn settings_are_validated_with_clear_errors() {
     bad(|s| s.limits.s_min = 10.0, "s_min");
     bad(|s| s.limits.ds_max = f64::INFINITY, "ds_max");
     bad(|s| s.output_bounds = Some((1.0, -1.0)), "output_bounds");
+    bad(|s| s.slack_quadratic = 0.0, "`slack_quadratic`");
     let mut wrong = m.clone();
     wrong.b = DMatrix::zeros(3, 1);
     let e = Mpc::new(wrong, MpcSettings::default())
@@ -647,5 +648,39 @@ fn bounds_that_pin_every_move_are_answered_by_holding_not_a_fallback() {
         let cmd = mpc.step(-3.0, 1.0, &[0.0]);
         assert_eq!(cmd.outcome, Outcome::Pinned);
         assert_eq!((cmd.s, cmd.clamped, mpc.failures()), (1.0, false, 0));
+    }
+}
+
+#[test]
+fn after_a_limit_change_far_outside_the_range_the_qp_stays_feasible() {
+    // Limits narrowed to s in [-5, 12], ds in [-3, 20] while s_prev = 40:
+    // the range is out of reach for ten steps. The QP's input rows are the
+    // reachable box, so every step solves (no fallback, no certificate
+    // failure) and the command comes down at the full rate.
+    for map in [InputMap::Identity, InputMap::SignedSquare] {
+        let m = random_model(5, 0, map, 1);
+        let mut mpc = Mpc::new(m, MpcSettings::default()).unwrap();
+        mpc.set_limits(auvtwin_domain::Limits {
+            s_min: -5.0,
+            s_max: 12.0,
+            ds_min: -3.0,
+            ds_max: 20.0,
+        });
+        let mut s = 40.0;
+        for k in 0..12 {
+            let cmd = mpc.step(0.2, s, &[0.5; 10]);
+            assert_ne!(cmd.outcome, Outcome::Fallback, "{map:?} step {k}: {cmd:?}");
+            if s > 15.0 {
+                assert!(
+                    (cmd.s - (s - 3.0)).abs() < 1e-6,
+                    "{map:?} step {k}: {cmd:?}"
+                );
+            }
+            assert!(cmd.s <= s.max(12.0) && cmd.s >= s - 3.0 - 1e-9);
+            s = cmd.s;
+        }
+        assert_eq!(mpc.failures(), 0, "{map:?}");
+        assert_eq!(mpc.certificate_failures(), 0, "{map:?}");
+        assert!(s <= 12.0 + 1e-9, "{map:?}: {s}");
     }
 }

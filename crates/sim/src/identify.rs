@@ -315,7 +315,14 @@ pub fn fit(opts: &FitOptions, progress: &mut dyn Progress) -> Result<Fitted> {
                     }
                 }
             };
-            let r = resample(&series[0], &series[1], dt, bag.input_scale, &name);
+            let r = resample(
+                &series[0],
+                &series[1],
+                dt,
+                bag.input_scale,
+                opts.input_map,
+                &name,
+            );
             gaps = r.gaps;
             let (eps, h) = hold_out(r.episodes, opts.holdout, true);
             held = h;
