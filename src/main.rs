@@ -119,6 +119,16 @@ fn main() -> std::process::ExitCode {
         Some(Command::Twin(a)) => a.handover.apply(),
         Some(Command::Controller(a)) => a.handover.apply(),
         Some(Command::Ros2(a)) => a.handover.apply(),
+        // The stand-ins' session, in this process (the services get
+        // theirs from the bench).
+        Some(Command::Bench(bench::BenchCommand::Ros2 { rx_threads, .. }))
+            if *rx_threads > 0 && std::env::var_os("ZENOH_RUNTIME").is_none() =>
+        {
+            std::env::set_var(
+                "ZENOH_RUNTIME",
+                auvtwin_bench::ros2::zenoh_runtime(*rx_threads, false),
+            );
+        }
         _ => {}
     }
     tracing_subscriber::fmt()

@@ -95,6 +95,11 @@ pub enum BenchCommand {
         /// client of the router.
         #[arg(long)]
         peers: bool,
+        /// Zenoh's rx threads in every process of the bench (its
+        /// ZENOH_RUNTIME; 0: Zenoh's default of 2). One thread wakes no
+        /// other for each message.
+        #[arg(long, value_name = "N", default_value_t = 1)]
+        rx_threads: usize,
         #[arg(long)]
         json: bool,
     },
@@ -226,6 +231,7 @@ fn figures(b: BenchCommand) -> Result<String> {
             phases,
             no_handover,
             peers,
+            rx_threads,
             json,
         } => {
             let opts = bench::Ros2Bench {
@@ -235,6 +241,7 @@ fn figures(b: BenchCommand) -> Result<String> {
                 phases,
                 handover: !no_handover,
                 peers,
+                rx_threads: (rx_threads > 0).then_some(rx_threads),
             };
             super::render(&bench::ros2(&opts)?, json)
         }

@@ -294,9 +294,19 @@ pub(crate) struct Proc {
 }
 
 pub(crate) fn spawn_proc(role: &'static str, args: &[String]) -> Result<Proc> {
+    spawn_proc_with(role, args, &[])
+}
+
+/// [`spawn_proc`] with these variables set in the child's environment.
+pub(crate) fn spawn_proc_with(
+    role: &'static str,
+    args: &[String],
+    env: &[(&str, String)],
+) -> Result<Proc> {
     let exe = std::env::current_exe().context("locating the auvtwin binary")?;
     let child = Command::new(exe)
         .args(args)
+        .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
         .env(
             "RUST_LOG",
             std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()),

@@ -22,7 +22,19 @@ use auvtwin_twin::{Plant, PlantConfig, Preset};
 use serde::Serialize;
 use zenoh::Wait;
 
-use crate::fleet::{cpu_seconds, spawn_proc, Proc};
+use crate::fleet::{cpu_seconds, spawn_proc, spawn_proc_with, Proc};
+
+/// `ZENOH_RUNTIME` for a process of the bench: Zenoh's rx runtime on
+/// `rx` threads, and with the handover its tx, acc and app runtimes on
+/// them (as `--handover` sets it).
+pub fn zenoh_runtime(rx: usize, handover: bool) -> String {
+    match handover {
+        true => format!(
+            "(rx: (worker_threads: {rx}), tx: (handover: rx), acc: (handover: rx), app: (handover: rx))"
+        ),
+        false => format!("(rx: (worker_threads: {rx}))"),
+    }
+}
 
 const ODOMETRY: &str = "nav_msgs/msg/Odometry";
 const FLOAT64: &str = "std_msgs/msg/Float64";
@@ -46,6 +58,10 @@ pub struct Ros2Bench {
     /// connects to them directly (rmw_zenoh's default deployment), instead
     /// of a client whose every message goes through the router.
     pub peers: bool,
+    /// Zenoh's rx threads in the bridge, the controller and the
+    /// identifier (None: Zenoh's default, 2). The bench's own process
+    /// takes `ZENOH_RUNTIME` from its start (`auvtwin bench ros2` sets it).
+    pub rx_threads: Option<usize>,
 }
 
 /// What `bench ros2` measured.
@@ -55,6 +71,7 @@ pub struct Ros2Figures {
     pub duration_s: f64,
     pub phases: usize,
     pub peers: bool,
+    pub rx_threads: Option<usize>,
     /// Odometry messages the stand-ins sent in the measured seconds.
     pub odometry_sent: u64,
     /// Commands the stand-ins received for them.
@@ -208,7 +225,13 @@ pub fn ros2(opts: &Ros2Bench) -> Result<Ros2Figures> {
         &["router", "-l", &ep, "--no-multicast-scouting"].map(String::from),
     )?];
     std::thread::sleep(Duration::from_millis(300));
-    let bridge = spawn_proc(
+    let env = |handover: bool| -> Vec<(&str, String)> {
+        opts.rx_threads
+            .map(|n| ("ZENOH_RUNTIME", zenoh_runtime(n, handover)))
+            .into_iter()
+            .collect()
+    };
+    let bridge = spawn_proc_with(
         "ros2",
         &args(
             &[
@@ -229,8 +252,9 @@ pub fn ros2(opts: &Ros2Bench) -> Result<Ros2Figures> {
             &ep,
             mode,
         ),
+        &env(opts.handover),
     )?;
-    let controller = spawn_proc(
+    let controller = spawn_proc_with(
         "controller",
         &args(
             &["controller", "--vehicles", &spec, "--preset", "lrauv"]
@@ -240,8 +264,9 @@ pub fn ros2(opts: &Ros2Bench) -> Result<Ros2Figures> {
             &ep,
             mode,
         ),
+        &env(opts.handover),
     )?;
-    let identifier = spawn_proc(
+    let identifier = spawn_proc_with(
         "identifier",
         &args(
             &[
@@ -254,6 +279,7 @@ pub fn ros2(opts: &Ros2Bench) -> Result<Ros2Figures> {
             &ep,
             mode,
         ),
+        &env(false),
     )?;
 
     let mut cfg = zenoh::Config::default();
@@ -453,6 +479,7 @@ pub fn ros2(opts: &Ros2Bench) -> Result<Ros2Figures> {
         duration_s: opts.duration_s,
         phases: opts.phases,
         peers: opts.peers,
+        rx_threads: opts.rx_threads,
         odometry_sent: sent,
         commands_received: h.received,
         lost_commands: lost,
