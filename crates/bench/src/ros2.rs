@@ -225,61 +225,52 @@ pub fn ros2(opts: &Ros2Bench) -> Result<Ros2Figures> {
         &["router", "-l", &ep, "--no-multicast-scouting"].map(String::from),
     )?];
     std::thread::sleep(Duration::from_millis(300));
-    let env = |handover: bool| -> Vec<(&str, String)> {
-        opts.rx_threads
+    // A service of the loop: its arguments, the Zenoh block, `--handover`
+    // (the bridge and the controller) and its ZENOH_RUNTIME.
+    let service = |role: &'static str, head: &[&str], handover: bool| {
+        let head: Vec<&str> = head
+            .iter()
+            .copied()
+            .chain(handover.then_some("--handover"))
+            .collect();
+        let env: Vec<(&str, String)> = opts
+            .rx_threads
             .map(|n| ("ZENOH_RUNTIME", zenoh_runtime(n, handover)))
             .into_iter()
-            .collect()
+            .collect();
+        spawn_proc_with(role, &args(&head, &ep, mode), &env)
     };
-    let bridge = spawn_proc_with(
+    let bridge = service(
         "ros2",
-        &args(
-            &[
-                "ros2",
-                "--vehicles",
-                &spec,
-                "--speed",
-                "/model/{v}/odometry:twist.twist.linear.x",
-                "--command",
-                "/model/{v}/cmd",
-                "--preset",
-                "lrauv",
-                "--json",
-            ]
-            .into_iter()
-            .chain(opts.handover.then_some("--handover"))
-            .collect::<Vec<_>>(),
-            &ep,
-            mode,
-        ),
-        &env(opts.handover),
+        &[
+            "ros2",
+            "--vehicles",
+            &spec,
+            "--speed",
+            "/model/{v}/odometry:twist.twist.linear.x",
+            "--command",
+            "/model/{v}/cmd",
+            "--preset",
+            "lrauv",
+            "--json",
+        ],
+        opts.handover,
     )?;
-    let controller = spawn_proc_with(
+    let controller = service(
         "controller",
-        &args(
-            &["controller", "--vehicles", &spec, "--preset", "lrauv"]
-                .into_iter()
-                .chain(opts.handover.then_some("--handover"))
-                .collect::<Vec<_>>(),
-            &ep,
-            mode,
-        ),
-        &env(opts.handover),
+        &["controller", "--vehicles", &spec, "--preset", "lrauv"],
+        opts.handover,
     )?;
-    let identifier = spawn_proc_with(
+    let identifier = service(
         "identifier",
-        &args(
-            &[
-                "identifier",
-                "--vehicles",
-                &spec,
-                "--scenario",
-                "lrauv-wear",
-            ],
-            &ep,
-            mode,
-        ),
-        &env(false),
+        &[
+            "identifier",
+            "--vehicles",
+            &spec,
+            "--scenario",
+            "lrauv-wear",
+        ],
+        false,
     )?;
 
     let mut cfg = zenoh::Config::default();

@@ -314,7 +314,7 @@ impl Resolved {
 /// Per vehicle: its resolved topics, its index and its command gid.
 #[derive(Debug)]
 struct Ros2Vehicle {
-    resolved: Resolved,
+    resolved: std::sync::Arc<Resolved>,
     gid: std::sync::OnceLock<[u8; 16]>,
     index: u64,
 }
@@ -328,17 +328,9 @@ const COMMAND_SAY: usize = 1;
 struct Bridge {
     cfg: Ros2Settings,
     run_id: String,
-}
-
-impl Bridge {
-    /// The vehicle's place in the list: its entities' ids in the graph.
-    fn index(&self, vehicle: &str) -> u64 {
-        self.cfg
-            .vehicles
-            .iter()
-            .position(|v| v == vehicle)
-            .unwrap_or(0) as u64
-    }
+    /// Each vehicle's place in the list (its entities' ids in the graph)
+    /// and its topics, resolved once at start.
+    vehicles: std::collections::BTreeMap<String, (u64, std::sync::Arc<Resolved>)>,
 }
 
 impl Service for Bridge {
@@ -350,12 +342,12 @@ impl Service for Bridge {
     }
 
     fn hears(&self, vehicle: &str) -> Vec<Hear> {
-        let (key, expected) = match self.cfg.resolve(vehicle) {
-            Ok(r) => (
+        let (key, expected) = match self.vehicles.get(vehicle) {
+            Some((_, r)) => (
                 r.speed_key.subscribe_key(),
                 vec![r.speed_key.publish_key(&r.speed_type, &r.speed_hash)],
             ),
-            Err(_) => return vec![Hear::inline(RPM, Kind::Rpm)],
+            None => return vec![Hear::inline(RPM, Kind::Rpm)],
         };
         vec![
             Hear {
@@ -374,7 +366,7 @@ impl Service for Bridge {
             Traffic::Loop,
             CongestionControl::Drop,
         )];
-        if let Ok(r) = self.cfg.resolve(vehicle) {
+        if let Some((_, r)) = self.vehicles.get(vehicle) {
             says.push(Say {
                 key: r.command_key.publish_key(&r.command_type, &r.command_hash),
                 traffic: Traffic::Loop,
@@ -387,13 +379,16 @@ impl Service for Bridge {
     }
 
     fn make(&self, vehicle: &str) -> Result<Made<Self>, NodeError> {
-        let failed = |e: Ros2Error| NodeError::Vehicle {
-            role: Role::Ros2,
-            vehicle: vehicle.to_string(),
-            source: Box::new(e),
+        let (index, resolved) = match self.vehicles.get(vehicle) {
+            Some((i, r)) => (*i, r.clone()),
+            None => {
+                return Err(NodeError::Vehicle {
+                    role: Role::Ros2,
+                    vehicle: vehicle.to_string(),
+                    source: Box::new(Ros2Error::NoVehicle),
+                })
+            }
         };
-        let resolved = self.cfg.resolve(vehicle).map_err(failed)?;
-        let index = self.index(vehicle);
         info!(
             %vehicle,
             speed = %resolved.speed_key.subscribe_key(),
@@ -461,10 +456,10 @@ impl Service for Bridge {
         if self.cfg.naming != Naming::RmwZenoh {
             return Vec::new();
         }
-        let Ok(r) = self.cfg.resolve(vehicle) else {
+        let Some((index, r)) = self.vehicles.get(vehicle) else {
             return Vec::new();
         };
-        r.tokens(&self.cfg, zid, self.index(vehicle)).to_vec()
+        r.tokens(&self.cfg, zid, *index).to_vec()
     }
 
     fn activated(&self, v: &Vehicle<Self>, zid: &str) {
@@ -530,10 +525,11 @@ pub async fn run(
     session: &zenoh::Session,
     shutdown: impl Future<Output = ()>,
 ) -> Result<Ros2Report, Ros2Error> {
-    for v in &cfg.vehicles {
-        cfg.resolve(v)?;
-    }
     cfg.validate()?;
+    let mut vehicles = std::collections::BTreeMap::new();
+    for (i, v) in cfg.vehicles.iter().enumerate() {
+        vehicles.insert(v.clone(), (i as u64, std::sync::Arc::new(cfg.resolve(v)?)));
+    }
     let run_id = cfg
         .run_id
         .clone()
@@ -542,8 +538,17 @@ pub async fn run(
         host: HostSettings::active(Vehicles::List(cfg.vehicles.clone())),
         status_period: cfg.status_period,
     };
-    let outcome =
-        auvtwin_node::driver::run(Bridge { cfg, run_id }, settings, session, shutdown).await?;
+    let outcome = auvtwin_node::driver::run(
+        Bridge {
+            cfg,
+            run_id,
+            vehicles,
+        },
+        settings,
+        session,
+        shutdown,
+    )
+    .await?;
     let per_vehicle = outcome.vehicles.iter().map(|v| v.core().report()).collect();
     let report = Ros2Report::of(per_vehicle);
     info!(
