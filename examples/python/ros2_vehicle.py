@@ -350,8 +350,9 @@ class Vehicle:
                 self.plant.step(physics)
         if log:
             log.close()
-        # The answer to the last odometry is on its way.
-        time.sleep(0.3)
+        # The answer to the last odometry is on its way (1 s of wall time:
+        # a host that stalls the loop for a moment still gets it in).
+        time.sleep(1.0)
         if self.bag is not None:
             self.write_bag()
         return self.summary(graph, graph_ok)
