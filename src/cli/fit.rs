@@ -11,6 +11,9 @@ use super::args::{EdmdArgs, PlantArgs};
 
 #[derive(Args, Debug)]
 pub struct FitArgs {
+    /// The plant of the generated data; with --csv or --bag, naming one says
+    /// the data came from it, and the model is also scored on fresh
+    /// trajectories of it (`random_rel_rmse_median`).
     #[command(flatten)]
     pub plant: PlantArgs,
     #[command(flatten)]
@@ -97,6 +100,8 @@ impl FitArgs {
             _ => None,
         };
         o.holdout = self.holdout;
+        // A plant named beside a log or bag says the data came from it.
+        o.data_from_plant = self.plant.preset.is_some() || self.plant.plant.is_some();
         Ok(o)
     }
 }

@@ -123,6 +123,13 @@ fn fit_on_a_csv_validates_on_its_last_episodes_and_never_pairs_across_a_gap() {
     let e = num(&r, "holdout_rel_rmse");
     assert!(e > 0.0 && e <= 0.135, "holdout_rel_rmse {e}");
     assert_eq!(r["gaps"].as_u64(), Some(0), "{r}");
+    // A log is not scored on the built-in plant unless the plant is named
+    // (the data then says it came from it).
+    assert!(r.get("random_rel_rmse_median").is_none(), "{r}");
+    assert!(r.get("square_wave_rel_rmse").is_none(), "{r}");
+    let named = cli_json(&["fit", "--json", "--csv", data_s, "--preset", "paper"]);
+    let e = num(&named, "random_rel_rmse_median");
+    assert!(e > 0.0 && e <= 0.125, "random_rel_rmse_median {e}");
     // Every seventh row of episode 3 dropped: each drop is a gap of 2 dt, and
     // the samples across it are not paired.
     let text = std::fs::read_to_string(&data).unwrap();

@@ -8,6 +8,7 @@ use auvtwin_node::signing::{sign, SigningKey};
 use auvtwin_wire::{decode, encode, ModelMsg, ModelSignature, RpmMsg, StateMsg, SCHEMA};
 
 use super::support::*;
+use zenoh::Wait;
 
 fn fitted(version: u64) -> KoopmanModel {
     let mut o = auvtwin_sim::identify::FitOptions::paper(PlantConfig::preset(Preset::Paper));
@@ -149,5 +150,138 @@ fn a_controller_that_trusts_the_identifiers_key_refuses_every_other_model() {
             "{versions:?}"
         );
         assert!(versions.contains(&2));
+    });
+}
+
+/// An identifier that signs takes, follows and re-serves only what it
+/// signed: at start a hostile responder offers a foreign-signed and an
+/// unsigned held model of far higher versions beside a controller's
+/// genuine one; on the wire higher unsigned and foreign-signed versions are
+/// put as the identifier's own. Its models continue after the genuine one,
+/// one version at a time.
+#[test]
+fn an_identifier_that_signs_follows_only_the_models_it_signed() {
+    let _serial = SERIAL.blocking_lock();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let ours = SigningKey::from_bytes(&[7; 32]);
+        let theirs = SigningKey::from_bytes(&[9; 32]);
+        let base = fitted(41);
+        let signed_by = |key: &SigningKey, version: u64| {
+            let mut m = base.clone();
+            m.version = version;
+            let sig = sign(key, "auv1", &m).unwrap();
+            payload(m, Some(sig))
+        };
+        let unsigned = |version: u64| {
+            let mut m = base.clone();
+            m.version = version;
+            payload(m, None)
+        };
+        let port = free_port();
+        let id_s = listener(port).await;
+        let test_s = connector(port).await;
+        // The held replies: a controller's genuine v41, a forged v900 000
+        // and an unsigned v800 000.
+        let replies = vec![
+            signed_by(&theirs, 900_000),
+            signed_by(&ours, 41),
+            unsigned(800_000),
+        ];
+        let _held = test_s
+            .declare_queryable("auv/auv1/model/held")
+            .callback(move |q| {
+                for r in &replies {
+                    let _ = q.reply("auv/auv1/model/held", r.clone()).wait();
+                }
+            })
+            .await
+            .unwrap();
+        let models = test_s.declare_subscriber("auv/auv1/model").await.unwrap();
+        let (stop, sd) = shutdown_pair();
+        let id = tokio::spawn({
+            let s = id_s.clone();
+            let mut cfg = IdentifierServiceSettings::new(
+                "auv1",
+                IdentSettings {
+                    first_fit: 300,
+                    refit_every: 100,
+                    holdout: 200,
+                    val_horizon: 50,
+                    margin: 0.0,
+                    input_map: auvtwin_koopman::InputMap::SignedSquare,
+                    ..IdentSettings::default()
+                },
+            );
+            cfg.sign_key = Some(std::sync::Arc::new(ours.clone()));
+            async move { auvtwin_services::identifier::run(cfg, &s, sd.wait()).await }
+        });
+        let found = auvtwin_node::fleet::wait_alive(
+            &test_s,
+            Role::Identifier,
+            &["auv1".to_string()],
+            Duration::from_secs(10),
+        )
+        .await;
+        assert!(found.contains("auv1"));
+        // The version of a model the identifier published (signed with its
+        // key; the test's own puts are not).
+        let mine = |sample: &zenoh::sample::Sample| {
+            let m: ModelMsg = decode(&sample.payload().to_bytes()).unwrap();
+            let key = ours.verifying_key();
+            auvtwin_node::signing::verify(&key, "auv1", &m.model, m.signature.as_ref())
+                .ok()
+                .map(|()| m.model.version)
+        };
+        // A plant the identifier can fit, fed as the twin sends it.
+        let mut v = 0.0;
+        let mut published = Vec::new();
+        for k in 0..2000u64 {
+            let s = (((k / 5 * 7919) % 101) as f64 - 50.0) * 0.16;
+            if k == 900 {
+                // On the wire, as the identifier's own: not followed.
+                for bytes in [unsigned(600), signed_by(&theirs, 700)] {
+                    test_s.put("auv/auv1/model", bytes).await.unwrap();
+                }
+            }
+            let st = StateMsg {
+                schema: SCHEMA,
+                vehicle: "auv1".into(),
+                run_id: "signing".into(),
+                k,
+                t: k as f64 * 0.01,
+                dt: 0.01,
+                v,
+                s,
+                events: vec![],
+                failsafe: false,
+                limits: None,
+            };
+            test_s
+                .put("auv/auv1/state", encode(&st).unwrap())
+                .await
+                .unwrap();
+            v += 0.1 * (0.0019 * s.abs() * s - 0.04 * v.abs() * v);
+            while let Ok(Some(sample)) = models.try_recv() {
+                published.extend(mine(&sample));
+            }
+            if k % 50 == 0 {
+                tokio::time::sleep(Duration::from_millis(5)).await;
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        while let Ok(Some(sample)) = models.try_recv() {
+            published.extend(mine(&sample));
+        }
+        stop.fire();
+        let report = id.await.unwrap().unwrap();
+        let r = &report.per_vehicle[0];
+        assert!(published.len() >= 2, "{published:?} {r:?}");
+        // After the genuine v41, one at a time.
+        let want: Vec<u64> = (42..42 + published.len() as u64).collect();
+        assert_eq!(published, want, "{r:?}");
+        assert_eq!(r.resumed_from, Some(41), "{r:?}");
+        // Two held replies and two puts, each refused for its signature.
+        assert_eq!(r.stats.models_untrusted, 4, "{r:?}");
     });
 }

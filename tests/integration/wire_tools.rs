@@ -202,7 +202,14 @@ fn the_twins_streamed_log_survives_a_kill_and_fits_a_model() {
     let whole = &text[..text.rfind('\n').unwrap() + 1];
     std::fs::write(&log, format!("{whole}auv1/cut,auv1,99")).unwrap();
     let lines = whole.lines().count() as u64 + 1;
-    let r = super::support::cli_json(&["fit", "--json", "--csv", log.to_str().unwrap()]);
+    let r = super::support::cli_json(&[
+        "fit",
+        "--json",
+        "--csv",
+        log.to_str().unwrap(),
+        "--preset",
+        "paper",
+    ]);
     assert_eq!(r["partial_last_line"].as_u64(), Some(lines), "{r}");
     assert_eq!(r["episodes"].as_u64(), Some(1), "{r}");
     assert_eq!(r["samples"].as_u64(), Some(rows.len() as u64 - 1), "{r}");

@@ -6,10 +6,11 @@
 //! (each command in force until the next), averaged over the step
 //! `[t_k, t_k + dt)` — the input that step really had, whatever the phase
 //! between the two topics. A grid time is usable only where neither topic
-//! has a gap longer than 3·dt around it; runs of usable grid times are the
-//! episodes.
+//! has a gap longer than [`GAP_PERIODS`]·dt (1.5) around it — the rule of
+//! `fit --csv` and of the identifier's pairing: a lost sample is a gap, never
+//! interpolated across; runs of usable grid times are the episodes.
 
-use auvtwin_koopman::{Episode, InputMap};
+use auvtwin_koopman::{Episode, InputMap, GAP_PERIODS};
 
 use crate::bag::Series;
 
@@ -77,7 +78,7 @@ pub fn resample(
     map: InputMap,
     name: &str,
 ) -> Resampled {
-    let gap = 3.0 * dt;
+    let gap = GAP_PERIODS * dt;
     let (st, sx) = (&speed.t, &speed.x);
     let (ut, ux) = (&input.t, &input.x);
     let mut episodes = Vec::new();
@@ -240,6 +241,32 @@ mod tests {
             .iter()
             .flat_map(|e| &e.t)
             .all(|t| !(1.95..2.45).contains(t) && !(3.45..3.9).contains(t)));
+    }
+
+    #[test]
+    fn one_lost_speed_message_is_a_gap_as_in_a_csv_log() {
+        // 10 Hz, the message of 2.0 s lost: 0.2 s between two speeds. It
+        // was interpolated across (gaps up to 3·dt were bridged); a CSV log
+        // with the same row missing splits there, and so does a bag.
+        let mut st: Vec<f64> = (0..40).map(|k| 0.1 * k as f64).collect();
+        st.remove(20);
+        let sx: Vec<f64> = st.iter().map(|t| t * t).collect();
+        let ut: Vec<f64> = (0..40).map(|k| 0.1 * k as f64).collect();
+        let r = resample(
+            &series(st, sx),
+            &series(ut, vec![1.0; 40]),
+            0.1,
+            1.0,
+            InputMap::Identity,
+            "b",
+        );
+        assert_eq!(r.gaps, 1);
+        assert_eq!(r.episodes.len(), 2);
+        assert!(r
+            .episodes
+            .iter()
+            .flat_map(|e| &e.t)
+            .all(|t| (t - 2.0).abs() > 1e-6));
     }
 
     #[test]

@@ -12,7 +12,7 @@ use auvtwin_wire::{DecodeError, Kind, Rejections, StateMsg, VehicleCore};
 use serde::Serialize;
 use tracing::{debug, info, warn};
 
-use crate::policy::{FitOutcome, IdentSettings, Identifier};
+use crate::policy::{FitOutcome, Gate, IdentSettings, Identifier};
 
 /// A model the identifier published.
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
@@ -33,12 +33,24 @@ pub enum IdentifierInput {
     /// continues after it and it is the current model.
     Resume(KoopmanModel),
     /// A model seen on the wire (another identifier's, or this one's own).
+    /// One more than [`MAX_VERSION_JUMP`] versions past this identifier's
+    /// numbering is refused once it has a model: an outside put cannot drag
+    /// the numbering towards the end of the range.
     Seen(KoopmanModel),
+    /// A model (at start or on the wire) that this identifier did not sign:
+    /// never taken, followed or re-served.
+    Untrusted { version: u64, why: String },
     /// A payload of `kind` that did not decode.
     Rejected(Kind, DecodeError),
     /// The identifier now serves the vehicle (at start or taking it over).
     Activate,
 }
+
+/// How far past its own numbering a model seen on the wire may be for the
+/// identifier to follow it (once it has a model): a standby or a second
+/// identifier of the vehicle stays within it, an outside put of version
+/// 900 001 does not.
+pub const MAX_VERSION_JUMP: u64 = 1000;
 
 /// What an identifier core asks its driver to do.
 #[derive(Debug, Clone)]
@@ -68,6 +80,12 @@ auvtwin_wire::stats! {
         runs_seen,
         /// Models from the history or the wire refused for their dimensions.
         models_refused,
+        /// Models refused because this identifier did not sign them
+        /// (signing on: unsigned, another key, a bad signature).
+        models_untrusted,
+        /// Models seen on the wire more than [`MAX_VERSION_JUMP`] versions
+        /// past this identifier's numbering, not followed.
+        version_jumps_refused,
     }
 }
 
@@ -99,6 +117,8 @@ pub struct IdentifierCore {
     rejected: Rejections,
     published: Vec<Published>,
     resumed_from: Option<u64>,
+    /// The last gate decision's figures.
+    last_gate: Option<Gate>,
     out: VecDeque<IdentifierOutput>,
 }
 
@@ -120,6 +140,7 @@ impl IdentifierCore {
             rejected: Rejections::default(),
             published: Vec::new(),
             resumed_from: None,
+            last_gate: None,
             out: VecDeque::new(),
         }
     }
@@ -143,6 +164,11 @@ impl IdentifierCore {
             runs_seen: self.policy.runs_seen(),
             ..self.stats
         }
+    }
+
+    /// The figures of the last gate decision (None before the first fit).
+    pub fn last_gate(&self) -> Option<Gate> {
+        self.last_gate
     }
 
     pub fn rejections(&self) -> &Rejections {
@@ -202,21 +228,27 @@ impl IdentifierCore {
         let (outcome, model) = self.policy.maybe_fit();
         match outcome {
             FitOutcome::Waiting => {}
-            FitOutcome::Accepted { candidate, current } => {
+            FitOutcome::Accepted(gate) => {
+                self.last_gate = Some(gate);
                 let Some(mut m) = model else { return };
                 m.provenance.last_step = Some(st.k);
-                info!(vehicle = %self.vehicle, version = m.version, k = st.k, candidate, ?current, "publishing model");
+                info!(vehicle = %self.vehicle, version = m.version, k = st.k, candidate = gate.candidate,
+                    reference = ?gate.reference, persistence = gate.persistence, windows = gate.windows,
+                    "publishing model");
                 self.published.push(Published {
                     version: m.version,
                     k: st.k,
-                    holdout_rel_rmse: candidate,
+                    holdout_rel_rmse: gate.candidate,
                 });
                 self.stats.models += 1;
                 self.out.push_back(IdentifierOutput::Publish(m));
             }
-            FitOutcome::Rejected { candidate, current } => {
+            FitOutcome::Rejected(gate) => {
+                self.last_gate = Some(gate);
                 self.stats.rejected_candidates += 1;
-                debug!(vehicle = %self.vehicle, candidate, current, "candidate rejected by the gate");
+                debug!(vehicle = %self.vehicle, k = st.k, candidate = gate.candidate,
+                    reference = ?gate.reference, persistence = gate.persistence, windows = gate.windows,
+                    "candidate rejected by the gate");
             }
             FitOutcome::Failed(e) => {
                 self.stats.failed_fits += 1;
@@ -243,14 +275,27 @@ impl VehicleCore for IdentifierCore {
                 }
             }
             IdentifierInput::Seen(model) => {
-                if self
-                    .policy
-                    .current()
-                    .is_none_or(|c| model.version > c.version)
-                {
+                let Some(current) = self.policy.current() else {
                     debug!(vehicle = %self.vehicle, version = model.version, "model seen elsewhere");
                     self.take(model);
+                    return;
+                };
+                if model.version <= current.version {
+                    return;
                 }
+                let bound = self.policy.next_version().saturating_add(MAX_VERSION_JUMP);
+                if model.version > bound {
+                    self.stats.version_jumps_refused += 1;
+                    warn!(vehicle = %self.vehicle, version = model.version, next = self.policy.next_version(),
+                        "model seen with a version jump past {MAX_VERSION_JUMP}: not followed");
+                    return;
+                }
+                debug!(vehicle = %self.vehicle, version = model.version, "model seen elsewhere");
+                self.take(model);
+            }
+            IdentifierInput::Untrusted { version, why } => {
+                self.stats.models_untrusted += 1;
+                warn!(vehicle = %self.vehicle, version, why, "model refused: not signed by this identifier");
             }
             IdentifierInput::Rejected(kind, e) => self.rejected.count(&self.vehicle, kind, &e),
             IdentifierInput::Activate => self.active = true,

@@ -12,10 +12,10 @@ mod policy;
 
 pub use crate::core::{
     IdentifierCore, IdentifierInput, IdentifierOutput, IdentifierStats, IdentifierVehicleReport,
-    Published,
+    Published, MAX_VERSION_JUMP,
 };
 pub use history::{HistoryError, ModelHistory, Scan, WRITE_PAUSE};
 pub use policy::{
-    FitOutcome, IdentSettings, IdentSettingsError, Identifier, ResumeError,
+    FitOutcome, Gate, IdentSettings, IdentSettingsError, Identifier, ResumeError,
     FIRST_MODEL_MAX_REL_RMSE,
 };

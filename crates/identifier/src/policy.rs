@@ -170,21 +170,55 @@ struct Sample {
 }
 
 /// The first model is accepted only if its held-out multi-step relative
-/// RMSE is finite and at most this; otherwise the controller keeps exciting.
+/// RMSE is finite, at most this, and below the persistence predictor's by
+/// the margin; otherwise the controller keeps exciting.
 pub const FIRST_MODEL_MAX_REL_RMSE: f64 = 0.5;
+
+/// The figures a gate decision rests on: held-out multi-step relative RMSEs
+/// over the same windows.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Gate {
+    /// The candidate's.
+    pub candidate: f64,
+    /// The model it is compared with: the model in use, or, when the model
+    /// in use cannot be scored (its error is not finite), the newest model
+    /// that could (None: there is none, the first-model rule applies).
+    pub reference: Option<f64>,
+    /// The persistence predictor's (v_{k+j} = v_k over each window): doing
+    /// nothing. A candidate must beat it.
+    pub persistence: f64,
+    /// Windows scored (they tolerate missing states: see
+    /// [`Identifier::holdout_windows`]).
+    pub windows: usize,
+}
+
+impl Gate {
+    /// Whether the candidate replaces the reference: finite, below the
+    /// persistence predictor, and below the reference by `margin` (the
+    /// first model: below persistence by the margin and at most
+    /// [`FIRST_MODEL_MAX_REL_RMSE`]).
+    pub fn accepts(&self, margin: f64) -> bool {
+        let c = self.candidate;
+        if !(c.is_finite() && self.persistence.is_finite()) {
+            return false;
+        }
+        match self.reference {
+            Some(r) => c < (1.0 - margin) * r && c < self.persistence,
+            None => c <= FIRST_MODEL_MAX_REL_RMSE && c < (1.0 - margin) * self.persistence,
+        }
+    }
+}
 
 /// What happened to a candidate.
 #[derive(Debug, Clone, PartialEq)]
 pub enum FitOutcome {
     /// Not yet time to fit.
     Waiting,
-    /// A new model to publish (its held-out error, and the current model's).
-    Accepted {
-        candidate: f64,
-        current: Option<f64>,
-    },
-    /// The candidate did not beat the current model by the margin.
-    Rejected { candidate: f64, current: f64 },
+    /// A new model to publish, and the figures that let it through.
+    Accepted(Gate),
+    /// The candidate did not beat the reference by the margin, or doing
+    /// nothing.
+    Rejected(Gate),
     /// The fit failed (too few or degenerate samples).
     Failed(String),
 }
@@ -209,6 +243,10 @@ pub struct Identifier {
     samples_seen: u64,
     runs_seen: u64,
     current: Option<KoopmanModel>,
+    /// The newest model whose held-out error was finite when scored: what a
+    /// candidate is compared with while the current one cannot be scored
+    /// (a model put on the wire whose predictions overflow).
+    scored: Option<KoopmanModel>,
     next_version: u64,
 }
 
@@ -228,6 +266,7 @@ impl Identifier {
             samples_seen: 0,
             runs_seen: 0,
             current: None,
+            scored: None,
             next_version: 1,
         }
     }
@@ -266,6 +305,11 @@ impl Identifier {
 
     pub fn current(&self) -> Option<&KoopmanModel> {
         self.current.as_ref()
+    }
+
+    /// The version the next accepted model gets.
+    pub fn next_version(&self) -> u64 {
+        self.next_version
     }
 
     pub fn samples_seen(&self) -> u64 {
@@ -308,6 +352,7 @@ impl Identifier {
             self.acc.clear();
             self.blocks.clear();
             self.current = None;
+            self.scored = None;
             self.last = None;
             self.gap = false;
             self.since_fit = 0;
@@ -400,23 +445,11 @@ impl Identifier {
         if let Err(e) = model.validate() {
             return (FitOutcome::Failed(e.to_string()), None);
         }
-        let candidate = self.holdout_error(&model);
-        let current = self.current.as_ref().map(|m| self.holdout_error(m));
-        let accept = match current {
-            None => candidate.is_finite() && candidate <= FIRST_MODEL_MAX_REL_RMSE,
-            Some(c) => {
-                candidate.is_finite() && (!c.is_finite() || candidate < (1.0 - self.cfg.margin) * c)
-            }
-        };
-        if !accept {
-            return (
-                FitOutcome::Rejected {
-                    candidate,
-                    current: current.unwrap_or(FIRST_MODEL_MAX_REL_RMSE),
-                },
-                None,
-            );
+        let gate = self.gate(&model);
+        if !gate.accepts(self.cfg.margin) {
+            return (FitOutcome::Rejected(gate), None);
         }
+        let candidate = gate.candidate;
         model.version = self.next_version;
         self.next_version = self.next_version.saturating_add(1);
         model.provenance.validation_rel_rmse = Some(candidate);
@@ -431,31 +464,117 @@ impl Identifier {
             }
         );
         self.current = Some(model.clone());
-        (FitOutcome::Accepted { candidate, current }, Some(model))
+        self.scored = Some(model.clone());
+        (FitOutcome::Accepted(gate), Some(model))
+    }
+
+    /// Scores `candidate`, the reference and the persistence predictor on
+    /// the held-out windows. The reference is the current model while its
+    /// error is finite (it then becomes the scored one), else the newest
+    /// model that scored finite.
+    fn gate(&mut self, candidate: &KoopmanModel) -> Gate {
+        let windows = self.holdout_windows();
+        let score = |m: &KoopmanModel| self.windows_error(m, &windows);
+        let current = self.current.as_ref().map(|c| (c, score(c)));
+        let mut newly_scored = None;
+        let mut reference = None;
+        if let Some((c, e)) = current.filter(|(_, e)| e.is_finite()) {
+            reference = Some(e);
+            if self.scored.as_ref().is_none_or(|s| s.version != c.version) {
+                newly_scored = Some(c.clone());
+            }
+        }
+        if reference.is_none() {
+            reference = self.scored.as_ref().map(score).filter(|e| e.is_finite());
+        }
+        let gate = Gate {
+            candidate: score(candidate),
+            reference,
+            persistence: self.persistence_error(&windows),
+            windows: windows.len(),
+        };
+        if newly_scored.is_some() {
+            self.scored = newly_scored;
+        }
+        gate
+    }
+
+    /// The held-out windows, as (first sample, length): each run of
+    /// contiguous samples of at least `val_horizon / 2` (and 2) is cut into
+    /// windows of `val_horizon` starting every `val_horizon / 4`, the last
+    /// one ending with the run (a run shorter than `val_horizon` is one
+    /// window). A lost state ends a run rather than every window across it,
+    /// so one state lost in every hundred leaves windows to score.
+    pub fn holdout_windows(&self) -> Vec<(usize, usize)> {
+        let h = self.cfg.val_horizon.max(1);
+        let (min_len, stride) = ((h / 2).max(2), (h / 4).max(1));
+        let n = self.holdout.len();
+        let mut out = Vec::new();
+        let mut a = 0;
+        while a < n {
+            let mut b = a + 1;
+            while b < n && self.holdout[b].continues {
+                b += 1;
+            }
+            let len = b - a;
+            if len >= min_len {
+                if len <= h {
+                    out.push((a, len));
+                } else {
+                    let mut start = a;
+                    while start + h <= b {
+                        out.push((start, h));
+                        start += stride;
+                    }
+                    if out.last().is_some_and(|&(s, _)| s + h < b) {
+                        out.push((b - h, h));
+                    }
+                }
+            }
+            a = b;
+        }
+        out
     }
 
     /// The validation metric ([`auvtwin_koopman::multistep_rel_rmse`]) of
-    /// `model` over the held-out windows of `val_horizon` contiguous
-    /// samples (∞ without one).
-    pub fn holdout_error(&self, model: &KoopmanModel) -> f64 {
-        let h = self.cfg.val_horizon;
-        let samples: Vec<Sample> = self.holdout.iter().copied().collect();
-        let (mut starts, mut start) = (Vec::new(), 0);
-        while start + h <= samples.len() {
-            if samples[start + 1..start + h].iter().all(|s| s.continues) {
-                starts.push(start);
-                start += h;
-            } else {
-                start += 1;
-            }
-        }
-        let inputs: Vec<f64> = samples.iter().map(|s| s.s).collect();
-        let truth: Vec<f64> = samples.iter().map(|s| s.v_next).collect();
-        let windows = starts.iter().map(|&i| Window {
-            v0: samples[i].v,
-            inputs: &inputs[i..i + h],
-            truth: &truth[i..i + h],
+    /// `model` over `windows` of the held-out samples (∞ without one).
+    fn windows_error(&self, model: &KoopmanModel, windows: &[(usize, usize)]) -> f64 {
+        let (inputs, truth): (Vec<f64>, Vec<f64>) =
+            self.holdout.iter().map(|s| (s.s, s.v_next)).unzip();
+        let windows = windows.iter().map(|&(i, len)| Window {
+            v0: self.holdout[i].v,
+            inputs: &inputs[i..i + len],
+            truth: &truth[i..i + len],
         });
         multistep_rel_rmse(model, windows).unwrap_or(f64::INFINITY)
+    }
+
+    /// The persistence predictor's error over `windows`, by the same metric
+    /// (∞ without a window or with all speeds 0).
+    fn persistence_error(&self, windows: &[(usize, usize)]) -> f64 {
+        let (mut se, mut ss) = (0.0, 0.0);
+        for &(i, len) in windows {
+            let v0 = self.holdout[i].v;
+            for smp in self.holdout.range(i..i + len) {
+                se += (smp.v_next - v0).powi(2);
+                ss += smp.v_next * smp.v_next;
+            }
+        }
+        if ss > 0.0 {
+            (se / ss).sqrt()
+        } else {
+            f64::INFINITY
+        }
+    }
+
+    /// The validation metric of `model` over the held-out windows
+    /// ([`Identifier::holdout_windows`]; ∞ without one).
+    pub fn holdout_error(&self, model: &KoopmanModel) -> f64 {
+        self.windows_error(model, &self.holdout_windows())
+    }
+
+    /// The persistence predictor's error over the held-out windows.
+    pub fn persistence_error_now(&self) -> f64 {
+        self.persistence_error(&self.holdout_windows())
     }
 }

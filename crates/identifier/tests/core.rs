@@ -98,3 +98,33 @@ fn a_frozen_core_publishes_once() {
     let published = feed(&mut c, 0, 2000);
     assert_eq!(published, vec![1]);
 }
+
+#[test]
+fn a_version_jump_on_the_wire_is_not_followed_and_an_untrusted_model_is_counted() {
+    let mut c = serving(quick());
+    let first = models(&mut c, 0, 800);
+    let m = first.last().expect("a model").clone();
+    // An outside put at version 900 001: not followed, the numbering goes on.
+    let mut foreign = m.clone();
+    foreign.version = 900_001;
+    c.handle_input(IdentifierInput::Seen(foreign), Instant::now());
+    assert_eq!(c.current().unwrap().version, m.version);
+    assert_eq!(c.stats().version_jumps_refused, 1);
+    // A model within the bound (a second identifier of the vehicle) is.
+    let mut peer = m.clone();
+    peer.version = m.version + 5;
+    c.handle_input(IdentifierInput::Seen(peer), Instant::now());
+    assert_eq!(c.current().unwrap().version, m.version + 5);
+    let next = feed(&mut c, 800, 200);
+    assert_eq!(next.first(), Some(&(m.version + 6)), "{next:?}");
+    // A model this identifier did not sign is counted, and changes nothing.
+    c.handle_input(
+        IdentifierInput::Untrusted {
+            version: 5_000,
+            why: "the model is not signed".into(),
+        },
+        Instant::now(),
+    );
+    assert_eq!(c.stats().models_untrusted, 1);
+    assert!(c.current().unwrap().version < 5_000);
+}

@@ -5,7 +5,7 @@ mod common;
 
 use auvtwin_identifier::{FitOutcome, IdentSettings, Identifier, FIRST_MODEL_MAX_REL_RMSE};
 use auvtwin_koopman::KoopmanModel;
-use common::{feed, input, plant_step, quick, rollout_rel_rmse, DRAG};
+use common::{feed, feed_losing, input, plant_step, quick, rollout_rel_rmse, DRAG};
 
 #[test]
 fn samples_pair_only_consecutive_steps_of_one_run() {
@@ -62,7 +62,7 @@ fn samples_paired_as_the_twin_sends_them_give_a_model_that_predicts_the_plant() 
         let s = input(k);
         shifted.observe("r", k, 0.01, v, s);
         v = plant_step(v, s, DRAG);
-        if let (FitOutcome::Accepted { .. }, Some(m)) = shifted.maybe_fit() {
+        if let (FitOutcome::Accepted(_), Some(m)) = shifted.maybe_fit() {
             out.push(m);
         }
     }
@@ -80,7 +80,7 @@ fn the_gate_holds_back_refits_of_an_unchanged_plant_and_lets_a_drift_through() {
     assert!(!before.is_empty());
     let refits = before.len() - 1;
     assert!(
-        refits <= 10,
+        refits <= 6,
         "{refits} of 25 stationary refits published: the gate let them through"
     );
     let old = before.last().unwrap().clone();
@@ -142,7 +142,7 @@ fn sums_that_overflow_are_reset_and_fits_resume() {
                 assert!(why.contains("not finite"), "{why}");
                 failed += 1;
             }
-            (FitOutcome::Accepted { .. }, Some(m)) => models.push(m),
+            (FitOutcome::Accepted(_), Some(m)) => models.push(m),
             _ => {}
         }
     }
@@ -165,15 +165,12 @@ fn the_first_model_must_be_finite_and_good_enough() {
         let v = ((x >> 11) as f64 / (1u64 << 53) as f64) - 0.5;
         id.observe("r", k, 0.01, v, input(k));
         match id.maybe_fit() {
-            (FitOutcome::Accepted { candidate, .. }, _) => {
-                assert!(candidate <= FIRST_MODEL_MAX_REL_RMSE);
+            (FitOutcome::Accepted(gate), _) => {
+                assert!(gate.candidate <= FIRST_MODEL_MAX_REL_RMSE);
                 published += 1;
             }
-            (FitOutcome::Rejected { candidate, .. }, _) => {
-                assert!(
-                    candidate > FIRST_MODEL_MAX_REL_RMSE || candidate.is_nan(),
-                    "{candidate}"
-                );
+            (FitOutcome::Rejected(gate), _) => {
+                assert!(!gate.accepts(IdentSettings::default().margin), "{gate:?}");
             }
             _ => {}
         }
@@ -217,5 +214,149 @@ fn the_window_holds_its_whole_blocks_plus_the_block_being_filled() {
         (lo, hi),
         (w, w + 100 - 1),
         "as documented on IdentSettings::window"
+    );
+}
+
+#[test]
+fn one_state_lost_in_every_hundred_does_not_stall_identification() {
+    // The service's windows (300 held out, scored over 100 steps): with one
+    // state in every 100 lost no 100 contiguous samples exist. Scored only
+    // on whole contiguous windows, the held-out error was ∞ and no model was
+    // ever published.
+    let cfg = IdentSettings {
+        first_fit: 1000,
+        refit_every: 500,
+        holdout: 300,
+        val_horizon: 100,
+        input_map: auvtwin_koopman::InputMap::SignedSquare,
+        ..IdentSettings::default()
+    };
+    let mut id = Identifier::new(cfg);
+    let before = feed_losing(&mut id, "r", 0, 3000, DRAG, |k| k % 100 == 0);
+    let first = before.first().expect("a model although states are lost");
+    assert!(rollout_rel_rmse(first, DRAG) <= 0.1);
+    assert!(
+        id.holdout_windows().len() >= 3,
+        "{:?}",
+        id.holdout_windows()
+    );
+    // The plant changes: the identifier goes on publishing.
+    let after = feed_losing(&mut id, "r", 3000, 4000, 4.0 * DRAG, |k| k % 100 == 0);
+    let new = after
+        .last()
+        .expect("a model after the drift, states still lost");
+    assert!(
+        rollout_rel_rmse(new, 4.0 * DRAG) < 0.75 * rollout_rel_rmse(first, 4.0 * DRAG),
+        "the refit does not follow the drift"
+    );
+}
+
+#[test]
+fn the_gate_compares_with_doing_nothing() {
+    let gate = |candidate, reference, persistence| auvtwin_identifier::Gate {
+        candidate,
+        reference,
+        persistence,
+        windows: 9,
+    };
+    // A first model of 0.2 is under the old bar of 0.5 but worse than
+    // holding the speed (0.05): refused. Better than holding it by the
+    // margin: taken.
+    assert!(!gate(0.2, None, 0.05).accepts(0.05));
+    assert!(!gate(0.049, None, 0.05).accepts(0.05));
+    assert!(gate(0.04, None, 0.05).accepts(0.05));
+    assert!(!gate(0.4, None, 0.9).accepts(0.05) || 0.4 <= FIRST_MODEL_MAX_REL_RMSE);
+    assert!(!gate(0.6, None, 0.9).accepts(0.05));
+    // A refit must beat the model in use by the margin and doing nothing.
+    assert!(gate(0.01, Some(0.02), 0.05).accepts(0.05));
+    assert!(!gate(0.0195, Some(0.02), 0.05).accepts(0.05));
+    assert!(!gate(0.06, Some(0.2), 0.05).accepts(0.05));
+    // Nothing that cannot be scored passes.
+    assert!(!gate(f64::NAN, None, 0.05).accepts(0.05));
+    assert!(!gate(0.01, None, f64::INFINITY).accepts(0.05));
+}
+
+#[test]
+fn the_persistence_score_is_the_held_speed_over_each_window() {
+    let mut id = Identifier::new(IdentSettings {
+        holdout: 8,
+        val_horizon: 4,
+        ..IdentSettings::default()
+    });
+    // Speeds 1, 2, …, 9: samples (v_k, v_{k+1}) = (1,2) … (8,9).
+    for k in 0..9u64 {
+        id.observe("r", k, 0.1, (k + 1) as f64, 0.0);
+    }
+    // Windows of 4 every 1 step: starts 0..=4, each predicting v0 for 4 steps.
+    let windows = id.holdout_windows();
+    assert_eq!(windows, [(0, 4), (1, 4), (2, 4), (3, 4), (4, 4)]);
+    let (mut se, mut ss) = (0.0, 0.0);
+    for start in 0..=4 {
+        let v0 = (start + 1) as f64;
+        for j in 1..=4 {
+            let truth = v0 + j as f64;
+            se += (truth - v0) * (truth - v0);
+            ss += truth * truth;
+        }
+    }
+    let want = (se / ss).sqrt();
+    assert!((id.persistence_error_now() - want).abs() < 1e-12);
+    // A lost state splits the run: runs shorter than half a window are not
+    // scored, the rest are.
+    let mut id = Identifier::new(IdentSettings {
+        holdout: 8,
+        val_horizon: 4,
+        ..IdentSettings::default()
+    });
+    for k in [0u64, 1, 2, 3, 5, 6, 7, 8, 9] {
+        id.observe("r", k, 0.1, k as f64, 0.0);
+    }
+    // Samples (0,1) (1,2) (2,3) | (5,6) … (8,9): runs of 3 and 4.
+    assert_eq!(id.holdout_windows(), [(0, 3), (3, 4)]);
+}
+
+#[test]
+fn a_model_whose_error_cannot_be_computed_is_never_the_one_compared_with() {
+    let mut id = Identifier::new(quick());
+    let first = feed(&mut id, "r", 0, 1000, DRAG);
+    let good = first.last().expect("a model").clone();
+    let published_before = first.len();
+    // A well-formed model whose predictions overflow (B near 1e300) seen
+    // on the wire becomes the current model: its error is NaN.
+    let mut poison = good.clone();
+    poison.b *= 1e300;
+    poison.version = good.version + 1;
+    poison.validate().expect("well-formed");
+    id.resume_after(poison).unwrap();
+    assert!(!id.holdout_error(id.current().unwrap()).is_finite());
+    // Refits of the unchanged plant are still compared with the good model:
+    // as few get through as before it came (with the NaN as the reference,
+    // every finite candidate did).
+    let (mut v, mut s_prev) = (0.0, 0.0);
+    let (mut accepted, mut decisions) = (0, 0);
+    for k in 1000..3000u64 {
+        id.observe("r", k, 0.01, v, s_prev);
+        let s = input(k);
+        v = plant_step(v, s, DRAG);
+        s_prev = s;
+        match id.maybe_fit() {
+            (FitOutcome::Accepted(g), _) | (FitOutcome::Rejected(g), _) => {
+                decisions += 1;
+                let r = g.reference.expect("the good model is the reference");
+                assert!(r.is_finite(), "{g:?}");
+            }
+            _ => {}
+        }
+        if id
+            .current()
+            .is_some_and(|m| m.version > good.version + 1 + accepted)
+        {
+            accepted += 1;
+        }
+    }
+    assert!(decisions >= 15, "{decisions}");
+    assert!(
+        accepted <= published_before as u64 + 2,
+        "{accepted} of {decisions} refits published after the poison"
     );
 }

@@ -273,6 +273,10 @@ pub async fn ask_models(
     match session
         .get(key)
         .target(zenoh::query::QueryTarget::All)
+        // Every reply, not one per key: a hostile responder's reply on the
+        // held key must not hide a controller's genuine one (each is checked
+        // by the service, the newest it trusts taken).
+        .consolidation(zenoh::query::ConsolidationMode::None)
         .timeout(timeout)
         .await
     {
@@ -304,6 +308,10 @@ pub async fn ask_models_into(
     let asked = session
         .get(key)
         .target(zenoh::query::QueryTarget::All)
+        // Every reply, not one per key: a hostile responder's reply on the
+        // held key must not hide a controller's genuine one (each is checked
+        // by the service, the newest it trusts taken).
+        .consolidation(zenoh::query::ConsolidationMode::None)
         .timeout(timeout)
         .callback(move |reply| {
             if let Ok(sample) = reply.result() {

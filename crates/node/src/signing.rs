@@ -12,7 +12,7 @@ use std::path::Path;
 use auvtwin_koopman::KoopmanModel;
 use auvtwin_wire::{signed_bytes, ModelSignature};
 use ed25519_dalek::pkcs8::{DecodePrivateKey, DecodePublicKey};
-use ed25519_dalek::{Signer, Verifier};
+use ed25519_dalek::Signer;
 pub use ed25519_dalek::{SigningKey, VerifyingKey};
 
 /// A key file that cannot be used, or a model that does not verify.
@@ -70,8 +70,10 @@ fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// Lower-case hex only, the one spelling [`hex`] writes (`u8::from_str_radix`
+/// alone would take `+f` and upper case).
 fn unhex(s: &str) -> Option<Vec<u8>> {
-    if !s.len().is_multiple_of(2) {
+    if !s.len().is_multiple_of(2) || !s.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f')) {
         return None;
     }
     (0..s.len())
@@ -135,7 +137,25 @@ pub fn verify(
         .and_then(|b| b.try_into().ok())
         .ok_or_else(invalid)?;
     let bytes = signed_bytes(vehicle, model).map_err(|e| SigningError::Encode(e.to_string()))?;
+    // Strict: no small-order key, no non-canonical signature (a second
+    // valid spelling of the same signature).
     trusted
-        .verify(&bytes, &ed25519_dalek::Signature::from_bytes(&sig))
+        .verify_strict(&bytes, &ed25519_dalek::Signature::from_bytes(&sig))
         .map_err(|_| invalid())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_byte_string_has_one_hex_spelling() {
+        assert_eq!(unhex("00ff7a"), Some(vec![0, 255, 0x7a]));
+        assert_eq!(unhex(&hex(&[1, 2, 254])), Some(vec![1, 2, 254]));
+        // `u8::from_str_radix` alone takes each of these.
+        for other in ["+f", "+f00", "FF", "0A", "-1", " f"] {
+            assert_eq!(unhex(other), None, "{other}");
+        }
+        assert_eq!(unhex("abc"), None);
+    }
 }

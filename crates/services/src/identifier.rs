@@ -187,17 +187,39 @@ impl Service for Identifier {
                 Err(e) => IdentifierInput::Rejected(Kind::State, e),
             },
             MODEL | HELD => match decode_for::<ModelMsg>(s.payload, &v.id) {
-                Ok(m) if port == HELD => {
-                    let taken = v
-                        .core()
-                        .current()
-                        .is_none_or(|c| m.model.version > c.version);
-                    if taken {
-                        v.hold(s.payload.to_vec());
+                Ok(m) => {
+                    // Signing on: only what this identifier signed is taken,
+                    // followed or re-served, checked before anything else.
+                    if let Some(key) = &self.cfg.sign_key {
+                        let own = key.verifying_key();
+                        let checked = auvtwin_node::signing::verify(
+                            &own,
+                            &v.id,
+                            &m.model,
+                            m.signature.as_ref(),
+                        );
+                        if let Err(e) = checked {
+                            return Some(IdentifierInput::Untrusted {
+                                version: m.model.version,
+                                why: e.to_string(),
+                            });
+                        }
                     }
-                    IdentifierInput::Resume(m.model)
+                    if port == HELD {
+                        let taken = v
+                            .core()
+                            .current()
+                            .is_none_or(|c| m.model.version > c.version);
+                        // Re-served only if it is this identifier's own
+                        // signed payload (unsigned: nothing proves it is).
+                        if taken && self.cfg.sign_key.is_some() {
+                            v.hold(s.payload.to_vec());
+                        }
+                        IdentifierInput::Resume(m.model)
+                    } else {
+                        IdentifierInput::Seen(m.model)
+                    }
                 }
-                Ok(m) => IdentifierInput::Seen(m.model),
                 Err(e) => IdentifierInput::Rejected(Kind::Model, e),
             },
             _ => return None,
@@ -236,16 +258,32 @@ impl Service for Identifier {
     }
 
     fn status(&self, core: &IdentifierCore, state: &str, uptime_s: f64) -> StatusMsg {
+        let mut extra = vec![(
+            "model_version",
+            core.current().map_or(0.0, |m| m.version as f64),
+        )];
+        // The last gate decision's figures (finite ones: a status carries
+        // no NaN).
+        if let Some(g) = core.last_gate() {
+            let figures = [
+                ("gate_candidate", Some(g.candidate)),
+                ("gate_reference", g.reference),
+                ("gate_persistence", Some(g.persistence)),
+                ("gate_windows", Some(g.windows as f64)),
+            ];
+            extra.extend(
+                figures
+                    .into_iter()
+                    .filter_map(|(k, v)| v.filter(|v| v.is_finite()).map(|v| (k, v))),
+            );
+        }
         status_of(
             Role::Identifier,
             state,
             uptime_s,
             &core.stats(),
             core.rejections(),
-            &[(
-                "model_version",
-                core.current().map_or(0.0, |m| m.version as f64),
-            )],
+            &extra,
         )
     }
 

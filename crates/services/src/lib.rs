@@ -21,3 +21,14 @@ pub mod report;
 pub mod ros2;
 pub mod tools;
 pub mod twin;
+
+/// 64 random bits of the OS (the keys std's hash maps are seeded with), for
+/// run ids: two runs started in the same nanosecond, or on a host whose
+/// clock is unset, still differ. Never a simulation's draw (those come from
+/// the seed).
+pub(crate) fn random_bits() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u64(auvtwin_domain::unix_ns());
+    h.finish()
+}

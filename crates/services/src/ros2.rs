@@ -533,7 +533,7 @@ pub async fn run(
     let run_id = cfg
         .run_id
         .clone()
-        .unwrap_or_else(|| format!("ros2-{:x}", auvtwin_domain::unix_ns()));
+        .unwrap_or_else(|| format!("ros2-{:016x}", crate::random_bits()));
     let settings = DriverSettings {
         host: HostSettings::active(Vehicles::List(cfg.vehicles.clone())),
         status_period: cfg.status_period,

@@ -529,13 +529,9 @@ impl Service for Twin {
     }
 }
 
-/// A random run id (the seed plus 64 random bits of the OS: two twins
-/// started in the same nanosecond still differ).
+/// A random run id: the seed and [`crate::random_bits`].
 fn random_run_id(seed: u64) -> String {
-    use std::hash::{BuildHasher, Hasher};
-    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
-    h.write_u64(auvtwin_domain::unix_ns());
-    format!("{seed:x}-{:016x}", h.finish())
+    format!("{seed:x}-{:016x}", crate::random_bits())
 }
 
 /// Runs the twin until every vehicle has run `steps` or `shutdown` resolves.

@@ -106,6 +106,11 @@ pub struct FitOptions {
     /// With `csv` or `mcap`: the fraction of episodes, the last ones, held out to
     /// validate the model on the user's own data (0: none).
     pub holdout: f64,
+    /// With `csv` or a bag: the data comes from `plant` (named on the
+    /// command line), so the model is also scored on fresh trajectories of
+    /// it. Generated data always is; a user's vehicle is not the built-in
+    /// plant, and its score there would mean nothing.
+    pub data_from_plant: bool,
 }
 
 impl FitOptions {
@@ -124,6 +129,7 @@ impl FitOptions {
             csv: None,
             bag: None,
             holdout: DEFAULT_HOLDOUT,
+            data_from_plant: false,
         }
     }
 
@@ -180,10 +186,15 @@ pub struct FitReport {
     pub alpha: f64,
     pub seed: u64,
     pub fit_ms: f64,
-    /// Square wave (period 10 steps, amplitude 0.8 · s_amp, 100 steps) from v0 = 0, then v0 = −0.1.
-    pub square_wave_rel_rmse: [f64; 2],
-    /// Median multi-step relative RMSE over 200 fresh random trajectories.
-    pub random_rel_rmse_median: f64,
+    /// On the plant (generated data, or `--csv`/`--bag` with the plant
+    /// named): a square wave (period 10 steps, amplitude 0.8 · s_amp, 100
+    /// steps) from v0 = 0, then v0 = −0.1. Absent for a user's data.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub square_wave_rel_rmse: Option<[f64; 2]>,
+    /// On the plant, as above: median multi-step relative RMSE over 200
+    /// fresh random trajectories.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub random_rel_rmse_median: Option<f64>,
     pub spectral_radius: f64,
     /// With `--csv` or a bag: episodes held out (the last ones), and the
     /// validation metric (multi-step relative RMSE pooled over windows of
@@ -382,9 +393,11 @@ pub fn fit(opts: &FitOptions, progress: &mut dyn Progress) -> Result<Fitted> {
     let (held, held_gaps) = split_at_gaps(held, dt);
     gaps += held_gaps;
     let holdout_rel_rmse = holdout_rel_rmse(&model, &held, ((1.0 / dt).round() as usize).max(1));
-    let square = square_wave_rmse(&model, opts);
-    let random = random_rmse_median(&model, opts);
-    model.provenance.validation_rel_rmse = Some(random);
+    let generated = opts.csv.is_none() && opts.bag.is_none();
+    let on_plant = generated || opts.data_from_plant;
+    let square = on_plant.then(|| square_wave_rmse(&model, opts));
+    let random = on_plant.then(|| random_rmse_median(&model, opts));
+    model.provenance.validation_rel_rmse = if generated { random } else { holdout_rel_rmse };
     let report = FitReport {
         source,
         samples: acc.samples(),
@@ -505,15 +518,18 @@ impl std::fmt::Display for FitReport {
                 "dropped       line {line}: a part of a line at the end (its writer stopped in it)"
             )?;
         }
-        writeln!(
-            f,
-            "square wave   rel. RMSE {:.4} (v0 = 0), {:.4} (v0 = -0.1)",
-            r.square_wave_rel_rmse[0], r.square_wave_rel_rmse[1]
-        )?;
-        writeln!(
-            f,
-            "random test   median rel. RMSE {:.4} over 200 fresh trajectories",
-            r.random_rel_rmse_median
-        )
+        if let Some([a, b]) = r.square_wave_rel_rmse {
+            writeln!(
+                f,
+                "square wave   rel. RMSE {a:.4} (v0 = 0), {b:.4} (v0 = -0.1)"
+            )?;
+        }
+        if let Some(e) = r.random_rel_rmse_median {
+            writeln!(
+                f,
+                "random test   median rel. RMSE {e:.4} over 200 fresh trajectories of the plant"
+            )?;
+        }
+        Ok(())
     }
 }

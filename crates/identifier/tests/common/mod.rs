@@ -37,14 +37,28 @@ pub fn input(k: u64) -> f64 {
 /// `k` carries `v_k` and the input that led to it, `s_{k−1}` (0 at the
 /// run's first state). Returns the models accepted.
 pub fn feed(id: &mut Identifier, run: &str, k0: u64, n: u64, drag: f64) -> Vec<KoopmanModel> {
+    feed_losing(id, run, k0, n, drag, |_| false)
+}
+
+/// [`feed`], but the states of the steps `lost` picks never arrive.
+pub fn feed_losing(
+    id: &mut Identifier,
+    run: &str,
+    k0: u64,
+    n: u64,
+    drag: f64,
+    lost: impl Fn(u64) -> bool,
+) -> Vec<KoopmanModel> {
     let (mut v, mut s_prev) = (0.0, 0.0);
     let mut out = Vec::new();
     for k in k0..k0 + n {
-        id.observe(run, k, 0.01, v, s_prev);
+        if !lost(k) {
+            id.observe(run, k, 0.01, v, s_prev);
+        }
         let s = input(k);
         v = plant_step(v, s, drag);
         s_prev = s;
-        if let (FitOutcome::Accepted { .. }, Some(m)) = id.maybe_fit() {
+        if let (FitOutcome::Accepted(_), Some(m)) = id.maybe_fit() {
             out.push(m);
         }
     }
