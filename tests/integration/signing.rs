@@ -62,19 +62,7 @@ fn a_controller_that_trusts_the_identifiers_key_refuses_every_other_model() {
         let mut versions = Vec::new();
         // One state, its command's model version.
         let mut step = async || {
-            let st = StateMsg {
-                schema: SCHEMA,
-                vehicle: "auv1".into(),
-                run_id: "signing".into(),
-                k,
-                t: k as f64 * 0.01,
-                dt: 0.01,
-                v: 0.2,
-                s: 0.0,
-                events: vec![],
-                failsafe: false,
-                limits: None,
-            };
+            let st = StateMsg::plain("auv1", "signing", k, 0.01, 0.2, 0.0);
             test_s
                 .put("auv/auv1/state", encode(&st).unwrap())
                 .await
@@ -244,19 +232,7 @@ fn an_identifier_that_signs_follows_only_the_models_it_signed() {
                     test_s.put("auv/auv1/model", bytes).await.unwrap();
                 }
             }
-            let st = StateMsg {
-                schema: SCHEMA,
-                vehicle: "auv1".into(),
-                run_id: "signing".into(),
-                k,
-                t: k as f64 * 0.01,
-                dt: 0.01,
-                v,
-                s,
-                events: vec![],
-                failsafe: false,
-                limits: None,
-            };
+            let st = StateMsg::plain("auv1", "signing", k, 0.01, v, s);
             test_s
                 .put("auv/auv1/state", encode(&st).unwrap())
                 .await

@@ -30,19 +30,7 @@ fn config() -> ControllerSettings {
 }
 
 fn state(run: &str, k: u64, v: f64, s: f64) -> StateMsg {
-    StateMsg {
-        schema: SCHEMA,
-        vehicle: "auv1".into(),
-        run_id: run.into(),
-        k,
-        t: k as f64 * 0.01,
-        dt: 0.01,
-        v,
-        s,
-        events: vec![],
-        failsafe: false,
-        limits: None,
-    }
+    StateMsg::plain("auv1", run, k, 0.01, v, s)
 }
 
 fn mpc(version: u64) -> Box<Mpc> {

@@ -42,19 +42,7 @@ fn models(c: &mut IdentifierCore, k0: u64, n: u64) -> Vec<auvtwin_koopman::Koopm
         // s applied from k-1 to k: the state carries it.
         let s = (((k * 7919) % 101) as f64 - 50.0) * 0.8;
         v = plant_step(v, s);
-        let st = StateMsg {
-            schema: SCHEMA,
-            vehicle: "auv1".into(),
-            run_id: "r".into(),
-            k,
-            t: k as f64 * 0.01,
-            dt: 0.01,
-            v,
-            s,
-            events: vec![],
-            failsafe: false,
-            limits: None,
-        };
+        let st = StateMsg::plain("auv1", "r", k, 0.01, v, s);
         c.handle_input(IdentifierInput::State(st), Instant::now());
         while let Some(IdentifierOutput::Publish(m)) = c.poll_output() {
             out.push(m);

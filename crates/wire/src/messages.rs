@@ -298,6 +298,26 @@ pub struct StateMsg {
     pub limits: Option<auvtwin_domain::Limits>,
 }
 
+impl StateMsg {
+    /// A plain state at step `k` of a run sampled every `dt` (t = k·dt; no
+    /// event, no failsafe, no limits).
+    pub fn plain(vehicle: &str, run_id: &str, k: u64, dt: f64, v: f64, s: f64) -> Self {
+        StateMsg {
+            schema: SCHEMA,
+            vehicle: vehicle.to_string(),
+            run_id: run_id.to_string(),
+            k,
+            t: k as f64 * dt,
+            dt,
+            v,
+            s,
+            events: Vec::new(),
+            failsafe: false,
+            limits: None,
+        }
+    }
+}
+
 impl Message for StateMsg {
     const WHAT: &'static str = "state";
     fn vehicle(&self) -> Option<&str> {
