@@ -93,6 +93,33 @@ impl Hosts {
         }
     }
 
+    /// Waits until something listens on `port` of host i's loopback.
+    fn wait_local_port(&self, i: usize, port: u16) {
+        let probe = format!("exec 3<>/dev/tcp/127.0.0.1/{port}");
+        poll_until(
+            30.0,
+            &format!("a listener on {port} in {}", self.names[i]),
+            || {
+                self.run(i, &["timeout", "1", "bash", "-c", &probe])
+                    .is_some_and(|(ok, _)| ok)
+            },
+        );
+    }
+
+    /// Runs a command inside host i's namespace: (success, stdout).
+    fn run(&self, i: usize, args: &[&str]) -> Option<(bool, String)> {
+        let out = Command::new("ip")
+            .args(["netns", "exec", &self.names[i]])
+            .args(args)
+            .stderr(Stdio::null())
+            .output()
+            .ok()?;
+        Some((
+            out.status.success(),
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+        ))
+    }
+
     /// Runs the binary inside host i's namespace.
     fn spawn(&self, i: usize, args: &[&str]) -> super::support::Proc {
         Command::new("ip")
@@ -207,7 +234,8 @@ fn three_hosts_over_a_router_ride_out_a_cut_link() {
         vec![
             "--mode".to_string(),
             "client".into(),
-            "--no-multicast-scouting".into(),
+            // Plain TCP to another host: allowed, on this test's own links.
+            "--insecure".into(),
             "-e".into(),
             listen[i].clone(),
         ]
@@ -297,4 +325,89 @@ fn three_hosts_over_a_router_ride_out_a_cut_link() {
         report["failsafe_steps"], report["late_commands"]
     );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The sockets of a namespace from its `/proc/net/{udp,udp6,tcp,tcp6}`:
+/// (protocol, local address:port, remote address:port), in the kernel's hex.
+fn sockets(hosts: &Hosts, i: usize) -> Vec<(String, String, String)> {
+    let mut out = Vec::new();
+    for proto in ["udp", "udp6", "tcp", "tcp6"] {
+        let (_, text) = hosts
+            .run(i, &["cat", &format!("/proc/net/{proto}")])
+            .expect("cat /proc/net");
+        for line in text.lines().skip(1) {
+            let f: Vec<&str> = line.split_whitespace().collect();
+            if f.len() > 2 {
+                out.push((proto.to_string(), f[1].to_string(), f[2].to_string()));
+            }
+        }
+    }
+    out
+}
+
+/// Whether a `/proc/net` address (hex, host byte order for IPv4) is a
+/// loopback or unspecified one.
+fn on_host(addr: &str) -> bool {
+    let ip = addr.split(':').next().unwrap_or("");
+    match ip.len() {
+        // 127.x.x.x is stored little-endian: its last byte is 7F.
+        8 => ip.ends_with("7F") || ip == "00000000",
+        // ::1, ::, or ::ffff:127.x.x.x.
+        32 => {
+            ip == "00000000000000000000000001000000"
+                || ip == "00000000000000000000000000000000"
+                || (ip.starts_with("0000000000000000FFFF0000") && ip.ends_with("7F"))
+        }
+        _ => false,
+    }
+}
+
+#[test]
+fn services_with_no_flags_meet_at_the_hosts_router_and_nothing_leaves_the_host() {
+    let _serial = SERIAL.blocking_lock();
+    // A host of its own (a namespace with a link to the root one, so that
+    // there is a network to leak to): port 7447 is free there, and its
+    // sockets are only this test's.
+    let hosts = match Hosts::make(1) {
+        Ok(h) => h,
+        Err(e) => {
+            skipped(
+                "services_with_no_flags_meet_at_the_hosts_router_and_nothing_leaves_the_host",
+                &format!("cannot make network namespaces here (needs root and `ip netns`): {e}"),
+            );
+            return;
+        }
+    };
+    // No Zenoh flag anywhere: the router on loopback 7447, the services
+    // peers that meet there.
+    let mut router = hosts.spawn(0, &["router"]);
+    hosts.wait_local_port(0, 7447);
+    let mut ctl = hosts.spawn(0, &["controller", "--json"]);
+    let mut ident = hosts.spawn(0, &["identifier"]);
+    let mut twin = hosts.spawn(0, &["twin", "--steps", "3000", "--json"]);
+    std::thread::sleep(Duration::from_millis(1500));
+    let open = sockets(&hosts, 0);
+    assert_eq!(wait_exit(&mut twin, 60.0), Some(0), "twin exit status");
+    let report = json_of(twin);
+    assert_eq!(interrupt(&mut ctl).0, Some(0));
+    assert_eq!(interrupt(&mut ident).0, Some(0));
+    assert_eq!(interrupt(&mut router).0, Some(0));
+    // They found each other: the twin was commanded and a model came.
+    assert_eq!(report["steps"].as_u64(), Some(3000), "{report}");
+    let failsafe = report["failsafe_steps"].as_u64().unwrap();
+    assert!(failsafe <= 5, "{failsafe} failsafe steps: {report}");
+    // Nothing beyond the host: no UDP socket at all (Zenoh's multicast
+    // scouting binds 7446, 0x1D16, and joins 224.0.0.224), every TCP
+    // socket on loopback at both ends.
+    assert!(open.iter().any(|(p, ..)| p.starts_with("tcp")), "{open:?}");
+    for (proto, local, remote) in &open {
+        assert!(
+            !proto.starts_with("udp"),
+            "a UDP socket {local} -> {remote}"
+        );
+        assert!(
+            on_host(local) && on_host(remote),
+            "{proto} socket {local} -> {remote} beyond loopback"
+        );
+    }
 }

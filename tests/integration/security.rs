@@ -513,7 +513,6 @@ async fn clients_with_a_wrong_certificate_password_or_transport_cannot_join_and_
     let plain = ZenohArgs {
         connect: vec![format!("tcp/127.0.0.1:{port}")],
         mode: Some(auvtwin_node::Mode::Client),
-        no_multicast_scouting: true,
         ..ZenohArgs::default()
     };
     refused(

@@ -14,7 +14,7 @@ use auvtwin_controller::{
 };
 use auvtwin_domain::{Limits, Reference};
 use auvtwin_koopman::InputMap;
-use auvtwin_wire::{CommandMode, RpmMsg, StateMsg, VehicleCore, SCHEMA};
+use auvtwin_wire::{CommandMode, RpmMsg, StateMsg, VehicleCore};
 
 fn config() -> ControllerSettings {
     ControllerSettings {

@@ -5,7 +5,7 @@
 use std::time::Instant;
 
 use auvtwin_identifier::{IdentSettings, IdentifierCore, IdentifierInput, IdentifierOutput};
-use auvtwin_wire::{StateMsg, VehicleCore, SCHEMA};
+use auvtwin_wire::{StateMsg, VehicleCore};
 
 fn plant_step(v: f64, s: f64) -> f64 {
     v + 0.01 * (0.0019 * s.abs() * s - 0.04 * v.abs() * v)

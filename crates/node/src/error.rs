@@ -49,11 +49,14 @@ pub enum NodeError {
         source: std::io::Error,
     },
     #[error(
-        "refusing to listen on {endpoint} without TLS: any host that reaches it could \
+        "refusing to {what} {endpoint} without TLS: any host that reaches it could \
          command the vehicles. Use the secured recipe (configs/zenoh/setup.sh, \
-         docs/SECURITY.md), listen on loopback, or give --insecure on a network you trust"
+         docs/SECURITY.md), stay on loopback, or give --insecure on a network you trust"
     )]
-    Insecure { endpoint: String },
+    Insecure {
+        what: &'static str,
+        endpoint: String,
+    },
     #[error("Zenoh config {}: {key} = {value:?} is not a file path", path.display())]
     ConfigPath {
         path: PathBuf,

@@ -37,14 +37,25 @@ pub struct ZenohArgs {
     /// Session mode (default: the config file's, else peer).
     #[arg(long, value_enum)]
     pub mode: Option<Mode>,
-    /// Disable multicast scouting (find peers only through --connect/--listen).
-    #[arg(long)]
+    /// Join Zenoh's multicast scouting (off by default: it answers and
+    /// connects to whatever the LAN offers). Needs --insecure.
+    #[arg(long, conflicts_with = "no_multicast_scouting")]
+    pub multicast_scouting: bool,
+    /// No multicast scouting: the default; kept so that older scripts run.
+    #[arg(long, hide = true)]
     pub no_multicast_scouting: bool,
-    /// Allow listening on a non-loopback address without TLS (warned at
-    /// start): only on a network where every host may command the vehicles.
+    /// Allow what exposes the vehicles beyond this host without TLS (warned
+    /// at start): a listener or a plain-TCP connect beyond loopback,
+    /// multicast scouting. Only on a network where every host may command
+    /// the vehicles.
     #[arg(long)]
     pub insecure: bool,
 }
+
+/// Where a peer or client with no endpoint given looks for the others: a
+/// router on this host (`auvtwin router`, or rmw_zenoh's `rmw_zenohd`),
+/// as a ROS 2 node on rmw_zenoh does.
+pub const LOCAL_ROUTER: &str = "tcp/127.0.0.1:7447";
 
 /// Config keys that hold file paths; a relative one is taken relative to the
 /// config file's own folder, so a host's folder can be moved as a whole.
@@ -79,8 +90,8 @@ fn loopback_listen(mode: &str) -> &'static str {
     }
 }
 
-/// Whether a listen endpoint is reachable only from this host, or protected
-/// by TLS (tls/, quic/), or a local socket.
+/// Whether an endpoint (to listen on or to connect to) stays on this host,
+/// or is protected by TLS (tls/, quic/), or is a local socket.
 pub fn listen_is_safe(endpoint: &str) -> bool {
     let (proto, rest) = endpoint.split_once('/').unwrap_or(("", endpoint));
     match proto {
@@ -108,7 +119,6 @@ impl ZenohArgs {
             listen,
             connect,
             mode: Some(Mode::Peer),
-            no_multicast_scouting: true,
             ..ZenohArgs::default()
         }
     }
@@ -163,11 +173,29 @@ impl ZenohArgs {
         if !self.listen.is_empty() {
             set(&mut config, "listen/endpoints", list(&self.listen))?;
         }
-        if self.no_multicast_scouting {
-            set(&mut config, "scouting/multicast/enabled", "false".into())?;
+        // Multicast scouting only when asked (a config file's own setting
+        // is overridden: the flag is the one switch, and check_exposure
+        // holds it to --insecure).
+        set(
+            &mut config,
+            "scouting/multicast/enabled",
+            self.multicast_scouting.to_string(),
+        )?;
+        let connect_given = !self.connect.is_empty()
+            || self.config.is_some()
+                && config.get_json("connect/endpoints").ok()
+                    != zenoh::Config::default().get_json("connect/endpoints").ok();
+        let mode = Self::mode_of(&config);
+        if !listen_given && !connect_given && mode != "router" {
+            // No endpoint at all: meet the others at a router on this host.
+            set(
+                &mut config,
+                "connect/endpoints",
+                format!("[\"{LOCAL_ROUTER}\"]"),
+            )?;
         }
         if !listen_given {
-            let listen = loopback_listen(&Self::mode_of(&config));
+            let listen = loopback_listen(&mode);
             set(&mut config, "listen/endpoints", listen.into())?;
         }
         // Zenoh's defaults this project replaces; a value a config file sets
@@ -220,7 +248,12 @@ impl ZenohArgs {
     /// The endpoints a config listens on (for its mode: `listen/endpoints`
     /// is a list, or a list per mode).
     fn listening(config: &zenoh::Config) -> Vec<String> {
-        let Ok(text) = config.get_json("listen/endpoints") else {
+        Self::endpoints(config, "listen/endpoints")
+    }
+
+    /// The endpoints of `key` (a list, or a list per mode) for the config's mode.
+    fn endpoints(config: &zenoh::Config, key: &str) -> Vec<String> {
+        let Ok(text) = config.get_json(key) else {
             return Vec::new();
         };
         let value = serde_json::from_str::<serde_json::Value>(&text).unwrap_or_default();
@@ -237,19 +270,36 @@ impl ZenohArgs {
             .unwrap_or_default()
     }
 
-    /// Refuses a listen endpoint outside loopback without TLS, unless
-    /// `--insecure` (then warns).
+    /// Refuses what would expose the vehicles beyond this host without TLS
+    /// — a listen or connect endpoint outside loopback, multicast scouting —
+    /// unless `--insecure` (then warns).
     pub fn check_exposure(&self, config: &zenoh::Config) -> Result<(), NodeError> {
-        for endpoint in Self::listening(config) {
-            if listen_is_safe(&endpoint) {
-                continue;
-            }
+        let listen = Self::listening(config)
+            .into_iter()
+            .map(|e| ("listen on", e));
+        let connect = Self::endpoints(config, "connect/endpoints")
+            .into_iter()
+            .map(|e| ("connect to", e));
+        let mut exposed: Vec<(&str, String)> = listen
+            .chain(connect)
+            .filter(|(_, e)| !listen_is_safe(e))
+            .collect();
+        if config
+            .get_json("scouting/multicast/enabled")
+            .ok()
+            .as_deref()
+            == Some("true")
+        {
+            exposed.push(("join", "multicast scouting".into()));
+        }
+        for (what, endpoint) in exposed {
             if !self.insecure {
-                return Err(NodeError::Insecure { endpoint });
+                return Err(NodeError::Insecure { what, endpoint });
             }
             tracing::warn!(
+                what,
                 %endpoint,
-                "--insecure: listening without TLS; every host that reaches this endpoint may command the vehicles"
+                "--insecure: without TLS; every host that reaches it may command the vehicles"
             );
         }
         Ok(())
@@ -259,7 +309,11 @@ impl ZenohArgs {
     pub async fn open(&self) -> Result<zenoh::Session, NodeError> {
         let config = self.to_config()?;
         self.check_exposure(&config)?;
-        let endpoints = format!("connect {:?}, listen {:?}", self.connect, self.listen);
+        let endpoints = format!(
+            "connect {:?}, listen {:?}",
+            Self::endpoints(&config, "connect/endpoints"),
+            Self::listening(&config)
+        );
         zenoh::open(config)
             .await
             .map_err(|source| NodeError::Open { endpoints, source })
@@ -350,6 +404,77 @@ mod tests {
                 .unwrap(),
             MAX_MESSAGE.to_string()
         );
+    }
+
+    #[test]
+    fn by_default_nothing_leaves_the_host_and_the_services_meet_at_its_router() {
+        let get = |c: &zenoh::Config, key: &str| c.get_json(key).unwrap();
+        // No flags: no multicast scouting, a loopback listener, and the
+        // local router as the meeting point (a router itself connects to
+        // nothing).
+        let peer = ZenohArgs::default();
+        let config = peer.to_config().unwrap();
+        assert_eq!(get(&config, "scouting/multicast/enabled"), "false");
+        assert_eq!(
+            ZenohArgs::endpoints(&config, "connect/endpoints"),
+            [LOCAL_ROUTER]
+        );
+        assert!(peer.check_exposure(&config).is_ok());
+        let router = ZenohArgs {
+            mode: Some(Mode::Router),
+            ..ZenohArgs::default()
+        };
+        let config = router.to_config().unwrap();
+        assert!(ZenohArgs::endpoints(&config, "connect/endpoints").is_empty());
+        assert_eq!(get(&config, "scouting/multicast/enabled"), "false");
+        // An endpoint given: no default connect (a listener would connect
+        // to itself on 7447).
+        let listener = ZenohArgs::loopback(vec!["tcp/127.0.0.1:7447".into()], vec![]);
+        let config = listener.to_config().unwrap();
+        assert!(ZenohArgs::endpoints(&config, "connect/endpoints").is_empty());
+        // A config file that turns multicast on does not: the flag does.
+        let dir = std::env::temp_dir().join(format!("auvtwin-scout-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("z.json5");
+        std::fs::write(&file, r#"{ scouting: { multicast: { enabled: true } } }"#).unwrap();
+        let from_file = ZenohArgs {
+            config: Some(file),
+            ..ZenohArgs::default()
+        };
+        let config = from_file.to_config().unwrap();
+        assert_eq!(get(&config, "scouting/multicast/enabled"), "false");
+        let _ = std::fs::remove_dir_all(&dir);
+        // Asked for: multicast scouting, or plain TCP to another host, are
+        // refused without --insecure, naming what; TLS to another host is not.
+        let mut scouting = ZenohArgs {
+            multicast_scouting: true,
+            ..ZenohArgs::default()
+        };
+        let config = scouting.to_config().unwrap();
+        let e = scouting.check_exposure(&config).unwrap_err().to_string();
+        assert!(
+            e.contains("multicast scouting") && e.contains("--insecure"),
+            "{e}"
+        );
+        scouting.insecure = true;
+        assert!(scouting.check_exposure(&config).is_ok());
+        let mut remote = ZenohArgs {
+            mode: Some(Mode::Client),
+            connect: vec!["tcp/10.0.0.2:7447".into()],
+            ..ZenohArgs::default()
+        };
+        let config = remote.to_config().unwrap();
+        let e = remote.check_exposure(&config).unwrap_err().to_string();
+        assert!(e.contains("connect to tcp/10.0.0.2:7447"), "{e}");
+        remote.insecure = true;
+        assert!(remote.check_exposure(&config).is_ok());
+        let tls = ZenohArgs {
+            mode: Some(Mode::Client),
+            connect: vec!["tls/host-a:7447".into()],
+            ..ZenohArgs::default()
+        };
+        let config = tls.to_config().unwrap();
+        assert!(tls.check_exposure(&config).is_ok());
     }
 
     #[test]
