@@ -666,7 +666,7 @@ fn a_listener_beyond_loopback_without_tls_is_refused_unless_insecure() {
         .spawn()
         .map(super::support::Proc::new)
         .unwrap();
-    super::support::wait_stderr(&mut router, "--insecure: listening without TLS", 10.0);
+    super::support::wait_stderr(&mut router, "--insecure: without TLS", 10.0);
     super::support::wait_for_port(port);
     assert_eq!(interrupt(&mut router).0, Some(0));
 }

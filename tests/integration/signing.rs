@@ -186,6 +186,26 @@ fn an_identifier_that_signs_follows_only_the_models_it_signed() {
             .await
             .unwrap();
         let models = test_s.declare_subscriber("auv/auv1/model").await.unwrap();
+        // The responder is known on the identifier's session before it starts
+        // (its start-up query must reach it).
+        within(
+            10.0,
+            "the held queryable seen from the identifier's session",
+            async {
+                loop {
+                    let got = auvtwin_node::fleet::ask_models(
+                        &id_s,
+                        "auv/auv1/model/**",
+                        Duration::from_millis(200),
+                    )
+                    .await;
+                    if got.len() == 3 {
+                        return;
+                    }
+                }
+            },
+        )
+        .await;
         let (stop, sd) = shutdown_pair();
         let id = tokio::spawn({
             let s = id_s.clone();

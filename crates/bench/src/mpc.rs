@@ -81,6 +81,7 @@ pub fn mpc_loop(
         active_set_steps: counts[1],
         clarabel_steps: counts[2],
         certificate_failures: mpc.certificate_failures(),
+        infeasible_steps: mpc.infeasible_steps(),
         model_input_map: map.name().to_string(),
         model_lifted_dim: dim,
         models_rejected: 0,

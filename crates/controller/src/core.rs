@@ -159,6 +159,10 @@ auvtwin_wire::stats! {
         /// Constrained steps whose active-set answer failed its KKT
         /// certificate (clarabel solved them).
         certificate_failures,
+        /// Steps a solver called the QP infeasible (it is feasible by
+        /// construction: a numerical verdict), apart from certificate
+        /// failures.
+        infeasible_steps,
         excite_steps,
         /// Steps that sent the shifted previous plan (the optimiser failed).
         fallbacks,
@@ -509,11 +513,14 @@ impl ControllerCore {
             Outcome::ActiveSet => r.active_set_steps += 1,
             Outcome::Solved => {
                 r.clarabel_steps += 1;
-                if m.has_active_set() {
+                if m.has_active_set() && !c.infeasible {
                     r.certificate_failures += 1;
                 }
             }
             Outcome::Fallback => {}
+        }
+        if c.infeasible {
+            r.infeasible_steps += 1;
         }
         self.last_outcome = Some(c.outcome);
         let version = m.model().version;

@@ -68,6 +68,11 @@ pub struct MpcCommand {
     /// than 1e-6 (on a fallback step: the shifted plan's). Counted before
     /// the clamp hides it: `qp_clamped` in the reports.
     pub clamped: bool,
+    /// A solver said this step's QP has no feasible point (it always has
+    /// one by construction — the reachable input box, soft output bounds —
+    /// so this is a numerical verdict): counted apart from certificate
+    /// failures.
+    pub infeasible: bool,
 }
 
 /// The optimiser [`Mpc::resolve`] asks.
@@ -139,8 +144,12 @@ pub struct Mpc {
     /// included, gives its starting point).
     fast: Option<crate::qp::DenseQp>,
     x0: Vec<f64>,
-    /// Steps the active-set answer failed its certificate (clarabel solved them).
+    /// Steps the active-set answer failed its certificate or did not finish
+    /// (clarabel was asked next).
     certificate_failures: u64,
+    /// Steps a solver called the QP infeasible, and whether this one did.
+    infeasible: u64,
+    step_infeasible: bool,
     solver: DefaultSolver<f64>,
     // Per-step buffers, allocated once.
     z0: Vec<f64>,
@@ -308,6 +317,8 @@ impl Mpc {
             fast,
             x0: vec![0.0; nx],
             certificate_failures: 0,
+            infeasible: 0,
+            step_infeasible: false,
             solver,
             z0: vec![0.0; big_n],
             z_last: vec![0.0; big_n],
@@ -349,9 +360,15 @@ impl Mpc {
     }
 
     /// Constrained steps whose active-set answer failed the KKT certificate
-    /// (or did not finish) and went to clarabel.
+    /// (or did not finish) and went to clarabel. An infeasibility verdict is
+    /// not one: see [`Mpc::infeasible_steps`].
     pub fn certificate_failures(&self) -> u64 {
         self.certificate_failures
+    }
+
+    /// Steps a solver (the active set, or clarabel) called the QP infeasible.
+    pub fn infeasible_steps(&self) -> u64 {
+        self.infeasible
     }
 
     /// Whether the dense active-set path is set up.
@@ -433,6 +450,7 @@ impl Mpc {
             outcome: Outcome::Fallback,
             iterations: 0,
             clamped: true,
+            infeasible: false,
         }
     }
 
@@ -570,6 +588,7 @@ impl Mpc {
         let nh = self.nh;
         let mut outcome = None;
         let mut iterations = 0;
+        self.step_infeasible = false;
         if self.pinned() {
             self.delta.fill(0.0);
             outcome = Some(Outcome::Pinned);
@@ -581,13 +600,15 @@ impl Mpc {
             }
         }
         if outcome.is_none() && self.fast.is_some() {
-            if let Some(it) = self.solve_active_set() {
-                self.delta
-                    .copy_from_slice(&self.fast.as_ref().expect("checked").x()[..nh]);
-                iterations = it;
-                outcome = Some(Outcome::ActiveSet);
-            } else {
-                self.certificate_failures += 1;
+            match self.solve_active_set() {
+                Ok(it) => {
+                    self.delta
+                        .copy_from_slice(&self.fast.as_ref().expect("checked").x()[..nh]);
+                    iterations = it;
+                    outcome = Some(Outcome::ActiveSet);
+                }
+                Err(Some(crate::qp::QpFailure::Infeasible)) => self.step_infeasible = true,
+                Err(_) => self.certificate_failures += 1,
             }
         }
         if outcome.is_none() {
@@ -600,6 +621,9 @@ impl Mpc {
         }
         if outcome.is_some() && !self.delta.iter().all(|d| d.is_finite()) {
             outcome = None;
+        }
+        if self.step_infeasible {
+            self.infeasible += 1;
         }
         (outcome, iterations)
     }
@@ -684,15 +708,19 @@ impl Mpc {
             outcome,
             iterations,
             clamped,
+            infeasible: self.step_infeasible,
         }
     }
 
     /// The dense active-set solve of the current `q`, `b` from the
-    /// unconstrained minimum, polished once if needed; Some(iterations) when
-    /// its answer (in the solver's `x`) passed the KKT certificate.
-    fn solve_active_set(&mut self) -> Option<u32> {
+    /// unconstrained minimum, polished once if needed: Ok(iterations) when
+    /// its answer (in the solver's `x`) passed the KKT certificate, else the
+    /// cold solve's failure (None: it finished and failed the certificate).
+    fn solve_active_set(&mut self) -> Result<u32, Option<crate::qp::QpFailure>> {
         let warm = self.settings.warm_start;
-        let qp = self.fast.as_mut()?;
+        let Some(qp) = self.fast.as_mut() else {
+            return Err(None);
+        };
         let (q, b) = (&self.q, &self.b);
         // A far start (a nearly uncontrollable model far from its
         // reference) leaves rounding the certificate rejects: polish the
@@ -700,12 +728,15 @@ impl Mpc {
         let certified =
             |qp: &mut crate::qp::DenseQp| qp.certify(q, b) || (qp.polish(q, b) && qp.certify(q, b));
         if warm && qp.solve_warm(q, b).is_ok() && certified(qp) {
-            return Some(qp.iterations());
+            return Ok(qp.iterations());
         }
         // Cold: from the unconstrained minimum (only computed here).
         qp.unconstrained(q, &mut self.x0);
-        let ok = qp.solve(q, b, &self.x0).is_ok() && certified(qp);
-        ok.then(|| qp.iterations())
+        qp.solve(q, b, &self.x0).map_err(Some)?;
+        match certified(qp) {
+            true => Ok(qp.iterations()),
+            false => Err(None),
+        }
     }
 
     /// clarabel's solve of the current `q`, `b`: (solved with a finite
@@ -716,9 +747,17 @@ impl Mpc {
             self.solver.solve();
         }
         let x = &self.solver.solution.x;
-        let solved = ok
-            && self.solver.solution.status == SolverStatus::Solved
-            && x[..self.nh].iter().all(|d| d.is_finite());
+        let status = self.solver.solution.status;
+        if ok
+            && matches!(
+                status,
+                SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible
+            )
+        {
+            self.step_infeasible = true;
+        }
+        let solved =
+            ok && status == SolverStatus::Solved && x[..self.nh].iter().all(|d| d.is_finite());
         (solved, self.solver.info.iterations)
     }
 
@@ -730,7 +769,7 @@ impl Mpc {
         let nh = self.nh;
         let (x, iterations, kkt): (&[f64], u32, _) = match path {
             QpPath::ActiveSet => {
-                let it = self.solve_active_set()?;
+                let it = self.solve_active_set().ok()?;
                 let qp = self.fast.as_ref()?;
                 (qp.x(), it, Some(qp.kkt(&self.q, &self.b)))
             }
@@ -1052,4 +1091,42 @@ fn csc_to_dense_sym(c: &CscMatrix<f64>) -> DMatrix<f64> {
         }
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use auvtwin_koopman::{GramAccumulator, InputMap, Lifting};
+
+    /// A first-order plant, v⁺ = 0.99 v + 0.001 s, fitted.
+    fn model() -> KoopmanModel {
+        let mut acc = GramAccumulator::new(Lifting::random(1, 4, 1.0, 1), InputMap::Identity);
+        let mut v = 0.0;
+        for k in 0..2000u64 {
+            let s = ((k * 7919) % 101) as f64 - 50.0;
+            let next = 0.99 * v + 0.001 * s;
+            acc.push(&[v], s, &[next]).unwrap();
+            v = next;
+        }
+        KoopmanModel::fit(&mut acc, 1e-6, 0.01).unwrap()
+    }
+
+    #[test]
+    fn an_infeasible_verdict_is_counted_apart_from_certificate_failures() {
+        let mut mpc = Mpc::new(model(), MpcSettings::default()).unwrap();
+        let r = vec![1.5; mpc.horizon()];
+        let c = mpc.step(0.0, 0.0, &r);
+        assert!(!c.infeasible && c.outcome != Outcome::Fallback, "{c:?}");
+        // The same QP with the last move's input rows contradicting each
+        // other (Σ Δ ≤ −10 and −Σ Δ ≤ −10): no point satisfies them. Both
+        // solvers say so; that is not a certificate failure.
+        let nh = mpc.horizon();
+        mpc.b[3 * nh - 1] = -10.0;
+        mpc.b[4 * nh - 1] = -10.0;
+        let (outcome, _) = mpc.solve();
+        assert_eq!(outcome, None);
+        assert!(mpc.step_infeasible);
+        assert_eq!(mpc.infeasible_steps(), 1);
+        assert_eq!(mpc.certificate_failures(), 0);
+    }
 }

@@ -681,6 +681,7 @@ fn after_a_limit_change_far_outside_the_range_the_qp_stays_feasible() {
         }
         assert_eq!(mpc.failures(), 0, "{map:?}");
         assert_eq!(mpc.certificate_failures(), 0, "{map:?}");
+        assert_eq!(mpc.infeasible_steps(), 0, "{map:?}");
         assert!(s <= 12.0 + 1e-9, "{map:?}: {s}");
     }
 }

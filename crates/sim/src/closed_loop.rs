@@ -58,6 +58,8 @@ pub struct SimReport {
     pub clarabel_steps: u64,
     /// Active-set answers that failed the KKT certificate (clarabel solved them).
     pub certificate_failures: u64,
+    /// Steps a solver called the QP infeasible (apart from the above).
+    pub infeasible_steps: u64,
     pub model_input_map: String,
     pub model_lifted_dim: usize,
     /// Models the controller refused (a sample time more than
@@ -221,6 +223,7 @@ pub fn run(
         active_set_steps: c.active_set_steps,
         clarabel_steps: c.clarabel_steps,
         certificate_failures: cert,
+        infeasible_steps: c.infeasible_steps,
         model_input_map: map.name().to_string(),
         model_lifted_dim: dim,
         models_rejected: c.models_rejected,
