@@ -894,3 +894,112 @@ fn bench_fleet_reports_the_fleet_with_the_host_over_its_mission() {
         assert!(s["probe_lag_us_max"].as_f64().is_some(), "{s}");
     }
 }
+
+/// Services start together at boot: a standby controller started before,
+/// with or after the active one never commands a vehicle alongside it
+/// (before the settle rule, a standby started with the active one
+/// commanded every step of 20 vehicles at 100 Hz: 9 874 conflicts).
+#[test]
+fn a_standby_started_before_with_or_after_the_active_controller_never_doubles_its_commands() {
+    let _serial = SERIAL.blocking_lock();
+    let dir = scratch("startup-race");
+    let model = fitted_model(&dir);
+    let m = model.to_str().unwrap();
+    // (name, seconds from the standby's start to the active's; negative:
+    // the active first).
+    for (order, gap) in [
+        ("standby first", 1.5),
+        ("together", 0.0),
+        ("active first", -1.0),
+    ] {
+        let port = free_port();
+        let ep = endpoint(port);
+        let mut router = spawn(&["router", "-l", &ep]);
+        wait_for_port(port);
+        let client = ["--mode", "client", "-e", ep.as_str()];
+        let run = |head: &[&str]| {
+            let a: Vec<&str> = head.iter().chain(client.iter()).copied().collect();
+            spawn(&a)
+        };
+        let mut twin = run(&[
+            "twin",
+            "--vehicles",
+            "v{1..20}",
+            "--clock",
+            "realtime",
+            "--steps",
+            "300",
+            "--timeout-ms",
+            "20",
+            "--json",
+        ]);
+        let active = [
+            "controller",
+            "--vehicles",
+            "v{1..20}",
+            "--model",
+            m,
+            "--json",
+        ];
+        let standby = [
+            "controller",
+            "--vehicles",
+            "*",
+            "--standby",
+            "--standby-settle",
+            "0.5",
+            "--model",
+            m,
+            "--json",
+        ];
+        let pause = |s: f64| std::thread::sleep(Duration::from_secs_f64(s.abs()));
+        let (mut a, mut s) = if gap > 0.0 {
+            let s = run(&standby);
+            pause(gap);
+            (run(&active), s)
+        } else if gap < 0.0 {
+            let a = run(&active);
+            pause(gap);
+            (a, run(&standby))
+        } else {
+            (run(&active), run(&standby))
+        };
+        assert_eq!(
+            wait_exit(&mut twin, 60.0),
+            Some(0),
+            "{order}: twin exit status"
+        );
+        let twin_report = json_of(twin);
+        for c in [&mut a, &mut s] {
+            assert_eq!(interrupt(c).0, Some(0), "{order}");
+        }
+        let (report_a, report_s) = (json_of(a), json_of(s));
+        assert_eq!(interrupt(&mut router).0, Some(0));
+        assert_eq!(
+            twin_report["conflicts"], 0,
+            "{order}: a standby commanded alongside the active controller: {twin_report}"
+        );
+        // The active one commanded every vehicle to the end.
+        assert!(
+            report_a["commands"].as_u64().unwrap() >= 20 * 100,
+            "{order}: {report_a}"
+        );
+        // No gap at a handover either: at most two failsafe steps a vehicle.
+        for v in twin_report["per_vehicle"].as_array().unwrap() {
+            let f = v["failsafe_steps"].as_u64().unwrap();
+            assert!(f <= 2, "{order}: {f} failsafe steps on {}", v["vehicle"]);
+        }
+        let standby_commands = report_s["commands"].as_u64().unwrap();
+        if gap > 0.0 {
+            // It served the fleet until the active one came, then yielded.
+            assert!(standby_commands >= 20 * 20, "{order}: {report_s}");
+        } else {
+            assert_eq!(standby_commands, 0, "{order}: {report_s}");
+        }
+        eprintln!(
+            "{order}: conflicts 0, standby commands {standby_commands}, failsafe steps {}",
+            twin_report["failsafe_steps"]
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -45,8 +45,9 @@ impl VehicleArgs {
 }
 
 /// The vehicles among `wanted` that have a live token of `role` (an
-/// active instance's or a standby's that serves), asked until all have
-/// one or `wait` has passed.
+/// active instance's or a standby's that serves; not the pending token of
+/// one still looking for standbys), asked until all have one or `wait` has
+/// passed.
 pub async fn wait_alive(
     session: &zenoh::Session,
     role: Role,
@@ -66,7 +67,9 @@ pub async fn wait_alive(
             while let Ok(reply) = replies.recv_async().await {
                 if let Ok(sample) = reply.result() {
                     if let Some(k) = keys::parse(sample.key_expr().as_str()) {
-                        found.insert(k.vehicle.to_string());
+                        if k.rest.split('/').nth(1) != Some("pending") {
+                            found.insert(k.vehicle.to_string());
+                        }
                     }
                 }
             }

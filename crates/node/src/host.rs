@@ -100,6 +100,18 @@ pub enum HostEvent {
         vehicle: String,
         owner: String,
     },
+    /// An active instance `owner` is about to serve the vehicle (it looks
+    /// for standbys before it answers): a standby yields to it at once, so
+    /// the active one answers when the standby's token has gone, never while
+    /// both answer.
+    PendingUp {
+        vehicle: String,
+        owner: String,
+    },
+    PendingDown {
+        vehicle: String,
+        owner: String,
+    },
 }
 
 /// What the host asks its driver to do.
@@ -108,6 +120,9 @@ pub enum HostAction {
     /// Make the vehicle's core, its publishers and subscriptions; it is
     /// not answered yet (a standby keeps it warm).
     Serve(String),
+    /// Declare that this active instance is about to answer the vehicle
+    /// (its pending token, withdrawn once its own token is declared).
+    Announce(String),
     /// Declare this instance's token for the vehicle and answer it.
     Activate(String),
     /// Stop answering the vehicle and withdraw the token (the core stays).
@@ -132,6 +147,11 @@ struct Member {
     actives: u32,
     /// Standby instances seen serving it, by id.
     standbys: BTreeSet<String>,
+    /// Active instances about to serve it, by id.
+    pending: BTreeSet<String>,
+    /// Active, looking: a standby that served the vehicle yielded to this
+    /// instance (it need not look any longer).
+    yielded: bool,
     /// Another instance was seen serving it since this one watches.
     seen_server: bool,
     /// Its last source left: dropped at this instant unless one comes back.
@@ -202,11 +222,16 @@ impl FleetHost {
                 phase,
                 actives: 0,
                 standbys: BTreeSet::new(),
+                pending: BTreeSet::new(),
+                yielded: false,
                 seen_server: false,
                 leaving: None,
             },
         );
         self.actions.push_back(HostAction::Serve(v.clone()));
+        if !self.is_standby() {
+            self.actions.push_back(HostAction::Announce(v.clone()));
+        }
         self.advance(&v, now);
     }
 
@@ -274,7 +299,32 @@ impl FleetHost {
             }
             HostEvent::StandbyDown { vehicle, owner } => {
                 if let Some(m) = self.members.get_mut(&vehicle) {
-                    m.standbys.remove(&owner);
+                    if m.standbys.remove(&owner) && matches!(m.phase, Phase::Looking(_)) {
+                        m.yielded = true;
+                    }
+                }
+                self.advance(&vehicle, now);
+            }
+            HostEvent::PendingUp { vehicle, owner } => {
+                if owner == self.me {
+                    return;
+                }
+                let standby = self.is_standby();
+                let Some(m) = self.members.get_mut(&vehicle) else {
+                    return;
+                };
+                m.pending.insert(owner);
+                m.seen_server = true;
+                if standby {
+                    if m.phase == Phase::Answering {
+                        self.actions.push_back(HostAction::Yield(vehicle));
+                    }
+                    m.phase = Phase::Watching(now);
+                }
+            }
+            HostEvent::PendingDown { vehicle, owner } => {
+                if let Some(m) = self.members.get_mut(&vehicle) {
+                    m.pending.remove(&owner);
                 }
                 self.advance(&vehicle, now);
             }
@@ -304,10 +354,14 @@ impl FleetHost {
     /// Starts answering `v` if its rule says so now.
     fn advance(&mut self, v: &str, now: Instant) {
         let settings = &self.settings;
+        let settings_standby = settings.standby.is_some();
         let Some(m) = self.members.get_mut(v) else {
             return;
         };
-        let free = m.actives == 0 && m.standbys.is_empty();
+        // An active instance about to answer counts as serving (a standby
+        // leaves the vehicle to it).
+        let free =
+            m.actives == 0 && m.standbys.is_empty() && (!settings_standby || m.pending.is_empty());
         // A vehicle whose source left is not taken up while it lingers.
         let go = m.leaving.is_none()
             && match m.phase {
@@ -315,7 +369,9 @@ impl FleetHost {
                 Phase::Looking(since) => {
                     let looked = now >= since + settings.look;
                     let waited = now >= since + settings.yield_wait;
-                    (looked && m.standbys.is_empty()) || waited
+                    // A standby that served it has yielded: the vehicle is
+                    // free now, answered at once.
+                    ((looked || m.yielded) && m.standbys.is_empty()) || waited
                 }
                 Phase::Watching(since) => {
                     let settle = settings.standby.unwrap_or_default();
@@ -370,6 +426,85 @@ mod tests {
     fn activate(v: &str) -> HostAction {
         HostAction::Activate(v.into())
     }
+    fn announce(v: &str) -> HostAction {
+        HostAction::Announce(v.into())
+    }
+
+    #[test]
+    fn a_standby_serving_a_vehicle_yields_to_an_active_one_about_to_serve_it() {
+        let t0 = Instant::now();
+        let ms = |n| t0 + Duration::from_millis(n);
+        let settle = Duration::from_millis(500);
+        let mut s = FleetHost::new(HostSettings::standby(list(&["a"]), settle), "z9", t0);
+        assert_eq!(actions(&mut s), [serve("a")]);
+        assert_eq!(run_until(&mut s, ms(500)), [activate("a")]);
+        // An active one starts: it announces itself before it answers, and
+        // the standby yields at once (it used to wait for the active one's
+        // own token, which came only after the active one had looked for 2 s
+        // and answered: both answered until the standby heard of it).
+        let mut a = FleetHost::new(HostSettings::active(list(&["a"])), "z1", ms(1000));
+        assert_eq!(actions(&mut a), [serve("a"), announce("a")]);
+        a.handle_event(
+            HostEvent::StandbyUp {
+                vehicle: "a".into(),
+                owner: "z9".into(),
+            },
+            ms(1001),
+        );
+        s.handle_event(
+            HostEvent::PendingUp {
+                vehicle: "a".into(),
+                owner: "z1".into(),
+            },
+            ms(1002),
+        );
+        assert_eq!(actions(&mut s), [HostAction::Yield("a".into())]);
+        assert!(!s.answers("a"));
+        // The standby's token goes; the active one answers at once, not
+        // after its look nor after the 2 s wait for a standby that never
+        // yields.
+        a.handle_event(
+            HostEvent::StandbyDown {
+                vehicle: "a".into(),
+                owner: "z9".into(),
+            },
+            ms(1010),
+        );
+        assert_eq!(actions(&mut a), [activate("a")]);
+        // Its own token, then its pending one withdrawn: the standby never
+        // finds the vehicle free; it does once the active one is gone.
+        s.handle_event(HostEvent::ActiveUp("a".into()), ms(1301));
+        s.handle_event(
+            HostEvent::PendingDown {
+                vehicle: "a".into(),
+                owner: "z1".into(),
+            },
+            ms(1302),
+        );
+        assert_eq!(run_until(&mut s, ms(5000)), []);
+        s.handle_event(HostEvent::ActiveDown("a".into()), ms(6000));
+        assert_eq!(actions(&mut s), [activate("a")]);
+        // An active one that dies before it answers leaves the vehicle to
+        // the standby as well.
+        let mut s2 = FleetHost::new(HostSettings::standby(list(&["b"]), settle), "z9", t0);
+        actions(&mut s2);
+        s2.handle_event(
+            HostEvent::PendingUp {
+                vehicle: "b".into(),
+                owner: "z1".into(),
+            },
+            ms(100),
+        );
+        assert_eq!(run_until(&mut s2, ms(2000)), []);
+        s2.handle_event(
+            HostEvent::PendingDown {
+                vehicle: "b".into(),
+                owner: "z1".into(),
+            },
+            ms(2100),
+        );
+        assert_eq!(actions(&mut s2), [activate("b")]);
+    }
 
     /// Fires every timeout due by `at`.
     fn run_until(h: &mut FleetHost, at: Instant) -> Vec<HostAction> {
@@ -384,7 +519,10 @@ mod tests {
         let t0 = Instant::now();
         let ms = |n| t0 + Duration::from_millis(n);
         let mut h = FleetHost::new(HostSettings::active(list(&["a", "b"])), "z1", t0);
-        assert_eq!(actions(&mut h), [serve("a"), serve("b")]);
+        assert_eq!(
+            actions(&mut h),
+            [serve("a"), announce("a"), serve("b"), announce("b")]
+        );
         assert_eq!(h.poll_timeout(), Some(ms(300)));
         // A standby serves b: a is answered after the look, b waits.
         h.handle_event(
@@ -498,7 +636,7 @@ mod tests {
         h.handle_event(HostEvent::SourceUp("b1".into()), t0);
         // A twin and a bridge for a1: it stays until both are gone.
         h.handle_event(HostEvent::SourceUp("a1".into()), t0);
-        assert_eq!(actions(&mut h), [serve("a1")]);
+        assert_eq!(actions(&mut h), [serve("a1"), announce("a1")]);
         let looked = t0 + HostSettings::active(list(&[])).look;
         assert_eq!(run_until(&mut h, looked), [activate("a1")]);
         h.handle_event(HostEvent::SourceDown("a1".into()), t0);

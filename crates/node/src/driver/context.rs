@@ -145,10 +145,12 @@ impl<'a, S: Service> Context<'a, S> {
     pub(super) async fn act(&mut self, host: &mut FleetHost) -> Result<(), NodeError> {
         let mut fresh = Vec::new();
         let mut activate = Vec::new();
+        let mut announce = Vec::new();
         while let Some(a) = host.poll_action() {
             match a {
                 HostAction::Serve(v) => fresh.push(self.serve(&v).await?),
                 HostAction::Activate(v) => activate.push(v),
+                HostAction::Announce(v) => announce.push(v),
                 HostAction::Yield(v) => self.yield_vehicle(&v),
                 HostAction::Stop(v) => self.stop(&v),
             }
@@ -157,6 +159,9 @@ impl<'a, S: Service> Context<'a, S> {
         // for the vehicle to be answered), then its models asked for.
         for v in &fresh {
             self.subscribe(v).await?;
+        }
+        for v in announce {
+            self.announce(&v).await?;
         }
         if !fresh.is_empty() && self.shared.svc.asks_at_join() {
             let ids: Vec<String> = fresh.iter().map(|v| v.id.clone()).collect();
@@ -414,6 +419,33 @@ impl<'a, S: Service> Context<'a, S> {
         }
     }
 
+    /// Declares that this active instance is about to answer the vehicle
+    /// (`auv/{v}/alive/{role}/pending/{zid}`): a standby serving it yields.
+    pub(super) async fn announce(&mut self, id: &str) -> Result<(), NodeError> {
+        let Some(v) = self.shared.get(id) else {
+            return Ok(());
+        };
+        let key = format!(
+            "{}/pending/{}",
+            keys::alive(id, self.shared.svc.role()),
+            self.session.zid()
+        );
+        let token = self.declare_token(key).await?;
+        v.declared.lock().unwrap_or_else(|p| p.into_inner()).pending = Some(token);
+        Ok(())
+    }
+
+    async fn declare_token(
+        &self,
+        key: String,
+    ) -> Result<zenoh::liveliness::LivelinessToken, NodeError> {
+        self.session
+            .liveliness()
+            .declare_token(key.clone())
+            .await
+            .map_err(NodeError::zenoh("declaring the token", key))
+    }
+
     /// Declares this instance's token for the vehicle and answers it.
     pub(super) async fn activate(&mut self, id: &str, standby: bool) -> Result<(), NodeError> {
         let Some(v) = self.shared.get(id) else {
@@ -424,26 +456,18 @@ impl<'a, S: Service> Context<'a, S> {
             false => keys::alive(id, role),
             true => format!("{}/standby/{}", keys::alive(id, role), self.session.zid()),
         };
-        let token = self
-            .session
-            .liveliness()
-            .declare_token(key.clone())
-            .await
-            .map_err(NodeError::zenoh("declaring the token", key))?;
+        let token = self.declare_token(key).await?;
         let mut extra = Vec::new();
         for key in self.shared.svc.tokens(id, &self.session.zid().to_string()) {
-            extra.push(
-                self.session
-                    .liveliness()
-                    .declare_token(key.clone())
-                    .await
-                    .map_err(NodeError::zenoh("declaring the token", key))?,
-            );
+            extra.push(self.declare_token(key).await?);
         }
         {
+            // Its own token first, then the pending one withdrawn: a
+            // standby never sees the vehicle free in between.
             let mut d = v.declared.lock().unwrap_or_else(|p| p.into_inner());
             d.token = Some(token);
             d.tokens = extra;
+            d.pending = None;
         }
         self.shared
             .svc

@@ -22,6 +22,8 @@ pub(super) struct Declared {
     pub(super) subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     pub(super) queryable: Option<QueryTask>,
     pub(super) token: Option<zenoh::liveliness::LivelinessToken>,
+    /// An active instance's pending token, until its own token is declared.
+    pub(super) pending: Option<zenoh::liveliness::LivelinessToken>,
     /// The service's own tokens for the vehicle ([`Service::tokens`]).
     pub(super) tokens: Vec<zenoh::liveliness::LivelinessToken>,
     pub(super) keys: Vec<zenoh::key_expr::KeyExpr<'static>>,

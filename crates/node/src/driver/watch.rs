@@ -68,6 +68,14 @@ pub(super) fn presence(role: Role, key: &str, up: bool) -> Option<HostEvent> {
             vehicle: v,
             owner: owner.to_string(),
         },
+        (true, Some("pending"), Some(owner), true) => HostEvent::PendingUp {
+            vehicle: v,
+            owner: owner.to_string(),
+        },
+        (true, Some("pending"), Some(owner), false) => HostEvent::PendingDown {
+            vehicle: v,
+            owner: owner.to_string(),
+        },
         _ => return None,
     })
 }
@@ -87,6 +95,15 @@ mod tests {
             presence(r, "auv/a1/alive/ros2", false),
             Some(HostEvent::SourceDown("a1".into()))
         );
+        assert_eq!(
+            presence(r, "auv/a1/alive/controller/pending/z3", true),
+            Some(HostEvent::PendingUp {
+                vehicle: "a1".into(),
+                owner: "z3".into()
+            })
+        );
+        // Another role's pending token is nothing to this one.
+        assert_eq!(presence(r, "auv/a1/alive/twin/pending/z3", true), None);
         assert_eq!(
             presence(r, "auv/a1/alive/controller", true),
             Some(HostEvent::ActiveUp("a1".into()))
