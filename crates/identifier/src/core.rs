@@ -275,20 +275,17 @@ impl VehicleCore for IdentifierCore {
                 }
             }
             IdentifierInput::Seen(model) => {
-                let Some(current) = self.policy.current() else {
-                    debug!(vehicle = %self.vehicle, version = model.version, "model seen elsewhere");
-                    self.take(model);
-                    return;
-                };
-                if model.version <= current.version {
-                    return;
-                }
-                let bound = self.policy.next_version().saturating_add(MAX_VERSION_JUMP);
-                if model.version > bound {
-                    self.stats.version_jumps_refused += 1;
-                    warn!(vehicle = %self.vehicle, version = model.version, next = self.policy.next_version(),
-                        "model seen with a version jump past {MAX_VERSION_JUMP}: not followed");
-                    return;
+                if let Some(current) = self.policy.current() {
+                    if model.version <= current.version {
+                        return;
+                    }
+                    let next = self.policy.next_version();
+                    if model.version > next.saturating_add(MAX_VERSION_JUMP) {
+                        self.stats.version_jumps_refused += 1;
+                        warn!(vehicle = %self.vehicle, version = model.version, next,
+                            "model seen with a version jump past {MAX_VERSION_JUMP}: not followed");
+                        return;
+                    }
                 }
                 debug!(vehicle = %self.vehicle, version = model.version, "model seen elsewhere");
                 self.take(model);

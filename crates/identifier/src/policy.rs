@@ -473,30 +473,27 @@ impl Identifier {
     /// error is finite (it then becomes the scored one), else the newest
     /// model that scored finite.
     fn gate(&mut self, candidate: &KoopmanModel) -> Gate {
-        let windows = self.holdout_windows();
-        let score = |m: &KoopmanModel| self.windows_error(m, &windows);
-        let current = self.current.as_ref().map(|c| (c, score(c)));
-        let mut newly_scored = None;
-        let mut reference = None;
-        if let Some((c, e)) = current.filter(|(_, e)| e.is_finite()) {
-            reference = Some(e);
-            if self.scored.as_ref().is_none_or(|s| s.version != c.version) {
-                newly_scored = Some(c.clone());
+        let held = Held::of(&self.holdout, self.holdout_windows());
+        let current = self.current.as_ref().map(|c| (c, held.error(c)));
+        let reference = match current {
+            Some((c, e)) if e.is_finite() => {
+                if self.scored.as_ref().is_none_or(|s| s.version != c.version) {
+                    self.scored = Some(c.clone());
+                }
+                Some(e)
             }
-        }
-        if reference.is_none() {
-            reference = self.scored.as_ref().map(score).filter(|e| e.is_finite());
-        }
-        let gate = Gate {
-            candidate: score(candidate),
-            reference,
-            persistence: self.persistence_error(&windows),
-            windows: windows.len(),
+            _ => self
+                .scored
+                .as_ref()
+                .map(|s| held.error(s))
+                .filter(|e| e.is_finite()),
         };
-        if newly_scored.is_some() {
-            self.scored = newly_scored;
+        Gate {
+            candidate: held.error(candidate),
+            reference,
+            persistence: held.persistence(),
+            windows: held.windows.len(),
         }
-        gate
     }
 
     /// The held-out windows, as (first sample, length): each run of
@@ -536,28 +533,57 @@ impl Identifier {
         out
     }
 
+    /// The validation metric of `model` over the held-out windows
+    /// ([`Identifier::holdout_windows`]; ∞ without one).
+    pub fn holdout_error(&self, model: &KoopmanModel) -> f64 {
+        Held::of(&self.holdout, self.holdout_windows()).error(model)
+    }
+
+    /// The persistence predictor's error over the held-out windows.
+    pub fn persistence_error_now(&self) -> f64 {
+        Held::of(&self.holdout, self.holdout_windows()).persistence()
+    }
+}
+
+/// The held-out samples as the series a score reads, and the windows over
+/// them: gathered once for every model a gate decision scores.
+struct Held {
+    v: Vec<f64>,
+    inputs: Vec<f64>,
+    truth: Vec<f64>,
+    /// (first sample, length).
+    windows: Vec<(usize, usize)>,
+}
+
+impl Held {
+    fn of(holdout: &VecDeque<Sample>, windows: Vec<(usize, usize)>) -> Self {
+        Held {
+            v: holdout.iter().map(|s| s.v).collect(),
+            inputs: holdout.iter().map(|s| s.s).collect(),
+            truth: holdout.iter().map(|s| s.v_next).collect(),
+            windows,
+        }
+    }
+
     /// The validation metric ([`auvtwin_koopman::multistep_rel_rmse`]) of
-    /// `model` over `windows` of the held-out samples (∞ without one).
-    fn windows_error(&self, model: &KoopmanModel, windows: &[(usize, usize)]) -> f64 {
-        let (inputs, truth): (Vec<f64>, Vec<f64>) =
-            self.holdout.iter().map(|s| (s.s, s.v_next)).unzip();
-        let windows = windows.iter().map(|&(i, len)| Window {
-            v0: self.holdout[i].v,
-            inputs: &inputs[i..i + len],
-            truth: &truth[i..i + len],
+    /// `model` over the windows (∞ without one).
+    fn error(&self, model: &KoopmanModel) -> f64 {
+        let windows = self.windows.iter().map(|&(i, len)| Window {
+            v0: self.v[i],
+            inputs: &self.inputs[i..i + len],
+            truth: &self.truth[i..i + len],
         });
         multistep_rel_rmse(model, windows).unwrap_or(f64::INFINITY)
     }
 
-    /// The persistence predictor's error over `windows`, by the same metric
-    /// (∞ without a window or with all speeds 0).
-    fn persistence_error(&self, windows: &[(usize, usize)]) -> f64 {
+    /// The persistence predictor's error (v held at each window's first
+    /// speed) by the same metric (∞ without a window or with all speeds 0).
+    fn persistence(&self) -> f64 {
         let (mut se, mut ss) = (0.0, 0.0);
-        for &(i, len) in windows {
-            let v0 = self.holdout[i].v;
-            for smp in self.holdout.range(i..i + len) {
-                se += (smp.v_next - v0).powi(2);
-                ss += smp.v_next * smp.v_next;
+        for &(i, len) in &self.windows {
+            for t in &self.truth[i..i + len] {
+                se += (t - self.v[i]).powi(2);
+                ss += t * t;
             }
         }
         if ss > 0.0 {
@@ -565,16 +591,5 @@ impl Identifier {
         } else {
             f64::INFINITY
         }
-    }
-
-    /// The validation metric of `model` over the held-out windows
-    /// ([`Identifier::holdout_windows`]; ∞ without one).
-    pub fn holdout_error(&self, model: &KoopmanModel) -> f64 {
-        self.windows_error(model, &self.holdout_windows())
-    }
-
-    /// The persistence predictor's error over the held-out windows.
-    pub fn persistence_error_now(&self) -> f64 {
-        self.persistence_error(&self.holdout_windows())
     }
 }

@@ -66,10 +66,13 @@ pub async fn wait_alive(
         {
             while let Ok(reply) = replies.recv_async().await {
                 if let Ok(sample) = reply.result() {
-                    if let Some(k) = keys::parse(sample.key_expr().as_str()) {
-                        if k.rest.split('/').nth(1) != Some("pending") {
-                            found.insert(k.vehicle.to_string());
-                        }
+                    // The tokens read as the service's own host reads them.
+                    if let Some(
+                        crate::host::HostEvent::ActiveUp(v)
+                        | crate::host::HostEvent::StandbyUp { vehicle: v, .. },
+                    ) = crate::driver::presence(role, sample.key_expr().as_str(), true)
+                    {
+                        found.insert(v);
                     }
                 }
             }

@@ -269,10 +269,7 @@ impl FleetHost {
                 m.actives += 1;
                 m.seen_server = true;
                 if standby {
-                    if m.phase == Phase::Answering {
-                        self.actions.push_back(HostAction::Yield(v));
-                    }
-                    m.phase = Phase::Watching(now);
+                    Self::yield_to_active(m, &mut self.actions, v, now);
                 }
             }
             HostEvent::ActiveDown(v) => {
@@ -316,10 +313,7 @@ impl FleetHost {
                 m.pending.insert(owner);
                 m.seen_server = true;
                 if standby {
-                    if m.phase == Phase::Answering {
-                        self.actions.push_back(HostAction::Yield(vehicle));
-                    }
-                    m.phase = Phase::Watching(now);
+                    Self::yield_to_active(m, &mut self.actions, vehicle, now);
                 }
             }
             HostEvent::PendingDown { vehicle, owner } => {
@@ -329,6 +323,20 @@ impl FleetHost {
                 self.advance(&vehicle, now);
             }
         }
+    }
+
+    /// A standby: an active instance serves the vehicle or is about to;
+    /// stop answering it (if it did) and watch.
+    fn yield_to_active(
+        m: &mut Member,
+        actions: &mut VecDeque<HostAction>,
+        v: String,
+        now: Instant,
+    ) {
+        if m.phase == Phase::Answering {
+            actions.push_back(HostAction::Yield(v));
+        }
+        m.phase = Phase::Watching(now);
     }
 
     pub fn handle_timeout(&mut self, now: Instant) {
@@ -354,14 +362,12 @@ impl FleetHost {
     /// Starts answering `v` if its rule says so now.
     fn advance(&mut self, v: &str, now: Instant) {
         let settings = &self.settings;
-        let settings_standby = settings.standby.is_some();
         let Some(m) = self.members.get_mut(v) else {
             return;
         };
         // An active instance about to answer counts as serving (a standby
         // leaves the vehicle to it).
-        let free =
-            m.actives == 0 && m.standbys.is_empty() && (!settings_standby || m.pending.is_empty());
+        let free = m.actives == 0 && m.standbys.is_empty() && m.pending.is_empty();
         // A vehicle whose source left is not taken up while it lingers.
         let go = m.leaving.is_none()
             && match m.phase {

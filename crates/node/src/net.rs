@@ -159,10 +159,15 @@ impl ZenohArgs {
                 }
             }
         }
-        let listen_given = !self.listen.is_empty()
-            || self.config.is_some()
-                && config.get_json("listen/endpoints").ok()
-                    != zenoh::Config::default().get_json("listen/endpoints").ok();
+        // Endpoints given: on the command line, or by the config file (where
+        // they differ from Zenoh's default).
+        let given = |key: &str, flags: &[String]| {
+            !flags.is_empty()
+                || self.config.is_some()
+                    && config.get_json(key).ok() != zenoh::Config::default().get_json(key).ok()
+        };
+        let listen_given = given("listen/endpoints", &self.listen);
+        let connect_given = given("connect/endpoints", &self.connect);
         let list = |endpoints: &[String]| serde_json::Value::from(endpoints.to_vec()).to_string();
         if let Some(m) = self.mode {
             set(&mut config, "mode", format!("\"{}\"", m.name()))?;
@@ -181,17 +186,13 @@ impl ZenohArgs {
             "scouting/multicast/enabled",
             self.multicast_scouting.to_string(),
         )?;
-        let connect_given = !self.connect.is_empty()
-            || self.config.is_some()
-                && config.get_json("connect/endpoints").ok()
-                    != zenoh::Config::default().get_json("connect/endpoints").ok();
         let mode = Self::mode_of(&config);
         if !listen_given && !connect_given && mode != "router" {
             // No endpoint at all: meet the others at a router on this host.
             set(
                 &mut config,
                 "connect/endpoints",
-                format!("[\"{LOCAL_ROUTER}\"]"),
+                list(&[LOCAL_ROUTER.to_string()]),
             )?;
         }
         if !listen_given {

@@ -40,6 +40,8 @@ mod timers;
 mod vehicle;
 mod watch;
 
+pub(crate) use watch::presence;
+
 use context::*;
 use timers::*;
 pub use vehicle::Vehicle;

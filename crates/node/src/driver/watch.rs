@@ -47,7 +47,7 @@ pub(super) async fn watch(
 }
 
 /// The host event a token of `key` appearing (`up`) or leaving is.
-pub(super) fn presence(role: Role, key: &str, up: bool) -> Option<HostEvent> {
+pub(crate) fn presence(role: Role, key: &str, up: bool) -> Option<HostEvent> {
     let k = keys::parse(key)?;
     if k.kind != Kind::Alive {
         return None;
