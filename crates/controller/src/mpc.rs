@@ -14,7 +14,10 @@
 //! `Δu_j ≤ Δ⁺_j`, `−Δu_j ≤ −Δ⁻_j`, `(LΔ)_j ≤ u_max − u_prev`,
 //! `−(LΔ)_j ≤ u_prev − u_min`, and with output bounds a slack ε ≥ 0:
 //! `SΔ − ε ≤ v_max − f`, `−SΔ − ε ≤ f − v_min`, penalised by
-//! `ρ₁ ε + ρ₂ ε²` (exact for ρ₁ large enough).
+//! `ρ₁ ε + ρ₂ ε²`. The ℓ1 term makes the bound exact once ρ₁ exceeds the
+//! sum of the hard problem's output multipliers; a step whose answer has a
+//! slack raises ρ₁ past the multipliers it shows and solves again, so a
+//! plan crosses a bound only where no plan can meet it.
 //!
 //! The bounds are on `s` and `Δs`; the model input is `u = map(s)`. For the
 //! `identity` map they are the same bounds. For `signed-square` the first
@@ -161,6 +164,8 @@ pub struct Mpc {
     b: Vec<f64>,
     f: Vec<f64>,
     delta: Vec<f64>,
+    /// The moves of a solve kept while the slack's penalty is raised.
+    delta_kept: Vec<f64>,
     plan_u: Vec<f64>,
     plan_valid: bool,
     predicted: Vec<f64>,
@@ -328,6 +333,7 @@ impl Mpc {
             b: b0,
             f: vec![0.0; nh],
             delta: vec![0.0; nh],
+            delta_kept: vec![0.0; nh],
             plan_u: vec![0.0; nh],
             plan_valid: false,
             predicted: vec![0.0; nh],
@@ -581,10 +587,64 @@ impl Mpc {
         }
     }
 
+    /// Solves for the moves in `delta` ([`Mpc::solve_once`]), and makes the
+    /// soft output bound exact.
+    ///
+    /// The ℓ1 penalty ρ₁ on the slack is exact when it exceeds the sum of
+    /// the hard problem's output-bound multipliers, which no a-priori bound
+    /// gives for every model (the R term, growing Markov parameters). So
+    /// the answer is checked: a slack above rounding means either that no
+    /// plan meets the bounds or that ρ₁ was too small. At the soft optimum
+    /// the output multipliers sum to ρ₁ + 2ρ₂ε; the penalty is raised to
+    /// ten times that and the QP solved again, until the slack is 0 or
+    /// stops falling (the least violation any plan reaches). The raised ρ₁
+    /// stays in `q` for [`Mpc::resolve`].
+    fn solve(&mut self) -> (Option<Outcome>, u32) {
+        let (mut outcome, mut iterations) = self.solve_once();
+        let Some((vlo, vhi)) = self.settings.output_bounds else {
+            return (outcome, iterations);
+        };
+        let tol = 1e-9 * vlo.abs().max(vhi.abs()).max(1.0);
+        let mut eps = self.slack(outcome);
+        for _ in 0..MAX_PENALTY_RAISES {
+            if eps <= tol {
+                break;
+            }
+            let kept = (outcome, iterations, self.q[self.nh]);
+            self.delta_kept.copy_from_slice(&self.delta);
+            self.q[self.nh] = PENALTY_RAISE * (kept.2 + 2.0 * self.settings.slack_quadratic * eps);
+            let (o, it) = self.solve_once();
+            let e = self.slack(o);
+            if o.is_none() || !e.is_finite() {
+                // Keep the answer that solved.
+                (outcome, iterations) = (kept.0, kept.1);
+                self.q[self.nh] = kept.2;
+                self.delta.copy_from_slice(&self.delta_kept);
+                break;
+            }
+            let falling = e < eps - tol;
+            (outcome, iterations, eps) = (o, iterations + it, e);
+            if !falling {
+                break;
+            }
+        }
+        (outcome, iterations)
+    }
+
+    /// The slack of the answer `outcome` came from (0 for the closed-form
+    /// paths, which meet the bounds with none).
+    fn slack(&self, outcome: Option<Outcome>) -> f64 {
+        match outcome {
+            Some(Outcome::ActiveSet) => self.fast.as_ref().map_or(0.0, |qp| qp.x()[self.nh]),
+            Some(Outcome::Solved) => self.solver.solution.x[self.nh],
+            _ => 0.0,
+        }
+    }
+
     /// Solves for the moves in `delta`: pinned by its bounds, else the
     /// unconstrained optimum if it is feasible, else the active set, else
     /// clarabel. None: every way failed (or gave a non-finite answer).
-    fn solve(&mut self) -> (Option<Outcome>, u32) {
+    fn solve_once(&mut self) -> (Option<Outcome>, u32) {
         let nh = self.nh;
         let mut outcome = None;
         let mut iterations = 0;
@@ -937,6 +997,11 @@ pub(crate) fn input_weight(st: &MpcSettings, map: InputMap) -> f64 {
 
 /// Multiple of the multipliers' bound used as the exact ℓ1 slack penalty.
 const EXACT_PENALTY_FACTOR: f64 = 2.0;
+
+/// How far the slack's penalty is raised past the multipliers a soft
+/// optimum shows, and how many times at most in a step.
+const PENALTY_RAISE: f64 = 10.0;
+const MAX_PENALTY_RAISES: usize = 6;
 
 /// Largest condition number (estimated from the Cholesky factor) of the
 /// decision Hessian a model may give.

@@ -37,6 +37,26 @@ pub const PRIMAL_TOL: f64 = 1e-9;
 pub const DUAL_TOL: f64 = 1e-9;
 pub const KKT_REL_TOL: f64 = 1e-8;
 
+/// The solver's own stop: every inactive row's violation over
+/// `max(1, |b_i|)` at most this, a thousandth of [`PRIMAL_TOL`], so an answer
+/// it calls optimal is inside the certificate's tolerance with room for the
+/// rounding of the products.
+pub const STOP_TOL: f64 = 1e-3 * PRIMAL_TOL;
+
+/// Relative size below which a new constraint's normal counts as dependent
+/// on the active ones.
+const DEPENDENCE_TOL: f64 = 1e-14;
+
+/// Whether the part of a constraint's normal outside the active normals'
+/// span (`outside`, in the factor's metric) is rounding against the whole
+/// (`whole`, the largest component of `Jᵀ n_p`). One relative test for both
+/// places that ask (the step length and the factor update); an absolute
+/// threshold took every constraint of a problem scaled by 1e-16 for a
+/// dependent one.
+fn dependent(outside: f64, whole: f64) -> bool {
+    outside.is_nan() || outside <= DEPENDENCE_TOL * whole
+}
+
 /// KKT residuals of an answer, each ≥ 0 and relative: the worst row
 /// violation over `max(1, |b_i|)`, the most negative multiplier, the worst
 /// `|λ_i s_i| / ((1 + |λ_i|) max(1, |b_i|))`, and the worst row of
@@ -480,18 +500,18 @@ impl DenseQp {
     /// working set, its multipliers ≥ 0, the factors up to date).
     fn iterate(&mut self, b: &[f64]) -> Result<(), QpFailure> {
         let n = self.n;
-        let scale = b.iter().fold(1.0f64, |a, v| a.max(v.abs()));
-        let tol = 1e-12 * scale;
         loop {
-            // Step 1: the most violated constraint.
+            // Step 1: the most violated constraint, each row's violation
+            // measured as the certificate does (over max(1, |b_i|)), so that
+            // the solver stops only inside the certificate's tolerance.
             self.form_ax();
             let mut p = usize::MAX;
-            let mut worst = -tol;
+            let mut worst = -STOP_TOL;
             for i in 0..self.m {
                 if self.is_active[i] {
                     continue;
                 }
-                let s = b[i] - self.ax[i];
+                let s = (b[i] - self.ax[i]) / b[i].abs().max(1.0);
                 if s < worst {
                     worst = s;
                     p = i;
@@ -521,6 +541,8 @@ impl DenseQp {
                     }
                 }
                 let zz = dot(&self.z, &self.z);
+                let d_max = self.d[..q].iter().fold(zz.sqrt(), |a, v| a.max(v.abs()));
+                let independent = !dependent(zz.sqrt(), d_max);
                 for i in (0..q).rev() {
                     let mut acc = self.d[i];
                     for k in i + 1..q {
@@ -542,7 +564,7 @@ impl DenseQp {
                     }
                 }
                 let s_p = -self.slack(p, b); // n_pᵀx − (−b_p) = b_p − a_pᵀx … as violation > 0
-                let t2 = if zz > 1e-30 {
+                let t2 = if independent {
                     // zᵀ n_p = −zᵀ a_p.
                     let mut zn = 0.0;
                     for i in 0..n {
@@ -608,7 +630,10 @@ impl DenseQp {
             let (x, y) = columns(&mut self.j, n, k - 1, k);
             rotate(x, y, c, s);
         }
-        if self.d[q].abs() <= 1e-14 * self.d.iter().fold(1.0f64, |a, v| a.max(v.abs())) {
+        if dependent(
+            self.d[q].abs(),
+            self.d.iter().fold(0.0f64, |a, v| a.max(v.abs())),
+        ) {
             // Dependent on the active normals.
             return false;
         }
@@ -962,6 +987,42 @@ mod tests {
         let mut qp = DenseQp::new(&g, &a).unwrap();
         // x ≤ −1 and x ≥ 1.
         assert!(qp.solve(&[0.0], &[-1.0, -1.0], &[0.0]).is_err());
+    }
+
+    #[test]
+    fn the_solver_stops_only_inside_the_certificates_tolerance() {
+        // min ½x² − 0.5x s.t. x ≥ 1, beside a row with a bound of 1e12.
+        // Stopping at 1e-12 · max|b| (= 1) took x = 0.5, 0.5 below its bound,
+        // for optimal, and the certificate refused it.
+        let (x, ok) = solve(
+            DMatrix::identity(1, 1),
+            &[-0.5],
+            DMatrix::from_row_slice(2, 1, &[1.0, -1.0]),
+            &[1e12, -1.0],
+        );
+        assert!(ok, "{x:?}");
+        assert!((x[0] - 1.0).abs() < 1e-12, "{x:?}");
+    }
+
+    #[test]
+    fn a_row_with_small_coefficients_is_not_taken_for_a_dependent_one() {
+        // (x + y)·c ≥ 1 with c = 1e-16: the step direction's squared norm
+        // is 2e-32, which an absolute dependence test (zz > 1e-30) took for
+        // none, calling a feasible problem infeasible. Optimum x = y = 1/(2c).
+        for c in [1.0, 1e-16] {
+            let (x, ok) = solve(
+                DMatrix::identity(2, 2),
+                &[0.0, 0.0],
+                DMatrix::from_row_slice(1, 2, &[-c, -c]),
+                &[-1.0],
+            );
+            let want = 0.5 / c;
+            assert!(ok, "c = {c}: {x:?}");
+            assert!(
+                x.iter().all(|v| (v - want).abs() <= 1e-12 * want),
+                "c = {c}: {x:?}"
+            );
+        }
     }
 
     /// A random SPD matrix and constraint rows of the MPC's shapes

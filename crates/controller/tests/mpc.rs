@@ -685,3 +685,95 @@ fn after_a_limit_change_far_outside_the_range_the_qp_stays_feasible() {
         assert!(s <= 12.0 + 1e-9, "{map:?}: {s}");
     }
 }
+
+#[test]
+fn the_soft_output_bound_is_exact_where_the_hard_problem_is_feasible() {
+    // The review's counterexample: A = [[0.95, 0.05], [0, 0.9]], B = [1e-5,
+    // 0.01], Nh = 10, Q = Q_N = 2000, R = 0.01, v ∈ [−1, 1], z₀ = [0.8926,
+    // 1.6648], s_prev = 37.705, r = 1.1428. The hard QP is feasible with its
+    // output multipliers summing to 5.6e5, above the a-priori penalty, and
+    // the soft optimum went 8.9e-5 above v_max. The lifting here is
+    // [v, RBF centred on v₀] (1 at v₀), so the second coordinate is scaled
+    // by κ = 1.6648: the same system in the coordinates T = diag(1, 1/κ).
+    let (v0, kappa, s_prev, r) = (0.8926, 1.6648, 37.705, 1.1428);
+    let a = DMatrix::from_row_slice(2, 2, &[0.95, 0.05 * kappa, 0.0, 0.9]);
+    let b = DMatrix::from_column_slice(2, 1, &[1e-5, 0.01 / kappa]);
+    let mut m = common::model(a, b, InputMap::Identity, 1);
+    m.lifting.centers = vec![vec![v0]];
+    let settings = MpcSettings {
+        output_bounds: Some((-1.0, 1.0)),
+        disturbance_gain: 0.0,
+        ..MpcSettings::default()
+    };
+    let nh = settings.horizon;
+    let limits = settings.limits;
+    // The hard QP, built here from a simulation of the model: moves boxed,
+    // the input inside [s_min, s_max], the predicted speeds inside [−1, 1].
+    let (f, s) = prediction(&m, v0, s_prev, nh);
+    let w = 2000.0;
+    let p = (s.transpose() * &s * w + DMatrix::identity(nh, nh) * settings.r) * 2.0;
+    let q = s.transpose() * (&f - DVector::from_element(nh, r)) * (2.0 * w);
+    let low = DMatrix::from_fn(nh, nh, |i, j| if j <= i { 1.0 } else { 0.0 });
+    let eye = DMatrix::<f64>::identity(nh, nh);
+    let mut rows = DMatrix::zeros(6 * nh, nh);
+    let mut rhs = DVector::zeros(6 * nh);
+    let (lo0, hi0) = limits.interval(s_prev);
+    for (blk, (mat, sign)) in [
+        (&eye, 1.0),
+        (&eye, -1.0),
+        (&low, 1.0),
+        (&low, -1.0),
+        (&s, 1.0),
+        (&s, -1.0),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        rows.view_mut((blk * nh, 0), (nh, nh))
+            .copy_from(&(mat * sign));
+        for j in 0..nh {
+            rhs[blk * nh + j] = match blk {
+                0 => {
+                    if j == 0 {
+                        hi0 - s_prev
+                    } else {
+                        limits.ds_max
+                    }
+                }
+                1 => {
+                    if j == 0 {
+                        s_prev - lo0
+                    } else {
+                        -limits.ds_min
+                    }
+                }
+                2 => limits.s_max - s_prev,
+                3 => s_prev - limits.s_min,
+                4 => 1.0 - f[j],
+                _ => f[j] + 1.0,
+            };
+        }
+    }
+    let hard = common::clarabel_reference(&p, &q, &rows, &rhs).expect("the hard QP is feasible");
+    let worst_hard = (&f + &s * &hard).max();
+    assert!(
+        worst_hard <= 1.0 + 1e-7,
+        "the reference meets the bound: {worst_hard}"
+    );
+
+    let mut mpc = Mpc::new(m, settings).unwrap();
+    let cmd = mpc.step(v0, s_prev, &[r; 10]);
+    assert_ne!(cmd.outcome, Outcome::Fallback);
+    assert!(!cmd.clamped && !cmd.infeasible, "{cmd:?}");
+    let worst = mpc.predicted().iter().fold(f64::MIN, |a, &p| a.max(p));
+    assert!(
+        worst <= 1.0 + 1e-9,
+        "the soft optimum crosses v_max: {worst}"
+    );
+    assert!(
+        (cmd.ds - hard[0]).abs() <= 1e-6,
+        "first move {} against the hard QP's {}",
+        cmd.ds,
+        hard[0]
+    );
+}

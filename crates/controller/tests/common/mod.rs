@@ -165,3 +165,53 @@ pub fn plant_model_for(preset: auvtwin_twin::Preset, map: InputMap) -> KoopmanMo
     );
     KoopmanModel::fit(&mut acc, 1e-6, 0.01).unwrap()
 }
+
+/// clarabel's minimiser of ½xᵀPx + qᵀx s.t. Ax ≤ b (dense inputs, tight
+/// tolerances), independent of the MPC's own set-up: None unless solved.
+pub fn clarabel_reference(
+    p: &DMatrix<f64>,
+    q: &DVector<f64>,
+    a: &DMatrix<f64>,
+    b: &DVector<f64>,
+) -> Option<DVector<f64>> {
+    use clarabel::algebra::CscMatrix;
+    use clarabel::solver::{
+        DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus,
+    };
+    let csc = |m: &DMatrix<f64>, upper: bool| {
+        let (mut colptr, mut rowval, mut nzval) = (vec![0], vec![], vec![]);
+        for j in 0..m.ncols() {
+            for i in 0..m.nrows() {
+                if m[(i, j)] != 0.0 && (!upper || i <= j) {
+                    rowval.push(i);
+                    nzval.push(m[(i, j)]);
+                }
+            }
+            colptr.push(rowval.len());
+        }
+        CscMatrix::new(m.nrows(), m.ncols(), colptr, rowval, nzval)
+    };
+    let settings = DefaultSettingsBuilder::default()
+        .verbose(false)
+        .tol_gap_abs(1e-12)
+        .tol_gap_rel(1e-12)
+        .tol_feas(1e-12)
+        .max_iter(200)
+        .build()
+        .ok()?;
+    let mut solver = DefaultSolver::new(
+        &csc(p, true),
+        q.as_slice(),
+        &csc(a, false),
+        b.as_slice(),
+        &[NonnegativeConeT(a.nrows())],
+        settings,
+    )
+    .ok()?;
+    solver.solve();
+    matches!(
+        solver.solution.status,
+        SolverStatus::Solved | SolverStatus::AlmostSolved
+    )
+    .then(|| DVector::from_column_slice(&solver.solution.x))
+}
