@@ -11,8 +11,8 @@ use anyhow::{Context, Result};
 use auvtwin_controller::MpcSettings;
 use auvtwin_domain::Reference;
 use auvtwin_identifier::IdentSettings;
-use auvtwin_koopman::InputMap;
-use auvtwin_sim::identify::FitOptions;
+use auvtwin_koopman::{InputMap, Ridge};
+use auvtwin_sim::identify::{AlphaChoice, FitOptions};
 use auvtwin_twin::{Clock, PlantConfig, Preset};
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::Args;
@@ -79,6 +79,23 @@ pub fn input_map_parser() -> impl TypedValueParser<Value = InputMap> {
         .map(|s| s.parse::<InputMap>().expect("a listed input map"))
 }
 
+/// `--alpha`: a number or `auto`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum AlphaArg {
+    Auto,
+    Value(f64),
+}
+
+fn alpha_parser(s: &str) -> Result<AlphaArg, String> {
+    if s == "auto" {
+        return Ok(AlphaArg::Auto);
+    }
+    match s.parse::<f64>() {
+        Ok(a) if a.is_finite() && a >= 0.0 => Ok(AlphaArg::Value(a)),
+        _ => Err(format!("{s:?} is neither `auto` nor a finite number >= 0")),
+    }
+}
+
 /// The plant: a preset or a TOML file.
 #[derive(Args, Debug, Clone, Default)]
 pub struct PlantArgs {
@@ -125,9 +142,12 @@ pub struct EdmdArgs {
     /// RBF width σ [default: 1].
     #[arg(long)]
     pub sigma: Option<f64>,
-    /// Tikhonov weight α [default: 1e-6].
-    #[arg(long)]
-    pub alpha: Option<f64>,
+    /// Tikhonov weight α, the paper's (G + αI), or `auto` (fit and sim):
+    /// the relative weight (G + α diag G, the same for any units) chosen on
+    /// held-out episodes over 1e-13 … 1e-5 [default: auto; the identifier
+    /// 1e-6].
+    #[arg(long, value_parser = alpha_parser)]
+    pub alpha: Option<AlphaArg>,
     /// Seed of the RBF centres (fit: and of the generated data) [default: 1].
     #[arg(long)]
     pub seed: Option<u64>,
@@ -138,16 +158,27 @@ impl EdmdArgs {
         o.input_map = self.input_map.unwrap_or(o.input_map);
         o.rbf = self.rbf.unwrap_or(o.rbf);
         o.sigma = self.sigma.unwrap_or(o.sigma);
-        o.alpha = self.alpha.unwrap_or(o.alpha);
+        match self.alpha {
+            Some(AlphaArg::Auto) => o.alpha = AlphaChoice::Auto,
+            Some(AlphaArg::Value(a)) => o.alpha = AlphaChoice::Fixed(Ridge::Absolute(a)),
+            None => {}
+        }
         o.seed = self.seed.unwrap_or(o.seed);
     }
 
-    pub fn apply_ident(&self, c: &mut IdentSettings) {
+    pub fn apply_ident(&self, c: &mut IdentSettings) -> anyhow::Result<()> {
         c.input_map = self.input_map.unwrap_or(c.input_map);
         c.rbf = self.rbf.unwrap_or(c.rbf);
         c.sigma = self.sigma.unwrap_or(c.sigma);
-        c.alpha = self.alpha.unwrap_or(c.alpha);
+        match self.alpha {
+            Some(AlphaArg::Auto) => anyhow::bail!(
+                "--alpha auto: the online identifier refits on a fixed schedule and takes a number (auto is for `fit`)"
+            ),
+            Some(AlphaArg::Value(a)) => c.alpha = a,
+            None => {}
+        }
         c.seed = self.seed.unwrap_or(c.seed);
+        Ok(())
     }
 }
 

@@ -65,6 +65,14 @@ pub struct FitArgs {
     /// one episode holds out the last fraction of it.
     #[arg(long, default_value_t = identify::DEFAULT_HOLDOUT, value_parser = super::args::fraction_parser)]
     pub holdout: f64,
+    /// The bound on the spectral radius of A the fit meets (every mode of
+    /// the model decays or holds), by a constrained least squares; the
+    /// unconstrained fit is reported beside it where the bound is active.
+    #[arg(long, value_name = "R", default_value_t = identify::DEFAULT_MAX_SPECTRAL_RADIUS, conflicts_with = "unconstrained")]
+    pub max_spectral_radius: f64,
+    /// Fit without a bound on the spectral radius (the paper's EDMD).
+    #[arg(long)]
+    pub unconstrained: bool,
     /// Write the model file (what every --model reads).
     #[arg(long, value_name = "FILE")]
     pub model_out: Option<PathBuf>,
@@ -100,6 +108,7 @@ impl FitArgs {
             _ => None,
         };
         o.holdout = self.holdout;
+        o.max_spectral_radius = (!self.unconstrained).then_some(self.max_spectral_radius);
         // A plant named beside a log or bag says the data came from it.
         o.data_from_plant = self.plant.preset.is_some() || self.plant.plant.is_some();
         Ok(o)

@@ -58,7 +58,7 @@ impl IdentifierArgs {
             Some(sc) => sc.ident,
             None => IdentSettings::default(),
         };
-        self.edmd.apply_ident(&mut c);
+        self.edmd.apply_ident(&mut c)?;
         self.policy.apply(&mut c);
         c.freeze_after_first |= self.freeze_after_first;
         c.validate()?;

@@ -843,9 +843,13 @@ fn a_twin_alone_counts_its_late_commands_by_the_second_their_state_went_out() {
     // 100 Hz: the first second's states are steps 0..=99 (step 0's
     // command is not counted: no tick came before it).
     assert_eq!(by[0]["late"].as_u64(), Some(3 * 99), "{by:?}");
+    // A sleeping thread always wakes a little late: every second's worst
+    // tick lag is above 0 and below the second itself.
     for s in by {
         assert!(
-            s["tick_lag_us_max"].as_f64().is_some_and(|l| l >= 0.0),
+            s["tick_lag_us_max"]
+                .as_f64()
+                .is_some_and(|l| l > 0.0 && l < 1e6),
             "{s}"
         );
     }

@@ -13,13 +13,55 @@ fn num(v: &serde_json::Value, key: &str) -> f64 {
 #[test]
 fn fit_reaches_the_papers_accuracy_with_either_input_map() {
     let _serial = super::support::SERIAL.blocking_lock();
-    // README: identity 0.1135, signed-square 0.0041.
-    let identity = cli_json(&["fit", "--json"]);
-    let e = num(&identity, "random_rel_rmse_median");
-    assert!(e <= 0.125, "identity: median relative RMSE {e}");
-    let signed = cli_json(&["fit", "--json", "--input-map", "signed-square"]);
-    let e = num(&signed, "random_rel_rmse_median");
-    assert!(e <= 0.005, "signed-square: median relative RMSE {e}");
+    // README: the bounded fit with α chosen on held-out episodes, ρ(A) ≤ 1:
+    // identity 0.1128 (unconstrained 0.1135), signed-square 0.0047
+    // (unconstrained 0.0040); the paper's own fit (α = 1e-6, no bound)
+    // 0.1135 and 0.0041 with ρ(A) 1.0019 and 1.0021.
+    for (map, bound, ratio) in [("identity", 0.12, 1.02), ("signed-square", 0.005, 1.25)] {
+        let r = cli_json(&["fit", "--json", "--input-map", map]);
+        let e = num(&r, "random_rel_rmse_median");
+        assert!(e <= bound, "{map}: median relative RMSE {e}");
+        let rho = num(&r, "spectral_radius");
+        assert!(rho <= 1.0, "{map}: ρ(A) = {rho}");
+        assert_eq!(r["max_spectral_radius"].as_f64(), Some(1.0), "{r}");
+        // The bound was active: the unconstrained fit at the same α beside
+        // it, above 1, and the bounded one no worse than the stated ratio.
+        let free = &r["unconstrained"];
+        assert!(num(free, "spectral_radius") > 1.0, "{r}");
+        let e_free = num(free, "random_rel_rmse_median");
+        assert!(
+            e <= ratio * e_free,
+            "{map}: {e} against unconstrained {e_free}"
+        );
+        // α: the relative grid's best on the held-out episodes.
+        assert_eq!(r["alpha_relative"].as_bool(), Some(true), "{r}");
+        let curve = r["alpha_curve"].as_array().expect("the α curve");
+        assert_eq!(curve.len(), 9, "{r}");
+        let best = curve
+            .iter()
+            .filter_map(|p| Some((p["rel_rmse"].as_f64()?, p["alpha"].as_f64()?)))
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .unwrap();
+        assert_eq!(num(&r, "alpha"), best.1, "{r}");
+        let cond = num(&r, "gram_condition_scaled");
+        assert!(cond > 1.0 && cond.is_finite(), "{r}");
+    }
+    // The paper's fit as it was: unconstrained, α = 1e-6 absolute.
+    let paper = cli_json(&[
+        "fit",
+        "--json",
+        "--input-map",
+        "signed-square",
+        "--alpha",
+        "1e-6",
+        "--unconstrained",
+    ]);
+    assert!(num(&paper, "random_rel_rmse_median") <= 0.0045, "{paper}");
+    assert!(num(&paper, "spectral_radius") > 1.0, "{paper}");
+    assert!(
+        paper.get("unconstrained").is_none() && paper.get("alpha_curve").is_none(),
+        "{paper}"
+    );
 }
 
 #[test]

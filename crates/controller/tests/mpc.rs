@@ -252,13 +252,20 @@ fn output_bounds_are_respected_when_reachable() {
     };
     let mut mpc = Mpc::new(m, settings).unwrap();
     let (mut v, mut s_prev) = (0.0, 0.0);
-    for _ in 0..300 {
+    for k in 0..300 {
         let cmd = mpc.step(v, s_prev, &[2.0; 10]);
+        // The plant is the model: a bound that is exact holds to rounding,
+        // in the plan and in the speed.
+        let worst = mpc.predicted().iter().fold(f64::MIN, |a, &p| a.max(p));
+        assert!(
+            worst <= 1.0 + 1e-9,
+            "step {k}: the plan crosses the bound: {worst}"
+        );
         v = 0.95 * v + 0.01 * cmd.s;
         s_prev = cmd.s;
-        assert!(v <= 1.0 + 1e-3, "speed {v} above the soft bound");
+        assert!(v <= 1.0 + 1e-9, "step {k}: speed {v} above the soft bound");
     }
-    assert!(v > 0.95, "should ride the bound, got {v}");
+    assert!(v > 0.99, "should ride the bound, got {v}");
 }
 
 #[test]

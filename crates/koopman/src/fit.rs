@@ -35,9 +35,37 @@ pub enum FitError {
     /// `α` must be finite and non-negative.
     #[error("alpha must be finite and >= 0, got {0}")]
     BadAlpha(f64),
+    /// The bound on the spectral radius must be finite and positive.
+    #[error("the bound on the spectral radius must be finite and > 0, got {0}")]
+    BadRadius(f64),
+    /// The bounded fit could not be computed (a lifted dimension beyond
+    /// [`crate::MAX_STABLE_DIM`], or no slice solved).
+    #[error("no model with spectral radius <= {radius} could be fitted for a lifted dimension of {lifted_dim} (the bounded fit handles up to {}); fit without the bound", crate::MAX_STABLE_DIM)]
+    NotStabilised { lifted_dim: usize, radius: f64 },
     /// A sample held a NaN or an infinity.
     #[error("non-finite sample: x = {x}, s = {s}, y = {y}")]
     NonFinite { x: f64, s: f64, y: f64 },
+}
+
+/// The Tikhonov term of a fit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Ridge {
+    /// `α ‖[A, B]‖²_F`: `G + αI`, the paper's (its effect depends on the
+    /// regressors' units: it barely penalises `B` when `u` spans ±2 500).
+    Absolute(f64),
+    /// `α Σ_j G_jj ‖W[:, j]‖²`: `G + α diag(G)`, the same as `α` on the
+    /// problem with every regressor scaled to unit energy, so one `α`
+    /// means the same for any units, input map and sample count.
+    Relative(f64),
+}
+
+impl Ridge {
+    /// The weight α.
+    pub fn value(self) -> f64 {
+        match self {
+            Ridge::Absolute(a) | Ridge::Relative(a) => a,
+        }
+    }
 }
 
 /// Running sums `G = Σ w ψ ψᵀ`, `H = Σ w φ(y) ψᵀ` for one lifting and input map.
@@ -224,8 +252,85 @@ impl GramAccumulator {
         }
     }
 
-    /// Solves for `(A, B)` with Tikhonov weight `alpha`.
+    /// Solves for `(A, B)` with Tikhonov weight `alpha` (the paper's: `G + αI`).
     pub fn solve(&mut self, alpha: f64) -> Result<(DMatrix<f64>, DMatrix<f64>), FitError> {
+        self.solve_ridge(Ridge::Absolute(alpha))
+    }
+
+    /// Solves for `(A, B)` with the Tikhonov term `ridge`.
+    pub fn solve_ridge(&mut self, ridge: Ridge) -> Result<(DMatrix<f64>, DMatrix<f64>), FitError> {
+        let reg = self.regularised(ridge)?;
+        let alpha = ridge.value();
+        let chol = reg.cholesky().ok_or(FitError::Singular { alpha })?;
+        // (G + αI) Xᵀ = Hᵀ, X = [A, B].
+        let xt = chol.solve(&self.h.transpose());
+        if xt.iter().any(|v| !v.is_finite()) {
+            return Err(FitError::Singular { alpha });
+        }
+        let x = xt.transpose();
+        let a = x.columns(0, self.n_lift).into_owned();
+        let b = x.columns(self.n_lift, self.n_in).into_owned();
+        Ok((a, b))
+    }
+
+    /// Solves for `(A, B)` with the Tikhonov term `ridge` and the spectral
+    /// radius of `A` at most `max_radius` ([`crate::stable`]): the
+    /// unconstrained fit where it already meets the bound, else the
+    /// least-squares optimum over models that meet it.
+    pub fn solve_stable(
+        &mut self,
+        ridge: Ridge,
+        max_radius: f64,
+    ) -> Result<(DMatrix<f64>, DMatrix<f64>, crate::stable::Stabilised), FitError> {
+        if !(max_radius.is_finite() && max_radius > 0.0) {
+            return Err(FitError::BadRadius(max_radius));
+        }
+        let (a0, b0) = self.solve_ridge(ridge)?;
+        let g = self.regularised(ridge)?;
+        let mut w0 = DMatrix::zeros(self.n_lift, self.n_lift + self.n_in);
+        w0.columns_mut(0, self.n_lift).copy_from(&a0);
+        w0.columns_mut(self.n_lift, self.n_in).copy_from(&b0);
+        let (w, report) =
+            crate::stable::constrain(&g, &w0, max_radius).ok_or(FitError::NotStabilised {
+                lifted_dim: self.n_lift,
+                radius: max_radius,
+            })?;
+        if w.iter().any(|v| !v.is_finite()) {
+            return Err(FitError::Singular {
+                alpha: ridge.value(),
+            });
+        }
+        let a = w.columns(0, self.n_lift).into_owned();
+        let b = w.columns(self.n_lift, self.n_in).into_owned();
+        Ok((a, b, report))
+    }
+
+    /// The condition number of the Gram matrix scaled to a unit diagonal
+    /// (Jacobi), `cond(D G D)` with `D = diag(G)^{-1/2}`: what the
+    /// regressors' collinearity alone costs, whatever their units. ∞ when
+    /// a regressor never varies.
+    pub fn scaled_condition(&mut self) -> f64 {
+        let g = self.gram();
+        let m = g.nrows();
+        let d: Vec<f64> = (0..m).map(|j| g[(j, j)]).collect();
+        if d.iter().any(|v| v.is_nan() || *v <= 0.0) {
+            return f64::INFINITY;
+        }
+        let scaled = DMatrix::from_fn(m, m, |i, j| g[(i, j)] / (d[i] * d[j]).sqrt());
+        let ev = scaled.symmetric_eigenvalues();
+        let (lo, hi) = ev.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), v| {
+            (lo.min(*v), hi.max(*v))
+        });
+        if lo > 0.0 {
+            hi / lo
+        } else {
+            f64::INFINITY
+        }
+    }
+
+    /// `G + αI` or `G + α diag(G)`, after the checks every solve makes.
+    fn regularised(&mut self, ridge: Ridge) -> Result<DMatrix<f64>, FitError> {
+        let alpha = ridge.value();
         if !(alpha.is_finite() && alpha >= 0.0) {
             return Err(FitError::BadAlpha(alpha));
         }
@@ -239,18 +344,12 @@ impl GramAccumulator {
         }
         let mut reg = self.gram();
         for i in 0..m {
-            reg[(i, i)] += alpha;
+            reg[(i, i)] += match ridge {
+                Ridge::Absolute(a) => a,
+                Ridge::Relative(a) => a * reg[(i, i)],
+            };
         }
-        let chol = reg.cholesky().ok_or(FitError::Singular { alpha })?;
-        // (G + αI) Xᵀ = Hᵀ, X = [A, B].
-        let xt = chol.solve(&self.h.transpose());
-        if xt.iter().any(|v| !v.is_finite()) {
-            return Err(FitError::Singular { alpha });
-        }
-        let x = xt.transpose();
-        let a = x.columns(0, self.n_lift).into_owned();
-        let b = x.columns(self.n_lift, self.n_in).into_owned();
-        Ok((a, b))
+        Ok(reg)
     }
 
     /// Folds `cur` (ψ) and `scratch` (φ(y)) into the upper triangle of `G` and into `H`.

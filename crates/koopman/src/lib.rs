@@ -6,6 +6,7 @@
 //!
 //! - [`lifting`]: the observables φ (state plus Gaussian RBFs) and input maps.
 //! - [`fit`]: Gram accumulation and the regularised least-squares solve.
+//! - [`stable`]: the same fit with a bound on the spectral radius of `A`.
 //! - [`model`]: the model value, its JSON form and its validation.
 //! - [`predict`]: multi-step prediction and relative RMSE.
 //! - [`data`]: episodes of (t, v, s) samples and the CSV log format.
@@ -18,12 +19,14 @@ mod fit;
 mod lifting;
 mod model;
 mod predict;
+mod stable;
 
 pub use data::{check_usable, read_csv, read_csv_log, write_csv, CsvError, CsvLog, Episode};
 pub use episodes::{
     hold_out, holdout_rel_rmse, median_dt, multistep_rel_rmse, split_at_gaps, Window, GAP_PERIODS,
 };
-pub use fit::{FitError, GramAccumulator};
+pub use fit::{FitError, GramAccumulator, Ridge};
 pub use lifting::{InputMap, Lifting, UnknownInputMap};
 pub use model::{KoopmanModel, ModelError, Provenance, MAX_LIFTED_DIM};
 pub use predict::{predict, rel_rmse};
+pub use stable::{Stabilised, MAX_STABLE_DIM};

@@ -3,7 +3,7 @@
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
-use crate::fit::{FitError, GramAccumulator};
+use crate::fit::{FitError, GramAccumulator, Ridge};
 use crate::lifting::{InputMap, Lifting};
 
 /// Largest lifted dimension a model may have (a guard against absurd payloads).
@@ -21,6 +21,10 @@ pub struct Provenance {
     pub samples: u64,
     /// Tikhonov weight.
     pub alpha: f64,
+    /// Whether `alpha` weighs each regressor by its energy
+    /// ([`crate::Ridge::Relative`]) rather than all alike.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub alpha_relative: bool,
     /// Free text: data source, window policy.
     #[serde(default)]
     pub source: String,
@@ -92,11 +96,45 @@ impl KoopmanModel {
     /// Fits a model from accumulated sums: `[A, B]` by Tikhonov EDMD and `C = [I, 0]`.
     pub fn fit(acc: &mut GramAccumulator, alpha: f64, dt: f64) -> Result<Self, FitError> {
         let (a, b) = acc.solve(alpha)?;
+        Ok(Self::from_fit(acc, a, b, alpha, dt))
+    }
+
+    /// A fit with the Tikhonov term `ridge` and, with `max_radius`, the
+    /// spectral radius of `A` bounded ([`GramAccumulator::solve_stable`]);
+    /// what the bound did, when there was one.
+    pub fn fit_with(
+        acc: &mut GramAccumulator,
+        ridge: Ridge,
+        max_radius: Option<f64>,
+        dt: f64,
+    ) -> Result<(Self, Option<crate::Stabilised>), FitError> {
+        let (a, b, report) = match max_radius {
+            Some(r) => {
+                let (a, b, rep) = acc.solve_stable(ridge, r)?;
+                (a, b, Some(rep))
+            }
+            None => {
+                let (a, b) = acc.solve_ridge(ridge)?;
+                (a, b, None)
+            }
+        };
+        let mut model = Self::from_fit(acc, a, b, ridge.value(), dt);
+        model.provenance.alpha_relative = matches!(ridge, Ridge::Relative(_));
+        Ok((model, report))
+    }
+
+    fn from_fit(
+        acc: &GramAccumulator,
+        a: DMatrix<f64>,
+        b: DMatrix<f64>,
+        alpha: f64,
+        dt: f64,
+    ) -> Self {
         let lifting = acc.lifting().clone();
         let n = lifting.state_dim;
         let big_n = lifting.dim();
         let c = DMatrix::from_fn(n, big_n, |i, j| if i == j { 1.0 } else { 0.0 });
-        Ok(KoopmanModel {
+        KoopmanModel {
             version: 0,
             dt,
             input_map: acc.input_map(),
@@ -109,7 +147,7 @@ impl KoopmanModel {
                 alpha,
                 ..Provenance::default()
             },
-        })
+        }
     }
 
     /// Lifted dimension `N`.

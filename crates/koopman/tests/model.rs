@@ -96,6 +96,69 @@ fn tikhonov_shrinks_the_coefficients_as_alpha_grows() {
 }
 
 #[test]
+fn an_rbf_lifted_fit_equals_an_independent_regularised_least_squares() {
+    // The data matrices themselves: rows ψ_kᵀ stacked over √α·I (or
+    // √(α G_jj) on the diagonal for the relative term), solved by SVD,
+    // never through the Gram sums. Any other formula (a ridge on A only,
+    // α/L, a missing input column) differs.
+    use auvtwin_koopman::Ridge;
+    let lifting = Lifting::random(1, 4, 1.0, 5);
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let mut rows = Vec::new();
+    for _ in 0..600 {
+        let x: f64 = rng.gen_range(-0.8..0.8);
+        let s: f64 = rng.gen_range(-30.0..30.0);
+        let y = x + 0.01 * (0.002 * s.abs() * s - 0.04 * x.abs() * x);
+        rows.push((x, s, y));
+    }
+    let n = lifting.dim();
+    let m = n + 1;
+    for ridge in [Ridge::Absolute(0.3), Ridge::Relative(1e-3)] {
+        let mut acc = GramAccumulator::new(lifting.clone(), InputMap::SignedSquare);
+        for &(x, s, y) in &rows {
+            acc.push(&[x], s, &[y]).unwrap();
+        }
+        let (a, b) = acc.solve_ridge(ridge).unwrap();
+        let l = rows.len();
+        let mut psi = DMatrix::zeros(l + m, m);
+        let mut targets = DMatrix::zeros(l + m, n);
+        for (k, &(x, s, y)) in rows.iter().enumerate() {
+            let z = lifting.lift(&[x]);
+            for j in 0..n {
+                psi[(k, j)] = z[j];
+            }
+            psi[(k, n)] = s.abs() * s;
+            let zy = lifting.lift(&[y]);
+            for j in 0..n {
+                targets[(k, j)] = zy[j];
+            }
+        }
+        for j in 0..m {
+            let energy: f64 = (0..l).map(|k| psi[(k, j)] * psi[(k, j)]).sum();
+            psi[(l + j, j)] = match ridge {
+                Ridge::Absolute(a) => a.sqrt(),
+                Ridge::Relative(a) => (a * energy).sqrt(),
+            };
+        }
+        let w = psi
+            .svd(true, true)
+            .solve(&targets, 1e-300)
+            .unwrap()
+            .transpose();
+        let (a_ref, b_ref) = (w.columns(0, n), w.columns(n, 1));
+        let scale = w.amax();
+        assert!(
+            (&a - a_ref).amax() <= 1e-8 * scale,
+            "{ridge:?}: A {a} vs {a_ref}"
+        );
+        assert!(
+            (&b - b_ref).amax() <= 1e-6 * b_ref.amax(),
+            "{ridge:?}: B {b} vs {b_ref}"
+        );
+    }
+}
+
+#[test]
 fn streamed_fit_in_uneven_chunks_equals_the_batch_fit() {
     let lifting = Lifting::random(1, 6, 0.7, 2);
     let mut rng = ChaCha8Rng::seed_from_u64(17);

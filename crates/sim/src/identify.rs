@@ -8,7 +8,7 @@ use auvtwin_bag::{median_period, read_series, resample, BagError, BagOptions, To
 use auvtwin_koopman::{
     check_usable, hold_out, holdout_rel_rmse, median_dt, predict, read_csv_log, rel_rmse,
     split_at_gaps, write_csv, CsvError, Episode, FitError, GramAccumulator, InputMap, KoopmanModel,
-    Lifting, ModelError,
+    Lifting, ModelError, Ridge,
 };
 use auvtwin_twin::{random_episodes, simulate, PlantConfig, RandomDesign};
 use serde::Serialize;
@@ -82,10 +82,6 @@ impl Progress for NoProgress {
     fn finish(&mut self) {}
 }
 
-/// Default Tikhonov weight. The regularised normal equations are
-/// `(G + αI)`, with `G` summed (not averaged) over samples, so α = 1e-6 only
-/// guards against rank deficiency; the paper's data is well conditioned.
-pub const DEFAULT_ALPHA: f64 = 1e-6;
 
 /// What to fit and how.
 #[derive(Debug, Clone)]
@@ -94,7 +90,7 @@ pub struct FitOptions {
     pub input_map: InputMap,
     pub rbf: usize,
     pub sigma: f64,
-    pub alpha: f64,
+    pub alpha: AlphaChoice,
     pub seed: u64,
     pub trajectories: usize,
     pub steps: usize,
@@ -111,6 +107,52 @@ pub struct FitOptions {
     /// it. Generated data always is; a user's vehicle is not the built-in
     /// plant, and its score there would mean nothing.
     pub data_from_plant: bool,
+    /// The bound on ρ(A) (None: the unconstrained fit).
+    pub max_spectral_radius: Option<f64>,
+}
+
+/// How the fit's Tikhonov weight is set.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum AlphaChoice {
+    /// This term.
+    Fixed(Ridge),
+    /// Chosen on held-out data over [`ALPHA_GRID`] of the relative
+    /// (scale-invariant) term: the fit's training episodes are split, the
+    /// last [`ALPHA_VALIDATION`] of them scoring each α by the held-out
+    /// metric, and the α that scores best is refitted on all of them.
+    Auto,
+}
+
+/// The relative αs `--alpha auto` tries: 1e-13 … 1e-5, a decade apart.
+pub const ALPHA_GRID: std::ops::RangeInclusive<i32> = -13..=-5;
+/// The fraction of the training episodes `--alpha auto` scores on.
+pub const ALPHA_VALIDATION: f64 = 0.2;
+
+/// The bound on ρ(A) a fit meets by default: every mode decays or holds.
+pub const DEFAULT_MAX_SPECTRAL_RADIUS: f64 = 1.0;
+
+/// One point of the α curve `--alpha auto` reports.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct AlphaPoint {
+    /// The relative α.
+    pub alpha: f64,
+    /// The held-out metric of the fit with it (None: the fit failed).
+    pub rel_rmse: Option<f64>,
+}
+
+/// The fit without the bound on ρ(A), scored as the bounded one is.
+#[derive(Debug, Clone, Serialize)]
+pub struct UnconstrainedFit {
+    pub spectral_radius: f64,
+    /// The bounded fit's work: Newton steps of its barrier method over
+    /// the metrics (slices) it solved.
+    pub newton_steps: usize,
+    pub metrics: usize,
+    pub holdout_rel_rmse: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub random_rel_rmse_median: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub square_wave_rel_rmse: Option<[f64; 2]>,
 }
 
 impl FitOptions {
@@ -121,7 +163,7 @@ impl FitOptions {
             input_map: InputMap::Identity,
             rbf: 4,
             sigma: 1.0,
-            alpha: DEFAULT_ALPHA,
+            alpha: AlphaChoice::Auto,
             seed: 1,
             trajectories: 1000,
             steps: 100,
@@ -130,6 +172,7 @@ impl FitOptions {
             bag: None,
             holdout: DEFAULT_HOLDOUT,
             data_from_plant: false,
+            max_spectral_radius: Some(DEFAULT_MAX_SPECTRAL_RADIUS),
         }
     }
 
@@ -184,6 +227,19 @@ pub struct FitReport {
     pub lifted_dim: usize,
     pub input_map: String,
     pub alpha: f64,
+    /// Whether `alpha` is relative (each regressor's weight by its energy).
+    pub alpha_relative: bool,
+    /// With `--alpha auto`: the held-out metric of each relative α tried.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub alpha_curve: Vec<AlphaPoint>,
+    /// The bound on ρ(A) the fit met (None: unconstrained).
+    pub max_spectral_radius: Option<f64>,
+    /// cond(D G D), the Gram matrix scaled to a unit diagonal.
+    pub gram_condition_scaled: f64,
+    /// Where the bound was active: the unconstrained fit at the same α,
+    /// scored the same way, beside the bounded one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub unconstrained: Option<UnconstrainedFit>,
     pub seed: u64,
     pub fit_ms: f64,
     /// On the plant (generated data, or `--csv`/`--bag` with the plant
@@ -246,8 +302,26 @@ impl FitOptions {
         if !(self.sigma.is_finite() && self.sigma > 0.0) {
             return Err(setting("sigma", self.sigma, "must be finite and > 0"));
         }
-        if !(self.alpha.is_finite() && self.alpha >= 0.0) {
-            return Err(setting("alpha", self.alpha, "must be finite and >= 0"));
+        if let AlphaChoice::Fixed(r) = self.alpha {
+            let a = r.value();
+            if !(a.is_finite() && a >= 0.0) {
+                return Err(setting("alpha", a, "must be finite and >= 0"));
+            }
+        }
+        if let Some(r) = self.max_spectral_radius {
+            if !(r.is_finite() && r > 0.0) {
+                return Err(setting("max_spectral_radius", r, "must be finite and > 0"));
+            }
+            if self.rbf + 1 > auvtwin_koopman::MAX_STABLE_DIM {
+                return Err(setting(
+                    "rbf",
+                    self.rbf,
+                    &format!(
+                        "a lifted dimension beyond {} cannot be fitted with a bound on the spectral radius (fit unconstrained)",
+                        auvtwin_koopman::MAX_STABLE_DIM
+                    ),
+                ));
+            }
         }
         if !(self.holdout.is_finite() && (0.0..1.0).contains(&self.holdout)) {
             return Err(setting("holdout", self.holdout, "must be in [0, 1)"));
@@ -382,7 +456,17 @@ pub fn fit(opts: &FitOptions, progress: &mut dyn Progress) -> Result<Fitted> {
         e.accumulate(&mut acc)?;
         progress.inc();
     }
-    let mut model = KoopmanModel::fit(&mut acc, opts.alpha, dt)?;
+    let (ridge, alpha_curve) = match opts.alpha {
+        AlphaChoice::Fixed(r) => (r, Vec::new()),
+        AlphaChoice::Auto => select_alpha(&episodes, acc.lifting(), opts, dt)?,
+    };
+    let (mut model, stabilised) =
+        KoopmanModel::fit_with(&mut acc, ridge, opts.max_spectral_radius, dt)?;
+    let unconstrained = match stabilised {
+        Some(s) if s.constrained => Some((KoopmanModel::fit_with(&mut acc, ridge, None, dt)?.0, s)),
+        _ => None,
+    };
+    let gram_condition_scaled = acc.scaled_condition();
     let fit_ms = t0.elapsed().as_secs_f64() * 1e3;
     progress.finish();
     model.version = 1;
@@ -392,11 +476,20 @@ pub fn fit(opts: &FitOptions, progress: &mut dyn Progress) -> Result<Fitted> {
 
     let (held, held_gaps) = split_at_gaps(held, dt);
     gaps += held_gaps;
-    let holdout_rel_rmse = holdout_rel_rmse(&model, &held, ((1.0 / dt).round() as usize).max(1));
+    let window = ((1.0 / dt).round() as usize).max(1);
+    let holdout_rel_rmse = holdout_rel_rmse(&model, &held, window);
     let generated = opts.csv.is_none() && opts.bag.is_none();
     let on_plant = generated || opts.data_from_plant;
     let square = on_plant.then(|| square_wave_rmse(&model, opts));
     let random = on_plant.then(|| random_rmse_median(&model, opts));
+    let unconstrained = unconstrained.map(|(m, s)| UnconstrainedFit {
+        spectral_radius: m.spectral_radius(),
+        newton_steps: s.iterations,
+        metrics: s.metrics,
+        holdout_rel_rmse: auvtwin_koopman::holdout_rel_rmse(&m, &held, window),
+        random_rel_rmse_median: on_plant.then(|| random_rmse_median(&m, opts)),
+        square_wave_rel_rmse: on_plant.then(|| square_wave_rmse(&m, opts)),
+    });
     model.provenance.validation_rel_rmse = if generated { random } else { holdout_rel_rmse };
     let report = FitReport {
         source,
@@ -404,7 +497,12 @@ pub fn fit(opts: &FitOptions, progress: &mut dyn Progress) -> Result<Fitted> {
         episodes: episodes.len(),
         lifted_dim: model.lifted_dim(),
         input_map: model.input_map.name().to_string(),
-        alpha: opts.alpha,
+        alpha: ridge.value(),
+        alpha_relative: matches!(ridge, Ridge::Relative(_)),
+        alpha_curve,
+        max_spectral_radius: opts.max_spectral_radius,
+        gram_condition_scaled,
+        unconstrained,
         seed: opts.seed,
         fit_ms,
         square_wave_rel_rmse: square,
@@ -423,6 +521,56 @@ pub fn fit(opts: &FitOptions, progress: &mut dyn Progress) -> Result<Fitted> {
         episodes,
         report,
     })
+}
+
+/// `--alpha auto`: each relative α of [`ALPHA_GRID`] fitted on the first
+/// episodes and scored on the last [`ALPHA_VALIDATION`] of them (the fit's
+/// held-out metric); the best, and the curve.
+fn select_alpha(
+    episodes: &[Episode],
+    lifting: &Lifting,
+    opts: &FitOptions,
+    dt: f64,
+) -> Result<(Ridge, Vec<AlphaPoint>)> {
+    let (train, val) = hold_out(episodes.to_vec(), ALPHA_VALIDATION, true);
+    let (val, _) = split_at_gaps(val, dt);
+    let window = ((1.0 / dt).round() as usize).max(1);
+    let mut acc = GramAccumulator::new(lifting.clone(), opts.input_map);
+    for e in &train {
+        e.accumulate(&mut acc)?;
+    }
+    let curve: Vec<AlphaPoint> = ALPHA_GRID
+        .map(|k| {
+            let alpha = 10f64.powi(k);
+            let fitted = KoopmanModel::fit_with(
+                &mut acc,
+                Ridge::Relative(alpha),
+                opts.max_spectral_radius,
+                dt,
+            );
+            let rel_rmse = fitted
+                .ok()
+                .and_then(|(m, _)| holdout_rel_rmse(&m, &val, window))
+                .filter(|e| e.is_finite());
+            AlphaPoint { alpha, rel_rmse }
+        })
+        .collect();
+    let best = curve
+        .iter()
+        .filter_map(|p| p.rel_rmse.map(|e| (e, p.alpha)))
+        .min_by(|a, b| a.0.total_cmp(&b.0))
+        .ok_or_else(|| {
+            setting(
+                "alpha",
+                "auto",
+                &format!(
+                    "no α of 1e-13 … 1e-5 gave a model that could be scored on the last {:.0} % of the {} episodes (too little data: pass a number)",
+                    ALPHA_VALIDATION * 100.0,
+                    episodes.len()
+                ),
+            )
+        })?;
+    Ok((Ridge::Relative(best.1), curve))
 }
 
 /// The paper's Fig. 1 test: a square wave of period 10 steps (0.1 s at
@@ -475,18 +623,47 @@ impl std::fmt::Display for FitReport {
         writeln!(f, "samples       {} in {} episodes", r.samples, r.episodes)?;
         writeln!(
             f,
-            "model         N = {} (state + {} RBFs), input map {}, alpha {:e}",
+            "model         N = {} (state + {} RBFs), input map {}, alpha {:e}{}",
             r.lifted_dim,
             r.lifted_dim - 1,
             r.input_map,
-            r.alpha
+            r.alpha,
+            if r.alpha_relative { " (relative)" } else { "" }
+        )?;
+        if !r.alpha_curve.is_empty() {
+            let pts: Vec<String> = r
+                .alpha_curve
+                .iter()
+                .map(|p| match p.rel_rmse {
+                    Some(e) => format!("{:.0e}: {e:.4}", p.alpha),
+                    None => format!("{:.0e}: -", p.alpha),
+                })
+                .collect();
+            writeln!(f, "alpha curve   {}", pts.join(", "))?;
+        }
+        writeln!(
+            f,
+            "Gram          cond {:.2e} scaled to a unit diagonal",
+            r.gram_condition_scaled
         )?;
         writeln!(
             f,
             "fit           {:.2} ms (lifting + Gram accumulation + solve)",
             r.fit_ms
         )?;
-        writeln!(f, "spectral rad. {:.6}", r.spectral_radius)?;
+        match (r.max_spectral_radius, &r.unconstrained) {
+            (Some(b), Some(u)) => writeln!(
+                f,
+                "spectral rad. {:.6} (bound {b}; unconstrained {:.6})",
+                r.spectral_radius, u.spectral_radius
+            )?,
+            (Some(b), None) => writeln!(
+                f,
+                "spectral rad. {:.6} (bound {b}, not active)",
+                r.spectral_radius
+            )?,
+            (None, _) => writeln!(f, "spectral rad. {:.6} (unconstrained)", r.spectral_radius)?,
+        }
         if let Some(e) = r.holdout_rel_rmse {
             writeln!(
                 f,
@@ -529,6 +706,18 @@ impl std::fmt::Display for FitReport {
                 f,
                 "random test   median rel. RMSE {e:.4} over 200 fresh trajectories of the plant"
             )?;
+        }
+        if let Some(u) = &r.unconstrained {
+            let mut parts = Vec::new();
+            if let Some(e) = u.holdout_rel_rmse {
+                parts.push(format!("held out {e:.4}"));
+            }
+            if let Some(e) = u.random_rel_rmse_median {
+                parts.push(format!("random test {e:.4}"));
+            }
+            if !parts.is_empty() {
+                writeln!(f, "unconstrained {}", parts.join(", "))?;
+            }
         }
         Ok(())
     }
