@@ -119,6 +119,9 @@ fn bench_mpc_reports_one_object_per_horizon_with_clarabel_on_the_same_qps() {
             assert!(v.is_finite() && v > 0.0, "{key} = {v} in {h}");
         }
         assert!(num(h, "max_abs_diff_first_move") <= 1e-6, "{h}");
+        // Against clarabel's own answer, which shares no code with the
+        // dense path or its certificate: the same cost to 1e-6.
+        assert!(num(h, "clarabel_max_rel_diff_objective") <= 1e-6, "{h}");
         assert!(num(h, "max_rel_diff_objective") <= 1e-8, "{h}");
         assert_eq!(num(h, "reference_failures"), 0.0, "{h}");
         assert_eq!(num(h, "qp_clamped") + num(h, "fallbacks"), 0.0, "{h}");

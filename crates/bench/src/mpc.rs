@@ -155,6 +155,11 @@ pub struct HorizonFigures {
     /// Largest |Δu₀ (clarabel as the controller runs it) − Δu₀ (reference)|:
     /// the interior-point answer's own error along flat directions.
     pub clarabel_max_abs_diff_first_move: f64,
+    /// Largest relative difference of the MPC's cost between the default
+    /// path's answer and clarabel's own (unpolished, independent of the
+    /// dense code): the interior point is accurate in the cost if not in
+    /// the moves.
+    pub clarabel_max_rel_diff_objective: f64,
     /// Constrained steps with no reference answer to compare with.
     pub reference_failures: u64,
     pub certificate_failures: u64,
@@ -251,6 +256,7 @@ pub fn mpc_horizon(
     let mut mpc = Mpc::new(model.clone(), settings)?;
     let mut clarabel_us = Vec::with_capacity(recorded.len());
     let (mut max_diff, mut max_obj, mut max_raw) = (0.0f64, 0.0f64, 0.0f64);
+    let mut max_raw_obj = 0.0f64;
     let mut reference_failures = 0u64;
     #[cfg(feature = "osqp")]
     let mut osqp = osqp_ref::Reference::default();
@@ -263,6 +269,11 @@ pub fn mpc_horizon(
         let t0 = Instant::now();
         let raw = mpc.resolve(QpPath::Clarabel);
         clarabel_us.push(t0.elapsed().as_secs_f64() * 1e6);
+        if let (Some(a), Some(raw)) = (&own, &raw) {
+            let rel = (a.objective - raw.objective).abs()
+                / a.objective.abs().max(raw.objective.abs()).max(1.0);
+            max_raw_obj = max_raw_obj.max(rel);
+        }
         match mpc.resolve(QpPath::ClarabelPolished) {
             Some(r) => {
                 max_diff = max_diff.max((r.first_move - mine).abs());
@@ -300,6 +311,7 @@ pub fn mpc_horizon(
         max_abs_diff_first_move: max_diff,
         max_rel_diff_objective: max_obj,
         clarabel_max_abs_diff_first_move: max_raw,
+        clarabel_max_rel_diff_objective: max_raw_obj,
         reference_failures,
         certificate_failures: report.certificate_failures,
         setup_ms: setups[setups.len() / 2],

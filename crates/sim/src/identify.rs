@@ -82,7 +82,6 @@ impl Progress for NoProgress {
     fn finish(&mut self) {}
 }
 
-
 /// What to fit and how.
 #[derive(Debug, Clone)]
 pub struct FitOptions {
