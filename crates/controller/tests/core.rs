@@ -268,6 +268,49 @@ fn the_twins_narrower_limits_are_intersected_with_the_controllers() {
 }
 
 #[test]
+fn limits_narrowed_below_the_running_command_bring_it_back_at_the_full_rate() {
+    // The vehicle runs at s = 40 when the twin (or a bridge) narrows the
+    // range to [−5, 12] with Δs ≥ −3: ten steps out of reach. Every step
+    // must come down by exactly the rate, solved (no clamp, no fallback, no
+    // infeasible QP), then stay inside the new range.
+    let mut c = ControllerCore::new("auv1", config());
+    offer(&mut c, mpc(1));
+    let twin = Limits {
+        s_min: -5.0,
+        s_max: 12.0,
+        ds_min: -3.0,
+        ds_max: 20.0,
+    };
+    let mut s = 40.0;
+    for k in 0..40 {
+        let mut st = state("r", k, 0.8, s);
+        st.t = 1.0;
+        if k == 0 {
+            st.limits = Some(twin);
+        }
+        let cmd = on_state(&mut c, &st).unwrap();
+        assert_eq!(cmd.mode, CommandMode::Mpc, "k {k}");
+        if s > 15.0 {
+            assert!((cmd.s - (s - 3.0)).abs() < 1e-9, "k {k}: {s} -> {}", cmd.s);
+        } else {
+            assert!(
+                cmd.s <= 12.0 + 1e-9 && cmd.s >= s - 3.0 - 1e-9,
+                "k {k}: {s} -> {}",
+                cmd.s
+            );
+        }
+        s = cmd.s;
+    }
+    assert!(s <= 12.0 + 1e-9, "{s}");
+    let r = c.report().stats;
+    assert_eq!(
+        (r.qp_clamped, r.fallbacks, r.infeasible_steps),
+        (0, 0, 0),
+        "{r:?}"
+    );
+}
+
+#[test]
 fn a_solver_that_fails_is_counted_as_a_fallback() {
     let mut settings = MpcSettings {
         unconstrained_shortcut: false,
