@@ -3,7 +3,16 @@
 # templates next to this script.
 #
 #   configs/zenoh/setup.sh OUT_DIR ROUTER_HOST[:PORT] [--vehicles SPEC]
-#       [--identity NAME --vehicles SPEC]... [MORE_ROUTER_NAMES...]
+#       [--identity NAME --vehicles SPEC]... [--force] [MORE_ROUTER_NAMES...]
+#
+# OUT_DIR is a new or empty folder, or one an earlier run made (it holds
+# .auvtwin-setup). Run again into the same folder, with vehicles or
+# identities added, it keeps what is there: the CA and its key, the
+# model-signing key pair, and each identity's key, certificate and password
+# (only new identities are made, so only the router — whose access rules
+# list every identity — and the new hosts need their bundles again). Any
+# other non-empty folder is refused unless --force. OUT_DIR is always a
+# path ('-' is the folder named '-').
 #
 # --vehicles SPEC (as the services' --vehicles: ids separated by commas, an
 # id may carry one brace range, e.g. 'auv{1..100}'; default auv1) makes one
@@ -31,7 +40,7 @@ set -eu
 umask 077
 
 usage() {
-    echo "usage: $0 OUT_DIR ROUTER_HOST[:PORT] [--vehicles SPEC] [--identity NAME --vehicles SPEC]... [MORE_ROUTER_NAMES...]" >&2
+    echo "usage: $0 OUT_DIR ROUTER_HOST[:PORT] [--vehicles SPEC] [--identity NAME --vehicles SPEC]... [--force] [MORE_ROUTER_NAMES...]" >&2
     exit 2
 }
 die() {
@@ -43,6 +52,11 @@ here=$(cd "$(dirname "$0")" && pwd)
 out=$1
 router=$2
 shift 2
+# A path, never an option or cd's '-' (the previous folder).
+case $out in -*) out=./$out ;; esac
+[ -n "$out" ] || usage
+marker=.auvtwin-setup
+force=0
 
 # A host name or address: letters, digits, '.', '-', or an IPv6 address in
 # brackets (nothing a shell, sed or JSON would read differently).
@@ -122,6 +136,7 @@ while [ $# -gt 0 ]; do
                 die "identity '$2' must be twin-NAME, controller-NAME or identifier-NAME (letters, digits, _ or -)"
             pending=$2
             shift 2 ;;
+        --force) force=1; shift ;;
         -*) die "unknown option $1" ;;
         *) check_host "$1"; names="$names $1"; shift ;;
     esac
@@ -130,9 +145,20 @@ done
 [ -n "$vehicles" ] || vehicles=auv1
 command -v openssl >/dev/null || die "openssl not found"
 
+# Never write into a folder this script did not make (a hosts/ in it is
+# replaced, its files' modes changed) unless told to.
+if [ -e "$out" ] || [ -L "$out" ]; then
+    [ -d "$out" ] || die "OUT_DIR $out exists and is not a folder"
+    if [ ! -f "$out/$marker" ] && [ -n "$(ls -A "$out")" ] && [ "$force" != 1 ]; then
+        die "OUT_DIR $out is not empty and no earlier run of setup.sh made it (no $marker in it): nothing written; pass --force to write into it anyway"
+    fi
+fi
 mkdir -p "$out"
 chmod 700 "$out"
 cd "$out"
+again=0
+[ -f "$marker" ] && again=1
+echo "made by configs/zenoh/setup.sh; a new run into this folder keeps its CA, signing key and identities" >"$marker"
 
 # Every identity, one per line: NAME ROLE VEHICLES (comma-separated, or *).
 identities=$(
@@ -162,12 +188,26 @@ done
 
 key() { openssl genpkey -algorithm EC -pkeyopt ec_paramgen_curve:P-256 -out "$1" 2>/dev/null; }
 
-key ca-key.pem
-openssl req -x509 -new -key ca-key.pem -sha256 -days 3650 \
-    -subj "/CN=auvtwin deployment CA" \
-    -addext "basicConstraints=critical,CA:TRUE" \
-    -addext "keyUsage=critical,keyCertSign,cRLSign" \
-    -out ca.pem 2>/dev/null
+# The CA: an earlier run's is kept (its certificates stay valid).
+if [ -f ca-key.pem ] && [ -f ca.pem ]; then
+    kept_ca=1
+else
+    kept_ca=0
+    key ca-key.pem
+    openssl req -x509 -new -key ca-key.pem -sha256 -days 3650 \
+        -subj "/CN=auvtwin deployment CA" \
+        -addext "basicConstraints=critical,CA:TRUE" \
+        -addext "keyUsage=critical,keyCertSign,cRLSign" \
+        -out ca.pem 2>/dev/null
+fi
+
+# kept NAME: whether NAME's key and certificate are an earlier run's, the
+# certificate issued by this CA to that name (then both are kept).
+kept() {
+    [ "$again" = 1 ] && [ -f "$1-key.pem" ] && [ -f "$1.pem" ] &&
+        openssl verify -CAfile ca.pem "$1.pem" >/dev/null 2>&1 &&
+        openssl x509 -in "$1.pem" -noout -subject 2>/dev/null | grep -q "CN *= *$1\$"
+}
 
 # cert NAME EXTENSIONS
 cert() {
@@ -308,25 +348,41 @@ fill() {
 }
 limits >.limits.tmp
 acl >.acl.tmp
-trap 'rm -f .limits.tmp .acl.tmp' EXIT
+rm -f .made.tmp
+trap 'rm -f .limits.tmp .acl.tmp .made.tmp' EXIT
 
+# The router's certificate is made again (its names may have changed, and
+# its bundle is redeployed anyway: its access rules list every identity).
 cert router "extendedKeyUsage=serverAuth,clientAuth
 subjectAltName=$san"
+# An identity kept keeps its password.
+[ -f router-users.txt ] && mv router-users.txt .router-users.old
+[ -f .router-users.old ] || : >.router-users.old
 : >router-users.txt
 fill "$here/router.json5" router "$(openssl rand -hex 16)" >router.json5
 printf '%s\n' "$identities" | while read -r name role list; do
-    cert "$name" "extendedKeyUsage=clientAuth"
-    pw=$(openssl rand -hex 16)
+    pw=""
+    if kept "$name"; then
+        pw=$(awk -F: -v n="$name" '$1 == n { print $2 }' .router-users.old)
+    fi
+    if [ -z "$pw" ]; then
+        cert "$name" "extendedKeyUsage=clientAuth"
+        pw=$(openssl rand -hex 16)
+        echo "$name" >>.made.tmp
+    fi
     printf '%s:%s\n' "$name" "$pw" >>router-users.txt
     fill "$here/client.json5" "$name" "$pw" >"$name.json5"
 done
-rm -f ca.srl
+rm -f ca.srl .router-users.old
 
 # The identifiers' model-signing key (Ed25519): an identifier signs every
 # model with it (--sign-model-key), controllers take only models it signed
 # (--trust-model-key model-signing.pub).
-openssl genpkey -algorithm ed25519 -out model-signing.key 2>/dev/null
-openssl pkey -in model-signing.key -pubout -out model-signing.pub 2>/dev/null
+# An earlier run's pair is kept: controllers already trust its public key.
+if [ ! -f model-signing.key ] || [ ! -f model-signing.pub ]; then
+    openssl genpkey -algorithm ed25519 -out model-signing.key 2>/dev/null
+    openssl pkey -in model-signing.key -pubout -out model-signing.pub 2>/dev/null
+fi
 
 # One folder per host: only what that identity needs.
 rm -rf hosts
@@ -351,4 +407,9 @@ find . -type f \( -name '*-key.pem' -o -name '*.json5' -o -name 'router-users.tx
     -o -name 'model-signing.key' \) -exec chmod 600 {} +
 find . -type f \( -name '*.pem' ! -name '*-key.pem' -o -name '*.pub' \) -exec chmod 644 {} +
 count=$(printf '%s\n' "$identities" | wc -l | tr -d ' ')
-echo "$out: CA, $count client identities and the router (configs for router $host:$port), hosts/ bundles, the model-signing key"
+made=$( [ -f .made.tmp ] && wc -l <.made.tmp | tr -d ' ' || echo 0)
+if [ "$kept_ca" = 1 ]; then
+    echo "$out: the CA and the model-signing key kept; $count client identities ($made made now, the others kept with their keys and passwords) and the router (configs for router $host:$port), hosts/ bundles: redeploy the router's and the new identities' bundles"
+else
+    echo "$out: CA, $count client identities and the router (configs for router $host:$port), hosts/ bundles, the model-signing key"
+fi

@@ -523,6 +523,85 @@ async fn clients_with_a_wrong_certificate_password_or_transport_cannot_join_and_
     assert_eq!(interrupt(&mut router).0, Some(0));
 }
 
+#[test]
+fn setup_sh_run_again_keeps_the_ca_the_signing_key_and_every_identity_and_never_writes_elsewhere() {
+    let base = std::env::temp_dir().join(format!("auvtwin-setup-again-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    std::fs::create_dir_all(&base).unwrap();
+    let run = base.join("deploy");
+    let out = run.to_str().unwrap();
+    let (code, err) = setup(&[out, "localhost:7447", "--vehicles", "a1"]);
+    assert_eq!(code, Some(0), "{err}");
+    let read = |f: &str| std::fs::read(run.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+    let password = |name: &str| {
+        String::from_utf8(read("router-users.txt"))
+            .unwrap()
+            .lines()
+            .find_map(|l| l.strip_prefix(&format!("{name}:")).map(str::to_string))
+            .unwrap_or_else(|| panic!("{name} in router-users.txt"))
+    };
+    let kept = [
+        "ca-key.pem",
+        "ca.pem",
+        "model-signing.key",
+        "model-signing.pub",
+    ];
+    let before: Vec<Vec<u8>> = kept.iter().map(|f| read(f)).collect();
+    let identity = ["controller-a1.pem", "controller-a1-key.pem"];
+    let id_before: Vec<Vec<u8>> = identity.iter().map(|f| read(f)).collect();
+    let pw_before = password("controller-a1");
+
+    // A vehicle added: the CA, the signing key and the existing identities
+    // (key, certificate, password) kept; the new vehicle's made; the
+    // router's rules list it.
+    let (code, err) = setup(&[out, "localhost:7447", "--vehicles", "a1,a2"]);
+    assert_eq!(code, Some(0), "{err}");
+    for (f, b) in kept.iter().zip(&before) {
+        assert_eq!(&read(f), b, "{f} was replaced");
+    }
+    for (f, b) in identity.iter().zip(&id_before) {
+        assert_eq!(&read(f), b, "{f} was replaced");
+    }
+    assert_eq!(password("controller-a1"), pw_before);
+    assert!(run.join("controller-a2.pem").exists());
+    let router = String::from_utf8(read("router.json5")).unwrap();
+    assert!(
+        router.contains("auv/a2/rpm") && router.contains("auv/a1/rpm"),
+        "{router}"
+    );
+    assert_eq!(
+        std::fs::read(run.join("hosts/controller-a1/controller-a1-key.pem")).unwrap(),
+        id_before[1],
+        "the bundle carries the kept key"
+    );
+
+    // OUT_DIR '-' is the folder named '-', not the shell's previous folder.
+    let cwd = base.join("cwd");
+    let elsewhere = base.join("elsewhere");
+    std::fs::create_dir_all(&cwd).unwrap();
+    std::fs::create_dir_all(&elsewhere).unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/zenoh/setup.sh");
+    let status = Command::new("sh")
+        .arg(&script)
+        .args(["-", "localhost:7447"])
+        .current_dir(&cwd)
+        .env("OLDPWD", &elsewhere)
+        .output()
+        .unwrap();
+    assert!(
+        status.status.success(),
+        "{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
+    assert!(cwd.join("-").join("ca.pem").exists());
+    assert_eq!(
+        std::fs::read_dir(&elsewhere).unwrap().count(),
+        0,
+        "wrote into OLDPWD"
+    );
+    let _ = std::fs::remove_dir_all(&base);
+}
+
 /// Runs setup.sh with `args`; (exit code, stderr).
 fn setup(args: &[&str]) -> (Option<i32>, String) {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/zenoh/setup.sh");
@@ -567,6 +646,15 @@ fn setup_sh_refuses_unsafe_names_keeps_every_secret_private_and_bundles_only_wha
     }
     assert!(!base.join("ca.pem").exists(), "a refused run wrote files");
 
+    // The folder holds a file no run of setup.sh made: refused without
+    // --force, nothing written.
+    let (code, err) = setup(&[out, "localhost:7447"]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        err.contains("not empty") && err.contains("--force"),
+        "{err}"
+    );
+    assert!(!base.join("ca.pem").exists(), "a refused run wrote files");
     let (code, err) = setup(&[
         out,
         "localhost:7447",
@@ -576,6 +664,7 @@ fn setup_sh_refuses_unsafe_names_keeps_every_secret_private_and_bundles_only_wha
         "controller-west",
         "--vehicles",
         "b{1..2}",
+        "--force",
     ]);
     assert_eq!(code, Some(0), "{err}");
     // One identity per role and vehicle, the fleet-wide ones, the extra one.
