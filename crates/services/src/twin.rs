@@ -410,10 +410,19 @@ impl Twin {
         self.clock.period.mul_f64(g as f64 / self.groups as f64)
     }
 
-    /// Writes every vehicle's new rows in one write.
+    /// Writes every vehicle's new rows in one write. After a write failed
+    /// (a full or failing disk) the rows are still drained, and dropped:
+    /// they must not pile up in memory for the rest of the mission.
     fn write_log(&self, vehicles: &[Arc<Vehicle<Self>>]) {
         let mut guard = self.log.lock().unwrap_or_else(|p| p.into_inner());
-        let Some(log) = guard.as_mut() else { return };
+        let Some(log) = guard.as_mut() else {
+            if self.cfg.log_out.is_some() {
+                for v in vehicles {
+                    drop(v.core().drain_log());
+                }
+            }
+            return;
+        };
         for v in vehicles {
             let rows = v.core().drain_log();
             log.push(&v.id, &rows);
