@@ -50,6 +50,11 @@ pub struct RecordSummary {
     /// Payloads that are not a JSON object (not written).
     pub not_json: u64,
     pub chunks_flushed: u64,
+    /// Samples the recorder could not keep up with (its queue full: the
+    /// disk slower than the wire for longer than the queue holds), dropped
+    /// and counted rather than held in memory without bound.
+    #[serde(default)]
+    pub dropped: u64,
 }
 
 /// A recording being written.

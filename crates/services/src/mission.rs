@@ -42,11 +42,17 @@ type Result<T, E = MissionError> = std::result::Result<T, E>;
 /// writes and [`Recording::finish`].
 type Shared = Arc<Mutex<(Option<Recorder>, Option<RecordError>)>>;
 
+/// The most bytes of samples a recording holds before its writer takes
+/// them (every 20 ms): 64 MiB, about 30 s of a 1000-vehicle fleet at 10 Hz.
+pub const RECORD_QUEUE_BYTES: usize = 64 << 20;
+
 /// A recording running on a session: its subscribers copy each sample,
 /// with its receive time, into a polled mailbox (no allocation, no thread
 /// woken); a worker thread takes them every 20 ms, compresses and writes.
-/// Nothing of it is on the loop's path, and the mailbox is unbounded: no
-/// sample is dropped.
+/// Nothing of it is on the loop's path. The mailbox holds at most
+/// [`RECORD_QUEUE_BYTES`]: a disk slower than the wire for that long, or a
+/// flood of puts, drops samples (counted in the summary's `dropped`, and
+/// logged) instead of growing the recorder's memory without bound.
 #[derive(Debug)]
 pub struct Recording {
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
@@ -72,7 +78,7 @@ pub async fn start_recording(
 ) -> Result<Recording> {
     let recorder = Recorder::create(path, schema_for)?;
     let shared: Shared = Arc::new(Mutex::new((Some(recorder), None)));
-    let mailbox = Arc::new(Mailbox::polled());
+    let mailbox = Arc::new(Mailbox::polled().bounded(RECORD_QUEUE_BYTES));
     let write = |shared: &Shared, f: &mut dyn FnMut(&mut Recorder) -> Result<(), RecordError>| {
         let mut g = lock(shared);
         let (rec, err) = &mut *g;
@@ -151,7 +157,11 @@ impl Recording {
         if let Some(e) = err {
             return Err(e.into());
         }
-        let summary = rec.ok_or(MissionError::Writer)?.finish()?;
+        let mut summary = rec.ok_or(MissionError::Writer)?.finish()?;
+        summary.dropped = self.mailbox.dropped();
+        if summary.dropped > 0 {
+            warn!(file = %summary.file, dropped = summary.dropped, "recording: samples dropped, the writer fell behind (its queue holds {} MiB)", RECORD_QUEUE_BYTES >> 20);
+        }
         info!(file = %summary.file, messages = summary.messages, "recording finished");
         Ok(summary)
     }
