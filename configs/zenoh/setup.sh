@@ -295,8 +295,11 @@ EOF
         for p in $put; do all="$all${all:+, }$(keys "$p" "$list")"; done
         printf '      { id: "%s-put", messages: ["put"], flows: ["ingress"], permission: "allow", key_exprs: [%s] },\n' "$name" "$all"
         if [ "$role" != operator ]; then
-            printf '      { id: "%s-token", messages: ["liveliness_token"], flows: ["ingress"], permission: "allow", key_exprs: [%s] },\n' \
-                "$name" "$(keys "auv/{v}/alive/$role" "$list")"
+            # Its own token, and below it a standby's and an announced
+            # active instance's (auv/{v}/alive/{role}/standby/{zid},
+            # …/pending/{zid}): without them a secured standby is unseen.
+            printf '      { id: "%s-token", messages: ["liveliness_token"], flows: ["ingress"], permission: "allow", key_exprs: [%s, %s] },\n' \
+                "$name" "$(keys "auv/{v}/alive/$role" "$list")" "$(keys "auv/{v}/alive/$role/**" "$list")"
         fi
         if [ -n "$reply" ]; then
             printf '      { id: "%s-reply", messages: ["reply"], flows: ["ingress"], permission: "allow", key_exprs: [%s] },\n' \

@@ -384,11 +384,18 @@ async fn each_identity_may_do_exactly_what_the_rule_table_allows_on_every_key() 
         let mut want = BTreeSet::new();
         for v in VEHICLES {
             for role in ROLES {
-                let key = format!("auv/{v}/alive/{role}");
-                tokens.push(s.liveliness().declare_token(&key).await.unwrap());
-                if may_token(name, v, role) {
-                    want.insert(key);
+                // The service's own token, a standby's and an announced
+                // active instance's below it, and one that only starts
+                // like the role's (never allowed).
+                for tail in ["", "/standby/z1", "/pending/z1"] {
+                    let key = format!("auv/{v}/alive/{role}{tail}");
+                    tokens.push(s.liveliness().declare_token(&key).await.unwrap());
+                    if may_token(name, v, role) {
+                        want.insert(key);
+                    }
                 }
+                let forged = format!("auv/{v}/alive/{role}x");
+                tokens.push(s.liveliness().declare_token(&forged).await.unwrap());
             }
         }
         allowed_tokens += want.len();
@@ -410,7 +417,7 @@ async fn each_identity_may_do_exactly_what_the_rule_table_allows_on_every_key() 
     }
     eprintln!(
         "acl tokens: {allowed_tokens} allowed seen, {} denied unseen",
-        IDENTITIES.len() * VEHICLES.len() * ROLES.len() - allowed_tokens
+        IDENTITIES.len() * VEHICLES.len() * ROLES.len() * 4 - allowed_tokens
     );
     for (_, s) in senders {
         s.close().await.unwrap();
