@@ -67,7 +67,9 @@ fn fit_reaches_the_papers_accuracy_with_either_input_map() {
 #[test]
 fn sim_tracks_the_paper_reference_without_clamping_or_fallbacks() {
     let _serial = super::support::SERIAL.blocking_lock();
-    // README: 0.0049 without the offset-free correction, 0.00025 with it.
+    // README: 0.00537 without the offset-free correction (the bounded fit
+    // with α chosen on data; 0.0049 with the paper's unconstrained fit),
+    // 0.00025 with it.
     let plain = cli_json(&["sim", "--json", "--disturbance-gain", "0"]);
     let e = num(&plain, "rmse_settled");
     assert!(e <= 0.0055, "rmse_settled without the correction {e}");
