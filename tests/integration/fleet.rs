@@ -302,6 +302,20 @@ fn two_controllers_split_a_fleet_and_a_standby_takes_over_a_killed_one() {
         (Some(0), Some(0))
     );
     let limits = auvtwin_domain::Limits::PAPER;
+    // The failsafe steps the machine's load alone gives, in this run: those
+    // of B's vehicles, which no takeover touched (0 on a quiet machine; 2–3
+    // each seen once under CI's load, with 44 late commands). A takeover
+    // may add at most two periods to that.
+    let failsafe_of = |i: usize| {
+        twin_report["per_vehicle"][i]["failsafe_steps"]
+            .as_u64()
+            .unwrap()
+    };
+    let load = failsafe_of(2).max(failsafe_of(3));
+    assert!(
+        load <= 5,
+        "B's vehicles: {load} failsafe steps with no takeover"
+    );
     for (i, v) in ["auv1", "auv2", "auv3", "auv4"].iter().enumerate() {
         let rows = twin_csv_of(&log, v);
         assert_eq!(rows.len(), 800, "{v}");
@@ -313,12 +327,10 @@ fn two_controllers_split_a_fleet_and_a_standby_takes_over_a_killed_one() {
                 w[1].s
             );
         }
-        let failsafe = twin_report["per_vehicle"][i]["failsafe_steps"]
-            .as_u64()
-            .unwrap();
+        let failsafe = failsafe_of(i);
         assert!(
-            failsafe <= 2,
-            "{v}: {failsafe} failsafe steps (two periods at most)"
+            failsafe <= 2 + load,
+            "{v}: {failsafe} failsafe steps (two periods at most beyond the load's {load})"
         );
         // Tracking to the end.
         let tail: Vec<(f64, f64)> = rows
