@@ -260,7 +260,15 @@ impl GramAccumulator {
     /// Solves for `(A, B)` with the Tikhonov term `ridge`.
     pub fn solve_ridge(&mut self, ridge: Ridge) -> Result<(DMatrix<f64>, DMatrix<f64>), FitError> {
         let reg = self.regularised(ridge)?;
-        let alpha = ridge.value();
+        self.solve_regularised(reg, ridge.value())
+    }
+
+    /// `[A, B] = H reg⁻¹` for a regularised Gram matrix `reg`.
+    fn solve_regularised(
+        &self,
+        reg: DMatrix<f64>,
+        alpha: f64,
+    ) -> Result<(DMatrix<f64>, DMatrix<f64>), FitError> {
         let chol = reg.cholesky().ok_or(FitError::Singular { alpha })?;
         // (G + αI) Xᵀ = Hᵀ, X = [A, B].
         let xt = chol.solve(&self.h.transpose());
@@ -285,8 +293,8 @@ impl GramAccumulator {
         if !(max_radius.is_finite() && max_radius > 0.0) {
             return Err(FitError::BadRadius(max_radius));
         }
-        let (a0, b0) = self.solve_ridge(ridge)?;
         let g = self.regularised(ridge)?;
+        let (a0, b0) = self.solve_regularised(g.clone(), ridge.value())?;
         let mut w0 = DMatrix::zeros(self.n_lift, self.n_lift + self.n_in);
         w0.columns_mut(0, self.n_lift).copy_from(&a0);
         w0.columns_mut(self.n_lift, self.n_in).copy_from(&b0);

@@ -95,8 +95,7 @@ pub enum ModelError {
 impl KoopmanModel {
     /// Fits a model from accumulated sums: `[A, B]` by Tikhonov EDMD and `C = [I, 0]`.
     pub fn fit(acc: &mut GramAccumulator, alpha: f64, dt: f64) -> Result<Self, FitError> {
-        let (a, b) = acc.solve(alpha)?;
-        Ok(Self::from_fit(acc, a, b, alpha, dt))
+        Ok(Self::fit_with(acc, Ridge::Absolute(alpha), None, dt)?.0)
     }
 
     /// A fit with the Tikhonov term `ridge` and, with `max_radius`, the

@@ -228,6 +228,7 @@ fn barrier(
         let e = x - &x0;
         0.5 * e.dot(&(&q * &e))
     };
+    let t_map_t = t_map.transpose();
     let z_of =
         |x: &DVector<f64>| DMatrix::from_column_slice(n, n, (&t_map * x.rows(0, nn)).as_slice());
     let log_barrier = |z: &DMatrix<f64>| -> Option<f64> {
@@ -285,10 +286,10 @@ fn barrier(
                 }
             }
             let mut grad = (&q * (&x - &x0)) * t;
-            let gb = t_map.transpose() * gz;
+            let gb = &t_map_t * gz;
             grad.rows_mut(0, nn).zip_apply(&gb, |a, b| *a += b);
             let mut hess = &q * t;
-            let hb = t_map.transpose() * &hz * &t_map;
+            let hb = &t_map_t * &hz * &t_map;
             hess.view_mut((0, 0), (nn, nn))
                 .zip_apply(&hb, |a, b| *a += b);
             let Some(chol) = positive_definite(hess) else {
