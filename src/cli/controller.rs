@@ -31,10 +31,19 @@ pub struct ControllerArgs {
     /// Take only models signed for the vehicle by this Ed25519 public key
     /// (PEM, `openssl pkey -pubout`; the identifier's --sign-model-key):
     /// unsigned, foreign, re-addressed or altered models are refused and
-    /// counted (`signatures_rejected`). May repeat: a set of trusted keys
-    /// (a new key rotated in beside the old one).
-    #[arg(long, value_name = "FILE.pem")]
-    pub trust_model_key: Vec<std::path::PathBuf>,
+    /// counted (`signatures_rejected`). `VEHICLES=FILE.pem` trusts the key
+    /// for those vehicles only (VEHICLES as --vehicles): each identifier's
+    /// own key for its own vehicles. May repeat: a set of trusted keys (a
+    /// new key rotated in beside the old one, one per identifier).
+    #[arg(long, value_name = "[VEHICLES=]FILE.pem")]
+    pub trust_model_key: Vec<String>,
+    /// Keep each vehicle's highest model version taken in
+    /// DIR/{vehicle}.floor (written atomically, fsynced): a restarted
+    /// controller takes no model at or below it, so a replayed old signed
+    /// model cannot roll the vehicle back. A model whose version cannot be
+    /// written is refused and counted (`floor_writes_failed`).
+    #[arg(long, value_name = "DIR")]
+    pub model_floor: Option<PathBuf>,
     /// Take the plant's limits, the reference, the dither and the correction
     /// gain from a scenario (name or file).
     #[arg(long)]
@@ -87,9 +96,10 @@ impl ControllerArgs {
         if let Some(p) = &self.model {
             cfg.model = Some(super::load_model(p)?);
         }
-        for p in &self.trust_model_key {
+        cfg.model_floor = self.model_floor.clone();
+        for arg in &self.trust_model_key {
             cfg.trust_model_keys
-                .push(auvtwin_node::signing::load_verifying_key(p)?);
+                .push(auvtwin_node::signing::TrustedKey::parse(arg)?);
         }
         Ok(cfg)
     }

@@ -46,6 +46,12 @@ pub struct IdentifierArgs {
     /// check it with --trust-model-key).
     #[arg(long, value_name = "FILE.pem")]
     pub sign_model_key: Option<PathBuf>,
+    /// Give every model a life of this many seconds (wall clock): a
+    /// controller takes none whose life has ended (`models_expired`), so a
+    /// model replayed long after, to a controller with no floor of its own,
+    /// is refused. The end is in the signed bytes.
+    #[arg(long, value_name = "S", requires = "sign_model_key")]
+    pub model_lifetime: Option<u64>,
     /// Print the run's report as JSON on exit.
     #[arg(long)]
     pub json: bool,
@@ -77,6 +83,10 @@ pub async fn run(a: IdentifierArgs) -> Result<()> {
         svc.standby = Some(std::time::Duration::from_secs_f64(a.standby_settle));
     }
     svc.history = a.history.clone();
+    if let Some(s) = a.model_lifetime {
+        anyhow::ensure!(s >= 1, "--model-lifetime must be at least 1 s, got {s}");
+        svc.model_lifetime = Some(std::time::Duration::from_secs(s));
+    }
     if let Some(p) = &a.sign_model_key {
         svc.sign_key = Some(std::sync::Arc::new(
             auvtwin_node::signing::load_signing_key(p)?,

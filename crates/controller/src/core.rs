@@ -116,6 +116,12 @@ pub enum Refusal {
     Signature,
     /// It could not be built into an MPC (bad dimensions, conditioning).
     Unusable,
+    /// Its `not_after` has passed (the identifier's `--model-lifetime`).
+    Expired,
+    /// Its version could not be written to the floor kept on disk (a
+    /// model whose floor is not kept would let a restarted controller take
+    /// an older one).
+    Floor,
 }
 
 /// What a controller core is told.
@@ -180,8 +186,14 @@ auvtwin_wire::stats! {
         models_rejected,
         /// Models refused for their signature.
         signatures_rejected,
-        /// Models not newer than the one held.
+        /// Models not newer than the one held, or not above the floor of
+        /// versions a restarted controller keeps (`--model-floor`).
         models_stale,
+        /// Models refused because their version could not be written to
+        /// the floor file.
+        floor_writes_failed,
+        /// Models refused because their `not_after` had passed.
+        models_expired,
         /// Models ignored after the first one (frozen).
         models_ignored_frozen,
         references,
@@ -222,6 +234,8 @@ pub struct ControllerCore {
     mpc: Option<Mpc>,
     /// A model built off the state path, taken at the next state.
     pending: Option<Box<Mpc>>,
+    /// No model at or below this version is taken (an earlier run's).
+    floor: u64,
     model_dt_relative: Option<f64>,
     excite: Excitation,
     reference: Reference,
@@ -259,6 +273,7 @@ impl ControllerCore {
             vehicle: vehicle.to_string(),
             mpc: None,
             pending: None,
+            floor: 0,
             model_dt_relative: None,
             excite: Excitation::new(excitation),
             reference: cfg.reference.clone(),
@@ -321,7 +336,19 @@ impl ControllerCore {
     /// driver asks before it builds one.
     pub fn wants(&self, version: u64) -> bool {
         !(self.cfg.freeze_after_first && (self.mpc.is_some() || self.pending.is_some()))
-            && version > self.newest_version()
+            && version > self.newest_version().max(self.floor)
+    }
+
+    /// Takes no model at or below `floor` from now on: the highest version
+    /// an earlier run of this controller took (kept on disk by the driver),
+    /// so that a model replayed after a restart cannot roll it back.
+    pub fn set_floor(&mut self, floor: u64) {
+        self.floor = floor;
+    }
+
+    /// The version below which no model is taken.
+    pub fn floor(&self) -> u64 {
+        self.floor.max(self.newest_version())
     }
 
     /// The MPC in use, if any.
@@ -371,7 +398,7 @@ impl ControllerCore {
         let version = mpc.model().version;
         if self.cfg.freeze_after_first && (self.mpc.is_some() || self.pending.is_some()) {
             self.stats.models_ignored_frozen += 1;
-        } else if version <= self.newest_version() {
+        } else if version <= self.newest_version().max(self.floor) {
             self.stats.models_stale += 1;
         } else {
             info!(vehicle = %self.vehicle, version, "model received");
@@ -598,6 +625,8 @@ impl VehicleCore for ControllerCore {
             ControllerInput::Rejected(kind, e) => self.rejected.count(&self.vehicle, kind, &e),
             ControllerInput::Refused(Refusal::Signature) => self.stats.signatures_rejected += 1,
             ControllerInput::Refused(Refusal::Unusable) => self.stats.models_rejected += 1,
+            ControllerInput::Refused(Refusal::Floor) => self.stats.floor_writes_failed += 1,
+            ControllerInput::Refused(Refusal::Expired) => self.stats.models_expired += 1,
             ControllerInput::Activate => {
                 self.forget_run();
                 if let Some(b) = self.cfg.model_queries {

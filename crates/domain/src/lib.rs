@@ -17,3 +17,8 @@ pub fn unix_ns() -> u64 {
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_nanos() as u64)
 }
+
+/// Wall-clock seconds since the Unix epoch (0 for a clock set before it).
+pub fn unix_secs() -> u64 {
+    unix_ns() / 1_000_000_000
+}

@@ -39,7 +39,7 @@ pub enum IdentifierInput {
     Seen(KoopmanModel),
     /// A model (at start or on the wire) that this identifier did not sign:
     /// never taken, followed or re-served.
-    Untrusted { version: u64, why: String },
+    Untrusted { why: String },
     /// A payload of `kind` that did not decode.
     Rejected(Kind, DecodeError),
     /// The identifier now serves the vehicle (at start or taking it over).
@@ -290,9 +290,9 @@ impl VehicleCore for IdentifierCore {
                 debug!(vehicle = %self.vehicle, version = model.version, "model seen elsewhere");
                 self.take(model);
             }
-            IdentifierInput::Untrusted { version, why } => {
+            IdentifierInput::Untrusted { why } => {
                 self.stats.models_untrusted += 1;
-                warn!(vehicle = %self.vehicle, version, why, "model refused: not signed by this identifier");
+                warn!(vehicle = %self.vehicle, why, "model refused: not signed by this identifier");
             }
             IdentifierInput::Rejected(kind, e) => self.rejected.count(&self.vehicle, kind, &e),
             IdentifierInput::Activate => self.active = true,

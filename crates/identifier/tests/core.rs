@@ -108,7 +108,6 @@ fn a_version_jump_on_the_wire_is_not_followed_and_an_untrusted_model_is_counted(
     // A model this identifier did not sign is counted, and changes nothing.
     c.handle_input(
         IdentifierInput::Untrusted {
-            version: 5_000,
             why: "the model is not signed".into(),
         },
         Instant::now(),

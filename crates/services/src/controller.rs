@@ -4,6 +4,7 @@
 //! decodes, checks the signature and builds the MPC off the state path
 //! and hands the result to the core, which swaps it in between two steps.
 
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use crate::report::FleetReport;
@@ -17,8 +18,8 @@ use auvtwin_node::{
     DriverSettings, Emit, Hear, HostSettings, Made, NodeError, Sample, Say, Service, Vehicle,
 };
 use auvtwin_wire::{
-    decode, decode_for, encode, keys, status_of, Histogram, Kind, ModelMsg, ReferenceMsg, Role,
-    StateMsg, StatusMsg, Vehicles, SCHEMA,
+    decode, decode_for, keys, status_of, Histogram, Kind, ModelView, ReferenceMsg, Role, StateMsg,
+    StatusMsg, Vehicles,
 };
 use serde::Serialize;
 use tracing::warn;
@@ -36,6 +37,71 @@ pub enum ControllerError {
     StartModel(#[source] SettingsError),
     #[error("the model given at start")]
     EncodeStartModel(#[source] auvtwin_wire::EncodeError),
+    #[error(transparent)]
+    Floor(#[from] FloorError),
+}
+
+/// A model floor file that cannot be used.
+#[derive(Debug, thiserror::Error)]
+#[error("the model floor {file}: {why}")]
+pub struct FloorError {
+    pub file: String,
+    pub why: String,
+}
+
+/// What a floor file holds: the highest model version a controller took
+/// for the vehicle.
+#[derive(Debug, Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FloorFile {
+    vehicle: String,
+    version: u64,
+}
+
+/// `DIR/{vehicle}.floor` (a vehicle id is a safe file name: letters,
+/// digits, `_`, `-`).
+fn floor_path(dir: &Path, vehicle: &str) -> PathBuf {
+    dir.join(format!("{vehicle}.floor"))
+}
+
+/// The floor kept for `vehicle` in `dir` (0 if none is kept yet).
+pub fn read_floor(dir: &Path, vehicle: &str) -> Result<u64, FloorError> {
+    let path = floor_path(dir, vehicle);
+    let err = |why: String| FloorError {
+        file: path.display().to_string(),
+        why,
+    };
+    let bytes = match std::fs::read(&path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(err(e.to_string())),
+    };
+    let f: FloorFile = serde_json::from_slice(&bytes).map_err(|e| {
+        err(format!(
+            "not a floor file ({e}); remove it to start from no floor"
+        ))
+    })?;
+    if f.vehicle != vehicle {
+        return Err(err(format!(
+            "it is vehicle {:?}'s, not {vehicle:?}'s",
+            f.vehicle
+        )));
+    }
+    if f.version > auvtwin_wire::MAX_WIRE_INT {
+        return Err(err(format!("version {} exceeds 2^53", f.version)));
+    }
+    Ok(f.version)
+}
+
+/// Keeps `version` as `vehicle`'s floor in `dir` (temporary file, fsync,
+/// rename, then the folder synced).
+pub fn write_floor(dir: &Path, vehicle: &str, version: u64) -> std::io::Result<()> {
+    let bytes = serde_json::to_vec(&FloorFile {
+        vehicle: vehicle.to_string(),
+        version,
+    })
+    .map_err(std::io::Error::other)?;
+    auvtwin_wire::write_atomically(&floor_path(dir, vehicle), &bytes)
 }
 
 /// Settings of the controller service.
@@ -53,7 +119,12 @@ pub struct ControllerServiceSettings {
     pub status_period: Duration,
     /// Take only models signed by one of these keys for the vehicle (see
     /// [`auvtwin_node::signing`]).
-    pub trust_model_keys: Vec<auvtwin_node::signing::VerifyingKey>,
+    pub trust_model_keys: Vec<auvtwin_node::signing::TrustedKey>,
+    /// Keep each vehicle's highest model version taken in
+    /// `DIR/{vehicle}.floor`: a restarted controller takes no model at or
+    /// below it (a router replaying an old signed model cannot roll the
+    /// vehicle back). A model whose version cannot be written is refused.
+    pub model_floor: Option<PathBuf>,
     /// How a command is put when the link's queue is full: `Block` (never
     /// lost; the default), or `Drop` (a command late by a full queue is
     /// worth nothing to a realtime twin, whose failsafe counts the step).
@@ -80,6 +151,7 @@ impl ControllerServiceSettings {
             standby: None,
             status_period: Duration::from_secs(1),
             trust_model_keys: Vec::new(),
+            model_floor: None,
             command_congestion: zenoh::qos::CongestionControl::Block,
         }
     }
@@ -149,22 +221,28 @@ impl Controller {
     /// Decodes, checks and builds a model payload (no lock held meanwhile
     /// but the core's, briefly, to ask whether it wants the version).
     fn model(&self, v: &Vehicle<Self>, payload: &[u8]) -> Option<ControllerInput> {
-        let msg = match decode_for::<ModelMsg>(payload, &v.id) {
+        // The envelope only: the signature is checked over the model's
+        // bytes as received before they are parsed or validated.
+        let view = match ModelView::read_for(payload, &v.id) {
             Ok(m) => m,
             Err(e) => return Some(ControllerInput::Rejected(Kind::Model, e)),
         };
         if !self.cfg.trust_model_keys.is_empty() {
-            let checked = auvtwin_node::signing::verify_any(
-                &self.cfg.trust_model_keys,
-                &v.id,
-                &msg.model,
-                msg.signature.as_ref(),
-            );
+            let checked =
+                auvtwin_node::signing::verify_any(&self.cfg.trust_model_keys, &v.id, &view);
             if let Err(e) = checked {
-                warn!(vehicle = %v.id, version = msg.model.version, error = %e, "model refused");
+                warn!(vehicle = %v.id, error = %e, "model refused");
                 return Some(ControllerInput::Refused(Refusal::Signature));
             }
         }
+        if view.expired(auvtwin_domain::unix_secs()) {
+            warn!(vehicle = %v.id, not_after = view.not_after, "model refused: its life has ended");
+            return Some(ControllerInput::Refused(Refusal::Expired));
+        }
+        let msg = match view.decode() {
+            Ok(m) => m,
+            Err(e) => return Some(ControllerInput::Rejected(Kind::Model, e)),
+        };
         let version = msg.model.version;
         if !v.core().wants(version) {
             return None;
@@ -173,6 +251,13 @@ impl Controller {
         auvtwin_domain::fault::pause(MODEL_BUILD_PAUSE);
         match Mpc::new(msg.model, self.core.mpc.clone()) {
             Ok(mpc) => {
+                if let Some(dir) = &self.cfg.model_floor {
+                    if let Err(e) = write_floor(dir, &v.id, version) {
+                        warn!(vehicle = %v.id, version, dir = %dir.display(), error = %e,
+                            "model refused: its version could not be kept as the floor");
+                        return Some(ControllerInput::Refused(Refusal::Floor));
+                    }
+                }
                 v.hold(payload.to_vec());
                 Some(ControllerInput::Model(Box::new(mpc)))
             }
@@ -221,6 +306,14 @@ impl Service for Controller {
             }
             None => ControllerCore::new(vehicle, self.core.clone()),
         };
+        let mut core = core;
+        if let Some(dir) = &self.cfg.model_floor {
+            core.set_floor(read_floor(dir, vehicle).map_err(|e| NodeError::Vehicle {
+                role: Role::Controller,
+                vehicle: vehicle.to_string(),
+                source: Box::new(e),
+            })?);
+        }
         Ok(Made {
             core,
             extra: (),
@@ -302,6 +395,12 @@ pub async fn run(
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<ControllerReport, ControllerError> {
     cfg.validate()?;
+    if let Some(dir) = &cfg.model_floor {
+        std::fs::create_dir_all(dir).map_err(|e| FloorError {
+            file: dir.display().to_string(),
+            why: format!("cannot make the folder: {e}"),
+        })?;
+    }
     let mut core = cfg.core.clone();
     core.source = session.zid().to_string();
     if cfg.model.is_some() {
@@ -309,13 +408,8 @@ pub async fn run(
     }
     let start_payload = match &cfg.model {
         Some(m) => Some(
-            encode(&ModelMsg {
-                schema: SCHEMA,
-                vehicle: String::new(),
-                model: m.clone(),
-                signature: None,
-            })
-            .map_err(ControllerError::EncodeStartModel)?,
+            auvtwin_wire::encode_model("", m, None, |_| None)
+                .map_err(ControllerError::EncodeStartModel)?,
         ),
         None => None,
     };

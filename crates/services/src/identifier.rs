@@ -18,8 +18,7 @@ use auvtwin_node::{
     DriverSettings, Emit, Hear, HostSettings, Made, NodeError, Sample, Say, Service, Vehicle,
 };
 use auvtwin_wire::{
-    decode_for, encode, keys, status_of, Kind, ModelMsg, Role, StateMsg, StatusMsg, VehicleCore,
-    Vehicles, SCHEMA,
+    decode_for, keys, status_of, Kind, ModelView, Role, StateMsg, StatusMsg, VehicleCore, Vehicles,
 };
 use tracing::{info, warn};
 use zenoh::qos::CongestionControl;
@@ -62,6 +61,9 @@ pub struct IdentifierServiceSettings {
     /// Sign every model payload with this Ed25519 key (see
     /// [`auvtwin_node::signing`]).
     pub sign_key: Option<Arc<auvtwin_node::signing::SigningKey>>,
+    /// Every model's life (wall clock, from its publication): its payload
+    /// carries `not_after`, in the signed bytes.
+    pub model_lifetime: Option<Duration>,
 }
 
 impl IdentifierServiceSettings {
@@ -77,6 +79,7 @@ impl IdentifierServiceSettings {
             status_period: Duration::from_secs(1),
             history: None,
             sign_key: None,
+            model_lifetime: None,
             standby: None,
         }
     }
@@ -104,16 +107,16 @@ struct Identifier {
 impl Identifier {
     /// A model's wire payload for `vehicle`, signed when the identifier has a key.
     fn payload(&self, vehicle: &str, model: KoopmanModel) -> Result<Vec<u8>, IdentifierError> {
-        let signature = match &self.cfg.sign_key {
-            Some(k) => Some(auvtwin_node::signing::sign(k, vehicle, &model)?),
-            None => None,
-        };
-        encode(&ModelMsg {
-            schema: SCHEMA,
-            vehicle: vehicle.to_string(),
-            model,
-            signature,
-        })
+        let not_after = self
+            .cfg
+            .model_lifetime
+            .map(|l| auvtwin_domain::unix_secs() + l.as_secs());
+        auvtwin_node::signing::signed_payload(
+            self.cfg.sign_key.as_deref(),
+            vehicle,
+            &model,
+            not_after,
+        )
         .map_err(|source| IdentifierError::Encode {
             vehicle: vehicle.to_string(),
             source,
@@ -186,42 +189,39 @@ impl Service for Identifier {
                 Ok(st) => IdentifierInput::State(st),
                 Err(e) => IdentifierInput::Rejected(Kind::State, e),
             },
-            MODEL | HELD => match decode_for::<ModelMsg>(s.payload, &v.id) {
-                Ok(m) => {
-                    // Signing on: only what this identifier signed is taken,
-                    // followed or re-served, checked before anything else.
-                    if let Some(key) = &self.cfg.sign_key {
-                        let own = key.verifying_key();
-                        let checked = auvtwin_node::signing::verify(
-                            &own,
-                            &v.id,
-                            &m.model,
-                            m.signature.as_ref(),
-                        );
-                        if let Err(e) = checked {
-                            return Some(IdentifierInput::Untrusted {
-                                version: m.model.version,
-                                why: e.to_string(),
-                            });
-                        }
-                    }
-                    if port == HELD {
-                        let taken = v
-                            .core()
-                            .current()
-                            .is_none_or(|c| m.model.version > c.version);
-                        // Re-served only if it is this identifier's own
-                        // signed payload (unsigned: nothing proves it is).
-                        if taken && self.cfg.sign_key.is_some() {
-                            v.hold(s.payload.to_vec());
-                        }
-                        IdentifierInput::Resume(m.model)
-                    } else {
-                        IdentifierInput::Seen(m.model)
+            MODEL | HELD => {
+                let view = match ModelView::read_for(s.payload, &v.id) {
+                    Ok(view) => view,
+                    Err(e) => return Some(IdentifierInput::Rejected(Kind::Model, e)),
+                };
+                // Signing on: only what this identifier signed is taken,
+                // followed or re-served, its signature checked over the
+                // bytes received before they are parsed.
+                if let Some(key) = &self.cfg.sign_key {
+                    let own = key.verifying_key();
+                    if let Err(e) = auvtwin_node::signing::verify(&own, &v.id, &view) {
+                        return Some(IdentifierInput::Untrusted { why: e.to_string() });
                     }
                 }
-                Err(e) => IdentifierInput::Rejected(Kind::Model, e),
-            },
+                let m = match view.decode() {
+                    Ok(m) => m,
+                    Err(e) => return Some(IdentifierInput::Rejected(Kind::Model, e)),
+                };
+                if port == HELD {
+                    let taken = v
+                        .core()
+                        .current()
+                        .is_none_or(|c| m.model.version > c.version);
+                    // Re-served only if it is this identifier's own
+                    // signed payload (unsigned: nothing proves it is).
+                    if taken && self.cfg.sign_key.is_some() {
+                        v.hold(s.payload.to_vec());
+                    }
+                    IdentifierInput::Resume(m.model)
+                } else {
+                    IdentifierInput::Seen(m.model)
+                }
+            }
             _ => return None,
         })
     }

@@ -214,6 +214,7 @@ fn step(
                 vehicle: l.id.clone(),
                 model: model.clone(),
                 signature: None,
+                not_after: None,
             };
             if let Ok(b) = encode(&msg) {
                 obs(&keys::model(&l.id), &b);

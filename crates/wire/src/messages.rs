@@ -151,6 +151,11 @@ pub fn encode<T: Message>(msg: &T) -> Result<Vec<u8>, EncodeError> {
         what: T::WHAT,
         source: std::sync::Arc::new(e),
     })?;
+    within_limit::<T>(bytes)
+}
+
+/// An encoded payload of kind `T`, if within its kind's limit.
+fn within_limit<T: Message>(bytes: Vec<u8>) -> Result<Vec<u8>, EncodeError> {
     if bytes.len() > T::MAX_BYTES {
         return Err(EncodeError::TooLarge {
             what: T::WHAT,
@@ -190,11 +195,15 @@ pub fn decode_for<T: Message>(bytes: &[u8], vehicle: &str) -> Result<T, DecodeEr
     }
 }
 
-/// Decodes and validates a message.
-pub fn decode<T: Message>(bytes: &[u8]) -> Result<T, DecodeError> {
-    check_size::<T>(bytes.len())?;
+/// The payload's `schema` is this protocol's.
+fn check_schema<T: Message>(bytes: &[u8]) -> Result<(), DecodeError> {
     let env: Envelope = serde_json::from_slice(bytes).map_err(json_error)?;
-    match env.schema {
+    schema_is_ours::<T>(env.schema)
+}
+
+/// A `schema` field read as a JSON value is this protocol's.
+fn schema_is_ours<T: Message>(schema: Option<serde_json::Value>) -> Result<(), DecodeError> {
+    match schema {
         Some(serde_json::Value::Number(n)) if n.as_u64() == Some(SCHEMA as u64) => {}
         Some(serde_json::Value::Number(n)) => {
             return Err(DecodeError::Schema {
@@ -215,6 +224,13 @@ pub fn decode<T: Message>(bytes: &[u8]) -> Result<T, DecodeError> {
             })
         }
     }
+    Ok(())
+}
+
+/// Decodes and validates a message.
+pub fn decode<T: Message>(bytes: &[u8]) -> Result<T, DecodeError> {
+    check_size::<T>(bytes.len())?;
+    check_schema::<T>(bytes)?;
     let msg: T = serde_json::from_slice(bytes).map_err(|e| DecodeError::Fields {
         what: T::WHAT,
         source: std::sync::Arc::new(e),
@@ -478,6 +494,11 @@ pub struct ModelMsg {
     /// model without a valid one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub signature: Option<ModelSignature>,
+    /// The model is not to be taken after this time (Unix seconds), if set:
+    /// the identifier's `--model-lifetime`. Covered by the signature, so a
+    /// replayed old model cannot outlive it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub not_after: Option<u64>,
 }
 
 /// An Ed25519 signature of a model for one vehicle, hex-encoded.
@@ -491,20 +512,167 @@ pub struct ModelSignature {
     pub sig: String,
 }
 
-/// What a model signature covers: a domain tag, the vehicle id, the
-/// version and the model's JSON (as the codec writes it, which is
-/// canonical: a decoded model writes the same bytes again). So a signed
-/// model cannot be put on another vehicle's key or given another version.
-pub fn signed_bytes(vehicle: &str, model: &KoopmanModel) -> Result<Vec<u8>, EncodeError> {
-    let mut out = b"auvtwin model signature v1\0".to_vec();
+/// What a model signature covers: a domain tag, the vehicle id, the time
+/// after which the model is not to be taken (Unix seconds, u64 little
+/// endian; 0 for none) and the model's bytes exactly as they stand in the
+/// payload (its `model` value, which holds the version). So a signed model
+/// cannot be put on another vehicle's key, given another version or a
+/// longer life, and a receiver checks the signature before it parses the
+/// model, over the bytes it received (not over a re-encoding of what it
+/// parsed).
+pub fn signed_bytes(vehicle: &str, not_after: Option<u64>, model_json: &[u8]) -> Vec<u8> {
+    let tag = b"auvtwin model signature v2\0";
+    let mut out = Vec::with_capacity(tag.len() + vehicle.len() + 9 + model_json.len());
+    out.extend_from_slice(tag);
     out.extend_from_slice(vehicle.as_bytes());
     out.push(0);
-    out.extend_from_slice(&model.version.to_le_bytes());
-    serde_json::to_writer(&mut out, model).map_err(|e| EncodeError::Json {
-        what: "model",
-        source: std::sync::Arc::new(e),
+    out.extend_from_slice(&not_after.unwrap_or(0).to_le_bytes());
+    out.extend_from_slice(model_json);
+    out
+}
+
+/// A model payload read as far as its signature, its model still raw
+/// bytes: what a receiver checks before the heavy work (parsing up to
+/// 8 MiB of matrices, validating them).
+#[derive(Debug)]
+pub struct ModelView<'a> {
+    /// The vehicle the payload names (empty: a model file's, for any).
+    pub vehicle: String,
+    /// The `model` value's bytes as received.
+    pub model_json: &'a [u8],
+    pub signature: Option<ModelSignature>,
+    /// Not to be taken after this time (Unix seconds).
+    pub not_after: Option<u64>,
+}
+
+#[derive(Deserialize)]
+struct RawModelMsg<'a> {
+    schema: Option<serde_json::Value>,
+    #[serde(default)]
+    vehicle: String,
+    #[serde(borrow)]
+    model: &'a serde_json::value::RawValue,
+    #[serde(default)]
+    signature: Option<ModelSignature>,
+    #[serde(default)]
+    not_after: Option<u64>,
+}
+
+#[derive(Serialize)]
+struct RawModelOut<'a> {
+    schema: u32,
+    #[serde(skip_serializing_if = "no_vehicle")]
+    vehicle: &'a str,
+    model: &'a serde_json::value::RawValue,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    signature: Option<&'a ModelSignature>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    not_after: Option<u64>,
+}
+
+fn no_vehicle(v: &&str) -> bool {
+    v.is_empty()
+}
+
+impl<'a> ModelView<'a> {
+    /// Reads a model payload that arrived on a key of `vehicle` as far as
+    /// its signature: its size, schema and vehicle are checked (a payload
+    /// that names another vehicle is [`DecodeError::WrongVehicle`]), its
+    /// model is not parsed.
+    pub fn read_for(bytes: &'a [u8], vehicle: &str) -> Result<Self, DecodeError> {
+        check_size::<ModelMsg>(bytes.len())?;
+        let raw: RawModelMsg<'a> = serde_json::from_slice(bytes).map_err(json_error)?;
+        schema_is_ours::<ModelMsg>(raw.schema)?;
+        if !raw.vehicle.is_empty() {
+            vehicle_field(&raw.vehicle).map_err(|e| DecodeError::Invalid {
+                what: ModelMsg::WHAT,
+                why: e.to_string(),
+            })?;
+            if raw.vehicle != vehicle {
+                return Err(DecodeError::WrongVehicle {
+                    what: ModelMsg::WHAT,
+                    got: raw.vehicle,
+                    key: vehicle.to_string(),
+                });
+            }
+        }
+        Ok(ModelView {
+            vehicle: raw.vehicle,
+            model_json: raw.model.get().as_bytes(),
+            signature: raw.signature,
+            not_after: raw.not_after,
+        })
+    }
+
+    /// What the signature must cover, for the vehicle of the key.
+    pub fn signed_bytes(&self, vehicle: &str) -> Vec<u8> {
+        signed_bytes(vehicle, self.not_after, self.model_json)
+    }
+
+    /// Whether the model's life has ended at `now` (Unix seconds).
+    pub fn expired(&self, now: u64) -> bool {
+        self.not_after.is_some_and(|t| now > t)
+    }
+
+    /// Parses and validates the model (after the signature was checked).
+    pub fn decode(self) -> Result<ModelMsg, DecodeError> {
+        let model: KoopmanModel =
+            serde_json::from_slice(self.model_json).map_err(|e| DecodeError::Fields {
+                what: ModelMsg::WHAT,
+                source: std::sync::Arc::new(e),
+            })?;
+        let msg = ModelMsg {
+            schema: SCHEMA,
+            vehicle: self.vehicle,
+            model,
+            signature: self.signature,
+            not_after: self.not_after,
+        };
+        msg.check().map_err(|e| DecodeError::Invalid {
+            what: ModelMsg::WHAT,
+            why: e.to_string(),
+        })?;
+        Ok(msg)
+    }
+}
+
+/// Encodes `model` for `vehicle` (not to be taken after `not_after`, Unix
+/// seconds, if set), signed by `sign` over the model's bytes exactly as the
+/// payload carries them ([`signed_bytes`]); `None` from `sign` leaves it
+/// unsigned. The same checks as [`encode`].
+pub fn encode_model(
+    vehicle: &str,
+    model: &KoopmanModel,
+    not_after: Option<u64>,
+    sign: impl FnOnce(&[u8]) -> Option<ModelSignature>,
+) -> Result<Vec<u8>, EncodeError> {
+    let msg = ModelMsg {
+        schema: SCHEMA,
+        vehicle: vehicle.to_string(),
+        model: model.clone(),
+        signature: None,
+        not_after,
+    };
+    msg.check().map_err(|e| EncodeError::Invalid {
+        what: ModelMsg::WHAT,
+        why: e.to_string(),
     })?;
-    Ok(out)
+    let json = |e| EncodeError::Json {
+        what: ModelMsg::WHAT,
+        source: std::sync::Arc::new(e),
+    };
+    let model_json = serde_json::to_string(model).map_err(json)?;
+    let signature = sign(&signed_bytes(vehicle, not_after, model_json.as_bytes()));
+    let raw = serde_json::value::RawValue::from_string(model_json).map_err(json)?;
+    let bytes = serde_json::to_vec(&RawModelOut {
+        schema: SCHEMA,
+        vehicle,
+        model: &raw,
+        signature: signature.as_ref(),
+        not_after,
+    })
+    .map_err(json)?;
+    within_limit::<ModelMsg>(bytes)
 }
 
 impl Message for ModelMsg {
@@ -516,6 +684,9 @@ impl Message for ModelMsg {
     fn check(&self) -> Result<(), CheckError> {
         if let Some(v) = self.vehicle() {
             vehicle_field(v)?;
+        }
+        if let Some(t) = self.not_after {
+            wire_int("not_after", t)?;
         }
         wire_int("model.version", self.model.version)?;
         if let Some(k) = self.model.provenance.last_step {

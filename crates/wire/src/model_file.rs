@@ -42,6 +42,7 @@ pub fn model_file_bytes(model: &KoopmanModel) -> Result<Vec<u8>, EncodeError> {
         vehicle: String::new(),
         model: model.clone(),
         signature: None,
+        not_after: None,
     })
 }
 

@@ -105,6 +105,7 @@ pub fn json_schema(kind: Kind) -> Option<(String, String)> {
             "last_step": {{"type": ["integer", "null"]}}}}}}
       }}
     }},
+    "not_after": {{"type": "integer", "minimum": 0}},
     "signature": {{"type": "object", "required": ["alg", "key", "sig"],
       "properties": {{"alg": {{"const": "ed25519"}}, "key": {{"type": "string"}}, "sig": {{"type": "string"}}}}}}
   }}
@@ -273,6 +274,7 @@ mod tests {
                 vehicle: "auv1".into(),
                 model: model.clone(),
                 signature: None,
+                not_after: None,
             })
             .unwrap(),
         );
@@ -287,6 +289,7 @@ mod tests {
                     key: "ab".repeat(32),
                     sig: "cd".repeat(64),
                 }),
+                not_after: Some(1_800_000_000),
             })
             .unwrap(),
         );

@@ -90,6 +90,7 @@ fn a_payload_for_another_vehicle_is_refused_on_this_vehicles_key() {
         vehicle: String::new(),
         model,
         signature: None,
+        not_after: None,
     };
     assert!(decode_for::<ModelMsg>(&encode(&m).unwrap(), "auv9").is_ok());
     m.vehicle = "auv1".into();
@@ -231,6 +232,7 @@ fn wire_integers_and_implausible_values_are_bounded_and_nan_is_never_encoded() {
         vehicle: "auv1".into(),
         model: serde_json::from_str(MODEL).unwrap(),
         signature: None,
+        not_after: None,
     };
     m.model.version = u64::MAX;
     let e = decode::<ModelMsg>(&raw(&m)).unwrap_err().to_string();
@@ -275,6 +277,7 @@ fn a_model_file_is_read_enveloped_or_bare_and_written_in_one_form() {
             vehicle: String::new(),
             model: model.clone(),
             signature: None,
+            not_after: None,
         })
         .unwrap()
     );
@@ -398,4 +401,84 @@ fn a_check_names_the_field_it_refuses() {
     let mut m = state();
     m.run_id.clear();
     assert_eq!(m.check().unwrap_err().field, "run_id");
+}
+
+/// A model payload is read as far as its signature with its model left as
+/// the bytes received: the signed bytes are those bytes exactly, the model
+/// is parsed and validated only by `decode`.
+#[test]
+fn a_model_payload_is_read_to_its_signature_without_parsing_the_model() {
+    use auvtwin_wire::{encode_model, signed_bytes, ModelSignature, ModelView};
+    let model: auvtwin_koopman::KoopmanModel = serde_json::from_str(MODEL).unwrap();
+    // The unsigned payload is the one `encode` writes.
+    let msg = ModelMsg {
+        schema: SCHEMA,
+        vehicle: "auv1".into(),
+        model: model.clone(),
+        signature: None,
+        not_after: None,
+    };
+    assert_eq!(
+        encode_model("auv1", &model, None, |_| None).unwrap(),
+        encode(&msg).unwrap()
+    );
+    // The signature is asked for over the model's bytes as they stand in
+    // the payload.
+    let sig = ModelSignature {
+        alg: "ed25519".into(),
+        key: "ab".repeat(32),
+        sig: "cd".repeat(64),
+    };
+    let mut asked = Vec::new();
+    let bytes = encode_model("auv1", &model, None, |b| {
+        asked = b.to_vec();
+        Some(sig.clone())
+    })
+    .unwrap();
+    let view = ModelView::read_for(&bytes, "auv1").unwrap();
+    assert_eq!(view.signed_bytes("auv1"), asked);
+    assert_eq!(view.signature.as_ref(), Some(&sig));
+    assert_eq!(view.decode().unwrap().model, model);
+    // Any spelling of the model: the bytes as received, not a re-encoding.
+    let pretty = serde_json::to_string_pretty(&model).unwrap();
+    let spelled = format!(r#"{{"schema":{SCHEMA},"vehicle":"auv1","model":{pretty}}}"#);
+    let view = ModelView::read_for(spelled.as_bytes(), "auv1").unwrap();
+    assert_eq!(
+        view.signed_bytes("auv1"),
+        signed_bytes("auv1", None, pretty.as_bytes())
+    );
+    assert_ne!(
+        view.signed_bytes("auv2"),
+        signed_bytes("auv1", None, pretty.as_bytes())
+    );
+    // Its end of life is signed too, and read with the envelope.
+    let ending = encode_model("auv1", &model, Some(1_700_000_000), |_| None).unwrap();
+    let view = ModelView::read_for(&ending, "auv1").unwrap();
+    assert_eq!(view.not_after, Some(1_700_000_000));
+    assert_ne!(
+        view.signed_bytes("auv1"),
+        signed_bytes("auv1", None, view.model_json)
+    );
+    assert!(view.expired(1_700_000_001) && !view.expired(1_700_000_000));
+    assert_eq!(view.decode().unwrap().not_after, Some(1_700_000_000));
+    // A model that is no model is found out by `decode` only; the envelope
+    // still names another vehicle, a bad schema, an oversize payload.
+    let junk = format!(r#"{{"schema":{SCHEMA},"vehicle":"auv1","model":{{"a":"no matrix"}}}}"#);
+    let view = ModelView::read_for(junk.as_bytes(), "auv1").unwrap();
+    assert!(matches!(view.decode(), Err(DecodeError::Fields { .. })));
+    assert!(matches!(
+        ModelView::read_for(&bytes, "auv9"),
+        Err(DecodeError::WrongVehicle { .. })
+    ));
+    let old = format!(r#"{{"schema":99,"vehicle":"auv1","model":{pretty}}}"#);
+    assert!(matches!(
+        ModelView::read_for(old.as_bytes(), "auv1"),
+        Err(DecodeError::Schema { got: 99, .. })
+    ));
+    let huge = vec![b' '; MAX_PAYLOAD + 1];
+    assert!(matches!(
+        ModelView::read_for(&huge, "auv1"),
+        Err(DecodeError::TooLarge { .. })
+    ));
+    assert!(ModelView::read_for(b"{\"schema\":1,\"vehicle\":\"auv1\"}", "auv1").is_err());
 }
