@@ -3,12 +3,13 @@
 # templates next to this script.
 #
 #   configs/zenoh/setup.sh OUT_DIR ROUTER_HOST[:PORT] [--vehicles SPEC]
-#       [--identity NAME --vehicles SPEC]... [--force] [MORE_ROUTER_NAMES...]
+#       [--identity NAME --vehicles SPEC]... [--signing-pub identifier-NAME=FILE]...
+#       [--revoke NAME]... [--ca-pass-file FILE] [--force] [MORE_ROUTER_NAMES...]
 #
 # OUT_DIR is a new or empty folder, or one an earlier run made (it holds
 # .auvtwin-setup). Run again into the same folder, with vehicles or
-# identities added, it keeps what is there: the CA and its key, the
-# model-signing key pair, and each identity's key, certificate and password
+# identities added, it keeps what is there: the CA and its key, each
+# identifier's model-signing key pair, and each identity's key, certificate and password
 # (only new identities are made, so only the router — whose access rules
 # list every identity — and the new hosts need their bundles again). Any
 # other non-empty folder is refused unless --force. OUT_DIR is always a
@@ -27,11 +28,24 @@
 # OUT_DIR gets, at its top: the CA (ca.pem, and its key ca-key.pem, which
 # stays with whoever makes certificates), per identity a certificate
 # (common name = the identity), a key and a Zenoh config NAME.json5 (its
-# password inside), the router's password dictionary router-users.txt, the
-# model-signing key pair, and hosts/NAME/: what to copy to the host that
-# runs NAME — its certificate, key, config and ca.pem (the router's also
-# router-users.txt, an identifier's the model-signing key, a controller's
-# the public key), never the CA key. Paths in each config are relative to
+# password inside), the router's password dictionary router-users.txt, each
+# identifier's model-signing key pair NAME-signing.key/.pub, and
+# hosts/NAME/: what to copy to the host that runs NAME — its certificate,
+# key, config and ca.pem (the router's also router-users.txt, an
+# identifier's its signing key, a controller's the public keys of the
+# identifiers of its vehicles and trust-model-key.args, the
+# --trust-model-key VEHICLES=FILE flags that trust each for its vehicles
+# only), never the CA key. --signing-pub identifier-NAME=FILE takes the
+# public key of a signing key made on that identifier's host (openssl
+# genpkey -algorithm ed25519), which then never leaves it.
+#
+# --revoke NAME takes an identity out for good: it is in no access rule,
+# has no password and no bundle, on this run and every later one (the names
+# are kept in revoked.txt; its certificate is still signed by the CA, so
+# the name is never given again). Redeploy the router's bundle only.
+# --ca-pass-file FILE encrypts a new CA key with the passphrase in FILE
+# (AES-256), and is needed by every later run, which signs certificates
+# with it. Paths in each config are relative to
 # the config's own folder, so a hosts/NAME/ folder works wherever it is
 # copied. Every secret is 0600. ROUTER_HOST (and any further names or IP
 # addresses) go into the router certificate; clients check the router
@@ -40,7 +54,7 @@ set -eu
 umask 077
 
 usage() {
-    echo "usage: $0 OUT_DIR ROUTER_HOST[:PORT] [--vehicles SPEC] [--identity NAME --vehicles SPEC]... [--force] [MORE_ROUTER_NAMES...]" >&2
+    echo "usage: $0 OUT_DIR ROUTER_HOST[:PORT] [--vehicles SPEC] [--identity NAME --vehicles SPEC]... [--signing-pub identifier-NAME=FILE]... [--revoke NAME]... [--ca-pass-file FILE] [--force] [MORE_ROUTER_NAMES...]" >&2
     exit 2
 }
 die() {
@@ -113,6 +127,9 @@ expand() {
 }
 
 vehicles=""
+revoke=""     # identity names to revoke now (kept in revoked.txt)
+capass=""     # the file holding the CA key's passphrase, if it is encrypted
+imports=""    # lines "identifier-NAME /absolute/path/of/its/public-key.pem"
 extra=""      # lines "NAME SPEC-expanded-comma-list"
 pending=""
 names=""
@@ -136,6 +153,29 @@ while [ $# -gt 0 ]; do
                 die "identity '$2' must be twin-NAME, controller-NAME or identifier-NAME (letters, digits, _ or -)"
             pending=$2
             shift 2 ;;
+        --signing-pub)
+            [ $# -ge 2 ] || usage
+            printf '%s' "$2" | grep -Eq '^identifier-[A-Za-z0-9_-]{1,64}=.' ||
+                die "--signing-pub $2: must be identifier-NAME=FILE"
+            pubfile=${2#*=}
+            [ -f "$pubfile" ] || die "--signing-pub $2: there is no file $pubfile"
+            openssl pkey -pubin -in "$pubfile" -noout -text 2>/dev/null | grep -q ED25519 ||
+                die "--signing-pub $2: $pubfile is not an Ed25519 public key in PEM (openssl pkey -in KEY -pubout)"
+            case $pubfile in /*) ;; *) pubfile=$(pwd)/$pubfile ;; esac
+            imports="$imports${2%%=*} $pubfile
+"
+            shift 2 ;;
+        --revoke)
+            [ $# -ge 2 ] || usage
+            printf '%s' "$2" | grep -Eq '^[A-Za-z0-9_-]{1,80}$' || die "--revoke $2: not an identity name"
+            revoke="$revoke $2"
+            shift 2 ;;
+        --ca-pass-file)
+            [ $# -ge 2 ] || usage
+            [ -f "$2" ] || die "--ca-pass-file $2: there is no such file"
+            capass=$2
+            case $capass in /*) ;; *) capass=$(pwd)/$capass ;; esac
+            shift 2 ;;
         --force) force=1; shift ;;
         -*) die "unknown option $1" ;;
         *) check_host "$1"; names="$names $1"; shift ;;
@@ -158,7 +198,6 @@ chmod 700 "$out"
 cd "$out"
 again=0
 [ -f "$marker" ] && again=1
-echo "made by configs/zenoh/setup.sh; a new run into this folder keeps its CA, signing key and identities" >"$marker"
 
 # Every identity, one per line: NAME ROLE VEHICLES (comma-separated, or *).
 identities=$(
@@ -175,6 +214,38 @@ identities=$(
 )
 dup=$(printf '%s\n' "$identities" | awk '{print $1}' | sort | uniq -d | head -1)
 [ -z "$dup" ] || die "identity $dup is made twice (an --identity name clashes with a per-vehicle one)"
+# Revoked identities: in no rule, no password, no bundle, on this run and
+# every later one (their certificates stay signed by the CA, so a revoked
+# name is never used again).
+for name in $revoke; do
+    [ -f "$name.pem" ] || die "--revoke $name: no identity $name was made in $out"
+done
+[ -f revoked.txt ] || : >revoked.txt
+for name in $revoke; do
+    grep -qx "$name" revoked.txt || echo "$name" >>revoked.txt
+done
+for name in $(printf '%s' "$extra" | awk '{print $1}'); do
+    ! grep -qx "$name" revoked.txt ||
+        die "--identity $name: $name was revoked (its certificate is still signed by this CA): give the service another name"
+done
+revoked() {
+    awk -v list="$(cat revoked.txt)" -v keep="$1" '
+        BEGIN { n = split(list, a, "\n"); for (i = 1; i <= n; i++) r[a[i]] = 1 }
+        (($1 in r) ? !keep : keep) { print keep ? $0 : $1 }'
+}
+gone=$(printf '%s\n' "$identities" | revoked 0)
+identities=$(printf '%s\n' "$identities" | revoked 1)
+for name in $gone; do
+    echo "$0: $name is revoked: it is in no rule and no bundle (a vehicle of it needs an identity of another name: --identity ROLE-NAME --vehicles ...)" >&2
+done
+[ -n "$identities" ] || die "every identity is revoked"
+printf '%s' "$imports" | while read -r name file; do
+    [ -z "$name" ] || printf '%s\n' "$identities" | awk -v n="$name" '$1 == n && $2 == "identifier" { f = 1 } END { exit !f }' ||
+        die "--signing-pub $name=$file: there is no identity $name"
+    [ ! -f "$name-signing.key" ] ||
+        die "--signing-pub $name=$file: $out/$name-signing.key exists (a key made here earlier): remove it to use the key made on the host"
+done
+echo "made by configs/zenoh/setup.sh; a new run into this folder keeps its CA, signing keys and identities" >"$marker"
 
 san=""
 for name in "$host" $names; do
@@ -187,14 +258,25 @@ for name in "$host" $names; do
 done
 
 key() { openssl genpkey -algorithm EC -pkeyopt ec_paramgen_curve:P-256 -out "$1" 2>/dev/null; }
+# The CA key's passphrase arguments (none: the key is not encrypted).
+capass_in() { [ -z "$capass" ] || printf '%s\n' -passin "file:$capass"; }
+if [ -f ca-key.pem ] && grep -q ENCRYPTED ca-key.pem && [ -z "$capass" ]; then
+    die "ca-key.pem is encrypted: pass --ca-pass-file FILE (the file holding its passphrase)"
+fi
 
 # The CA: an earlier run's is kept (its certificates stay valid).
 if [ -f ca-key.pem ] && [ -f ca.pem ]; then
     kept_ca=1
 else
     kept_ca=0
-    key ca-key.pem
-    openssl req -x509 -new -key ca-key.pem -sha256 -days 3650 \
+    if [ -n "$capass" ]; then
+        openssl genpkey -algorithm EC -pkeyopt ec_paramgen_curve:P-256 -aes-256-cbc \
+            -pass "file:$capass" -out ca-key.pem 2>/dev/null || die "could not make the encrypted CA key"
+    else
+        key ca-key.pem
+    fi
+    # shellcheck disable=SC2046
+    openssl req -x509 -new -key ca-key.pem $(capass_in) -sha256 -days 3650 \
         -subj "/CN=auvtwin deployment CA" \
         -addext "basicConstraints=critical,CA:TRUE" \
         -addext "keyUsage=critical,keyCertSign,cRLSign" \
@@ -215,7 +297,8 @@ cert() {
     openssl req -new -key "$1-key.pem" -subj "/CN=$1" -out "$1.csr" 2>/dev/null
     printf '%s\n' "basicConstraints=critical,CA:FALSE" \
         "keyUsage=critical,digitalSignature,keyEncipherment" "$2" >"$1.ext"
-    openssl x509 -req -in "$1.csr" -CA ca.pem -CAkey ca-key.pem \
+    # shellcheck disable=SC2046
+    openssl x509 -req -in "$1.csr" -CA ca.pem -CAkey ca-key.pem $(capass_in) \
         -CAcreateserial -sha256 -days 825 -extfile "$1.ext" -out "$1.pem" 2>/dev/null
     rm -f "$1.csr" "$1.ext"
 }
@@ -260,6 +343,12 @@ keys() {
 }
 
 # The router's access control (default deny) and query rate limits.
+# Reading is per identity: a vehicle-bound identity (twin-, controller-,
+# identifier-) subscribes, queries and receives data only on its own
+# vehicles' keys; the visualizer and the operator read the whole fleet.
+# What the router tells every client about the others (their
+# subscriptions, queryables and tokens, and the queries it forwards to a
+# queryable) is metadata, not data, and is not limited.
 acl() {
     cat <<'EOF'
   access_control: {
@@ -267,17 +356,26 @@ acl() {
     default_permission: "deny",
     rules: [
       {
-        // Everyone subscribes, queries and watches liveliness on auv/**.
-        id: "read",
-        messages: ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"],
-        flows: ["ingress", "egress"],
+        // What the router tells a client of the others' declarations, and
+        // the queries it forwards to the client's queryables.
+        id: "declarations",
+        messages: ["declare_subscriber", "declare_queryable", "declare_liveliness_subscriber", "liveliness_token", "query", "liveliness_query"],
+        flows: ["egress"],
         permission: "allow",
         key_exprs: ["auv/**"],
       },
       {
-        // Everyone receives what was allowed in.
-        id: "receive",
-        messages: ["put", "reply", "liveliness_token", "declare_queryable"],
+        // Fleet identities subscribe, query and watch liveliness anywhere,
+        id: "fleet-read",
+        messages: ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"],
+        flows: ["ingress"],
+        permission: "allow",
+        key_exprs: ["auv/**"],
+      },
+      {
+        // and receive every vehicle's data.
+        id: "fleet-receive",
+        messages: ["put", "reply"],
         flows: ["egress"],
         permission: "allow",
         key_exprs: ["auv/**"],
@@ -285,15 +383,24 @@ acl() {
 EOF
     printf '%s\n' "$identities" | while read -r name role list; do
         case $role in
-            twin) put="auv/{v}/state auv/{v}/status/twin"; reply=""; queryable="" ;;
-            controller) put="auv/{v}/rpm auv/{v}/status/controller"; reply="auv/{v}/model/held"; queryable="auv/*/model/held" ;;
-            identifier) put="auv/{v}/model auv/{v}/status/identifier"; reply="auv/{v}/model"; queryable="auv/*/model" ;;
-            visualizer) put="auv/{v}/status/visualizer"; reply=""; queryable="" ;;
-            operator) put="auv/{v}/reference"; reply=""; queryable="" ;;
+            twin) put="auv/{v}/state auv/{v}/status/twin"; reply="" ;;
+            controller) put="auv/{v}/rpm auv/{v}/status/controller"; reply="auv/{v}/model/held" ;;
+            identifier) put="auv/{v}/model auv/{v}/status/identifier"; reply="auv/{v}/model" ;;
+            visualizer) put="auv/{v}/status/visualizer"; reply="" ;;
+            operator) put="auv/{v}/reference"; reply="" ;;
         esac
         all=""
         for p in $put; do all="$all${all:+, }$(keys "$p" "$list")"; done
         printf '      { id: "%s-put", messages: ["put"], flows: ["ingress"], permission: "allow", key_exprs: [%s] },\n' "$name" "$all"
+        case $role in
+            twin | controller | identifier)
+                own=$(keys "auv/{v}/**" "$list")
+                printf '      { id: "%s-read", messages: ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"], flows: ["ingress"], permission: "allow", key_exprs: [%s] },\n' \
+                    "$name" "$own"
+                printf '      { id: "%s-receive", messages: ["put", "reply"], flows: ["egress"], permission: "allow", key_exprs: [%s] },\n' \
+                    "$name" "$own"
+                ;;
+        esac
         if [ "$role" != operator ]; then
             # Its own token, and below it a standby's and an announced
             # active instance's (auv/{v}/alive/{role}/standby/{zid},
@@ -302,10 +409,10 @@ EOF
                 "$name" "$(keys "auv/{v}/alive/$role" "$list")" "$(keys "auv/{v}/alive/$role/**" "$list")"
         fi
         if [ -n "$reply" ]; then
-            printf '      { id: "%s-reply", messages: ["reply"], flows: ["ingress"], permission: "allow", key_exprs: [%s] },\n' \
+            # Replies and queryables on its own vehicles' keys only (one
+            # queryable per vehicle served, never auv/*/model).
+            printf '      { id: "%s-reply", messages: ["reply", "declare_queryable"], flows: ["ingress"], permission: "allow", key_exprs: [%s] },\n' \
                 "$name" "$(keys "$reply" "$list")"
-            printf '      { id: "%s-queryable", messages: ["declare_queryable"], flows: ["ingress"], permission: "allow", key_exprs: ["%s", %s] },\n' \
-                "$name" "$queryable" "$(keys "$reply" "$list")"
         fi
     done
     echo "    ],"
@@ -316,11 +423,14 @@ EOF
     echo "    ],"
     echo "    policies: ["
     all=$(printf '%s\n' "$identities" | awk '{printf "%s\"%s\"", (NR > 1 ? ", " : ""), $1}')
-    printf '      { id: "everyone", rules: ["read", "receive"], subjects: [%s] },\n' "$all"
+    fleet=$(printf '%s\n' "$identities" | awk '$2 == "visualizer" || $2 == "operator" {printf "%s\"%s\"", (n++ ? ", " : ""), $1}')
+    printf '      { id: "everyone", rules: ["declarations"], subjects: [%s] },\n' "$all"
+    printf '      { id: "fleet", rules: ["fleet-read", "fleet-receive"], subjects: [%s] },\n' "$fleet"
     printf '%s\n' "$identities" | while read -r name role list; do
         rules="\"$name-put\""
+        case $role in twin | controller | identifier) rules="$rules, \"$name-read\", \"$name-receive\"" ;; esac
         [ "$role" = operator ] || rules="$rules, \"$name-token\""
-        case $role in controller | identifier) rules="$rules, \"$name-reply\", \"$name-queryable\"" ;; esac
+        case $role in controller | identifier) rules="$rules, \"$name-reply\"" ;; esac
         printf '      { id: "%s", rules: [%s], subjects: ["%s"] },\n' "$name" "$rules" "$name"
     done
     echo "    ],"
@@ -335,6 +445,23 @@ EOF
     printf '      rules: [%s],\n' "$(
         printf '%s\n' "$identities" | awk '$3 != "*" {print $3}' | tr ',' '\n' | sort -u |
             awk '{printf "%s{ key_expr: \"auv/%s/**\", freq: 20.0 }", (NR > 1 ? ", " : ""), $0}')"
+    echo "    },"
+    # And per key at most 20 statuses of each service, 20 references and
+    # 50 models a second from one client link (a flood of puts is dropped at the
+    # router; the loop's states and commands are not limited: lockstep
+    # runs them as fast as the machines go).
+    echo "    {"
+    echo '      id: "put-rate",'
+    echo '      messages: ["put"],'
+    echo '      flows: ["ingress"],'
+    printf '      rules: [%s],\n' "$(
+        printf '%s\n' "$identities" | awk '{print $3}' | tr ',' '\n' | sort -u |
+            awk '{
+                printf "%s", (NR > 1 ? ", " : "")
+                n = split("status/twin status/controller status/identifier status/visualizer reference", k, " ")
+                for (i = 1; i <= n; i++) printf "{ key_expr: \"auv/%s/%s\", freq: 20.0 }, ", $0, k[i]
+                printf "{ key_expr: \"auv/%s/model\", freq: 50.0 }", $0
+            }')"
     echo "    },"
     echo "  ],"
 }
@@ -378,14 +505,38 @@ printf '%s\n' "$identities" | while read -r name role list; do
 done
 rm -f ca.srl .router-users.old
 
-# The identifiers' model-signing key (Ed25519): an identifier signs every
-# model with it (--sign-model-key), controllers take only models it signed
-# (--trust-model-key model-signing.pub).
-# An earlier run's pair is kept: controllers already trust its public key.
-if [ ! -f model-signing.key ] || [ ! -f model-signing.pub ]; then
-    openssl genpkey -algorithm ed25519 -out model-signing.key 2>/dev/null
-    openssl pkey -in model-signing.key -pubout -out model-signing.pub 2>/dev/null
-fi
+# Each identifier's own model-signing key (Ed25519): it signs every model
+# with it (--sign-model-key NAME-signing.key), and a controller trusts it
+# for that identifier's vehicles only (hosts/CONTROLLER/trust-model-key.args:
+# --trust-model-key VEHICLES=NAME-signing.pub), so a key taken from one
+# identifier host signs for no other host's vehicles. A key made on the
+# identifier's own host (--signing-pub NAME=FILE) never comes here: only its
+# public key does. An earlier run's keys are kept: controllers trust them.
+printf '%s\n' "$identities" | while read -r name role list; do
+    [ "$role" = identifier ] || continue
+    imported=$(printf '%s' "$imports" | awk -v n="$name" '$1 == n { print $2 }')
+    if [ -n "$imported" ]; then
+        openssl pkey -pubin -in "$imported" -out "$name-signing.pub" 2>/dev/null
+    elif [ -f "$name-signing.key" ]; then
+        openssl pkey -in "$name-signing.key" -pubout -out "$name-signing.pub" 2>/dev/null
+    elif [ ! -f "$name-signing.pub" ]; then
+        openssl genpkey -algorithm ed25519 -out "$name-signing.key" 2>/dev/null
+        openssl pkey -in "$name-signing.key" -pubout -out "$name-signing.pub" 2>/dev/null
+    fi
+    # (else: the public key of one made on its host, kept.)
+done
+
+# trust CONTROLLER-VEHICLES: one --trust-model-key line per identifier that
+# serves any of them, for those vehicles.
+trust() {
+    printf '%s\n' "$identities" | while read -r name role list; do
+        [ "$role" = identifier ] || continue
+        both=$(printf '%s\n' "$1" | tr ',' '\n' | awk -v l="$list" '
+            BEGIN { n = split(l, a, ","); for (i = 1; i <= n; i++) in_l[a[i]] = 1 }
+            in_l[$0] { printf "%s%s", (k++ ? "," : ""), $0 }')
+        [ -z "$both" ] || printf -- '--trust-model-key %s=%s-signing.pub\n' "$both" "$name"
+    done
+}
 
 # One folder per host: only what that identity needs.
 rm -rf hosts
@@ -398,8 +549,12 @@ bundle() {
 bundle router router-users.txt
 printf '%s\n' "$identities" | while read -r name role list; do
     case $role in
-        identifier) bundle "$name" model-signing.key ;;
-        controller) bundle "$name" model-signing.pub ;;
+        identifier)
+            if [ -f "$name-signing.key" ]; then bundle "$name" "$name-signing.key"; else bundle "$name"; fi ;;
+        controller)
+            trusted=$(trust "$list")
+            bundle "$name" $(printf '%s\n' "$trusted" | sed -n 's/.*=//p')
+            printf '%s\n' "$trusted" >"hosts/$name/trust-model-key.args" ;;
         *) bundle "$name" ;;
     esac
 done
@@ -407,12 +562,15 @@ done
 # Secrets 0600 even where a file was there before; certificates readable.
 find . -type d -exec chmod 700 {} +
 find . -type f \( -name '*-key.pem' -o -name '*.json5' -o -name 'router-users.txt' \
-    -o -name 'model-signing.key' \) -exec chmod 600 {} +
-find . -type f \( -name '*.pem' ! -name '*-key.pem' -o -name '*.pub' \) -exec chmod 644 {} +
+    -o -name '*signing.key' \) -exec chmod 600 {} +
+find . -type f \( -name '*.pem' ! -name '*-key.pem' -o -name '*.pub' -o -name '*.args' \) -exec chmod 644 {} +
 count=$(printf '%s\n' "$identities" | wc -l | tr -d ' ')
 made=$( [ -f .made.tmp ] && wc -l <.made.tmp | tr -d ' ' || echo 0)
+if [ -f model-signing.key ]; then
+    echo "$out: model-signing.key (one key for every identifier, an earlier version's) is no longer bundled: each identifier has its own key now; redeploy the identifiers' and controllers' bundles" >&2
+fi
 if [ "$kept_ca" = 1 ]; then
-    echo "$out: the CA and the model-signing key kept; $count client identities ($made made now, the others kept with their keys and passwords) and the router (configs for router $host:$port), hosts/ bundles: redeploy the router's and the new identities' bundles"
+    echo "$out: the CA and the model-signing keys kept; $count client identities ($made made now, the others kept with their keys and passwords) and the router (configs for router $host:$port), hosts/ bundles: redeploy the router's and the new identities' bundles"
 else
-    echo "$out: CA, $count client identities and the router (configs for router $host:$port), hosts/ bundles, the model-signing key"
+    echo "$out: CA, $count client identities and the router (configs for router $host:$port), hosts/ bundles, each identifier's model-signing key"
 fi

@@ -75,6 +75,19 @@ fn may_reply(name: &str, v: &str, key: &str) -> bool {
     own_keys(identity(name).0, true).contains(&key) && serves(name, v)
 }
 
+/// Whether `name` may subscribe to, query and receive `v`'s data: a
+/// vehicle-bound identity its own vehicles only, the visualizer and the
+/// operator every vehicle.
+fn may_read(name: &str, v: &str) -> bool {
+    serves(name, v)
+}
+
+/// Whether `name` may subscribe or query with a wildcard over vehicles
+/// (`auv/*/…`, `auv/**`).
+fn reads_the_fleet(name: &str) -> bool {
+    identity(name).1.is_none()
+}
+
 fn may_token(name: &str, v: &str, token_role: &str) -> bool {
     let (role, _) = identity(name);
     role != "operator" && role == token_role && serves(name, v)
@@ -97,6 +110,9 @@ fn the_rule_table_has_the_cases_the_review_named() {
     assert!(
         may_put("controller-fleet", "auv3", "rpm") && !may_put("controller-fleet", "auv1", "rpm")
     );
+    assert!(!may_read("controller-auv1", "auv2") && !may_read("twin-auv1", "auv3"));
+    assert!(may_read("controller-fleet", "auv2") && !may_read("controller-fleet", "auv1"));
+    assert!(reads_the_fleet("visualizer") && !reads_the_fleet("controller-fleet"));
 }
 
 /// What the listener saw: (sender, vehicle, key) per kind of message.
@@ -203,6 +219,9 @@ async fn each_identity_may_do_exactly_what_the_rule_table_allows_on_every_key() 
             .flat_map(|v| KEYS.iter().map(move |k| (*v, *k)))
             .find(|(v, k)| may_put(name, v, k))
             .expect("every identity may put somewhere");
+        // Past the router's put-rate window of that key (statuses,
+        // references: 50 ms), so the marker is not dropped for its rate.
+        tokio::time::sleep(Duration::from_millis(100)).await;
         s.put(format!("auv/{v}/{key}"), format!("done|{name}"))
             .await
             .unwrap();
@@ -239,6 +258,133 @@ async fn each_identity_may_do_exactly_what_the_rule_table_allows_on_every_key() 
         );
     }
 
+    // Reading: every identity subscribes to each vehicle's keys and to
+    // wildcards over vehicles; a second visualizer session puts on each
+    // vehicle's visualizer status. Each subscription receives exactly the
+    // vehicles its identity may read.
+    type Got = Arc<Mutex<BTreeSet<(String, String, String)>>>;
+    let got: Got = Arc::default();
+    let mut subs = Vec::new();
+    let mut exprs: Vec<String> = VEHICLES.iter().map(|v| format!("auv/{v}/**")).collect();
+    exprs.push("auv/*/status/visualizer".into());
+    exprs.push("auv/**".into());
+    for (name, s) in &senders {
+        for expr in &exprs {
+            let (got, who, declared) = (got.clone(), name.to_string(), expr.clone());
+            let sub = s
+                .declare_subscriber(expr)
+                .callback(move |sample| {
+                    let body = sample.payload().try_to_string().unwrap_or_default();
+                    if let Some(v) = body.strip_prefix("read|") {
+                        got.lock()
+                            .unwrap()
+                            .insert((who.clone(), declared.clone(), v.to_string()));
+                    }
+                })
+                .await
+                .unwrap();
+            subs.push(sub);
+        }
+    }
+    let writer = within(10.0, "writer", sec.args("visualizer").open())
+        .await
+        .expect("a second visualizer session joins");
+    // `expected`: what each subscription must receive; `allowed`: what it
+    // may. A wildcard subscription of a vehicle-bound identity is dropped
+    // at the router, but its session hands it the samples its own
+    // vehicles' subscriptions bring (Zenoh delivers a sample to every
+    // matching subscriber of the session): those, and nothing else.
+    let mut expected = BTreeSet::new();
+    let mut allowed = BTreeSet::new();
+    for (name, _) in &senders {
+        for expr in &exprs {
+            for v in VEHICLES {
+                let wildcard = matches!(
+                    expr.strip_prefix("auv/").and_then(|e| e.split('/').next()),
+                    Some("*" | "**")
+                );
+                let key = (name.to_string(), expr.clone(), v.to_string());
+                if wildcard {
+                    if reads_the_fleet(name) {
+                        expected.insert(key.clone());
+                    }
+                    if may_read(name, v) {
+                        allowed.insert(key);
+                    }
+                } else if expr == &format!("auv/{v}/**") && may_read(name, v) {
+                    expected.insert(key.clone());
+                    allowed.insert(key);
+                }
+            }
+        }
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    // Put until the allowed subscriptions have it all (a subscription
+    // reaches the router's links a little after it is declared), then once
+    // more and a pause for anything denied to show up.
+    let t0 = Instant::now();
+    while !expected.is_subset(&got.lock().unwrap()) {
+        assert!(
+            t0.elapsed().as_secs_f64() < 10.0,
+            "allowed reads missing: {:?}",
+            expected
+                .difference(&got.lock().unwrap())
+                .collect::<Vec<_>>()
+        );
+        for v in VEHICLES {
+            writer
+                .put(format!("auv/{v}/status/visualizer"), format!("read|{v}"))
+                .await
+                .unwrap();
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    {
+        let got = got.lock().unwrap();
+        let extra: Vec<_> = got.difference(&allowed).collect();
+        assert!(extra.is_empty(), "reads denied but delivered: {extra:?}");
+        eprintln!(
+            "acl reads: {} allowed delivered, {} denied unseen",
+            expected.len(),
+            senders.len() * exprs.len() * VEHICLES.len() - allowed.len()
+        );
+    }
+    drop(subs);
+    // The router takes at most 20 statuses a second per vehicle from one
+    // client link: of a burst of 50, about one per 50 ms of the burst
+    // arrives.
+    let bursts = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let b2 = bursts.clone();
+    let _count = listener
+        .declare_subscriber("auv/auv1/status/visualizer")
+        .callback(move |sample| {
+            let body = sample.payload().try_to_string().unwrap_or_default();
+            if body.starts_with("burst|") {
+                b2.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            }
+        })
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let t0 = Instant::now();
+    for i in 0..50 {
+        writer
+            .put("auv/auv1/status/visualizer", format!("burst|{i}"))
+            .await
+            .unwrap();
+    }
+    let sent_in = t0.elapsed().as_secs_f64();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let arrived = bursts.load(std::sync::atomic::Ordering::Relaxed);
+    let bound = 2 + (sent_in / 0.05) as usize;
+    assert!(
+        (1..=bound).contains(&arrived) && arrived < 50,
+        "{arrived} of 50 statuses put in {sent_in:.3} s arrived (at most {bound})"
+    );
+    eprintln!("acl put rate: {arrived} of a burst of 50 statuses arrived");
+    writer.close().await.unwrap();
+
     // Replies: every identity declares model queryables for every vehicle
     // and answers any query on all of the vehicle's reply-able keys.
     let mut queryables = Vec::new();
@@ -261,27 +407,6 @@ async fn each_identity_may_do_exactly_what_the_rule_table_allows_on_every_key() 
             }
         }
     }
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    let mut replies = BTreeSet::new();
-    for v in VEHICLES {
-        let got = listener
-            .get(format!("auv/{v}/**"))
-            .target(zenoh::query::QueryTarget::All)
-            .timeout(Duration::from_millis(1500))
-            .await
-            .unwrap();
-        while let Ok(reply) = got.recv_async().await {
-            if let Ok(sample) = reply.result() {
-                let body = sample.payload().try_to_string().unwrap_or_default();
-                if let (Some(who), Some((v, k))) = (
-                    body.strip_prefix("reply|"),
-                    split(sample.key_expr().as_str()),
-                ) {
-                    replies.insert((who.to_string(), v, k));
-                }
-            }
-        }
-    }
     let mut expected = BTreeSet::new();
     for name in IDENTITIES {
         for v in VEHICLES {
@@ -292,38 +417,85 @@ async fn each_identity_may_do_exactly_what_the_rule_table_allows_on_every_key() 
             }
         }
     }
+    // Asked again until every allowed answer is there (the queryables
+    // reach the router's links a little after they are declared; a loaded
+    // machine takes longer), then compared whole.
+    let mut replies = BTreeSet::new();
+    let t0 = Instant::now();
+    loop {
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        for v in VEHICLES {
+            let got = listener
+                .get(format!("auv/{v}/**"))
+                .target(zenoh::query::QueryTarget::All)
+                .timeout(Duration::from_millis(1500))
+                .await
+                .unwrap();
+            while let Ok(reply) = got.recv_async().await {
+                if let Ok(sample) = reply.result() {
+                    let body = sample.payload().try_to_string().unwrap_or_default();
+                    if let (Some(who), Some((v, k))) = (
+                        body.strip_prefix("reply|"),
+                        split(sample.key_expr().as_str()),
+                    ) {
+                        replies.insert((who.to_string(), v, k));
+                    }
+                }
+            }
+        }
+        if expected.is_subset(&replies) || t0.elapsed() > Duration::from_secs(10) {
+            break;
+        }
+    }
     assert_eq!(
         replies, expected,
         "replies delivered (left) and allowed (right) differ"
     );
-    // Every identity may query: each asks a model key another identity may
-    // answer on, and gets that answer.
+    // Every identity queries each vehicle's model keys: it hears every
+    // other identity allowed to answer there, on the vehicles it may read,
+    // and nothing on the others (all asked first, then the answers read: a
+    // denied query waits out its timeout).
+    let mut asked = Vec::new();
     for (name, s) in &senders {
-        let (answerer, v, key) = IDENTITIES
-            .iter()
-            .filter(|a| *a != name)
-            .flat_map(|a| VEHICLES.iter().map(move |v| (*a, *v)))
-            .flat_map(|(a, v)| ["model", "model/held"].map(|k| (a, v, k)))
-            .find(|(a, v, k)| may_reply(a, v, k))
-            .unwrap();
-        let got = s
-            .get(format!("auv/{v}/{key}"))
-            // Not its own queryable (each sender declared some above).
-            .allowed_destination(zenoh::sample::Locality::Remote)
-            .timeout(Duration::from_millis(1500))
-            .await
-            .unwrap();
-        let mut from = Vec::new();
+        for v in VEHICLES {
+            let got = s
+                .get(format!("auv/{v}/model/**"))
+                .target(zenoh::query::QueryTarget::All)
+                // Not its own queryables (each sender declared some above).
+                .allowed_destination(zenoh::sample::Locality::Remote)
+                .timeout(Duration::from_millis(1500))
+                .await
+                .unwrap();
+            asked.push((*name, v, got));
+        }
+    }
+    let mut from = BTreeSet::new();
+    let mut want = BTreeSet::new();
+    for (name, v, got) in asked {
         while let Ok(reply) = got.recv_async().await {
             if let Ok(sample) = reply.result() {
-                from.push(sample.payload().try_to_string().unwrap().into_owned());
+                let body = sample.payload().try_to_string().unwrap().into_owned();
+                if let Some(who) = body.strip_prefix("reply|") {
+                    from.insert((
+                        name,
+                        who.to_string(),
+                        sample.key_expr().as_str().to_string(),
+                    ));
+                }
             }
         }
-        assert!(
-            from.contains(&format!("reply|{answerer}")),
-            "{name}'s query on auv/{v}/{key} got {from:?}, not {answerer}'s answer"
-        );
+        for a in IDENTITIES.iter().filter(|a| **a != name) {
+            for k in ["model", "model/held"] {
+                if may_read(name, v) && may_reply(a, v, k) {
+                    want.insert((name, a.to_string(), format!("auv/{v}/{k}")));
+                }
+            }
+        }
     }
+    assert_eq!(
+        from, want,
+        "queries: answered (left), allowed (right), as (asker, answerer, key)"
+    );
     // The router takes at most 20 queries a second per vehicle from one
     // client: of a burst of 20 from the operator, about one per 50 ms of
     // the burst is answered.
@@ -356,6 +528,52 @@ async fn each_identity_may_do_exactly_what_the_rule_table_allows_on_every_key() 
         "{answered} of 20 queries sent in {sent_in:.3} s were answered (at most {bound})"
     );
     drop(queryables);
+    // A queryable over every vehicle (a service declares one per vehicle it
+    // serves): never reached, whatever it would answer. Declared alone in
+    // each session (a session hands a query to every matching queryable of
+    // its own, so beside an allowed one it would answer through it).
+    let mut wild = Vec::new();
+    for (name, s) in &senders {
+        for declared in ["model", "model/held"] {
+            let who = name.to_string();
+            let q = s
+                .declare_queryable(format!("auv/*/{declared}"))
+                .callback(move |query| {
+                    if let Some((v, _)) = split(query.key_expr().as_str()) {
+                        for key in ["model", "model/held"] {
+                            let _ = query
+                                .reply(format!("auv/{v}/{key}"), format!("wildq|{who}"))
+                                .wait();
+                        }
+                    }
+                })
+                .await
+                .unwrap();
+            wild.push(q);
+        }
+    }
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let mut wild_replies = Vec::new();
+    for v in VEHICLES {
+        let got = listener
+            .get(format!("auv/{v}/**"))
+            .target(zenoh::query::QueryTarget::All)
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(Duration::from_millis(1000))
+            .await
+            .unwrap();
+        while let Ok(reply) = got.recv_async().await {
+            if let Ok(sample) = reply.result() {
+                let body = sample.payload().try_to_string().unwrap_or_default();
+                wild_replies.push(format!("{body} {}", sample.key_expr()));
+            }
+        }
+    }
+    assert!(
+        wild_replies.is_empty(),
+        "queryables over every vehicle answered: {wild_replies:?}"
+    );
+    drop(wild);
     eprintln!(
         "acl replies: {} allowed delivered; query burst: {answered} of 20 answered",
         expected.len()

@@ -241,7 +241,8 @@ async fn secured_loop_runs_over_tls_from_host_bundles_and_only_its_own_controlle
             "controller-auv1-key.pem",
             "controller-auv1.json5",
             "controller-auv1.pem",
-            "model-signing.pub"
+            "identifier-auv1-signing.pub",
+            "trust-model-key.args"
         ]
     );
     let mut twin = spawn_in(
@@ -249,11 +250,15 @@ async fn secured_loop_runs_over_tls_from_host_bundles_and_only_its_own_controlle
         &["twin", "-c", &twin_c, "--steps", "2500", "--json"],
     );
     // The twin waits for its controller's token: the order of starts is free.
-    // The identifier signs its models with setup.sh's key (in its bundle);
-    // the controller takes only models that key signed.
-    let (sign, trust) = (
-        moved.join("identifier-auv1/model-signing.key"),
-        moved.join("controller-auv1/model-signing.pub"),
+    // The identifier signs its models with its own key from setup.sh (in
+    // its bundle); the controller, run in its bundle's folder with the
+    // flags setup.sh wrote there, takes only models that key signed for auv1.
+    let sign = moved.join("identifier-auv1/identifier-auv1-signing.key");
+    let ctl_dir = moved.join("controller-auv1");
+    let trust = std::fs::read_to_string(ctl_dir.join("trust-model-key.args")).unwrap();
+    assert_eq!(
+        trust.trim(),
+        "--trust-model-key auv1=identifier-auv1-signing.pub"
     );
     let mut ident = spawn_in(
         &std::env::temp_dir(),
@@ -265,17 +270,9 @@ async fn secured_loop_runs_over_tls_from_host_bundles_and_only_its_own_controlle
             sign.to_str().unwrap(),
         ],
     );
-    let mut ctl = spawn_in(
-        &std::env::temp_dir(),
-        &[
-            "controller",
-            "-c",
-            &ctl_c,
-            "--json",
-            "--trust-model-key",
-            trust.to_str().unwrap(),
-        ],
-    );
+    let mut ctl_args = vec!["controller", "-c", &ctl_c, "--json"];
+    ctl_args.extend(trust.split_whitespace());
+    let mut ctl = spawn_in(&ctl_dir, &ctl_args);
     assert_eq!(wait_exit(&mut twin, 120.0), Some(0), "twin exit status");
     let twin_report = json_of(twin);
     assert_eq!(interrupt(&mut ctl).0, Some(0));
@@ -543,8 +540,8 @@ fn setup_sh_run_again_keeps_the_ca_the_signing_key_and_every_identity_and_never_
     let kept = [
         "ca-key.pem",
         "ca.pem",
-        "model-signing.key",
-        "model-signing.pub",
+        "identifier-a1-signing.key",
+        "identifier-a1-signing.pub",
     ];
     let before: Vec<Vec<u8>> = kept.iter().map(|f| read(f)).collect();
     let identity = ["controller-a1.pem", "controller-a1-key.pem"];
@@ -574,6 +571,155 @@ fn setup_sh_run_again_keeps_the_ca_the_signing_key_and_every_identity_and_never_
         id_before[1],
         "the bundle carries the kept key"
     );
+    // Each identifier its own signing key; a controller trusts each for
+    // its vehicles only.
+    assert_ne!(
+        read("identifier-a2-signing.pub"),
+        read("identifier-a1-signing.pub")
+    );
+    assert_eq!(
+        String::from_utf8(read("hosts/controller-a2/trust-model-key.args")).unwrap(),
+        "--trust-model-key a2=identifier-a2-signing.pub\n"
+    );
+
+    // A signing key made on the identifier's host: only its public key
+    // comes in (refused while a key made here is there, never removed).
+    let host_key = base.join("host-signing.key");
+    let host_pub = base.join("host-signing.pub");
+    for args in [
+        vec![
+            "genpkey",
+            "-algorithm",
+            "ed25519",
+            "-out",
+            host_key.to_str().unwrap(),
+        ],
+        vec![
+            "pkey",
+            "-in",
+            host_key.to_str().unwrap(),
+            "-pubout",
+            "-out",
+            host_pub.to_str().unwrap(),
+        ],
+    ] {
+        assert!(Command::new("openssl")
+            .args(&args)
+            .status()
+            .unwrap()
+            .success());
+    }
+    let import = format!("identifier-a2={}", host_pub.display());
+    let with_import = [
+        out,
+        "localhost:7447",
+        "--vehicles",
+        "a1,a2",
+        "--signing-pub",
+        &import,
+    ];
+    let (code, err) = setup(&with_import);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("identifier-a2-signing.key exists"), "{err}");
+    assert!(run.join("identifier-a2-signing.key").exists());
+    std::fs::remove_file(run.join("identifier-a2-signing.key")).unwrap();
+    let (code, err) = setup(&with_import);
+    assert_eq!(code, Some(0), "{err}");
+    assert_eq!(
+        read("identifier-a2-signing.pub"),
+        std::fs::read(&host_pub).unwrap()
+    );
+    assert!(!run
+        .join("hosts/identifier-a2/identifier-a2-signing.key")
+        .exists());
+    assert_eq!(
+        std::fs::read(run.join("hosts/controller-a2/identifier-a2-signing.pub")).unwrap(),
+        std::fs::read(&host_pub).unwrap()
+    );
+    // Run again without the flag: the imported public key is kept.
+    let (code, err) = setup(&[out, "localhost:7447", "--vehicles", "a1,a2"]);
+    assert_eq!(code, Some(0), "{err}");
+    assert_eq!(
+        read("identifier-a2-signing.pub"),
+        std::fs::read(&host_pub).unwrap()
+    );
+    assert!(!run.join("identifier-a2-signing.key").exists());
+    let (code, err) = setup(&[
+        out,
+        "localhost:7447",
+        "--signing-pub",
+        &format!("identifier-zz={}", host_pub.display()),
+    ]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("there is no identity identifier-zz"), "{err}");
+
+    // Revoked: in no rule, no password, no bundle, now and on later runs;
+    // the name is never given again.
+    let (code, err) = setup(&[
+        out,
+        "localhost:7447",
+        "--vehicles",
+        "a1,a2",
+        "--revoke",
+        "twin-a2",
+    ]);
+    assert_eq!(code, Some(0), "{err}");
+    assert!(err.contains("twin-a2 is revoked"), "{err}");
+    let gone = |run: &Path| {
+        let router = std::fs::read_to_string(run.join("router.json5")).unwrap();
+        let users = std::fs::read_to_string(run.join("router-users.txt")).unwrap();
+        !router.contains("twin-a2")
+            && !users.contains("twin-a2:")
+            && !run.join("hosts/twin-a2").exists()
+            && router.contains("twin-a1")
+    };
+    assert!(gone(&run));
+    let (code, err) = setup(&[out, "localhost:7447", "--vehicles", "a1,a2"]);
+    assert_eq!(code, Some(0), "{err}");
+    assert!(gone(&run), "a later run brought the revoked identity back");
+    let (code, err) = setup(&[
+        out,
+        "localhost:7447",
+        "--vehicles",
+        "a1",
+        "--identity",
+        "twin-a2",
+        "--vehicles",
+        "a2",
+    ]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("twin-a2 was revoked"), "{err}");
+    let (code, err) = setup(&[out, "localhost:7447", "--revoke", "twin-nobody"]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("no identity twin-nobody"), "{err}");
+
+    // An encrypted CA key: every run that signs needs its passphrase.
+    let enc = base.join("encrypted");
+    let pass = base.join("ca-pass");
+    std::fs::write(&pass, "a passphrase kept apart\n").unwrap();
+    let (enc_s, pass_s) = (enc.to_str().unwrap(), pass.to_str().unwrap());
+    let (code, err) = setup(&[enc_s, "localhost:7447", "--ca-pass-file", pass_s]);
+    assert_eq!(code, Some(0), "{err}");
+    let ca_key = std::fs::read_to_string(enc.join("ca-key.pem")).unwrap();
+    assert!(ca_key.contains("ENCRYPTED PRIVATE KEY"), "{ca_key}");
+    let (code, err) = setup(&[enc_s, "localhost:7447", "--vehicles", "auv1,auv2"]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("--ca-pass-file"), "{err}");
+    let (code, err) = setup(&[
+        enc_s,
+        "localhost:7447",
+        "--vehicles",
+        "auv1,auv2",
+        "--ca-pass-file",
+        pass_s,
+    ]);
+    assert_eq!(code, Some(0), "{err}");
+    let verified = Command::new("openssl")
+        .args(["verify", "-CAfile", "ca.pem", "twin-auv2.pem"])
+        .current_dir(&enc)
+        .output()
+        .unwrap();
+    assert!(verified.status.success(), "{verified:?}");
 
     // OUT_DIR '-' is the folder named '-', not the shell's previous folder.
     let cwd = base.join("cwd");
@@ -696,7 +842,7 @@ fn setup_sh_refuses_unsafe_names_keeps_every_secret_private_and_bundles_only_wha
             if name.ends_with("-key.pem")
                 || name.ends_with(".json5")
                 || name == "router-users.txt"
-                || name == "model-signing.key"
+                || name.ends_with("-signing.key")
             {
                 assert_eq!(mode(&p), 0o600, "{}", p.display());
                 secrets += 1;
@@ -718,14 +864,25 @@ fn setup_sh_refuses_unsafe_names_keeps_every_secret_private_and_bundles_only_wha
         let name = bundle.file_name().to_str().unwrap().to_string();
         for f in std::fs::read_dir(bundle.path()).unwrap() {
             let f = f.unwrap().file_name().to_str().unwrap().to_string();
-            let own = f.starts_with(&format!("{name}.")) || f == format!("{name}-key.pem");
+            let own = f.starts_with(&format!("{name}."))
+                || f == format!("{name}-key.pem")
+                || (f == format!("{name}-signing.key") && name.starts_with("identifier-"));
+            let controller = name.starts_with("controller-");
             let shared = f == "ca.pem"
                 || (f == "router-users.txt" && name == "router")
-                || (f == "model-signing.key" && name.starts_with("identifier-"))
-                || (f == "model-signing.pub" && name.starts_with("controller-"));
+                || (controller && f.starts_with("identifier-") && f.ends_with("-signing.pub"))
+                || (controller && f == "trust-model-key.args");
             assert!(own || shared, "hosts/{name}/ holds {f}");
         }
     }
+    // controller-west (b1, b2) trusts identifier-b1 for b1 and
+    // identifier-b2 for b2, and carries no other identifier's key.
+    let west = base.join("hosts/controller-west");
+    assert_eq!(
+        std::fs::read_to_string(west.join("trust-model-key.args")).unwrap(),
+        "--trust-model-key b1=identifier-b1-signing.pub\n--trust-model-key b2=identifier-b2-signing.pub\n"
+    );
+    assert!(!west.join("identifier-a1-signing.pub").exists());
     let _ = std::fs::remove_dir_all(&base);
 }
 

@@ -47,7 +47,8 @@ impl VehicleArgs {
 /// The vehicles among `wanted` that have a live token of `role` (an
 /// active instance's or a standby's that serves; not the pending token of
 /// one still looking for standbys), asked until all have one or `wait` has
-/// passed.
+/// passed. One liveliness query per vehicle still missing, asked together:
+/// a service whose identity reads only its own vehicles asks no wider.
 pub async fn wait_alive(
     session: &zenoh::Session,
     role: Role,
@@ -56,32 +57,46 @@ pub async fn wait_alive(
 ) -> std::collections::HashSet<String> {
     let until = Instant::now() + wait;
     let mut found = std::collections::HashSet::new();
-    let asked = format!("{}/**", keys::every_alive("", role));
     loop {
-        if let Ok(replies) = session
-            .liveliness()
-            .get(&asked)
-            .timeout(Duration::from_millis(200))
-            .await
-        {
-            while let Ok(reply) = replies.recv_async().await {
-                if let Ok(sample) = reply.result() {
-                    // The tokens read as the service's own host reads them.
-                    if let Some(
-                        crate::host::HostEvent::ActiveUp(v)
-                        | crate::host::HostEvent::StandbyUp { vehicle: v, .. },
-                    ) = crate::driver::presence(role, sample.key_expr().as_str(), true)
-                    {
-                        found.insert(v);
-                    }
-                }
-            }
+        let asks = wanted
+            .iter()
+            .filter(|v| !found.contains(*v))
+            .map(|v| alive_tokens(session, role, v));
+        for got in futures::future::join_all(asks).await {
+            found.extend(got);
         }
         if wanted.iter().all(|v| found.contains(v)) || Instant::now() >= until {
             return found;
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
+}
+
+/// The vehicles whose live token of `role` answers a query of `vehicle`'s
+/// tokens (`vehicle`, or nothing).
+async fn alive_tokens(session: &zenoh::Session, role: Role, vehicle: &str) -> Vec<String> {
+    let mut found = Vec::new();
+    let asked = format!("{}/**", keys::alive(vehicle, role));
+    if let Ok(replies) = session
+        .liveliness()
+        .get(&asked)
+        .timeout(Duration::from_millis(200))
+        .await
+    {
+        while let Ok(reply) = replies.recv_async().await {
+            if let Ok(sample) = reply.result() {
+                // The tokens read as the service's own host reads them.
+                if let Some(
+                    crate::host::HostEvent::ActiveUp(v)
+                    | crate::host::HostEvent::StandbyUp { vehicle: v, .. },
+                ) = crate::driver::presence(role, sample.key_expr().as_str(), true)
+                {
+                    found.push(v);
+                }
+            }
+        }
+    }
+    found
 }
 
 /// Declares one vehicle's key to the session (and its peers): samples on it

@@ -563,10 +563,13 @@ impl<'a, S: Service> Context<'a, S> {
         let Some(port) = self.shared.svc.model_reply_port() else {
             return;
         };
-        let key = match (ids, svc_prefix(&self.shared)) {
-            ([one], _) => keys::model_query(one),
-            (_, Some(p)) => keys::every_model_query(p),
-            _ => keys::every_model_query(""),
+        // One query for a prefix set; else one per vehicle (asked
+        // together), never wider than the vehicles served: an identity
+        // that reads only its own vehicles may ask no more.
+        let asked: Vec<String> = match (ids, svc_prefix(&self.shared)) {
+            ([one], _) => vec![keys::model_query(one)],
+            (_, Some(p)) => vec![keys::every_model_query(p)],
+            _ => ids.iter().map(|v| keys::model_query(v)).collect(),
         };
         let info = self.session.info();
         let remote =
@@ -575,7 +578,15 @@ impl<'a, S: Service> Context<'a, S> {
             if attempt > 0 {
                 tokio::time::sleep(Duration::from_millis(250)).await;
             }
-            let got = fleet::ask_models(self.session, &key, MODEL_QUERY).await;
+            let got: Vec<(String, Vec<u8>)> = futures::future::join_all(
+                asked
+                    .iter()
+                    .map(|key| fleet::ask_models(self.session, key, MODEL_QUERY)),
+            )
+            .await
+            .into_iter()
+            .flatten()
+            .collect();
             let shared = self.shared.clone();
             let _ = tokio::task::spawn_blocking(move || {
                 for (k, p) in got {
