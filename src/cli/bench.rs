@@ -112,6 +112,16 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// A controller process flooded for this long with oversize states and
+    /// 1 MiB junk models on its vehicle's keys and with other vehicles'
+    /// states and models, while its loop runs at 100 Hz: its resident
+    /// memory once warm and at the end, and what it refused.
+    Flood {
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+        #[arg(long)]
+        json: bool,
+    },
     /// Per-step MPC time in the paper's closed loop (p50, p99).
     Mpc {
         /// Repeats of the 8 s paper run.
@@ -143,6 +153,7 @@ pub fn run(b: BenchCommand) -> Result<()> {
         BenchCommand::Fleet { .. } => "bench fleet",
         BenchCommand::Mpc { .. } => "bench mpc",
         BenchCommand::Bag { .. } => "bench bag",
+        BenchCommand::Flood { .. } => "bench flood",
         BenchCommand::Ros2 { .. } => "bench ros2",
     };
     let spinner = crate::progress::spinner(true, what);
@@ -224,6 +235,7 @@ fn figures(b: BenchCommand) -> Result<String> {
             }
         }
         BenchCommand::Bag { hours, json } => super::render(&bench::bag(hours)?, json),
+        BenchCommand::Flood { seconds, json } => super::render(&bench::flood(seconds)?, json),
         BenchCommand::Ros2 {
             vehicles,
             duration,

@@ -89,6 +89,25 @@ fn sim_tracks_the_paper_reference_without_clamping_or_fallbacks() {
     }
 }
 
+/// `bench flood`: what the flood puts on the controller's own keys is
+/// refused and counted (never more than was sent), and the loop goes on
+/// answering its states meanwhile.
+#[test]
+fn bench_flood_counts_what_it_refuses_and_the_loop_goes_on() {
+    let _serial = super::support::SERIAL.blocking_lock();
+    let f = cli_json(&["bench", "flood", "--seconds", "2", "--json"]);
+    let (own, foreign, rejected) = (
+        num(&f, "own_key_puts"),
+        num(&f, "foreign_puts"),
+        num(&f, "rejected"),
+    );
+    assert!(own > 0.0 && foreign > own, "{f}");
+    assert!(rejected > 0.0 && rejected <= own, "{f}");
+    let (states, commands) = (num(&f, "states"), num(&f, "commands"));
+    assert!(states >= 100.0 && commands >= 0.9 * states, "{f}");
+    assert!(num(&f, "rss_end_kib") > 0.0, "{f}");
+}
+
 #[test]
 fn bench_mpc_reports_one_object_per_horizon_with_clarabel_on_the_same_qps() {
     let _serial = super::support::SERIAL.blocking_lock();

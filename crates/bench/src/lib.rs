@@ -9,12 +9,14 @@
 //!   exact reference and (feature `osqp`) OSQP.
 //! - [`visualizer`]: the demo's cost of plotting.
 //! - [`fleet`]: a fleet of vehicles on one machine, with the host's stalls.
+//! - [`flood`]: a controller's memory under a flood of bad and foreign puts.
 //! - [`ros2`]: ROS 2 vehicles (stand-ins in process) through one bridge.
 //! - [`bag`]: `fit` on a synthetic bag.
 //! - [`host`]: what the host did while a bench ran.
 
 pub mod bag;
 pub mod fleet;
+pub mod flood;
 pub mod host;
 pub mod loops;
 pub mod mpc;
@@ -23,6 +25,7 @@ pub mod visualizer;
 
 pub use bag::{bag, BagFigures};
 pub use fleet::{fleet, fleet_baseline, FleetBench, FleetFigures};
+pub use flood::{flood, FloodFigures};
 pub use loops::{loop_in_process, loop_processes, LoopFigures};
 pub use mpc::{mpc_bench, mpc_loop, HorizonFigures, MpcBench};
 pub use ros2::{ros2, Ros2Bench, Ros2Figures};
