@@ -235,6 +235,11 @@ pub fn decode<T: Message>(bytes: &[u8]) -> Result<T, DecodeError> {
         what: T::WHAT,
         source: std::sync::Arc::new(e),
     })?;
+    checked(msg)
+}
+
+/// A parsed message, if its semantic checks pass.
+fn checked<T: Message>(msg: T) -> Result<T, DecodeError> {
     msg.check().map_err(|e| DecodeError::Invalid {
         what: T::WHAT,
         why: e.to_string(),
@@ -621,18 +626,13 @@ impl<'a> ModelView<'a> {
                 what: ModelMsg::WHAT,
                 source: std::sync::Arc::new(e),
             })?;
-        let msg = ModelMsg {
+        checked(ModelMsg {
             schema: SCHEMA,
             vehicle: self.vehicle,
             model,
             signature: self.signature,
             not_after: self.not_after,
-        };
-        msg.check().map_err(|e| DecodeError::Invalid {
-            what: ModelMsg::WHAT,
-            why: e.to_string(),
-        })?;
-        Ok(msg)
+        })
     }
 }
 
@@ -646,14 +646,7 @@ pub fn encode_model(
     not_after: Option<u64>,
     sign: impl FnOnce(&[u8]) -> Option<ModelSignature>,
 ) -> Result<Vec<u8>, EncodeError> {
-    let msg = ModelMsg {
-        schema: SCHEMA,
-        vehicle: vehicle.to_string(),
-        model: model.clone(),
-        signature: None,
-        not_after,
-    };
-    msg.check().map_err(|e| EncodeError::Invalid {
+    check_model_parts(vehicle, not_after, model).map_err(|e| EncodeError::Invalid {
         what: ModelMsg::WHAT,
         why: e.to_string(),
     })?;
@@ -682,20 +675,28 @@ impl Message for ModelMsg {
         (!self.vehicle.is_empty()).then_some(self.vehicle.as_str())
     }
     fn check(&self) -> Result<(), CheckError> {
-        if let Some(v) = self.vehicle() {
-            vehicle_field(v)?;
-        }
-        if let Some(t) = self.not_after {
-            wire_int("not_after", t)?;
-        }
-        wire_int("model.version", self.model.version)?;
-        if let Some(k) = self.model.provenance.last_step {
-            wire_int("model.provenance.last_step", k)?;
-        }
-        self.model
-            .validate()
-            .map_err(|e| bad("model", e.to_string()))
+        check_model_parts(&self.vehicle, self.not_after, &self.model)
     }
+}
+
+/// [`ModelMsg`]'s checks on its parts (a payload encoded from borrowed
+/// parts is checked without building the message).
+fn check_model_parts(
+    vehicle: &str,
+    not_after: Option<u64>,
+    model: &KoopmanModel,
+) -> Result<(), CheckError> {
+    if !vehicle.is_empty() {
+        vehicle_field(vehicle)?;
+    }
+    if let Some(t) = not_after {
+        wire_int("not_after", t)?;
+    }
+    wire_int("model.version", model.version)?;
+    if let Some(k) = model.provenance.last_step {
+        wire_int("model.provenance.last_step", k)?;
+    }
+    model.validate().map_err(|e| bad("model", e.to_string()))
 }
 
 /// `auv/{v}/status/{service}`: health and counters.
