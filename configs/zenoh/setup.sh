@@ -385,7 +385,7 @@ EOF
         case $role in
             twin) put="auv/{v}/state auv/{v}/status/twin"; reply="" ;;
             controller) put="auv/{v}/rpm auv/{v}/status/controller"; reply="auv/{v}/model/held" ;;
-            identifier) put="auv/{v}/model auv/{v}/status/identifier"; reply="auv/{v}/model" ;;
+            identifier) put="auv/{v}/model auv/{v}/drift auv/{v}/health auv/{v}/status/identifier"; reply="auv/{v}/model" ;;
             visualizer) put="auv/{v}/status/visualizer"; reply="" ;;
             operator) put="auv/{v}/reference"; reply="" ;;
         esac

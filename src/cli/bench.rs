@@ -62,6 +62,12 @@ pub enum BenchCommand {
         /// (by default they run with it; lockstep never does).
         #[arg(long)]
         no_handover: bool,
+        /// Run the fleet four times, the identifier without, with, with and
+        /// without its change detector and health fit: its CPU with them
+        /// against its CPU without (A-B-B-A, so that a drift of the host
+        /// cancels).
+        #[arg(long, conflicts_with = "record")]
+        drift_cost: bool,
         /// Realtime: the twin's phase-group spacing in µs (`twin
         /// --group-spacing-us`).
         #[arg(long, value_name = "US", default_value_t = DEFAULT_GROUP_SPACING_US, value_parser = group_spacing_parser())]
@@ -122,6 +128,16 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// What change detection and the health fit cost the identifier's
+    /// core: the drift demo's stream through a core without and with them,
+    /// A-B-B-A, in this process.
+    Drift {
+        /// Rounds of four runs.
+        #[arg(long, default_value_t = 5)]
+        rounds: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Per-step MPC time in the paper's closed loop (p50, p99).
     Mpc {
         /// Repeats of the 8 s paper run.
@@ -154,6 +170,7 @@ pub fn run(b: BenchCommand) -> Result<()> {
         BenchCommand::Mpc { .. } => "bench mpc",
         BenchCommand::Bag { .. } => "bench bag",
         BenchCommand::Flood { .. } => "bench flood",
+        BenchCommand::Drift { .. } => "bench drift",
         BenchCommand::Ros2 { .. } => "bench ros2",
     };
     let spinner = crate::progress::spinner(true, what);
@@ -197,6 +214,7 @@ fn figures(b: BenchCommand) -> Result<String> {
             baseline,
             record,
             no_handover,
+            drift_cost,
             group_spacing_us,
             json,
         } => {
@@ -210,9 +228,31 @@ fn figures(b: BenchCommand) -> Result<String> {
                 record,
                 handover: clock == auvtwin_twin::Clock::Realtime && !no_handover,
                 group_spacing_us,
+                drift: true,
             };
             let mut figures = Vec::new();
-            if record {
+            if drift_cost {
+                // A-B-B-A: a drift of the host over the four runs (they
+                // grow slower one after the other here) cancels out.
+                let plain = bench::FleetBench {
+                    drift: false,
+                    ..opts.clone()
+                };
+                let runs = [
+                    bench::fleet(&plain)?,
+                    bench::fleet(&opts)?,
+                    bench::fleet(&opts)?,
+                    bench::fleet(&plain)?,
+                ];
+                let cpu =
+                    |f: &bench::FleetFigures| f.cpu_s.get("identifier").copied().unwrap_or(0.0);
+                let (with, without) =
+                    (cpu(&runs[1]) + cpu(&runs[2]), cpu(&runs[0]) + cpu(&runs[3]));
+                let [a, b, c, d] = runs;
+                let mut last = d;
+                last.identifier_cpu_vs_no_drift = (without > 0.0).then(|| with / without);
+                figures.extend([a, b, c, last]);
+            } else if record {
                 // The same fleet without the recorder first: what it adds
                 // to the services, measured in this run.
                 let plain = bench::fleet(&bench::FleetBench {
@@ -236,6 +276,11 @@ fn figures(b: BenchCommand) -> Result<String> {
         }
         BenchCommand::Bag { hours, json } => super::render(&bench::bag(hours)?, json),
         BenchCommand::Flood { seconds, json } => super::render(&bench::flood(seconds)?, json),
+        BenchCommand::Drift { rounds, json } => {
+            use clap::Parser;
+            let demo = super::demo::DemoArgs::parse_from(["demo", "--no-rrd"]).options()?;
+            super::render(&bench::drift_cost(&demo.mission, rounds)?, json)
+        }
         BenchCommand::Ros2 {
             vehicles,
             duration,

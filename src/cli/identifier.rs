@@ -9,7 +9,7 @@ use auvtwin_services::controller::DEFAULT_STANDBY_SETTLE;
 use auvtwin_services::identifier::IdentifierServiceSettings;
 use clap::Args;
 
-use super::args::{load_scenario, EdmdArgs, PolicyArgs, PRECEDENCE};
+use super::args::{load_scenario, EdmdArgs, PlantArgs, PolicyArgs, PRECEDENCE};
 
 #[derive(Args, Debug)]
 #[command(after_help = PRECEDENCE)]
@@ -37,6 +37,20 @@ pub struct IdentifierArgs {
     /// Publish the first model only.
     #[arg(long)]
     pub freeze_after_first: bool,
+    /// The vehicles' nominal plant: the health fit publishes drag, thrust
+    /// and mass as ratios to it on auv/{v}/health [default: the scenario's
+    /// plant; none: no health].
+    #[command(flatten)]
+    pub plant: PlantArgs,
+    /// Mean run length between false drift alarms, in steps [default: 1e11].
+    #[arg(long, value_name = "STEPS")]
+    pub drift_run_length: Option<f64>,
+    /// Steps of the long prediction error the detector watches [default: 10, the MPC's Nh].
+    #[arg(long, value_name = "STEPS")]
+    pub drift_horizon: Option<usize>,
+    /// No change detection and no health fit (refits on the schedule only).
+    #[arg(long)]
+    pub no_drift: bool,
     /// Keep every published model in DIR/{vehicle}/ (one model file each)
     /// and start from the newest.
     #[arg(long, value_name = "DIR")]
@@ -60,20 +74,42 @@ pub struct IdentifierArgs {
 impl IdentifierArgs {
     /// Defaults, then the scenario's `[identifier]`, then the typed flags.
     pub fn config(&self) -> Result<IdentSettings> {
-        let mut c = match load_scenario(self.scenario.as_deref())? {
+        Ok(self.settings()?.0)
+    }
+
+    /// The policy and the nominal plant of the health fit (a typed plant,
+    /// else the scenario's, else none).
+    pub fn settings(&self) -> Result<(IdentSettings, Option<auvtwin_domain::Vehicle>)> {
+        let sc = load_scenario(self.scenario.as_deref())?;
+        let typed = self.plant.preset.is_some() || self.plant.plant.is_some();
+        let nominal = match (&sc, typed) {
+            (_, true) => Some(self.plant.resolve(None)?.vehicle),
+            (Some(sc), false) => Some(sc.plant.vehicle),
+            (None, false) => None,
+        };
+        let mut c = match sc {
             Some(sc) => sc.ident,
             None => IdentSettings::default(),
         };
         self.edmd.apply_ident(&mut c)?;
         self.policy.apply(&mut c);
         c.freeze_after_first |= self.freeze_after_first;
+        if let Some(r) = self.drift_run_length {
+            c.drift.run_length = r;
+        }
+        if let Some(h) = self.drift_horizon {
+            c.drift.horizon = h;
+        }
+        c.drift.enabled &= !self.no_drift;
         c.validate()?;
-        Ok(c)
+        Ok((c, nominal))
     }
 }
 
 pub async fn run(a: IdentifierArgs) -> Result<()> {
-    let mut svc = IdentifierServiceSettings::fleet(a.vehicles.resolve()?, a.config()?);
+    let (ident, nominal) = a.settings()?;
+    let mut svc = IdentifierServiceSettings::fleet(a.vehicles.resolve()?, ident);
+    svc.nominal = nominal;
     if a.standby {
         anyhow::ensure!(
             a.standby_settle.is_finite() && a.standby_settle >= 0.0,

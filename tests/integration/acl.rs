@@ -21,12 +21,14 @@ const IDENTITIES: [&str; 6] = [
 ];
 const VEHICLES: [&str; 3] = ["auv1", "auv2", "auv3"];
 /// Every key of a vehicle, after `auv/{v}/`.
-const KEYS: [&str; 9] = [
+const KEYS: [&str; 11] = [
     "state",
     "rpm",
     "reference",
     "model",
     "model/held",
+    "drift",
+    "health",
     "status/twin",
     "status/controller",
     "status/identifier",
@@ -59,7 +61,7 @@ fn own_keys(role: &str, reply: bool) -> &'static [&'static str] {
         ("twin", false) => &["state", "status/twin"],
         ("controller", false) => &["rpm", "status/controller"],
         ("controller", true) => &["model/held"],
-        ("identifier", false) => &["model", "status/identifier"],
+        ("identifier", false) => &["model", "drift", "health", "status/identifier"],
         ("identifier", true) => &["model"],
         ("visualizer", false) => &["status/visualizer"],
         ("operator", false) => &["reference"],

@@ -18,4 +18,5 @@ mod ros2;
 mod security;
 mod signing;
 mod support;
+mod watch;
 mod wire_tools;

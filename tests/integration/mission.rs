@@ -180,7 +180,7 @@ fn a_recorder_killed_with_sigkill_leaves_a_readable_file() {
 }
 
 #[test]
-fn an_identifier_fed_by_a_replay_reproduces_the_live_model_versions() {
+fn an_identifier_fed_by_a_replay_reproduces_the_live_model_versions_and_alarms() {
     let _serial = SERIAL.blocking_lock();
     let dir = scratch("mission-replay");
     let file = dir.join("drift.mcap");
@@ -219,6 +219,7 @@ fn an_identifier_fed_by_a_replay_reproduces_the_live_model_versions() {
         "-l",
         &ep,
         "--no-multicast-scouting",
+        "--json",
     ]);
     wait_for_port(port);
     let out = cli_json(&[
@@ -252,6 +253,17 @@ fn an_identifier_fed_by_a_replay_reproduces_the_live_model_versions() {
     });
     let (code, _) = interrupt(&mut ident);
     assert_eq!(code, Some(0));
+    // The same drift alarms, at the same steps with the same change points.
+    let replayed_report = json_of(ident);
+    let live_alarms = &report["per_vehicle"][0]["alarms"];
+    assert!(
+        !live_alarms.as_array().unwrap().is_empty(),
+        "the drift demo alarms: {report}"
+    );
+    assert_eq!(
+        &replayed_report["per_vehicle"][0]["alarms"], live_alarms,
+        "{replayed_report}"
+    );
     let replayed: Vec<_> = models(&vdir)
         .iter()
         .map(|p| auvtwin_wire::read_model_file(p).unwrap())

@@ -66,6 +66,19 @@ pub struct FleetBench {
     pub handover: bool,
     /// Realtime: the twin's phase-group spacing (µs).
     pub group_spacing_us: u64,
+    /// Run the identifier's change detector and health fit (against the
+    /// preset's plant); false: `--no-drift`.
+    pub drift: bool,
+}
+
+impl FleetBench {
+    /// The preset's name on the command line.
+    fn preset_name(&self) -> &'static str {
+        match self.preset {
+            Preset::Paper => "paper",
+            Preset::Lrauv => "lrauv",
+        }
+    }
 }
 
 /// Figures of a fleet run.
@@ -138,6 +151,13 @@ pub struct FleetFigures {
     /// without the recorder, measured just before.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub services_cpu_vs_unrecorded: Option<f64>,
+    /// The identifier ran its change detector and health fit.
+    pub drift: bool,
+    /// With `--drift-cost` (on the last of its four runs): the identifier's
+    /// CPU in the two runs with change detection and health over its CPU in
+    /// the two without.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub identifier_cpu_vs_no_drift: Option<f64>,
 }
 
 impl std::fmt::Display for FleetFigures {
@@ -233,6 +253,12 @@ impl std::fmt::Display for FleetFigures {
             write!(
                 f,
                 "\n  the services' CPU with the recorder: {x:.3}x the run without it"
+            )?;
+        }
+        if let Some(x) = self.identifier_cpu_vs_no_drift {
+            write!(
+                f,
+                "\n  the identifier's CPU with change detection and health: {x:.3}x the runs without them (A-B-B-A)"
             )?;
         }
         Ok(())
@@ -447,10 +473,12 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         .context("starting the host probe thread")?;
     let twin = spawn_proc("twin", &twin_args)?;
     std::thread::sleep(Duration::from_millis(300));
-    let mut ident = spawn_proc(
-        "identifier",
-        &with(&["identifier", "--vehicles", &spec, "--json"]),
-    )?;
+    let mut ident_args = with(&["identifier", "--vehicles", &spec, "--json"]);
+    match opts.drift {
+        true => ident_args.extend(["--preset".into(), opts.preset_name().into()]),
+        false => ident_args.push("--no-drift".into()),
+    }
+    let mut ident = spawn_proc("identifier", &ident_args)?;
     let mut ctl = spawn_proc("controller", &ctl_args)?;
     let report = json_report::<Printed<TwinReport>>(twin);
     let samples = probe.map(host::HostProbe::stop);
@@ -554,6 +582,8 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         recorded_messages,
         recorder_cpu_vs_services: recorder_cpu,
         services_cpu_vs_unrecorded: None,
+        drift: opts.drift,
+        identifier_cpu_vs_no_drift: None,
     })
 }
 
@@ -665,6 +695,8 @@ pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
         recorded_messages: None,
         recorder_cpu_vs_services: None,
         services_cpu_vs_unrecorded: None,
+        drift: opts.drift,
+        identifier_cpu_vs_no_drift: None,
     };
     let mut cpu_twins = 0.0;
     for printed in reports {

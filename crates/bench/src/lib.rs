@@ -15,6 +15,7 @@
 //! - [`host`]: what the host did while a bench ran.
 
 pub mod bag;
+pub mod drift;
 pub mod fleet;
 pub mod flood;
 pub mod host;
@@ -24,6 +25,7 @@ pub mod ros2;
 pub mod visualizer;
 
 pub use bag::{bag, BagFigures};
+pub use drift::{drift_cost, DriftCost};
 pub use fleet::{fleet, fleet_baseline, FleetBench, FleetFigures};
 pub use flood::{flood, FloodFigures};
 pub use loops::{loop_in_process, loop_processes, LoopFigures};

@@ -4,10 +4,12 @@
 
 pub mod fault;
 mod limits;
+mod physics;
 mod reference;
 mod vehicle;
 
 pub use limits::{Limits, LimitsError};
+pub use physics::Vehicle;
 pub use reference::{Reference, ReferenceError};
 pub use vehicle::{vehicle_hash, vehicle_seed};
 

@@ -7,12 +7,30 @@
 use std::collections::VecDeque;
 use std::time::Instant;
 
+use auvtwin_domain::Vehicle;
 use auvtwin_koopman::KoopmanModel;
-use auvtwin_wire::{DecodeError, Kind, Rejections, StateMsg, VehicleCore};
+use auvtwin_wire::{
+    DecodeError, DriftMsg, HealthMsg, Kind, Rejections, StateMsg, VehicleCore, SCHEMA,
+};
 use serde::Serialize;
 use tracing::{debug, info, warn};
 
+use crate::drift::{Detector, ScaleSource};
+use crate::health::HealthFit;
 use crate::policy::{FitOutcome, Gate, IdentSettings, Identifier};
+
+/// A change the detector saw, as the report keeps it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
+pub struct AlarmRecord {
+    /// Step and time of the alarm.
+    pub k: u64,
+    pub t: f64,
+    /// The estimated change point, and its time.
+    pub change_k: u64,
+    pub change_t: f64,
+    /// The model that no longer fitted.
+    pub model_version: u64,
+}
 
 /// A model the identifier published.
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
@@ -57,6 +75,10 @@ pub const MAX_VERSION_JUMP: u64 = 1000;
 pub enum IdentifierOutput {
     /// Record and publish this model.
     Publish(KoopmanModel),
+    /// Publish the change detector's state (`auv/{v}/drift`).
+    Drift(DriftMsg),
+    /// Publish the health fit (`auv/{v}/health`).
+    Health(HealthMsg),
 }
 
 auvtwin_wire::stats! {
@@ -86,6 +108,10 @@ auvtwin_wire::stats! {
         /// Models seen on the wire more than [`MAX_VERSION_JUMP`] versions
         /// past this identifier's numbering, not followed.
         version_jumps_refused,
+        /// Changes the detector saw (the model in use stopped fitting).
+        drift_alarms,
+        /// Models published that were fitted after a detected change.
+        models_after_change,
     }
 }
 
@@ -103,6 +129,10 @@ pub struct IdentifierVehicleReport {
     /// The newest model (published or resumed from), for callers in-process.
     #[serde(skip)]
     pub model: Option<KoopmanModel>,
+    /// Every change the detector saw.
+    pub alarms: Vec<AlarmRecord>,
+    /// The newest health fit (None: no nominal plant, or too little data).
+    pub health: Option<HealthMsg>,
 }
 
 /// The identifier of one vehicle.
@@ -119,8 +149,21 @@ pub struct IdentifierCore {
     resumed_from: Option<u64>,
     /// The last gate decision's figures.
     last_gate: Option<Gate>,
+    detector: Option<Detector>,
+    health: Option<HealthFit>,
+    health_window: f64,
+    /// Vehicle time of the last drift and health publications.
+    drift_sent: Option<f64>,
+    health_sent: Option<f64>,
+    last_health: Option<HealthMsg>,
+    last_drift: Option<DriftMsg>,
+    alarms: Vec<AlarmRecord>,
     out: VecDeque<IdentifierOutput>,
 }
+
+/// Seconds of the vehicle's clock between drift publications while no
+/// alarm is on, and between health publications.
+pub const WATCH_PERIOD_S: f64 = 1.0;
 
 impl IdentifierCore {
     /// A vehicle's identifier, standing by until [`IdentifierInput::Activate`].
@@ -129,6 +172,8 @@ impl IdentifierCore {
     /// refit period instead of falling on one step.
     pub fn new(vehicle: &str, cfg: IdentSettings) -> Self {
         let freeze_after_first = cfg.freeze_after_first;
+        let detector = cfg.drift.enabled.then(|| Detector::new(cfg.drift.clone()));
+        let health_window = cfg.drift.health_window;
         let mut policy = Identifier::new(cfg);
         policy.set_refit_phase(auvtwin_domain::vehicle_hash(vehicle));
         IdentifierCore {
@@ -141,8 +186,34 @@ impl IdentifierCore {
             published: Vec::new(),
             resumed_from: None,
             last_gate: None,
+            detector,
+            health: None,
+            health_window,
+            drift_sent: None,
+            health_sent: None,
+            last_health: None,
+            last_drift: None,
+            alarms: Vec::new(),
             out: VecDeque::new(),
         }
+    }
+
+    /// Fit the vehicle's physics back against this nominal plant (its
+    /// health, as ratios); without one, no health is published.
+    pub fn set_nominal(&mut self, nominal: Vehicle) {
+        if self.detector.is_some() {
+            self.health = Some(HealthFit::new(nominal, self.health_window));
+        }
+    }
+
+    /// The newest drift message (None before a model is watched).
+    pub fn drift(&self) -> Option<&DriftMsg> {
+        self.last_drift.as_ref()
+    }
+
+    /// The newest health fit.
+    pub fn health(&self) -> Option<&HealthMsg> {
+        self.last_health.as_ref()
     }
 
     pub fn vehicle(&self) -> &str {
@@ -201,6 +272,8 @@ impl IdentifierCore {
             published: self.published.clone(),
             resumed_from: self.resumed_from,
             model: self.policy.current().cloned(),
+            alarms: self.alarms.clone(),
+            health: self.last_health.clone(),
         }
     }
 
@@ -216,12 +289,99 @@ impl IdentifierCore {
         }
     }
 
+    /// Feeds the newest sample to the detector and the health fit, acts
+    /// on an alarm, and queues their messages when due.
+    fn watch(&mut self, st: &StateMsg, formed: bool) {
+        let Some(det) = &mut self.detector else {
+            return;
+        };
+        if let Some(m) = self.policy.current() {
+            if det.version() != Some(m.version) {
+                if det.alarm().is_some() {
+                    info!(vehicle = %self.vehicle, version = m.version, k = st.k, "drift alarm over: a new model in use");
+                }
+                det.watch(m);
+                if det.scale_source() == Some(ScaleSource::Estimated) {
+                    info!(vehicle = %self.vehicle, version = m.version,
+                        "the model carries no held-out residual scale: measuring one on its first steps");
+                }
+            }
+        }
+        let paired = self.policy.last_paired().filter(|_| formed);
+        if let Some(p) = paired {
+            if let Some(a) = det.observe(p.k, p.v, p.s, p.v_next, p.continues) {
+                let change_t = st.t - (st.k.saturating_sub(a.change_k)) as f64 * st.dt;
+                info!(vehicle = %self.vehicle, k = a.k, t = st.t, change_k = a.change_k, change_t,
+                    model_version = a.model_version, statistic = det.statistic(),
+                    "drift alarm: the model in use no longer fits the vehicle; refitting on the data since the change");
+                self.stats.drift_alarms += 1;
+                self.alarms.push(AlarmRecord {
+                    k: a.k,
+                    t: st.t,
+                    change_k: a.change_k,
+                    change_t,
+                    model_version: a.model_version,
+                });
+                self.policy.restart_at(a.change_k);
+                if let Some(h) = &mut self.health {
+                    h.restart_at(a.change_k);
+                }
+            }
+            if let Some(h) = &mut self.health {
+                h.observe(p.k, st.dt, p.v, p.s, p.v_next, p.continues);
+            }
+        }
+        if let Some(version) = det.version() {
+            let alarm = det.alarm();
+            let due = alarm.is_some() && formed
+                || self
+                    .drift_sent
+                    .is_none_or(|t0| st.t - t0 >= WATCH_PERIOD_S || st.t < t0);
+            if due {
+                let msg = DriftMsg {
+                    schema: SCHEMA,
+                    vehicle: self.vehicle.clone(),
+                    k: st.k,
+                    t: st.t,
+                    statistic: det.statistic(),
+                    threshold: det.threshold(),
+                    alarm: alarm.is_some(),
+                    change_k: alarm.map(|a| a.change_k),
+                    model_version: version,
+                    scale: det
+                        .scale_source()
+                        .unwrap_or(ScaleSource::Estimated)
+                        .as_str()
+                        .into(),
+                };
+                self.drift_sent = Some(st.t);
+                self.last_drift = Some(msg.clone());
+                if self.active {
+                    self.out.push_back(IdentifierOutput::Drift(msg));
+                }
+            }
+        }
+        let health_due = self
+            .health_sent
+            .is_none_or(|t0| st.t - t0 >= WATCH_PERIOD_S || st.t < t0);
+        if let (Some(h), true) = (&self.health, health_due) {
+            if let Some(msg) = h.estimate(&self.vehicle, st.k, st.t) {
+                self.health_sent = Some(st.t);
+                self.last_health = Some(msg.clone());
+                if self.active {
+                    self.out.push_back(IdentifierOutput::Health(msg));
+                }
+            }
+        }
+    }
+
     fn on_state(&mut self, st: &StateMsg) {
         let runs = self.policy.runs_seen();
-        self.policy.observe(&st.run_id, st.k, st.dt, st.v, st.s);
+        let formed = self.policy.observe(&st.run_id, st.k, st.dt, st.v, st.s);
         if self.policy.runs_seen() != runs {
             info!(vehicle = %self.vehicle, run_id = %st.run_id, "twin run");
         }
+        self.watch(st, formed);
         if !self.active || (self.freeze_after_first && !self.published.is_empty()) {
             return;
         }
@@ -232,6 +392,9 @@ impl IdentifierCore {
                 self.last_gate = Some(gate);
                 let Some(mut m) = model else { return };
                 m.provenance.last_step = Some(st.k);
+                if m.provenance.source.contains("after a detected change") {
+                    self.stats.models_after_change += 1;
+                }
                 info!(vehicle = %self.vehicle, version = m.version, k = st.k, candidate = gate.candidate,
                     reference = ?gate.reference, persistence = gate.persistence, windows = gate.windows,
                     "publishing model");

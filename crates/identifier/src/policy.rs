@@ -3,8 +3,11 @@
 use std::collections::VecDeque;
 
 use auvtwin_koopman::{
-    multistep_rel_rmse, GramAccumulator, InputMap, KoopmanModel, Lifting, Window,
+    multistep_rel_rmse, GramAccumulator, InputMap, KoopmanModel, Lifting, ResidualScale, ScaleSums,
+    Window,
 };
+
+use crate::drift::DriftSettings;
 use serde::{Deserialize, Serialize};
 
 /// How the identifier fits.
@@ -42,6 +45,9 @@ pub struct IdentSettings {
     /// Publish only the first model (for comparisons).
     #[serde(default)]
     pub freeze_after_first: bool,
+    /// The change detector and the health fit.
+    #[serde(default)]
+    pub drift: DriftSettings,
 }
 
 impl Default for IdentSettings {
@@ -60,6 +66,7 @@ impl Default for IdentSettings {
             window: None,
             margin: 0.05,
             freeze_after_first: false,
+            drift: DriftSettings::default(),
         }
     }
 }
@@ -110,6 +117,9 @@ impl IdentSettings {
         }
         if self.refit_every == 0 {
             return bad("refit_every", "0".into(), "must be >= 1".into());
+        }
+        if let Some((field, value, why)) = self.drift.invalid() {
+            return bad(field, value, why.into());
         }
         if let Some(w) = self.window {
             if w < self.refit_every || w < self.first_fit {
@@ -163,6 +173,8 @@ pub enum ResumeError {
 /// whether it continues the previous sample without a gap.
 #[derive(Debug, Clone, Copy)]
 struct Sample {
+    /// Step of `v_next`.
+    k: u64,
     v: f64,
     s: f64,
     v_next: f64,
@@ -209,6 +221,22 @@ impl Gate {
     }
 }
 
+impl Gate {
+    /// The gate right after a detected change: the model in use is known
+    /// not to fit, so a candidate that beats it by the margin (and is at
+    /// most [`FIRST_MODEL_MAX_REL_RMSE`]) replaces it even where doing
+    /// nothing scores better on the short held-out window (a steady speed
+    /// after the change: the persistence predictor's best case). The
+    /// usual gate decides every refit after it.
+    pub fn accepts_after_change(&self, margin: f64) -> bool {
+        let c = self.candidate;
+        c.is_finite()
+            && c <= FIRST_MODEL_MAX_REL_RMSE
+            && self.reference.is_none_or(|r| c < (1.0 - margin) * r)
+            && (self.reference.is_some() || c < (1.0 - margin) * self.persistence)
+    }
+}
+
 /// What happened to a candidate.
 #[derive(Debug, Clone, PartialEq)]
 pub enum FitOutcome {
@@ -248,11 +276,36 @@ pub struct Identifier {
     /// (a model put on the wire whose predictions overflow).
     scored: Option<KoopmanModel>,
     next_version: u64,
+    /// Held-out samples kept (the setting, or fewer while it grows back
+    /// after a change).
+    holdout_cap: usize,
+    /// The data before a detected change, down-weighted: it keeps the fit
+    /// sane where the new data have not been yet, until the new data alone
+    /// are enough.
+    prior: Option<GramAccumulator>,
+    /// A change was detected and no model fitted after it has been accepted.
+    post_change: bool,
 }
+
+/// A sample as paired: step `k` of `v_next`, the speed before, the
+/// propeller speed over the step, and whether it follows the previous
+/// sample without a gap.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Paired {
+    pub k: u64,
+    pub v: f64,
+    pub s: f64,
+    pub v_next: f64,
+    pub continues: bool,
+}
+
+/// Weight of the data before a detected change in the fits after it.
+pub const PRIOR_WEIGHT: f64 = 0.3;
 
 impl Identifier {
     pub fn new(cfg: IdentSettings) -> Self {
         let lifting = Lifting::random(1, cfg.rbf, cfg.sigma, cfg.seed);
+        let cfg_holdout = cfg.holdout;
         Identifier {
             acc: GramAccumulator::new(lifting, cfg.input_map),
             blocks: VecDeque::new(),
@@ -268,6 +321,9 @@ impl Identifier {
             current: None,
             scored: None,
             next_version: 1,
+            holdout_cap: cfg_holdout,
+            prior: None,
+            post_change: false,
         }
     }
 
@@ -321,6 +377,55 @@ impl Identifier {
         self.runs_seen
     }
 
+    /// The newest sample, as paired (None before the first).
+    pub fn last_paired(&self) -> Option<Paired> {
+        self.holdout.back().map(|s| Paired {
+            k: s.k,
+            v: s.v,
+            s: s.s,
+            v_next: s.v_next,
+            continues: s.continues,
+        })
+    }
+
+    /// Whether the policy waits for its first model after a detected change.
+    pub fn after_change(&self) -> bool {
+        self.post_change
+    }
+
+    /// A change was detected at step `change_k`: the data before it leave
+    /// the fit (kept at [`PRIOR_WEIGHT`] until the new data alone are
+    /// enough) and the held-out data, which shrink to half a validation
+    /// window and grow back one sample in two; a fit is due as soon as a
+    /// quarter window of new data is in the fit.
+    pub fn restart_at(&mut self, change_k: u64) {
+        let mut prior = self.fit_sums();
+        prior.scale(PRIOR_WEIGHT);
+        if prior.is_finite() && prior.samples() > 0 {
+            self.prior = Some(prior);
+        }
+        self.acc.clear();
+        self.blocks.clear();
+        self.holdout.retain(|s| s.k > change_k);
+        if let Some(f) = self.holdout.front_mut() {
+            f.continues = false;
+        }
+        self.holdout_cap = self.post_holdout().min(self.cfg.holdout);
+        self.post_change = true;
+        self.since_fit = u64::MAX / 2;
+    }
+
+    /// Held-out samples right after a change: one short window.
+    fn post_holdout(&self) -> usize {
+        (self.cfg.val_horizon / 2).max(2)
+    }
+
+    /// New samples in the fit before a fit after a change, and between its
+    /// retries.
+    fn post_fit(&self) -> u64 {
+        (self.cfg.val_horizon as u64 / 4).max(4)
+    }
+
     /// Samples in the fit (after forgetting, the effective count is lower).
     pub fn samples_in_fit(&self) -> u64 {
         self.acc.samples()
@@ -336,6 +441,9 @@ impl Identifier {
         let mut sums = self.acc.clone();
         for b in &self.blocks {
             sums.merge(b);
+        }
+        if let Some(p) = &self.prior {
+            sums.merge(p);
         }
         sums
     }
@@ -356,6 +464,9 @@ impl Identifier {
             self.last = None;
             self.gap = false;
             self.since_fit = 0;
+            self.prior = None;
+            self.post_change = false;
+            self.holdout_cap = self.cfg.holdout;
         }
         self.dt = Some(dt);
         if self.last.as_ref().is_none_or(|(rid, _, _)| rid != run_id) {
@@ -366,13 +477,20 @@ impl Identifier {
                 let continues = !self.gap && self.holdout.back().is_some();
                 self.gap = false;
                 self.holdout.push_back(Sample {
+                    k,
                     v: *v0,
                     s,
                     v_next: v,
                     continues,
                 });
                 self.samples_seen += 1;
-                self.since_fit += 1;
+                self.since_fit = self.since_fit.saturating_add(1);
+                if !self.post_change
+                    && self.holdout_cap < self.cfg.holdout
+                    && self.samples_seen.is_multiple_of(2)
+                {
+                    self.holdout_cap += 1;
+                }
                 formed = true;
             } else {
                 // Gap or restart: the next sample starts a new segment.
@@ -381,7 +499,7 @@ impl Identifier {
         }
         self.last = Some((run_id.to_string(), k, v));
         // Samples leaving the held-out window enter the fit.
-        while self.holdout.len() > self.cfg.holdout {
+        while self.holdout.len() > self.holdout_cap {
             let smp = self.holdout.pop_front().expect("non-empty");
             if self.cfg.forgetting < 1.0 {
                 self.acc.scale(self.cfg.forgetting);
@@ -413,8 +531,18 @@ impl Identifier {
         // window): a model resumed after a restart is not refitted from a
         // handful of new samples.
         let enough = self.cfg.first_fit.min(self.cfg.window.unwrap_or(u64::MAX));
-        let due = self.samples_in_fit() >= enough
-            && (self.current.is_none() || self.since_fit >= self.cfg.refit_every);
+        if self.prior.is_some() && self.samples_in_fit() >= enough {
+            // The data after the change are enough on their own.
+            self.prior = None;
+        }
+        let due = if self.post_change {
+            self.samples_in_fit() >= self.post_fit()
+                && self.holdout.len() >= self.post_holdout().min(self.cfg.holdout)
+                && self.since_fit >= self.post_fit()
+        } else {
+            self.samples_in_fit() >= enough
+                && (self.current.is_none() || self.since_fit >= self.cfg.refit_every)
+        };
         let Some(dt) = self.dt else {
             return (FitOutcome::Waiting, None);
         };
@@ -422,7 +550,7 @@ impl Identifier {
             return (FitOutcome::Waiting, None);
         }
         // The first fit starts the shifted schedule; later ones keep it.
-        self.since_fit = if self.current.is_none() {
+        self.since_fit = if self.current.is_none() && !self.post_change {
             self.refit_phase
         } else {
             0
@@ -446,21 +574,35 @@ impl Identifier {
             return (FitOutcome::Failed(e.to_string()), None);
         }
         let gate = self.gate(&model);
-        if !gate.accepts(self.cfg.margin) {
+        let accepted = if self.post_change {
+            gate.accepts_after_change(self.cfg.margin)
+        } else {
+            gate.accepts(self.cfg.margin)
+        };
+        if !accepted {
             return (FitOutcome::Rejected(gate), None);
         }
         let candidate = gate.candidate;
+        model.provenance.residual_scale = self.residual_scale(&model);
+        let after_change = std::mem::take(&mut self.post_change);
         model.version = self.next_version;
         self.next_version = self.next_version.saturating_add(1);
         model.provenance.validation_rel_rmse = Some(candidate);
         model.provenance.source = format!(
-            "online: {} samples, holdout {}, {}",
+            "online: {} samples, holdout {}, {}{}",
             sums.samples(),
             self.holdout.len(),
             match self.cfg.window {
                 Some(w) => format!("sliding window of {w}"),
                 None if self.cfg.forgetting < 1.0 => format!("forgetting {}", self.cfg.forgetting),
                 None => "all data".to_string(),
+            },
+            match (&self.prior, after_change) {
+                (Some(_), true) => format!(
+                    ", the first fit after a detected change (the data before it weighted {PRIOR_WEIGHT})"
+                ),
+                (Some(_), false) => format!(", the data before a detected change weighted {PRIOR_WEIGHT}"),
+                (None, _) => String::new(),
             }
         );
         self.current = Some(model.clone());
@@ -494,6 +636,48 @@ impl Identifier {
             persistence: held.persistence(),
             windows: held.windows.len(),
         }
+    }
+
+    /// The model's prediction errors on the held-out samples, RMS: one step
+    /// ahead over every sample, and the drift horizon ahead over
+    /// consecutive windows that do not overlap (None with fewer than two
+    /// such windows, or a prediction that is not finite).
+    pub fn residual_scale(&self, model: &KoopmanModel) -> Option<ResidualScale> {
+        let h = self.cfg.drift.horizon;
+        let n = model.lifted_dim();
+        let (mut z, mut next) = (vec![0.0; n], vec![0.0; n]);
+        let out =
+            |z: &[f64]| -> f64 { z.iter().enumerate().map(|(j, x)| model.c[(0, j)] * x).sum() };
+        let (mut one, mut long) = (ScaleSums::default(), ScaleSums::default());
+        let (mut steps, mut v_start) = (0, 0.0);
+        for smp in &self.holdout {
+            let z0 = model.lifting.lift(&[smp.v]);
+            model.step_into(&z0, smp.s, &mut next);
+            let pred = out(&next);
+            one.push(smp.v_next - pred, pred - smp.v);
+            if !smp.continues || steps == 0 {
+                z.copy_from_slice(&z0);
+                v_start = smp.v;
+                steps = 0;
+            }
+            model.step_into(&z, smp.s, &mut next);
+            std::mem::swap(&mut z, &mut next);
+            steps += 1;
+            if steps == h {
+                let pred = out(&z);
+                long.push(smp.v_next - pred, pred - v_start);
+                steps = 0;
+            }
+        }
+        let ((s1, g1), (sh, gh)) = (one.fit()?, long.fit()?);
+        Some(ResidualScale {
+            one_step: s1,
+            one_step_rel: g1,
+            horizon: sh,
+            horizon_rel: gh,
+            horizon_steps: h,
+            samples: one.n,
+        })
     }
 
     /// The held-out windows, as (first sample, length): each run of

@@ -44,8 +44,10 @@ fn models(c: &mut IdentifierCore, k0: u64, n: u64) -> Vec<auvtwin_koopman::Koopm
         v = plant_step(v, s);
         let st = StateMsg::plain("auv1", "r", k, 0.01, v, s);
         c.handle_input(IdentifierInput::State(st), Instant::now());
-        while let Some(IdentifierOutput::Publish(m)) = c.poll_output() {
-            out.push(m);
+        while let Some(o) = c.poll_output() {
+            if let IdentifierOutput::Publish(m) = o {
+                out.push(m);
+            }
         }
     }
     out

@@ -27,6 +27,6 @@ pub use episodes::{
 };
 pub use fit::{FitError, GramAccumulator, Ridge};
 pub use lifting::{InputMap, Lifting, UnknownInputMap};
-pub use model::{KoopmanModel, ModelError, Provenance, MAX_LIFTED_DIM};
+pub use model::{KoopmanModel, ModelError, Provenance, ResidualScale, ScaleSums, MAX_LIFTED_DIM};
 pub use predict::{predict, rel_rmse};
 pub use stable::{Stabilised, MAX_STABLE_DIM};

@@ -37,6 +37,118 @@ pub struct Provenance {
     /// Plant step of the newest sample in the fit, when fitted online.
     #[serde(default)]
     pub last_step: Option<u64>,
+    /// The model's own prediction-error scale on held-out data, when
+    /// measured: what a change detector reads its errors against.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub residual_scale: Option<ResidualScale>,
+}
+
+/// A model's prediction-error scale on held-out data, in the state's units,
+/// one step ahead and `horizon_steps` ahead (over non-overlapping windows):
+/// `σ(d) = √(σ₀² + (γ d)²)`, where `d` is the change of state the model
+/// predicts over that span. Errors grow with the size of the step a model
+/// predicts (a transient is predicted less well than a steady speed), so
+/// one constant would read every transient as a change.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ResidualScale {
+    /// σ₀ one step ahead.
+    pub one_step: f64,
+    /// γ one step ahead (relative error of the predicted change).
+    #[serde(default)]
+    pub one_step_rel: f64,
+    /// σ₀ `horizon_steps` ahead.
+    pub horizon: f64,
+    /// γ `horizon_steps` ahead.
+    #[serde(default)]
+    pub horizon_rel: f64,
+    pub horizon_steps: usize,
+    /// One-step errors the scale was measured on.
+    pub samples: u64,
+}
+
+impl ResidualScale {
+    /// The one-step scale where the model predicts a change `d`.
+    pub fn one_step_at(&self, d: f64) -> f64 {
+        self.one_step.hypot(self.one_step_rel * d)
+    }
+
+    /// The long scale where the model predicts a change `d`.
+    pub fn horizon_at(&self, d: f64) -> f64 {
+        self.horizon.hypot(self.horizon_rel * d)
+    }
+}
+
+/// Sums to fit `e² ≈ σ₀² + γ² d²` (least squares, both ≥ 0) from pairs of
+/// an error `e` and the predicted change `d`.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ScaleSums {
+    /// Pairs pushed.
+    pub n: u64,
+    /// Their weight after forgetting.
+    w: f64,
+    s_e2: f64,
+    s_d2: f64,
+    s_d4: f64,
+    s_e2d2: f64,
+}
+
+impl ScaleSums {
+    pub fn push(&mut self, e: f64, d: f64) {
+        let (e2, d2) = (e * e, d * d);
+        self.n += 1;
+        self.w += 1.0;
+        self.s_e2 += e2;
+        self.s_d2 += d2;
+        self.s_d4 += d2 * d2;
+        self.s_e2d2 += e2 * d2;
+    }
+
+    /// Multiplies every sum by `lambda` (exponential forgetting).
+    pub fn scale(&mut self, lambda: f64) {
+        self.w *= lambda;
+        self.s_e2 *= lambda;
+        self.s_d2 *= lambda;
+        self.s_d4 *= lambda;
+        self.s_e2d2 *= lambda;
+    }
+
+    /// The pairs' weight after forgetting.
+    pub fn weight(&self) -> f64 {
+        self.w
+    }
+
+    /// `(σ₀, γ)`, σ₀ at least a tenth of the RMS error (None without two
+    /// pairs or with an error that is not finite).
+    pub fn fit(&self) -> Option<(f64, f64)> {
+        if self.n < 2 || !self.s_e2.is_finite() || !self.s_e2d2.is_finite() {
+            return None;
+        }
+        let n = self.w;
+        let mean_e2 = self.s_e2 / n;
+        let det = n * self.s_d4 - self.s_d2 * self.s_d2;
+        let (mut a, mut b) = if det > 1e-12 * n * self.s_d4 {
+            (
+                (self.s_d4 * self.s_e2 - self.s_d2 * self.s_e2d2) / det,
+                (n * self.s_e2d2 - self.s_d2 * self.s_e2) / det,
+            )
+        } else {
+            (mean_e2, 0.0)
+        };
+        if b < 0.0 {
+            (a, b) = (mean_e2, 0.0);
+        }
+        let floor = 0.01 * mean_e2;
+        if a < floor {
+            a = floor;
+            b = if self.s_d4 > 0.0 {
+                ((self.s_e2d2 - a * self.s_d2) / self.s_d4).max(0.0)
+            } else {
+                0.0
+            };
+        }
+        let (s0, g) = (a.sqrt(), b.sqrt());
+        (s0.is_finite() && g.is_finite() && s0 > 0.0).then_some((s0, g))
+    }
 }
 
 /// A lifted linear predictor `z⁺ = A z + B u(s)`, `x̂ = C z`, `z = φ(x)`.
@@ -241,6 +353,39 @@ impl KoopmanModel {
                 value: rho,
                 why: "must be finite and <= 10",
             });
+        }
+        if let Some(r) = &self.provenance.residual_scale {
+            for (field, value) in [
+                ("provenance.residual_scale.one_step_rel", r.one_step_rel),
+                ("provenance.residual_scale.horizon_rel", r.horizon_rel),
+            ] {
+                if !(value.is_finite() && value >= 0.0) {
+                    return Err(ModelError::Range {
+                        field,
+                        value,
+                        why: "must be finite and >= 0",
+                    });
+                }
+            }
+            for (field, value) in [
+                ("provenance.residual_scale.one_step", r.one_step),
+                ("provenance.residual_scale.horizon", r.horizon),
+            ] {
+                if !(value.is_finite() && value > 0.0) {
+                    return Err(ModelError::Range {
+                        field,
+                        value,
+                        why: "must be finite and > 0",
+                    });
+                }
+            }
+            if r.horizon_steps == 0 || r.horizon_steps > 1000 {
+                return Err(ModelError::Range {
+                    field: "provenance.residual_scale.horizon_steps",
+                    value: r.horizon_steps as f64,
+                    why: "must be in 1..=1000",
+                });
+            }
         }
         Ok(())
     }

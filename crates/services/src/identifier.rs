@@ -64,6 +64,9 @@ pub struct IdentifierServiceSettings {
     /// Every model's life (wall clock, from its publication): its payload
     /// carries `not_after`, in the signed bytes.
     pub model_lifetime: Option<Duration>,
+    /// The vehicles' nominal plant, which the health fit gives ratios to
+    /// (None: no health is published).
+    pub nominal: Option<auvtwin_domain::Vehicle>,
 }
 
 impl IdentifierServiceSettings {
@@ -81,6 +84,7 @@ impl IdentifierServiceSettings {
             sign_key: None,
             model_lifetime: None,
             standby: None,
+            nominal: None,
         }
     }
 
@@ -125,6 +129,9 @@ impl Identifier {
 
     fn make_vehicle(&self, vehicle: &str) -> Result<Made<Self>, IdentifierError> {
         let mut core = IdentifierCore::new(vehicle, self.cfg.ident.clone());
+        if let Some(nominal) = self.cfg.nominal {
+            core.set_nominal(nominal);
+        }
         let mut held = None;
         let history = match &self.cfg.history {
             Some(dir) => {
@@ -168,11 +175,23 @@ impl Service for Identifier {
     }
 
     fn says(&self, vehicle: &str) -> Vec<Say> {
-        vec![Say::json(
-            keys::model(vehicle),
-            Traffic::Model,
-            CongestionControl::Block,
-        )]
+        vec![
+            Say::json(
+                keys::model(vehicle),
+                Traffic::Model,
+                CongestionControl::Block,
+            ),
+            Say::json(
+                keys::drift(vehicle),
+                Traffic::Status,
+                CongestionControl::Drop,
+            ),
+            Say::json(
+                keys::health(vehicle),
+                Traffic::Status,
+                CongestionControl::Drop,
+            ),
+        ]
     }
 
     fn make(&self, vehicle: &str) -> Result<Made<Self>, NodeError> {
@@ -233,7 +252,15 @@ impl Service for Identifier {
         out: IdentifierOutput,
         since: Instant,
     ) -> Vec<Emit> {
-        let IdentifierOutput::Publish(mut m) = out;
+        let mut m = match out {
+            IdentifierOutput::Publish(m) => m,
+            IdentifierOutput::Drift(msg) => {
+                return Emit::encoded(1, &v.id, &msg).into_iter().collect()
+            }
+            IdentifierOutput::Health(msg) => {
+                return Emit::encoded(2, &v.id, &msg).into_iter().collect()
+            }
+        };
         m.provenance.fit_ms = since.elapsed().as_secs_f64() * 1e3;
         if let Some(h) = &v.extra {
             // A model that is not on disk is not published: a restarted
@@ -276,6 +303,17 @@ impl Service for Identifier {
                     .into_iter()
                     .filter_map(|(k, v)| v.filter(|v| v.is_finite()).map(|v| (k, v))),
             );
+        }
+        // The change detector and the health fit (the status table lists them).
+        if let Some(d) = core.drift() {
+            extra.push(("drift_alarm", if d.alarm { 1.0 } else { 0.0 }));
+            extra.push(("drift_statistic", d.statistic));
+            extra.push(("drift_threshold", d.threshold));
+        }
+        if let Some(h) = core.health() {
+            extra.push(("drag_ratio", h.drag_ratio));
+            extra.push(("thrust_ratio", h.thrust_ratio));
+            extra.push(("mass_ratio", h.mass_ratio));
         }
         status_of(
             Role::Identifier,

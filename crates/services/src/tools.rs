@@ -89,6 +89,22 @@ pub fn describe(key: &str, bytes: &[u8], json: bool) -> String {
                 counters.join(" ")
             )
         }),
+        Some(Kind::Drift) => decode_for::<auvtwin_wire::DriftMsg>(bytes, vehicle).map(|m| {
+            let change = m
+                .change_k
+                .map_or(String::new(), |c| format!(" change at k {c}"));
+            format!(
+                "drift k {} t {:.2} statistic {:.2} threshold {:.2}{}{change} model v{}",
+                m.k,
+                m.t,
+                m.statistic,
+                m.threshold,
+                if m.alarm { " ALARM" } else { "" },
+                m.model_version
+            )
+        }),
+        Some(Kind::Health) => decode_for::<auvtwin_wire::HealthMsg>(bytes, vehicle)
+            .map(|m| format!("health {m}, {} samples", m.samples)),
         Some(Kind::Alive) | None => Ok(format!(
             "{} bytes {}",
             bytes.len(),
@@ -177,7 +193,15 @@ pub async fn status(session: &zenoh::Session, vehicles: &Vehicles, wait: f64) ->
 pub fn status_table(statuses: &Statuses) -> String {
     let mut out = String::new();
     for ((vehicle, service), m) in statuses {
-        let pick = |k: &str| m.counters.get(k).map(|v| format!(" {k}={v}"));
+        let pick = |k: &str| {
+            m.counters.get(k).map(|v| {
+                if v.fract() == 0.0 {
+                    format!(" {k}={v}")
+                } else {
+                    format!(" {k}={v:.3}")
+                }
+            })
+        };
         let wanted = [
             "step",
             "model_version",
@@ -189,6 +213,12 @@ pub fn status_table(statuses: &Statuses) -> String {
             "qp_clamped",
             "fallbacks",
             "rejected",
+            "drift_alarm",
+            "drift_statistic",
+            "drift_alarms",
+            "drag_ratio",
+            "thrust_ratio",
+            "mass_ratio",
         ];
         let counters: String = wanted.iter().filter_map(|k| pick(k)).collect();
         out.push_str(&format!(

@@ -189,8 +189,9 @@ pub struct TwinReport {
     pub latency_us_max: f64,
     #[serde(skip)]
     pub latency: Histogram,
-    /// Realtime: how late the twin's own ticks fired (µs), p99 and max. A
-    /// late command during a late tick comes from this host's scheduling.
+    /// Realtime: how late the twin's own ticks fired (µs), p99 and max (0
+    /// in lockstep, which has no ticks). A late command during a late tick
+    /// comes from this host's scheduling.
     pub tick_lag_us_p99: f64,
     pub tick_lag_us_max: f64,
     /// Wall clock (ms since the Unix epoch) when the mission's first step
@@ -267,8 +268,16 @@ impl TwinReport {
             latency_us_p999: latency.percentile(99.9),
             latency_us_max: latency.max(),
             latency,
-            tick_lag_us_p99: lag.all.percentile(99.0),
-            tick_lag_us_max: lag.all.max(),
+            tick_lag_us_p99: if lag.all.count() == 0 {
+                0.0
+            } else {
+                lag.all.percentile(99.0)
+            },
+            tick_lag_us_max: if lag.all.count() == 0 {
+                0.0
+            } else {
+                lag.all.max()
+            },
             started_unix_ms: 0,
             late_by_second: late_by_second(&per_vehicle, dt, &lag.max_by_second),
             per_vehicle,

@@ -3,8 +3,9 @@
 //! in the offline loop or as services over Zenoh).
 
 use auvtwin_controller::ControllerVehicleReport;
-use auvtwin_identifier::IdentifierVehicleReport;
+use auvtwin_identifier::{AlarmRecord, IdentifierVehicleReport};
 use auvtwin_twin::TwinVehicleReport;
+use auvtwin_wire::HealthMsg;
 use auvtwin_wire::Histogram;
 use serde::Serialize;
 
@@ -32,6 +33,18 @@ pub struct VehicleFigures {
     pub violations: u64,
     pub late_commands: u64,
     pub failsafe_steps: u64,
+    /// The identifier's drift alarms.
+    pub alarms: Vec<AlarmRecord>,
+    /// Alarms before the plant's first event (all of them without one).
+    pub false_alarms: u64,
+    /// From the event to the first alarm after it, and that alarm's change
+    /// point minus the event (s).
+    pub alarm_delay_s: Option<f64>,
+    pub change_point_error_s: Option<f64>,
+    /// From the event to the publication of the first model after it (s).
+    pub model_after_event_s: Option<f64>,
+    /// The newest health fit.
+    pub health: Option<HealthMsg>,
 }
 
 /// The demo's figures. For a fleet, the tracking figures are the worst over
@@ -92,6 +105,14 @@ pub struct DemoReport {
     pub rmse_settled_after_frozen: Option<f64>,
     /// rmse_settled_after / rmse_settled_after_frozen.
     pub after_vs_frozen: Option<f64>,
+    /// Drift alarms before the event (all of them without one), over the fleet.
+    pub false_alarms: u64,
+    /// The worst vehicle's delay from the event to its first alarm, and
+    /// the worst |change point − event| (s).
+    pub alarm_delay_s: Option<f64>,
+    pub change_point_error_s: Option<f64>,
+    /// The worst vehicle's delay from the event to its first new model (s).
+    pub model_after_event_s: Option<f64>,
     pub per_vehicle: Vec<VehicleFigures>,
 }
 
@@ -163,7 +184,27 @@ pub fn figures(
             )),
             _ => None,
         };
+        let alarms = id.map_or(Vec::new(), |r| r.alarms.clone());
+        let first_after = event_t.and_then(|ev| alarms.iter().find(|a| a.t >= ev).map(|a| (ev, a)));
+        let model_after_event_s = event_t.and_then(|ev| {
+            id.and_then(|r| {
+                r.published
+                    .iter()
+                    .map(|p| p.k as f64 * dt)
+                    .find(|&t| t > ev)
+                    .map(|t| t - ev)
+            })
+        });
         per_vehicle.push(VehicleFigures {
+            false_alarms: alarms
+                .iter()
+                .filter(|a| event_t.is_none_or(|ev| a.t < ev))
+                .count() as u64,
+            alarm_delay_s: first_after.map(|(ev, a)| a.t - ev),
+            change_point_error_s: first_after.map(|(ev, a)| a.change_t - ev),
+            model_after_event_s,
+            health: id.and_then(|r| r.health.clone()),
+            alarms,
             vehicle: v.clone(),
             model_versions: id.map_or(0, |r| r.published.len()),
             first_mpc_step: c.first_mpc_step,
@@ -236,8 +277,23 @@ pub fn figures(
         recovery_s,
         rmse_settled_after_frozen: None,
         after_vs_frozen: None,
+        false_alarms: per_vehicle.iter().map(|v| v.false_alarms).sum(),
+        alarm_delay_s: all_worst(per_vehicle.iter().map(|v| v.alarm_delay_s)),
+        change_point_error_s: all_worst(
+            per_vehicle
+                .iter()
+                .map(|v| v.change_point_error_s.map(f64::abs)),
+        ),
+        model_after_event_s: all_worst(per_vehicle.iter().map(|v| v.model_after_event_s)),
         per_vehicle,
     }
+}
+
+/// The worst (largest) of figures every vehicle has; None if one lacks it.
+fn all_worst(it: impl Iterator<Item = Option<f64>>) -> Option<f64> {
+    let all: Option<Vec<f64>> = it.collect();
+    all.filter(|v| !v.is_empty())
+        .and_then(|v| v.into_iter().max_by(f64::total_cmp))
 }
 
 impl std::fmt::Display for DemoReport {
@@ -270,6 +326,25 @@ impl std::fmt::Display for DemoReport {
                 "plant change  at {ev} s: settled RMSE {b:.5} before, {af:.5} over the last 20 s; recovered in {}",
                 r.recovery_s.map_or("(never)".to_string(), |x| format!("{x:.2} s"))
             )?;
+        }
+        if r.event_t.is_some() || r.false_alarms > 0 || r.alarm_delay_s.is_some() {
+            let secs = |x: Option<f64>| x.map_or("(none)".to_string(), |x| format!("{x:.2} s"));
+            writeln!(
+                f,
+                "drift         alarm {} after the change (change point off by {}), first model after it {}; false alarms {}",
+                secs(r.alarm_delay_s),
+                secs(r.change_point_error_s),
+                secs(r.model_after_event_s),
+                r.false_alarms
+            )?;
+        }
+        if let Some(h) = r.per_vehicle.first().and_then(|v| v.health.as_ref()) {
+            let who = if r.vehicles > 1 {
+                format!("{} ", h.vehicle)
+            } else {
+                String::new()
+            };
+            writeln!(f, "health        {who}{h}")?;
         }
         if let (Some(fz), Some(ratio)) = (r.rmse_settled_after_frozen, r.after_vs_frozen) {
             writeln!(f, "frozen model  settled RMSE {fz:.5} over the last 20 s; re-identified / frozen = {ratio:.3}")?;

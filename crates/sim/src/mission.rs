@@ -141,6 +141,7 @@ pub fn run(
         .map(|v| {
             let plant = settings.plant.for_vehicle(v, settings.spread);
             let mut ident = IdentifierCore::new(v, settings.ident.clone());
+            ident.set_nominal(settings.plant.vehicle);
             let mut ctl = ControllerCore::new(v, ctl_settings.clone());
             let mut twin = TwinCore::new(v, plant, &settings.run_id, clock.clone(), Duration::ZERO);
             ident.handle_input(IdentifierInput::Activate, started);
@@ -207,7 +208,22 @@ fn step(
         }
     }
     l.ident.handle_input(IdentifierInput::State(st), now);
-    while let Some(IdentifierOutput::Publish(model)) = l.ident.poll_output() {
+    while let Some(out) = l.ident.poll_output() {
+        let model = match out {
+            IdentifierOutput::Publish(model) => model,
+            IdentifierOutput::Drift(msg) => {
+                if let (Some(obs), Ok(b)) = (observe.as_mut(), encode(&msg)) {
+                    obs(&keys::drift(&l.id), &b);
+                }
+                continue;
+            }
+            IdentifierOutput::Health(msg) => {
+                if let (Some(obs), Ok(b)) = (observe.as_mut(), encode(&msg)) {
+                    obs(&keys::health(&l.id), &b);
+                }
+                continue;
+            }
+        };
         if let Some(obs) = observe.as_mut() {
             let msg = ModelMsg {
                 schema: SCHEMA,

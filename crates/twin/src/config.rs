@@ -32,31 +32,7 @@ impl std::str::FromStr for Preset {
     }
 }
 
-/// Hydrodynamic and propeller parameters of
-/// `(m − X_v̇) v̇ = X_|v|v |v| v + (1 − t) T + x_e`,
-/// `T = ρ D⁴ α1 |s| s + ρ D³ α2 (1 − w) |s| v`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Vehicle {
-    /// Mass m (kg).
-    pub mass: f64,
-    /// Added mass X_v̇ (kg, negative).
-    pub added_mass: f64,
-    /// Quadratic drag X_|v|v (kg/m, negative).
-    pub drag: f64,
-    /// Thrust deduction t.
-    pub thrust_deduction: f64,
-    /// Water density ρ (kg/m³).
-    pub rho: f64,
-    /// Propeller diameter D (m).
-    pub diameter: f64,
-    /// Thrust coefficient α1 (K_T at zero advance ratio; C_t for `lrauv`).
-    pub alpha1: f64,
-    /// Advance-ratio slope α2 of K_T (0 for `lrauv`).
-    pub alpha2: f64,
-    /// Wake fraction w.
-    pub wake: f64,
-}
+pub use auvtwin_domain::Vehicle;
 
 /// White measurement noise on the published speed.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
@@ -171,17 +147,7 @@ pub enum ConfigError {
 impl PlantConfig {
     /// The preset's values.
     pub fn preset(preset: Preset) -> Self {
-        let paper_vehicle = Vehicle {
-            mass: 146.471,
-            added_mass: -4.876161,
-            drag: -6.2282,
-            thrust_deduction: 0.1,
-            rho: 1000.0,
-            diameter: 0.2,
-            alpha1: 0.2,
-            alpha2: 0.1,
-            wake: 0.1,
-        };
+        let paper_vehicle = Vehicle::PAPER;
         match preset {
             Preset::Paper => PlantConfig {
                 preset,

@@ -114,6 +114,14 @@ fn detail(vehicle: &str) -> Node {
                 format!("+ /{}", path(vehicle, "model/error")),
             ),
             series(format!("{vehicle}: MPC solve time"), all("mpc")),
+            series(
+                format!("{vehicle}: drift statistic and its threshold"),
+                all("drift"),
+            ),
+            series(
+                format!("{vehicle}: health, drag / thrust / mass to nominal"),
+                all("health"),
+            ),
             Node::View {
                 class: "TextLog",
                 name: format!("{vehicle}: model versions and plant events"),
@@ -147,8 +155,12 @@ pub fn blueprint(focus: &str, fleet: bool, window: TimeWindow) -> Layout {
                     "fleet: model version of each vehicle".into(),
                     format!("+ /{}/**", fleet_path("model_version")),
                 ),
+                series(
+                    "fleet: drag ratio of each vehicle (fouled hulls on top)".into(),
+                    format!("+ /{}/**", fleet_path("drag_ratio")),
+                ),
             ],
-            &[2.0, 1.0],
+            &[2.0, 1.0, 1.0],
         );
         // The detail's two columns beside the overview, in one row.
         let Node::Split { children, .. } = detail(focus) else {
@@ -323,13 +335,14 @@ mod tests {
     #[test]
     fn the_fleet_layout_has_the_overview_beside_the_focus_vehicle() {
         let one = blueprint("auv3", false, TimeWindow::WholeRun).view_names();
-        assert_eq!(one.len(), 6);
+        assert_eq!(one.len(), 8);
         assert!(one.iter().all(|n| n.starts_with("auv3: ")), "{one:?}");
         let fleet = blueprint("auv3", true, TimeWindow::WholeRun).view_names();
-        assert_eq!(fleet.len(), 8);
+        assert_eq!(fleet.len(), 11);
         assert!(fleet[0].starts_with("fleet: tracking error"), "{fleet:?}");
         assert!(fleet[1].starts_with("fleet: model version"), "{fleet:?}");
-        assert_eq!(fleet[2..], one[..]);
+        assert!(fleet[2].starts_with("fleet: drag ratio"), "{fleet:?}");
+        assert_eq!(fleet[3..], one[..]);
     }
 
     #[test]
@@ -342,12 +355,12 @@ mod tests {
             .count();
         assert!(stores >= 1);
         // One chunk per archetype logged: per view its contents and
-        // blueprint, per plot its axis (7 of the 8 views are plots), per
+        // blueprint, per plot its axis (10 of the 11 views are plots), per
         // container one, the viewport and three panels.
         let chunks = msgs
             .iter()
             .filter(|m| matches!(m, LogMsg::ArrowMsg(..)))
             .count();
-        assert_eq!(chunks, 8 * 2 + 7 + 4 + 1 + 3, "{chunks}");
+        assert_eq!(chunks, 11 * 2 + 10 + 4 + 1 + 3, "{chunks}");
     }
 }

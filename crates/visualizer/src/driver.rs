@@ -61,6 +61,12 @@ pub fn decode_input(kind: Kind, vehicle: &str, payload: &[u8]) -> Option<Visuali
         Kind::Model => {
             decode_for::<ModelMsg>(payload, vehicle).map(|m| VisualizerInput::Model(Box::new(m)))
         }
+        Kind::Drift => {
+            decode_for::<auvtwin_wire::DriftMsg>(payload, vehicle).map(VisualizerInput::Drift)
+        }
+        Kind::Health => {
+            decode_for::<auvtwin_wire::HealthMsg>(payload, vehicle).map(VisualizerInput::Health)
+        }
         _ => return None,
     };
     Some(decoded.unwrap_or_else(|e| VisualizerInput::Rejected(kind, e)))
@@ -69,6 +75,8 @@ pub fn decode_input(kind: Kind, vehicle: &str, payload: &[u8]) -> Option<Visuali
 const STATE: u8 = 0;
 const RPM: u8 = 1;
 const MODEL: u8 = 2;
+const DRIFT: u8 = 3;
+const HEALTH: u8 = 4;
 
 struct Visualizer {
     rec: rerun::RecordingStream,
@@ -93,6 +101,8 @@ impl Service for Visualizer {
             Hear::worker(STATE, Kind::State),
             Hear::worker(RPM, Kind::Rpm),
             Hear::worker(MODEL, Kind::Model),
+            Hear::worker(DRIFT, Kind::Drift),
+            Hear::worker(HEALTH, Kind::Health),
         ]
     }
 
@@ -140,6 +150,8 @@ impl Service for Visualizer {
             STATE => Kind::State,
             RPM => Kind::Rpm,
             MODEL => Kind::Model,
+            DRIFT => Kind::Drift,
+            HEALTH => Kind::Health,
             _ => return None,
         };
         decode_input(kind, &v.id, s.payload)

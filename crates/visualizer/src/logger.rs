@@ -7,7 +7,7 @@
 use std::collections::BTreeMap;
 
 use auvtwin_domain::Limits;
-use auvtwin_wire::{CommandMode, ModelMsg, RpmMsg, StateMsg};
+use auvtwin_wire::{CommandMode, DriftMsg, HealthMsg, ModelMsg, RpmMsg, StateMsg};
 
 use crate::service::LogCounts;
 
@@ -120,6 +120,8 @@ pub enum VisualizerInput {
     State(StateMsg),
     Command(RpmMsg),
     Model(Box<ModelMsg>),
+    Drift(DriftMsg),
+    Health(HealthMsg),
     Rejected(auvtwin_wire::Kind, auvtwin_wire::DecodeError),
 }
 
@@ -148,6 +150,8 @@ pub struct VehicleLog {
     counts: LogCounts,
     rejected: auvtwin_wire::Rejections,
     errors: u64,
+    /// The drift alarm of the newest drift message.
+    alarm: bool,
 }
 
 impl std::fmt::Debug for VehicleLog {
@@ -182,6 +186,7 @@ impl VehicleLog {
             },
             rejected: auvtwin_wire::Rejections::default(),
             errors: 0,
+            alarm: false,
         };
         v.log_styles(index)?;
         v.text(
@@ -217,7 +222,12 @@ impl VehicleLog {
     /// Names and colours of every series, once, static.
     fn log_styles(&self, index: usize) -> Result<()> {
         let v = self.vehicle.as_str();
-        let styles: [(&str, &str, [u8; 3], f32); 12] = [
+        let styles: [(&str, &str, [u8; 3], f32); 17] = [
+            ("drift/statistic", "CUSUM statistic", [214, 39, 40], 1.5),
+            ("drift/threshold", "alarm threshold", [127, 127, 127], 1.0),
+            ("health/drag_ratio", "drag ratio", [140, 86, 75], 1.5),
+            ("health/thrust_ratio", "thrust ratio", [31, 119, 180], 1.5),
+            ("health/mass_ratio", "mass ratio", [148, 103, 189], 1.0),
             ("speed/actual", "speed v (m/s)", [31, 119, 180], 2.0),
             ("speed/reference", "reference (m/s)", [255, 127, 14], 1.5),
             (
@@ -262,6 +272,20 @@ impl VehicleLog {
                 .with_marker_sizes([3.0]),
         )?;
         self.rec.log_static(
+            path(v, "speed/drift_alarm"),
+            &rerun::SeriesPoints::new()
+                .with_names(["drift alarm"])
+                .with_colors([rerun::Color::from_rgb(214, 39, 40)])
+                .with_marker_sizes([6.0]),
+        )?;
+        self.rec.log_static(
+            format!("{}/{v}", fleet_path("drag_ratio")),
+            &rerun::SeriesLines::new()
+                .with_names([v])
+                .with_colors([colour(index)])
+                .with_widths([1.5]),
+        )?;
+        self.rec.log_static(
             format!("{}/{v}", fleet_path("tracking_error")),
             &rerun::SeriesLines::new()
                 .with_names([v])
@@ -295,6 +319,8 @@ impl VehicleLog {
             VisualizerInput::State(st) => self.state(&st),
             VisualizerInput::Command(c) => self.command(&c),
             VisualizerInput::Model(m) => self.model(&m),
+            VisualizerInput::Drift(d) => self.drift(&d),
+            VisualizerInput::Health(h) => self.health(&h),
             VisualizerInput::Rejected(kind, e) => {
                 self.rejected.count(&self.vehicle, kind, &e);
                 Ok(())
@@ -445,6 +471,57 @@ impl VehicleLog {
                 m.model.provenance.samples
             ),
         )
+    }
+
+    /// The identifier's change detector: its statistic and threshold, and
+    /// each alarm marked on the speed plot and logged.
+    pub fn drift(&mut self, d: &DriftMsg) -> Result<()> {
+        self.counts.drifts += 1;
+        let s = &mut self.series.series;
+        s.entry("drift/statistic")
+            .or_default()
+            .push(d.t, d.statistic);
+        s.entry("drift/threshold")
+            .or_default()
+            .push(d.t, d.threshold);
+        if d.alarm && !self.alarm {
+            let v = self.last_state.map_or(0.0, |(_, v)| v);
+            s.entry("speed/drift_alarm").or_default().push(d.t, v);
+            let change = d.change_k.map_or(String::new(), |c| {
+                format!(" since step {c} ({:.2} s)", c as f64 * self.dt)
+            });
+            self.text(
+                d.t,
+                rerun::TextLogLevel::WARN,
+                &format!(
+                    "drift alarm: model v{} no longer fits the vehicle{change}",
+                    d.model_version
+                ),
+            )?;
+        }
+        self.alarm = d.alarm;
+        self.row()
+    }
+
+    /// The health fit: the ratios to the nominal plant.
+    pub fn health(&mut self, h: &HealthMsg) -> Result<()> {
+        self.counts.healths += 1;
+        let s = &mut self.series.series;
+        s.entry("health/drag_ratio")
+            .or_default()
+            .push(h.t, h.drag_ratio);
+        s.entry("health/thrust_ratio")
+            .or_default()
+            .push(h.t, h.thrust_ratio);
+        s.entry("health/mass_ratio")
+            .or_default()
+            .push(h.t, h.mass_ratio);
+        self.series
+            .overview
+            .entry("drag_ratio")
+            .or_default()
+            .push(h.t, h.drag_ratio);
+        self.row()
     }
 
     /// One row more; a full buffer goes out as column chunks.

@@ -17,6 +17,9 @@ auvtwin_wire::stats! {
         states,
         commands,
         models,
+        /// Drift and health messages plotted.
+        drifts,
+        healths,
         texts,
         /// Speed samples plotted.
         speed_samples,

@@ -30,6 +30,14 @@ pub fn model_held(v: &str) -> String {
 pub fn model_query(v: &str) -> String {
     format!("auv/{v}/model/**")
 }
+/// `auv/{v}/drift`
+pub fn drift(v: &str) -> String {
+    Kind::Drift.key(v)
+}
+/// `auv/{v}/health`
+pub fn health(v: &str) -> String {
+    Kind::Health.key(v)
+}
 /// `auv/{v}/status/{service}`
 pub fn status(v: &str, role: Role) -> String {
     format!("auv/{v}/status/{role}")

@@ -22,11 +22,15 @@ pub enum Kind {
     Status,
     /// Liveliness `auv/{v}/alive/{service}`.
     Alive,
+    /// `auv/{v}/drift`: the identifier's change detector.
+    Drift,
+    /// `auv/{v}/health`: the vehicle's physics fitted back, as ratios.
+    Health,
 }
 
 impl Kind {
     /// Every kind, in key order.
-    pub const ALL: [Kind; 7] = [
+    pub const ALL: [Kind; 9] = [
         Kind::State,
         Kind::Rpm,
         Kind::Reference,
@@ -34,6 +38,8 @@ impl Kind {
         Kind::ModelHeld,
         Kind::Status,
         Kind::Alive,
+        Kind::Drift,
+        Kind::Health,
     ];
 
     /// The key's chunks after the vehicle: `state`, `model/held`, …
@@ -46,6 +52,8 @@ impl Kind {
             Kind::ModelHeld => "model/held",
             Kind::Status => "status",
             Kind::Alive => "alive",
+            Kind::Drift => "drift",
+            Kind::Health => "health",
         }
     }
 
@@ -60,6 +68,8 @@ impl Kind {
             ("model", "held") => (Kind::ModelHeld, ""),
             ("status", r) if !r.is_empty() => (Kind::Status, r),
             ("alive", r) if !r.is_empty() => (Kind::Alive, r),
+            ("drift", "") => (Kind::Drift, ""),
+            ("health", "") => (Kind::Health, ""),
             _ => return None,
         })
     }

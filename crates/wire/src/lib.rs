@@ -31,9 +31,9 @@ pub use keys::{Key, VehicleError, Vehicles};
 pub use kind::{Kind, Role, UnknownName};
 pub use messages::{
     decode, decode_for, encode, encode_model, error_chain, signed_bytes, CheckError, CommandMode,
-    DecodeError, EncodeError, EventMsg, Message, ModelMsg, ModelSignature, ModelView, ReferenceMsg,
-    RpmMsg, StateMsg, StatusMsg, MAX_ABS_PROPELLER, MAX_ABS_SPEED, MAX_PAYLOAD, MAX_SMALL_PAYLOAD,
-    MAX_WIRE_INT, SCHEMA,
+    DecodeError, DriftMsg, EncodeError, EventMsg, HealthIntervals, HealthMsg, Interval, Message,
+    ModelMsg, ModelSignature, ModelView, ReferenceMsg, RpmMsg, StateMsg, StatusMsg,
+    MAX_ABS_PROPELLER, MAX_ABS_SPEED, MAX_PAYLOAD, MAX_SMALL_PAYLOAD, MAX_WIRE_INT, SCHEMA,
 };
 pub use model_file::{
     model_file_bytes, parse_model, read_model_file, write_atomically, write_model_file,

@@ -731,3 +731,154 @@ impl Message for StatusMsg {
         Ok(())
     }
 }
+
+/// `auv/{v}/drift`: the identifier's change detector on the model in use
+/// (a two-sided CUSUM of its one-step and Nh-step prediction errors, each
+/// in units of the model's own held-out residual scale).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DriftMsg {
+    #[serde(default = "schema")]
+    pub schema: u32,
+    pub vehicle: String,
+    /// Step of the newest state seen.
+    pub k: u64,
+    /// Its time on the vehicle's clock (s).
+    pub t: f64,
+    /// The largest of the detector's CUSUM statistics (residual scales).
+    pub statistic: f64,
+    /// The alarm threshold it is compared with (set by the run length).
+    pub threshold: f64,
+    /// The model in use no longer fits the vehicle (until a new model).
+    pub alarm: bool,
+    /// The estimated change point (step) while alarmed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub change_k: Option<u64>,
+    /// Version of the model watched.
+    pub model_version: u64,
+    /// Where the residual scale came from: `held_out` (the model's own) or
+    /// `estimated` (the model carried none: measured on its first steps).
+    pub scale: String,
+}
+
+impl Message for DriftMsg {
+    const WHAT: &'static str = "drift";
+    fn vehicle(&self) -> Option<&str> {
+        Some(&self.vehicle)
+    }
+    fn check(&self) -> Result<(), CheckError> {
+        vehicle_field(&self.vehicle)?;
+        wire_int("k", self.k)?;
+        wire_int("model_version", self.model_version)?;
+        finite("t", self.t)?;
+        finite("statistic", self.statistic)?;
+        finite("threshold", self.threshold)?;
+        if let Some(c) = self.change_k {
+            wire_int("change_k", c)?;
+        }
+        if self.scale.len() > 32 {
+            return Err(bad("scale", "`scale` of more than 32 characters"));
+        }
+        Ok(())
+    }
+}
+
+/// A 95 % confidence interval `[low, high]`.
+pub type Interval = [f64; 2];
+
+/// The 95 % intervals of a [`HealthMsg`]'s ratios.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct HealthIntervals {
+    pub drag: Interval,
+    pub thrust: Interval,
+    pub mass: Interval,
+}
+
+/// `auv/{v}/health`: the vehicle's physics fitted back from its stream,
+/// as ratios to the nominal plant. From speed and propeller speed alone,
+/// only drag and thrust per effective mass are identifiable: `drag_ratio`
+/// and `thrust_ratio` are fitted with the mass nominal, `mass_ratio` with
+/// drag and thrust nominal, and `explanation` is the simplest reading the
+/// data allow (`mass`, `thrust` or `drag` alone, else `drag_thrust`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HealthMsg {
+    #[serde(default = "schema")]
+    pub schema: u32,
+    pub vehicle: String,
+    /// Step and time (s, vehicle's clock) of the newest sample.
+    pub k: u64,
+    pub t: f64,
+    pub drag_ratio: f64,
+    pub thrust_ratio: f64,
+    pub mass_ratio: f64,
+    pub ci95: HealthIntervals,
+    /// Samples in the window fitted.
+    pub samples: u64,
+    /// `drag_thrust`, `mass`, `thrust` or `drag`.
+    pub explanation: String,
+    /// Whether the grey-box family fits the stream: false when the fit's
+    /// residuals are correlated (an unmodelled force, another thrust law);
+    /// the intervals are then widened by the correlation.
+    pub in_family: bool,
+    /// What the fit says of itself, in words (empty when nothing to say).
+    #[serde(default)]
+    pub note: String,
+}
+
+impl std::fmt::Display for HealthMsg {
+    /// `at T s: drag xR [L, H], thrust …, mass …; read as …` (and the note
+    /// when the vehicle is outside the family).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let ratio = |name: &str, r: f64, iv: Interval| {
+            format!("{name} x{r:.3} [{:.3}, {:.3}]", iv[0], iv[1])
+        };
+        write!(
+            f,
+            "at {:.1} s: {}, {}, {}; read as {}",
+            self.t,
+            ratio("drag", self.drag_ratio, self.ci95.drag),
+            ratio("thrust", self.thrust_ratio, self.ci95.thrust),
+            ratio("mass", self.mass_ratio, self.ci95.mass),
+            match self.explanation.as_str() {
+                "mass" => "a mass change",
+                "thrust" => "a thrust change",
+                "drag" => "a drag change",
+                _ => "drag and thrust changes",
+            }
+        )?;
+        if !self.in_family {
+            write!(f, " ({})", self.note)?;
+        }
+        Ok(())
+    }
+}
+
+impl Message for HealthMsg {
+    const WHAT: &'static str = "health";
+    fn vehicle(&self) -> Option<&str> {
+        Some(&self.vehicle)
+    }
+    fn check(&self) -> Result<(), CheckError> {
+        vehicle_field(&self.vehicle)?;
+        wire_int("k", self.k)?;
+        wire_int("samples", self.samples)?;
+        finite("t", self.t)?;
+        finite("drag_ratio", self.drag_ratio)?;
+        finite("thrust_ratio", self.thrust_ratio)?;
+        finite("mass_ratio", self.mass_ratio)?;
+        for (name, iv) in [
+            ("ci95.drag", self.ci95.drag),
+            ("ci95.thrust", self.ci95.thrust),
+            ("ci95.mass", self.ci95.mass),
+        ] {
+            finite(name, iv[0])?;
+            finite(name, iv[1])?;
+            if iv[0] > iv[1] {
+                return Err(bad(name, format!("`{name}` = {iv:?} is not an interval")));
+            }
+        }
+        if self.explanation.len() > 32 || self.note.len() > 512 {
+            return Err(bad("note", "`explanation` or `note` too long"));
+        }
+        Ok(())
+    }
+}

@@ -7,15 +7,18 @@ use crate::Kind;
 
 /// The payload kinds with a schema (a model held by a controller is a
 /// model payload).
-pub const KINDS: [Kind; 5] = [
+pub const KINDS: [Kind; 7] = [
     Kind::State,
     Kind::Rpm,
     Kind::Reference,
     Kind::Model,
     Kind::Status,
+    Kind::Drift,
+    Kind::Health,
 ];
 
 const NUM: &str = r#"{"type": "number"}"#;
+const INTERVAL: &str = r#"{"type": "array", "prefixItems": [{"type": "number"}, {"type": "number"}], "minItems": 2, "maxItems": 2}"#;
 
 /// The schema name (`auvtwin/{kind}`) and text for a key kind; None for a
 /// kind that has none.
@@ -102,7 +105,11 @@ pub fn json_schema(kind: Kind) -> Option<(String, String)> {
           "properties": {{"samples": {{"type": "integer"}}, "alpha": {NUM},
             "source": {{"type": "string"}}, "fit_ms": {NUM},
             "validation_rel_rmse": {{"type": ["number", "null"]}},
-            "last_step": {{"type": ["integer", "null"]}}}}}}
+            "last_step": {{"type": ["integer", "null"]}},
+            "residual_scale": {{"type": ["object", "null"], "required": ["one_step", "horizon", "horizon_steps", "samples"],
+              "properties": {{"one_step": {NUM}, "one_step_rel": {NUM}, "horizon": {NUM}, "horizon_rel": {NUM},
+                "horizon_steps": {{"type": "integer"}},
+                "samples": {{"type": "integer"}}}}}}}}}}
       }}
     }},
     "not_after": {{"type": "integer", "minimum": 0}},
@@ -121,6 +128,45 @@ pub fn json_schema(kind: Kind) -> Option<(String, String)> {
     "state": {{"type": "string"}},
     "uptime_s": {NUM},
     "counters": {{"type": "object", "additionalProperties": {NUM}}}
+  }}
+}}"#
+        ),
+        Kind::Drift => format!(
+            r#"{{
+  "type": "object",
+  "required": ["vehicle", "k", "t", "statistic", "threshold", "alarm", "model_version", "scale"],
+  "properties": {{
+    "schema": {{"type": "integer"}},
+    "vehicle": {{"type": "string"}},
+    "k": {{"type": "integer", "minimum": 0}},
+    "t": {NUM},
+    "statistic": {NUM},
+    "threshold": {NUM},
+    "alarm": {{"type": "boolean"}},
+    "change_k": {{"type": "integer", "minimum": 0}},
+    "model_version": {{"type": "integer", "minimum": 0}},
+    "scale": {{"enum": ["held_out", "estimated"]}}
+  }}
+}}"#
+        ),
+        Kind::Health => format!(
+            r#"{{
+  "type": "object",
+  "required": ["vehicle", "k", "t", "drag_ratio", "thrust_ratio", "mass_ratio", "ci95", "samples", "explanation", "in_family"],
+  "properties": {{
+    "schema": {{"type": "integer"}},
+    "vehicle": {{"type": "string"}},
+    "k": {{"type": "integer", "minimum": 0}},
+    "t": {NUM},
+    "drag_ratio": {NUM},
+    "thrust_ratio": {NUM},
+    "mass_ratio": {NUM},
+    "ci95": {{"type": "object", "required": ["drag", "thrust", "mass"],
+      "properties": {{"drag": {INTERVAL}, "thrust": {INTERVAL}, "mass": {INTERVAL}}}}},
+    "samples": {{"type": "integer", "minimum": 0}},
+    "explanation": {{"enum": ["drag_thrust", "mass", "thrust", "drag"]}},
+    "in_family": {{"type": "boolean"}},
+    "note": {{"type": "string"}}
   }}
 }}"#
         ),
@@ -267,6 +313,14 @@ mod tests {
         let mut model = KoopmanModel::fit(&mut acc, 1e-6, 0.01).unwrap();
         model.provenance.last_step = Some(59);
         model.provenance.validation_rel_rmse = Some(0.1);
+        model.provenance.residual_scale = Some(auvtwin_koopman::ResidualScale {
+            one_step: 0.002,
+            one_step_rel: 0.05,
+            horizon: 0.004,
+            horizon_rel: 0.05,
+            horizon_steps: 10,
+            samples: 300,
+        });
         check(
             Kind::Model,
             encode(&ModelMsg {
@@ -301,6 +355,41 @@ mod tests {
             counters: [("step".to_string(), 3.0)].into_iter().collect(),
         };
         check(Kind::Status, encode(&status).unwrap());
+        let drift = DriftMsg {
+            schema: SCHEMA,
+            vehicle: "auv1".into(),
+            k: 3001,
+            t: 30.01,
+            statistic: 25.0,
+            threshold: 20.2,
+            alarm: true,
+            change_k: Some(3001),
+            model_version: 7,
+            scale: "held_out".into(),
+        };
+        check(Kind::Drift, encode(&drift).unwrap());
+        let health = HealthMsg {
+            schema: SCHEMA,
+            vehicle: "auv1".into(),
+            k: 4000,
+            t: 40.0,
+            drag_ratio: 1.6,
+            thrust_ratio: 0.7,
+            mass_ratio: 1.0,
+            ci95: HealthIntervals {
+                drag: [1.55, 1.65],
+                thrust: [0.68, 0.72],
+                mass: [0.9, 1.1],
+            },
+            samples: 1000,
+            explanation: "drag_thrust".into(),
+            in_family: true,
+            note: String::new(),
+        };
+        check(Kind::Health, encode(&health).unwrap());
+        let mut bad = health.clone();
+        bad.ci95.drag = [1.7, 1.5];
+        assert!(encode(&bad).is_err(), "an interval upside down is refused");
         assert!(json_schema(Kind::Alive).is_none());
         assert_eq!(json_schema(Kind::ModelHeld), json_schema(Kind::Model));
         for k in KINDS {
