@@ -167,8 +167,10 @@ struct Watched {
     /// upper confidence bound.
     held: Option<ResidualScale>,
     g: [f64; STREAMS],
-    /// Step at which each statistic was last zero.
-    last_zero: [u64; STREAMS],
+    /// Step at which each statistic was last zero (None before the first
+    /// sample watched: then the step before it, where every statistic
+    /// starts at zero).
+    last_zero: Option<[u64; STREAMS]>,
     /// The long prediction in flight: lifted state, steps taken, the
     /// speed it started from.
     z: Vec<f64>,
@@ -322,7 +324,7 @@ impl Detector {
             model: model.clone(),
             held,
             g: [0.0; STREAMS],
-            last_zero: [0; STREAMS],
+            last_zero: None,
             z: Vec::new(),
             z_steps: 0,
             z_v0: 0.0,
@@ -347,6 +349,7 @@ impl Detector {
         if w.alarm.is_some() {
             return None;
         }
+        let last_zero = w.last_zero.get_or_insert([k.saturating_sub(1); STREAMS]);
         let n = w.model.lifted_dim();
         // Two buffers of N: the lifted speed, then its step (no allocation
         // per sample).
@@ -391,7 +394,7 @@ impl Detector {
         }
         let Some((Some((s1, g1)), Some((sh, gh)))) = scales else {
             // Not armed yet: a change cannot be dated before the test runs.
-            w.last_zero = [k; STREAMS];
+            *last_zero = [k; STREAMS];
             return None;
         };
         let held = w.held;
@@ -411,7 +414,7 @@ impl Detector {
         for (i, x) in [(0, x1), (1, -x1)] {
             w.g[i] = (w.g[i] + x - kappa).max(0.0);
             if w.g[i] == 0.0 {
-                w.last_zero[i] = k;
+                last_zero[i] = k;
             }
         }
         if let Some((e, d)) = long {
@@ -422,7 +425,7 @@ impl Detector {
                 w.g[i] = (w.g[i] + x - kappa).max(0.0);
                 if w.g[i] == 0.0 {
                     // The next window starts here.
-                    w.last_zero[i] = k;
+                    last_zero[i] = k;
                 }
             }
         }
@@ -430,10 +433,10 @@ impl Detector {
         // step after its statistic was last zero.
         let over = (0..STREAMS)
             .filter(|&i| w.g[i] > if i < 2 { h1 } else { hh })
-            .min_by_key(|&i| w.last_zero[i])?;
+            .min_by_key(|&i| last_zero[i])?;
         let alarm = Alarm {
             k,
-            change_k: w.last_zero[over] + 1,
+            change_k: last_zero[over] + 1,
             model_version: w.model.version,
         };
         w.alarm = Some(alarm);
