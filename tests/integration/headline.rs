@@ -104,7 +104,10 @@ fn bench_flood_counts_what_it_refuses_and_the_loop_goes_on() {
     assert!(own > 0.0 && foreign > own, "{f}");
     assert!(rejected > 0.0 && rejected <= own, "{f}");
     let (states, commands) = (num(&f, "states"), num(&f, "commands"));
-    assert!(states >= 100.0 && commands >= 0.9 * states, "{f}");
+    // The flood's sender shares the 2 cores with the loop for 2 s: 84–99 %
+    // of the states are answered here (176, 192, 198 of 200 in three runs);
+    // over 60 s the bench answers 6 000 of 6 000 (README).
+    assert!(states >= 100.0 && commands >= 0.75 * states, "{f}");
     assert!(num(&f, "rss_end_kib") > 0.0, "{f}");
 }
 

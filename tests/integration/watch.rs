@@ -59,6 +59,7 @@ fn settled_between(settings: &MissionSettings, w: &Watched, from: f64, to: f64) 
 
 #[test]
 fn the_drift_demo_alarms_at_the_change_refits_at_once_and_reads_drag_and_thrust_back() {
+    let _serial = SERIAL.blocking_lock();
     let settings = scenario(&[]);
     let w = watched(&settings);
     let alarms = alarms(&w);
@@ -154,6 +155,7 @@ fn the_drift_demo_alarms_at_the_change_refits_at_once_and_reads_drag_and_thrust_
 
 #[test]
 fn a_stationary_vehicle_raises_no_alarm_for_an_hour() {
+    let _serial = SERIAL.blocking_lock();
     // The drift scenario's vehicle and policy without its events, one
     // simulated hour in lockstep (the README's 10 h figure is `bench`'s).
     let mut settings = scenario(&["--duration", "3600"]);
@@ -170,6 +172,7 @@ fn a_stationary_vehicle_raises_no_alarm_for_an_hour() {
 
 #[test]
 fn a_payload_reads_as_mass_and_propeller_wear_as_thrust() {
+    let _serial = SERIAL.blocking_lock();
     let w = watched(&scenario(&["--scenario", "payload"]));
     assert!(alarms(&w).iter().all(|a| a.t >= 30.0), "{:?}", alarms(&w));
     assert!(!alarms(&w).is_empty(), "no alarm after the payload change");
@@ -185,6 +188,7 @@ fn a_payload_reads_as_mass_and_propeller_wear_as_thrust() {
 
 #[test]
 fn a_vehicle_outside_the_family_widens_its_intervals_and_says_so() {
+    let _serial = SERIAL.blocking_lock();
     // A slow unmodelled force (a current, ±25 N over 10 s) on the
     // stationary plant: the residuals of the fit are correlated.
     let mut settings = scenario(&["--duration", "60"]);
@@ -205,6 +209,7 @@ fn a_vehicle_outside_the_family_widens_its_intervals_and_says_so() {
 
 #[test]
 fn states_with_gaps_and_a_model_with_no_scale_are_watched_without_false_alarms() {
+    let _serial = SERIAL.blocking_lock();
     use auvtwin_identifier::{IdentSettings, IdentifierCore, IdentifierInput, IdentifierOutput};
     use auvtwin_wire::{StateMsg, VehicleCore};
     use std::time::Instant;
