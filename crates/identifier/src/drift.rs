@@ -358,7 +358,7 @@ impl Detector {
         // One step from the measured speed.
         w.model.lifting.lift_into(&[v_prev], z0);
         w.model.step_into(z0, s, next);
-        let p1 = output(&w.model, next);
+        let p1 = w.model.output0(next);
         let (e1, d1) = (v - p1, p1 - v_prev);
         // The long prediction: a new window after a gap or a finished one.
         if !continues || w.z.len() != n {
@@ -372,7 +372,7 @@ impl Detector {
         w.z_steps += 1;
         let mut long = None;
         if w.z_steps == horizon {
-            let ph = output(&w.model, &w.z);
+            let ph = w.model.output0(&w.z);
             long = Some((v - ph, ph - w.z_v0));
             w.model.lifting.lift_into(&[v], &mut w.z);
             w.z_steps = 0;
@@ -447,14 +447,6 @@ impl Detector {
         self.serial = [Serial::default(); 2];
         Some(alarm)
     }
-}
-
-/// The state the model's output row reads from a lifted state.
-fn output(model: &KoopmanModel, z: &[f64]) -> f64 {
-    z.iter()
-        .enumerate()
-        .map(|(j, zj)| model.c[(0, j)] * zj)
-        .sum()
 }
 
 #[cfg(test)]

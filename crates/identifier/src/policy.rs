@@ -646,14 +646,12 @@ impl Identifier {
         let h = self.cfg.drift.horizon;
         let n = model.lifted_dim();
         let (mut z, mut next) = (vec![0.0; n], vec![0.0; n]);
-        let out =
-            |z: &[f64]| -> f64 { z.iter().enumerate().map(|(j, x)| model.c[(0, j)] * x).sum() };
         let (mut one, mut long) = (ScaleSums::default(), ScaleSums::default());
         let (mut steps, mut v_start) = (0, 0.0);
         for smp in &self.holdout {
             let z0 = model.lifting.lift(&[smp.v]);
             model.step_into(&z0, smp.s, &mut next);
-            let pred = out(&next);
+            let pred = model.output0(&next);
             one.push(smp.v_next - pred, pred - smp.v);
             if !smp.continues || steps == 0 {
                 z.copy_from_slice(&z0);
@@ -664,7 +662,7 @@ impl Identifier {
             std::mem::swap(&mut z, &mut next);
             steps += 1;
             if steps == h {
-                let pred = out(&z);
+                let pred = model.output0(&z);
                 long.push(smp.v_next - pred, pred - v_start);
                 steps = 0;
             }

@@ -276,6 +276,15 @@ impl KoopmanModel {
         spectral_radius(&self.a)
     }
 
+    /// The first state the output row reads from a lifted state: `(C z)₀`
+    /// (the speed, for the speed loop).
+    pub fn output0(&self, z: &[f64]) -> f64 {
+        z.iter()
+            .enumerate()
+            .map(|(j, zj)| self.c[(0, j)] * zj)
+            .sum()
+    }
+
     /// One step of the lifted dynamics: `out = A z + B u(s)`.
     pub fn step_into(&self, z: &[f64], s: f64, out: &mut [f64]) {
         let u = self.input_map.apply(s);
