@@ -45,7 +45,10 @@ FAULTS = """faults, comma-separated, each KIND@T (simulated seconds):
   dup@T        the last odometry again, same stamp
   reorder@T    an odometry stamped half a period before the last
   stop@T:D     no odometry for D simulated seconds
-  deaf@T:D     no subscriber on the command topic for D simulated seconds"""
+  deaf@T:D     no subscriber on the command topic for D simulated seconds
+and plant changes, KIND@T:X (the vehicle itself, not its wire):
+  drag@T:X     the hull's drag times X from T on (fouling)
+  thrust@T:X   the propeller's thrust times X from T on (wear)"""
 
 ODOM_T = "nav_msgs/msg/Odometry"
 CMD_T = "std_msgs/msg/Float64"
@@ -347,6 +350,12 @@ class Vehicle:
                 if graph is None and a.naming == "rmw-zenoh" and t >= a.graph_at:
                     graph, graph_ok = self.graph()
             with self.lock:
+                for k, at, x in faults:
+                    if abs(t - at) < physics / 2:
+                        if k == "drag":
+                            self.plant.drag *= x
+                        elif k == "thrust":
+                            self.plant.k_thrust *= x
                 self.plant.step(physics)
         if log:
             log.close()

@@ -62,10 +62,11 @@ pub enum BenchCommand {
         /// (by default they run with it; lockstep never does).
         #[arg(long)]
         no_handover: bool,
-        /// Run the fleet four times, the identifier without, with, with and
-        /// without its change detector and health fit: its CPU with them
-        /// against its CPU without (A-B-B-A, so that a drift of the host
-        /// cancels).
+        /// Run the fleet twice at once, on two routers, the identifier of
+        /// one with its change detector and health fit and of the other
+        /// without, three times: its CPU with them against its CPU without
+        /// (both runs see the same host at the same time, so its noise
+        /// cancels in their ratio).
         #[arg(long, conflicts_with = "record")]
         drift_cost: bool,
         /// Realtime: the twin's phase-group spacing in µs (`twin
@@ -232,26 +233,28 @@ fn figures(b: BenchCommand) -> Result<String> {
             };
             let mut figures = Vec::new();
             if drift_cost {
-                // A-B-B-A: a drift of the host over the four runs (they
-                // grow slower one after the other here) cancels out.
+                // Paired runs at once: what slows one slows the other.
                 let plain = bench::FleetBench {
                     drift: false,
                     ..opts.clone()
                 };
-                let runs = [
-                    bench::fleet(&plain)?,
-                    bench::fleet(&opts)?,
-                    bench::fleet(&opts)?,
-                    bench::fleet(&plain)?,
-                ];
-                let cpu =
-                    |f: &bench::FleetFigures| f.cpu_s.get("identifier").copied().unwrap_or(0.0);
-                let (with, without) =
-                    (cpu(&runs[1]) + cpu(&runs[2]), cpu(&runs[0]) + cpu(&runs[3]));
-                let [a, b, c, d] = runs;
-                let mut last = d;
-                last.identifier_cpu_vs_no_drift = (without > 0.0).then(|| with / without);
-                figures.extend([a, b, c, last]);
+                for _ in 0..3 {
+                    let (without, mut with) = std::thread::scope(|sc| {
+                        let a = sc.spawn(|| bench::fleet(&plain));
+                        let b = sc.spawn(|| bench::fleet(&opts));
+                        let join = |h: std::thread::ScopedJoinHandle<'_, _>| {
+                            h.join().unwrap_or_else(|_| {
+                                Err(anyhow::anyhow!("bench fleet: a paired run panicked"))
+                            })
+                        };
+                        Ok::<_, anyhow::Error>((join(a)?, join(b)?))
+                    })?;
+                    let cpu =
+                        |f: &bench::FleetFigures| f.cpu_s.get("identifier").copied().unwrap_or(0.0);
+                    with.identifier_cpu_vs_no_drift =
+                        (cpu(&without) > 0.0).then(|| cpu(&with) / cpu(&without));
+                    figures.extend([without, with]);
+                }
             } else if record {
                 // The same fleet without the recorder first: what it adds
                 // to the services, measured in this run.

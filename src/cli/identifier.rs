@@ -48,6 +48,14 @@ pub struct IdentifierArgs {
     /// Steps of the long prediction error the detector watches [default: 10, the MPC's Nh].
     #[arg(long, value_name = "STEPS")]
     pub drift_horizon: Option<usize>,
+    /// Steps over which the detector forgets the errors seen in use (its
+    /// second scale) [default: 1500; a 10 Hz vehicle: about 300].
+    #[arg(long, value_name = "STEPS")]
+    pub drift_memory: Option<usize>,
+    /// Steps of errors in use before the test runs [default: 500; a 10 Hz
+    /// vehicle: about 100].
+    #[arg(long, value_name = "STEPS")]
+    pub drift_calibration: Option<usize>,
     /// No change detection and no health fit (refits on the schedule only).
     #[arg(long)]
     pub no_drift: bool,
@@ -99,6 +107,12 @@ impl IdentifierArgs {
         }
         if let Some(h) = self.drift_horizon {
             c.drift.horizon = h;
+        }
+        if let Some(m) = self.drift_memory {
+            c.drift.memory = m;
+        }
+        if let Some(n) = self.drift_calibration {
+            c.drift.calibration = n;
         }
         c.drift.enabled &= !self.no_drift;
         c.validate()?;

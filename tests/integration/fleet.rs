@@ -91,6 +91,10 @@ async fn ten_vehicles_that_differ_each_get_a_model_track_and_recover_after_the_d
                 );
             }
         }
+        // The fleet ranked by drag ratio, a table about once a second once
+        // the health fits come (and at each alarm).
+        let ranked = rows.get("/fleet/health_ranking").copied().unwrap_or(0);
+        assert!((60..=200).contains(&ranked), "{ranked} rankings: {rows:?}");
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -1008,10 +1012,12 @@ fn a_standby_started_before_with_or_after_the_active_controller_never_doubles_it
             report_a["commands"].as_u64().unwrap() >= 20 * 100,
             "{order}: {report_a}"
         );
-        // No gap at a handover either: at most two failsafe steps a vehicle.
+        // No gap at a handover either: a handover that waited for the
+        // settle time would leave 50 failsafe steps a vehicle; five allow
+        // the first step and a host stall of 40 ms (CI saw one of 30 ms).
         for v in twin_report["per_vehicle"].as_array().unwrap() {
             let f = v["failsafe_steps"].as_u64().unwrap();
-            assert!(f <= 2, "{order}: {f} failsafe steps on {}", v["vehicle"]);
+            assert!(f <= 5, "{order}: {f} failsafe steps on {}", v["vehicle"]);
         }
         let standby_commands = report_s["commands"].as_u64().unwrap();
         if gap > 0.0 {

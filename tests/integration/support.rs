@@ -259,6 +259,12 @@ pub fn cli_json(args: &[&str]) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).expect("a JSON report")
 }
 
+/// The services' log filter: `warn`, or `AUVTWIN_TEST_LOG` to look into
+/// one test (`AUVTWIN_TEST_LOG=auvtwin_identifier=info`).
+pub fn service_log() -> String {
+    std::env::var("AUVTWIN_TEST_LOG").unwrap_or_else(|_| "warn".into())
+}
+
 pub fn spawn(args: &[&str]) -> Proc {
     spawn_in(&std::env::current_dir().expect("current dir"), args)
 }
@@ -269,7 +275,7 @@ pub fn spawn_in(dir: &std::path::Path, args: &[&str]) -> Proc {
         Command::new(binary())
             .current_dir(dir)
             .args(args)
-            .env("RUST_LOG", "warn")
+            .env("RUST_LOG", service_log())
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit()),
     )
@@ -385,7 +391,7 @@ pub fn skipped(what: &str, why: &str) {
     let _ = writeln!(std::io::stderr().lock(), "SKIPPED {what}: {why}");
 }
 
-/// Data rows (scalars and text logs, not static styles) per entity path in a
+/// Data rows (scalars, text logs and documents, not static styles) per entity path in a
 /// recording, read back with `rerun rrd print`.
 pub fn rrd_rows(
     rerun: &PathBuf,
@@ -422,7 +428,10 @@ pub fn rrd_rows(
         let Some(entity) = after.split(" - ").nth(1) else {
             continue;
         };
-        if !(after.contains("Scalars:scalars") || after.contains("TextLog:text")) {
+        if !(after.contains("Scalars:scalars")
+            || after.contains("TextLog:text")
+            || after.contains("TextDocument:text"))
+        {
             continue;
         }
         *rows.entry(entity.trim().to_string()).or_insert(0) += n.trim().parse::<u64>().unwrap_or(0);

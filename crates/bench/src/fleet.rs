@@ -153,9 +153,9 @@ pub struct FleetFigures {
     pub services_cpu_vs_unrecorded: Option<f64>,
     /// The identifier ran its change detector and health fit.
     pub drift: bool,
-    /// With `--drift-cost` (on the last of its four runs): the identifier's
-    /// CPU in the two runs with change detection and health over its CPU in
-    /// the two without.
+    /// With `--drift-cost` (on each run with them): the identifier's CPU
+    /// with change detection and health over its CPU in the run without
+    /// them that ran beside it, at the same time.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub identifier_cpu_vs_no_drift: Option<f64>,
 }
@@ -258,7 +258,7 @@ impl std::fmt::Display for FleetFigures {
         if let Some(x) = self.identifier_cpu_vs_no_drift {
             write!(
                 f,
-                "\n  the identifier's CPU with change detection and health: {x:.3}x the runs without them (A-B-B-A)"
+                "\n  the identifier's CPU with change detection and health: {x:.3}x the run without them beside it"
             )?;
         }
         Ok(())

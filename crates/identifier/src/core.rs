@@ -354,6 +354,8 @@ impl IdentifierCore {
                         .as_str()
                         .into(),
                 };
+                debug!(vehicle = %self.vehicle, k = st.k, statistic = msg.statistic,
+                    threshold = msg.threshold, armed = det.armed(), scale = %msg.scale, "drift");
                 self.drift_sent = Some(st.t);
                 self.last_drift = Some(msg.clone());
                 if self.active {
@@ -366,6 +368,7 @@ impl IdentifierCore {
             .is_none_or(|t0| st.t - t0 >= WATCH_PERIOD_S || st.t < t0);
         if let (Some(h), true) = (&self.health, health_due) {
             if let Some(msg) = h.estimate(&self.vehicle, st.k, st.t) {
+                debug!(vehicle = %self.vehicle, k = st.k, health = %msg, "health");
                 self.health_sent = Some(st.t);
                 self.last_health = Some(msg.clone());
                 if self.active {
@@ -397,7 +400,7 @@ impl IdentifierCore {
                 }
                 info!(vehicle = %self.vehicle, version = m.version, k = st.k, candidate = gate.candidate,
                     reference = ?gate.reference, persistence = gate.persistence, windows = gate.windows,
-                    "publishing model");
+                    residual_scale = ?m.provenance.residual_scale, "publishing model");
                 self.published.push(Published {
                     version: m.version,
                     k: st.k,

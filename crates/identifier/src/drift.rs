@@ -156,6 +156,10 @@ impl ScaleSource {
 /// Largest increment of a statistic, in residual scales.
 pub const CLIP: f64 = 4.0;
 
+/// Fraction of its threshold above which a stream's errors stop feeding
+/// its scale and correlation.
+pub const LEARN: f64 = 0.25;
+
 /// The four one-sided statistics: one-step up and down, long up and down.
 const STREAMS: usize = 4;
 
@@ -235,7 +239,13 @@ impl Serial {
         ((1.0 + r) / (1.0 - r)).sqrt()
     }
 
-    fn push(&mut self, x: f64, forget: f64, continues: bool) {
+    /// The next increment `x`; `learn`: it enters the sums (else it is
+    /// only the one the next is paired with).
+    fn push(&mut self, x: f64, forget: f64, continues: bool, learn: bool) {
+        if !learn {
+            self.prev = Some(x);
+            return;
+        }
         self.s_xx *= forget;
         self.s_xy *= forget;
         if let Some(p) = self.prev.filter(|_| continues) {
@@ -384,11 +394,19 @@ impl Detector {
             // from it (the gate scores it as not finite).
             return None;
         }
-        // The scales before this sample enters them.
+        // The scales before this sample enters them. A stream whose
+        // statistic has risen past LEARN of its threshold stops feeding its
+        // scale and its correlation: errors that may be the change are not
+        // learnt as the vehicle's normal (a bias the scale or the
+        // correlation absorbed would never alarm).
         let scales = armed.then(|| (self.in_use.0.fit(), self.in_use.1.fit()));
-        self.in_use.0.scale(forget);
-        self.in_use.0.push(e1, d1);
-        if let Some((e, d)) = long {
+        let learn1 = w.g[0].max(w.g[1]) < LEARN * h1;
+        let learnh = w.g[2].max(w.g[3]) < LEARN * hh;
+        if learn1 {
+            self.in_use.0.scale(forget);
+            self.in_use.0.push(e1, d1);
+        }
+        if let (Some((e, d)), true) = (long, learnh) {
             self.in_use.1.scale(forget.powi(horizon as i32));
             self.in_use.1.push(e, d);
         }
@@ -410,7 +428,7 @@ impl Detector {
         // statistic by at most that (a heavy tail is not a change).
         let raw1 = e1 / scale1(d1);
         let x1 = (raw1 / self.serial[0].factor()).clamp(-CLIP, CLIP);
-        self.serial[0].push(raw1, forget, continues);
+        self.serial[0].push(raw1, forget, continues, learn1);
         for (i, x) in [(0, x1), (1, -x1)] {
             w.g[i] = (w.g[i] + x - kappa).max(0.0);
             if w.g[i] == 0.0 {
@@ -420,7 +438,7 @@ impl Detector {
         if let Some((e, d)) = long {
             let rawh = e / scaleh(d);
             let xh = (rawh / self.serial[1].factor()).clamp(-CLIP, CLIP);
-            self.serial[1].push(rawh, forget.powi(horizon as i32), true);
+            self.serial[1].push(rawh, forget.powi(horizon as i32), true, learnh);
             for (i, x) in [(2, xh), (3, -xh)] {
                 w.g[i] = (w.g[i] + x - kappa).max(0.0);
                 if w.g[i] == 0.0 {

@@ -55,6 +55,15 @@ struct Open {
 /// Rows before a fit is reported.
 pub const MIN_ROWS: usize = 20;
 
+/// Share of the thrust regressor's energy the drag regressor must leave
+/// unexplained (1 − cos² of their angle over the window, see
+/// [`HealthFit::excitation`]) for a fit. A cruise at one speed gives 4e-5
+/// with a steady propeller and 0.006–0.01 under the MPC's corrections
+/// through the ROS 2 bridge (which read drag x6, thrust x2); a 6 s
+/// reference step in a 30 s window 0.044, a window of the ROS 2 mission
+/// holding its step 0.26 or more.
+pub const MIN_EXCITATION: f64 = 0.02;
+
 /// The grey-box fit of one vehicle.
 #[derive(Debug, Clone)]
 pub struct HealthFit {
@@ -152,6 +161,19 @@ impl HealthFit {
         self.rows.len() as u64 * q
     }
 
+    /// 1 − cos² of the angle between the drag and thrust regressors over
+    /// the window (None: no rows).
+    pub fn excitation(&self) -> Option<f64> {
+        let (mut sdd, mut sdt, mut stt) = (0.0, 0.0, 0.0);
+        for r in &self.rows {
+            sdd += r.xd * r.xd;
+            sdt += r.xd * r.xt;
+            stt += r.xt * r.xt;
+        }
+        let e = 1.0 - sdt * sdt / (sdd * stt);
+        e.is_finite().then_some(e)
+    }
+
     /// The fit as a message, once the window holds [`MIN_ROWS`] rows (None
     /// before, or when the regressors carry no information).
     pub fn estimate(&self, vehicle: &str, k: u64, t: f64) -> Option<HealthMsg> {
@@ -169,8 +191,14 @@ impl HealthFit {
             sty += r.xt * r.y;
             syy += r.y * r.y;
         }
+        // Drag and thrust are told apart only by how differently their
+        // forces vary over the window. At a cruise at one speed they balance
+        // on every row, and what is left of their difference is the noise of
+        // the measured speed that also makes y: the fit would then read that
+        // noise as a confident wrong pair of ratios. Below MIN_EXCITATION
+        // there is no estimate (the last one stands, with its time).
         let det = sdd * stt - sdt * sdt;
-        if !(det.is_finite() && det > 1e-12 * (sdd * stt).max(f64::MIN_POSITIVE)) {
+        if !(det.is_finite() && det >= MIN_EXCITATION * (sdd * stt).max(f64::MIN_POSITIVE)) {
             return None;
         }
         let rd = (stt * sdy - sdt * sty) / det;
@@ -341,6 +369,70 @@ mod tests {
         let h = fit.estimate("auv1", 2000, 20.0).unwrap();
         assert!((h.mass_ratio - 1.3).abs() < 0.01, "{h:?}");
         assert_eq!(h.explanation, "mass", "{h:?}");
+    }
+
+    /// A cruise at one speed, the propeller holding it with the MPC's
+    /// small corrections and the speed measured with noise: drag and thrust
+    /// balance on every row, so no ratio is reported (before the rule it
+    /// read drag x6 and thrust x2 with narrow intervals through the ROS 2
+    /// bridge); a reference step in the window brings the estimate back.
+    #[test]
+    fn a_cruise_at_one_speed_gives_no_estimate_and_a_step_brings_it_back() {
+        let veh = paper();
+        let m = veh.effective_mass();
+        let v0 = 0.8;
+        // The propeller speed whose thrust balances the drag at v0.
+        let (mut lo, mut hi) = (0.0, 200.0);
+        for _ in 0..80 {
+            let mid = 0.5 * (lo + hi);
+            if veh.net_thrust(mid, v0) + veh.drag_force(v0) > 0.0 {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        let s0 = 0.5 * (lo + hi);
+        let mut noise = 1u64;
+        let mut gauss = || {
+            // A small deterministic noise: sum of four uniforms, centred.
+            let mut u = 0.0;
+            for _ in 0..4 {
+                noise = noise
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                u += (noise >> 11) as f64 / (1u64 << 53) as f64;
+            }
+            (u - 2.0) * 0.002 * 3f64.sqrt()
+        };
+        let mut fit = HealthFit::new(veh, 30.0);
+        let (dt, mut v, mut meas) = (0.01, v0, v0);
+        let mut step = |fit: &mut HealthFit, k: u64, s: f64, v: &mut f64, meas: &mut f64| {
+            let f = |v: f64| (veh.drag_force(v) + veh.net_thrust(s, v)) / m;
+            *v += dt * f(*v + 0.5 * dt * f(*v));
+            let next = *v + gauss();
+            fit.observe(k, dt, *meas, s, next, k > 1);
+            *meas = next;
+        };
+        for k in 1..=3000 {
+            let s = s0 * (1.0 + 0.01 * ((k as f64) * 0.37).sin());
+            step(&mut fit, k, s, &mut v, &mut meas);
+        }
+        assert!(fit.samples() >= 2000, "the window is full");
+        assert!(
+            fit.estimate("auv1", 3000, 30.0).is_none(),
+            "a cruise gives no ratios: excitation {:?}",
+            fit.excitation()
+        );
+        for k in 3001..=3600 {
+            step(&mut fit, k, 1.4 * s0, &mut v, &mut meas);
+        }
+        let h = fit.estimate("auv1", 3600, 36.0);
+        let h =
+            h.unwrap_or_else(|| panic!("a step gives ratios: excitation {:?}", fit.excitation()));
+        assert!(
+            (h.drag_ratio - 1.0).abs() < 0.1 && (h.thrust_ratio - 1.0).abs() < 0.05,
+            "{h:?}"
+        );
     }
 
     #[test]

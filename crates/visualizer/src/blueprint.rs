@@ -159,8 +159,13 @@ pub fn blueprint(focus: &str, fleet: bool, window: TimeWindow) -> Layout {
                     "fleet: drag ratio of each vehicle (fouled hulls on top)".into(),
                     format!("+ /{}/**", fleet_path("drag_ratio")),
                 ),
+                Node::View {
+                    class: "TextDocument",
+                    name: "fleet: vehicles ranked by drag ratio".into(),
+                    contents: format!("+ /{}", fleet_path("health_ranking")),
+                },
             ],
-            &[2.0, 1.0, 1.0],
+            &[2.0, 1.0, 1.0, 1.2],
         );
         // The detail's two columns beside the overview, in one row.
         let Node::Split { children, .. } = detail(focus) else {
@@ -338,11 +343,12 @@ mod tests {
         assert_eq!(one.len(), 8);
         assert!(one.iter().all(|n| n.starts_with("auv3: ")), "{one:?}");
         let fleet = blueprint("auv3", true, TimeWindow::WholeRun).view_names();
-        assert_eq!(fleet.len(), 11);
+        assert_eq!(fleet.len(), 12);
         assert!(fleet[0].starts_with("fleet: tracking error"), "{fleet:?}");
         assert!(fleet[1].starts_with("fleet: model version"), "{fleet:?}");
         assert!(fleet[2].starts_with("fleet: drag ratio"), "{fleet:?}");
-        assert_eq!(fleet[3..], one[..]);
+        assert!(fleet[3].starts_with("fleet: vehicles ranked"), "{fleet:?}");
+        assert_eq!(fleet[4..], one[..]);
     }
 
     #[test]
@@ -355,12 +361,12 @@ mod tests {
             .count();
         assert!(stores >= 1);
         // One chunk per archetype logged: per view its contents and
-        // blueprint, per plot its axis (10 of the 11 views are plots), per
+        // blueprint, per plot its axis (10 of the 12 views are plots), per
         // container one, the viewport and three panels.
         let chunks = msgs
             .iter()
             .filter(|m| matches!(m, LogMsg::ArrowMsg(..)))
             .count();
-        assert_eq!(chunks, 11 * 2 + 10 + 4 + 1 + 3, "{chunks}");
+        assert_eq!(chunks, 12 * 2 + 10 + 4 + 1 + 3, "{chunks}");
     }
 }

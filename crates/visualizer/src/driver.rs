@@ -17,6 +17,7 @@ use auvtwin_wire::{
 
 use crate::blueprint::TimeWindow;
 use crate::logger::{VehicleLog, VisualizerInput};
+use crate::ranking::SharedRanking;
 use crate::service::{LogCounts, VisualizerError, VisualizerReport, VisualizerSettings};
 
 /// Vehicles logged at most; samples of further vehicles are dropped and
@@ -86,6 +87,8 @@ struct Visualizer {
     layout_sent: AtomicBool,
     made: AtomicUsize,
     dropped_vehicles: AtomicU64,
+    /// The fleet's health ranking, fed by every vehicle's log.
+    ranking: SharedRanking,
 }
 
 impl Service for Visualizer {
@@ -129,12 +132,13 @@ impl Service for Visualizer {
                 tracing::warn!(error = %e, "sending the layout");
             }
         }
-        let log =
-            VehicleLog::new(self.rec.clone(), vehicle, index).map_err(|e| NodeError::Vehicle {
+        let log = VehicleLog::new(self.rec.clone(), vehicle, index)
+            .map_err(|e| NodeError::Vehicle {
                 role: Role::Visualizer,
                 vehicle: vehicle.to_string(),
                 source: Box::new(e),
-            })?;
+            })?
+            .with_ranking(self.ranking.clone());
         Ok(Made {
             core: VisualizerCore {
                 log: Some(log),
@@ -269,6 +273,7 @@ pub async fn run(
         layout_sent: AtomicBool::new(focus.is_some()),
         made: AtomicUsize::new(0),
         dropped_vehicles: AtomicU64::new(0),
+        ranking: SharedRanking::default(),
     };
     let settings = DriverSettings {
         host: HostSettings::active(cfg.vehicles.clone()),

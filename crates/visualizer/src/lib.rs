@@ -4,6 +4,7 @@
 //! - [`sinks`]: spawn a viewer, connect to one, save a file, in any combination.
 //! - [`logger`]: per-vehicle series on the `sim_time` timeline, sent in columns.
 //! - [`blueprint`]: the layout the viewer opens on.
+//! - `ranking`: the fleet ranked by drag ratio, one table for all vehicles.
 //! - `service`: its settings and report; `driver`: the service on the
 //!   generic driver of `auvtwin-node`, one [`VehicleLog`] per vehicle.
 
@@ -20,6 +21,8 @@ mod driver;
 mod logger;
 #[cfg(feature = "rerun")]
 mod offline;
+#[cfg(feature = "rerun")]
+mod ranking;
 mod service;
 mod sinks;
 
@@ -31,6 +34,8 @@ pub use driver::{VisualizerCore, MAX_VEHICLES};
 pub use logger::{fleet_path, path, LogError, VehicleLog, VisualizerInput};
 #[cfg(feature = "rerun")]
 pub use offline::OfflineVisualizer;
+#[cfg(feature = "rerun")]
+pub use ranking::{Ranking, SharedRanking};
 #[cfg(not(feature = "rerun"))]
 pub use service::OfflineVisualizer;
 pub use service::{

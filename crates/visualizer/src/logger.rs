@@ -9,6 +9,7 @@ use std::collections::BTreeMap;
 use auvtwin_domain::Limits;
 use auvtwin_wire::{CommandMode, DriftMsg, HealthMsg, ModelMsg, RpmMsg, StateMsg};
 
+use crate::ranking::{Ranking, SharedRanking};
 use crate::service::LogCounts;
 
 /// Rows buffered before a column chunk is sent.
@@ -152,6 +153,8 @@ pub struct VehicleLog {
     errors: u64,
     /// The drift alarm of the newest drift message.
     alarm: bool,
+    /// The fleet's health ranking this log feeds (None: no ranking).
+    ranking: Option<SharedRanking>,
 }
 
 impl std::fmt::Debug for VehicleLog {
@@ -187,6 +190,7 @@ impl VehicleLog {
             rejected: auvtwin_wire::Rejections::default(),
             errors: 0,
             alarm: false,
+            ranking: None,
         };
         v.log_styles(index)?;
         v.text(
@@ -197,8 +201,29 @@ impl VehicleLog {
         Ok(v)
     }
 
+    /// The log feeds `ranking` (shared by every vehicle of the recording).
+    pub fn with_ranking(mut self, ranking: SharedRanking) -> Self {
+        self.ranking = Some(ranking);
+        self
+    }
+
     pub fn vehicle(&self) -> &str {
         &self.vehicle
+    }
+
+    /// Sends the fleet's ranking at vehicle time `t` when `due` says so.
+    fn rank(&self, t: f64, due: impl FnOnce(&mut Ranking, f64) -> bool) -> Result<()> {
+        let Some(shared) = &self.ranking else {
+            return Ok(());
+        };
+        let now = t + self.offset;
+        let mut r = crate::ranking::lock(shared);
+        if due(&mut r, now) {
+            self.rec.set_duration_secs("sim_time", t);
+            self.rec.set_duration_secs(MISSION_TIME, now);
+            r.log(&self.rec, now)?;
+        }
+        Ok(())
     }
 
     /// `mission_time − sim_time` of the vehicle's current run.
@@ -500,6 +525,7 @@ impl VehicleLog {
             )?;
         }
         self.alarm = d.alarm;
+        self.rank(d.t, |r, now| r.drift(d, now))?;
         self.row()
     }
 
@@ -521,6 +547,7 @@ impl VehicleLog {
             .entry("drag_ratio")
             .or_default()
             .push(h.t, h.drag_ratio);
+        self.rank(h.t, |r, now| r.health(h, now))?;
         self.row()
     }
 

@@ -11,6 +11,7 @@ use auvtwin_wire::{keys, Stats};
 
 use crate::driver::{decode_input, open, Opened, MAX_VEHICLES};
 use crate::logger::VehicleLog;
+use crate::ranking::SharedRanking;
 use crate::service::{VisualizerError, VisualizerReport, VisualizerSettings};
 
 /// A visualizer fed by a loop in this process.
@@ -63,6 +64,7 @@ fn plot(
 ) -> Result<VisualizerReport, VisualizerError> {
     set_thread_priority(Priority::Idle);
     let mut logs: BTreeMap<String, VehicleLog> = BTreeMap::new();
+    let ranking = SharedRanking::default();
     let mut report = VisualizerReport::default();
     let mut batch = Vec::new();
     loop {
@@ -78,7 +80,8 @@ fn plot(
                     continue;
                 }
                 let log = VehicleLog::new(rec.clone(), k.vehicle, logs.len())
-                    .map_err(|e| VisualizerError::Log(Box::new(e)))?;
+                    .map_err(|e| VisualizerError::Log(Box::new(e)))?
+                    .with_ranking(ranking.clone());
                 logs.insert(k.vehicle.to_string(), log);
             }
             if let Some(log) = logs.get_mut(k.vehicle) {
