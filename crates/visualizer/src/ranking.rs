@@ -17,6 +17,9 @@ pub const MAX_ROWS: usize = 100;
 /// Mission seconds between two tables while nothing is alarmed anew.
 const PERIOD_S: f64 = 1.0;
 
+/// Mission seconds behind the last table at which a clock starts it anew.
+const BEHIND_S: f64 = 10.0;
+
 /// One vehicle's line.
 #[derive(Debug, Clone, Default)]
 struct Line {
@@ -57,11 +60,15 @@ impl Ranking {
         self.due(now, changed)
     }
 
+    /// Due once the newest mission time is a period past the last table.
+    /// Vehicles on clocks of their own (bridged ROS 2 vehicles) are a little
+    /// apart: one behind the others does not send it again; a clock far
+    /// behind (a new recording's mission) does.
     fn due(&mut self, now: f64, at_once: bool) -> bool {
         let due = at_once
             || self
                 .sent_at
-                .is_none_or(|t0| now - t0 >= PERIOD_S || now < t0);
+                .is_none_or(|t0| now - t0 >= PERIOD_S || now < t0 - BEHIND_S);
         if due {
             self.sent_at = Some(now);
         }
@@ -206,7 +213,9 @@ mod tests {
             md.contains("4 vehicles, 3 fitted, 1 drift alarms on"),
             "{md}"
         );
-        // A clock that went back (a restarted twin) sends at once.
+        // A vehicle a little behind the others does not send it again; a
+        // clock far behind does.
+        assert!(!r.health(&health("a4", 11.0, 0.97), 11.0));
         assert!(r.health(&health("a1", 0.5, 1.0), 0.5));
     }
 
