@@ -164,14 +164,27 @@ impl HealthFit {
     /// 1 − cos² of the angle between the drag and thrust regressors over
     /// the window (None: no rows).
     pub fn excitation(&self) -> Option<f64> {
-        let (mut sdd, mut sdt, mut stt) = (0.0, 0.0, 0.0);
-        for r in &self.rows {
-            sdd += r.xd * r.xd;
-            sdt += r.xd * r.xt;
-            stt += r.xt * r.xt;
-        }
+        let [sdd, sdt, stt, ..] = self.sums();
         let e = 1.0 - sdt * sdt / (sdd * stt);
         e.is_finite().then_some(e)
+    }
+
+    /// The window's sums of products: xd·xd, xd·xt, xt·xt, xd·y, xt·y, y·y.
+    fn sums(&self) -> [f64; 6] {
+        let mut s = [0.0; 6];
+        for r in &self.rows {
+            for (acc, p) in s.iter_mut().zip([
+                r.xd * r.xd,
+                r.xd * r.xt,
+                r.xt * r.xt,
+                r.xd * r.y,
+                r.xt * r.y,
+                r.y * r.y,
+            ]) {
+                *acc += p;
+            }
+        }
+        s
     }
 
     /// The fit as a message, once the window holds [`MIN_ROWS`] rows (None
@@ -182,15 +195,7 @@ impl HealthFit {
             return None;
         }
         // Two ratios, mass nominal: y = r_d xd + r_t xt.
-        let (mut sdd, mut sdt, mut stt, mut sdy, mut sty, mut syy) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-        for r in &self.rows {
-            sdd += r.xd * r.xd;
-            sdt += r.xd * r.xt;
-            stt += r.xt * r.xt;
-            sdy += r.xd * r.y;
-            sty += r.xt * r.y;
-            syy += r.y * r.y;
-        }
+        let [sdd, sdt, stt, sdy, sty, syy] = self.sums();
         // Drag and thrust are told apart only by how differently their
         // forces vary over the window. At a cruise at one speed they balance
         // on every row, and what is left of their difference is the noise of
