@@ -55,6 +55,9 @@ enum Command {
     Status(tools::StatusArgs),
     /// Give a running vehicle a new reference.
     SetReference(tools::SetReferenceArgs),
+    /// Print the puts each router of the system sent and received on each
+    /// of its sessions (routers started with `--stats` or `--stats-key`).
+    Traffic(tools::TrafficArgs),
     /// Record every sample on the wire to an MCAP file (Foxglove, rerun, replay).
     Record(mission::RecordArgs),
     /// Put a recorded mission's samples back on the wire, paced by their log times.
@@ -154,6 +157,7 @@ fn main() -> std::process::ExitCode {
         }
         Some(Command::Status(a)) => cli::block_on(tools::run_status(a)),
         Some(Command::SetReference(a)) => cli::block_on(tools::run_set_reference(a)),
+        Some(Command::Traffic(a)) => cli::block_on(tools::run_traffic(a)),
         Some(Command::Record(a)) => cli::block_on(mission::record(a)),
         Some(Command::Replay(a)) => cli::block_on(mission::replay(a)),
         Some(Command::Bench(b)) => bench::run(b),

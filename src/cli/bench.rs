@@ -50,9 +50,20 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 0.0)]
         spread: f64,
         /// Also run the same fleet as three processes per vehicle (the old
-        /// deployment), for comparison.
+        /// deployment), for comparison; with --partitions, the single trio
+        /// of the whole fleet, after the partitions, in the same run.
         #[arg(long)]
         baseline: bool,
+        /// Split the fleet into this many partitions (vehicles a1…, b1…,
+        /// …), each a twin, a controller and an identifier process, all
+        /// run at once: each partition's figures and where each router's
+        /// puts went, per session.
+        #[arg(long, value_name = "P", default_value_t = 1, conflicts_with_all = ["record", "drift_cost"])]
+        partitions: usize,
+        /// With --partitions: every partition on one router (`one`), or a
+        /// router per partition in a mesh on loopback (`mesh`).
+        #[arg(long, value_enum, default_value = "one")]
+        routers: RoutersArg,
         /// Run the fleet twice, without and then with `auvtwin record` (a
         /// fourth client): states on disk against states published, the
         /// recorder's CPU, and the services' CPU against the first run.
@@ -152,6 +163,13 @@ pub enum BenchCommand {
     },
 }
 
+/// `bench fleet --routers`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+pub enum RoutersArg {
+    One,
+    Mesh,
+}
+
 /// A list of figures as one JSON array, or each as its `Display`.
 fn render_all<F: serde::Serialize + std::fmt::Display>(
     figures: &[F],
@@ -213,6 +231,8 @@ fn figures(b: BenchCommand) -> Result<String> {
             duration,
             spread,
             baseline,
+            partitions,
+            routers,
             record,
             no_handover,
             drift_cost,
@@ -231,6 +251,17 @@ fn figures(b: BenchCommand) -> Result<String> {
                 group_spacing_us,
                 drift: true,
             };
+            if partitions > 1 || matches!(routers, RoutersArg::Mesh) {
+                let b = bench::PartitionBench {
+                    fleet: opts,
+                    partitions,
+                    routers: match routers {
+                        RoutersArg::One => bench::Routers::One,
+                        RoutersArg::Mesh => bench::Routers::Mesh,
+                    },
+                };
+                return super::render(&bench::partitions(&b, baseline)?, json);
+            }
             let mut figures = Vec::new();
             if drift_cost {
                 // Paired runs at once: what slows one slows the other.

@@ -62,6 +62,60 @@ pub struct SetReferenceArgs {
     pub wait: f64,
 }
 
+/// `auvtwin traffic`.
+#[derive(clap::Args, Debug)]
+pub struct TrafficArgs {
+    #[command(flatten)]
+    pub zenoh: auvtwin_node::ZenohArgs,
+    /// Seconds to wait for the routers' answers.
+    #[arg(long, default_value_t = 2.0)]
+    pub wait: f64,
+    /// One JSON array of routers.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs `auvtwin traffic`.
+pub async fn run_traffic(a: TrafficArgs) -> Result<()> {
+    if !(a.wait.is_finite() && a.wait > 0.0) {
+        bail!("--wait must be > 0, got {}", a.wait);
+    }
+    let session = a.zenoh.open().await?;
+    let routers =
+        auvtwin_node::traffic::routers(&session, std::time::Duration::from_secs_f64(a.wait)).await;
+    let _ = session.close().await;
+    let routers = routers?;
+    if a.json {
+        println!("{}", serde_json::to_string(&routers)?);
+        return Ok(());
+    }
+    if routers.is_empty() {
+        bail!(
+            "no router answered within {} s (a router shows its traffic when started with --stats or --stats-key)",
+            a.wait
+        );
+    }
+    for r in &routers {
+        println!("router {}", r.zid);
+        for s in &r.sessions {
+            let keys: Vec<String> = s
+                .by_key
+                .iter()
+                .map(|k| format!("{} {}/{}", k.key, k.flow.tx_puts, k.flow.rx_puts))
+                .collect();
+            println!(
+                "  {:<7} {}  puts sent {:>9} received {:>9}  {}",
+                s.whatami,
+                s.peer,
+                s.puts.tx_puts,
+                s.puts.rx_puts,
+                keys.join("  ")
+            );
+        }
+    }
+    Ok(())
+}
+
 /// Runs `auvtwin echo`.
 pub async fn run_echo(a: EchoArgs, stop: impl std::future::Future<Output = ()>) -> Result<()> {
     if let Some(d) = a.duration {

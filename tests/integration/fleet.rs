@@ -271,25 +271,8 @@ fn two_controllers_split_a_fleet_and_a_standby_takes_over_a_killed_one() {
         twin_report["conflicts"], 0,
         "two controllers commanded one vehicle"
     );
-    let takeovers: BTreeSet<&str> = report_s["takeovers"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|t| t["vehicle"].as_str().unwrap())
-        .collect();
-    assert_eq!(takeovers, BTreeSet::from(["auv1", "auv2"]));
     // The standby commanded only what it took over; B kept its half.
-    for v in report_s["per_vehicle"].as_array().unwrap() {
-        let n = v["commands"].as_u64().unwrap();
-        match v["vehicle"].as_str().unwrap() {
-            "auv1" | "auv2" => assert!(n >= 300, "{v}"),
-            _ => assert_eq!(n, 0, "{v}"),
-        }
-        assert_eq!(
-            v["excite_steps"], 0,
-            "the standby took the model by query: {v}"
-        );
-    }
+    assert_took_over(&report_s, &["auv1", "auv2"], 300);
     assert!(report_b["commands"].as_u64().unwrap() >= 1500);
     assert_eq!(
         (

@@ -12,6 +12,7 @@ mod loops;
 mod mission;
 mod model_file;
 mod netns;
+mod partitions;
 mod processes;
 mod recording;
 mod ros2;

@@ -1,7 +1,9 @@
 //! Several hosts, as network namespaces: twin, controller and identifier
 //! each in its own namespace, joined by a veth link to a router in the
-//! root namespace. The controller's link is cut and restored mid-run.
-//! Needs root and `ip netns`; skips, saying so, where they are missing.
+//! root namespace, the controller's link cut and restored mid-run; and
+//! four hosts on one LAN (a bridge), each with its own router, meshed, and
+//! its own partition of the fleet, one host cut off and back. Needs root
+//! and `ip netns`; skips, saying so, where they are missing.
 
 use std::process::Command;
 use std::time::Duration;
@@ -12,6 +14,8 @@ use super::support::*;
 struct Hosts {
     names: Vec<String>,
     links: Vec<String>,
+    /// The LAN's bridge (`make_lan`), removed after the links.
+    bridge: Option<String>,
 }
 
 impl Hosts {
@@ -22,29 +26,60 @@ impl Hosts {
         let mut hosts = Hosts {
             names: Vec::new(),
             links: Vec::new(),
+            bridge: None,
         };
         for i in 0..n {
-            let ns = format!("auvt{tag}n{i}");
-            let (outer, inner) = (format!("av{tag}r{i}"), format!("av{tag}h{i}"));
-            ip(&["netns", "add", &ns])?;
-            hosts.names.push(ns.clone());
-            ip(&[
-                "link", "add", &outer, "type", "veth", "peer", "name", &inner,
-            ])?;
-            hosts.links.push(outer.clone());
-            ip(&["link", "set", &inner, "netns", &ns])?;
+            let outer = hosts.add(tag, i, &format!("10.213.{i}.2/24"))?;
             ip(&["addr", "add", &format!("10.213.{i}.1/24"), "dev", &outer])?;
             ip(&["link", "set", &outer, "up"])?;
-            let inside = |args: &[&str]| {
-                let mut a = vec!["netns", "exec", &ns, "ip"];
-                a.extend_from_slice(args);
-                ip(&a)
-            };
-            inside(&["addr", "add", &format!("10.213.{i}.2/24"), "dev", &inner])?;
-            inside(&["link", "set", &inner, "up"])?;
-            inside(&["link", "set", "lo", "up"])?;
         }
         Ok(hosts)
+    }
+
+    /// `n` namespaces on one LAN: a bridge in the root namespace at
+    /// 10.214.0.1/24, host i at 10.214.0.(i + 2).
+    fn make_lan(n: usize) -> Result<Hosts, String> {
+        remove_stale();
+        let tag = std::process::id() % 100_000;
+        let bridge = format!("av{tag}br");
+        ip(&["link", "add", &bridge, "type", "bridge"])?;
+        let mut hosts = Hosts {
+            names: Vec::new(),
+            links: Vec::new(),
+            bridge: Some(bridge.clone()),
+        };
+        ip(&["addr", "add", "10.214.0.1/24", "dev", &bridge])?;
+        ip(&["link", "set", &bridge, "up"])?;
+        for i in 0..n {
+            let outer = hosts.add(tag, i, &format!("10.214.0.{}/24", i + 2))?;
+            ip(&["link", "set", &outer, "master", &bridge])?;
+            ip(&["link", "set", &outer, "up"])?;
+        }
+        Ok(hosts)
+    }
+
+    /// Host i: its namespace, and a veth pair whose inner end is in it at
+    /// `addr` (up, with the namespace's loopback); the outer end's name,
+    /// for the caller to attach.
+    fn add(&mut self, tag: u32, i: usize, addr: &str) -> Result<String, String> {
+        let ns = format!("auvt{tag}n{i}");
+        let (outer, inner) = (format!("av{tag}r{i}"), format!("av{tag}h{i}"));
+        ip(&["netns", "add", &ns])?;
+        self.names.push(ns.clone());
+        ip(&[
+            "link", "add", &outer, "type", "veth", "peer", "name", &inner,
+        ])?;
+        self.links.push(outer.clone());
+        ip(&["link", "set", &inner, "netns", &ns])?;
+        let inside = |args: &[&str]| {
+            let mut a = vec!["netns", "exec", &ns, "ip"];
+            a.extend_from_slice(args);
+            ip(&a)
+        };
+        inside(&["addr", "add", addr, "dev", &inner])?;
+        inside(&["link", "set", &inner, "up"])?;
+        inside(&["link", "set", "lo", "up"])?;
+        Ok(outer)
     }
 
     /// Takes host i's link down (`up` false) or up again.
@@ -135,10 +170,6 @@ impl Hosts {
     }
 }
 
-fn strs(v: &[String]) -> Vec<&str> {
-    v.iter().map(String::as_str).collect()
-}
-
 impl Drop for Hosts {
     fn drop(&mut self) {
         for l in &self.links {
@@ -146,6 +177,9 @@ impl Drop for Hosts {
         }
         for ns in &self.names {
             let _ = ip(&["netns", "del", ns]);
+        }
+        if let Some(b) = &self.bridge {
+            let _ = ip(&["link", "del", b]);
         }
     }
 }
@@ -173,6 +207,7 @@ fn remove_stale() {
             for i in 0..8 {
                 let _ = ip(&["link", "del", &format!("av{tag}r{i}")]);
             }
+            let _ = ip(&["link", "del", &format!("av{tag}br")]);
             let _ = ip(&["netns", "del", name]);
         }
     }
@@ -410,4 +445,152 @@ fn services_with_no_flags_meet_at_the_hosts_router_and_nothing_leaves_the_host()
             "{proto} socket {local} -> {remote} beyond loopback"
         );
     }
+}
+
+/// Waits until a state of `vehicle` of step `k` or later reaches a session
+/// in the root namespace connected over the LAN to `ep` (a router of the
+/// mesh); returns the step seen. Fails after 60 s.
+fn lan_state(ep: &str, vehicle: &str, k: u64) -> u64 {
+    let rt = runtime();
+    rt.block_on(async {
+        let args = auvtwin_node::ZenohArgs {
+            connect: vec![ep.to_string()],
+            mode: Some(auvtwin_node::Mode::Client),
+            insecure: true,
+            ..Default::default()
+        };
+        let session = args.open().await.expect("a session on the LAN");
+        let sub = session
+            .declare_subscriber(format!("auv/{vehicle}/state"))
+            .await
+            .expect("a subscriber");
+        let seen = within(
+            60.0,
+            &format!("{vehicle} at step {k} through {ep}"),
+            async {
+                while let Ok(s) = sub.recv_async().await {
+                    let st: auvtwin_wire::StateMsg =
+                        auvtwin_wire::decode(&s.payload().to_bytes()).expect("a state");
+                    if st.k >= k {
+                        return st.k;
+                    }
+                }
+                panic!("the subscriber closed");
+            },
+        )
+        .await;
+        drop(sub);
+        session.close().await.expect("close");
+        seen
+    })
+}
+
+#[test]
+fn four_hosts_each_with_its_router_and_partition_ride_out_a_host_cut_off() {
+    let _serial = SERIAL.blocking_lock();
+    let name = "four_hosts_each_with_its_router_and_partition_ride_out_a_host_cut_off";
+    let hosts = match Hosts::make_lan(4) {
+        Ok(h) => h,
+        Err(e) => {
+            skipped(
+                name,
+                &format!("cannot make network namespaces here (needs root and `ip netns`): {e}"),
+            );
+            return;
+        }
+    };
+    let dir = scratch("netns-mesh");
+    let model = fitted_model(&dir);
+    let m = model.to_str().unwrap();
+    let port = free_port();
+    let lan = |i: usize| format!("tcp/10.214.0.{}:{port}", i + 2);
+    let local = endpoint(port);
+    // A router per host, on the LAN and on the host's loopback, each
+    // connected to those before it: a full mesh.
+    let mut routers = Vec::new();
+    for i in 0..4 {
+        let mut args = vec![
+            "router".to_string(),
+            "--insecure".into(),
+            "-l".into(),
+            local.clone(),
+            "-l".into(),
+            lan(i),
+        ];
+        for j in 0..i {
+            args.extend(["-e".to_string(), lan(j)]);
+        }
+        routers.push(hosts.spawn(i, &strs(&args)));
+    }
+    for i in 0..4 {
+        hosts.wait_local_port(i, port);
+    }
+    // Each host's partition: its twin and controller, clients of its own
+    // router; the controllers start with a model, so every vehicle is on
+    // the MPC from its first step.
+    let parts = ["a", "b", "c", "d"];
+    let mut loops = Vec::new();
+    for (i, p) in parts.iter().enumerate() {
+        let set = format!("{p}{{1..3}}");
+        let client = ["--mode", "client", "-e", local.as_str()];
+        let with = |head: &[&str]| -> Vec<String> {
+            head.iter()
+                .chain(client.iter())
+                .map(|s| s.to_string())
+                .collect()
+        };
+        let ctl = hosts.spawn(
+            i,
+            &strs(&with(&[
+                "controller",
+                "--vehicles",
+                &set,
+                "--model",
+                m,
+                "--json",
+            ])),
+        );
+        let mut twin_args = realtime_twin(&set, 1000);
+        twin_args.extend(["--wait-for".into(), "controller".into()]);
+        twin_args.extend(client.iter().map(|s| s.to_string()));
+        let twin = hosts.spawn(i, &strs(&twin_args));
+        loops.push((*p, twin, ctl));
+    }
+    // Host 3's vehicles, seen through host 0's router: across the mesh.
+    let before = lan_state(&lan(0), "d1", 200);
+    // Host 3 drops off the LAN for 2 s: its routers' links to the others
+    // are cut; its own loop runs on.
+    hosts.link(3, false);
+    std::thread::sleep(Duration::from_millis(2_000));
+    hosts.link(3, true);
+    // The mesh carries host 3's states to host 0 again.
+    let after = lan_state(&lan(0), "d1", before + 300);
+    eprintln!("netns mesh: d1 seen on host 0 at k = {before} before the cut, {after} after it");
+    for (p, mut twin, mut ctl) in loops {
+        assert_eq!(wait_exit(&mut twin, 60.0), Some(0), "{p}: twin exit status");
+        let tw = json_of(twin);
+        assert_eq!(interrupt(&mut ctl).0, Some(0));
+        let c = json_of(ctl);
+        assert_eq!(tw["conflicts"], 0, "{p}");
+        // Every vehicle on the MPC from its first step, the whole run,
+        // the cut host's too: its loop never left the host.
+        for v in c["per_vehicle"].as_array().unwrap() {
+            let first = v["first_mpc_step"].as_u64();
+            assert!(first.is_some_and(|k| k <= 5), "{p}: {v}");
+            assert_eq!(v["excite_steps"], 0, "{p}: {v}");
+        }
+        for v in tw["per_vehicle"].as_array().unwrap() {
+            let f = v["failsafe_steps"].as_u64().unwrap();
+            assert!(f <= 5, "{p}: {f} failsafe steps on {}", v["vehicle"]);
+            assert_eq!(v["steps"], 1000, "{p}: {v}");
+        }
+        eprintln!(
+            "netns mesh, partition {p}: failsafe {}, late {}, p99 {:.0} us",
+            tw["failsafe_steps"], tw["late_commands"], tw["latency_us_p99"]
+        );
+    }
+    for mut r in routers {
+        assert_eq!(interrupt(&mut r).0, Some(0));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }

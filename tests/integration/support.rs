@@ -572,3 +572,56 @@ pub fn wait_state(port: u16, vehicle: &str, k: u64) {
         session.close().await.expect("close");
     });
 }
+
+/// A standby controller's report took over exactly `taken` (and commanded
+/// them, at least `min_commands` each, with the model it asked for) and
+/// commanded no other vehicle.
+pub fn assert_took_over(report: &serde_json::Value, taken: &[&str], min_commands: u64) {
+    let takeovers: std::collections::BTreeSet<&str> = report["takeovers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["vehicle"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        takeovers,
+        taken.iter().copied().collect(),
+        "the standby's takeovers"
+    );
+    for v in report["per_vehicle"].as_array().unwrap() {
+        let n = v["commands"].as_u64().unwrap();
+        match taken.contains(&v["vehicle"].as_str().unwrap()) {
+            true => assert!(n >= min_commands, "{v}"),
+            false => assert_eq!(n, 0, "{v}"),
+        }
+        assert_eq!(
+            v["excite_steps"], 0,
+            "the standby took the model by query: {v}"
+        );
+    }
+}
+
+/// `twin --vehicles SET --clock realtime --steps STEPS --timeout-ms 20
+/// --json`: a realtime fleet twin whose failsafe comes two periods (100 Hz)
+/// after the last command.
+pub fn realtime_twin(set: &str, steps: u64) -> Vec<String> {
+    [
+        "twin",
+        "--vehicles",
+        set,
+        "--clock",
+        "realtime",
+        "--steps",
+        &steps.to_string(),
+        "--timeout-ms",
+        "20",
+        "--json",
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
+/// Arguments as the `&str`s `spawn` takes.
+pub fn strs(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
+}

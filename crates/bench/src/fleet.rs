@@ -377,11 +377,19 @@ fn clock_name(c: Clock) -> &'static str {
     }
 }
 
-fn router(ep: &str) -> Result<Proc> {
-    spawn_proc(
-        "router",
-        &["router", "-l", ep, "--no-multicast-scouting"].map(String::from),
-    )
+/// An auvtwin router listening on `ep`, connected to `peers` (a mesh),
+/// counting the puts of `stats_keys` on each session.
+pub(crate) fn router(ep: &str, peers: &[String], stats_keys: &[String]) -> Result<Proc> {
+    let mut args: Vec<String> = ["router", "-l", ep, "--no-multicast-scouting"]
+        .map(String::from)
+        .to_vec();
+    for p in peers {
+        args.extend(["-e".to_string(), p.clone()]);
+    }
+    for k in stats_keys {
+        args.extend(["--stats-key".to_string(), k.clone()]);
+    }
+    spawn_proc("router", &args)
 }
 
 /// Waits for a process's JSON report on stdout, as its own type.
@@ -400,21 +408,54 @@ pub(crate) fn json_report<T: serde::de::DeserializeOwned>(p: Proc) -> Result<T> 
 /// The fleet as one twin, one controller and one identifier process, all
 /// clients of an auvtwin router on loopback.
 pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
+    check(opts)?;
+    let ep = free_endpoint()?;
+    let mut router = router(&ep, &[], &[])?;
+    std::thread::sleep(Duration::from_millis(300));
+    let fig = trio(
+        opts,
+        &ep,
+        &format!("auv{{1..{}}}", opts.vehicles),
+        opts.vehicles,
+    );
+    let cpu_router = cpu_seconds(router.child.id());
+    interrupt(&mut router);
+    let mut fig = fig?;
+    fig.cpu_s.insert("router".to_string(), cpu_router);
+    Ok(fig)
+}
+
+/// The options a fleet run cannot take.
+pub(crate) fn check(opts: &FleetBench) -> Result<()> {
     if opts.vehicles == 0 {
         bail!("bench fleet: --vehicles must be >= 1");
     }
     if opts.handover && opts.clock != Clock::Realtime {
         bail!("bench fleet: the runtime handover is for the realtime clock only");
     }
+    Ok(())
+}
+
+/// A loopback endpoint on a port free now.
+pub(crate) fn free_endpoint() -> Result<String> {
     let port = std::net::TcpListener::bind("127.0.0.1:0")?
         .local_addr()?
         .port();
-    let ep = format!("tcp/127.0.0.1:{port}");
-    let spec = format!("auv{{1..{}}}", opts.vehicles);
+    Ok(format!("tcp/127.0.0.1:{port}"))
+}
+
+/// One twin, one controller and one identifier process serving `spec`
+/// (`vehicles` of them), clients of the router on `ep` (its CPU is the
+/// caller's to measure).
+pub(crate) fn trio(
+    opts: &FleetBench,
+    ep: &str,
+    spec: &str,
+    vehicles: usize,
+) -> Result<FleetFigures> {
+    let spec = spec.to_string();
     let steps = steps_of(opts);
-    let mut router = router(&ep)?;
-    std::thread::sleep(Duration::from_millis(300));
-    let common = fleet_args(opts, &ep);
+    let common = fleet_args(opts, ep);
     let with = |head: &[&str]| -> Vec<String> {
         head.iter()
             .map(|s| s.to_string())
@@ -485,7 +526,6 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
     // CPU of the services still running, at the end of the run.
     let cpu_ctl = cpu_seconds(ctl.child.id());
     let cpu_ident = cpu_seconds(ident.child.id());
-    let cpu_router = cpu_seconds(router.child.id());
     interrupt(&mut ctl);
     interrupt(&mut ident);
     let ctl_r = json_report::<ControllerReport>(ctl);
@@ -502,7 +542,6 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         }
         None => None,
     };
-    interrupt(&mut router);
     let printed = report?;
     let r = &printed.report;
     let (ctl_r, ident_r) = (ctl_r?, ident_r?);
@@ -511,7 +550,6 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
     cpu_s.insert("twin".to_string(), cpu_twin);
     cpu_s.insert("controller".to_string(), cpu_ctl);
     cpu_s.insert("identifier".to_string(), cpu_ident);
-    cpu_s.insert("router".to_string(), cpu_router);
     let services = cpu_twin + cpu_ctl + cpu_ident;
     let (mut recorded_states, mut recorded_messages, mut recorder_cpu) = (None, None, None);
     if let Some((cpu, rec)) = &recorded {
@@ -545,7 +583,7 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
             if opts.handover { "; twin and controller with --handover" } else { "" }
         )
         .to_lowercase(),
-        vehicles: opts.vehicles,
+        vehicles,
         handover: opts.handover,
         group_spacing_us: (opts.clock == Clock::Realtime).then_some(opts.group_spacing_us),
         processes: 3,
@@ -577,7 +615,7 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         cpu_s,
         published_states: recorded
             .as_ref()
-            .map(|_| r.totals.steps + opts.vehicles as u64),
+            .map(|_| r.totals.steps + vehicles as u64),
         recorded_states,
         recorded_messages,
         recorder_cpu_vs_services: recorder_cpu,
@@ -590,12 +628,9 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
 /// The same fleet the old way: a twin, a controller and an identifier
 /// process per vehicle, all clients of one router.
 pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
-    let port = std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port();
-    let ep = format!("tcp/127.0.0.1:{port}");
+    let ep = free_endpoint()?;
     let steps = steps_of(opts);
-    let mut router = router(&ep)?;
+    let mut router = router(&ep, &[], &[])?;
     std::thread::sleep(Duration::from_millis(300));
     let common = fleet_args(opts, &ep);
     let mut twins = Vec::new();

@@ -9,6 +9,7 @@
 //!   exact reference and (feature `osqp`) OSQP.
 //! - [`visualizer`]: the demo's cost of plotting.
 //! - [`fleet`]: a fleet of vehicles on one machine, with the host's stalls.
+//! - [`partitions`]: a fleet split in partitions, on one router or a mesh.
 //! - [`flood`]: a controller's memory under a flood of bad and foreign puts.
 //! - [`ros2`]: ROS 2 vehicles (stand-ins in process) through one bridge.
 //! - [`bag`]: `fit` on a synthetic bag.
@@ -21,6 +22,7 @@ pub mod flood;
 pub mod host;
 pub mod loops;
 pub mod mpc;
+pub mod partitions;
 pub mod ros2;
 pub mod visualizer;
 
@@ -30,6 +32,7 @@ pub use fleet::{fleet, fleet_baseline, FleetBench, FleetFigures};
 pub use flood::{flood, FloodFigures};
 pub use loops::{loop_in_process, loop_processes, LoopFigures};
 pub use mpc::{mpc_bench, mpc_loop, HorizonFigures, MpcBench};
+pub use partitions::{partitions, PartitionBench, PartitionFigures, Routers};
 pub use ros2::{ros2, Ros2Bench, Ros2Figures};
 pub use visualizer::{visualizer_cost, VisualizerCost};
 

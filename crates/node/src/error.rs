@@ -69,6 +69,14 @@ pub enum NodeError {
         #[source]
         source: VehicleError,
     },
+    #[error("router statistics key {key:?} is not a key expression")]
+    StatsKey {
+        key: String,
+        #[source]
+        source: zenoh::Error,
+    },
+    #[error("the admin-space reply on {key}: {why}")]
+    AdminReply { key: String, why: String },
     /// A service could not make a vehicle's core (its history, its start
     /// model): the service's own error, kept as the cause.
     #[error("{role} for vehicle {vehicle}")]

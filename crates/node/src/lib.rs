@@ -27,6 +27,7 @@ pub mod host;
 pub mod net;
 pub mod shutdown;
 pub mod signing;
+pub mod traffic;
 
 pub use driver::{
     DriverSettings, Emit, Hear, HearKey, Lane, Made, Sample, Say, Service, Vehicle, When,

@@ -50,6 +50,10 @@ pub struct ZenohArgs {
     /// the vehicles.
     #[arg(long)]
     pub insecure: bool,
+    /// Config keys a command sets last, over the file's and the flags'
+    /// (a router's admin space and statistics): key, json5 value.
+    #[arg(skip)]
+    pub overrides: Vec<(&'static str, String)>,
 }
 
 /// Where a peer or client with no endpoint given looks for the others: a
@@ -233,6 +237,9 @@ impl ZenohArgs {
             if config.get_json(key).is_ok_and(|v| v == zenoh_default) {
                 set(&mut config, key, value)?;
             }
+        }
+        for (key, value) in &self.overrides {
+            set(&mut config, key, value.clone())?;
         }
         Ok(config)
     }

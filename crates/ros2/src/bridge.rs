@@ -215,8 +215,11 @@ pub struct BridgeVehicleReport {
     pub stats: BridgeStats,
     pub rejected: u64,
     pub misrouted: u64,
+    #[serde(deserialize_with = "auvtwin_wire::figure")]
     pub latency_us_p50: f64,
+    #[serde(deserialize_with = "auvtwin_wire::figure")]
     pub latency_us_p99: f64,
+    #[serde(deserialize_with = "auvtwin_wire::figure")]
     pub latency_us_max: f64,
     /// State published → its command sent (µs, wall clock).
     #[serde(skip)]

@@ -182,17 +182,24 @@ pub struct TwinReport {
     /// Of `rejected`: commands naming another vehicle than their key's.
     pub misrouted: u64,
     /// Over every vehicle's state→command latency (µs).
+    #[serde(deserialize_with = "auvtwin_wire::figure")]
     pub latency_us_p50: f64,
+    #[serde(deserialize_with = "auvtwin_wire::figure")]
     pub latency_us_p90: f64,
+    #[serde(deserialize_with = "auvtwin_wire::figure")]
     pub latency_us_p99: f64,
+    #[serde(deserialize_with = "auvtwin_wire::figure")]
     pub latency_us_p999: f64,
+    #[serde(deserialize_with = "auvtwin_wire::figure")]
     pub latency_us_max: f64,
     #[serde(skip)]
     pub latency: Histogram,
     /// Realtime: how late the twin's own ticks fired (µs), p99 and max (0
     /// in lockstep, which has no ticks). A late command during a late tick
     /// comes from this host's scheduling.
+    #[serde(deserialize_with = "auvtwin_wire::figure")]
     pub tick_lag_us_p99: f64,
+    #[serde(deserialize_with = "auvtwin_wire::figure")]
     pub tick_lag_us_max: f64,
     /// Wall clock (ms since the Unix epoch) when the mission's first step
     /// went out: aligns `late_by_second` with other clocks of the host.

@@ -133,6 +133,8 @@ auvtwin_wire::stats! {
     pub struct TwinStats {
         /// Steps run.
         steps,
+        /// Commands received for the vehicle (whatever became of them).
+        commands,
         /// Commands outside the actuator limits (clamped before use).
         clamped,
         /// Steps run on the failsafe.
@@ -194,8 +196,11 @@ pub struct TwinVehicleReport {
     /// Of `rejected`: commands that name another vehicle than their key's
     /// (misrouted on the wire, or forged); never applied.
     pub misrouted: u64,
+    #[serde(deserialize_with = "auvtwin_wire::figure")]
     pub latency_us_p50: f64,
+    #[serde(deserialize_with = "auvtwin_wire::figure")]
     pub latency_us_p99: f64,
+    #[serde(deserialize_with = "auvtwin_wire::figure")]
     pub latency_us_max: f64,
     /// Latency from publishing a state to receiving its command (µs).
     #[serde(skip)]
@@ -547,6 +552,7 @@ impl VehicleCore for TwinCore {
                 _ => {}
             },
             TwinInput::Command(m) => {
+                self.stats.commands += 1;
                 let answer = self.take_command(&m, now);
                 if self.clock.clock == Clock::Lockstep && !self.done_stepping() {
                     if let Answer::Current(s) = answer {

@@ -125,6 +125,7 @@ fn lockstep_steps_on_the_command_for_the_current_state_and_counts_the_others() {
     let r = c.report();
     assert_eq!(r.stats.stale_commands, 2);
     assert_eq!(r.stats.previous_step_commands, 1);
+    assert_eq!(r.stats.commands, 5, "every command is counted as received");
     assert_eq!(r.stats.conflicts, 0, "the same source twice is no conflict");
     assert_eq!((r.stats.steps, r.rejected, r.misrouted), (2, 1, 0));
     assert_eq!(r.latency.count(), 2);

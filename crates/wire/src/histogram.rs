@@ -9,6 +9,14 @@ const MIN_EXP: i32 = -7;
 const OCTAVES: usize = 34;
 const BUCKETS: usize = SUB * OCTAVES;
 
+/// Reads a figure of a report back: a percentile of an empty histogram is
+/// NaN, which JSON writes as `null` (`#[serde(deserialize_with =
+/// "auvtwin_wire::figure")]`).
+pub fn figure<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    use serde::Deserialize;
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
 /// Counts of values in logarithmic buckets, with the exact count, sum,
 /// minimum and maximum. Percentiles are the geometric centre of their
 /// bucket (within ~1.1 %), clamped to the exact minimum and maximum; the
@@ -124,6 +132,22 @@ impl Histogram {
 #[cfg(test)]
 mod tests {
     use super::Histogram;
+
+    #[test]
+    fn a_figure_of_an_empty_histogram_reads_back_from_its_report() {
+        #[derive(serde::Serialize, serde::Deserialize)]
+        struct Report {
+            #[serde(deserialize_with = "super::figure")]
+            p99: f64,
+        }
+        let empty = Histogram::default().percentile(99.0);
+        let text = serde_json::to_string(&Report { p99: empty }).unwrap();
+        assert_eq!(text, r#"{"p99":null}"#);
+        let back: Report = serde_json::from_str(&text).unwrap();
+        assert!(back.p99.is_nan());
+        let back: Report = serde_json::from_str(r#"{"p99":12.5}"#).unwrap();
+        assert_eq!(back.p99, 12.5);
+    }
 
     #[test]
     fn percentiles_are_within_the_bucket_resolution() {

@@ -26,7 +26,7 @@ mod schemas;
 mod stats;
 
 pub use crate::core::VehicleCore;
-pub use histogram::Histogram;
+pub use histogram::{figure, Histogram};
 pub use keys::{Key, VehicleError, Vehicles};
 pub use kind::{Kind, Role, UnknownName};
 pub use messages::{
