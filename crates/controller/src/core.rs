@@ -23,6 +23,19 @@ use crate::settings::{MpcSettings, SettingsError};
 /// step of, say, 0.1000063 s for a 0.1 s loop (6.3e-5 off).
 pub const DT_TOLERANCE: f64 = 1e-3;
 
+/// A vehicle's fixed place in [0, 1) (FNV-1a of its id, mixed by
+/// splitmix64's finaliser so that `auv1` and `auv2` land far apart): the
+/// same id, the same place, every run.
+fn phase_of(vehicle: &str) -> f64 {
+    let mut h = vehicle.bytes().fold(0xcbf2_9ce4_8422_2325_u64, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    });
+    h = (h ^ (h >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    h = (h ^ (h >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    h ^= h >> 31;
+    (h >> 11) as f64 / (1u64 << 53) as f64
+}
+
 /// When a controller without a model asks for one again: after `first`,
 /// then after twice as long each time, up to `max`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -257,6 +270,11 @@ pub struct ControllerCore {
     /// The next model query, and the wait after it.
     next_query: Option<Instant>,
     query_wait: Duration,
+    /// Where in each back-off wait this vehicle's query falls, in [0, 1):
+    /// a fleet's vehicles, activated together, ask at their own instants
+    /// (together, a burst of hundreds of queries stalled the loop's
+    /// traffic through the router for seconds).
+    query_phase: f64,
     out: VecDeque<ControllerOutput>,
 }
 
@@ -294,6 +312,7 @@ impl ControllerCore {
             last_outcome: None,
             next_query: None,
             query_wait: cfg.model_queries.map_or(Duration::ZERO, |b| b.first),
+            query_phase: phase_of(vehicle),
             out: VecDeque::new(),
             cfg,
         }
@@ -632,7 +651,7 @@ impl VehicleCore for ControllerCore {
                 if let Some(b) = self.cfg.model_queries {
                     if self.newest_version() == 0 {
                         self.query_wait = b.first;
-                        self.next_query = Some(now + b.first);
+                        self.next_query = Some(now + b.first.mul_f64(1.0 + self.query_phase));
                     }
                 }
             }
@@ -653,7 +672,7 @@ impl VehicleCore for ControllerCore {
         self.stats.model_queries += 1;
         self.out.push_back(ControllerOutput::AskModel);
         self.query_wait = (self.query_wait * 2).min(b.max);
-        self.next_query = Some(now + self.query_wait);
+        self.next_query = Some(now + self.query_wait.mul_f64(0.5 + self.query_phase));
     }
 
     fn poll_output(&mut self) -> Option<ControllerOutput> {

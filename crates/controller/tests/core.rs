@@ -160,21 +160,38 @@ fn a_model_whose_sample_time_is_within_a_tenth_of_a_percent_drives_the_loop() {
 
 #[test]
 fn without_a_model_the_core_asks_again_after_1_2_4_up_to_30_s_and_stops_once_it_has_one() {
-    let mut c = ControllerCore::new("auv1", config());
     let t0 = Instant::now();
-    assert_eq!(c.poll_timeout(), None, "no query before it serves");
-    c.handle_input(ControllerInput::Activate, t0);
-    let mut at = t0;
-    let mut waits = Vec::new();
-    for _ in 0..7 {
-        let due = c.poll_timeout().expect("a query deadline");
-        waits.push((due - at).as_secs());
-        c.handle_timeout(due);
-        assert!(matches!(c.poll_output(), Some(ControllerOutput::AskModel)));
-        assert!(c.poll_output().is_none());
-        at = due;
+    // The waits of one vehicle's queries, over their nominal 1, 2, 4 … 30 s.
+    let ratios = |vehicle: &str| -> (ControllerCore, Instant, Vec<f64>) {
+        let mut c = ControllerCore::new(vehicle, config());
+        assert_eq!(c.poll_timeout(), None, "no query before it serves");
+        c.handle_input(ControllerInput::Activate, t0);
+        let mut at = t0;
+        let mut out = Vec::new();
+        for nominal in [1.0, 2.0, 4.0, 8.0, 16.0, 30.0, 30.0] {
+            let due = c.poll_timeout().expect("a query deadline");
+            out.push((due - at).as_secs_f64() / nominal);
+            c.handle_timeout(due);
+            assert!(matches!(c.poll_output(), Some(ControllerOutput::AskModel)));
+            assert!(c.poll_output().is_none());
+            at = due;
+        }
+        (c, at, out)
+    };
+    let (mut c, at, waits) = ratios("auv1");
+    // Each vehicle at its own place in each wait: the first within [1, 2)
+    // s, the others within half a wait of their nominal, all at one phase.
+    let phase = waits[0] - 1.0;
+    assert!((0.0..1.0).contains(&phase), "{waits:?}");
+    for w in &waits[1..] {
+        assert!((w - (0.5 + phase)).abs() < 1e-6, "{waits:?}");
     }
-    assert_eq!(waits, [1, 2, 4, 8, 16, 30, 30]);
+    let (_, _, other) = ratios("auv2");
+    assert!(
+        (other[0] - waits[0]).abs() > 1e-3,
+        "two vehicles, one instant: {other:?}"
+    );
+    assert_eq!(ratios("auv1").2, waits, "the same id, the same instants");
     // Early calls do nothing.
     c.handle_timeout(at + Duration::from_millis(10));
     assert!(c.poll_output().is_none());

@@ -320,7 +320,7 @@ pub async fn ask_models(
 /// sample of `port` (the call returns once the query is out).
 pub async fn ask_models_into(
     session: &zenoh::Session,
-    key: &str,
+    key: &zenoh::key_expr::KeyExpr<'static>,
     timeout: Duration,
     mailbox: &std::sync::Arc<crate::dispatch::Mailbox>,
     port: u8,
@@ -344,6 +344,6 @@ pub async fn ask_models_into(
         })
         .await;
     if let Err(e) = asked {
-        tracing::warn!(key, error = %e, "model query failed");
+        tracing::warn!(%key, error = %e, "model query failed");
     }
 }

@@ -279,6 +279,10 @@ impl<'a, S: Service> Context<'a, S> {
                 .map_err(NodeError::zenoh("subscribing", key))?;
             declared.subscribers.push(sub);
         }
+        if svc.model_reply_port().is_some() {
+            declared.query_key =
+                Some(fleet::declare_key(self.session, keys::model_query(&v.id)).await?);
+        }
         if let Some(source) = svc.models() {
             declared.queryable = Some(self.queryable(v, source).await?);
         }
@@ -535,9 +539,18 @@ impl<'a, S: Service> Context<'a, S> {
 
     /// Asks for the models of `asked` and hands the replies to the worker.
     pub(super) async fn ask(&self, asked: &[String]) {
-        let keys: Vec<String> = match self.shared.set.prefix() {
-            Some(p) if asked.len() > ASK_ONE_QUERY => vec![keys::every_model_query(p)],
-            _ => asked.iter().map(|v| keys::model_query(v)).collect(),
+        let declared = |v: &String| {
+            let key = self.shared.get(v).and_then(|v| {
+                let d = v.declared.lock().unwrap_or_else(|p| p.into_inner());
+                d.query_key.clone()
+            });
+            key.map_or_else(|| keys::model_query(v).try_into(), Ok)
+        };
+        let keys: Vec<zenoh::key_expr::KeyExpr<'static>> = match self.shared.set.prefix() {
+            Some(p) if asked.len() > ASK_ONE_QUERY => {
+                keys::every_model_query(p).try_into().into_iter().collect()
+            }
+            _ => asked.iter().filter_map(|v| declared(v).ok()).collect(),
         };
         for key in keys {
             fleet::ask_models_into(

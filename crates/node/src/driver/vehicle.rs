@@ -27,6 +27,11 @@ pub(super) struct Declared {
     /// The service's own tokens for the vehicle ([`Service::tokens`]).
     pub(super) tokens: Vec<zenoh::liveliness::LivelinessToken>,
     pub(super) keys: Vec<zenoh::key_expr::KeyExpr<'static>>,
+    /// Its model query's key (`auv/{v}/model/**`), declared: a query on it
+    /// takes a route the router keeps, where a query on a key never
+    /// declared is matched against every key of the fleet, each time (a
+    /// 600-vehicle controller's queries stalled the loop's traffic so).
+    pub(super) query_key: Option<zenoh::key_expr::KeyExpr<'static>>,
 }
 
 impl<S: Service> std::fmt::Debug for Vehicle<S> {
