@@ -579,9 +579,24 @@ fn four_hosts_each_with_its_router_and_partition_ride_out_a_host_cut_off() {
             assert!(first.is_some_and(|k| k <= 5), "{p}: {v}");
             assert_eq!(v["excite_steps"], 0, "{p}: {v}");
         }
+        // A loop through another host would lose the 200 steps of the 2 s
+        // cut. Twenty a vehicle allow the first step and the stalls of a
+        // loaded host (CI ran these 12 processes on 2 cores and gave 8 on
+        // one vehicle; 0–2 here); fifty where the twin's own clock stalled
+        // (a tick 10 ms late).
+        let stalled = tw["late_by_second"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|s| s["tick_lag_us_max"].as_f64().unwrap_or(0.0) >= 10_000.0);
+        let bound = if stalled { 50 } else { 20 };
         for v in tw["per_vehicle"].as_array().unwrap() {
             let f = v["failsafe_steps"].as_u64().unwrap();
-            assert!(f <= 5, "{p}: {f} failsafe steps on {}", v["vehicle"]);
+            assert!(
+                f <= bound,
+                "{p}: {f} failsafe steps on {} (host stalled: {stalled})",
+                v["vehicle"]
+            );
             assert_eq!(v["steps"], 1000, "{p}: {v}");
         }
         eprintln!(
