@@ -74,18 +74,10 @@ fn traffic(port: u16) -> auvtwin_node::traffic::RouterTraffic {
         .unwrap_or_else(|| panic!("no router answered for {ep}"))
 }
 
-/// Which partition a client session is: the one whose keys it puts (or,
-/// putting nothing, is sent).
+/// Which partition a client session is (as the bench names it).
 fn partition_of(s: &auvtwin_node::traffic::SessionTraffic) -> Option<&'static str> {
-    let by = |f: &dyn Fn(auvtwin_node::traffic::Flow) -> u64| -> Option<&'static str> {
-        let (a, b) = (f(s.key(&part_key("a"))), f(s.key(&part_key("b"))));
-        match (a, b) {
-            (0, 0) => None,
-            (a, b) if a >= b => Some("a"),
-            _ => Some("b"),
-        }
-    };
-    by(&|f| f.rx_puts).or_else(|| by(&|f| f.tx_puts))
+    let keys = [part_key("a"), part_key("b")];
+    auvtwin_bench::partitions::partition_of(s, &keys).map(|i| ["a", "b"][i])
 }
 
 #[test]

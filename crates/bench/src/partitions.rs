@@ -9,7 +9,7 @@ use std::collections::BTreeMap;
 use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
-use auvtwin_node::traffic::RouterTraffic;
+use auvtwin_node::traffic::{Flow, RouterTraffic, SessionTraffic};
 use serde::Serialize;
 
 use crate::fleet::{self, FleetBench, FleetFigures};
@@ -162,6 +162,21 @@ pub fn stats_key(name: &str) -> String {
     format!("auv/{name}$*/**")
 }
 
+/// Which of the partitions (by their statistics keys) a client session is:
+/// the one whose vehicles' keys it puts most, or, putting nothing, is sent
+/// most; None if neither.
+pub fn partition_of(s: &SessionTraffic, keys: &[String]) -> Option<usize> {
+    let most = |f: &dyn Fn(Flow) -> u64| {
+        keys.iter()
+            .map(|k| f(s.key(k)))
+            .enumerate()
+            .filter(|(_, n)| *n > 0)
+            .max_by_key(|(_, n)| *n)
+            .map(|(i, _)| i)
+    };
+    most(&|f| f.rx_puts).or_else(|| most(&|f| f.tx_puts))
+}
+
 /// Runs the partitions at once; then, with `baseline`, the whole fleet
 /// as one trio.
 pub fn partitions(b: &PartitionBench, baseline: bool) -> Result<PartitionFigures> {
@@ -245,15 +260,8 @@ pub fn partitions(b: &PartitionBench, baseline: bool) -> Result<PartitionFigures
                 between += tx_by.values().sum::<u64>();
                 format!("router {}", j + 1)
             } else {
-                // A client is the partition whose vehicles' keys it puts
-                // (or, one that puts nothing, is sent).
-                let rx: Vec<u64> = keys.iter().map(|k| s.key(k).rx_puts).collect();
-                let seen = match rx.iter().any(|&n| n > 0) {
-                    true => rx,
-                    false => tx_by.values().copied().collect(),
-                };
-                match seen.iter().enumerate().max_by_key(|(_, n)| **n) {
-                    Some((p, &n)) if n > 0 => {
+                match partition_of(s, &keys) {
+                    Some(p) => {
                         for (q, (_, sent)) in tx_by.iter().enumerate() {
                             match q == p {
                                 true => own[p] += sent,
@@ -262,7 +270,7 @@ pub fn partitions(b: &PartitionBench, baseline: bool) -> Result<PartitionFigures
                         }
                         format!("partition {}", names[p])
                     }
-                    _ => "other".to_string(),
+                    None => "other".to_string(),
                 }
             };
             links.push(LinkFigures {
