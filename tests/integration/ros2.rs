@@ -275,12 +275,16 @@ fn closed_loop(naming: &str) {
         bridge["stale_commands"].as_u64() <= bridge["late_commands"].as_u64(),
         "stale without a late step: {bridge}"
     );
-    // The MPC took over after the first model.
+    // The MPC took over after a model: the first fit comes at 300 samples
+    // and the refits every 200 after it, and the held-out gate may refuse
+    // an early one where a loaded host stalled the loop (CI once took the
+    // third, at 703). It must be on before the reference's 75 s segment,
+    // whose tracking is measured below.
     let first_mpc = ctl["per_vehicle"][0]["first_mpc_step"]
         .as_u64()
         .expect("the MPC");
     assert!(
-        (300..=700).contains(&first_mpc),
+        (300..740).contains(&first_mpc),
         "first MPC step {first_mpc}"
     );
     assert_eq!(
