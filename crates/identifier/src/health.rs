@@ -287,17 +287,14 @@ impl HealthFit {
                     tell them apart)"
                 .into();
         }
-        let interval = |c: f64, se: f64| {
-            let w = (z * se).min(LARGE);
-            [(c - w).max(-LARGE), (c + w).min(LARGE)]
-        };
+        let interval = |c: f64, se: f64| interval(c, z * se);
         let msg = HealthMsg {
             schema: SCHEMA,
             vehicle: vehicle.to_string(),
             k,
             t,
-            drag_ratio: rd,
-            thrust_ratio: rt,
+            drag_ratio: rd.clamp(-LARGE, LARGE),
+            thrust_ratio: rt.clamp(-LARGE, LARGE),
             mass_ratio: mass_of(phi),
             ci95: HealthIntervals {
                 drag: interval(rd, se_d),
@@ -321,6 +318,14 @@ impl HealthFit {
 
 /// Where an interval has no end (a ratio not determined by the data).
 const LARGE: f64 = 1e6;
+
+/// `c ± w` within ±[`LARGE`], the centre bounded first: a ratio the data
+/// does not determine (-2.4e7 on a fleet's failsafe start) gives
+/// [-1e6, -1e6 + w], an interval, not [-1e6, -2.3e7].
+fn interval(c: f64, w: f64) -> [f64; 2] {
+    let (c, w) = (c.clamp(-LARGE, LARGE), w.min(LARGE));
+    [(c - w).max(-LARGE), (c + w).min(LARGE)]
+}
 /// F(1, ∞) at 1 %.
 const F_CRIT_1PCT: f64 = 6.63;
 
@@ -438,6 +443,16 @@ mod tests {
             (h.drag_ratio - 1.0).abs() < 0.1 && (h.thrust_ratio - 1.0).abs() < 0.05,
             "{h:?}"
         );
+    }
+
+    #[test]
+    fn an_interval_of_a_ratio_past_the_bound_is_still_an_interval() {
+        let [lo, hi] = interval(-2.4e7, 1e5);
+        assert_eq!(lo, -LARGE);
+        assert!(lo <= hi && hi <= -LARGE + 1e5, "[{lo}, {hi}]");
+        let [lo, hi] = interval(1.6, 0.1);
+        assert!((lo - 1.5).abs() < 1e-12 && (hi - 1.7).abs() < 1e-12);
+        assert_eq!(interval(3e6, 5e6), [0.0, LARGE]);
     }
 
     #[test]
