@@ -60,6 +60,11 @@ pub struct TwinArgs {
     /// repeat (default: controller).
     #[arg(long, value_name = "SERVICE")]
     pub wait_for: Vec<Role>,
+    /// The vehicles whose services --wait-for waits for (default: this
+    /// twin's own), e.g. a whole fleet split into partitions with
+    /// `--wait-for twin` too, to start every partition's mission at once.
+    #[arg(long, value_name = "SPEC")]
+    pub wait_vehicles: Option<String>,
     /// Append the per-step log to this CSV as the run goes, flushed every
     /// second (episode,vehicle,k,t,v,v_true,s,failsafe; `fit --csv` takes it).
     #[arg(long, value_name = "FILE")]
@@ -96,6 +101,17 @@ pub async fn run(a: TwinArgs) -> Result<()> {
         (a.wait_for_controller > 0.0).then(|| Duration::from_secs_f64(a.wait_for_controller));
     if !a.wait_for.is_empty() {
         cfg.wait_for = a.wait_for.clone();
+    }
+    if let Some(spec) = &a.wait_vehicles {
+        match Vehicles::parse(spec) {
+            Ok(Vehicles::List(l)) => cfg.wait_vehicles = Some(l),
+            Ok(Vehicles::Alive(_)) => {
+                anyhow::bail!(
+                    "twin --wait-vehicles {spec:?}: name the vehicles, not a set of live ones"
+                )
+            }
+            Err(e) => anyhow::bail!("twin --wait-vehicles {spec:?}: {e}"),
+        }
     }
     cfg.keep_log = false;
     cfg.log_out = a.log_out.clone();

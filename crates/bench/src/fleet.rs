@@ -417,6 +417,7 @@ pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
         &ep,
         &format!("auv{{1..{}}}", opts.vehicles),
         opts.vehicles,
+        None,
     );
     let cpu_router = cpu_seconds(router.child.id());
     interrupt(&mut router);
@@ -444,6 +445,41 @@ pub(crate) fn free_endpoint() -> Result<String> {
     Ok(format!("tcp/127.0.0.1:{port}"))
 }
 
+/// Trios run at once as partitions of one fleet: each twin's mission
+/// starts when every partition's services and twin are up, and no trio
+/// stops its services before every twin has finished. One partition's
+/// start-up or shut-down (thousands of declarations the router matches
+/// against the fleet's) is not the others' steady state.
+pub(crate) struct Together {
+    /// The whole fleet (`a{1..500},b{1..500}`).
+    pub fleet: String,
+    trios: usize,
+    finished: std::sync::Mutex<usize>,
+    all_finished: std::sync::Condvar,
+}
+
+impl Together {
+    pub fn new(fleet: String, trios: usize) -> Self {
+        Together {
+            fleet,
+            trios,
+            finished: std::sync::Mutex::new(0),
+            all_finished: std::sync::Condvar::new(),
+        }
+    }
+
+    /// This trio's twin has finished: waits for the others' (a minute at
+    /// most, so a trio that failed before its twin ran holds no one up).
+    fn finish(&self) {
+        let mut n = self.finished.lock().unwrap_or_else(|p| p.into_inner());
+        *n += 1;
+        self.all_finished.notify_all();
+        let _ = self
+            .all_finished
+            .wait_timeout_while(n, Duration::from_secs(60), |n| *n < self.trios);
+    }
+}
+
 /// One twin, one controller and one identifier process serving `spec`
 /// (`vehicles` of them), clients of the router on `ep` (its CPU is the
 /// caller's to measure).
@@ -452,6 +488,7 @@ pub(crate) fn trio(
     ep: &str,
     spec: &str,
     vehicles: usize,
+    together: Option<&Together>,
 ) -> Result<FleetFigures> {
     let spec = spec.to_string();
     let steps = steps_of(opts);
@@ -479,8 +516,14 @@ pub(crate) fn trio(
         "controller",
         "--wait-for",
         "identifier",
+        // A thousand vehicles' services take some seconds to declare.
+        "--wait-for-controller",
+        "120",
         "--json",
     ]);
+    if let Some(t) = together {
+        twin_args.extend(["--wait-for", "twin", "--wait-vehicles", &t.fleet].map(String::from));
+    }
     if opts.preset == Preset::Lrauv && opts.clock == Clock::Lockstep {
         twin_args.extend(["--timeout-ms".into(), "2000".into()]);
     }
@@ -522,6 +565,9 @@ pub(crate) fn trio(
     let mut ident = spawn_proc("identifier", &ident_args)?;
     let mut ctl = spawn_proc("controller", &ctl_args)?;
     let report = json_report::<Printed<TwinReport>>(twin);
+    if let Some(t) = together {
+        t.finish();
+    }
     let samples = probe.map(host::HostProbe::stop);
     // CPU of the services still running, at the end of the run.
     let cpu_ctl = cpu_seconds(ctl.child.id());

@@ -217,12 +217,14 @@ pub fn partitions(b: &PartitionBench, baseline: bool) -> Result<PartitionFigures
         .zip(&sizes)
         .map(|(n, k)| format!("{n}{{1..{k}}}"))
         .collect();
+    let together = fleet::Together::new(specs.join(","), b.partitions);
     let figures: Vec<Result<FleetFigures>> = std::thread::scope(|sc| {
         let runs: Vec<_> = (0..b.partitions)
             .map(|i| {
                 let ep = &eps[i.min(n_routers - 1)];
                 let (spec, n) = (&specs[i], sizes[i]);
-                sc.spawn(move || fleet::trio(&b.fleet, ep, spec, n))
+                let together = &together;
+                sc.spawn(move || fleet::trio(&b.fleet, ep, spec, n, Some(together)))
             })
             .collect();
         runs.into_iter()

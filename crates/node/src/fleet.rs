@@ -3,7 +3,7 @@
 //! the loop's priorities, spread-out statuses, model queries.
 
 use std::collections::HashMap;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use auvtwin_domain::vehicle_hash;
 use auvtwin_wire::keys::{self, Vehicles};
@@ -46,57 +46,115 @@ impl VehicleArgs {
 
 /// The vehicles among `wanted` that have a live token of `role` (an
 /// active instance's or a standby's that serves; not the pending token of
-/// one still looking for standbys), asked until all have one or `wait` has
-/// passed. One liveliness query per vehicle still missing, asked together:
-/// a service whose identity reads only its own vehicles asks no wider.
+/// one still looking for standbys), waited for until all have one and no
+/// instance is still about to take one (below), or `wait` has passed. One liveliness subscriber per vehicle, with its
+/// history: the tokens come once, as they appear, where a query per
+/// missing vehicle every quarter second made a 1000-vehicle twin's router
+/// match 4 000 token queries a second against the fleet's tokens (and a
+/// service whose identity reads only its own vehicles asks no wider).
 pub async fn wait_alive(
     session: &zenoh::Session,
     role: Role,
     wanted: &[String],
     wait: Duration,
-) -> std::collections::HashSet<String> {
-    let until = Instant::now() + wait;
-    let mut found = std::collections::HashSet::new();
-    loop {
-        let asks = wanted
-            .iter()
-            .filter(|v| !found.contains(*v))
-            .map(|v| alive_tokens(session, role, v));
-        for got in futures::future::join_all(asks).await {
-            found.extend(got);
+) -> Alive {
+    use crate::host::HostEvent;
+    let until = tokio::time::Instant::now() + wait;
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(String, bool)>();
+    let mut watches = Vec::with_capacity(wanted.len());
+    for v in wanted {
+        let expr = format!("{}/**", keys::alive(v, role));
+        let tx = tx.clone();
+        let declared = watch_tokens(session, &expr, move |key, up| {
+            let _ = tx.send((key.to_string(), up));
+        })
+        .await;
+        match declared {
+            Ok(w) => watches.push(w),
+            Err(e) => tracing::warn!(%expr, error = %e, "cannot watch the tokens"),
         }
-        if wanted.iter().all(|v| found.contains(v)) || Instant::now() >= until {
-            return found;
+    }
+    drop(tx);
+    // Each vehicle's live tokens of the role (one may have several: an
+    // active instance's and standbys'), and those of instances still
+    // about to answer it. A vehicle is waited for until it has the one and
+    // not the other: an instance withdraws its pending token as it takes
+    // the vehicle, and a thousand withdrawn at once keep a router busy for
+    // seconds; a loop started before they are through has its first
+    // commands queued behind them.
+    let mut live: HashMap<String, std::collections::HashSet<String>> = HashMap::new();
+    let mut pending: HashMap<String, std::collections::HashSet<String>> = HashMap::new();
+    let has = |m: &HashMap<String, std::collections::HashSet<String>>, v: &str| {
+        m.get(v).is_some_and(|t| !t.is_empty())
+    };
+    while !wanted.iter().all(|v| has(&live, v) && !has(&pending, v)) {
+        let Ok(Some((key, up))) = tokio::time::timeout_at(until, rx.recv()).await else {
+            break;
+        };
+        let tokens = match crate::driver::presence(role, &key, true) {
+            Some(HostEvent::ActiveUp(v) | HostEvent::StandbyUp { vehicle: v, .. }) => {
+                live.entry(v).or_default()
+            }
+            Some(HostEvent::PendingUp { vehicle: v, .. }) => pending.entry(v).or_default(),
+            _ => continue,
+        };
+        if up {
+            tokens.insert(key);
+        } else {
+            tokens.remove(&key);
         }
-        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    drop(pending);
+    let found = (live.into_iter())
+        .filter(|(_, t)| !t.is_empty())
+        .map(|(v, _)| v)
+        .collect();
+    Alive { found, watches }
+}
+
+/// A liveliness subscriber of `expr` with its history (the tokens alive
+/// now, then each as it comes): `on(key, up)` for a token that appears
+/// (`up`) or leaves.
+pub(crate) async fn watch_tokens(
+    session: &zenoh::Session,
+    expr: &str,
+    on: impl Fn(&str, bool) + Send + Sync + 'static,
+) -> zenoh::Result<zenoh::pubsub::Subscriber<()>> {
+    session
+        .liveliness()
+        .declare_subscriber(expr.to_string())
+        .history(true)
+        .callback(move |s| {
+            on(
+                s.key_expr().as_str(),
+                s.kind() == zenoh::sample::SampleKind::Put,
+            )
+        })
+        .await
+}
+
+/// The vehicles [`wait_alive`] found, and its watches. Dropping them
+/// undeclares a liveliness subscriber per vehicle, and the router checks
+/// each against the fleet's tokens: a twin keeps them to the end of its
+/// run, not to drop a thousand of them at its first step.
+pub struct Alive {
+    pub found: std::collections::HashSet<String>,
+    pub watches: Vec<zenoh::pubsub::Subscriber<()>>,
+}
+
+impl std::fmt::Debug for Alive {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Alive")
+            .field("found", &self.found.len())
+            .field("watches", &self.watches.len())
+            .finish()
     }
 }
 
-/// The vehicles whose live token of `role` answers a query of `vehicle`'s
-/// tokens (`vehicle`, or nothing).
-async fn alive_tokens(session: &zenoh::Session, role: Role, vehicle: &str) -> Vec<String> {
-    let mut found = Vec::new();
-    let asked = format!("{}/**", keys::alive(vehicle, role));
-    if let Ok(replies) = session
-        .liveliness()
-        .get(&asked)
-        .timeout(Duration::from_millis(200))
-        .await
-    {
-        while let Ok(reply) = replies.recv_async().await {
-            if let Ok(sample) = reply.result() {
-                // The tokens read as the service's own host reads them.
-                if let Some(
-                    crate::host::HostEvent::ActiveUp(v)
-                    | crate::host::HostEvent::StandbyUp { vehicle: v, .. },
-                ) = crate::driver::presence(role, sample.key_expr().as_str(), true)
-                {
-                    found.push(v);
-                }
-            }
-        }
+impl Alive {
+    pub fn contains(&self, vehicle: &str) -> bool {
+        self.found.contains(vehicle)
     }
-    found
 }
 
 /// Declares one vehicle's key to the session (and its peers): samples on it

@@ -336,6 +336,10 @@ impl Service for Identifier {
     fn asks_at_join(&self) -> bool {
         self.cfg.query_model
     }
+
+    fn has_model(&self, core: &IdentifierCore) -> bool {
+        core.current().is_some()
+    }
 }
 
 /// Runs the identifier until `shutdown` resolves.

@@ -242,7 +242,7 @@ pub async fn replay(
         let found = fleet::wait_alive(session, *role, &vehicles, opts.wait).await;
         let missing: Vec<String> = vehicles
             .iter()
-            .filter(|v| !found.contains(*v))
+            .filter(|v| !found.contains(v))
             .cloned()
             .collect();
         if !missing.is_empty() {

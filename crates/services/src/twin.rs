@@ -84,6 +84,10 @@ pub struct TwinSettings {
     pub wait: Option<Duration>,
     /// Services to wait for (default: the controller).
     pub wait_for: Vec<Role>,
+    /// The vehicles whose services `wait_for` waits for (None: this twin's
+    /// own). A fleet split into partitions starts every partition's
+    /// mission at once by naming the whole fleet (and `Role::Twin`).
+    pub wait_vehicles: Option<Vec<String>>,
     /// Realtime: simulated seconds per wall second (1 = real time; 10 runs
     /// the 100 Hz loop at 1 kHz of wall clock). Ignored in lockstep.
     pub speedup: f64,
@@ -122,6 +126,7 @@ impl TwinSettings {
             log_out: None,
             wait: Some(Duration::from_secs(10)),
             wait_for: vec![Role::Controller],
+            wait_vehicles: None,
             speedup: 1.0,
             group_spacing: DEFAULT_GROUP_SPACING,
         }
@@ -416,6 +421,8 @@ struct Twin {
     log: Mutex<Option<LogFile>>,
     /// When the mission's first step went out (ms since the Unix epoch).
     started_unix_ms: std::sync::atomic::AtomicU64,
+    /// The watches `--wait-for` waited on, kept to the end of the run.
+    waited: Mutex<Vec<fleet::Alive>>,
 }
 
 impl Twin {
@@ -519,12 +526,14 @@ impl Service for Twin {
     ) -> Pin<Box<dyn Future<Output = ()> + Send + 'a>> {
         Box::pin(async move {
             let Some(wait) = self.cfg.wait else { return };
+            let vehicles = self.cfg.wait_vehicles.as_deref().unwrap_or(vehicles);
             for role in &self.cfg.wait_for {
                 let found = fleet::wait_alive(session, *role, vehicles, wait).await;
-                let missing = vehicles.iter().filter(|v| !found.contains(*v)).count();
+                let missing = vehicles.iter().filter(|v| !found.contains(v)).count();
                 if missing > 0 {
                     warn!(service = %role, missing, "starting before every vehicle has its {role}");
                 }
+                (self.waited.lock().unwrap_or_else(|p| p.into_inner())).push(found);
             }
             self.started_unix_ms.store(
                 auvtwin_domain::unix_ns() / 1_000_000,
@@ -599,6 +608,7 @@ pub async fn run(
         groups,
         log: Mutex::new(log),
         started_unix_ms: std::sync::atomic::AtomicU64::new(auvtwin_domain::unix_ns() / 1_000_000),
+        waited: Mutex::new(Vec::new()),
     };
     let outcome = auvtwin_node::driver::run(twin, settings, session, shutdown).await?;
     let started_unix_ms = outcome

@@ -15,6 +15,8 @@ pub(super) struct Context<'a, S: Service> {
     pub(super) left: u64,
     pub(super) takeovers: Vec<(String, f64)>,
     pub(super) started: Instant,
+    /// The cores' model queries, waiting for the service's budget.
+    pub(super) asks: AskQueue,
 }
 
 impl<'a, S: Service> Context<'a, S> {
@@ -36,6 +38,7 @@ impl<'a, S: Service> Context<'a, S> {
             left: 0,
             takeovers: Vec::new(),
             started: Instant::now(),
+            asks: AskQueue::new(Instant::now()),
         }
     }
 
@@ -53,6 +56,7 @@ impl<'a, S: Service> Context<'a, S> {
             .map(<[String]>::to_vec)
             .unwrap_or_default();
         let mut host_timer = Box::pin(tokio::time::sleep(Duration::from_secs(3600)));
+        let mut ask_timer = Box::pin(tokio::time::sleep(Duration::from_secs(3600)));
         tokio::pin!(shutdown);
         // Until the listed vehicles are answered, then the service's own wait.
         let mut starting = svc.start().is_some();
@@ -64,6 +68,9 @@ impl<'a, S: Service> Context<'a, S> {
                 host_timer
                     .as_mut()
                     .reset(tokio::time::Instant::from_std(at));
+            }
+            if let Some(at) = self.asks.next_at() {
+                ask_timer.as_mut().reset(tokio::time::Instant::from_std(at));
             }
             if starting && first.iter().all(|v| host.answers(v)) {
                 starting = false;
@@ -93,11 +100,14 @@ impl<'a, S: Service> Context<'a, S> {
                     host_timer.as_mut().reset(tokio::time::Instant::now() + Duration::from_secs(3600));
                 }
                 Some(first) = inbox.asks.recv() => {
-                    let mut asked = vec![first];
+                    self.asks.push(first);
                     while let Ok(v) = inbox.asks.try_recv() {
-                        asked.push(v);
+                        self.asks.push(v);
                     }
-                    self.ask(&asked).await;
+                    self.flush_asks().await;
+                }
+                _ = &mut ask_timer, if self.asks.next_at().is_some() => {
+                    self.flush_asks().await;
                 }
                 due = status_clock.tick() => self.put_statuses(Some(due)).await,
                 _ = second.tick() => {
@@ -537,6 +547,21 @@ impl<'a, S: Service> Context<'a, S> {
         });
     }
 
+    /// Asks for the models of the waiting vehicles the budget lets out
+    /// (every one in one query for a prefix set with many waiting).
+    pub(super) async fn flush_asks(&mut self) {
+        let one_query = self.shared.set.prefix().is_some() && self.asks.len() > ASK_ONE_QUERY;
+        let shared = self.shared.clone();
+        let asked = self.asks.take(Instant::now(), one_query, |v| {
+            shared
+                .get(v)
+                .is_some_and(|v| !shared.svc.has_model(&v.core()))
+        });
+        if !asked.is_empty() {
+            self.ask(&asked).await;
+        }
+    }
+
     /// Asks for the models of `asked` and hands the replies to the worker.
     pub(super) async fn ask(&self, asked: &[String]) {
         let declared = |v: &String| {
@@ -571,26 +596,57 @@ impl<'a, S: Service> Context<'a, S> {
     /// Asks for `ids`' models and handles the replies before they are
     /// answered. With other nodes on the network a query sent right after
     /// opening can go out before this session has met the identifier:
-    /// asked up to three times, 250 ms apart.
-    pub(super) async fn ask_now(&self, ids: &[String]) {
+    /// asked up to three times, 250 ms apart, each time for the vehicles
+    /// still without one. A fleet joining asks for its first
+    /// [`JOIN_ASKS`] this way and queues the rest for the budget (each
+    /// query costs the router about a millisecond here, on the link the
+    /// service's commands take: a thousand at once, three times, held a
+    /// thousand vehicles' first commands back for seconds); what they
+    /// wait for still comes by subscription when it is published.
+    pub(super) async fn ask_now(&mut self, ids: &[String]) {
         let Some(port) = self.shared.svc.model_reply_port() else {
             return;
         };
-        // One query for a prefix set; else one per vehicle (asked
-        // together), never wider than the vehicles served: an identity
-        // that reads only its own vehicles may ask no more.
-        let asked: Vec<String> = match (ids, svc_prefix(&self.shared)) {
-            ([one], _) => vec![keys::model_query(one)],
-            (_, Some(p)) => vec![keys::every_model_query(p)],
-            _ => ids.iter().map(|v| keys::model_query(v)).collect(),
+        let prefix = svc_prefix(&self.shared).map(str::to_string);
+        let ids = match (ids, &prefix) {
+            ([_], _) | (_, Some(_)) => ids,
+            _ => {
+                let (now, later) = ids.split_at(ids.len().min(JOIN_ASKS));
+                for v in later {
+                    self.asks.push(v.clone());
+                }
+                now
+            }
         };
         let info = self.session.info();
         let remote =
             info.peers_zid().await.next().is_some() || info.routers_zid().await.next().is_some();
+        let svc = self.shared.svc.clone();
+        let lacking = |ids: &[String]| -> Vec<String> {
+            (ids.iter())
+                .filter(|v| !self.shared.get(v).is_some_and(|v| svc.has_model(&v.core())))
+                .cloned()
+                .collect()
+        };
         for attempt in 0..if remote { 3 } else { 1 } {
             if attempt > 0 {
                 tokio::time::sleep(Duration::from_millis(250)).await;
             }
+            let missing = match attempt {
+                0 => ids.to_vec(),
+                _ => lacking(ids),
+            };
+            if missing.is_empty() {
+                break;
+            }
+            // One query for a prefix set; else one per vehicle (asked
+            // together), never wider than the vehicles served: an identity
+            // that reads only its own vehicles may ask no more.
+            let asked: Vec<String> = match (&missing[..], &prefix) {
+                ([one], _) => vec![keys::model_query(one)],
+                (_, Some(p)) => vec![keys::every_model_query(p)],
+                _ => missing.iter().map(|v| keys::model_query(v)).collect(),
+            };
             let got: Vec<(String, Vec<u8>)> = futures::future::join_all(
                 asked
                     .iter()
@@ -617,13 +673,6 @@ impl<'a, S: Service> Context<'a, S> {
                 }
             })
             .await;
-            let svc = &self.shared.svc;
-            let all_have = ids
-                .iter()
-                .all(|v| self.shared.get(v).is_some_and(|v| svc.has_model(&v.core())));
-            if all_have {
-                break;
-            }
         }
     }
 

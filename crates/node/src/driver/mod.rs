@@ -35,6 +35,7 @@ use crate::fleet::{self, StatusClock, Statuses, Traffic};
 use crate::host::{FleetHost, HostAction, HostEvent, HostSettings};
 use crate::NodeError;
 
+mod asks;
 mod context;
 mod timers;
 mod vehicle;
@@ -42,6 +43,7 @@ mod watch;
 
 pub(crate) use watch::presence;
 
+use asks::*;
 use context::*;
 use timers::*;
 pub use vehicle::Vehicle;
@@ -400,3 +402,7 @@ const MODEL_QUERY: Duration = Duration::from_millis(500);
 /// More vehicles than this asking at once, with a prefix set: one query
 /// for the prefix instead of one per vehicle.
 const ASK_ONE_QUERY: usize = 8;
+
+/// Vehicles a service asks for at once as it joins (the rest wait for the
+/// budget of [`asks`]).
+const JOIN_ASKS: usize = 50;

@@ -29,18 +29,13 @@ pub(super) async fn watch(
     let mut subs = Vec::with_capacity(exprs.len());
     for expr in exprs {
         let tx = tx.clone();
-        let sub = session
-            .liveliness()
-            .declare_subscriber(expr.clone())
-            .history(true)
-            .callback(move |s| {
-                let up = s.kind() == zenoh::sample::SampleKind::Put;
-                if let Some(ev) = presence(role, s.key_expr().as_str(), up) {
-                    let _ = tx.send(ev);
-                }
-            })
-            .await
-            .map_err(NodeError::zenoh("watching liveliness", expr))?;
+        let sub = fleet::watch_tokens(session, &expr, move |key, up| {
+            if let Some(ev) = presence(role, key, up) {
+                let _ = tx.send(ev);
+            }
+        })
+        .await
+        .map_err(NodeError::zenoh("watching liveliness", expr))?;
         subs.push(sub);
     }
     Ok(subs)
