@@ -1016,3 +1016,80 @@ fn a_standby_started_before_with_or_after_the_active_controller_never_doubles_it
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A controller joining 80 vehicles at once asks for the first 50 models
+/// together and queues the other 30 under its query budget: every vehicle
+/// still gets its model by query (the identifier's history version, never
+/// published on this network), and each is asked for once, not re-asked.
+#[test]
+fn a_controller_joining_more_vehicles_than_it_asks_at_once_gets_every_model_asking_each_once() {
+    let _serial = SERIAL.blocking_lock();
+    const N: usize = 80;
+    let dir = scratch("join80");
+    let model = fitted_model(&dir);
+    let history = dir.join("models");
+    for i in 1..=N {
+        let d = history.join(format!("j{i}"));
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::copy(&model, d.join("model-0000000001.json")).unwrap();
+    }
+    let port = free_port();
+    let ep = endpoint(port);
+    let mut router = spawn(&["router", "-l", &ep]);
+    wait_for_port(port);
+    let set = format!("j{{1..{N}}}");
+    let client = ["--mode", "client", "-e", ep.as_str()];
+    let run = |head: &[&str]| {
+        let a: Vec<&str> = head.iter().chain(client.iter()).copied().collect();
+        spawn(&a)
+    };
+    let hist = history.to_str().unwrap();
+    let mut ident = run(&[
+        "identifier",
+        "--vehicles",
+        &set,
+        "--history",
+        hist,
+        "--no-drift",
+        "--json",
+    ]);
+    wait_alive(port, &format!("auv/j{N}/alive/identifier"), 1);
+    let mut ctl = run(&["controller", "--vehicles", &set, "--json"]);
+    wait_alive(port, &format!("auv/j{N}/alive/controller"), 1);
+    let mut twin = run(&strs(&realtime_twin(&set, 600)));
+    assert_eq!(wait_exit(&mut twin, 90.0), Some(0), "twin exit status");
+    let tw = json_of(twin);
+    assert_eq!(interrupt(&mut ctl).0, Some(0));
+    assert_eq!(interrupt(&mut ident).0, Some(0));
+    let (c, id) = (json_of(ctl), json_of(ident));
+    let per = |r: &serde_json::Value| r["per_vehicle"].as_array().unwrap().clone();
+    assert_eq!(per(&c).len(), N, "the controller's vehicles");
+    assert_eq!(tw["conflicts"], 0);
+    for v in per(&c) {
+        let name = v["vehicle"].as_str().unwrap();
+        let first = v["model_swaps"][0][1].as_u64();
+        assert_eq!(
+            first,
+            Some(1),
+            "{name}: its first model is the history's version 1, asked for: {v}"
+        );
+        let mpc = v["first_mpc_step"].as_u64();
+        assert!(
+            mpc.is_some_and(|k| k <= 450),
+            "{name}: first MPC step {mpc:?} of 600"
+        );
+    }
+    // Each vehicle's model asked for once: the identifier answered 80
+    // queries (a join that re-asked every vehicle answered 160-240).
+    let answered: u64 = per(&id)
+        .iter()
+        .map(|v| v["queries_answered"].as_u64().expect("queries_answered"))
+        .sum();
+    eprintln!("the identifier answered {answered} model queries for {N} vehicles");
+    assert!(
+        (N as u64..=N as u64 + 5).contains(&answered),
+        "{answered} model queries answered for {N} vehicles"
+    );
+    assert_eq!(interrupt(&mut router).0, Some(0));
+    let _ = std::fs::remove_dir_all(&dir);
+}

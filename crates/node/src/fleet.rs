@@ -340,8 +340,9 @@ impl ModelSource {
     }
 }
 
-/// Asks every model queryable on `key` ([`keys::model_query`] of a vehicle,
-/// or [`keys::EVERY_MODEL_QUERY`]) and collects the replies as (key, payload); a query that
+/// Asks every other session's model queryable on `key`
+/// ([`keys::model_query`] of a vehicle, or [`keys::EVERY_MODEL_QUERY`]) and
+/// collects the replies as (key, payload); a query that
 /// fails is logged and gives none.
 pub async fn ask_models(
     session: &zenoh::Session,
@@ -352,6 +353,10 @@ pub async fn ask_models(
     match session
         .get(key)
         .target(zenoh::query::QueryTarget::All)
+        // Never this session's own queryable: an identifier asking for the
+        // held models at start answered its own query (every vehicle's
+        // model encoded for nothing).
+        .allowed_destination(zenoh::sample::Locality::Remote)
         // Every reply, not one per key: a hostile responder's reply on the
         // held key must not hide a controller's genuine one (each is checked
         // by the service, the newest it trusts taken).
@@ -387,6 +392,10 @@ pub async fn ask_models_into(
     let asked = session
         .get(key)
         .target(zenoh::query::QueryTarget::All)
+        // Never this session's own queryable: an identifier asking for the
+        // held models at start answered its own query (every vehicle's
+        // model encoded for nothing).
+        .allowed_destination(zenoh::sample::Locality::Remote)
         // Every reply, not one per key: a hostile responder's reply on the
         // held key must not hide a controller's genuine one (each is checked
         // by the service, the newest it trusts taken).

@@ -552,11 +552,9 @@ impl<'a, S: Service> Context<'a, S> {
     pub(super) async fn flush_asks(&mut self) {
         let one_query = self.shared.set.prefix().is_some() && self.asks.len() > ASK_ONE_QUERY;
         let shared = self.shared.clone();
-        let asked = self.asks.take(Instant::now(), one_query, |v| {
-            shared
-                .get(v)
-                .is_some_and(|v| !shared.svc.has_model(&v.core()))
-        });
+        let asked = self
+            .asks
+            .take(Instant::now(), one_query, |v| shared.lacks_model(v));
         if !asked.is_empty() {
             self.ask(&asked).await;
         }
@@ -597,7 +595,8 @@ impl<'a, S: Service> Context<'a, S> {
     /// answered. With other nodes on the network a query sent right after
     /// opening can go out before this session has met the identifier:
     /// asked up to three times, 250 ms apart, each time for the vehicles
-    /// still without one. A fleet joining asks for its first
+    /// still without a model and without a reply (a model received may
+    /// still be on its way through the worker). A fleet joining asks for its first
     /// [`JOIN_ASKS`] this way and queues the rest for the budget (each
     /// query costs the router about a millisecond here, on the link the
     /// service's commands take: a thousand at once, three times, held a
@@ -621,20 +620,17 @@ impl<'a, S: Service> Context<'a, S> {
         let info = self.session.info();
         let remote =
             info.peers_zid().await.next().is_some() || info.routers_zid().await.next().is_some();
-        let svc = self.shared.svc.clone();
-        let lacking = |ids: &[String]| -> Vec<String> {
-            (ids.iter())
-                .filter(|v| !self.shared.get(v).is_some_and(|v| svc.has_model(&v.core())))
-                .cloned()
-                .collect()
-        };
+        let mut replied = std::collections::HashSet::new();
         for attempt in 0..if remote { 3 } else { 1 } {
             if attempt > 0 {
                 tokio::time::sleep(Duration::from_millis(250)).await;
             }
-            let missing = match attempt {
+            let missing: Vec<String> = match attempt {
                 0 => ids.to_vec(),
-                _ => lacking(ids),
+                _ => (ids.iter())
+                    .filter(|v| !replied.contains(v.as_str()) && self.shared.lacks_model(v))
+                    .cloned()
+                    .collect(),
             };
             if missing.is_empty() {
                 break;
@@ -656,6 +652,11 @@ impl<'a, S: Service> Context<'a, S> {
             .into_iter()
             .flatten()
             .collect();
+            for (k, _) in &got {
+                if let Some(k) = keys::parse(k) {
+                    replied.insert(k.vehicle.to_string());
+                }
+            }
             let shared = self.shared.clone();
             let _ = tokio::task::spawn_blocking(move || {
                 for (k, p) in got {

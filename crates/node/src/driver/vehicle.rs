@@ -125,6 +125,12 @@ impl<S: Service> Shared<S> {
             .cloned()
     }
 
+    /// A vehicle served here that still has no model (one no longer
+    /// served lacks nothing: it is not asked for).
+    pub(super) fn lacks_model(&self, v: &str) -> bool {
+        self.get(v).is_some_and(|v| !self.svc.has_model(&v.core()))
+    }
+
     /// Keeps a sample of a vehicle not served yet (or, served meanwhile,
     /// hands it on).
     pub(super) fn stash(
