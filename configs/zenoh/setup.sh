@@ -5,6 +5,7 @@
 #   configs/zenoh/setup.sh OUT_DIR ROUTER_HOST[:PORT] [--vehicles SPEC]
 #       [--identity NAME --vehicles SPEC]... [--signing-pub identifier-NAME=FILE]...
 #       [--revoke NAME]... [--ca-pass-file FILE] [--force] [MORE_ROUTER_NAMES...]
+#       [--mesh-router NAME=HOST[:PORT]]... [--at ROUTER]
 #
 # OUT_DIR is a new or empty folder, or one an earlier run made (it holds
 # .auvtwin-setup). Run again into the same folder, with vehicles or
@@ -39,6 +40,20 @@
 # public key of a signing key made on that identifier's host (openssl
 # genpkey -algorithm ed25519), which then never leaves it.
 #
+# --mesh-router NAME=HOST[:PORT] adds a router to a secured mesh (one
+# router per host, each serving its host's services): its identity is
+# router-NAME, with a certificate for HOST (serving its clients, and shown
+# to the routers it connects to), a password in router-users.txt and a
+# config router-NAME.json5 that listens on PORT (default 7447) and connects
+# to the main router and to every mesh router listed before it (each pair
+# of routers once). Every router's access control is the same, with one
+# more rule: another router of the mesh (by its certificate's name) may
+# exchange everything on auv/** with it; each router still enforces its
+# own clients' rules. --at ROUTER, after --identity NAME --vehicles SPEC,
+# makes that identity a client of router-ROUTER (the mesh router of that
+# name) instead of the main router. Each router's bundle,
+# hosts/router-NAME/, is copied to its host like the main router's.
+#
 # --revoke NAME takes an identity out for good: it is in no access rule,
 # has no password and no bundle, on this run and every later one (the names
 # are kept in revoked.txt; its certificate is still signed by the CA, so
@@ -54,7 +69,7 @@ set -eu
 umask 077
 
 usage() {
-    echo "usage: $0 OUT_DIR ROUTER_HOST[:PORT] [--vehicles SPEC] [--identity NAME --vehicles SPEC]... [--signing-pub identifier-NAME=FILE]... [--revoke NAME]... [--ca-pass-file FILE] [--force] [MORE_ROUTER_NAMES...]" >&2
+    echo "usage: $0 OUT_DIR ROUTER_HOST[:PORT] [--vehicles SPEC] [--identity NAME --vehicles SPEC [--at ROUTER]]... [--signing-pub identifier-NAME=FILE]... [--revoke NAME]... [--ca-pass-file FILE] [--force] [--mesh-router NAME=HOST[:PORT]]... [MORE_ROUTER_NAMES...]" >&2
     exit 2
 }
 die() {
@@ -78,14 +93,20 @@ check_host() {
     printf '%s' "$1" | grep -Eq '^([A-Za-z0-9.-]+|\[[0-9A-Fa-f:.]+\])$' ||
         die "router name $(printf '%s' "$1" | od -An -c | tr -s ' ') is not a host name or an IP address"
 }
-case $router in
-    \[*\]:*) host=${router%:*}; port=${router##*:} ;;
-    \[*\]) host=$router; port=7447 ;;
-    *:*) host=${router%:*}; port=${router##*:} ;;
-    *) host=$router; port=7447 ;;
-esac
-check_host "$host"
-printf '%s' "$port" | grep -Eq '^[0-9]{1,5}$' || die "router port '$port' is not a number"
+# hostport HOST[:PORT]: sets h and p (default port 7447), or an error naming it.
+hostport() {
+    case $1 in
+        \[*\]:*) h=${1%:*}; p=${1##*:} ;;
+        \[*\]) h=$1; p=7447 ;;
+        *:*) h=${1%:*}; p=${1##*:} ;;
+        *) h=$1; p=7447 ;;
+    esac
+    check_host "$h"
+    printf '%s' "$p" | grep -Eq '^[0-9]{1,5}$' || die "router port '$p' is not a number"
+}
+hostport "$router"
+host=$h
+port=$p
 
 # expand SPEC: one vehicle id per line, or an error naming SPEC; the same
 # rules as the services' --vehicles (no '*': an identity lists its vehicles).
@@ -130,6 +151,9 @@ vehicles=""
 revoke=""     # identity names to revoke now (kept in revoked.txt)
 capass=""     # the file holding the CA key's passphrase, if it is encrypted
 imports=""    # lines "identifier-NAME /absolute/path/of/its/public-key.pem"
+meshes=""     # lines "router-NAME HOST PORT", in the order given
+placed=""     # lines "IDENTITY router-NAME": an identity at a mesh router
+last=""       # the identity --at places
 extra=""      # lines "NAME SPEC-expanded-comma-list"
 pending=""
 names=""
@@ -141,6 +165,7 @@ while [ $# -gt 0 ]; do
             if [ -n "$pending" ]; then
                 extra="$extra$pending $(printf '%s\n' "$list" | paste -sd, -)
 "
+                last=$pending
                 pending=""
             else
                 vehicles=$list
@@ -176,12 +201,34 @@ while [ $# -gt 0 ]; do
             capass=$2
             case $capass in /*) ;; *) capass=$(pwd)/$capass ;; esac
             shift 2 ;;
+        --mesh-router)
+            [ $# -ge 2 ] || usage
+            printf '%s' "$2" | grep -Eq '^[A-Za-z0-9_-]{1,32}=.' ||
+                die "--mesh-router $2: must be NAME=HOST[:PORT], NAME 1 to 32 letters, digits, _ or -"
+            mname=router-${2%%=*}
+            hostport "${2#*=}"
+            printf '%s' "$meshes" | awk -v n="$mname" '$1 == n { f = 1 } END { exit f }' ||
+                die "--mesh-router $2: router ${2%%=*} is listed twice"
+            meshes="$meshes$mname $h $p
+"
+            shift 2 ;;
+        --at)
+            [ $# -ge 2 ] || usage
+            [ -n "$last" ] && [ -z "$pending" ] || die "--at $2 must follow --identity NAME --vehicles SPEC"
+            placed="$placed$last router-$2
+"
+            last=""
+            shift 2 ;;
         --force) force=1; shift ;;
         -*) die "unknown option $1" ;;
         *) check_host "$1"; names="$names $1"; shift ;;
     esac
 done
 [ -z "$pending" ] || die "--identity $pending needs --vehicles SPEC"
+printf '%s' "$placed" | while read -r name at; do
+    [ -z "$name" ] || printf '%s' "$meshes" | awk -v n="$at" '$1 == n { f = 1 } END { exit !f }' ||
+        die "--at ${at#router-} (for $name): there is no --mesh-router ${at#router-}=HOST[:PORT]"
+done || exit 1
 [ -n "$vehicles" ] || vehicles=auv1
 command -v openssl >/dev/null || die "openssl not found"
 
@@ -227,6 +274,10 @@ done
 for name in $(printf '%s' "$extra" | awk '{print $1}'); do
     ! grep -qx "$name" revoked.txt ||
         die "--identity $name: $name was revoked (its certificate is still signed by this CA): give the service another name"
+done
+for name in $(printf '%s' "$meshes" | awk '{print $1}'); do
+    ! grep -qx "$name" revoked.txt ||
+        die "--mesh-router ${name#router-}: $name was revoked (its certificate is still signed by this CA): give the router another name"
 done
 revoked() {
     awk -v list="$(cat revoked.txt)" -v keep="$1" '
@@ -380,6 +431,15 @@ acl() {
         permission: "allow",
         key_exprs: ["auv/**"],
       },
+      {
+        // The routers of a mesh carry everything on auv/** between them
+        // (each enforces its own clients' rules).
+        id: "mesh",
+        messages: ["put", "delete", "declare_subscriber", "declare_queryable", "query", "reply", "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"],
+        flows: ["ingress", "egress"],
+        permission: "allow",
+        key_exprs: ["auv/**"],
+      },
 EOF
     printf '%s\n' "$identities" | while read -r name role list; do
         case $role in
@@ -420,12 +480,19 @@ EOF
     printf '%s\n' "$identities" | while read -r name role list; do
         printf '      { id: "%s", cert_common_names: ["%s"], usernames: ["%s"] },\n' "$name" "$name" "$name"
     done
+    # A router is known by its certificate alone: the router a mesh router
+    # connects to sends no password back.
+    for name in $routers; do
+        printf '      { id: "%s", cert_common_names: ["%s"] },\n' "$name" "$name"
+    done
     echo "    ],"
     echo "    policies: ["
     all=$(printf '%s\n' "$identities" | awk '{printf "%s\"%s\"", (NR > 1 ? ", " : ""), $1}')
     fleet=$(printf '%s\n' "$identities" | awk '$2 == "visualizer" || $2 == "operator" {printf "%s\"%s\"", (n++ ? ", " : ""), $1}')
     printf '      { id: "everyone", rules: ["declarations"], subjects: [%s] },\n' "$all"
     printf '      { id: "fleet", rules: ["fleet-read", "fleet-receive"], subjects: [%s] },\n' "$fleet"
+    printf '      { id: "mesh", rules: ["mesh"], subjects: [%s] },\n' \
+        "$(printf '%s\n' $routers | awk '{printf "%s\"%s\"", (NR > 1 ? ", " : ""), $1}')"
     printf '%s\n' "$identities" | while read -r name role list; do
         rules="\"$name-put\""
         case $role in twin | controller | identifier) rules="$rules, \"$name-read\", \"$name-receive\"" ;; esac
@@ -466,16 +533,26 @@ EOF
     echo "  ],"
 }
 
-# fill TEMPLATE NAME PASSWORD: the template with the comment lines for
-# setup.sh dropped, placeholders filled, and the lines @LIMITS@ and @ACL@
-# replaced by the blocks made once below.
+# fill TEMPLATE NAME PASSWORD [ROUTER]: the template with the comment lines
+# for setup.sh dropped, placeholders filled (a client's router, by default
+# the main one; a router's listening port and the routers it connects to),
+# and the lines @LIMITS@ and @ACL@ replaced by the blocks made once below.
 fill() {
+    at=$(printf '%s\n' "$all_routers" | awk -v n="${4:-router}" '$1 == n')
+    # shellcheck disable=SC2086
+    set -- "$1" "$2" "$3" $at
+    connects=$(printf '%s\n' "$all_routers" | awk -v n="$2" '
+        $1 == n { exit } NF { printf "%s\"tls/%s:%s\"", (k++ ? ", " : ""), $2, $3 }')
     sed -e '/^ *\/\/!/d' -e "s|@ROLE@|$2|g" -e "s|@PASSWORD@|$3|g" \
-        -e "s|@ROUTER@|$host:$port|g" -e "s|@LISTEN@|0.0.0.0:$port|g" "$1" |
+        -e "s|@ROUTER@|$5:$6|g" -e "s|@LISTEN@|0.0.0.0:$6|g" -e "s|@CONNECT@|$connects|g" "$1" |
         awk '/@LIMITS@/ { while ((getline l < ".limits.tmp") > 0) print l; close(".limits.tmp"); next }
              /@ACL@/ { while ((getline l < ".acl.tmp") > 0) print l; close(".acl.tmp"); next }
              { print }'
 }
+# Every router: NAME HOST PORT, the main one first, then the mesh's in the
+# order given (each connects to those before it).
+all_routers=$(printf 'router %s %s\n%s' "$host" "$port" "$meshes")
+routers=$(printf '%s\n' "$all_routers" | awk 'NF {print $1}')
 limits >.limits.tmp
 acl >.acl.tmp
 rm -f .made.tmp
@@ -490,6 +567,18 @@ subjectAltName=$san"
 [ -f .router-users.old ] || : >.router-users.old
 : >router-users.txt
 fill "$here/router.json5" router "$(openssl rand -hex 16)" >router.json5
+# A mesh router: its certificate (for its host, and as a client of the
+# routers it connects to), its password in the dictionary, its config.
+printf '%s' "$meshes" | while read -r name mhost mport; do
+    [ -n "$name" ] || continue
+    msan=$(printf '%s' "$mhost" | tr -d '[]')
+    if printf '%s' "$msan" | grep -Eq '^[0-9.]+$|:'; then msan="IP:$msan"; else msan="DNS:$msan"; fi
+    cert "$name" "extendedKeyUsage=serverAuth,clientAuth
+subjectAltName=$msan"
+    pw=$(openssl rand -hex 16)
+    printf '%s:%s\n' "$name" "$pw" >>router-users.txt
+    fill "$here/router.json5" "$name" "$pw" "$name" >"$name.json5"
+done
 printf '%s\n' "$identities" | while read -r name role list; do
     pw=""
     if kept "$name"; then
@@ -501,7 +590,8 @@ printf '%s\n' "$identities" | while read -r name role list; do
         echo "$name" >>.made.tmp
     fi
     printf '%s:%s\n' "$name" "$pw" >>router-users.txt
-    fill "$here/client.json5" "$name" "$pw" >"$name.json5"
+    at=$(printf '%s' "$placed" | awk -v n="$name" '$1 == n { print $2 }')
+    fill "$here/client.json5" "$name" "$pw" "${at:-router}" >"$name.json5"
 done
 rm -f ca.srl .router-users.old
 
@@ -547,6 +637,9 @@ bundle() {
     cp ca.pem "$name.pem" "$name-key.pem" "$name.json5" "$@" "hosts/$name/"
 }
 bundle router router-users.txt
+for name in $routers; do
+    [ "$name" = router ] || bundle "$name" router-users.txt
+done
 printf '%s\n' "$identities" | while read -r name role list; do
     case $role in
         identifier)
@@ -568,6 +661,10 @@ count=$(printf '%s\n' "$identities" | wc -l | tr -d ' ')
 made=$( [ -f .made.tmp ] && wc -l <.made.tmp | tr -d ' ' || echo 0)
 if [ -f model-signing.key ]; then
     echo "$out: model-signing.key (one key for every identifier, an earlier version's) is no longer bundled: each identifier has its own key now; redeploy the identifiers' and controllers' bundles" >&2
+fi
+meshed=$(printf '%s' "$meshes" | awk 'NF {printf "%s%s", (n++ ? ", " : ""), $1}')
+if [ -n "$meshed" ]; then
+    echo "$out: the mesh routers $meshed (hosts/ bundles; each connects to the main router and to those listed before it): redeploy every router's bundle"
 fi
 if [ "$kept_ca" = 1 ]; then
     echo "$out: the CA and the model-signing keys kept; $count client identities ($made made now, the others kept with their keys and passwords) and the router (configs for router $host:$port), hosts/ bundles: redeploy the router's and the new identities' bundles"

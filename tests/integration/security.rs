@@ -25,6 +25,11 @@ impl Secrets {
     /// The deployment of vehicles auv1 and auv2 (one identity per role and
     /// vehicle) and `controller-fleet` for auv2 and auv3.
     pub(super) fn make(tag: &str, port: u16) -> Secrets {
+        Self::make_with(tag, port, &[])
+    }
+
+    /// The same deployment with `more` of setup.sh's arguments.
+    pub(super) fn make_with(tag: &str, port: u16, more: &[&str]) -> Secrets {
         let dir = std::env::temp_dir().join(format!("auvtwin-sec-{tag}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/zenoh/setup.sh");
@@ -34,6 +39,7 @@ impl Secrets {
             .arg(format!("localhost:{port}"))
             .args(["--vehicles", "auv{1..2}"])
             .args(["--identity", "controller-fleet", "--vehicles", "auv2,auv3"])
+            .args(more)
             .arg("127.0.0.1")
             .output()
             .expect("run configs/zenoh/setup.sh (needs sh and openssl)");
@@ -60,10 +66,16 @@ impl Secrets {
     /// level is `AUVTWIN_ROUTER_LOG` if set (which also keeps the folder,
     /// with router.log, after the test).
     pub(super) fn router(&self) -> super::support::Proc {
-        let log = std::fs::File::create(self.dir.join("router.log")).unwrap();
+        self.router_named("router", self.port)
+    }
+
+    /// Starts the router `name` (a mesh router: `router-NAME`) listening
+    /// on `port`, as [`Secrets::router`] (its log `NAME.log`).
+    pub(super) fn router_named(&self, name: &str, port: u16) -> super::support::Proc {
+        let log = std::fs::File::create(self.dir.join(format!("{name}.log"))).unwrap();
         let router = Command::new(binary())
             .current_dir(&self.dir)
-            .args(["router", "-c", self.config("router").to_str().unwrap()])
+            .args(["router", "-c", self.config(name).to_str().unwrap()])
             .env(
                 "RUST_LOG",
                 std::env::var("AUVTWIN_ROUTER_LOG")
@@ -75,7 +87,7 @@ impl Secrets {
             .map(super::support::Proc::new)
             .expect("spawn the router");
         let t0 = std::time::Instant::now();
-        while std::net::TcpStream::connect(("127.0.0.1", self.port)).is_err() {
+        while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
             assert!(
                 t0.elapsed() < Duration::from_secs(10),
                 "router did not listen"
@@ -102,6 +114,16 @@ impl Secrets {
             );
             std::thread::sleep(Duration::from_millis(50));
         }
+    }
+
+    /// The files of `name`'s bundle (`hosts/NAME/`), sorted.
+    pub(super) fn bundle_files(&self, name: &str) -> Vec<String> {
+        let mut files: Vec<String> = std::fs::read_dir(self.dir.join("hosts").join(name))
+            .unwrap()
+            .map(|f| f.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        files.sort();
+        files
     }
 
     /// The password `setup.sh` gave `identity`.
@@ -146,13 +168,18 @@ impl Drop for Secrets {
 /// `role`'s credentials answering every state with s = 40. Returns the
 /// largest |s| the twin applied.
 async fn twin_under_commands_from(sec: &Secrets, role: &str, tag: &str) -> f64 {
+    twin_of_under_commands_from(sec, "twin-auv1", role, tag).await
+}
+
+/// [`twin_under_commands_from`] with the twin's identity `twin`.
+async fn twin_of_under_commands_from(sec: &Secrets, twin: &str, role: &str, tag: &str) -> f64 {
     let log = sec.dir.join(format!("twin-{tag}.csv"));
     let mut twin = spawn_in(
         &sec.dir,
         &[
             "twin",
             "-c",
-            sec.config("twin-auv1").to_str().unwrap(),
+            sec.config(twin).to_str().unwrap(),
             // 200 Hz: a command must arrive within a step of its state
             // (over TLS and the router) to be taken.
             "--clock",
@@ -229,13 +256,8 @@ async fn secured_loop_runs_over_tls_from_host_bundles_and_only_its_own_controlle
         bundle("controller-auv1"),
     );
     // A bundle holds only its identity's files and the CA certificate.
-    let mut in_bundle: Vec<String> = std::fs::read_dir(sec.dir.join("hosts/controller-auv1"))
-        .unwrap()
-        .map(|f| f.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
-    in_bundle.sort();
     assert_eq!(
-        in_bundle,
+        sec.bundle_files("controller-auv1"),
         [
             "ca.pem",
             "controller-auv1-key.pem",
@@ -783,6 +805,17 @@ fn setup_sh_refuses_unsafe_names_keeps_every_secret_private_and_bundles_only_wha
         ),
         (vec!["--identity", "controller-x"], "needs --vehicles"),
         (vec!["host;reboot"], "is not a host name"),
+        (vec!["--mesh-router", "b=host;reboot"], "is not a host name"),
+        (vec!["--mesh-router", "b c=h1"], "must be NAME=HOST[:PORT]"),
+        (
+            vec!["--mesh-router", "b=h1", "--mesh-router", "b=h2"],
+            "listed twice",
+        ),
+        (vec!["--at", "b"], "must follow --identity"),
+        (
+            vec!["--identity", "twin-x", "--vehicles", "a1", "--at", "zz"],
+            "there is no --mesh-router zz",
+        ),
     ] {
         let mut all = vec![out, "localhost:7447"];
         all.extend(&args);
@@ -915,4 +948,103 @@ fn a_listener_beyond_loopback_without_tls_is_refused_unless_insecure() {
     super::support::wait_stderr(&mut router, "--insecure: without TLS", 10.0);
     super::support::wait_for_port(port);
     assert_eq!(interrupt(&mut router).0, Some(0));
+}
+
+/// A secured mesh from setup.sh: a second router (`--mesh-router b=…`)
+/// with its own identity connects to the main one over mutual TLS, with
+/// its password; a twin placed at it (`--at b`) is commanded through the
+/// mesh by its controller at the main router, and the access control still
+/// holds across it: another vehicle's controller commands nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_secured_mesh_of_two_routers_carries_the_loop_and_keeps_each_identitys_rules() {
+    let _serial = SERIAL.lock().await;
+    let (port, port_b) = (free_port(), free_port());
+    let b = format!("b=localhost:{port_b}");
+    let sec = Secrets::make_with(
+        "mesh",
+        port,
+        &[
+            "--identity",
+            "twin-far",
+            "--vehicles",
+            "auv1",
+            "--at",
+            "b",
+            "--mesh-router",
+            &b,
+        ],
+    );
+    // Router b's bundle holds its own identity and the dictionary.
+    assert_eq!(
+        sec.bundle_files("router-b"),
+        [
+            "ca.pem",
+            "router-b-key.pem",
+            "router-b.json5",
+            "router-b.pem",
+            "router-users.txt"
+        ]
+    );
+    let far = std::fs::read_to_string(sec.config("twin-far")).unwrap();
+    assert!(
+        far.contains(&format!("tls/localhost:{port_b}")),
+        "twin-far is not a client of router b: {far}"
+    );
+    let mut main = sec.router();
+    let mut router_b = sec.router_named("router-b", port_b);
+    let model = super::support::fitted_model(&sec.dir);
+    let mut twin = spawn_in(
+        &sec.dir,
+        &[
+            "twin",
+            "-c",
+            sec.config("twin-far").to_str().unwrap(),
+            "--steps",
+            "2500",
+            "--json",
+        ],
+    );
+    let mut ctl = spawn_in(
+        &sec.dir,
+        &[
+            "controller",
+            "-c",
+            sec.config("controller-auv1").to_str().unwrap(),
+            "--model",
+            model.to_str().unwrap(),
+            "--json",
+        ],
+    );
+    assert_eq!(wait_exit(&mut twin, 120.0), Some(0), "twin exit status");
+    let twin_report = json_of(twin);
+    assert_eq!(interrupt(&mut ctl).0, Some(0));
+    let ctl_report = json_of(ctl);
+    assert_eq!(twin_report["steps"], 2500);
+    assert!(
+        twin_report["failsafe_steps"].as_u64().unwrap() <= 5,
+        "the loop across the mesh fell back to the failsafe: {twin_report}"
+    );
+    assert!(
+        ctl_report["mpc_steps"].as_u64().unwrap() >= 2400,
+        "{ctl_report}"
+    );
+    // Across the mesh another vehicle's controller still commands nothing;
+    // auv1's own does (the check can fail).
+    let intruder =
+        twin_of_under_commands_from(&sec, "twin-far", "controller-auv2", "intruder").await;
+    assert_eq!(
+        intruder, 0.0,
+        "controller-auv2 commanded auv1 across the mesh"
+    );
+    let own = twin_of_under_commands_from(&sec, "twin-far", "controller-auv1", "own").await;
+    assert!(
+        own >= 39.0,
+        "auv1's controller did not reach it across the mesh ({own})"
+    );
+    assert_eq!(interrupt(&mut router_b).0, Some(0));
+    assert_eq!(interrupt(&mut main).0, Some(0));
+    eprintln!(
+        "secured mesh: {} steps, failsafe {}, controller-auv2 max |s| {intruder}, controller-auv1 {own}",
+        twin_report["steps"], twin_report["failsafe_steps"]
+    );
 }
