@@ -60,8 +60,11 @@ pub enum BenchCommand {
         /// puts went, per session.
         #[arg(long, value_name = "P", default_value_t = 1, conflicts_with_all = ["record", "drift_cost"])]
         partitions: usize,
-        /// With --partitions: every partition on one router (`one`), or a
-        /// router per partition in a mesh on loopback (`mesh`).
+        /// With --partitions: every partition on one router (`one`), a
+        /// router per partition in a mesh on loopback (`mesh`), or each
+        /// partition and its router a network-namespace host of one LAN,
+        /// the routers meshed (`hosts`: needs root and `ip netns`; the
+        /// hosts' CPU, services and router, per host).
         #[arg(long, value_enum, default_value = "one")]
         routers: RoutersArg,
         /// Run the fleet twice, without and then with `auvtwin record` (a
@@ -168,6 +171,7 @@ pub enum BenchCommand {
 pub enum RoutersArg {
     One,
     Mesh,
+    Hosts,
 }
 
 /// A list of figures as one JSON array, or each as its `Display`.
@@ -251,13 +255,14 @@ fn figures(b: BenchCommand) -> Result<String> {
                 group_spacing_us,
                 drift: true,
             };
-            if partitions > 1 || matches!(routers, RoutersArg::Mesh) {
+            if partitions > 1 || !matches!(routers, RoutersArg::One) {
                 let b = bench::PartitionBench {
                     fleet: opts,
                     partitions,
                     routers: match routers {
                         RoutersArg::One => bench::Routers::One,
                         RoutersArg::Mesh => bench::Routers::Mesh,
+                        RoutersArg::Hosts => bench::Routers::Hosts,
                     },
                 };
                 return super::render(&bench::partitions(&b, baseline)?, json);

@@ -5,228 +5,49 @@
 //! its own partition of the fleet, one host cut off and back. Needs root
 //! and `ip netns`; skips, saying so, where they are missing.
 
-use std::process::Command;
 use std::time::Duration;
 
 use super::support::*;
 
-/// The namespaces and links of one test; removed on drop.
-struct Hosts {
-    names: Vec<String>,
-    links: Vec<String>,
-    /// The LAN's bridge (`make_lan`), removed after the links.
-    bridge: Option<String>,
-}
+use auvtwin_bench::netns::Hosts;
 
-impl Hosts {
-    /// `n` namespaces, host i at 10.213.i.2 and the router side at 10.213.i.1.
-    fn make(n: usize) -> Result<Hosts, String> {
-        remove_stale();
-        let tag = std::process::id() % 100_000;
-        let mut hosts = Hosts {
-            names: Vec::new(),
-            links: Vec::new(),
-            bridge: None,
-        };
-        for i in 0..n {
-            let outer = hosts.add(tag, i, &format!("10.213.{i}.2/24"))?;
-            ip(&["addr", "add", &format!("10.213.{i}.1/24"), "dev", &outer])?;
-            ip(&["link", "set", &outer, "up"])?;
-        }
-        Ok(hosts)
-    }
-
-    /// `n` namespaces on one LAN: a bridge in the root namespace at
-    /// 10.214.0.1/24, host i at 10.214.0.(i + 2).
-    fn make_lan(n: usize) -> Result<Hosts, String> {
-        remove_stale();
-        let tag = std::process::id() % 100_000;
-        let bridge = format!("av{tag}br");
-        ip(&["link", "add", &bridge, "type", "bridge"])?;
-        let mut hosts = Hosts {
-            names: Vec::new(),
-            links: Vec::new(),
-            bridge: Some(bridge.clone()),
-        };
-        ip(&["addr", "add", "10.214.0.1/24", "dev", &bridge])?;
-        ip(&["link", "set", &bridge, "up"])?;
-        for i in 0..n {
-            let outer = hosts.add(tag, i, &format!("10.214.0.{}/24", i + 2))?;
-            ip(&["link", "set", &outer, "master", &bridge])?;
-            ip(&["link", "set", &outer, "up"])?;
-        }
-        Ok(hosts)
-    }
-
-    /// Host i: its namespace, and a veth pair whose inner end is in it at
-    /// `addr` (up, with the namespace's loopback); the outer end's name,
-    /// for the caller to attach.
-    fn add(&mut self, tag: u32, i: usize, addr: &str) -> Result<String, String> {
-        let ns = format!("auvt{tag}n{i}");
-        let (outer, inner) = (format!("av{tag}r{i}"), format!("av{tag}h{i}"));
-        ip(&["netns", "add", &ns])?;
-        self.names.push(ns.clone());
-        ip(&[
-            "link", "add", &outer, "type", "veth", "peer", "name", &inner,
-        ])?;
-        self.links.push(outer.clone());
-        ip(&["link", "set", &inner, "netns", &ns])?;
-        let inside = |args: &[&str]| {
-            let mut a = vec!["netns", "exec", &ns, "ip"];
-            a.extend_from_slice(args);
-            ip(&a)
-        };
-        inside(&["addr", "add", addr, "dev", &inner])?;
-        inside(&["link", "set", &inner, "up"])?;
-        inside(&["link", "set", "lo", "up"])?;
-        Ok(outer)
-    }
-
-    /// Takes host i's link down (`up` false) or up again.
-    fn link(&self, i: usize, up: bool) {
-        ip(&[
-            "link",
-            "set",
-            &self.links[i],
-            if up { "up" } else { "down" },
-        ])
-        .expect("ip link set");
-    }
-
-    /// Waits until host i opens a TCP connection to the router's `port` on
-    /// its side of the link (10.213.i.1), for at most `secs` seconds: a
-    /// service started before its link carries traffic gives up after
-    /// Zenoh's 10 s open timeout, which would fail the test for the network
-    /// set-up, not for the loop.
-    fn wait_reachable(&self, i: usize, port: u16, secs: f64) {
-        let probe = format!("exec 3<>/dev/tcp/10.213.{i}.1/{port}");
-        let t0 = std::time::Instant::now();
-        loop {
-            let ok = Command::new("ip")
-                .args([
-                    "netns",
-                    "exec",
-                    &self.names[i],
-                    "timeout",
-                    "1",
-                    "bash",
-                    "-c",
-                ])
-                .arg(&probe)
-                .stderr(Stdio::null())
-                .status()
-                .is_ok_and(|s| s.success());
-            if ok {
-                return;
-            }
-            assert!(
-                t0.elapsed().as_secs_f64() < secs,
-                "host {i} ({}) cannot reach the router at 10.213.{i}.1:{port} after {secs} s",
-                self.names[i]
-            );
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    }
-
-    /// Waits until something listens on `port` of host i's loopback.
-    fn wait_local_port(&self, i: usize, port: u16) {
-        let probe = format!("exec 3<>/dev/tcp/127.0.0.1/{port}");
-        poll_until(
-            30.0,
-            &format!("a listener on {port} in {}", self.names[i]),
-            || {
-                self.run(i, &["timeout", "1", "bash", "-c", &probe])
-                    .is_some_and(|(ok, _)| ok)
-            },
+/// Waits until host i opens a TCP connection to the router's `port` on its
+/// side of the link (10.213.i.1), for at most `secs` seconds: a service
+/// started before its link carries traffic gives up after Zenoh's 10 s
+/// open timeout, which would fail the test for the network set-up, not
+/// for the loop.
+fn wait_reachable(hosts: &Hosts, i: usize, port: u16, secs: f64) {
+    let t0 = std::time::Instant::now();
+    while !hosts.reaches(i, &format!("10.213.{i}.1"), port) {
+        assert!(
+            t0.elapsed().as_secs_f64() < secs,
+            "host {i} ({}) cannot reach the router at 10.213.{i}.1:{port} after {secs} s",
+            hosts.name(i)
         );
-    }
-
-    /// Runs a command inside host i's namespace: (success, stdout).
-    fn run(&self, i: usize, args: &[&str]) -> Option<(bool, String)> {
-        let out = Command::new("ip")
-            .args(["netns", "exec", &self.names[i]])
-            .args(args)
-            .stderr(Stdio::null())
-            .output()
-            .ok()?;
-        Some((
-            out.status.success(),
-            String::from_utf8_lossy(&out.stdout).into_owned(),
-        ))
-    }
-
-    /// Runs the binary inside host i's namespace.
-    fn spawn(&self, i: usize, args: &[&str]) -> super::support::Proc {
-        Command::new("ip")
-            .args(["netns", "exec", &self.names[i]])
-            .arg(binary())
-            .args(args)
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .map(super::support::Proc::new)
-            .expect("spawn in a namespace")
+        std::thread::sleep(Duration::from_millis(100));
     }
 }
 
-impl Drop for Hosts {
-    fn drop(&mut self) {
-        for l in &self.links {
-            let _ = ip(&["link", "del", l]);
-        }
-        for ns in &self.names {
-            let _ = ip(&["netns", "del", ns]);
-        }
-        if let Some(b) = &self.bridge {
-            let _ = ip(&["link", "del", b]);
-        }
-    }
+/// Waits until something listens on `port` of host i's loopback.
+fn wait_local_port(hosts: &Hosts, i: usize, port: u16) {
+    poll_until(
+        30.0,
+        &format!("a listener on {port} in {}", hosts.name(i)),
+        || hosts.reaches(i, "127.0.0.1", port),
+    );
 }
 
-/// Namespaces (and with them their veth pairs) left by an earlier run of
-/// this test that was killed before its `Drop`: their router-side addresses
-/// would shadow this run's routes and no client could reach the router.
-fn remove_stale() {
-    let Ok(out) = Command::new("ip").args(["netns", "list"]).output() else {
-        return;
-    };
-    let own = std::process::id() % 100_000;
-    for line in String::from_utf8_lossy(&out.stdout).lines() {
-        let Some(name) = line.split_whitespace().next() else {
-            continue;
-        };
-        let Some(tag) = name
-            .strip_prefix("auvt")
-            .and_then(|rest| rest.split_once('n'))
-            .and_then(|(tag, _)| tag.parse::<u32>().ok())
-        else {
-            continue;
-        };
-        if tag != own && !std::path::Path::new(&format!("/proc/{tag}")).exists() {
-            for i in 0..8 {
-                let _ = ip(&["link", "del", &format!("av{tag}r{i}")]);
-            }
-            let _ = ip(&["link", "del", &format!("av{tag}br")]);
-            let _ = ip(&["netns", "del", name]);
-        }
-    }
-}
-
-fn ip(args: &[&str]) -> Result<(), String> {
-    let out = Command::new("ip")
+/// Runs the binary inside host i's namespace.
+fn spawn_on(hosts: &Hosts, i: usize, args: &[&str]) -> Proc {
+    hosts
+        .command(i, binary())
         .args(args)
-        .output()
-        .map_err(|e| format!("ip {}: {e}", args.join(" ")))?;
-    if out.status.success() {
-        Ok(())
-    } else {
-        Err(format!(
-            "ip {}: {}",
-            args.join(" "),
-            String::from_utf8_lossy(&out.stderr).trim()
-        ))
-    }
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .map(Proc::new)
+        .expect("spawn in a namespace")
 }
 
 #[test]
@@ -259,7 +80,7 @@ fn three_hosts_over_a_router_ride_out_a_cut_link() {
     let mut router = spawn(&router_args);
     wait_for_port(port);
     for i in 0..3 {
-        hosts.wait_reachable(i, port, 20.0);
+        wait_reachable(&hosts, i, port, 20.0);
     }
     let dir = std::env::temp_dir().join(format!("auvtwin-netns-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -300,18 +121,18 @@ fn three_hosts_over_a_router_ride_out_a_cut_link() {
         0,
     );
     // The twin waits for its controller's token: the order of starts is free.
-    let mut twin = hosts.spawn(0, &strs(&twin_args));
+    let mut twin = spawn_on(&hosts, 0, &strs(&twin_args));
     let ctl_args = with(&["controller", "--json"], 1);
-    let mut ctl = hosts.spawn(1, &strs(&ctl_args));
+    let mut ctl = spawn_on(&hosts, 1, &strs(&ctl_args));
     let ident_args = with(&["identifier"], 2);
-    let mut ident = hosts.spawn(2, &strs(&ident_args));
+    let mut ident = spawn_on(&hosts, 2, &strs(&ident_args));
 
     // Tracking by t = 30 s (7.5 s of wall clock); then the controller's
     // host drops off the network for 2 s and comes back.
     wait_state(port, "auv1", 3000);
-    hosts.link(1, false);
+    hosts.link(1, false).expect("ip link set");
     std::thread::sleep(Duration::from_millis(2_000));
-    hosts.link(1, true);
+    hosts.link(1, true).expect("ip link set");
     assert_eq!(wait_exit(&mut twin, 60.0), Some(0), "twin exit status");
     let report = json_of(twin);
     assert_eq!(interrupt(&mut ctl).0, Some(0));
@@ -415,11 +236,11 @@ fn services_with_no_flags_meet_at_the_hosts_router_and_nothing_leaves_the_host()
     };
     // No Zenoh flag anywhere: the router on loopback 7447, the services
     // peers that meet there.
-    let mut router = hosts.spawn(0, &["router"]);
-    hosts.wait_local_port(0, 7447);
-    let mut ctl = hosts.spawn(0, &["controller", "--json"]);
-    let mut ident = hosts.spawn(0, &["identifier"]);
-    let mut twin = hosts.spawn(0, &["twin", "--steps", "3000", "--json"]);
+    let mut router = spawn_on(&hosts, 0, &["router"]);
+    wait_local_port(&hosts, 0, 7447);
+    let mut ctl = spawn_on(&hosts, 0, &["controller", "--json"]);
+    let mut ident = spawn_on(&hosts, 0, &["identifier"]);
+    let mut twin = spawn_on(&hosts, 0, &["twin", "--steps", "3000", "--json"]);
     std::thread::sleep(Duration::from_millis(1500));
     let open = sockets(&hosts, 0);
     assert_eq!(wait_exit(&mut twin, 60.0), Some(0), "twin exit status");
@@ -489,7 +310,7 @@ fn lan_state(ep: &str, vehicle: &str, k: u64) -> u64 {
 fn four_hosts_each_with_its_router_and_partition_ride_out_a_host_cut_off() {
     let _serial = SERIAL.blocking_lock();
     let name = "four_hosts_each_with_its_router_and_partition_ride_out_a_host_cut_off";
-    let hosts = match Hosts::make_lan(4) {
+    let hosts = match Hosts::make_lan(4, 214) {
         Ok(h) => h,
         Err(e) => {
             skipped(
@@ -520,10 +341,10 @@ fn four_hosts_each_with_its_router_and_partition_ride_out_a_host_cut_off() {
         for j in 0..i {
             args.extend(["-e".to_string(), lan(j)]);
         }
-        routers.push(hosts.spawn(i, &strs(&args)));
+        routers.push(spawn_on(&hosts, i, &strs(&args)));
     }
     for i in 0..4 {
-        hosts.wait_local_port(i, port);
+        wait_local_port(&hosts, i, port);
     }
     // Each host's partition: its twin and controller, clients of its own
     // router; the controllers start with a model, so every vehicle is on
@@ -539,7 +360,8 @@ fn four_hosts_each_with_its_router_and_partition_ride_out_a_host_cut_off() {
                 .map(|s| s.to_string())
                 .collect()
         };
-        let ctl = hosts.spawn(
+        let ctl = spawn_on(
+            &hosts,
             i,
             &strs(&with(&[
                 "controller",
@@ -553,16 +375,16 @@ fn four_hosts_each_with_its_router_and_partition_ride_out_a_host_cut_off() {
         let mut twin_args = realtime_twin(&set, 1000);
         twin_args.extend(["--wait-for".into(), "controller".into()]);
         twin_args.extend(client.iter().map(|s| s.to_string()));
-        let twin = hosts.spawn(i, &strs(&twin_args));
+        let twin = spawn_on(&hosts, i, &strs(&twin_args));
         loops.push((*p, twin, ctl));
     }
     // Host 3's vehicles, seen through host 0's router: across the mesh.
     let before = lan_state(&lan(0), "d1", 200);
     // Host 3 drops off the LAN for 2 s: its routers' links to the others
     // are cut; its own loop runs on.
-    hosts.link(3, false);
+    hosts.link(3, false).expect("ip link set");
     std::thread::sleep(Duration::from_millis(2_000));
-    hosts.link(3, true);
+    hosts.link(3, true).expect("ip link set");
     // The mesh carries host 3's states to host 0 again.
     let after = lan_state(&lan(0), "d1", before + 300);
     eprintln!("netns mesh: d1 seen on host 0 at k = {before} before the cut, {after} after it");

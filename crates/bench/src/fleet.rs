@@ -125,6 +125,13 @@ pub struct FleetFigures {
     pub host_steal_ms_max_s: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub host_probe_lag_us_max: Option<f64>,
+    /// The host over the mission (realtime): CPU seconds the whole
+    /// machine was busy (every process, every network namespace), over
+    /// the mission's seconds, and that as cores.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub host_busy_cpu_s: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub host_busy_cores: Option<f64>,
     /// The seconds of the mission with late commands: how many, the twin's
     /// worst tick lag, and (realtime) what the host did in that second.
     pub late_by_second: Vec<LateSecondFigures>,
@@ -197,6 +204,12 @@ impl std::fmt::Display for FleetFigures {
                 "  host: {steal:.0} ms stolen by the hypervisor ({:.0} ms in the worst second); a 10 ms sleep woke up to {:.1} ms late",
                 self.host_steal_ms_max_s.unwrap_or(0.0),
                 lag / 1e3
+            )?;
+        }
+        if let (Some(busy), Some(cores)) = (self.host_busy_cpu_s, self.host_busy_cores) {
+            writeln!(
+                f,
+                "  the machine over the mission: {busy:.1} cpu_s busy, {cores:.2} cores"
             )?;
         }
         for s in self.late_by_second.iter().take(LATE_SECONDS_SHOWN) {
@@ -323,14 +336,32 @@ pub(crate) fn spawn_proc(role: &'static str, args: &[String]) -> Result<Proc> {
     spawn_proc_with(role, args, &[])
 }
 
+/// A network-namespace host to run processes on: host `.1` of `.0`.
+pub(crate) type OnHost<'a> = Option<(&'a crate::netns::Hosts, usize)>;
+
 /// [`spawn_proc`] with these variables set in the child's environment.
 pub(crate) fn spawn_proc_with(
     role: &'static str,
     args: &[String],
     env: &[(&str, String)],
 ) -> Result<Proc> {
+    spawn_proc_on(None, role, args, env)
+}
+
+/// [`spawn_proc_with`], on a network-namespace host (`ip netns exec`,
+/// which execs the binary: the child's pid is the service's, for its CPU).
+pub(crate) fn spawn_proc_on(
+    on: OnHost,
+    role: &'static str,
+    args: &[String],
+    env: &[(&str, String)],
+) -> Result<Proc> {
     let exe = std::env::current_exe().context("locating the auvtwin binary")?;
-    let child = Command::new(exe)
+    let mut command = match on {
+        Some((hosts, i)) => hosts.command(i, exe),
+        None => Command::new(exe),
+    };
+    let child = command
         .args(args)
         .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
         .env(
@@ -357,6 +388,9 @@ fn fleet_args(opts: &FleetBench, ep: &str) -> Vec<String> {
         .iter()
         .map(|s| s.to_string())
         .collect();
+    if !on_loopback(ep) {
+        a.push("--insecure".into());
+    }
     if opts.preset == Preset::Lrauv {
         // The lrauv scenario: its plant, a 20 s reference and an
         // identification policy scaled to 10 Hz.
@@ -379,7 +413,12 @@ fn clock_name(c: Clock) -> &'static str {
 
 /// An auvtwin router listening on `ep`, connected to `peers` (a mesh),
 /// counting the puts of `stats_keys` on each session.
-pub(crate) fn router(ep: &str, peers: &[String], stats_keys: &[String]) -> Result<Proc> {
+pub(crate) fn router(
+    on: OnHost,
+    ep: &str,
+    peers: &[String],
+    stats_keys: &[String],
+) -> Result<Proc> {
     let mut args: Vec<String> = ["router", "-l", ep, "--no-multicast-scouting"]
         .map(String::from)
         .to_vec();
@@ -389,7 +428,16 @@ pub(crate) fn router(ep: &str, peers: &[String], stats_keys: &[String]) -> Resul
     for k in stats_keys {
         args.extend(["--stats-key".to_string(), k.clone()]);
     }
-    spawn_proc("router", &args)
+    if !on_loopback(ep) {
+        args.push("--insecure".into());
+    }
+    spawn_proc_on(on, "router", &args, &[])
+}
+
+/// Whether `ep` is on loopback; else (the bench's network-namespace LAN)
+/// its processes run `--insecure`.
+pub(crate) fn on_loopback(ep: &str) -> bool {
+    ep.starts_with("tcp/127.")
 }
 
 /// Waits for a process's JSON report on stdout, as its own type.
@@ -410,9 +458,10 @@ pub(crate) fn json_report<T: serde::de::DeserializeOwned>(p: Proc) -> Result<T> 
 pub fn fleet(opts: &FleetBench) -> Result<FleetFigures> {
     check(opts)?;
     let ep = free_endpoint()?;
-    let mut router = router(&ep, &[], &[])?;
+    let mut router = router(None, &ep, &[], &[])?;
     std::thread::sleep(Duration::from_millis(300));
     let fig = trio(
+        None,
         opts,
         &ep,
         &format!("auv{{1..{}}}", opts.vehicles),
@@ -484,6 +533,7 @@ impl Together {
 /// (`vehicles` of them), clients of the router on `ep` (its CPU is the
 /// caller's to measure).
 pub(crate) fn trio(
+    on: OnHost,
     opts: &FleetBench,
     ep: &str,
     spec: &str,
@@ -542,9 +592,11 @@ pub(crate) fn trio(
         std::env::temp_dir().join(format!("auvtwin-bench-fleet-{}.mcap", std::process::id()));
     let mut recorder = match opts.record {
         true => {
-            let p = spawn_proc(
+            let p = spawn_proc_on(
+                on,
                 "recorder",
                 &with(&["record", "--mcap", &mcap.display().to_string(), "--json"]),
+                &[],
             )?;
             std::thread::sleep(Duration::from_millis(300));
             Some(p)
@@ -555,15 +607,15 @@ pub(crate) fn trio(
         .then(host::HostProbe::start)
         .transpose()
         .context("starting the host probe thread")?;
-    let twin = spawn_proc("twin", &twin_args)?;
+    let twin = spawn_proc_on(on, "twin", &twin_args, &[])?;
     std::thread::sleep(Duration::from_millis(300));
     let mut ident_args = with(&["identifier", "--vehicles", &spec, "--json"]);
     match opts.drift {
         true => ident_args.extend(["--preset".into(), opts.preset_name().into()]),
         false => ident_args.push("--no-drift".into()),
     }
-    let mut ident = spawn_proc("identifier", &ident_args)?;
-    let mut ctl = spawn_proc("controller", &ctl_args)?;
+    let mut ident = spawn_proc_on(on, "identifier", &ident_args, &[])?;
+    let mut ctl = spawn_proc_on(on, "controller", &ctl_args, &[])?;
     let report = json_report::<Printed<TwinReport>>(twin);
     if let Some(t) = together {
         t.finish();
@@ -623,7 +675,7 @@ pub(crate) fn trio(
     );
     Ok(FleetFigures {
         setup: format!(
-            "fleet, {}, {:?} preset: one twin, one controller, one identifier process, clients of a router on tcp/127.0.0.1{}",
+            "fleet, {}, {:?} preset: one twin, one controller, one identifier process, clients of a router on {ep}{}",
             clock_name(opts.clock),
             opts.preset,
             if opts.handover { "; twin and controller with --handover" } else { "" }
@@ -654,6 +706,10 @@ pub(crate) fn trio(
         host_steal_ms: whole.and_then(|h| h.steal_ms),
         host_steal_ms_max_s: worst,
         host_probe_lag_us_max: whole.map(|h| h.probe_lag_us_max),
+        host_busy_cpu_s: whole.and_then(|h| h.busy_ms).map(|ms| ms / 1e3),
+        host_busy_cores: whole
+            .and_then(|h| h.busy_ms)
+            .map(|ms| ms / 1e3 / opts.duration_s.max(1e-9)),
         late_by_second,
         models: ident_r.totals.models,
         vehicles_on_mpc: on_mpc,
@@ -676,7 +732,7 @@ pub(crate) fn trio(
 pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
     let ep = free_endpoint()?;
     let steps = steps_of(opts);
-    let mut router = router(&ep, &[], &[])?;
+    let mut router = router(None, &ep, &[], &[])?;
     std::thread::sleep(Duration::from_millis(300));
     let common = fleet_args(opts, &ep);
     let mut twins = Vec::new();
@@ -766,6 +822,8 @@ pub fn fleet_baseline(opts: &FleetBench) -> Result<FleetFigures> {
         host_steal_ms: None,
         host_steal_ms_max_s: None,
         host_probe_lag_us_max: None,
+        host_busy_cpu_s: None,
+        host_busy_cores: None,
         late_by_second: Vec::new(),
         models,
         vehicles_on_mpc: on_mpc,
@@ -828,6 +886,7 @@ mod tests {
         let samples = [0u64, 2_500, 3_200, 3_990].map(|ms| host::Sample {
             unix_ms: 1_000_000 + ms,
             steal_ms: Some(ms as f64 / 100.0),
+            busy_ms: Some(ms as f64 / 2.0),
             wake_lag_us: ms as f64,
         });
         let (whole, worst, late) = host_figures(Some(&samples), 1_000_000, 4, vec![twin.clone()]);
@@ -840,6 +899,8 @@ mod tests {
         assert_eq!(json["steal_ms"].as_f64(), Some(39.9 - 25.0));
         assert_eq!(json["probe_lag_us_max"], 3_990.0);
         assert_eq!(whole.and_then(|h| h.steal_ms), Some(39.9));
+        // The machine's busy time over the mission, from its first sample.
+        assert_eq!(whole.and_then(|h| h.busy_ms), Some(3_990.0 / 2.0));
         // The worst second is second 2: 0 → 25 ms.
         assert_eq!(worst, Some(25.0));
         // Lockstep: the twin's figures alone.

@@ -1,5 +1,6 @@
 //! What the host did while a bench ran: CPU time the hypervisor took from
-//! this machine, and how late a bench thread woke from a short sleep.
+//! this machine, the CPU time it spent busy, and how late a bench thread
+//! woke from a short sleep.
 //!
 //! A burst of late commands has two kinds of cause outside the loop's own
 //! code: the hypervisor stops a virtual CPU (counted by the guest kernel as
@@ -24,6 +25,9 @@ pub struct Sample {
     pub unix_ms: u64,
     /// Steal of every CPU together since boot (ms), if `/proc/stat` has it.
     pub steal_ms: Option<f64>,
+    /// Busy time of every CPU together since boot (ms: user, nice,
+    /// system, irq, softirq), if `/proc/stat` has it.
+    pub busy_ms: Option<f64>,
     /// How late the probe's 10 ms sleep ended (µs).
     pub wake_lag_us: f64,
 }
@@ -34,6 +38,10 @@ pub struct HostSecond {
     /// CPU time (ms, every CPU together) the hypervisor took.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub steal_ms: Option<f64>,
+    /// CPU time (ms, every CPU together) the machine was busy: every
+    /// process on it, whichever network namespace.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub busy_ms: Option<f64>,
     /// The probe's worst wake-up lag (µs): a thread ready to run waited
     /// this long for a core.
     pub probe_lag_us_max: f64,
@@ -63,14 +71,12 @@ impl HostProbe {
                         std::thread::sleep(due - now);
                     }
                     let woke = Instant::now();
-                    let steal_ms = std::fs::read_to_string("/proc/stat")
-                        .ok()
-                        .and_then(|s| steal_jiffies(&s))
-                        .zip(hz)
-                        .map(|(j, hz)| j as f64 * 1e3 / hz);
+                    let stat = std::fs::read_to_string("/proc/stat").unwrap_or_default();
+                    let ms = |j: Option<u64>| j.zip(hz).map(|(j, hz)| j as f64 * 1e3 / hz);
                     samples.push(Sample {
                         unix_ms: auvtwin_domain::unix_ns() / 1_000_000,
-                        steal_ms,
+                        steal_ms: ms(steal_jiffies(&stat)),
+                        busy_ms: ms(busy_jiffies(&stat)),
                         wake_lag_us: woke.saturating_duration_since(due).as_secs_f64() * 1e6,
                     });
                     // After a stall, sample on from now rather than in a burst.
@@ -105,7 +111,19 @@ pub fn steal_jiffies(stat: &str) -> Option<u64> {
     line.split_whitespace().nth(8)?.parse().ok()
 }
 
-/// The host over `[from_ms, to_ms)`: the steal between the last sample at
+/// The busy fields (user, nice, system, irq, softirq) of the `cpu` line
+/// of a `/proc/stat` text, in clock ticks.
+pub fn busy_jiffies(stat: &str) -> Option<u64> {
+    let line = stat.lines().find(|l| l.starts_with("cpu "))?;
+    let f: Vec<u64> = (line.split_whitespace().skip(1))
+        .take(7)
+        .map(|x| x.parse().ok())
+        .collect::<Option<_>>()?;
+    // user nice system idle iowait irq softirq
+    (f.len() == 7).then(|| f[0] + f[1] + f[2] + f[5] + f[6])
+}
+
+/// The host over `[from_ms, to_ms)`: the steal (and busy time) between the last sample at
 /// or before each end (none before the start: the first sample), and the
 /// worst wake-up lag of the samples inside. `None` without samples inside.
 pub fn over(samples: &[Sample], from_ms: u64, to_ms: u64) -> Option<HostSecond> {
@@ -119,13 +137,13 @@ pub fn over(samples: &[Sample], from_ms: u64, to_ms: u64) -> Option<HostSecond> 
         .rev()
         .find(|s| s.unix_ms < from_ms)
         .unwrap_or(inside[0]);
-    let steal_ms = match (first.steal_ms, last.steal_ms) {
-        (Some(a), Some(b)) => Some((b - a).max(0.0)),
-        _ => None,
-    };
+    let between = |a: Option<f64>, b: Option<f64>| a.zip(b).map(|(a, b)| (b - a).max(0.0));
+    let steal_ms = between(first.steal_ms, last.steal_ms);
+    let busy_ms = between(first.busy_ms, last.busy_ms);
     let probe_lag_us_max = inside.iter().map(|s| s.wake_lag_us).fold(0.0, f64::max);
     Some(HostSecond {
         steal_ms,
+        busy_ms,
         probe_lag_us_max,
     })
 }
@@ -141,6 +159,9 @@ mod tests {
         assert_eq!(steal_jiffies(stat), Some(4809));
         assert_eq!(steal_jiffies("cpu0 1 2 3 4 5 6 7 8 0 0\n"), None);
         assert_eq!(steal_jiffies("cpu  1 2 3\n"), None);
+        // user + nice + system + irq + softirq.
+        assert_eq!(busy_jiffies(stat), Some(3817365 + 391 + 323493 + 39243));
+        assert_eq!(busy_jiffies("cpu  1 2 3\n"), None);
     }
 
     #[test]
@@ -148,6 +169,7 @@ mod tests {
         let s = |unix_ms, steal_ms, wake_lag_us| Sample {
             unix_ms,
             steal_ms: Some(steal_ms),
+            busy_ms: Some(2.0 * steal_ms),
             wake_lag_us,
         };
         let samples = [
@@ -160,6 +182,7 @@ mod tests {
         let h = over(&samples, 1000, 2000).unwrap();
         // From the sample before the second (990) to its last (1990).
         assert_eq!(h.steal_ms, Some(30.0));
+        assert_eq!(h.busy_ms, Some(60.0));
         assert_eq!(h.probe_lag_us_max, 9000.0);
         // No sample inside: nothing to say.
         assert_eq!(over(&samples, 3000, 4000), None);

@@ -9,7 +9,8 @@
 //!   exact reference and (feature `osqp`) OSQP.
 //! - [`visualizer`]: the demo's cost of plotting.
 //! - [`fleet`]: a fleet of vehicles on one machine, with the host's stalls.
-//! - [`partitions`]: a fleet split in partitions, on one router or a mesh.
+//! - [`partitions`]: a fleet split in partitions, on one router, a mesh on
+//!   loopback, or a mesh of network-namespace hosts ([`netns`]).
 //! - [`flood`]: a controller's memory under a flood of bad and foreign puts.
 //! - [`ros2`]: ROS 2 vehicles (stand-ins in process) through one bridge.
 //! - [`bag`]: `fit` on a synthetic bag.
@@ -22,6 +23,7 @@ pub mod flood;
 pub mod host;
 pub mod loops;
 pub mod mpc;
+pub mod netns;
 pub mod partitions;
 pub mod ros2;
 pub mod visualizer;

@@ -1,7 +1,8 @@
 //! `bench fleet --partitions P`: a fleet split into P partitions (vehicles
 //! `a1…`, `b1…`, …), each a twin, a controller and an identifier process,
-//! on one router or on a mesh of one router per partition on loopback,
-//! all at once; where each router's puts went, per session, from its
+//! on one router, on a mesh of one router per partition on loopback, or
+//! on a mesh of network-namespace hosts (each partition and its router a
+//! host of one LAN, [`crate::netns`]), all at once; where each router's puts went, per session, from its
 //! statistics; and (`--baseline`) the single trio of the whole fleet in
 //! the same run.
 
@@ -21,6 +22,9 @@ pub enum Routers {
     One,
     /// A router per partition, each connected to those before it.
     Mesh,
+    /// As `Mesh`, each partition and its router in a network namespace
+    /// of its own on one LAN (a bridge): a host each (root, `ip netns`).
+    Hosts,
 }
 
 /// What `bench fleet --partitions` runs.
@@ -64,6 +68,9 @@ pub struct PartFigures {
     /// what it serves).
     pub own_puts_received: u64,
     pub foreign_puts_received: u64,
+    /// `--routers hosts`: the host's CPU, its services' and its router's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub host_cpu_s: Option<f64>,
     pub fleet: FleetFigures,
 }
 
@@ -84,6 +91,13 @@ pub struct PartitionFigures {
     pub cpu_s_services: f64,
     /// Puts of one partition's vehicles sent on a router-to-router link.
     pub puts_between_routers: u64,
+    /// The whole machine's busy cores over the mission (every process of
+    /// every partition and router; the mean of the partitions' probes),
+    /// and that per partition: with `--routers hosts`, the cost of a host.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub machine_busy_cores: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub busy_cores_per_partition: Option<f64>,
     /// The single trio of the whole fleet, run after, in the same run.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub baseline: Option<FleetFigures>,
@@ -110,6 +124,13 @@ impl std::fmt::Display for PartitionFigures {
                 p.own_puts_received,
                 p.foreign_puts_received
             )?;
+            if let Some(c) = p.host_cpu_s {
+                writeln!(
+                    f,
+                    "  its host: cpu_s {c:.1} (services and router), {:.1} ms per vehicle",
+                    1e3 * c / p.fleet.vehicles.max(1) as f64
+                )?;
+            }
         }
         for r in &self.routers {
             writeln!(f, "{} ({}), cpu_s {:.1}:", r.name, r.zid, r.cpu_s)?;
@@ -139,6 +160,13 @@ impl std::fmt::Display for PartitionFigures {
             self.cpu_s_services,
             self.puts_between_routers
         )?;
+        if let (Some(all), Some(each)) = (self.machine_busy_cores, self.busy_cores_per_partition) {
+            write!(
+                f,
+                "\nthe machine over the mission: {all:.2} cores busy, {each:.3} a partition ({:.2} ms of CPU a vehicle-second)",
+                1e3 * all / self.vehicles.max(1) as f64
+            )?;
+        }
         if let (Some(b), Some(x)) = (&self.baseline, self.cpu_vs_baseline) {
             write!(
                 f,
@@ -151,6 +179,9 @@ impl std::fmt::Display for PartitionFigures {
 }
 
 /// The partitions' names: a, b, …
+/// The hosts' LAN, `10.LAN.0.0/24` (the tests' are 10.213 and 10.214).
+const LAN: u8 = 215;
+
 fn names(p: usize) -> Vec<String> {
     (0..p)
         .map(|i| ((b'a' + i as u8) as char).to_string())
@@ -198,13 +229,24 @@ pub fn partitions(b: &PartitionBench, baseline: bool) -> Result<PartitionFigures
     let keys: Vec<String> = names.iter().map(|n| stats_key(n)).collect();
     let n_routers = match b.routers {
         Routers::One => 1,
-        Routers::Mesh => b.partitions,
+        Routers::Mesh | Routers::Hosts => b.partitions,
     };
+    let hosts =
+        match b.routers {
+            Routers::Hosts => Some(crate::netns::Hosts::make_lan(b.partitions, LAN).map_err(
+                |e| anyhow::anyhow!("bench fleet --routers hosts (needs root and ip netns): {e}"),
+            )?),
+            _ => None,
+        };
+    let on = |i: usize| hosts.as_ref().map(|h| (h, i));
     let mut eps = Vec::new();
     let mut routers = Vec::new();
-    for _ in 0..n_routers {
-        let ep = fleet::free_endpoint()?;
-        routers.push(fleet::router(&ep, &eps, &keys)?);
+    for i in 0..n_routers {
+        let ep = match &hosts {
+            Some(h) => format!("tcp/{}:7447", h.addr(i)),
+            None => fleet::free_endpoint()?,
+        };
+        routers.push(fleet::router(on(i), &ep, &eps, &keys)?);
         eps.push(ep);
     }
     std::thread::sleep(Duration::from_millis(500));
@@ -224,7 +266,8 @@ pub fn partitions(b: &PartitionBench, baseline: bool) -> Result<PartitionFigures
                 let ep = &eps[i.min(n_routers - 1)];
                 let (spec, n) = (&specs[i], sizes[i]);
                 let together = &together;
-                sc.spawn(move || fleet::trio(&b.fleet, ep, spec, n, Some(together)))
+                let on = on(i);
+                sc.spawn(move || fleet::trio(on, &b.fleet, ep, spec, n, Some(together)))
             })
             .collect();
         runs.into_iter()
@@ -298,10 +341,19 @@ pub fn partitions(b: &PartitionBench, baseline: bool) -> Result<PartitionFigures
             vehicles: specs[i].clone(),
             own_puts_received: own[i],
             foreign_puts_received: foreign[i],
+            host_cpu_s: hosts
+                .as_ref()
+                .map(|_| fleet.cpu_s_services + cpu.get(i).copied().unwrap_or(f64::NAN)),
             fleet,
         })
         .collect();
     let cpu_s_services = parts.iter().map(|p| p.fleet.cpu_s_services).sum();
+    let busy: Vec<f64> = parts
+        .iter()
+        .filter_map(|p| p.fleet.host_busy_cores)
+        .collect();
+    let machine_busy_cores =
+        (busy.len() == parts.len()).then(|| busy.iter().sum::<f64>() / busy.len() as f64);
     let baseline = match baseline {
         true => Some(fleet::fleet(&b.fleet).context("the baseline: one trio of the whole fleet")?),
         false => None,
@@ -313,6 +365,10 @@ pub fn partitions(b: &PartitionBench, baseline: bool) -> Result<PartitionFigures
             match b.routers {
                 Routers::One => "one router".to_string(),
                 Routers::Mesh => format!("a mesh of {} routers on loopback", b.partitions),
+                Routers::Hosts => format!(
+                    "{} network-namespace hosts on one LAN, a router each, meshed",
+                    b.partitions
+                ),
             },
             parts
                 .first()
@@ -331,6 +387,8 @@ pub fn partitions(b: &PartitionBench, baseline: bool) -> Result<PartitionFigures
             .map(|bl| cpu_s_services / bl.cpu_s_services),
         cpu_s_services,
         puts_between_routers: between,
+        machine_busy_cores,
+        busy_cores_per_partition: machine_busy_cores.map(|c| c / b.partitions as f64),
         partitions: parts,
         routers: router_figures,
         baseline,
@@ -382,6 +440,7 @@ fn watch(
             let args = auvtwin_node::ZenohArgs {
                 connect: vec![ep.clone()],
                 mode: Some(auvtwin_node::Mode::Client),
+                insecure: !fleet::on_loopback(ep),
                 ..Default::default()
             };
             sessions.push(args.open().await?);
