@@ -14,10 +14,11 @@ fn num(v: &serde_json::Value, key: &str) -> f64 {
 fn fit_reaches_the_papers_accuracy_with_either_input_map() {
     let _serial = super::support::SERIAL.blocking_lock();
     // README: the bounded fit with α chosen on held-out episodes, ρ(A) ≤ 1:
-    // identity 0.1128 (unconstrained 0.1135), signed-square 0.0047
-    // (unconstrained 0.0040); the paper's own fit (α = 1e-6, no bound)
-    // 0.1135 and 0.0041 with ρ(A) 1.0019 and 1.0021.
-    for (map, bound, ratio) in [("identity", 0.12, 1.02), ("signed-square", 0.005, 1.25)] {
+    // identity 0.1107 (unconstrained 0.1135), signed-square 0.00421
+    // (unconstrained 0.00406, 1.04×); the paper's own fit (α = 1e-6, no
+    // bound) 0.1135 and 0.0041 with ρ(A) 1.0019 and 1.0021. The ratio's
+    // pin (1.08) fails the alternation stopped early (1.17×, 0.0047).
+    for (map, bound, ratio) in [("identity", 0.115, 1.0), ("signed-square", 0.0045, 1.08)] {
         let r = cli_json(&["fit", "--json", "--input-map", map]);
         let e = num(&r, "random_rel_rmse_median");
         assert!(e <= bound, "{map}: median relative RMSE {e}");

@@ -30,10 +30,12 @@ use nalgebra::{DMatrix, DVector};
 pub const MAX_STABLE_DIM: usize = 32;
 /// Newton steps per centring, and metrics (slices) tried.
 const MAX_NEWTON: usize = 30;
-const MAX_METRICS: usize = 16;
+const MAX_METRICS: usize = 64;
 /// A slice whose answer lowers the excess cost by less than this fraction
-/// ends the alternation.
-const MIN_GAIN: f64 = 1e-3;
+/// ends the alternation. The alternation creeps: on the paper's
+/// signed-square fit a stop at 1e-3 (after 10 slices) left its held-out
+/// error 1.17× the unconstrained fit's; at 1e-5 (24 slices) 1.04×.
+const MIN_GAIN: f64 = 1e-5;
 /// The duality gap a slice is solved to, relative to its start's excess
 /// cost over the unconstrained minimum.
 const GAP: f64 = 1e-9;
