@@ -538,22 +538,36 @@ fn select_alpha(
     for e in &train {
         e.accumulate(&mut acc)?;
     }
-    let curve: Vec<AlphaPoint> = ALPHA_GRID
-        .map(|k| {
-            let alpha = 10f64.powi(k);
-            let fitted = KoopmanModel::fit_with(
-                &mut acc,
-                Ridge::Relative(alpha),
-                opts.max_spectral_radius,
-                dt,
-            );
-            let rel_rmse = fitted
-                .ok()
-                .and_then(|(m, _)| holdout_rel_rmse(&m, &val, window))
-                .filter(|e| e.is_finite());
-            AlphaPoint { alpha, rel_rmse }
-        })
-        .collect();
+    let score = |acc: &mut GramAccumulator, k: i32| {
+        let alpha = 10f64.powi(k);
+        let fitted =
+            KoopmanModel::fit_with(acc, Ridge::Relative(alpha), opts.max_spectral_radius, dt);
+        let rel_rmse = fitted
+            .ok()
+            .and_then(|(m, _)| holdout_rel_rmse(&m, &val, window))
+            .filter(|e| e.is_finite());
+        AlphaPoint { alpha, rel_rmse }
+    };
+    // The grid's fits are independent (a bounded one takes ~0.2 s): in
+    // order, in contiguous runs over the machine's cores, each on its own
+    // copy of the sums, so the curve is the same on any machine.
+    let grid: Vec<i32> = ALPHA_GRID.collect();
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let run = grid.len().div_ceil(threads.clamp(1, grid.len()));
+    let curve: Vec<AlphaPoint> = std::thread::scope(|sc| {
+        let handles: Vec<_> = grid
+            .chunks(run)
+            .map(|ks| {
+                let mut acc = acc.clone();
+                let score = &score;
+                sc.spawn(move || ks.iter().map(|&k| score(&mut acc, k)).collect::<Vec<_>>())
+            })
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+            .collect()
+    });
     let best = curve
         .iter()
         .filter_map(|p| p.rel_rmse.map(|e| (e, p.alpha)))
