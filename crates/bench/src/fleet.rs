@@ -388,7 +388,9 @@ fn fleet_args(opts: &FleetBench, ep: &str) -> Vec<String> {
         .iter()
         .map(|s| s.to_string())
         .collect();
-    if !on_loopback(ep) {
+    // The network-namespace LAN is beyond loopback: its processes run
+    // --insecure (the services' own test of an endpoint).
+    if !auvtwin_node::net::listen_is_safe(ep) {
         a.push("--insecure".into());
     }
     if opts.preset == Preset::Lrauv {
@@ -428,16 +430,12 @@ pub(crate) fn router(
     for k in stats_keys {
         args.extend(["--stats-key".to_string(), k.clone()]);
     }
-    if !on_loopback(ep) {
+    // The network-namespace LAN is beyond loopback: its processes run
+    // --insecure (the services' own test of an endpoint).
+    if !auvtwin_node::net::listen_is_safe(ep) {
         args.push("--insecure".into());
     }
     spawn_proc_on(on, "router", &args, &[])
-}
-
-/// Whether `ep` is on loopback; else (the bench's network-namespace LAN)
-/// its processes run `--insecure`.
-pub(crate) fn on_loopback(ep: &str) -> bool {
-    ep.starts_with("tcp/127.")
 }
 
 /// Waits for a process's JSON report on stdout, as its own type.

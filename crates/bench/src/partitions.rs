@@ -440,7 +440,7 @@ fn watch(
             let args = auvtwin_node::ZenohArgs {
                 connect: vec![ep.clone()],
                 mode: Some(auvtwin_node::Mode::Client),
-                insecure: !fleet::on_loopback(ep),
+                insecure: !auvtwin_node::net::listen_is_safe(ep),
                 ..Default::default()
             };
             sessions.push(args.open().await?);
